@@ -1,0 +1,63 @@
+"""The SCU-Hand, defined once and free of any simulator.
+
+Geometry (``build_sheet``), material (``Material`` -> ``discretise``), the reference energy of the
+paper's eq. (2), roll actuation (links in stages, buckets), the ideal developable cone and the
+mount. Backends build their engines from these objects only.
+"""
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+
+from .actuation import (
+    BUCKETS_DEG,
+    ROLL_MAX_DEG,
+    ROLL_MIN_DEG,
+    RollSchedule,
+    link_pairs,
+    precone_positions,
+    roll_bucket,
+    roll_schedule,
+)
+from .cone import IdealCone, ideal_cone
+from .energy import dihedral_angles, reference_energy, reference_energy_and_gradient
+from .geometry import RESOLUTIONS, SheetMesh, build_sheet
+from .material import Material, SheetParameters, discretise
+from .mount import HandMount, flange_to_hand, hand_mount
+
+__all__ = [
+    "BUCKETS_DEG", "ROLL_MAX_DEG", "ROLL_MIN_DEG", "RESOLUTIONS",
+    "Hand", "HandMount", "IdealCone", "Material", "RollSchedule", "SheetMesh", "SheetParameters",
+    "build_sheet", "dihedral_angles", "discretise", "flange_to_hand", "hand_mount", "ideal_cone",
+    "link_pairs", "precone_positions", "reference_energy", "reference_energy_and_gradient",
+    "roll_bucket", "roll_schedule",
+]
+
+
+@dataclass(frozen=True)
+class Hand:
+    """One SCU-Hand at one roll: everything a backend needs, derived from mesh and material."""
+
+    mesh: SheetMesh
+    material: Material
+    roll_rad: float
+
+    @cached_property
+    def params(self) -> SheetParameters:
+        return discretise(self.mesh, self.material)
+
+    @cached_property
+    def schedule(self) -> RollSchedule:
+        return roll_schedule(self.mesh, self.roll_rad)
+
+    @cached_property
+    def cone(self) -> IdealCone:
+        return ideal_cone(self.roll_rad, self.mesh.radius)
+
+    @cached_property
+    def mount(self) -> HandMount:
+        return hand_mount(self.mesh)
+
+    def start_positions(self, precone_slope: float = 0.05) -> np.ndarray:
+        return precone_positions(self.mesh, precone_slope)

@@ -1,0 +1,50 @@
+"""The hand frame and the sheet vertices attached to it.
+
+Hand frame: origin at the cone apex, on the hand axis; +z is the cone axis, out of the opening;
++x points toward the slit edge psi = 0 (the overlap seam, which the roller pair pinches).
+The tool is mounted at 45 deg to the flange, 150 mm from the motor (the paper, Sec. III-B).
+
+Attachments, moved as one body with the hand frame:
+* ``apex``: the centre vertex, held at the origin of the hand frame during rolling.
+* ``grip``: the vertices of the innermost ring, held at their ideal-cone positions once the hand
+  is rolled and moves (the supporting frame and rollers hold the rolled cone near its apex). Only
+  scenes with the ``hand_motion`` effect engage the grip; a roll validation holds only the apex,
+  so the cone's shape is the sheet's own.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .geometry import SheetMesh
+
+__all__ = ["HandMount", "hand_mount", "TOOL_TILT_DEG", "TOOL_OFFSET_M", "flange_to_hand"]
+
+TOOL_TILT_DEG = 45.0  # paper: mounted at 45 deg relative to the manipulator flange
+TOOL_OFFSET_M = 0.150  # paper: end-effector offset 150 mm from the motor
+
+
+@dataclass(frozen=True)
+class HandMount:
+    apex: int
+    grip: np.ndarray  # (G,) vertex indices
+
+    @property
+    def vertices(self) -> np.ndarray:
+        return np.concatenate([[self.apex], self.grip])
+
+
+def hand_mount(mesh: SheetMesh) -> HandMount:
+    grip = np.flatnonzero(mesh.ring == 1)
+    return HandMount(apex=mesh.apex, grip=grip)
+
+
+def flange_to_hand() -> np.ndarray:
+    """4x4 transform from the robot flange frame to the hand frame (tool 45 deg, 150 mm)."""
+    c, s = np.cos(np.deg2rad(TOOL_TILT_DEG)), np.sin(np.deg2rad(TOOL_TILT_DEG))
+    T = np.eye(4)
+    T[:3, :3] = [[1, 0, 0], [0, c, -s], [0, s, c]]
+    T[:3, 3] = [0.0, 0.0, TOOL_OFFSET_M]
+    return T

@@ -1,0 +1,216 @@
+"""Backend-neutral runs: roll the hand to rest in stages; the cup test.
+
+Every backend runs the same schedule: stage n of the roll schedule for ``scene.stage_s`` of
+simulated time each, then ``scene.settle_s`` with the final links. The half-angle is sampled
+over the last 0.2 s to measure how fast the shape is still changing: a cone that is still
+collapsing must not pass as a result.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from .backends.base import Simulation
+from .metrics import fit_cone, shape_metrics
+
+__all__ = ["RollResult", "roll_to_rest", "CupResult", "run_cup", "DRIFT_WINDOW_S", "SETTLED_DEG_PER_S",
+           "BLOWUP_M"]
+
+DRIFT_WINDOW_S = 0.2
+SETTLED_DEG_PER_S = 1.0  # |d half-angle / dt| below this over the drift window: settled
+BLOWUP_M = 0.2  # a vertex farther than this from its start: blown up
+SAMPLES_IN_WINDOW = 5
+
+
+@dataclass
+class RollResult:
+    backend: str
+    half_angle_deg: float
+    rim_diameter_mm: float
+    depth_mm: float
+    out_of_round_mm: float
+    apex_offset_mm: float
+    cone_rms_mm: float
+    wall_s: float
+    sim_s: float
+    steps: int
+    stable: bool
+    settled: bool
+    half_angle_drift_deg_per_s: float
+    max_link_gap_mm: float
+    diagnostics: dict
+    settings: dict
+    deviations: list
+    sheet: dict = field(repr=False)
+    failure: str | None = None
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def _steps_for(sim: Simulation, seconds: float) -> int:
+    return max(1, int(round(seconds / sim.dt)))
+
+
+def _is_stable(diag) -> tuple[bool, str | None]:
+    if diag.non_finite:
+        return False, "non-finite positions"
+    if diag.max_displacement > BLOWUP_M:
+        return False, f"blow-up: a vertex moved {diag.max_displacement:.3f} m from its start"
+    bad = [w for w in diag.warnings if w.startswith("instability")]
+    if bad:
+        return False, bad[0]
+    return True, None
+
+
+def _half_angle_deg(sim: Simulation) -> float:
+    x = sim.sheet_vertices()
+    if not np.isfinite(x).all():
+        return float("nan")
+    body = np.arange(len(x)) != sim.hand.mesh.apex
+    return float(np.rad2deg(fit_cone(x[body]).half_angle))
+
+
+def roll_to_rest(sim: Simulation) -> RollResult:
+    """Run the staged roll and the settle phase; measure the shape at the end."""
+    scene = sim.scene
+    start = time.perf_counter()
+    stage_steps = _steps_for(sim, scene.stage_s)
+    failure = None
+    for stage in range(1, sim.hand.schedule.steps + 1):
+        sim.set_roll_stage(stage)
+        sim.step(stage_steps)
+        if not np.isfinite(sim.sheet_vertices()).all():
+            failure = f"non-finite positions in stage {stage}"
+            break
+    drift = float("nan")
+    if failure is None:
+        settle_steps = _steps_for(sim, scene.settle_s)
+        window_steps = _steps_for(sim, DRIFT_WINDOW_S)
+        sim.step(settle_steps - window_steps)
+        times, angles = [], []
+        chunk = max(1, window_steps // (SAMPLES_IN_WINDOW - 1))
+        done = 0
+        times.append(sim.time)
+        angles.append(_half_angle_deg(sim))
+        while done < window_steps:
+            n = min(chunk, window_steps - done)
+            sim.step(n)
+            done += n
+            times.append(sim.time)
+            angles.append(_half_angle_deg(sim))
+        if np.isfinite(angles).all():
+            drift = float(np.polyfit(times, angles, 1)[0])
+    wall = time.perf_counter() - start
+
+    diag = sim.diagnostics()
+    stable, why = _is_stable(diag)
+    failure = failure or why
+    x_hand = sim.sheet_in_hand_frame()
+    if stable and failure is None:
+        m = shape_metrics(sim.hand, x_hand).as_dict()
+    else:
+        m = {k: float("nan") for k in
+             ("half_angle_deg", "rim_diameter_mm", "depth_mm", "out_of_round_mm", "apex_offset_mm", "cone_rms_mm")}
+    settled = bool(stable and np.isfinite(drift) and abs(drift) < SETTLED_DEG_PER_S)
+    return RollResult(
+        backend=sim.backend,
+        **m,
+        wall_s=wall,
+        sim_s=sim.time,
+        steps=sim.steps_taken,
+        stable=bool(stable and failure is None),
+        settled=settled,
+        half_angle_drift_deg_per_s=drift,
+        max_link_gap_mm=1e3 * diag.max_link_gap,
+        diagnostics=diag.as_dict(),
+        settings=dict(sim.settings),
+        deviations=[asdict(d) for d in sim.deviations],
+        sheet={"vertices": x_hand.tolist(), "faces": sim.hand.mesh.faces.tolist(), "frame": "hand", "units": "m"},
+        failure=failure,
+    )
+
+
+@dataclass
+class CupResult:
+    backend: str
+    n_balls: int
+    kept: int
+    passed_through: int
+    max_penetration_mm: float
+    half_angle_deg: float
+    out_of_round_mm: float
+    stable: bool
+    wall_s: float
+    sim_s: float
+    settings: dict
+    deviations: list
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def classify_balls(sim: Simulation) -> tuple[int, int]:
+    """(kept, passed_through) in the hand frame of a cone opening along +z.
+
+    Kept: above the apex and inside the cone's radius at the rim plus one ball radius
+    (a ball resting on the rim of a full cup still counts). Passed through: below the sheet,
+    i.e. outside the cone's surface on the apex side by more than a ball radius.
+    """
+    balls = sim.world_to_hand(sim.particles())
+    x = sim.sheet_in_hand_frame()
+    fit = fit_cone(x[np.arange(len(x)) != sim.hand.mesh.apex])
+    r_ball = sim.scene.balls.diameter / 2
+    v = balls - fit.apex
+    h = v @ fit.axis
+    rho = np.linalg.norm(v - np.outer(h, fit.axis), axis=1)
+    depth = np.max((x - fit.apex) @ fit.axis)
+    rim_r = depth * np.tan(fit.half_angle)
+    # Signed distance to the cone surface, positive inside the cone.
+    inside = h * np.sin(fit.half_angle) - rho * np.cos(fit.half_angle)
+    kept = (h > 0) & (h < depth + 2 * r_ball) & (rho < rim_r + r_ball) & (inside > -r_ball)
+    through = (inside < -2 * r_ball) & (h < depth)
+    return int(kept.sum()), int(through.sum())
+
+
+def run_cup(sim: Simulation) -> CupResult:
+    """Roll, grip, drop the balls, hold ``scene.hold_s``; count the balls kept in the cone."""
+    start = time.perf_counter()
+    roll = roll_to_rest(sim)
+    stable = roll.stable
+    max_pen = 0.0
+    if stable:
+        sim.engage_grip()
+        sim.release_particles()
+        chunk = _steps_for(sim, 0.05)
+        total = _steps_for(sim, sim.scene.hold_s)
+        done = 0
+        while done < total:
+            n = min(chunk, total - done)
+            sim.step(n)
+            done += n
+            diag = sim.diagnostics()
+            max_pen = max(max_pen, diag.max_penetration)
+            if _is_stable(diag)[1] is not None:
+                stable = False
+                break
+    kept, through = classify_balls(sim) if stable else (0, 0)
+    x = sim.sheet_in_hand_frame()
+    m = shape_metrics(sim.hand, x) if stable else None
+    return CupResult(
+        backend=sim.backend,
+        n_balls=sim.scene.balls.count,
+        kept=kept,
+        passed_through=through,
+        max_penetration_mm=1e3 * max_pen,
+        half_angle_deg=m.half_angle_deg if m else float("nan"),
+        out_of_round_mm=m.out_of_round_mm if m else float("nan"),
+        stable=stable,
+        wall_s=time.perf_counter() - start,
+        sim_s=sim.time,
+        settings=dict(sim.settings),
+        deviations=[asdict(d) for d in sim.deviations],
+    )
