@@ -18,7 +18,7 @@ from scipy.spatial import cKDTree
 
 from .hand_models import Hand
 
-__all__ = ["ConeFit", "fit_cone", "RimFit", "fit_rim", "chamfer", "unique_rim", "ShapeMetrics", "shape_metrics"]
+__all__ = ["ConeFit", "fit_cone", "RimFit", "fit_rim", "fit_sheet_cone", "chamfer", "unique_rim", "ShapeMetrics", "shape_metrics"]
 
 
 @dataclass(frozen=True)
@@ -132,15 +132,24 @@ class ShapeMetrics:
         return dict(self.__dict__)
 
 
-def shape_metrics(hand: Hand, x: np.ndarray) -> ShapeMetrics:
-    """Cone and rim metrics of sheet positions ``x`` (any frame), in degrees and millimetres.
-
-    The cone is fitted to every vertex but the apex (whose neighbourhood is not a smooth cone).
-    """
+def fit_sheet_cone(hand: Hand, x: np.ndarray, rim: RimFit | None = None) -> ConeFit:
+    """Cone fit of a sheet: every vertex but the apex (whose neighbourhood is not a smooth
+    cone), seeded with the apex vertex and the axis from the apex to the rim circle's centre."""
     x = np.asarray(x, float)
+    rim = rim or fit_rim(x[unique_rim(hand)])
+    apex = x[hand.mesh.apex]
+    axis0 = rim.centre - apex
+    if np.linalg.norm(axis0) < 1e-9:  # a flat sheet: its normal
+        axis0 = rim.normal
     body = np.arange(len(x)) != hand.mesh.apex
-    cone = fit_cone(x[body])
+    return fit_cone(x[body], apex0=apex, axis0=axis0)
+
+
+def shape_metrics(hand: Hand, x: np.ndarray) -> ShapeMetrics:
+    """Cone and rim metrics of sheet positions ``x`` (any frame), in degrees and millimetres."""
+    x = np.asarray(x, float)
     rim = fit_rim(x[unique_rim(hand)])
+    cone = fit_sheet_cone(hand, x, rim)
     apex = x[hand.mesh.apex]
     depth = abs((rim.centre - apex) @ rim.normal)
     offset_vec = apex - rim.centre

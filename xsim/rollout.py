@@ -14,7 +14,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from .backends.base import Simulation
-from .metrics import fit_cone, shape_metrics
+from .metrics import fit_sheet_cone, shape_metrics
 
 __all__ = ["RollResult", "roll_to_rest", "CupResult", "run_cup", "DRIFT_WINDOW_S", "SETTLED_DEG_PER_S",
            "BLOWUP_M"]
@@ -70,8 +70,7 @@ def _half_angle_deg(sim: Simulation) -> float:
     x = sim.sheet_vertices()
     if not np.isfinite(x).all():
         return float("nan")
-    body = np.arange(len(x)) != sim.hand.mesh.apex
-    return float(np.rad2deg(fit_cone(x[body]).half_angle))
+    return float(np.rad2deg(fit_sheet_cone(sim.hand, x).half_angle))
 
 
 def roll_to_rest(sim: Simulation) -> RollResult:
@@ -162,7 +161,7 @@ def classify_balls(sim: Simulation) -> tuple[int, int]:
     """
     balls = sim.world_to_hand(sim.particles())
     x = sim.sheet_in_hand_frame()
-    fit = fit_cone(x[np.arange(len(x)) != sim.hand.mesh.apex])
+    fit = fit_sheet_cone(sim.hand, x)
     r_ball = sim.scene.balls.diameter / 2
     v = balls - fit.apex
     h = v @ fit.axis

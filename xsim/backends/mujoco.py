@@ -1,0 +1,295 @@
+"""MuJoCo backend: the sheet as a dim=2 flex, roll links and mount as equality constraints.
+
+Mapping of the abstract sheet (``xsim.hand_models``) onto MuJoCo 4.x:
+
+* Sheet: ``flexcomp type="direct"`` from the shared mesh, one vertex body per mesh vertex (same
+  order), body masses set from the shared area-lumped masses. Elasticity from the material
+  (young, poisson, thickness, damping): ``elastic2d="both"`` (MuJoCo's own membrane + bending
+  model with D = E t^3 / (12 (1 - nu^2))), measured closer to the developable cone than bending +
+  ``<edge equality>`` at the same step (backend-facts.md). MuJoCo does not use our k_s and k_b;
+  it derives its own from the same E, nu, t; the reference energy of the final state is reported.
+* Roll links: one site per linked vertex body and a site-based ``connect`` equality per pair,
+  all prebuilt inactive and switched per stage through ``data.eq_active``.
+* Mount: the hand frame is a mocap body; the apex is tied to it by a site-based ``connect``
+  (elastic flexes pinned to mocap bodies are refused, and pins to jointed bodies gave wrong
+  dynamics); the grip ring, when the scene asks for it, by inactive connects switched on by
+  ``engage_grip``.
+* Contacts only for the scene's effects: the flex collides (``contype``) only with
+  ``particle_sheet_contact``; balls are free bodies with sphere geoms only with ``particles``;
+  the table plane only with ``table``; 72 rim proxy spheres (the paper's contact proxies) only
+  with ``container_contact`` or ``table``; friction is zero (condim 1) without ``friction``.
+* Integrator ``discrete`` (4.x; implicit integrators refuse flex elasticity), CG solver. Equality
+  solref/solimp far stiffer than the defaults: a 1.4 g sheet has vertex masses of ~5 mg.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from ..scene import Scene, SceneError
+from .base import Backend, Deviation, Simulation
+
+__all__ = ["MujocoBackend", "MujocoSimulation"]
+
+_mujoco = None
+
+
+def _mj():
+    global _mujoco
+    if _mujoco is None:
+        import mujoco
+
+        _mujoco = mujoco
+    return _mujoco
+
+
+def _vec(values) -> str:
+    return " ".join(f"{float(v):.9g}" for v in np.ravel(values))
+
+
+class MujocoBackend(Backend):
+    name = "mujoco"
+    CAPABILITIES = frozenset(
+        {
+            "gravity",
+            "sheet_stretch",
+            "sheet_bending",
+            "sheet_damping",
+            "roll_links",
+            "sheet_self_collision",
+            "hand_motion",
+            "container_contact",
+            "particles",
+            "particle_contact",
+            "particle_sheet_contact",
+            "friction",
+            "table",
+        }
+    )
+
+    @classmethod
+    def version(cls) -> str:
+        return _mj().__version__
+
+    @classmethod
+    def default_settings(cls) -> dict[str, Any]:
+        return {
+            "dt": 0.00025,  # s
+            "solver": "CG",
+            "tolerance": 1e-6,
+            "iterations": 100,
+            "eq_solref": [0.0005, 1.0],
+            "eq_solimp": [0.99, 0.999, 0.001, 0.5, 2.0],
+            "contact_solref": [0.002, 1.0],
+            "flex_radius": 0.0005,  # m, collision radius of the sheet
+            "proxy_radius": 0.001,  # m, rim proxy spheres
+            "elastic2d": "both",
+        }
+
+    @classmethod
+    def _build(cls, scene: Scene, settings: dict) -> "MujocoSimulation":
+        if settings["solver"] not in ("CG", "Newton", "PGS"):
+            raise SceneError(f"mujoco setting solver={settings['solver']!r}: allowed CG, Newton, PGS")
+        if settings["elastic2d"] not in ("both", "bend", "stretch", "none"):
+            raise SceneError(f"mujoco setting elastic2d={settings['elastic2d']!r}: allowed both, bend, stretch, none")
+        return MujocoSimulation(scene, settings)
+
+
+class MujocoSimulation(Simulation):
+    backend = "mujoco"
+
+    def __init__(self, scene: Scene, settings: dict):
+        super().__init__(scene, settings)
+        mj = _mj()
+        self.spec = self._make_spec()
+        self.model = self.spec.compile()
+        self.data = mj.MjData(self.model)
+        self._index_equalities()
+        self._set_mocap(self._hand_R, self._hand_p)
+        mj.mj_forward(self.model, self.data)
+        self._balls_held = True
+
+    # ---- model construction ------------------------------------------------------------------
+    def _make_spec(self):
+        mj = _mj()
+        s, e, hand = self.settings, self.scene.effects, self.hand
+        mesh, params = hand.mesh, hand.params
+        mat = hand.material
+        x0 = self._start
+        if e.sheet_stretch and e.sheet_bending:
+            elastic2d = s["elastic2d"]
+        elif e.sheet_bending:
+            elastic2d = "bend"
+        elif e.sheet_stretch:
+            elastic2d = "stretch"
+        else:
+            elastic2d = "none"
+        if elastic2d != s["elastic2d"]:
+            self.settings = {**s, "elastic2d": elastic2d}
+        damping = mat.damping_s if e.sheet_damping else 0.0
+        gravity = "0 0 -9.81" if e.gravity else "0 0 0"
+        sheet_contype = 1 if e.particle_sheet_contact else 0
+        selfcollide = "auto" if e.sheet_self_collision else "none"
+        condim = 3 if e.friction else 1
+        xml = f"""
+<mujoco model="xsim-{self.scene.name}">
+  <option timestep="{s['dt']}" integrator="discrete" solver="{s['solver']}"
+          tolerance="{s['tolerance']}" iterations="{s['iterations']}" gravity="{gravity}"/>
+  <worldbody>
+    <body name="hand" mocap="true"/>
+    <flexcomp name="sheet" type="direct" dim="2" point="{_vec(x0)}"
+              element="{' '.join(map(str, mesh.faces.ravel()))}"
+              radius="{s['flex_radius']}" mass="{params.total_mass}">
+      <elasticity young="{mat.youngs_modulus}" poisson="{mat.poisson}"
+                  thickness="{mesh.thickness}" damping="{damping}" elastic2d="{elastic2d}"/>
+      <contact contype="{sheet_contype}" conaffinity="0" condim="{condim}"
+               selfcollide="{selfcollide}" solref="{_vec(s['contact_solref'])}"/>
+    </flexcomp>
+  </worldbody>
+</mujoco>"""
+        spec = mj.MjSpec.from_string(xml)
+        for i, m in enumerate(params.mass):
+            body = spec.body(f"sheet_{i}")
+            body.mass = float(m)
+            body.inertia = [m * 1e-8] * 3  # point masses; sliders ignore rotation
+
+        def vertex_site(i: int) -> str:
+            name = f"v{i}"
+            if spec.site(name) is None:
+                spec.body(f"sheet_{i}").add_site(name=name, pos=[0, 0, 0])
+            return name
+
+        hand_body = spec.body("hand")
+        solref, solimp = list(s["eq_solref"]), list(s["eq_solimp"])
+
+        def connect(name: str, site1: str, site2: str, active: bool) -> None:
+            spec.add_equality(
+                name=name, type=mj.mjtEq.mjEQ_CONNECT, objtype=mj.mjtObj.mjOBJ_SITE,
+                name1=site1, name2=site2, active=active, solref=solref, solimp=solimp,
+            )
+
+        hand_body.add_site(name="mount_apex", pos=[0, 0, 0])
+        connect("mount_apex", vertex_site(hand.mount.apex), "mount_apex", True)
+        if self.scene.hand.grip:
+            target = hand.cone.positions(mesh)
+            for i in hand.mount.grip:
+                hand_body.add_site(name=f"grip{i}", pos=target[i].tolist())
+                connect(f"grip{i}", vertex_site(int(i)), f"grip{i}", False)
+        if e.roll_links:
+            for stage, pairs in enumerate(hand.schedule.stages, start=1):
+                for k, (i, j) in enumerate(pairs):
+                    connect(f"roll{stage}_{k}", vertex_site(int(i)), vertex_site(int(j)), False)
+
+        world = spec.worldbody
+        if e.container_contact or e.table:
+            # The paper's contact proxies: small spheres on the 72 rim vertices.
+            for i in mesh.rim[: mesh.rim_steps]:
+                spec.body(f"sheet_{i}").add_geom(
+                    name=f"proxy{i}", type=mj.mjtGeom.mjGEOM_SPHERE, size=[s["proxy_radius"], 0, 0],
+                    contype=8, conaffinity=0, condim=condim, mass=0, density=0,
+                )
+        if e.table:
+            world.add_geom(name="table", type=mj.mjtGeom.mjGEOM_PLANE, size=[1, 1, 0.01],
+                           contype=4, conaffinity=8, condim=condim)
+        if e.particles:
+            b = self.scene.balls
+            affinity = (1 if e.particle_sheet_contact else 0) | (2 if e.particle_contact else 0) | (4 if e.table else 0)
+            for n, pos in enumerate(self.ball_start_positions()):
+                body = world.add_body(name=f"ball{n}", pos=pos.tolist())
+                body.add_freejoint(name=f"ball{n}")
+                body.add_geom(
+                    name=f"ball{n}", type=mj.mjtGeom.mjGEOM_SPHERE, size=[b.diameter / 2, 0, 0],
+                    mass=b.mass, contype=2, conaffinity=affinity, condim=condim,
+                    friction=[b.friction, 0.005, 0.0001], solref=list(s["contact_solref"]),
+                )
+                spec.add_equality(name=f"hold{n}", type=mj.mjtEq.mjEQ_WELD, objtype=mj.mjtObj.mjOBJ_BODY,
+                                  name1=f"ball{n}", active=True)
+        return spec
+
+    def _index_equalities(self) -> None:
+        mj, m = _mj(), self.model
+
+        def eid(name: str) -> int:
+            return mj.mj_name2id(m, mj.mjtObj.mjOBJ_EQUALITY, name)
+
+        self._stage_eq = [
+            np.array([eid(f"roll{s}_{k}") for k in range(len(p))], dtype=int)
+            for s, p in enumerate(self.hand.schedule.stages, start=1)
+        ] if self.scene.effects.roll_links else []
+        self._grip_eq = np.array([eid(f"grip{i}") for i in self.hand.mount.grip], dtype=int) \
+            if self.scene.hand.grip else np.zeros(0, int)
+        n_balls = self.scene.balls.count if self.scene.balls else 0
+        self._hold_eq = np.array([eid(f"hold{n}") for n in range(n_balls)], dtype=int)
+        flex = m.flex_vertbodyid if hasattr(m, "flex_vertbodyid") else None
+        self._vert_body = np.asarray(flex[m.flex_vertadr[0]: m.flex_vertadr[0] + m.flex_vertnum[0]]) \
+            if flex is not None else None
+        self._ball_body = np.array([mj.mj_name2id(m, mj.mjtObj.mjOBJ_BODY, f"ball{n}") for n in range(n_balls)], int)
+        self._ball_geom = np.array([mj.mj_name2id(m, mj.mjtObj.mjOBJ_GEOM, f"ball{n}") for n in range(n_balls)], int)
+
+    # ---- protocol ----------------------------------------------------------------------------
+    def _step(self, n: int) -> None:
+        _mj().mj_step(self.model, self.data, nstep=n)
+
+    def sheet_vertices(self) -> np.ndarray:
+        return np.array(self.data.flexvert_xpos[: self.hand.mesh.n_vertices])
+
+    def particles(self) -> np.ndarray:
+        return np.array(self.data.xpos[self._ball_body]) if len(self._ball_body) else np.zeros((0, 3))
+
+    def _activate_links(self, stage: int) -> None:
+        for ids in self._stage_eq:
+            self.data.eq_active[ids] = 0
+        if stage:
+            self.data.eq_active[self._stage_eq[stage - 1]] = 1
+
+    def _set_mocap(self, R: np.ndarray, p: np.ndarray) -> None:
+        quat = np.zeros(4)
+        _mj().mju_mat2Quat(quat, np.ascontiguousarray(R).ravel())
+        self.data.mocap_pos[0] = p
+        self.data.mocap_quat[0] = quat
+
+    def _move_hand(self, R: np.ndarray, p: np.ndarray) -> None:
+        self._set_mocap(R, p)
+
+    def engage_grip(self) -> None:
+        if not self.scene.hand.grip:
+            raise SceneError("this scene has no grip (hand.grip = false)")
+        self.data.eq_active[self._grip_eq] = 1
+
+    def release_particles(self) -> None:
+        self.data.eq_active[self._hold_eq] = 0
+        self._balls_held = False
+
+    def _max_penetration(self) -> float:
+        """Deepest ball contact (m), from MuJoCo's contact distances."""
+        d = self.data
+        if not len(self._ball_geom) or d.ncon == 0:
+            return 0.0
+        con = d.contact
+        dist = np.asarray(con.dist[: d.ncon])
+        involved = np.isin(con.geom1[: d.ncon], self._ball_geom) | np.isin(con.geom2[: d.ncon], self._ball_geom)
+        # ball-ball contacts are not penetrations of the sheet, container or table
+        both = np.isin(con.geom1[: d.ncon], self._ball_geom) & np.isin(con.geom2[: d.ncon], self._ball_geom)
+        sel = involved & ~both
+        return float(max(0.0, -dist[sel].min())) if sel.any() else 0.0
+
+    def _engine_warnings(self) -> list[str]:
+        mj = _mj()
+        out = []
+        for kind, label in (
+            (mj.mjtWarning.mjWARN_BADQACC, "instability: bad qacc"),
+            (mj.mjtWarning.mjWARN_BADQPOS, "instability: bad qpos"),
+            (mj.mjtWarning.mjWARN_BADQVEL, "instability: bad qvel"),
+            (mj.mjtWarning.mjWARN_CNSTRFULL, "constraint buffer full"),
+            (mj.mjtWarning.mjWARN_CONTACTFULL, "contact buffer full"),
+        ):
+            n = int(self.data.warning[kind].number)
+            if n:
+                out.append(f"{label} ({n}x)")
+        return out
+
+    def export_xml(self) -> str:
+        """The built model as MJCF, for MuJoCo's own viewer."""
+        return self.spec.to_xml()

@@ -1,0 +1,190 @@
+"""The ``xsim`` command line (typer + rich). Errors for users are one line and exit code 2."""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+try:  # typer >= 0.26 vendors click
+    from typer._click import exceptions as click_exc
+except ImportError:  # pragma: no cover
+    from click import exceptions as click_exc
+from rich.console import Console
+from rich.table import Table
+
+from .backends.base import REGISTRY, BackendUnavailable, get_backend, installed_backends
+from .hand_models import ROLL_MAX_DEG, ROLL_MIN_DEG
+from .scene import EFFECTS, SceneError, load_scene, roll_scene
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="Cross-validate physics engines on the SCU-Hand soft scooping hand.")
+console = Console()
+err_console = Console(stderr=True, soft_wrap=True)
+
+
+class UserError(Exception):
+    """Bad input: printed as one line, exit code 2."""
+
+
+def _roll(text: str | float) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise UserError(f"--roll {text}: not a number; allowed {ROLL_MIN_DEG:g} to {ROLL_MAX_DEG:g} degrees") from None
+    if not (math.isfinite(value) and ROLL_MIN_DEG <= value <= ROLL_MAX_DEG):
+        raise UserError(f"--roll {value:g}: allowed {ROLL_MIN_DEG:g} to {ROLL_MAX_DEG:g} degrees")
+    return value
+
+
+def _backends(names: list[str] | None) -> list[str]:
+    if not names:
+        found = installed_backends()
+        if not found:
+            raise UserError("no backend is installed; registered: " + ", ".join(REGISTRY))
+        return found
+    for n in names:
+        if n not in REGISTRY:
+            raise UserError(f"--backend {n}: unknown; registered: {', '.join(REGISTRY)}")
+    return list(dict.fromkeys(names))
+
+
+def _fmt(v, spec=".2f") -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float) and not math.isfinite(v):
+        return "nan"
+    return format(v, spec)
+
+
+@app.command()
+def validate(
+    roll: Annotated[str, typer.Option(help="roll angle in degrees (20-120, any value)")] = "60",
+    backend: Annotated[Optional[list[str]], typer.Option(help="backend (repeatable); default: all installed")] = None,
+    no_gravity: Annotated[bool, typer.Option("--no-gravity", help="switch gravity off (diagnosis)")] = False,
+    scene: Annotated[Optional[Path], typer.Option(help="scene file (TOML or JSON) instead of the roll scene")] = None,
+    reference: Annotated[Optional[Path], typer.Option(help="reference values (TOML) instead of the shipped ones")] = None,
+    json_path: Annotated[Optional[Path], typer.Option("--json", help="write the full result as JSON")] = None,
+) -> None:
+    """Roll the hand to rest on each backend and compare with the developable cone."""
+    from .io import write_json
+    from .validate import validate as run_validate
+
+    names = _backends(backend)
+    if scene is not None:
+        spec = load_scene(scene)
+        if no_gravity:
+            spec = spec.with_updates(**{"effects.gravity": False})
+    else:
+        spec = roll_scene(_roll(roll), gravity=not no_gravity)
+
+    with console.status("rolling") as status:
+        doc = run_validate(spec, names, reference, progress=lambda n: status.update(f"rolling on {n}"))
+
+    ideal = doc["ideal"]
+    t = Table(title=f"roll {doc['roll_deg']:g} deg   ideal cone: half-angle {ideal['half_angle_deg']:.2f} deg, "
+                    f"rim {ideal['rim_diameter_mm']:.1f} mm, depth {ideal['depth_mm']:.1f} mm")
+    for col in ("backend", "half-angle deg", "rim mm", "depth mm", "out-of-round mm", "apex offset mm",
+                "err ideal deg", "err ref deg", "wall s", "sim s", "steps", "stable", "settled", "drift deg/s"):
+        t.add_column(col, justify="right")
+    for name, r in doc["backends"].items():
+        if "refused" in r:
+            t.add_row(name, *["-"] * 10, "refused", "-", "-")
+            continue
+        ei, er = r["error_vs_ideal"], r["error_vs_reference"]
+        t.add_row(
+            name, _fmt(r["half_angle_deg"]), _fmt(r["rim_diameter_mm"]), _fmt(r["depth_mm"]),
+            _fmt(r["out_of_round_mm"]), _fmt(r["apex_offset_mm"]), _fmt(ei["half_angle_deg"], "+.2f"),
+            _fmt(er["half_angle_deg"] if er else None, "+.2f"), _fmt(r["wall_s"], ".1f"), _fmt(r["sim_s"]),
+            str(r["steps"]), "yes" if r["stable"] else "NO", "yes" if r["settled"] else "NO",
+            _fmt(r["half_angle_drift_deg_per_s"], "+.2f"),
+        )
+    console.print(t)
+    for name, r in doc["backends"].items():
+        if "refused" in r:
+            console.print(f"[yellow]{name} refused:[/] {r['refused']}")
+        elif r.get("failure"):
+            console.print(f"[red]{name} failed:[/] {r['failure']}")
+        for d in r.get("deviations", []):
+            console.print(f"[yellow]{name} deviation:[/] {d['what']}: asked {d['asked']}, used {d['used']} ({d['why']})")
+    if doc["pairwise"]:
+        p = Table(title="sim-to-sim gaps")
+        for col in ("pair", "half-angle diff deg", "rim diff mm", "Chamfer mm"):
+            p.add_column(col, justify="right")
+        for g in doc["pairwise"]:
+            p.add_row(f"{g['a']} - {g['b']}", _fmt(g["half_angle_diff_deg"], "+.2f"),
+                      _fmt(g["rim_diameter_diff_mm"], "+.2f"), _fmt(g["chamfer_mm"]))
+        console.print(p)
+    src = doc["reference"]
+    console.print(f"reference: {src.get('source', src.get('note'))} ({src['file']})")
+    if json_path is not None:
+        write_json(json_path, doc)
+        console.print(f"wrote {json_path}")
+
+
+@app.command()
+def backends() -> None:
+    """List registered backends, whether installed, versions and the capability table."""
+    t = Table(title="backends")
+    t.add_column("effect")
+    loaded = {}
+    for name in REGISTRY:
+        try:
+            b = get_backend(name)
+            loaded[name] = b
+            t.add_column(f"{name} {b.version()}", justify="center")
+        except BackendUnavailable as err:
+            t.add_column(f"{name} (not installed)", justify="center")
+            console.print(f"[yellow]{err}[/]")
+            loaded[name] = None
+    for effect in EFFECTS:
+        t.add_row(effect, *[("yes" if b and effect in b.CAPABILITIES else ("-" if b else "?")) for b in loaded.values()])
+    console.print(t)
+
+
+@app.command()
+def export(
+    out: Annotated[Path, typer.Argument(help="output model file (MJCF .xml for mujoco)")],
+    backend: Annotated[str, typer.Option(help="backend whose built model to write")] = "mujoco",
+    roll: Annotated[str, typer.Option(help="roll angle in degrees (20-120)")] = "60",
+    scene: Annotated[Optional[Path], typer.Option(help="scene file instead of the roll scene")] = None,
+) -> None:
+    """Write the built model (MuJoCo: MJCF for its viewer) and the sheet as OBJ beside it."""
+    from .io import atomic_write_text
+
+    if backend not in REGISTRY:
+        raise UserError(f"--backend {backend}: unknown; registered: {', '.join(REGISTRY)}")
+    spec = load_scene(scene) if scene else roll_scene(_roll(roll))
+    sim = get_backend(backend).build(spec)
+    if not hasattr(sim, "export_xml"):
+        raise UserError(f"--backend {backend}: export is available for mujoco only")
+    atomic_write_text(out, sim.export_xml())
+    obj = out.with_suffix(".obj")
+    sim.hand.mesh.export_obj(obj)
+    console.print(f"wrote {out} and {obj}")
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Entry point: typer's usage errors and xsim's own errors become one line, exit code 2."""
+    try:
+        app(args=argv, standalone_mode=False)
+    except click_exc.NoArgsIsHelpError:
+        sys.exit(0)
+    except click_exc.UsageError as err:
+        err_console.print(f"xsim: error: {err.format_message()}", markup=False, highlight=False)
+        sys.exit(2)
+    except (UserError, SceneError, BackendUnavailable) as err:
+        err_console.print(f"xsim: error: {err}", markup=False, highlight=False)
+        sys.exit(2)
+    except click_exc.Abort:
+        err_console.print("xsim: aborted")
+        sys.exit(130)
+    except click_exc.Exit as e:
+        sys.exit(e.exit_code)
+
+
+if __name__ == "__main__":
+    main()
