@@ -139,6 +139,7 @@ class CupResult:
     n_balls: int
     kept: int
     passed_through: int
+    spilled: int
     max_penetration_mm: float
     half_angle_deg: float
     out_of_round_mm: float
@@ -152,41 +153,50 @@ class CupResult:
         return asdict(self)
 
 
-def classify_balls(sim: Simulation) -> tuple[int, int]:
-    """(kept, passed_through) in the hand frame of a cone opening along +z.
-
-    Kept: above the apex and inside the cone's radius at the rim plus one ball radius
-    (a ball resting on the rim of a full cup still counts). Passed through: below the sheet,
-    i.e. outside the cone's surface on the apex side by more than a ball radius.
-    """
+def ball_state(sim: Simulation):
+    """Per ball, in the frame of the fitted cone: (h along the axis from the apex, signed
+    distance inside the cone surface, radial distance), the cone depth and rim radius (m)."""
     balls = sim.world_to_hand(sim.particles())
     x = sim.sheet_in_hand_frame()
     fit = fit_sheet_cone(sim.hand, x)
-    r_ball = sim.scene.balls.diameter / 2
     v = balls - fit.apex
     h = v @ fit.axis
     rho = np.linalg.norm(v - np.outer(h, fit.axis), axis=1)
-    depth = np.max((x - fit.apex) @ fit.axis)
-    rim_r = depth * np.tan(fit.half_angle)
-    # Signed distance to the cone surface, positive inside the cone.
+    depth = float(np.max((x - fit.apex) @ fit.axis))
     inside = h * np.sin(fit.half_angle) - rho * np.cos(fit.half_angle)
-    kept = (h > 0) & (h < depth + 2 * r_ball) & (rho < rim_r + r_ball) & (inside > -r_ball)
-    through = (inside < -2 * r_ball) & (h < depth)
-    return int(kept.sum()), int(through.sum())
+    return h, inside, rho, depth, depth * float(np.tan(fit.half_angle))
 
 
-def run_cup(sim: Simulation) -> CupResult:
-    """Roll, grip, drop the balls, hold ``scene.hold_s``; count the balls kept in the cone."""
+def classify_balls(sim: Simulation, state=None) -> np.ndarray:
+    """True for each ball kept in the cone: above the apex, inside the sheet's surface (one ball
+    radius of slack), within the rim radius plus one ball radius and below the rim plane plus two
+    ball radii (a ball resting on the others in a full cup still counts)."""
+    h, inside, rho, depth, rim_r = state or ball_state(sim)
+    r_ball = sim.scene.balls.diameter / 2
+    return (h > 0) & (h < depth + 2 * r_ball) & (rho < rim_r + r_ball) & (inside > -r_ball)
+
+
+def run_cup(sim: Simulation, check_s: float = 0.01) -> CupResult:
+    """Roll, drop the balls, hold ``scene.hold_s``; count the balls kept in the cone.
+
+    Every ``check_s`` each ball is located against the fitted cone; a ball that goes from inside
+    the sheet to more than one radius outside it, below the rim, has passed through the sheet;
+    any other lost ball spilled over the rim.
+    """
     start = time.perf_counter()
     roll = roll_to_rest(sim)
     stable = roll.stable
     max_pen = 0.0
+    r_ball = sim.scene.balls.diameter / 2
+    through = np.zeros(sim.scene.balls.count, bool)
     if stable:
-        sim.engage_grip()
+        if sim.scene.hand.grip:
+            sim.engage_grip()
         sim.release_particles()
-        chunk = _steps_for(sim, 0.05)
+        chunk = _steps_for(sim, check_s)
         total = _steps_for(sim, sim.scene.hold_s)
         done = 0
+        was_inside = np.zeros_like(through)
         while done < total:
             n = min(chunk, total - done)
             sim.step(n)
@@ -196,14 +206,19 @@ def run_cup(sim: Simulation) -> CupResult:
             if _is_stable(diag)[1] is not None:
                 stable = False
                 break
-    kept, through = classify_balls(sim) if stable else (0, 0)
+            h, inside, rho, depth, rim_r = ball_state(sim)
+            now_out = (inside < -r_ball) & (h < depth) & (rho < rim_r)
+            through |= was_inside & now_out
+            was_inside = (inside > 0) & (h < depth)
+    kept = classify_balls(sim) if stable else np.zeros_like(through)
     x = sim.sheet_in_hand_frame()
     m = shape_metrics(sim.hand, x) if stable else None
     return CupResult(
         backend=sim.backend,
         n_balls=sim.scene.balls.count,
-        kept=kept,
-        passed_through=through,
+        kept=int(kept.sum()),
+        passed_through=int((through & ~kept).sum()),
+        spilled=int((~kept & ~through).sum()),
         max_penetration_mm=1e3 * max_pen,
         half_angle_deg=m.half_angle_deg if m else float("nan"),
         out_of_round_mm=m.out_of_round_mm if m else float("nan"),

@@ -122,9 +122,28 @@ class Simulation(ABC):
     @abstractmethod
     def _move_hand(self, R: np.ndarray, p: np.ndarray) -> None: ...
 
-    def engage_grip(self) -> None:
-        """Hold the mount's grip vertices at their ideal-cone places in the hand frame."""
+    def _set_grip_targets(self, targets: np.ndarray) -> None:
+        """Hold the grip vertices at ``targets`` (G, 3), hand frame (only if ``hand.grip``)."""
         raise NotImplementedError(f"{self.backend} cannot grip")
+
+    def grip_targets(self, stage: int) -> np.ndarray:
+        """Hand-frame places of the grip ring at ``stage``: on the ideal cone of that stage's
+        overlap (the pre-cone at stage 0). The mount rolls the sheet's inner ring with the
+        links, as the real hand's frame and rollers do; scenes without ``hand.grip`` hold only
+        the apex and leave the whole shape to the sheet."""
+        from ..hand_models import ideal_cone
+
+        grip = self.hand.mount.grip
+        if stage == 0:
+            return self.hand.start_positions(self.scene.hand.precone_slope)[grip]
+        cone = ideal_cone(stage * self.hand.schedule.step_rad, self.hand.mesh.radius)
+        return cone.positions(self.hand.mesh)[grip]
+
+    def engage_grip(self) -> None:
+        """Hold the grip ring at its place for the current stage (scenes with ``hand.grip``)."""
+        if not self.scene.hand.grip:
+            raise SceneError("this scene has no grip (hand.grip = false)")
+        self._set_grip_targets(self.grip_targets(self.stage))
 
     def release_particles(self) -> None:
         """Let the particles fall (they are held still at their start until now)."""
@@ -156,6 +175,8 @@ class Simulation(ABC):
             raise SceneError("roll links are off in this scene (effects.roll_links = false)")
         self._activate_links(stage)
         self.stage = stage
+        if self.scene.hand.grip:
+            self._set_grip_targets(self.grip_targets(stage))
 
     def set_hand_pose(self, R: np.ndarray, p: np.ndarray) -> None:
         """Move the hand frame (rotation R: hand -> world, apex position p)."""
@@ -258,6 +279,7 @@ class Backend(ABC):
 # Backends are imported only when asked for: name -> "module:Class".
 REGISTRY: dict[str, str] = {
     "mujoco": "xsim.backends.mujoco:MujocoBackend",
+    "pybullet": "xsim.backends.pybullet:PybulletBackend",
 }
 
 

@@ -12,8 +12,8 @@ Mapping of the abstract sheet (``xsim.hand_models``) onto MuJoCo 4.x:
   all prebuilt inactive and switched per stage through ``data.eq_active``.
 * Mount: the hand frame is a mocap body; the apex is tied to it by a site-based ``connect``
   (elastic flexes pinned to mocap bodies are refused, and pins to jointed bodies gave wrong
-  dynamics); the grip ring, when the scene asks for it, by inactive connects switched on by
-  ``engage_grip``.
+  dynamics); the grip ring, when the scene asks for it, by connects to hand sites that move
+  to each stage's grip targets (``Simulation.grip_targets``).
 * Contacts only for the scene's effects: the flex collides (``contype``) only with
   ``particle_sheet_contact``; balls are free bodies with sphere geoms only with ``particles``;
   the table plane only with ``table``; 72 rim proxy spheres (the paper's contact proxies) only
@@ -109,7 +109,6 @@ class MujocoSimulation(Simulation):
         self._index_equalities()
         self._set_mocap(self._hand_R, self._hand_p)
         mj.mj_forward(self.model, self.data)
-        self._balls_held = True
 
     # ---- model construction ------------------------------------------------------------------
     def _make_spec(self):
@@ -173,10 +172,9 @@ class MujocoSimulation(Simulation):
         hand_body.add_site(name="mount_apex", pos=[0, 0, 0])
         connect("mount_apex", vertex_site(hand.mount.apex), "mount_apex", True)
         if self.scene.hand.grip:
-            target = hand.cone.positions(mesh)
-            for i in hand.mount.grip:
-                hand_body.add_site(name=f"grip{i}", pos=target[i].tolist())
-                connect(f"grip{i}", vertex_site(int(i)), f"grip{i}", False)
+            for i, target in zip(hand.mount.grip, self.grip_targets(0)):
+                hand_body.add_site(name=f"grip{i}", pos=target.tolist())
+                connect(f"grip{i}", vertex_site(int(i)), f"grip{i}", True)
         if e.roll_links:
             for stage, pairs in enumerate(hand.schedule.stages, start=1):
                 for k, (i, j) in enumerate(pairs):
@@ -204,8 +202,7 @@ class MujocoSimulation(Simulation):
                     mass=b.mass, contype=2, conaffinity=affinity, condim=condim,
                     friction=[b.friction, 0.005, 0.0001], solref=list(s["contact_solref"]),
                 )
-                spec.add_equality(name=f"hold{n}", type=mj.mjtEq.mjEQ_WELD, objtype=mj.mjtObj.mjOBJ_BODY,
-                                  name1=f"ball{n}", active=True)
+                body.gravcomp = 1.0  # held still (gravity compensated) until release_particles
         return spec
 
     def _index_equalities(self) -> None:
@@ -218,10 +215,10 @@ class MujocoSimulation(Simulation):
             np.array([eid(f"roll{s}_{k}") for k in range(len(p))], dtype=int)
             for s, p in enumerate(self.hand.schedule.stages, start=1)
         ] if self.scene.effects.roll_links else []
-        self._grip_eq = np.array([eid(f"grip{i}") for i in self.hand.mount.grip], dtype=int) \
-            if self.scene.hand.grip else np.zeros(0, int)
+        self._grip_site = np.array(
+            [mj.mj_name2id(m, mj.mjtObj.mjOBJ_SITE, f"grip{i}") for i in self.hand.mount.grip], dtype=int
+        ) if self.scene.hand.grip else np.zeros(0, int)
         n_balls = self.scene.balls.count if self.scene.balls else 0
-        self._hold_eq = np.array([eid(f"hold{n}") for n in range(n_balls)], dtype=int)
         flex = m.flex_vertbodyid if hasattr(m, "flex_vertbodyid") else None
         self._vert_body = np.asarray(flex[m.flex_vertadr[0]: m.flex_vertadr[0] + m.flex_vertnum[0]]) \
             if flex is not None else None
@@ -253,14 +250,11 @@ class MujocoSimulation(Simulation):
     def _move_hand(self, R: np.ndarray, p: np.ndarray) -> None:
         self._set_mocap(R, p)
 
-    def engage_grip(self) -> None:
-        if not self.scene.hand.grip:
-            raise SceneError("this scene has no grip (hand.grip = false)")
-        self.data.eq_active[self._grip_eq] = 1
+    def _set_grip_targets(self, targets: np.ndarray) -> None:
+        self.model.site_pos[self._grip_site] = targets  # sites of the mocap hand body
 
     def release_particles(self) -> None:
-        self.data.eq_active[self._hold_eq] = 0
-        self._balls_held = False
+        self.model.body_gravcomp[self._ball_body] = 0.0
 
     def _max_penetration(self) -> float:
         """Deepest ball contact (m), from MuJoCo's contact distances."""

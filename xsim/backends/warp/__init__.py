@@ -1,0 +1,41 @@
+"""xsim's own sheet solver in Warp: exactly the abstract model, on CPU or CUDA, many worlds at once.
+
+Solver choice: XPBD (Macklin, Mueller and Chentanez 2016) with small substeps (Macklin et al.
+2019), Gauss-Seidel over a greedy graph colouring of the springs and of the dihedral hinges.
+
+Why this method:
+
+* Stiffness. Real polypropylene has E t ~ 3e5 N/m; the default mesh's springs reach
+  k_s ~ 4e6 N/m on vertices of ~1e-6 kg, so an explicit step would need ~0.5 us. XPBD treats a
+  spring of stiffness k as a constraint of compliance 1/k: stable at any step, and at
+  h = 0.1 ms the springs behave as the near-inextensible constraints they are, while the soft
+  hinges (k_b ~ 1e-4 to 1e-2 N m) reduce to explicit forces with exactly the reference energy's
+  gradient. The energy is eq. (2) of the paper, term by term (``elastic_energy_and_gradient``
+  runs the solver's own element functions and is tested against the NumPy reference).
+* Gauss-Seidel by colours, not atomics. Applying all constraints at once with atomic adds
+  diverged with stiff bending plus contacts (backend-facts); Jacobi averaging is stable but
+  converges several times slower on the stiff spring network. Colouring keeps Gauss-Seidel's
+  convergence and still runs each colour fully in parallel (8 spring colours and 16 hinge
+  colours on the default mesh; the apex is held by the hand, so its 72-edge fan needs no colours
+  of its own). Contacts, whose graph changes every substep, are the one place that uses atomics,
+  with the Jacobi average.
+* Why not VBD: vertex block descent would also run the exact energy, but with k_s m^-1 h^2 ~ 1e7
+  its per-vertex Newton steps are dominated by the springs and propagate strain one vertex per
+  sweep; XPBD's constraint (dual) form stays well conditioned in that limit.
+* Damping is the reference's stiffness-proportional Rayleigh damping, which in XPBD is the factor
+  gamma = damping_s / h per constraint (a stated deviation: the damping uses the Gauss-Newton
+  part of K).
+
+Roll links are zero-length hard constraints switched per stage; a newly switched link may close
+its gap at ``link_close_speed`` (so a 4 mm grid step closes in ~20 ms, not in one substep).
+Mount vertices (apex; ring 1 after ``engage_grip``) are kinematic and follow the hand frame.
+Contacts exist only for the scene's effects: ball-sheet (closest point on every face of the
+world), ball-ball (``wp.HashGrid``), the table plane z = ``table_height``, Coulomb friction.
+Containers (``wp.Mesh``) are left for the scooping issue: see ``Engine._launch_contacts``.
+"""
+
+from .backend import WarpBackend, WarpBatchSimulation, WarpSimulation, roll_batch_to_rest
+from .solver import elastic_energy_and_gradient
+
+__all__ = ["WarpBackend", "WarpSimulation", "WarpBatchSimulation", "roll_batch_to_rest",
+           "elastic_energy_and_gradient"]

@@ -1,0 +1,425 @@
+"""The Warp backend: xsim's own XPBD cloth solver behind the shared backend protocol.
+
+    sim = WarpBackend.build(roll_scene(60))                  # one world, CPU
+    sim = WarpBackend.build(scene, device="cuda")            # or scene.settings["warp"]["device"]
+    batch = WarpBackend.build_batch([scene_a, scene_b, ...]) # W worlds, one set of launches
+    batch.set_roll_stage([3, 5, ...]); batch.step(100); batch.sheet_vertices()  # (W, N, 3)
+    results = roll_batch_to_rest(batch)                      # one RollResult per world
+
+The sheet is exactly the abstract model of ``xsim.hand_models`` (the same k_s, k_b, masses,
+damping); see ``xsim.backends.warp`` for the solver choice.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import asdict
+from typing import Any
+
+import numpy as np
+
+from ...metrics import shape_metrics
+from ...rollout import DRIFT_WINDOW_S, SAMPLES_IN_WINDOW, SETTLED_DEG_PER_S, RollResult, _half_angle_deg, _is_stable
+from ...scene import Scene, SceneError
+from ..base import Backend, BackendUnavailable, Deviation, Simulation, merge_settings
+
+try:
+    import warp as wp
+except ImportError as err:  # pragma: no cover - the registry turns this into BackendUnavailable
+    raise ImportError(f"warp-lang is not installed: {err}") from None
+
+from .model import assemble
+from .solver import Engine
+
+__all__ = ["WarpBackend", "WarpSimulation", "WarpBatchSimulation", "roll_batch_to_rest"]
+
+wp.config.quiet = True
+
+
+class WarpBackend(Backend):
+    name = "warp"
+    CAPABILITIES = frozenset({
+        "gravity", "sheet_stretch", "sheet_bending", "sheet_damping", "roll_links", "hand_motion",
+        "particles", "particle_contact", "particle_sheet_contact", "friction", "table",
+    })
+
+    @classmethod
+    def version(cls) -> str:
+        return f"warp-lang {wp.__version__}"
+
+    @classmethod
+    def default_settings(cls) -> dict[str, Any]:
+        return {
+            "dt": 1e-3,  # s, one protocol step
+            "substeps": 10,  # XPBD substeps per step (h = dt / substeps)
+            "iterations": 2,  # constraint sweeps per substep
+            "device": "cpu",  # "cpu", "cuda" or "cuda:N"
+            "graph": True,  # capture the step's launches as a graph and replay it
+            "link_close_speed": 0.2,  # m/s: a newly switched link closes its gap at most this fast
+            "grip_ramp_s": 0.02,  # s: engage_grip moves ring 1 onto the ideal cone over this time
+            "ball_speed_bound": 3.0,  # m/s: hash-grid margin for ball travel within one step
+            "table_height": 0.0,  # m, world z of the table plane (effect "table")
+        }
+
+    @classmethod
+    def _validated(cls, settings: dict) -> dict:
+        defaults = cls.default_settings()
+        unknown = sorted(set(settings) - set(defaults))
+        if unknown:
+            raise SceneError(f"unknown warp setting '{unknown[0]}'; allowed: {', '.join(sorted(defaults))}")
+        out = dict(settings)
+        for key in ("dt", "link_close_speed", "grip_ramp_s", "ball_speed_bound"):
+            if not float(out[key]) > 0:
+                raise SceneError(f"warp setting '{key}'={out[key]!r}: must be > 0")
+        for key in ("substeps", "iterations"):
+            if int(out[key]) < 1:
+                raise SceneError(f"warp setting '{key}'={out[key]!r}: must be >= 1")
+        device = str(out["device"])
+        if device.startswith("cuda") and wp.get_cuda_device_count() == 0:
+            raise BackendUnavailable(f"warp device '{device}' asked for, but this machine has no CUDA device")
+        if device != "cpu" and not device.startswith("cuda"):
+            raise SceneError(f"warp setting 'device'={device!r}: use 'cpu', 'cuda' or 'cuda:N'")
+        out["device"] = device
+        return out
+
+    @classmethod
+    def _build(cls, scene: Scene, settings: dict) -> "WarpSimulation":
+        return WarpSimulation(scene, cls._validated(settings))
+
+    @classmethod
+    def build_batch(cls, scenes: Sequence[Scene], **overrides: Any) -> "WarpBatchSimulation":
+        """W worlds advanced together; every scene must ask for the same numerical settings."""
+        scenes = list(scenes)
+        if not scenes:
+            raise SceneError("build_batch needs at least one scene")
+        merged = None
+        for k, scene in enumerate(scenes):
+            cls.check_effects(scene)
+            s = merge_settings(cls.default_settings(), scene, cls.name)
+            s.update(overrides)
+            if merged is None:
+                merged = s
+            elif s != merged:
+                diff = sorted(key for key in s if s[key] != merged.get(key))
+                raise SceneError(f"batched worlds must share settings; scene {k} differs in '{diff[0]}'")
+        for attr in ("stage_s", "settle_s", "hold_s"):
+            if len({getattr(s, attr) for s in scenes}) > 1:
+                raise SceneError(f"batched worlds must share '{attr}'")
+        return WarpBatchSimulation(scenes, cls._validated(merged))
+
+
+def _deviations(scene: Scene) -> list[Deviation]:
+    out = []
+    if scene.effects.sheet_damping and scene.hand.material.damping_s > 0:
+        out.append(Deviation(
+            what="damping matrix",
+            asked="-damping_s K v with K the full elastic Hessian",
+            used="K = sum k grad C grad C^T (Gauss-Newton part) along each spring and hinge",
+            why="XPBD's damping form (Macklin et al. 2016, eq. 26); the geometric-stiffness term "
+                "k C Hess(C) is left out of the damping only, not of the elastic forces",
+        ))
+    if scene.effects.particles:
+        out.append(Deviation(
+            what="balls",
+            asked="rigid balls",
+            used="point masses with a radius (no rotation): friction acts on their translation only",
+            why="a position-based particle model; balls slide where rigid balls would roll",
+        ))
+    return out
+
+
+class WarpBatchSimulation:
+    """W independent worlds in one engine: one set of launches advances them all.
+
+    Arrays come back per world: ``sheet_vertices()`` is (W, N, 3) (world frame, mesh order) when
+    every world has the same mesh. ``world(k)`` is a protocol ``Simulation`` view of world k for
+    metrics and diagnostics; step the batch, not the views.
+    """
+
+    backend = "warp"
+
+    def __init__(self, scenes: list[Scene], settings: dict):
+        self.scenes = scenes
+        self.settings = settings
+        self.model = assemble(scenes)
+        self.engine = Engine(self.model, settings)
+        self.steps_taken = 0
+        self._views: dict[int, WarpSimulation] = {}
+        self._grip = np.zeros(self.n_worlds, bool)
+        self._ramps: list[tuple[np.ndarray, np.ndarray, np.ndarray, int, int]] = []
+        self._hand_R = self.model.hand_R.copy()
+        self._hand_p = self.model.hand_p.copy()
+        apex = np.array([self._apex(w) for w in range(self.n_worlds)])
+        self.engine.set_targets(apex, self._hand_p, jump=True)
+
+    # ---- bookkeeping -----------------------------------------------------------------------
+    @property
+    def n_worlds(self) -> int:
+        return self.model.n_worlds
+
+    @property
+    def dt(self) -> float:
+        return float(self.settings["dt"])
+
+    @property
+    def time(self) -> float:
+        return self.steps_taken * self.dt
+
+    def _apex(self, w: int) -> int:
+        return int(self.model.particle_start[w]) + self.model.hands[w].mesh.apex
+
+    def _grip_index(self, w: int) -> np.ndarray:
+        return int(self.model.particle_start[w]) + self.model.hands[w].mount.grip
+
+    def _grip_goal(self, w: int) -> np.ndarray:
+        hand = self.model.hands[w]
+        local = hand.cone.positions(hand.mesh)[hand.mount.grip]
+        return local @ self._hand_R[w].T + self._hand_p[w]
+
+    def _worlds(self, worlds) -> np.ndarray:
+        return np.arange(self.n_worlds) if worlds is None else np.atleast_1d(np.asarray(worlds, int))
+
+    def world(self, k: int) -> "WarpSimulation":
+        """The protocol view of world ``k`` (created once)."""
+        if not 0 <= k < self.n_worlds:
+            raise IndexError(f"world {k} outside 0..{self.n_worlds - 1}")
+        if k not in self._views:
+            self._views[k] = WarpSimulation(self.scenes[k], self.settings, batch=self, world=k)
+        return self._views[k]
+
+    # ---- stepping and control --------------------------------------------------------------
+    def step(self, n: int = 1) -> None:
+        self._advance(int(n))
+        self.steps_taken += int(n)
+        for view in self._views.values():
+            view.steps_taken += int(n)
+
+    def _advance(self, n: int) -> None:
+        if not self._ramps:
+            self.engine.step(n)
+            return
+        for _ in range(n):
+            keep = []
+            for index, start, goal, total, done in self._ramps:
+                done += 1
+                s = min(done / total, 1.0)
+                self.engine.set_targets(index, (1 - s) * start + s * goal)
+                if done < total:
+                    keep.append((index, start, goal, total, done))
+            self._ramps = keep
+            self.engine.step(1)
+
+    def set_roll_stage(self, stages: int | Sequence[int]) -> None:
+        """Stage per world (an int: the same for all); 0 switches every link off."""
+        stages = np.broadcast_to(np.asarray(stages, int), (self.n_worlds,)).copy()
+        for w, s in enumerate(stages):
+            top = self.model.hands[w].schedule.steps
+            if not 0 <= s <= top:
+                raise ValueError(f"world {w}: stage {s} outside 0..{top}")
+            if s and not self.scenes[w].effects.roll_links:
+                raise SceneError(f"world {w}: roll links are off in this scene (effects.roll_links = false)")
+        self.engine.set_stages(stages)
+        for w, view in self._views.items():
+            view.stage = int(stages[w])
+
+    def set_hand_pose(self, R: np.ndarray, p: np.ndarray, worlds=None) -> None:
+        """Move hand frames: R (3, 3) or (W', 3, 3) hand -> world, p (3,) or (W', 3) apex."""
+        ws = self._worlds(worlds)
+        R = np.broadcast_to(np.asarray(R, float), (len(ws), 3, 3))
+        p = np.broadcast_to(np.asarray(p, float), (len(ws), 3))
+        for k, w in enumerate(ws):
+            self._hand_R[w] = R[k]
+            self._hand_p[w] = p[k]
+            if w in self._views:
+                self._views[w]._hand_R = R[k].copy()
+                self._views[w]._hand_p = p[k].copy()
+        self._retarget(ws)
+
+    def _retarget(self, ws: np.ndarray) -> None:
+        index = [np.array([self._apex(w)]) for w in ws]
+        goal = [self._hand_p[w][None] for w in ws]
+        for w in ws:
+            if self._grip[w]:
+                index.append(self._grip_index(w))
+                goal.append(self._grip_goal(w))
+        self._ramps = [r for r in self._ramps if not np.isin(r[0], np.concatenate(index)).any()]
+        self.engine.set_targets(np.concatenate(index), np.concatenate(goal))
+
+    def engage_grip(self, worlds=None) -> None:
+        """Hold ring 1 on the ideal cone (hand frame), reached over ``grip_ramp_s``."""
+        ws = [w for w in self._worlds(worlds) if not self._grip[w]]
+        if not ws:
+            return
+        index = np.concatenate([self._grip_index(w) for w in ws])
+        goal = np.concatenate([self._grip_goal(w) for w in ws])
+        x = self.engine.positions()[index]
+        self.engine.set_targets(index, x, jump=True)
+        self.engine.set_inverse_mass(index, 0.0)
+        for w in ws:
+            self._grip[w] = True
+        total = max(1, int(round(float(self.settings["grip_ramp_s"]) / self.dt)))
+        self._ramps.append((index, x, goal, total, 0))
+
+    def release_particles(self, worlds=None) -> None:
+        for w in self._worlds(worlds):
+            if not self.scenes[w].effects.particles:
+                raise NotImplementedError(f"world {w} has no particles")
+            s = self.model.ball_slice(w)
+            index = np.arange(s.start, s.stop)
+            self.engine.set_inverse_mass(index, self.model.free_inv_mass[index])
+
+    # ---- state -----------------------------------------------------------------------------
+    def _per_world(self, x: np.ndarray, slicer) -> np.ndarray | list[np.ndarray]:
+        parts = [x[slicer(w)] for w in range(self.n_worlds)]
+        if len({p.shape for p in parts}) == 1:
+            return np.stack(parts)
+        return parts
+
+    def sheet_vertices(self) -> np.ndarray:
+        """(W, N, 3) world-frame sheet vertices in mesh order (a list if meshes differ)."""
+        return self._per_world(self.engine.positions(), self.model.sheet_slice)
+
+    def particles(self) -> np.ndarray:
+        """(W, P, 3) ball centres (a list if counts differ)."""
+        return self._per_world(self.engine.positions(), self.model.ball_slice)
+
+    def diagnostics(self) -> list:
+        return [self.world(w).diagnostics() for w in range(self.n_worlds)]
+
+
+class WarpSimulation(Simulation):
+    """One world. Built alone it owns a one-world batch; from ``batch.world(k)`` it is a view."""
+
+    backend = "warp"
+
+    def __init__(self, scene: Scene, settings: dict, batch: WarpBatchSimulation | None = None, world: int = 0):
+        super().__init__(scene, settings)
+        self.deviations = _deviations(scene)
+        self._owns_batch = batch is None
+        if batch is None:
+            batch = WarpBatchSimulation([scene], settings)
+            batch._views[0] = self
+        self._batch = batch
+        self._world = world
+        self._hand_R = batch._hand_R[world].copy()
+        self._hand_p = batch._hand_p[world].copy()
+
+    @property
+    def engine(self) -> Engine:
+        return self._batch.engine
+
+    def _step(self, n: int) -> None:
+        if not self._owns_batch:
+            raise RuntimeError("this world is part of a batch: step the batch (WarpBatchSimulation.step)")
+        self._batch._advance(n)
+        self._batch.steps_taken += n
+
+    def sheet_vertices(self) -> np.ndarray:
+        return self.engine.positions()[self._batch.model.sheet_slice(self._world)]
+
+    def particles(self) -> np.ndarray:
+        return self.engine.positions()[self._batch.model.ball_slice(self._world)]
+
+    def _activate_links(self, stage: int) -> None:
+        stages = self.engine.stage.copy()
+        stages[self._world] = stage
+        self.engine.set_stages(stages)
+
+    def _move_hand(self, R: np.ndarray, p: np.ndarray) -> None:
+        self._batch.set_hand_pose(R, p, worlds=[self._world])
+
+    def engage_grip(self) -> None:
+        self._batch.engage_grip([self._world])
+
+    def release_particles(self) -> None:
+        if not self.scene.effects.particles:
+            raise NotImplementedError("warp: this scene has no particles")
+        self._batch.release_particles([self._world])
+
+    def _max_penetration(self) -> float:
+        m = self._batch.model
+        pen = 0.0
+        if m.n_balls[self._world]:
+            mine = m.ball_world == self._world
+            pen = float(self.engine.ball_penetration()[mine].max())
+            if self.scene.effects.table:
+                z = self.particles()[:, 2] - m.ball_radius[mine]
+                pen = max(pen, float((self.settings["table_height"] - z).max()))
+        return max(pen, 0.0)
+
+    def max_edge_strain(self) -> float:
+        prm = self.hand.params
+        x = self.sheet_vertices()
+        length = np.linalg.norm(x[prm.edges[:, 1]] - x[prm.edges[:, 0]], axis=1)
+        return float(np.abs(length / prm.rest_length - 1).max())
+
+    def _engine_warnings(self) -> list[str]:
+        x = self.engine.positions()
+        if not np.isfinite(x).all():
+            return ["instability: non-finite positions in the warp solver"]
+        out = []
+        strain = self.max_edge_strain()
+        if strain > 0.05:
+            out.append(f"stretch: an edge is strained {100 * strain:.1f}% (solver not converged)")
+        if self.engine.graph is None and self.settings["graph"] and hasattr(self.engine, "capture_error"):
+            out.append(f"graph capture failed, ran uncaptured: {self.engine.capture_error}")
+        return out
+
+    def elastic_energy_and_gradient(self, dtype=np.float64) -> tuple[float, np.ndarray]:
+        """The solver's own energy and gradient (hand frame) of the current sheet."""
+        from .solver import elastic_energy_and_gradient
+
+        return elastic_energy_and_gradient(self.sheet_in_hand_frame(), self.hand.params, dtype)
+
+
+def roll_batch_to_rest(batch: WarpBatchSimulation) -> list[RollResult]:
+    """``xsim.rollout.roll_to_rest`` for every world of a batch at once.
+
+    The batch runs max_w(stages_w) stages of ``stage_s``; world w holds its final stage once it
+    has reached it (so a world with fewer stages settles longer than it would alone), then all
+    settle ``settle_s``. ``wall_s`` is the batch's wall time, shared by its worlds.
+    """
+    scene = batch.scenes[0]
+    start = time.perf_counter()
+    steps_of = [h.schedule.steps for h in batch.model.hands]
+    stage_steps = max(1, int(round(scene.stage_s / batch.dt)))
+    for k in range(1, max(steps_of) + 1):
+        batch.set_roll_stage([min(k, s) for s in steps_of])
+        batch.step(stage_steps)
+    settle = max(1, int(round(scene.settle_s / batch.dt)))
+    window = max(1, int(round(DRIFT_WINDOW_S / batch.dt)))
+    batch.step(settle - window)
+    views = [batch.world(w) for w in range(batch.n_worlds)]
+    times, angles = [batch.time], [[_half_angle_deg(v) for v in views]]
+    chunk = max(1, window // (SAMPLES_IN_WINDOW - 1))
+    done = 0
+    while done < window:
+        n = min(chunk, window - done)
+        batch.step(n)
+        done += n
+        times.append(batch.time)
+        angles.append([_half_angle_deg(v) for v in views])
+    wall = time.perf_counter() - start
+    angles = np.asarray(angles)
+    out = []
+    for w, sim in enumerate(views):
+        drift = float(np.polyfit(times, angles[:, w], 1)[0]) if np.isfinite(angles[:, w]).all() else float("nan")
+        diag = sim.diagnostics()
+        stable, failure = _is_stable(diag)
+        x_hand = sim.sheet_in_hand_frame()
+        if stable:
+            m = shape_metrics(sim.hand, x_hand).as_dict()
+        else:
+            m = {k: float("nan") for k in ("half_angle_deg", "rim_diameter_mm", "depth_mm", "out_of_round_mm",
+                                           "apex_offset_mm", "cone_rms_mm")}
+        out.append(RollResult(
+            backend="warp", **m, wall_s=wall, sim_s=batch.time, steps=batch.steps_taken, stable=stable,
+            settled=bool(stable and np.isfinite(drift) and abs(drift) < SETTLED_DEG_PER_S),
+            half_angle_drift_deg_per_s=drift, max_link_gap_mm=1e3 * diag.max_link_gap,
+            diagnostics=diag.as_dict(), settings=dict(batch.settings),
+            deviations=[asdict(d) for d in sim.deviations],
+            sheet={"vertices": x_hand.tolist(), "faces": sim.hand.mesh.faces.tolist(), "frame": "hand", "units": "m"},
+            failure=failure,
+        ))
+    return out

@@ -1,0 +1,280 @@
+"""Host-side assembly: W scenes -> flat NumPy arrays over all worlds, constraints coloured.
+
+Layout: world w owns particles ``particle_start[w] : particle_start[w] + n_sheet[w] + n_balls[w]``,
+its sheet vertices first (mesh order), then its balls. Edges, hinges, links and faces hold global
+particle indices. Edges and hinges are sorted by colour, then world: colour c of edges is the
+slice ``edge_colour_start[c] : edge_colour_start[c + 1]``, one kernel launch, no two of its
+constraints sharing a dynamic vertex in any world.
+
+Nothing here imports warp: the arrays are plain NumPy so they can be checked in tests.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from types import SimpleNamespace
+
+import numpy as np
+
+from ...hand_models import Hand
+from ...scene import Scene
+from ..base import Simulation
+
+__all__ = ["WorldsModel", "assemble", "greedy_colouring", "hand_key"]
+
+GRAVITY = 9.81  # m/s^2, the same magnitude every backend uses
+WORLD_SPACING_M = 2.0  # worlds laid on a lattice this far apart for the shared ball hash grid
+
+
+def greedy_colouring(elements: np.ndarray, n_vertices: int, fixed: np.ndarray) -> np.ndarray:
+    """Colour each element (row of vertex indices) so no two of a colour share a non-fixed vertex.
+
+    Fixed (kinematic) vertices are never written by a constraint, so sharing them is harmless:
+    leaving the apex out keeps its fan of 72 edges from needing 72 colours.
+    """
+    is_fixed = np.zeros(n_vertices, bool)
+    is_fixed[np.asarray(fixed, int)] = True
+    used: list[set[int]] = [set() for _ in range(n_vertices)]
+    colours = np.empty(len(elements), dtype=np.int64)
+    for k, element in enumerate(np.asarray(elements)):
+        verts = [int(v) for v in element if not is_fixed[v]]
+        taken = set().union(*(used[v] for v in verts)) if verts else set()
+        c = 0
+        while c in taken:
+            c += 1
+        colours[k] = c
+        for v in verts:
+            used[v].add(c)
+    return colours
+
+
+def hand_key(scene: Scene) -> str:
+    """Scenes with equal keys have equal hand models (mesh, material, roll)."""
+    h = scene.hand
+    return f"{h.sheet.model_dump_json()}|{h.material.model_dump_json()}|{h.roll_deg!r}"
+
+
+@dataclass
+class WorldsModel:
+    """Everything the solver needs, flat over W worlds (SI units, world frame)."""
+
+    n_worlds: int
+    hands: list[Hand]
+    particle_start: np.ndarray  # (W,)
+    n_sheet: np.ndarray  # (W,)
+    n_balls: np.ndarray  # (W,)
+    x0: np.ndarray  # (P, 3)
+    inv_mass: np.ndarray  # (P,) with the apex (and held balls) at 0
+    free_inv_mass: np.ndarray  # (P,) inverse masses when nothing is held
+    particle_world: np.ndarray  # (P,)
+    contact_radius: np.ndarray  # (P,) half thickness for sheet vertices, radius for balls
+    particle_friction: np.ndarray  # (P,)
+    gravity: np.ndarray  # (W, 3)
+    mass_damping_per_s: np.ndarray  # (W,)
+    edges: np.ndarray  # (E, 2) sorted by colour
+    edge_rest: np.ndarray
+    edge_k: np.ndarray
+    edge_damping_s: np.ndarray
+    edge_colour_start: np.ndarray  # (C_e + 1,)
+    hinges: np.ndarray  # (H, 4) sorted by colour
+    hinge_rest: np.ndarray
+    hinge_k: np.ndarray
+    hinge_damping_s: np.ndarray
+    hinge_colour_start: np.ndarray  # (C_h + 1,)
+    links: np.ndarray  # (L, 2) every stage of every world
+    link_stage: np.ndarray  # (L,) 1-based stage
+    link_world: np.ndarray  # (L,)
+    faces: np.ndarray  # (F, 3)
+    face_start: np.ndarray  # (W,)
+    face_count: np.ndarray  # (W,)
+    face_reach: np.ndarray  # (F,) longest distance from a face's first vertex to its others
+    sheet_half_thickness: np.ndarray  # (W,)
+    ball_particle: np.ndarray  # (B,)
+    ball_world: np.ndarray  # (B,)
+    ball_radius: np.ndarray  # (B,)
+    ball_friction: np.ndarray  # (B,)
+    world_offset: np.ndarray  # (W, 3) for the shared hash grid only
+    hand_R: np.ndarray  # (W, 3, 3) hand -> world
+    hand_p: np.ndarray  # (W, 3)
+    effects: list = field(default_factory=list)
+
+    def sheet_slice(self, w: int) -> slice:
+        s = int(self.particle_start[w])
+        return slice(s, s + int(self.n_sheet[w]))
+
+    def ball_slice(self, w: int) -> slice:
+        s = int(self.particle_start[w]) + int(self.n_sheet[w])
+        return slice(s, s + int(self.n_balls[w]))
+
+
+def _sorted_by_colour(colour: np.ndarray, world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Permutation sorting by (colour, world) and the colour start offsets."""
+    order = np.lexsort((world, colour))
+    n_colours = int(colour.max()) + 1 if len(colour) else 0
+    starts = np.searchsorted(colour[order], np.arange(n_colours + 1))
+    return order, starts.astype(np.int64)
+
+
+def _ball_starts(scene: Scene, hand: Hand, R: np.ndarray, p: np.ndarray) -> np.ndarray:
+    # The shared drop pattern is defined once, on Simulation; borrow it without building one.
+    view = SimpleNamespace(scene=scene, hand=hand, hand_to_world=lambda x: np.asarray(x) @ R.T + p)
+    return Simulation.ball_start_positions(view)
+
+
+def assemble(scenes: list[Scene]) -> WorldsModel:
+    """Flatten ``scenes`` (one per world) into a ``WorldsModel``; equal hands are built once."""
+    hands: dict[str, Hand] = {}
+    topo_colours: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    per_world = []
+    start = 0
+    for w, scene in enumerate(scenes):
+        key = hand_key(scene)
+        if key not in hands:
+            hands[key] = scene.hand_model()
+        hand = hands[key]
+        topo = scene.hand.sheet.model_dump_json()
+        if topo not in topo_colours:
+            fixed = np.array([hand.mesh.apex])
+            prm = hand.params
+            topo_colours[topo] = (
+                greedy_colouring(prm.edges, hand.mesh.n_vertices, fixed),
+                greedy_colouring(prm.hinges, hand.mesh.n_vertices, fixed),
+            )
+        R = scene.hand_rotation()
+        p = np.asarray(scene.hand.position, float)
+        balls = _ball_starts(scene, hand, R, p) if scene.effects.particles else np.zeros((0, 3))
+        per_world.append((scene, hand, topo_colours[topo], R, p, balls, start))
+        start += hand.mesh.n_vertices + len(balls)
+
+    W = len(scenes)
+    cat = np.concatenate
+    ps = np.array([pw[6] for pw in per_world], dtype=np.int64)
+    n_sheet = np.array([pw[1].mesh.n_vertices for pw in per_world], dtype=np.int64)
+    n_balls = np.array([len(pw[5]) for pw in per_world], dtype=np.int64)
+
+    x0, inv_m, free_inv_m, pw_world, radius, fric = [], [], [], [], [], []
+    e_idx, e_rest, e_k, e_damp, e_col, e_world = [], [], [], [], [], []
+    h_idx, h_rest, h_k, h_damp, h_col, h_world = [], [], [], [], [], []
+    links, link_stage, link_world = [], [], []
+    faces, face_start, face_count = [], [], []
+    b_part, b_world, b_radius, b_fric = [], [], [], []
+    gravity, mass_damp, half_t, Rs, pos = [], [], [], [], []
+    n_faces = 0
+    for w, (scene, hand, (ecol, hcol), R, p, balls, off) in enumerate(per_world):
+        eff = scene.effects
+        prm = hand.params
+        mesh = hand.mesh
+        n = mesh.n_vertices
+        damping_s = prm.damping_s if eff.sheet_damping else 0.0
+        sheet_x = hand.start_positions(scene.hand.precone_slope) @ R.T + p
+        im = 1.0 / prm.mass
+        im[mesh.apex] = 0.0  # the apex is always held by the hand
+        ball_mass = scene.balls.mass if scene.balls is not None else 1.0
+        x0 += [sheet_x, balls]
+        inv_m += [im, np.zeros(len(balls))]  # balls are held until released
+        free_inv_m += [1.0 / prm.mass, np.full(len(balls), 1.0 / ball_mass)]
+        pw_world.append(np.full(n + len(balls), w))
+        radius += [np.full(n, mesh.thickness / 2),
+                   np.full(len(balls), scene.balls.diameter / 2 if len(balls) else 0.0)]
+        mu = scene.balls.friction if scene.balls is not None else 0.5
+        fric.append(np.full(n + len(balls), mu))
+        if eff.sheet_stretch:
+            e_idx.append(prm.edges + off)
+            e_rest.append(prm.rest_length)
+            e_k.append(prm.k_stretch)
+            e_damp.append(np.full(len(prm.edges), damping_s))
+            e_col.append(ecol)
+            e_world.append(np.full(len(prm.edges), w))
+        if eff.sheet_bending:
+            h_idx.append(prm.hinges + off)
+            h_rest.append(prm.rest_angle)
+            h_k.append(prm.k_bend)
+            h_damp.append(np.full(len(prm.hinges), damping_s))
+            h_col.append(hcol)
+            h_world.append(np.full(len(prm.hinges), w))
+        if eff.roll_links:
+            for k, pairs in enumerate(hand.schedule.stages, start=1):
+                links.append(pairs + off)
+                link_stage.append(np.full(len(pairs), k))
+                link_world.append(np.full(len(pairs), w))
+        face_start.append(n_faces)
+        if eff.particle_sheet_contact:
+            faces.append(mesh.faces + off)
+            face_count.append(len(mesh.faces))
+            n_faces += len(mesh.faces)
+        else:
+            face_count.append(0)
+        for b in range(len(balls)):
+            b_part.append(off + n + b)
+            b_world.append(w)
+            b_radius.append(scene.balls.diameter / 2)
+            b_fric.append(scene.balls.friction)
+        g = -GRAVITY * np.array([0.0, 0.0, 1.0]) if eff.gravity else np.zeros(3)
+        gravity.append(g)
+        mass_damp.append(prm.mass_damping_per_s if eff.sheet_damping else 0.0)
+        half_t.append(mesh.thickness / 2)
+        Rs.append(R)
+        pos.append(p)
+
+    def stack(parts, shape_tail, dtype):
+        return cat(parts).astype(dtype) if parts else np.zeros((0, *shape_tail), dtype)
+
+    edges = stack(e_idx, (2,), np.int32)
+    e_colour = stack(e_col, (), np.int64)
+    order, e_starts = _sorted_by_colour(e_colour, stack(e_world, (), np.int64))
+    hinges = stack(h_idx, (4,), np.int32)
+    h_colour = stack(h_col, (), np.int64)
+    h_order, h_starts = _sorted_by_colour(h_colour, stack(h_world, (), np.int64))
+    face_arr = stack(faces, (3,), np.int32)
+    x0_arr = cat(x0)
+    if len(face_arr):
+        f0 = x0_arr[face_arr[:, 0]]
+        reach = np.maximum(np.linalg.norm(x0_arr[face_arr[:, 1]] - f0, axis=1),
+                           np.linalg.norm(x0_arr[face_arr[:, 2]] - f0, axis=1))
+        # Room for the sheet to stretch a little before a face's reach is underestimated.
+        reach = 1.1 * reach + 1e-3
+    else:
+        reach = np.zeros(0)
+    side = int(np.ceil(W ** (1 / 3)))
+    lattice = np.stack(np.unravel_index(np.arange(W), (side, side, side)), axis=1)
+    return WorldsModel(
+        n_worlds=W,
+        hands=[pw[1] for pw in per_world],
+        particle_start=ps,
+        n_sheet=n_sheet,
+        n_balls=n_balls,
+        x0=x0_arr,
+        inv_mass=cat(inv_m),
+        free_inv_mass=cat(free_inv_m),
+        particle_world=cat(pw_world).astype(np.int32),
+        contact_radius=cat(radius),
+        particle_friction=cat(fric),
+        gravity=np.asarray(gravity),
+        mass_damping_per_s=np.asarray(mass_damp),
+        edges=edges[order],
+        edge_rest=stack(e_rest, (), float)[order],
+        edge_k=stack(e_k, (), float)[order],
+        edge_damping_s=stack(e_damp, (), float)[order],
+        edge_colour_start=e_starts,
+        hinges=hinges[h_order],
+        hinge_rest=stack(h_rest, (), float)[h_order],
+        hinge_k=stack(h_k, (), float)[h_order],
+        hinge_damping_s=stack(h_damp, (), float)[h_order],
+        hinge_colour_start=h_starts,
+        links=stack(links, (2,), np.int32),
+        link_stage=stack(link_stage, (), np.int32),
+        link_world=stack(link_world, (), np.int32),
+        faces=face_arr,
+        face_start=np.asarray(face_start, np.int32),
+        face_count=np.asarray(face_count, np.int32),
+        face_reach=reach,
+        sheet_half_thickness=np.asarray(half_t),
+        ball_particle=np.asarray(b_part, np.int32),
+        ball_world=np.asarray(b_world, np.int32),
+        ball_radius=np.asarray(b_radius, float),
+        ball_friction=np.asarray(b_fric, float),
+        world_offset=WORLD_SPACING_M * lattice.astype(float),
+        hand_R=np.asarray(Rs),
+        hand_p=np.asarray(pos),
+        effects=[s.effects for s in scenes],
+    )

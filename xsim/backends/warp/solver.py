@@ -1,0 +1,281 @@
+"""The XPBD engine: W worlds on one Warp device, advanced by one set of launches per substep.
+
+One step of ``dt`` is ``substeps`` substeps of h = dt / substeps (Macklin et al. 2019, "Small
+steps in physics simulation": substeps beat iterations for stiff constraints). Each substep:
+
+1. predict (symplectic Euler; kinematic mount vertices follow the hand frame, interpolated
+   across the step);
+2. ``iterations`` sweeps of: bending colours, stretch colours (XPBD, Gauss-Seidel by colour),
+   contacts (Jacobi average), table plane, roll links (hard, shrinking allowed gap);
+3. velocities from positions;
+4. Rayleigh damping as a split, implicit velocity step per spring and hinge (same colours).
+   XPBD's built-in damping (gamma = damping_s / h in the constraint update) was tried first:
+   at h = 0.1 ms gamma = 20 divides every constraint correction by 21, the stiff network no
+   longer converged and the rolled cone collapsed under gravity (half-angle 26 deg at roll 60).
+
+On CUDA the whole step (all substeps) is captured once as a graph and replayed; Warp 1.20 can
+capture on CPU too, which removes per-launch Python overhead there. Everything the host changes
+between steps (link switches, mount targets, inverse masses) lives in arrays, so the graph
+stays valid.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from . import kernels as K
+from .model import WorldsModel
+
+__all__ = ["Engine", "elastic_energy_and_gradient"]
+
+
+def _vec(a, dtype, device):
+    return wp.array(np.ascontiguousarray(a), dtype=dtype, device=device)
+
+
+class Engine:
+    """State and launches of the solver. Host-facing arrays are NumPy, float64 on the way out."""
+
+    def __init__(self, model: WorldsModel, settings: dict):
+        self.model = m = model
+        self.settings = settings
+        self.device = wp.get_device(settings["device"])
+        d = self.device
+        self.dt = float(settings["dt"])
+        self.substeps = int(settings["substeps"])
+        self.iterations = int(settings["iterations"])
+        self.h = self.dt / self.substeps
+        f32 = np.float32
+
+        self.x = _vec(m.x0.astype(f32), wp.vec3, d)
+        self.v = wp.zeros_like(self.x)
+        self.x_prev = wp.clone(self.x)
+        self.target = wp.clone(self.x)
+        self.target_prev = wp.clone(self.x)
+        self.inv_mass_host = m.inv_mass.astype(f32).copy()
+        self.inv_mass = _vec(self.inv_mass_host, float, d)
+        self.particle_world = _vec(m.particle_world, int, d)
+        self.gravity = _vec(m.gravity.astype(f32), wp.vec3, d)
+        self.mass_damping = _vec(m.mass_damping_per_s.astype(f32), float, d)
+        self.contact_radius = _vec(m.contact_radius.astype(f32), float, d)
+        self.particle_friction = _vec(m.particle_friction.astype(f32), float, d)
+
+        self.edges = _vec(m.edges, wp.vec2i, d)
+        self.edge_rest = _vec(m.edge_rest.astype(f32), float, d)
+        self.edge_k = _vec(m.edge_k.astype(f32), float, d)
+        self.edge_damping = _vec(m.edge_damping_s.astype(f32), float, d)
+        self.edge_lambda = wp.zeros(len(m.edges), dtype=float, device=d)
+        self.hinges = _vec(m.hinges, wp.vec4i, d)
+        self.hinge_rest = _vec(m.hinge_rest.astype(f32), float, d)
+        self.hinge_k = _vec(m.hinge_k.astype(f32), float, d)
+        self.hinge_damping = _vec(m.hinge_damping_s.astype(f32), float, d)
+        self.hinge_lambda = wp.zeros(len(m.hinges), dtype=float, device=d)
+
+        self.damped = bool((m.edge_damping_s > 0).any() or (m.hinge_damping_s > 0).any())
+        self.links = _vec(m.links, wp.vec2i, d)
+        self.link_active_host = np.zeros(len(m.links), np.int32)
+        self.link_active = _vec(self.link_active_host, int, d)
+        self.link_gap = wp.zeros(len(m.links), dtype=float, device=d)
+        self.stage = np.zeros(m.n_worlds, np.int64)
+
+        self.n_balls = len(m.ball_particle)
+        self.use_friction = int(any(e.friction for e in m.effects))
+        self.use_table = any(e.table for e in m.effects)
+        self.use_ball_sheet = len(m.faces) > 0 and self.n_balls > 0
+        self.use_ball_ball = self.n_balls > 0 and any(e.particle_contact for e in m.effects)
+        self.table_height = float(settings.get("table_height", 0.0))
+        if self.use_ball_sheet or self.use_ball_ball:
+            self.delta = wp.zeros_like(self.x)
+            self.count = wp.zeros(len(m.x0), dtype=float, device=d)
+        if self.n_balls:
+            self.ball_particle = _vec(m.ball_particle, int, d)
+            self.ball_world = _vec(m.ball_world, int, d)
+            self.ball_radius = _vec(m.ball_radius.astype(f32), float, d)
+            self.ball_friction = _vec(m.ball_friction.astype(f32), float, d)
+            self.half_thickness = _vec(m.sheet_half_thickness.astype(f32), float, d)
+            self.faces = _vec(m.faces.reshape(-1, 3), wp.vec3i, d)
+            self.face_start = _vec(m.face_start, int, d)
+            self.face_count = _vec(m.face_count, int, d)
+            self.face_reach = _vec(m.face_reach.astype(f32), float, d)
+            self.penetration = wp.zeros(self.n_balls, dtype=float, device=d)
+        if self.use_ball_ball:
+            self.world_offset = _vec(m.world_offset.astype(f32), wp.vec3, d)
+            self.grid_points = wp.zeros(self.n_balls, dtype=wp.vec3, device=d)
+            r_max = float(m.ball_radius.max())
+            # Neighbours are found on positions from the step's start: leave room for a step's
+            # travel at up to ``ball_speed_bound`` m/s on both balls.
+            margin = 2.0 * float(settings["ball_speed_bound"]) * self.dt
+            self.grid_query_radius = 2.0 * r_max + margin
+            self.grid = wp.HashGrid(128, 128, 128, device=d)
+        self.graph = None
+        self._want_graph = bool(settings["graph"])
+        self.graph_used = False
+
+    # ---- stepping ----------------------------------------------------------------------------
+    def _launch_substep(self, k: int) -> None:
+        d, h = self.device, self.h
+        n = len(self.model.x0)
+        alpha = (k + 1) / self.substeps
+        wp.launch(K.predict, n, [self.x, self.v, self.x_prev, self.inv_mass, self.particle_world,
+                                 self.gravity, self.mass_damping, self.target_prev, self.target,
+                                 alpha, h], device=d)
+        if len(self.model.links):
+            wp.launch(K.shrink_link_gaps, len(self.model.links),
+                      [self.link_gap, self.link_active, float(self.settings["link_close_speed"]), h],
+                      device=d)
+        self.edge_lambda.zero_()
+        self.hinge_lambda.zero_()
+        es, hs = self.model.edge_colour_start, self.model.hinge_colour_start
+        for _ in range(self.iterations):
+            for c in range(len(hs) - 1):
+                wp.launch(K.solve_bending, int(hs[c + 1] - hs[c]),
+                          [self.x, self.x_prev, self.inv_mass, self.hinges, self.hinge_rest, self.hinge_k,
+                           self.hinge_lambda, int(hs[c]), h], device=d)
+            for c in range(len(es) - 1):
+                wp.launch(K.solve_stretch, int(es[c + 1] - es[c]),
+                          [self.x, self.x_prev, self.inv_mass, self.edges, self.edge_rest, self.edge_k,
+                           self.edge_lambda, int(es[c]), h], device=d)
+            self._launch_contacts()
+            if len(self.model.links):
+                wp.launch(K.solve_links, len(self.model.links),
+                          [self.x, self.inv_mass, self.links, self.link_gap, self.link_active], device=d)
+        wp.launch(K.update_velocity, n, [self.x, self.x_prev, self.v, self.inv_mass, h], device=d)
+        if self.damped:
+            for c in range(len(hs) - 1):
+                wp.launch(K.damp_bending, int(hs[c + 1] - hs[c]),
+                          [self.x, self.v, self.inv_mass, self.hinges, self.hinge_k, self.hinge_damping,
+                           int(hs[c]), h], device=d)
+            for c in range(len(es) - 1):
+                wp.launch(K.damp_stretch, int(es[c + 1] - es[c]),
+                          [self.x, self.v, self.inv_mass, self.edges, self.edge_k, self.edge_damping,
+                           int(es[c]), h], device=d)
+
+    def _launch_contacts(self) -> None:
+        d = self.device
+        if self.use_ball_sheet:
+            wp.launch(K.ball_sheet_contacts, self.n_balls,
+                      [self.x, self.x_prev, self.inv_mass, self.ball_particle, self.ball_radius, self.ball_world,
+                       self.ball_friction, self.faces, self.face_start, self.face_count, self.face_reach,
+                       self.half_thickness, self.use_friction, self.delta, self.count], device=d)
+        if self.use_ball_ball:
+            wp.launch(K.ball_ball_contacts, self.n_balls,
+                      [self.grid.id, self.grid_points, self.x, self.x_prev, self.inv_mass, self.ball_particle,
+                       self.ball_radius, self.ball_world, self.ball_friction, self.grid_query_radius,
+                       self.use_friction, self.delta, self.count], device=d)
+        if self.use_ball_sheet or self.use_ball_ball:
+            wp.launch(K.apply_contact_deltas, len(self.model.x0), [self.x, self.delta, self.count], device=d)
+        # Hook for the scooping issue: container contacts (wp.Mesh queries against the container,
+        # ``wp.mesh_query_point_sign_normal``) belong here, accumulated into delta/count like the
+        # ball-sheet pass and applied by the same average.
+        if self.use_table:
+            wp.launch(K.table_contacts, len(self.model.x0),
+                      [self.x, self.x_prev, self.inv_mass, self.contact_radius, self.particle_friction,
+                       self.table_height, self.use_friction], device=d)
+
+    def _launch_step(self) -> None:
+        for k in range(self.substeps):
+            self._launch_substep(k)
+        wp.copy(self.target_prev, self.target)
+
+    def _rebuild_grid(self) -> None:
+        m = self.model
+        wp.launch(K.ball_grid_points, self.n_balls,
+                  [self.x, self.ball_particle, self.ball_world, self.world_offset, self.grid_points],
+                  device=self.device)
+        self.grid.build(self.grid_points, self.grid_query_radius)
+
+    def step(self, n: int) -> None:
+        for _ in range(int(n)):
+            if self.use_ball_ball:
+                self._rebuild_grid()
+            if self.graph is None and self._want_graph:
+                self._capture()
+            if self.graph is not None:
+                wp.capture_launch(self.graph)
+            else:
+                self._launch_step()
+
+    def _capture(self) -> None:
+        try:
+            with wp.ScopedCapture(device=self.device, force_module_load=True) as capture:
+                self._launch_step()
+        except Exception as err:  # capture is an optimisation: fall back to plain launches
+            self._want_graph = False
+            self.capture_error = f"{type(err).__name__}: {err}"
+            self._launch_step()
+            return
+        self.graph = capture.graph
+        self.graph_used = True
+        wp.capture_launch(self.graph)  # capturing records the launches without running them
+
+    # ---- host access ----------------------------------------------------------------------
+    def positions(self) -> np.ndarray:
+        return self.x.numpy().astype(np.float64)
+
+    def velocities(self) -> np.ndarray:
+        return self.v.numpy().astype(np.float64)
+
+    def set_targets(self, index: np.ndarray, world_positions: np.ndarray, jump: bool = False) -> None:
+        """Kinematic targets of particles ``index``; reached at the end of the next step."""
+        t = self.target.numpy()
+        t[index] = world_positions
+        self.target.assign(t)
+        if jump:
+            tp = self.target_prev.numpy()
+            tp[index] = world_positions
+            self.target_prev.assign(tp)
+
+    def set_inverse_mass(self, index: np.ndarray, values: np.ndarray) -> None:
+        self.inv_mass_host[index] = values
+        self.inv_mass.assign(self.inv_mass_host)
+
+    def set_stages(self, stages: np.ndarray) -> None:
+        """Per world: the links of ``stages[w]`` on (gap allowed: their current distance), others off."""
+        m = self.model
+        stages = np.asarray(stages, np.int64)
+        active = (m.link_stage == stages[m.link_world]).astype(np.int32)
+        newly = (active == 1) & (self.link_active_host == 0)
+        gap = self.link_gap.numpy()
+        if newly.any():
+            x = self.x.numpy()
+            pairs = m.links[newly]
+            gap[newly] = np.linalg.norm(x[pairs[:, 1]] - x[pairs[:, 0]], axis=1)
+        gap[active == 0] = 0.0
+        self.link_active_host = active
+        self.link_active.assign(active)
+        self.link_gap.assign(gap)
+        self.stage = stages.copy()
+
+    def ball_penetration(self) -> np.ndarray:
+        """(B,) deepest ball-sheet overlap per ball, m."""
+        if not self.use_ball_sheet:
+            return np.zeros(self.n_balls)
+        m = self.model
+        wp.launch(K.ball_penetration, self.n_balls,
+                  [self.x, self.ball_particle, self.ball_radius, self.ball_world, self.faces, self.face_start,
+                   self.face_count, self.half_thickness, self.penetration], device=self.device)
+        return self.penetration.numpy().astype(np.float64)
+
+
+def elastic_energy_and_gradient(x: np.ndarray, params, dtype=np.float64, device: str = "cpu") -> tuple[float, np.ndarray]:
+    """The solver's own sheet energy (J) and gradient dE/dx (N) at positions ``x`` (N, 3).
+
+    Runs the solver's element functions (the same code as the XPBD constraints) in ``dtype``
+    (float64 or float32) on ``device``. Compare with ``reference_energy_and_gradient``.
+    """
+    vec, scalar = (wp.vec3d, wp.float64) if dtype == np.float64 else (wp.vec3, wp.float32)
+    xa = wp.array(np.asarray(x, dtype), dtype=vec, device=device)
+    energy = wp.zeros(1, dtype=scalar, device=device)
+    grad = wp.zeros(len(x), dtype=vec, device=device)
+    wp.launch(K.stretch_energy_and_gradient, len(params.edges),
+              [xa, wp.array(params.edges.astype(np.int32), dtype=wp.vec2i, device=device),
+               wp.array(params.rest_length.astype(dtype), dtype=scalar, device=device),
+               wp.array(params.k_stretch.astype(dtype), dtype=scalar, device=device), energy, grad],
+              device=device)
+    wp.launch(K.bending_energy_and_gradient, len(params.hinges),
+              [xa, wp.array(params.hinges.astype(np.int32), dtype=wp.vec4i, device=device),
+               wp.array(params.rest_angle.astype(dtype), dtype=scalar, device=device),
+               wp.array(params.k_bend.astype(dtype), dtype=scalar, device=device), energy, grad],
+              device=device)
+    return float(energy.numpy()[0]), grad.numpy().astype(np.float64)
