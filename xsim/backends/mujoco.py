@@ -107,6 +107,13 @@ class MujocoSimulation(Simulation):
         self.model = self.spec.compile()
         self.data = mj.MjData(self.model)
         self._index_equalities()
+        for key in ("eq_solref", "contact_solref"):
+            timeconst = self.settings[key][0]
+            if 0 < timeconst < 2 * self.dt:
+                self.deviations.append(Deviation(
+                    what=f"{key} time constant", asked=timeconst, used=2 * self.dt,
+                    why="MuJoCo raises a constraint time constant below 2 dt to 2 dt (refsafe): "
+                        "the constraint is softer than asked"))
         self._set_mocap(self._hand_R, self._hand_p)
         mj.mj_forward(self.model, self.data)
 
