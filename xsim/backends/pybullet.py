@@ -28,7 +28,7 @@ choice are in ``shared/notes/backend-facts.md``, and were re-measured for this m
   polypropylene asks for ~1e5 N/m, four orders of magnitude more. Every cap is a ``Deviation``.
 * Damping: Rayleigh damping (``damping_s`` times k_s) would make the capped springs a viscous
   paste. PyBullet damps each spring's relative velocity in all directions with
-  ``damping_gain * damping_s`` (N s/m; 0.0003 at the default 2 ms), floored at ``damping_min``:
+  ``damping_gain * damping_s`` (N s/m; 0.00015 at the default 2 ms), floored at ``damping_min``:
   along-spring damping alone left the sheet sloshing for seconds, all-direction 0.003 N s/m kept
   it from rolling within a stage, none made it crumple. Deformable steps cost more with more
   damping (PyBullet's implicit damping solve iterates longer).
@@ -171,13 +171,13 @@ class PybulletBackend(Backend):
     def default_settings(cls) -> dict[str, Any]:
         return {
             "dt": 0.001,  # s, one protocol step
-            "substeps": 4,  # PyBullet substeps per step: h = dt / substeps
+            "substeps": 8,  # PyBullet substeps per step: h = dt / substeps
             "stability_ratio": 0.12,  # cap on (k + k_b) h^2 / m_node
-            "bending_share": 0.1,  # fraction of the cap given to the bending springs
-            "damping_gain": 0.15,  # N/m: spring damping (N s/m) per second of the shared damping_s
+            "bending_share": 0.3,  # fraction of the cap given to the bending springs
+            "damping_gain": 0.075,  # N/m: spring damping (N s/m) per second of the shared damping_s
             "damping_min": 1e-4,  # N s/m, floor of the spring damping (none gave chaos or NaN)
             "damping_all_directions": True,  # damp the springs' full relative velocity, not only along them
-            "pull_s": 0.05,  # s, time to pull a stage's link pairs together
+            "pull_s": 0.03,  # s, time to pull a stage's link pairs together
             "link_mass": 1e-6,  # kg, the body that merges a linked pair
             "collision_margin": 0.001,  # m, soft-body contact margin
         }
