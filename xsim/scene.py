@@ -30,6 +30,7 @@ __all__ = [
     "MaterialSpec",
     "HandSpec",
     "BallsSpec",
+    "TrajectorySpec",
     "Scene",
     "SceneError",
     "load_scene",
@@ -132,11 +133,28 @@ class BallsSpec(_Spec):
     seed: int = 0
 
 
+class TrajectorySpec(_Spec):
+    """A hand path in world coordinates (m) with the end-effector pitch per waypoint (rad)."""
+
+    waypoints: list[tuple[float, float, float]] = Field(min_length=2)
+    pitch_rad: list[float]
+    speed: float = Field(0.05, gt=0, le=2, description="m/s along the path")
+    params: list[float] | None = Field(None, description="(k1, k2, a1, b1, dangle_deg) it came from")
+
+    @model_validator(mode="after")
+    def _same_length(self) -> "TrajectorySpec":
+        if len(self.pitch_rad) != len(self.waypoints):
+            raise ValueError(f"trajectory has {len(self.waypoints)} waypoints but {len(self.pitch_rad)} pitches")
+        return self
+
+
 class Scene(_Spec):
     name: str = "roll"
     hand: HandSpec = HandSpec()
     effects: Effects = Effects()
     balls: BallsSpec | None = None
+    container: str | None = Field(None, description="a name from xsim.containers.CONTAINERS")
+    trajectory: TrajectorySpec | None = None
     stage_s: float = Field(0.1, gt=0, le=10, description="simulated time per roll stage")
     settle_s: float = Field(0.3, ge=0.2, le=60, description="simulated time after the last stage")
     hold_s: float = Field(0.0, ge=0, le=60, description="time after settling with particles")
@@ -154,7 +172,22 @@ class Scene(_Spec):
                 raise ValueError(f"effects.{name} needs effects.particles")
         if e.friction and not e.any_contact:
             raise ValueError("effects.friction needs a contact effect")
+        if e.container_contact != (self.container is not None):
+            raise ValueError("effects.container_contact and a container must come together")
+        if self.container is not None:
+            from .containers import CONTAINERS
+
+            if self.container not in CONTAINERS:
+                raise ValueError(f"unknown container {self.container!r}; allowed: {', '.join(CONTAINERS)}")
         return self
+
+    def container_model(self):
+        """The scene's ``xsim.containers.Container`` (None without one)."""
+        if self.container is None:
+            return None
+        from .containers import get_container
+
+        return get_container(self.container)
 
     def hand_model(self) -> Hand:
         s, m = self.hand.sheet, self.hand.material

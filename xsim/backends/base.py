@@ -149,6 +149,14 @@ class Simulation(ABC):
         """Let the particles fall (they are held still at their start until now)."""
         raise NotImplementedError(f"{self.backend} has no particles")
 
+    def get_state(self) -> dict:
+        """A snapshot (plain arrays) from which ``set_state`` resumes this simulation exactly,
+        e.g. a rolled hand reused by many rollouts."""
+        raise NotImplementedError(f"{self.backend} cannot snapshot its state")
+
+    def set_state(self, state: dict) -> None:
+        raise NotImplementedError(f"{self.backend} cannot restore a state")
+
     def _max_penetration(self) -> float:
         return 0.0
 
@@ -203,6 +211,8 @@ class Simulation(ABC):
         b = self.scene.balls
         if b is None:
             return np.zeros((0, 3))
+        if self.scene.container is not None:
+            return container_start_positions(self.scene)
         rng = np.random.default_rng(b.seed)
         r_ball = b.diameter / 2
         cone = self.hand.cone
@@ -239,6 +249,41 @@ class Simulation(ABC):
             reference_energy=float(energy),
             warnings=self._engine_warnings(),
         )
+
+
+def container_start_positions(scene: Scene) -> np.ndarray:
+    """(P, 3) world start centres of balls poured into the scene's container: a seeded random
+    loose packing, in layers 1.05 diameters apart from just above the inner floor, each ball at
+    least one radius plus 1 mm inside the wall of its layer. They fall and settle once released
+    (the rollout's settling phase)."""
+    b, c = scene.balls, scene.container_model()
+    rng = np.random.default_rng(b.seed)
+    r = b.diameter / 2
+    out: list[np.ndarray] = []
+    z = c.base_thickness + r + 1e-3
+    while len(out) < b.count:
+        s = float(np.clip(c.level_frac(z), 0.0, 1.0))
+        ring = c.inner_ring(s, n=256)[:, :2]
+        centre = ring.mean(axis=0)
+        # the largest disc about the ring's centre that stays inside the wall
+        reach = np.min(np.linalg.norm(ring - centre, axis=1)) - r - 1e-3
+        layer: list[np.ndarray] = []
+        for _ in range(2000):
+            if len(out) + len(layer) >= b.count or reach <= 0:
+                break
+            p = centre + rng.uniform(-reach, reach, 2)
+            if np.linalg.norm(p - centre) > reach:
+                continue
+            if all(np.linalg.norm(p - q[:2]) >= 2.02 * r for q in layer):
+                layer.append(np.array([p[0], p[1], z]))
+        if not layer:
+            z += 1.05 * b.diameter
+            if z > 10 * c.height + 0.5:
+                raise SceneError(f"cannot place {b.count} balls of {b.diameter * 1e3:g} mm in {c.name}")
+            continue
+        out += layer
+        z += 1.05 * b.diameter
+    return np.asarray(out[: b.count])
 
 
 class Backend(ABC):

@@ -136,7 +136,9 @@ class MujocoSimulation(Simulation):
             self.settings = {**s, "elastic2d": elastic2d}
         damping = mat.damping_s if e.sheet_damping else 0.0
         gravity = "0 0 -9.81" if e.gravity else "0 0 0"
-        sheet_contype = 1 if e.particle_sheet_contact else 0
+        # Collision bits: 1 sheet, 2 balls, 4 table, 8 container, 16 rim proxies.
+        sheet_contype = 1 if (e.particle_sheet_contact or e.container_contact or e.table) else 0
+        sheet_affinity = (4 if e.table else 0) | (8 if e.container_contact else 0)
         selfcollide = "auto" if e.sheet_self_collision else "none"
         condim = 3 if e.friction else 1
         xml = f"""
@@ -150,7 +152,7 @@ class MujocoSimulation(Simulation):
               radius="{s['flex_radius']}" mass="{params.total_mass}">
       <elasticity young="{mat.youngs_modulus}" poisson="{mat.poisson}"
                   thickness="{mesh.thickness}" damping="{damping}" elastic2d="{elastic2d}"/>
-      <contact contype="{sheet_contype}" conaffinity="0" condim="{condim}"
+      <contact contype="{sheet_contype}" conaffinity="{sheet_affinity}" condim="{condim}"
                selfcollide="{selfcollide}" solref="{_vec(s['contact_solref'])}"/>
     </flexcomp>
   </worldbody>
@@ -193,14 +195,25 @@ class MujocoSimulation(Simulation):
             for i in mesh.rim[: mesh.rim_steps]:
                 spec.body(f"sheet_{i}").add_geom(
                     name=f"proxy{i}", type=mj.mjtGeom.mjGEOM_SPHERE, size=[s["proxy_radius"], 0, 0],
-                    contype=8, conaffinity=0, condim=condim, mass=0, density=0,
+                    contype=16, conaffinity=0, condim=condim, mass=0, density=0,
                 )
+        static_affinity = 1 | 16 | (2 if e.particles else 0)
         if e.table:
             world.add_geom(name="table", type=mj.mjtGeom.mjGEOM_PLANE, size=[1, 1, 0.01],
-                           contype=4, conaffinity=8, condim=condim)
+                           contype=4, conaffinity=static_affinity, condim=condim)
+        container = self.scene.container_model()
+        if container is not None:
+            # Mesh geoms collide as their convex hull: the concave container is built from
+            # convex pieces (base slab + wall cells), each its own static mesh geom.
+            for k, piece in enumerate(container.convex_pieces()):
+                spec.add_mesh(name=f"container{k}", uservert=np.asarray(piece.vertices, float).ravel().tolist(),
+                              userface=np.asarray(piece.faces).ravel().tolist())
+                world.add_geom(name=f"container{k}", type=mj.mjtGeom.mjGEOM_MESH, meshname=f"container{k}",
+                               contype=8, conaffinity=static_affinity, condim=condim, group=1)
         if e.particles:
             b = self.scene.balls
-            affinity = (1 if e.particle_sheet_contact else 0) | (2 if e.particle_contact else 0) | (4 if e.table else 0)
+            affinity = (1 if e.particle_sheet_contact else 0) | (2 if e.particle_contact else 0) | \
+                (4 if e.table else 0) | (8 if e.container_contact else 0)
             for n, pos in enumerate(self.ball_start_positions()):
                 body = world.add_body(name=f"ball{n}", pos=pos.tolist())
                 body.add_freejoint(name=f"ball{n}")
@@ -262,6 +275,29 @@ class MujocoSimulation(Simulation):
 
     def release_particles(self) -> None:
         self.model.body_gravcomp[self._ball_body] = 0.0
+
+    def get_state(self) -> dict:
+        d = self.data
+        return {
+            "qpos": np.array(d.qpos), "qvel": np.array(d.qvel), "act": np.array(d.act),
+            "eq_active": np.array(d.eq_active), "mocap_pos": np.array(d.mocap_pos),
+            "mocap_quat": np.array(d.mocap_quat), "site_pos": np.array(self.model.site_pos),
+            "gravcomp": np.array(self.model.body_gravcomp), "time": float(d.time),
+            "stage": self.stage, "steps_taken": self.steps_taken,
+            "hand_R": self._hand_R.copy(), "hand_p": self._hand_p.copy(),
+        }
+
+    def set_state(self, state: dict) -> None:
+        d, m = self.data, self.model
+        d.qpos[:], d.qvel[:], d.act[:] = state["qpos"], state["qvel"], state["act"]
+        d.eq_active[:] = state["eq_active"]
+        d.mocap_pos[:], d.mocap_quat[:] = state["mocap_pos"], state["mocap_quat"]
+        m.site_pos[:] = state["site_pos"]
+        m.body_gravcomp[:] = state["gravcomp"]
+        d.time = state["time"]
+        self.stage, self.steps_taken = state["stage"], state["steps_taken"]
+        self._hand_R, self._hand_p = state["hand_R"].copy(), state["hand_p"].copy()
+        _mj().mj_forward(m, d)
 
     def _max_penetration(self) -> float:
         """Deepest ball contact (m), from MuJoCo's contact distances."""
