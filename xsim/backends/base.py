@@ -324,6 +324,7 @@ class Backend(ABC):
 # Backends are imported only when asked for: name -> "module:Class".
 REGISTRY: dict[str, str] = {
     "mujoco": "xsim.backends.mujoco:MujocoBackend",
+    "warp": "xsim.backends.warp:WarpBackend",
     "pybullet": "xsim.backends.pybullet:PybulletBackend",
 }
 

@@ -52,7 +52,7 @@ class WarpBackend(Backend):
     def default_settings(cls) -> dict[str, Any]:
         return {
             "dt": 1e-3,  # s, one protocol step
-            "substeps": 10,  # XPBD substeps per step (h = dt / substeps)
+            "substeps": 40,  # XPBD substeps per step (h = dt / substeps = 25 us)
             "iterations": 2,  # constraint sweeps per substep
             "device": "cpu",  # "cpu", "cuda" or "cuda:N"
             "graph": True,  # capture the step's launches as a graph and replay it
