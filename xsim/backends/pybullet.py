@@ -42,8 +42,9 @@ choice are in ``shared/notes/backend-facts.md``, and were re-measured for this m
   released when the next stage's pull starts. Anchoring two separated nodes to one body at once
   gave NaN; jumping them to the midpoint folded the sheet at roll 120.
 * Mount: a static body without collision shape carries the hand frame (moved kinematically by
-  ``set_hand_pose``); the apex copies are anchored to it, and with ``engage_grip`` ring 1 is
-  pulled to its ideal-cone places in the hand frame over ``pull_s`` and anchored there.
+  ``set_hand_pose``); the apex copies are anchored to it. With ``hand.grip`` each ring-1 vertex is
+  anchored to its own static body that follows the protocol's grip targets (hand frame) over
+  ``pull_s`` per stage and moves with the hand; ring-1 link pairs are then left to the grip.
 * Collision objects only for the scene's effects: rigid spheres only with ``particles`` (held at
   ``ball_start_positions`` until ``release_particles``), a plane only with ``table``; the roll
   scene builds no collision shape at all. Ball-sheet contact is PyBullet's rigid-vs-deformable
@@ -172,7 +173,7 @@ class PybulletBackend(Backend):
         return {
             "dt": 0.001,  # s, one protocol step
             "substeps": 8,  # PyBullet substeps per step: h = dt / substeps
-            "stability_ratio": 0.12,  # cap on (k + k_b) h^2 / m_node
+            "stability_ratio": 0.16,  # cap on (k + k_b) h^2 / m_node
             "bending_share": 0.3,  # fraction of the cap given to the bending springs
             "damping_gain": 0.075,  # N/m: spring damping (N s/m) per second of the shared damping_s
             "damping_min": 1e-4,  # N s/m, floor of the spring damping (none gave chaos or NaN)
@@ -206,6 +207,7 @@ class PybulletSimulation(Simulation):
         self._pull: dict | None = None
         self._links: list[tuple[int, tuple[int, int]]] = []  # (body, node pair) per merged link
         self._anchors: dict[int, dict[int, int]] = {}  # node -> {body: anchor id}
+        self._grip: dict | None = None
         self._balls: list[int] = []
         try:
             self._build_world()
@@ -360,6 +362,8 @@ class PybulletSimulation(Simulation):
         for _ in range(n):
             if self._pull is not None:
                 self._advance_pull()
+            if self._grip is not None and self._clock - self._grip["t0"] <= self._grip["steps"]:
+                self._place_grip()
             pb.stepSimulation(**kw)
             self._clock += 1
             if not self._released and self._balls:
@@ -434,6 +438,11 @@ class PybulletSimulation(Simulation):
         if stage == 0:
             return
         pairs = self.hand.schedule.stages[stage - 1]
+        if self.scene.hand.grip:
+            # The grip carries ring 1 to the stage's ideal cone, where its linked pairs meet:
+            # a second static anchor pulling the same node elsewhere would fight it.
+            gripped = np.isin(pairs, self.hand.mount.grip).any(axis=1)
+            pairs = pairs[~gripped]
         x = self._nodes()
         mid = 0.5 * (x[pairs[:, 0]] + x[pairs[:, 1]])
         self._start_pull(pairs.ravel(), np.repeat(mid, 2, axis=0), lambda: self._merge(pairs))
@@ -448,20 +457,40 @@ class PybulletSimulation(Simulation):
 
     def _move_hand(self, R: np.ndarray, p: np.ndarray) -> None:
         _pb().resetBasePositionAndOrientation(self.hand_body, np.asarray(p, float).tolist(), _quat(R), **self._kw)
+        if self._grip is not None:
+            self._place_grip()
 
-    def engage_grip(self) -> None:
-        if not self.scene.hand.grip:
-            raise SceneError("this scene has no grip (hand.grip = false)")
-        if self._pull is not None:
-            self._finish_pull()
+    def _set_grip_targets(self, targets: np.ndarray) -> None:
+        """Move the grip ring to ``targets`` (hand frame) over ``pull_s``, then hold it there.
+
+        Each grip vertex is anchored to its own static body (no collision shape), placed in the
+        hand frame and carried along by ``set_hand_pose``. Jumping them (and the sheet) to new
+        places at once folds the sheet: they are moved smoothly.
+        """
         grip = self.hand.mount.grip
-        targets = self.hand_to_world(self.hand.cone.positions(self.hand.mesh)[grip])
+        if self._grip is None:
+            x = self._nodes()[grip]
+            bodies = [self._helper_body(q) for q in x]
+            for node, body in zip(grip, bodies):
+                self._attach(node, body)
+            self._grip = {"bodies": bodies, "from": self.world_to_hand(x), "to": self.world_to_hand(x),
+                          "t0": self._clock, "steps": 1}
+        g = self._grip
+        g["from"] = self._grip_now()
+        g["to"] = np.asarray(targets, float)
+        g["t0"] = self._clock
+        g["steps"] = max(1, int(round(self.settings["pull_s"] / self.dt)))
 
-        def anchor_to_hand():
-            for v in grip:
-                self._attach(v, self.hand_body)
+    def _grip_now(self) -> np.ndarray:
+        g = self._grip
+        frac = min(1.0, (self._clock - g["t0"]) / g["steps"])
+        frac = frac * frac * (3 - 2 * frac)
+        return g["from"] + frac * (g["to"] - g["from"])
 
-        self._start_pull(np.asarray(grip), targets, anchor_to_hand)
+    def _place_grip(self) -> None:
+        pb, kw = _pb(), self._kw
+        for body, q in zip(self._grip["bodies"], self.hand_to_world(self._grip_now())):
+            pb.resetBasePositionAndOrientation(body, q.tolist(), [0, 0, 0, 1], **kw)
 
     def release_particles(self) -> None:
         if not self._balls:
