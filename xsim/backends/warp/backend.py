@@ -15,6 +15,7 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 from dataclasses import asdict
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -52,7 +53,7 @@ class WarpBackend(Backend):
     def default_settings(cls) -> dict[str, Any]:
         return {
             "dt": 1e-3,  # s, one protocol step
-            "substeps": 40,  # XPBD substeps per step (h = dt / substeps = 25 us)
+            "substeps": 10,  # XPBD substeps per step (h = dt / substeps = 100 us; see float32 note)
             "iterations": 2,  # constraint sweeps per substep
             "device": "cpu",  # "cpu", "cuda" or "cuda:N"
             "graph": True,  # capture the step's launches as a graph and replay it
@@ -146,7 +147,7 @@ class WarpBatchSimulation:
         self.engine = Engine(self.model, settings)
         self.steps_taken = 0
         self._views: dict[int, WarpSimulation] = {}
-        self._grip = np.zeros(self.n_worlds, bool)
+        self._grip_local: dict[int, np.ndarray] = {}  # world -> grip targets, hand frame
         self._ramps: list[tuple[np.ndarray, np.ndarray, np.ndarray, int, int]] = []
         self._hand_R = self.model.hand_R.copy()
         self._hand_p = self.model.hand_p.copy()
@@ -172,10 +173,10 @@ class WarpBatchSimulation:
     def _grip_index(self, w: int) -> np.ndarray:
         return int(self.model.particle_start[w]) + self.model.hands[w].mount.grip
 
-    def _grip_goal(self, w: int) -> np.ndarray:
-        hand = self.model.hands[w]
-        local = hand.cone.positions(hand.mesh)[hand.mount.grip]
-        return local @ self._hand_R[w].T + self._hand_p[w]
+    def _grip_targets(self, w: int, stage: int) -> np.ndarray:
+        # The shared per-stage grip places are defined once, on Simulation; borrow them.
+        view = SimpleNamespace(hand=self.model.hands[w], scene=self.scenes[w])
+        return Simulation.grip_targets(view, stage)
 
     def _worlds(self, worlds) -> np.ndarray:
         return np.arange(self.n_worlds) if worlds is None else np.atleast_1d(np.asarray(worlds, int))
@@ -222,6 +223,9 @@ class WarpBatchSimulation:
         self.engine.set_stages(stages)
         for w, view in self._views.items():
             view.stage = int(stages[w])
+        for w in range(self.n_worlds):
+            if self.scenes[w].hand.grip:
+                self.set_grip_targets(w, self._grip_targets(w, int(stages[w])))
 
     def set_hand_pose(self, R: np.ndarray, p: np.ndarray, worlds=None) -> None:
         """Move hand frames: R (3, 3) or (W', 3, 3) hand -> world, p (3,) or (W', 3) apex."""
@@ -240,26 +244,35 @@ class WarpBatchSimulation:
         index = [np.array([self._apex(w)]) for w in ws]
         goal = [self._hand_p[w][None] for w in ws]
         for w in ws:
-            if self._grip[w]:
+            if w in self._grip_local:
                 index.append(self._grip_index(w))
-                goal.append(self._grip_goal(w))
-        self._ramps = [r for r in self._ramps if not np.isin(r[0], np.concatenate(index)).any()]
-        self.engine.set_targets(np.concatenate(index), np.concatenate(goal))
+                goal.append(self._grip_local[w] @ self._hand_R[w].T + self._hand_p[w])
+        index = np.concatenate(index)
+        self._ramps = [r for r in self._ramps if not np.isin(r[0], index).any()]
+        self.engine.set_targets(index, np.concatenate(goal))
+
+    def set_grip_targets(self, w: int, targets: np.ndarray) -> None:
+        """Hold world ``w``'s grip vertices at ``targets`` (G, 3, hand frame), moved there over
+        ``grip_ramp_s`` from where they are (a stage's new places are a fraction of a mm away)."""
+        index = self._grip_index(w)
+        if w in self._grip_local:
+            start = self.engine.target.numpy()[index].astype(float)
+        else:
+            start = self.engine.positions()[index]
+            self.engine.set_targets(index, start, jump=True)
+            self.engine.set_inverse_mass(index, 0.0)
+        self._grip_local[w] = np.asarray(targets, float)
+        goal = self._grip_local[w] @ self._hand_R[w].T + self._hand_p[w]
+        total = max(1, int(round(float(self.settings["grip_ramp_s"]) / self.dt)))
+        self._ramps = [r for r in self._ramps if not np.isin(r[0], index).any()]
+        self._ramps.append((index, start, goal, total, 0))
 
     def engage_grip(self, worlds=None) -> None:
-        """Hold ring 1 on the ideal cone (hand frame), reached over ``grip_ramp_s``."""
-        ws = [w for w in self._worlds(worlds) if not self._grip[w]]
-        if not ws:
-            return
-        index = np.concatenate([self._grip_index(w) for w in ws])
-        goal = np.concatenate([self._grip_goal(w) for w in ws])
-        x = self.engine.positions()[index]
-        self.engine.set_targets(index, x, jump=True)
-        self.engine.set_inverse_mass(index, 0.0)
-        for w in ws:
-            self._grip[w] = True
-        total = max(1, int(round(float(self.settings["grip_ramp_s"]) / self.dt)))
-        self._ramps.append((index, x, goal, total, 0))
+        """Hold the grip at its places for each world's current stage (scenes with hand.grip)."""
+        for w in self._worlds(worlds):
+            if not self.scenes[w].hand.grip:
+                raise SceneError(f"world {w}: this scene has no grip (hand.grip = false)")
+            self.set_grip_targets(int(w), self._grip_targets(int(w), int(self.engine.stage[w])))
 
     def release_particles(self, worlds=None) -> None:
         for w in self._worlds(worlds):
@@ -329,8 +342,8 @@ class WarpSimulation(Simulation):
     def _move_hand(self, R: np.ndarray, p: np.ndarray) -> None:
         self._batch.set_hand_pose(R, p, worlds=[self._world])
 
-    def engage_grip(self) -> None:
-        self._batch.engage_grip([self._world])
+    def _set_grip_targets(self, targets: np.ndarray) -> None:
+        self._batch.set_grip_targets(self._world, targets)
 
     def release_particles(self) -> None:
         if not self.scene.effects.particles:
