@@ -109,6 +109,7 @@ class MaterialSpec(_Spec):
     poisson: float = Field(0.4, gt=-1, lt=0.5)
     density: float = Field(905.0, gt=0, le=1e5, description="kg/m^3")
     damping_s: float = Field(0.002, ge=0, le=10, description="s, stiffness-proportional")
+    mass_damping_per_s: float = Field(4.0, ge=0, le=1000, description="1/s, the paper's c per unit mass")
 
 
 class HandSpec(_Spec):
@@ -156,7 +157,7 @@ class Scene(_Spec):
     container: str | None = Field(None, description="a name from xsim.containers.CONTAINERS")
     trajectory: TrajectorySpec | None = None
     stage_s: float = Field(0.1, gt=0, le=10, description="simulated time per roll stage")
-    settle_s: float = Field(0.3, ge=0.2, le=60, description="simulated time after the last stage")
+    settle_s: float = Field(0.5, ge=0.2, le=60, description="simulated time after the last stage")
     hold_s: float = Field(0.0, ge=0, le=60, description="time after settling with particles")
     settings: dict[str, dict[str, Any]] = Field(
         default_factory=dict, description="numerical settings per backend name, overriding defaults"
@@ -192,7 +193,7 @@ class Scene(_Spec):
     def hand_model(self) -> Hand:
         s, m = self.hand.sheet, self.hand.material
         mesh = build_sheet(s.rings, s.radius, s.thickness, s.rim_steps, s.notch_deg)
-        material = Material(m.youngs_modulus, m.poisson, m.density, m.damping_s)
+        material = Material(m.youngs_modulus, m.poisson, m.density, m.damping_s, m.mass_damping_per_s)
         return Hand(mesh, material, float(np.deg2rad(self.hand.roll_deg)))
 
     def hand_rotation(self) -> np.ndarray:

@@ -8,6 +8,8 @@ Mapping of the abstract sheet (``xsim.hand_models``) onto MuJoCo 4.x:
   model with D = E t^3 / (12 (1 - nu^2))), measured closer to the developable cone than bending +
   ``<edge equality>`` at the same step (backend-facts.md). MuJoCo does not use our k_s and k_b;
   it derives its own from the same E, nu, t; the reference energy of the final state is reported.
+* Mass damping (the paper's c): MuJoCo refuses joint damping on flex vertex bodies, so the force
+  -c m_i v_i is applied through ``qfrc_applied`` before every step (explicit; c dt ~ 1e-3).
 * Roll links: one site per linked vertex body and a site-based ``connect`` equality per pair,
   all prebuilt inactive and switched per stage through ``data.eq_active``.
 * Mount: the hand frame is a mocap body; the apex is tied to it by a site-based ``connect``
@@ -242,12 +244,27 @@ class MujocoSimulation(Simulation):
         flex = m.flex_vertbodyid if hasattr(m, "flex_vertbodyid") else None
         self._vert_body = np.asarray(flex[m.flex_vertadr[0]: m.flex_vertadr[0] + m.flex_vertnum[0]]) \
             if flex is not None else None
+        c = self.hand.material.mass_damping_per_s if self.scene.effects.sheet_damping else 0.0
+        if c > 0:
+            bodies = [mj.mj_name2id(m, mj.mjtObj.mjOBJ_BODY, f"sheet_{i}") for i in range(self.hand.mesh.n_vertices)]
+            dofs = [m.body_dofadr[b] + k for b in bodies for k in range(m.body_dofnum[b])]
+            self._damped_dofs = np.asarray(dofs, dtype=int)
+            self._dof_cm = c * m.body_mass[m.dof_bodyid[self._damped_dofs]]
+        else:
+            self._damped_dofs = None
         self._ball_body = np.array([mj.mj_name2id(m, mj.mjtObj.mjOBJ_BODY, f"ball{n}") for n in range(n_balls)], int)
         self._ball_geom = np.array([mj.mj_name2id(m, mj.mjtObj.mjOBJ_GEOM, f"ball{n}") for n in range(n_balls)], int)
 
     # ---- protocol ----------------------------------------------------------------------------
     def _step(self, n: int) -> None:
-        _mj().mj_step(self.model, self.data, nstep=n)
+        mj, m, d = _mj(), self.model, self.data
+        if self._damped_dofs is None:
+            mj.mj_step(m, d, nstep=n)
+            return
+        dofs, cm = self._damped_dofs, self._dof_cm
+        for _ in range(n):
+            d.qfrc_applied[dofs] = -cm * d.qvel[dofs]
+            mj.mj_step(m, d)
 
     def sheet_vertices(self) -> np.ndarray:
         return np.array(self.data.flexvert_xpos[: self.hand.mesh.n_vertices])
@@ -319,6 +336,7 @@ class MujocoSimulation(Simulation):
             (mj.mjtWarning.mjWARN_BADQACC, "instability: bad qacc"),
             (mj.mjtWarning.mjWARN_BADQPOS, "instability: bad qpos"),
             (mj.mjtWarning.mjWARN_BADQVEL, "instability: bad qvel"),
+            (mj.mjtWarning.mjWARN_INERTIA, "instability: ill-conditioned flex stiffness / singular inertia"),
             (mj.mjtWarning.mjWARN_CNSTRFULL, "constraint buffer full"),
             (mj.mjtWarning.mjWARN_CONTACTFULL, "contact buffer full"),
         ):

@@ -20,8 +20,11 @@ Discrete formulas (stated here once; every backend maps these numbers onto its e
   energy of the ideal cone is within 5 % of plate theory (tests/test_hand_model.py).
 * Mass, per vertex: rho t sum_{T incident to i} A_T / 3 (lumped by area).
 * Damping: Rayleigh, stiffness-proportional, ``damping_s`` seconds (force -damping_s K v), the
-  convention MuJoCo's elasticity uses; ``mass_damping_per_s`` is the paper's -c x_dot per unit
-  mass.
+  convention MuJoCo's elasticity uses; and ``mass_damping_per_s``, the paper's -c x_dot per unit
+  mass (its c "suppresses spurious oscillations"). The default c = 4 /s is the linearised air
+  drag on the sheet: 1/2 rho_air C_d A v^2 = c m v with rho_air 1.2 kg/m^3, C_d ~ 1.2 (a flat
+  plate broadside), A = 7.85e-3 m^2, m = 1.42 g at v ~ 1 m/s gives c ~ 4 /s (and a terminal
+  speed g / c ~ 2.5 m/s, near the 1.6 m/s of the quadratic law). A 1.4 g sheet feels air.
 """
 
 from __future__ import annotations
@@ -45,7 +48,7 @@ class Material:
     poisson: float = 0.4  # handbook
     density: float = 905.0  # kg/m^3, handbook 900-910
     damping_s: float = 0.002  # s, stiffness-proportional Rayleigh damping
-    mass_damping_per_s: float = 0.0  # 1/s, the paper's c per unit mass
+    mass_damping_per_s: float = 4.0  # 1/s, the paper's c per unit mass: air drag, see below
 
     def __post_init__(self) -> None:
         if not self.youngs_modulus > 0:

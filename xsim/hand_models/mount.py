@@ -6,10 +6,11 @@ The tool is mounted at 45 deg to the flange, 150 mm from the motor (the paper, S
 
 Attachments, moved as one body with the hand frame:
 * ``apex``: the centre vertex, held at the origin of the hand frame during rolling.
-* ``grip``: the vertices of the innermost ring, held at their ideal-cone positions once the hand
-  is rolled and moves (the supporting frame and rollers hold the rolled cone near its apex). Only
-  scenes with the ``hand_motion`` effect engage the grip; a roll validation holds only the apex,
-  so the cone's shape is the sheet's own.
+* ``grip``: the vertices of the innermost ring (the supporting frame near the apex) and the
+  overlap seam where the roller pair pinches it (the slit edge psi = 0, from ring 2 to the ring
+  below the rim), held at each roll stage's ideal-cone places (``Simulation.grip_targets``).
+  Only scenes with ``hand.grip`` (the cup test, scooping) use it; a roll validation holds only
+  the apex, so the cone's shape there is the sheet's own.
 """
 
 from __future__ import annotations
@@ -37,7 +38,11 @@ class HandMount:
 
 
 def hand_mount(mesh: SheetMesh) -> HandMount:
-    grip = np.flatnonzero(mesh.ring == 1)
+    ring1 = np.flatnonzero(mesh.ring == 1)
+    # The roller pair pinches the overlap seam: the slit edge psi = 0 from ring 2 up to, not
+    # including, the rim (the rim stays free to meet the container).
+    seam = [mesh.vertex_at(k, 0) for k in range(2, mesh.n_rings)]
+    grip = np.concatenate([ring1, np.asarray([v for v in seam if v is not None], dtype=np.int64)])
     return HandMount(apex=mesh.apex, grip=grip)
 
 
