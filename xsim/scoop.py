@@ -1,0 +1,462 @@
+"""The scooping rollout, backend-neutral (only the ``Simulation`` protocol), and its metrics.
+
+Phases (simulated time; every number is a module constant or a ``ScoopConfig`` field):
+
+1. **Roll and settle.** The hand rolls to its bucket at the roll pose (apex
+   ``media.ROLL_CLEARANCE_M`` above the rim, over the container centre, opening up), by the shared
+   staged schedule (``xsim.rollout.roll_to_rest``: ``stage_s`` per stage, then ``settle_s``).
+   The particles are released at the start of the roll, from a seeded loose pour above the
+   floor, and settle in the container during the same time (the settling phase: 0.9 s at bucket
+   20, 1.7 s at 60). The state after this phase is cached per (backend, scene without its
+   trajectory, settings) with ``get_state``/``set_state`` inside the process, so repeated
+   rollouts (an optimiser) pay for it once.
+2. **Approach.** A straight line from the roll pose to the first waypoint's pose.
+3. **Waypoints.** Piecewise-linear between waypoints at ``trajectory.speed`` (m/s), pitch
+   interpolated linearly; a segment takes at least ``|d pitch| / max_pitch_rate``.
+4. **Lift.** Straight up from the last waypoint until the apex is ``lift_clearance_m`` above
+   the rim, levelling the hand (pitch -> 0) on the way; then ``hold_s`` so that anything
+   falling lands before counting.
+
+The hand pose is commanded every ``control_dt`` (5 ms) through ``set_hand_pose``.
+
+Hand pose from a waypoint (the definition every backend shares):
+
+* position: a waypoint is a point on the scooping path (the seed lies on the container's inner
+  wall); the apex (the hand frame's origin, the rigid mount) is carried ``apex_offset_m``
+  (20 mm) straight above it, so that the soft sheet, not the mount, meets the container;
+* heading f: the horizontal unit vector from the first waypoint to the last (the travel
+  direction, e1 of the trajectory's motion plane); n = f x up is the motion-plane normal;
+* pitch p (rad, per waypoint): a rotation about n, right-handed (as ``ScoopTrajectory`` states
+  its pitch axis). The hand axis (+z, out of the opening) is z_h = cos(p) up - sin(p) f:
+  p = 0 is the cone upright (opening up), p > 0 tips the opening back (against the travel, the
+  leading lip rises), p < 0 tips it forward (the leading lip dips). Hand x = up x f = -n (the
+  seam side), hand y = z_h x x_h (= -f at p = 0). With this, ``trajectory.pitch_offset_deg``
+  (alpha_20 - alpha_bucket) keeps the *trailing* generator at the 20-degree bucket's angle to
+  the ground (90 - 70.8 = 19.2 deg) at zero band pitch, for every bucket.
+* the 45-degree tool mount (``hand_models.mount.flange_to_hand``) only maps this hand pose to
+  the robot flange for export (``flange_pose``): flange = hand * inverse(flange_to_hand). Its
+  tilt axis is the hand's x axis, i.e. the motion-plane normal, so the flange stays in the
+  motion plane and pitch is one wrist rotation.
+
+Metrics at the end (positions only, from the protocol):
+
+* ``scooped``: particles held by the sheet (in the hand frame: between the apex plane minus one
+  particle radius and the rim plane plus two radii, and within the rim radius plus one radius
+  of the axis) whose centre is above the container's rim height plus ``scooped_margin_m``;
+* ``remaining``: not scooped, inside the container: centre below rim height plus two radii and
+  horizontally within the container's inner outline at the rim (plus one radius);
+* ``overflow``: every other particle (on the table, on the rim, lost, non-finite):
+  scooped + remaining + overflow == n_particles by construction;
+* ``collision`` (0/1): at some control step a vertex of the hand's rigid parts (the mount:
+  apex and grip vertices, ``hand.mount.vertices``, measured positions) came within
+  ``collision_dist_m`` (3 mm) of the container surface (distance to a dense even sampling of its
+  mesh, about 0.85 mm apart, so within ~0.6 mm) or of the table plane (z = 0);
+* ``unreached``: waypoints where, at the time the hand was commanded to be there, the measured
+  apex vertex was more than ``unreached_tol_m`` (5 mm) from the commanded apex, plus every
+  waypoint not reached because the run stopped (non-finite state or a blow-up);
+* ``loss`` = -w1 scooped/n + w2 overflow/n + w3 collision + lam unreached/n_waypoints (the
+  paper's eq. of the loss, with scooped and overflow as fractions of the particles and unreached
+  as a fraction of the waypoints, so that one set of weights serves 10 balls and 300 grains).
+  Defaults w1 = 1, w2 = 0.5, w3 = 0.5, lam = 1: a perfect scoop is -1, spilling everything
+  costs +0.5, a collision as much as losing half of the particles.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import OrderedDict
+from dataclasses import asdict, dataclass, field, replace
+from functools import lru_cache
+from typing import Any
+
+import numpy as np
+
+from .backends.base import Simulation, get_backend
+from .scene import Scene, SceneError, TrajectorySpec
+
+__all__ = [
+    "ScoopWeights",
+    "ScoopConfig",
+    "ScoopResult",
+    "hand_rotation",
+    "heading",
+    "flange_pose",
+    "plan_motion",
+    "run_scoop",
+    "scoop",
+    "seed_trajectory",
+    "classify_particles",
+    "clear_roll_cache",
+    "RESULT_KEYS",
+]
+
+RESULT_KEYS = ("scooped", "overflow", "remaining", "collision", "unreached", "loss", "n_particles", "wall_s",
+               "settings")
+UP = np.array([0.0, 0.0, 1.0])
+BLOWUP_M = 1.0  # a particle or vertex farther than this from the container: the run blew up
+
+
+@dataclass(frozen=True)
+class ScoopWeights:
+    """Loss weights: loss = -w1 scooped/n + w2 overflow/n + w3 collision + lam unreached/n_wp."""
+
+    w1: float = 1.0
+    w2: float = 0.5
+    w3: float = 0.5
+    lam: float = 1.0
+
+
+@dataclass(frozen=True)
+class ScoopConfig:
+    """The rollout's documented constants (SI units)."""
+
+    control_dt: float = 0.005  # s between commanded hand poses
+    apex_offset_m: float = 0.020  # apex carried this far above each waypoint
+    max_pitch_rate: float = np.pi / 2  # rad/s
+    lift_clearance_m: float = 0.060  # apex this far above the rim at the end of the lift
+    hold_s: float = 0.3  # s at the lift pose before counting
+    scooped_margin_m: float = 0.010  # scooped: centre above rim height + this
+    collision_dist_m: float = 0.003
+    unreached_tol_m: float = 0.005
+    weights: ScoopWeights = ScoopWeights()
+
+
+@dataclass
+class ScoopResult:
+    backend: str
+    container: str
+    media: str | None
+    scooped: int
+    overflow: int
+    remaining: int
+    collision: int
+    unreached: int
+    loss: float
+    n_particles: int
+    n_waypoints: int
+    wall_s: float
+    sim_s: float
+    settings: dict
+    roll_bucket_deg: float
+    seed: int
+    stable: bool
+    failure: str | None
+    roll_cached: bool
+    phase_wall_s: dict
+    detail: dict = field(default_factory=dict)
+    deviations: list = field(default_factory=list)
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+# --- hand pose ------------------------------------------------------------------------------
+def heading(waypoints: np.ndarray) -> np.ndarray:
+    """Travel direction f: horizontal unit vector from the first waypoint to the last."""
+    w = np.asarray(waypoints, float)
+    d = w[-1] - w[0]
+    d[2] = 0.0
+    norm = np.linalg.norm(d)
+    if norm < 1e-9:
+        raise SceneError("trajectory starts and ends at the same horizontal place: no travel direction")
+    return d / norm
+
+
+def hand_rotation(pitch_rad: float, f: np.ndarray) -> np.ndarray:
+    """3x3 hand -> world rotation at pitch p about n = f x up (right-handed), see module doc."""
+    f = np.asarray(f, float)
+    z = np.cos(pitch_rad) * UP - np.sin(pitch_rad) * f
+    x = np.cross(UP, f)
+    x /= np.linalg.norm(x)
+    return np.stack([x, np.cross(z, x), z], axis=1)
+
+
+def flange_pose(R: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """4x4 world pose of the robot flange for hand pose (R, apex p): T_hand inv(flange_to_hand)."""
+    from .hand_models import flange_to_hand
+
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, p
+    return T @ np.linalg.inv(flange_to_hand())
+
+
+def _slerp(Ra: np.ndarray, Rb: np.ndarray, s: float) -> np.ndarray:
+    from scipy.spatial.transform import Rotation, Slerp
+
+    return Slerp([0.0, 1.0], Rotation.from_matrix([Ra, Rb]))([s]).as_matrix()[0]
+
+
+# --- the plan ---------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Keyframe:
+    t: float  # s from the start of the approach
+    p: np.ndarray  # apex, world
+    R: np.ndarray
+    waypoint: int | None  # index of the waypoint this keyframe reaches (None: approach/lift)
+
+
+def plan_motion(scene: Scene, start_R: np.ndarray, start_p: np.ndarray, config: ScoopConfig) -> list[Keyframe]:
+    """Timed hand keyframes: roll pose -> waypoints -> lift (linear in between; see module doc)."""
+    traj = scene.trajectory
+    c = scene.container_model()
+    w = np.asarray(traj.waypoints, float)
+    f = heading(w)
+    pitch = np.asarray(traj.pitch_rad, float)
+    apex = w + config.apex_offset_m * UP
+    poses = [(start_p, start_R, None, 0.0)]
+    for i in range(len(w)):
+        poses.append((apex[i], hand_rotation(pitch[i], f), i, pitch[i]))
+    lift = apex[-1].copy()
+    lift[2] = max(lift[2], c.height + config.lift_clearance_m)
+    poses.append((lift, hand_rotation(0.0, f), None, 0.0))
+    frames = [Keyframe(0.0, np.asarray(start_p, float), np.asarray(start_R, float), None)]
+    t = 0.0
+    for (pa, Ra, _, _), (pb, Rb, wp, _) in zip(poses[:-1], poses[1:]):
+        angle = np.arccos(np.clip((np.trace(Ra.T @ Rb) - 1) / 2, -1.0, 1.0))
+        t += max(np.linalg.norm(pb - pa) / traj.speed, angle / config.max_pitch_rate, config.control_dt)
+        frames.append(Keyframe(t, np.asarray(pb, float), Rb, wp))
+    return frames
+
+
+def _pose_at(frames: list[Keyframe], t: float) -> tuple[np.ndarray, np.ndarray]:
+    k = int(np.searchsorted([fr.t for fr in frames], t, side="right"))
+    if k >= len(frames):
+        return frames[-1].R, frames[-1].p
+    a, b = frames[k - 1], frames[k]
+    s = (t - a.t) / (b.t - a.t)
+    return _slerp(a.R, b.R, s), a.p + s * (b.p - a.p)
+
+
+# --- metrics ----------------------------------------------------------------------------------
+@lru_cache(maxsize=16)
+def _container_surface(name: str):
+    """A KD-tree over an even, seeded sampling of the container mesh (~0.85 mm apart)."""
+    import trimesh
+    from scipy.spatial import cKDTree
+
+    from .containers import get_container
+
+    mesh = get_container(name).mesh()
+    points, _ = trimesh.sample.sample_surface_even(mesh, int(mesh.area / 0.7e-6), seed=0)
+    return cKDTree(np.concatenate([points, mesh.vertices]))
+
+
+def mount_clearance(sim: Simulation) -> float:
+    """Smallest distance (m) of the hand's rigid parts (mount vertices) to container or table."""
+    x = sim.sheet_vertices()[sim.hand.mount.vertices]
+    if not np.isfinite(x).all():
+        return float("nan")
+    d_container, _ = _container_surface(sim.scene.container).query(x)
+    return float(min(d_container.min(), x[:, 2].min()))
+
+
+def classify_particles(sim: Simulation, config: ScoopConfig = ScoopConfig()) -> dict[str, np.ndarray]:
+    """Boolean masks (P,) scooped / remaining / overflow; exactly one is true per particle."""
+    b = sim.scene.balls
+    r = b.diameter / 2
+    c = sim.scene.container_model()
+    x = sim.particles()
+    finite = np.isfinite(x).all(axis=1)
+    xs = np.where(finite[:, None], x, 0.0)
+    cone = sim.hand.cone
+    xh = sim.world_to_hand(xs)
+    rho_h = np.linalg.norm(xh[:, :2], axis=1)
+    in_hand = (xh[:, 2] > -r) & (xh[:, 2] < cone.depth + 2 * r) & (rho_h < cone.rim_diameter / 2 + r)
+    scooped = finite & in_hand & (xs[:, 2] > c.height + config.scooped_margin_m)
+    phi = np.arctan2(xs[:, 1], xs[:, 0])
+    rho = np.hypot(xs[:, 0], xs[:, 1])
+    inside = (rho < c.inner_radius(1.0, phi) + r) & (xs[:, 2] < c.height + 2 * r) & (xs[:, 2] > -r)
+    remaining = finite & ~scooped & inside
+    return {"scooped": scooped, "remaining": remaining, "overflow": ~scooped & ~remaining}
+
+
+def _loss(scooped: int, overflow: int, collision: int, unreached: int, n: int, n_wp: int, w: ScoopWeights) -> float:
+    return float(-w.w1 * scooped / n + w.w2 * overflow / n + w.w3 * collision + w.lam * unreached / n_wp)
+
+
+# --- the rolled-hand cache --------------------------------------------------------------------
+_ROLL_CACHE: "OrderedDict[str, tuple[Simulation, dict, dict]]" = OrderedDict()
+_ROLL_CACHE_SIZE = 4
+
+
+def clear_roll_cache() -> None:
+    _ROLL_CACHE.clear()
+
+
+def _cache_key(backend: str, scene: Scene) -> str:
+    return backend + "|" + scene.model_copy(update={"trajectory": None}).model_dump_json()
+
+
+def _rolled(backend: str, scene: Scene, use_cache: bool) -> tuple[Simulation, dict, bool, float]:
+    """A simulation whose hand is rolled and whose particles have settled (phase 1)."""
+    from .rollout import roll_to_rest
+
+    key = _cache_key(backend, scene)
+    if use_cache and key in _ROLL_CACHE:
+        sim, state, roll = _ROLL_CACHE[key]
+        _ROLL_CACHE.move_to_end(key)
+        start = time.perf_counter()
+        sim.set_state(state)
+        return sim, roll, True, time.perf_counter() - start
+    start = time.perf_counter()
+    sim = get_backend(backend).build(scene)
+    sim.release_particles()
+    r = roll_to_rest(sim)
+    roll = {k: getattr(r, k) for k in ("half_angle_deg", "rim_diameter_mm", "out_of_round_mm", "stable", "failure",
+                                       "sim_s")}
+    roll["ideal"] = sim.hand.cone.summary()
+    if use_cache:
+        try:
+            state = sim.get_state()
+        except NotImplementedError:
+            state = None
+        if state is not None:
+            _ROLL_CACHE[key] = (sim, state, roll)
+            while len(_ROLL_CACHE) > _ROLL_CACHE_SIZE:
+                _ROLL_CACHE.popitem(last=False)
+    return sim, roll, False, time.perf_counter() - start
+
+
+# --- the rollout ------------------------------------------------------------------------------
+def run_scoop(backend: str, scene: Scene, config: ScoopConfig = ScoopConfig(), use_cache: bool = True,
+              media: str | None = None) -> ScoopResult:
+    """Roll, settle, follow the scene's trajectory, lift; count and score (see module doc)."""
+    if scene.trajectory is None or scene.container is None or scene.balls is None:
+        raise SceneError("a scoop needs a scene with a container, particles and a trajectory")
+    if not scene.hand.grip:
+        raise SceneError("a scoop needs hand.grip = true (the mount holds the moving cone)")
+    t_start = time.perf_counter()
+    sim, roll, cached, roll_wall = _rolled(backend, scene, use_cache)
+    t_motion = time.perf_counter()
+    start_R, start_p = scene.hand_rotation(), np.asarray(scene.hand.position, float)
+    frames = plan_motion(scene, start_R, start_p, config)
+    n_wp = len(scene.trajectory.waypoints)
+    chunk = max(1, int(round(config.control_dt / sim.dt)))
+    control_dt = chunk * sim.dt
+    t_end = frames[-1].t + config.hold_s
+    arrivals = {fr.waypoint: fr for fr in frames if fr.waypoint is not None}
+    arrival_steps = {i: int(round(fr.t / control_dt)) for i, fr in arrivals.items()}
+    n_control = int(np.ceil(t_end / control_dt))
+    reached = np.zeros(n_wp, bool)
+    apex_error = np.full(n_wp, np.nan)
+    min_clear, first_hit = np.inf, None
+    failure = roll["failure"] if not roll["stable"] else None
+    centre = np.array([0.0, 0.0, scene.container_model().height])
+    apex_vertex = sim.hand.mount.apex
+    if failure is None:
+        for k in range(1, n_control + 1):
+            R, p = _pose_at(frames, k * control_dt)
+            sim.set_hand_pose(R, p)
+            sim.step(chunk)
+            x = sim.sheet_vertices()
+            parts = sim.particles()
+            if not (np.isfinite(x).all() and np.isfinite(parts).all()):
+                failure = f"non-finite state at t = {k * control_dt:.3f} s of the motion"
+                break
+            far = max(np.linalg.norm(x - centre, axis=1).max(), np.linalg.norm(parts - centre, axis=1).max())
+            if far > BLOWUP_M:
+                failure = f"blow-up at t = {k * control_dt:.3f} s: a body {far:.2f} m from the container"
+                break
+            clear = mount_clearance(sim)
+            if clear < min_clear:
+                min_clear = clear
+            if first_hit is None and clear < config.collision_dist_m:
+                first_hit = k * control_dt
+            for i, step in arrival_steps.items():
+                if step == k:
+                    apex_error[i] = float(np.linalg.norm(x[apex_vertex] - arrivals[i].p))
+                    reached[i] = apex_error[i] <= config.unreached_tol_m
+    motion_wall = time.perf_counter() - t_motion
+    masks = classify_particles(sim, config)
+    counts = {k: int(v.sum()) for k, v in masks.items()}
+    n = scene.balls.count
+    assert sum(counts.values()) == n
+    collision = int(first_hit is not None)
+    unreached = int(n_wp - reached.sum())
+    diag = sim.diagnostics()
+    return ScoopResult(
+        backend=backend,
+        container=scene.container,
+        media=media,
+        **counts,
+        collision=collision,
+        unreached=unreached,
+        loss=_loss(counts["scooped"], counts["overflow"], collision, unreached, n, n_wp, config.weights),
+        n_particles=n,
+        n_waypoints=n_wp,
+        wall_s=time.perf_counter() - t_start,
+        sim_s=sim.time,
+        settings=dict(sim.settings),
+        roll_bucket_deg=scene.hand.roll_deg,
+        seed=scene.balls.seed,
+        stable=failure is None,
+        failure=failure,
+        roll_cached=cached,
+        phase_wall_s={"roll_and_settle": roll_wall, "motion": motion_wall},
+        detail={
+            "roll": roll,
+            "motion_s": t_end,
+            "control_dt": control_dt,
+            "min_mount_clearance_mm": 1e3 * min_clear if np.isfinite(min_clear) else None,
+            "first_collision_s": first_hit,
+            "apex_error_mm": [None if np.isnan(e) else 1e3 * e for e in apex_error],
+            "particles_world": np.where(np.isfinite(sim.particles()), sim.particles(), np.nan).tolist(),
+            "max_penetration_mm": 1e3 * diag.max_penetration,
+            "warnings": diag.warnings,
+            "config": asdict(config),
+            "definitions": "see xsim/scoop.py module docstring",
+        },
+        deviations=[asdict(d) for d in sim.deviations],
+    )
+
+
+def seed_trajectory(container: str, theta=None, direction: str = "N", n_waypoints: int = 21,
+                    speed: float | None = None):
+    """Perception -> seed -> the paper's trajectory for ``theta`` (None: the seed itself).
+
+    Returns (ScoopTrajectory, TrajectorySpec).
+    """
+    from .containers import angle_initial_deg, get_container
+    from .perception import perceive_container
+    from .trajectory import build_trajectory, fit_seed
+
+    c = get_container(container)
+    seed = fit_seed(perceive_container(c), direction)
+    traj = build_trajectory(seed, theta, angle_initial_deg(c), n_waypoints)
+    spec = TrajectorySpec(
+        waypoints=[tuple(map(float, p)) for p in traj.waypoints],
+        pitch_rad=[float(p) for p in traj.pitch_rad],
+        speed=DEFAULT_SPEED if speed is None else float(speed),
+        params=[float(v) for v in traj.theta],
+    )
+    return traj, spec
+
+
+# ASSUMPTION (the paper gives no speed): 0.1 m/s along the path.
+DEFAULT_SPEED = 0.10
+
+
+def scoop(backend: str, container: str, media: str, trajectory: TrajectorySpec | None = None,
+          roll_deg: float | None = None, seed: int = 0, config: ScoopConfig = ScoopConfig(),
+          settings: dict | None = None, use_cache: bool = True) -> ScoopResult:
+    """One scoop: the seed trajectory (perception -> trajectory) unless ``trajectory`` is given;
+    ``roll_deg`` defaults to the trajectory's bucket (the container's angle_initial)."""
+    from .containers import angle_initial_deg, get_container
+    from .hand_models import roll_bucket
+    from .containers import CONTAINERS
+    from .media import scoop_scene
+
+    if container not in CONTAINERS:
+        raise SceneError(f"unknown container {container!r}; allowed: {', '.join(CONTAINERS)}")
+    if trajectory is None:
+        traj, trajectory = seed_trajectory(container)
+        roll = traj.roll_bucket_deg if roll_deg is None else roll_deg
+    else:
+        dangle = trajectory.params[4] if trajectory.params and len(trajectory.params) == 5 else 0.0
+        roll = roll_bucket(angle_initial_deg(get_container(container)), dangle) if roll_deg is None else roll_deg
+    scene = scoop_scene(container, media, trajectory, seed=seed, roll_deg=roll, settings=settings)
+    return run_scoop(backend, scene, config, use_cache=use_cache, media=media)
+
+
+def with_weights(config: ScoopConfig, **weights: float) -> ScoopConfig:
+    return replace(config, weights=replace(config.weights, **weights))
