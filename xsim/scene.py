@@ -266,14 +266,14 @@ def roll_scene(roll_deg: float = 60.0, gravity: bool = True) -> Scene:
 
 
 def cup_scene(roll_deg: float = 60.0, count: int = 10) -> Scene:
-    """The cup test: the cone apex down, gripped by the mount, balls dropped into it."""
+    """The cup test: the cone apex down, gripped by the mount, balls released 5 mm above the rim."""
     return parse_scene(
         {
             "name": "cup",
             "hand": {"roll_deg": roll_deg, "axis": (0.0, 0.0, 1.0), "position": (0, 0, 0.1), "grip": True},
             "effects": {"particles": True, "particle_contact": True, "particle_sheet_contact": True,
                         "friction": True},
-            "balls": {"count": count},
+            "balls": {"count": count, "drop_height": 0.005},
             "hold_s": 2.0,
         }
     )

@@ -79,6 +79,9 @@ class MujocoBackend(Backend):
     def default_settings(cls) -> dict[str, Any]:
         return {
             "dt": 0.00025,  # s
+            # Step used instead of dt when balls touch the sheet (and dt is not set by the scene):
+            # the cup test kept 8 of 10 balls at 0.25 ms and 10 of 10 at 0.125 ms (measured).
+            "dt_particle_sheet": 0.000125,
             "solver": "CG",
             "tolerance": 1e-6,
             "iterations": 100,
@@ -92,6 +95,8 @@ class MujocoBackend(Backend):
 
     @classmethod
     def _build(cls, scene: Scene, settings: dict) -> "MujocoSimulation":
+        if scene.effects.particle_sheet_contact and "dt" not in scene.settings.get(cls.name, {}):
+            settings = {**settings, "dt": settings["dt_particle_sheet"]}
         if settings["solver"] not in ("CG", "Newton", "PGS"):
             raise SceneError(f"mujoco setting solver={settings['solver']!r}: allowed CG, Newton, PGS")
         if settings["elastic2d"] not in ("both", "bend", "stretch", "none"):
@@ -317,17 +322,27 @@ class MujocoSimulation(Simulation):
         _mj().mj_forward(m, d)
 
     def _max_penetration(self) -> float:
-        """Deepest ball contact (m), from MuJoCo's contact distances."""
+        """Deepest ball penetration (m) into the sheet, container or table.
+
+        Against the sheet it is measured from the sheet's real surface (mid-surface +- t/2),
+        not from MuJoCo's collision skin of ``flex_radius``: a ball inside the skin but short
+        of the sheet has not penetrated it.
+        """
         d = self.data
-        if not len(self._ball_geom) or d.ncon == 0:
+        n = d.ncon
+        if not len(self._ball_geom) or n == 0:
             return 0.0
         con = d.contact
-        dist = np.asarray(con.dist[: d.ncon])
-        involved = np.isin(con.geom1[: d.ncon], self._ball_geom) | np.isin(con.geom2[: d.ncon], self._ball_geom)
-        # ball-ball contacts are not penetrations of the sheet, container or table
-        both = np.isin(con.geom1[: d.ncon], self._ball_geom) & np.isin(con.geom2[: d.ncon], self._ball_geom)
-        sel = involved & ~both
-        return float(max(0.0, -dist[sel].min())) if sel.any() else 0.0
+        g1, g2 = np.asarray(con.geom1[:n]), np.asarray(con.geom2[:n])
+        dist = np.asarray(con.dist[:n])
+        on_sheet = (np.asarray(con.flex[:n]) >= 0).any(axis=1)
+        ball1, ball2 = np.isin(g1, self._ball_geom), np.isin(g2, self._ball_geom)
+        sel = (ball1 | ball2) & ~(ball1 & ball2)  # ball-ball overlap is no penetration
+        if not sel.any():
+            return 0.0
+        skin = self.settings["flex_radius"] - self.hand.mesh.thickness / 2
+        depth = -dist - np.where(on_sheet, skin, 0.0)
+        return float(max(0.0, depth[sel].max()))
 
     def _engine_warnings(self) -> list[str]:
         mj = _mj()
