@@ -188,3 +188,4 @@ def main(argv: list[str] | None = None) -> None:
 
 if __name__ == "__main__":
     main()
+from .cli_scoop import register as _register_scoop; _register_scoop(app)

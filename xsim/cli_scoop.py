@@ -1,0 +1,217 @@
+"""``xsim scoop``, ``xsim containers``, ``xsim trajectory-export``: the scooping commands.
+
+Registered on the main CLI by ``register(app)``. Units at this edge: --params takes the paper's
+theta = (k1 [1/m], k2 [1/m], a1 [m], b1 [m], dangle [deg]); tables print millimetres.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+__all__ = ["app", "register", "scoop", "containers", "trajectory_export", "parse_params"]
+
+app = typer.Typer(add_completion=False)
+console = Console()
+
+
+def _user_error(msg: str) -> Exception:
+    from .cli import UserError
+
+    return UserError(msg)
+
+
+def parse_params(text: str | None):
+    """theta from "k1,k2,a1,b1,dangle" (five finite numbers), None for no text."""
+    if text is None:
+        return None
+    parts = [p.strip() for p in text.split(",")]
+    if len(parts) != 5:
+        raise _user_error(f"--params {text}: need 5 comma-separated numbers k1,k2,a1,b1,dangle, got {len(parts)}")
+    try:
+        values = [float(p) for p in parts]
+    except ValueError:
+        raise _user_error(f"--params {text}: not numbers; need k1,k2,a1,b1,dangle") from None
+    if not all(math.isfinite(v) for v in values):
+        raise _user_error(f"--params {text}: values must be finite")
+    return values
+
+
+def _check(backend: str, container: str, media: str | None) -> None:
+    from .backends.base import REGISTRY
+    from .containers import CONTAINERS
+    from .media import MEDIA
+
+    if backend not in REGISTRY:
+        raise _user_error(f"--backend {backend}: unknown; registered: {', '.join(REGISTRY)}")
+    if container not in CONTAINERS:
+        raise _user_error(f"--container {container}: unknown; allowed: {', '.join(CONTAINERS)}")
+    if media is not None and media not in MEDIA:
+        raise _user_error(f"--media {media}: unknown; allowed: {', '.join(MEDIA)}")
+
+
+def _trajectory(container: str, params, direction: str, n_waypoints: int, speed: float | None):
+    from .scoop import seed_trajectory
+
+    try:
+        return seed_trajectory(container, params, direction, n_waypoints, speed)
+    except ValueError as err:  # e.g. a b1 whose curve never reaches the anchors, a bad direction
+        raise _user_error(f"cannot build the trajectory for {container}: {err}") from None
+
+
+@app.command()
+def scoop(
+    backend: Annotated[str, typer.Option(help="backend name")] = "mujoco",
+    container: Annotated[str, typer.Option(help="container name (xsim containers)")] = "bowl-medium",
+    media: Annotated[str, typer.Option(help="10-balls, 20-balls or rice")] = "10-balls",
+    params: Annotated[Optional[str], typer.Option(help="k1,k2,a1,b1,dangle (1/m, 1/m, m, m, deg); default: the seed")] = None,
+    trajectory: Annotated[Optional[Path], typer.Option(help="trajectory JSON (a TrajectorySpec or a fixture) instead")] = None,
+    direction: Annotated[str, typer.Option(help="compass direction d* of the seed path")] = "N",
+    json_path: Annotated[Optional[Path], typer.Option("--json", help="write the result as JSON")] = None,
+    seed: Annotated[int, typer.Option(help="seed of the particles' pour")] = 0,
+) -> None:
+    """Roll the hand, let the media settle, follow the scoop trajectory, lift; count and score."""
+    from .io import write_json
+    from .scoop import scoop as run
+
+    _check(backend, container, media)
+    theta = parse_params(params)
+    roll = None
+    if trajectory is not None:
+        if theta is not None:
+            raise _user_error("--params and --trajectory exclude each other")
+        spec, roll = _load_trajectory(trajectory)
+    else:
+        traj, spec = _trajectory(container, theta, direction, 21, None)
+        roll = traj.roll_bucket_deg
+    with console.status(f"scooping {container} with {media} on {backend}"):
+        r = run(backend, container, media, spec, roll_deg=roll, seed=seed)
+    doc = r.as_dict()
+    t = Table(title=f"{container}, {media}, {backend}, roll {r.roll_bucket_deg:g} deg")
+    for col in ("scooped", "overflow", "remaining", "collision", "unreached", "loss", "n", "wall s", "sim s"):
+        t.add_column(col, justify="right")
+    t.add_row(str(r.scooped), str(r.overflow), str(r.remaining), str(r.collision), str(r.unreached),
+              f"{r.loss:+.3f}", str(r.n_particles), f"{r.wall_s:.1f}", f"{r.sim_s:.2f}")
+    console.print(t)
+    if r.failure:
+        console.print(f"[red]failed:[/] {r.failure}")
+    if json_path is not None:
+        write_json(json_path, doc)
+        console.print(f"wrote {json_path}")
+
+
+def _load_trajectory(path: Path):
+    """(TrajectorySpec, roll_deg or None) from a TrajectorySpec JSON or a fixture holding one."""
+    from pydantic import ValidationError
+
+    from .scene import TrajectorySpec
+
+    if not path.is_file():
+        raise _user_error(f"--trajectory {path}: no such file")
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as err:
+        raise _user_error(f"--trajectory {path}: not valid JSON: {err}") from None
+    data = doc.get("trajectory", doc) if isinstance(doc, dict) else doc
+    try:
+        return TrajectorySpec.model_validate(data), doc.get("roll_deg") if isinstance(doc, dict) else None
+    except ValidationError as err:
+        first = err.errors()[0]
+        raise _user_error(f"--trajectory {path}: {'.'.join(map(str, first['loc']))}: {first['msg']}") from None
+
+
+@app.command()
+def containers() -> None:
+    """The twelve containers and their sizes (mm) and prior roll."""
+    from .containers import containers_table
+
+    rows = containers_table()
+    t = Table(title="containers (mm)")
+    cols = ("name", "opening_x_mm", "opening_y_mm", "min_opening_mm", "floor_scale_mm", "height_mm",
+            "inner_depth_mm", "wall_thickness_mm", "base_thickness_mm", "angle_initial_deg")
+    heads = ("name", "open x", "open y", "min open", "floor", "height", "depth", "wall", "base", "roll0 deg")
+    for head in heads:
+        t.add_column(head, justify="right", no_wrap=head == "name")
+    for row in rows:
+        t.add_row(*[str(row[c]) for c in cols])
+    console.print(t)
+
+
+@app.command("trajectory-export")
+def trajectory_export(
+    out: Annotated[Path, typer.Argument(help="output file: .json or .csv")],
+    container: Annotated[str, typer.Option(help="container name")] = "bowl-medium",
+    params: Annotated[Optional[str], typer.Option(help="k1,k2,a1,b1,dangle; default: the seed")] = None,
+    direction: Annotated[str, typer.Option(help="compass direction d* of the seed path")] = "N",
+    n_waypoints: Annotated[int, typer.Option(help="waypoints along the curve")] = 21,
+) -> None:
+    """Write the scoop trajectory for a robot controller: per waypoint the path point, the hand
+    (apex) pose and the flange pose (the 45-degree mount), pitch and the roll bucket."""
+    from .io import atomic_write_text
+
+    _check("mujoco", container, None)
+    if n_waypoints < 2:
+        raise _user_error(f"--n-waypoints {n_waypoints}: need at least 2")
+    suffix = out.suffix.lower()
+    if suffix not in (".json", ".csv"):
+        raise _user_error(f"{out}: suffix must be .json or .csv")
+    traj, spec = _trajectory(container, parse_params(params), direction, n_waypoints, None)
+    rows = controller_rows(spec, traj.roll_bucket_deg)
+    if suffix == ".json":
+        doc = traj.to_dict()
+        doc["speed_m_per_s"] = spec.speed
+        doc["controller"] = {
+            "frames": "world: z up, table at z = 0; quaternions (w, x, y, z), hand -> world",
+            "hand_pose": "apex of the cone (the hand frame's origin), carried apex_offset_m above each waypoint; "
+                         "hand +z = cone axis out of the opening (xsim/scoop.py)",
+            "flange_pose": "robot flange = hand pose * inverse(flange_to_hand) (tool mounted 45 deg, 150 mm)",
+            "rows": rows,
+        }
+        atomic_write_text(out, json.dumps(doc, indent=2) + "\n")
+    else:
+        cols = list(rows[0])
+        lines = [",".join(cols)] + [",".join(_fmt(row[c]) for c in cols) for row in rows]
+        atomic_write_text(out, "\n".join(lines) + "\n")
+    console.print(f"wrote {out} ({len(rows)} waypoints, roll bucket {traj.roll_bucket_deg:g} deg)")
+
+
+def _fmt(v) -> str:
+    return f"{v:.9g}" if isinstance(v, float) else str(v)
+
+
+def controller_rows(spec, roll_bucket_deg: float) -> list[dict]:
+    """One flat dict per waypoint: path point, apex and flange position and quaternion, pitch."""
+    import numpy as np
+    from scipy.spatial.transform import Rotation
+
+    from .scoop import ScoopConfig, flange_pose, hand_rotation, heading
+
+    w = np.asarray(spec.waypoints, float)
+    f = heading(w)
+    offset = ScoopConfig().apex_offset_m
+    rows = []
+    for i, (p, pitch) in enumerate(zip(w, spec.pitch_rad)):
+        R = hand_rotation(pitch, f)
+        apex = p + np.array([0.0, 0.0, offset])
+        T = flange_pose(R, apex)
+        qh = Rotation.from_matrix(R).as_quat(scalar_first=True)
+        qf = Rotation.from_matrix(T[:3, :3]).as_quat(scalar_first=True)
+        row = {"index": i, "x_m": p[0], "y_m": p[1], "z_m": p[2], "pitch_rad": float(pitch)}
+        row.update({f"apex_{k}_m": float(v) for k, v in zip("xyz", apex)})
+        row.update({f"hand_q{k}": float(v) for k, v in zip("wxyz", qh)})
+        row.update({f"flange_{k}_m": float(v) for k, v in zip("xyz", T[:3, 3])})
+        row.update({f"flange_q{k}": float(v) for k, v in zip("wxyz", qf)})
+        row["roll_bucket_deg"] = float(roll_bucket_deg)
+        rows.append(row)
+    return rows
+
+
+def register(main_app: typer.Typer) -> None:
+    """Add this module's commands to the main ``xsim`` app."""
+    main_app.registered_commands.extend(app.registered_commands)
