@@ -135,6 +135,7 @@ class ScoopResult:
     n_particles: int
     n_waypoints: int
     wall_s: float
+    cpu_s: float  # this process's CPU time: the wall time an unloaded core would take
     sim_s: float
     settings: dict
     roll_bucket_deg: float
@@ -325,7 +326,7 @@ def run_scoop(backend: str, scene: Scene, config: ScoopConfig = ScoopConfig(), u
         raise SceneError("a scoop needs a scene with a container, particles and a trajectory")
     if not scene.hand.grip:
         raise SceneError("a scoop needs hand.grip = true (the mount holds the moving cone)")
-    t_start = time.perf_counter()
+    t_start, cpu_start = time.perf_counter(), time.process_time()
     sim, roll, cached, roll_wall = _rolled(backend, scene, use_cache)
     t_motion = time.perf_counter()
     start_R, start_p = scene.hand_rotation(), np.asarray(scene.hand.position, float)
@@ -385,6 +386,7 @@ def run_scoop(backend: str, scene: Scene, config: ScoopConfig = ScoopConfig(), u
         n_particles=n,
         n_waypoints=n_wp,
         wall_s=time.perf_counter() - t_start,
+        cpu_s=time.process_time() - cpu_start,
         sim_s=sim.time,
         settings=dict(sim.settings),
         roll_bucket_deg=scene.hand.roll_deg,
