@@ -188,4 +188,5 @@ def main(argv: list[str] | None = None) -> None:
 
 if __name__ == "__main__":
     main()
+from .cli_study import register as _register_study; _register_study(app)
 from .cli_scoop import register as _register_scoop; _register_scoop(app)

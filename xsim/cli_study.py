@@ -1,0 +1,254 @@
+"""The study commands: ``xsim bench``, ``xsim stability``, ``xsim report``, ``xsim select``.
+
+Added to the main app by ``register(app)``; heavy work is imported inside each command.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+__all__ = ["register"]
+
+console = Console()
+
+
+def _floats(text: str, what: str) -> list[float]:
+    from .cli import UserError
+
+    try:
+        vals = [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise UserError(f"{what} {text!r}: expected comma-separated numbers, e.g. 0.5,1,2") from None
+    if not vals or not all(math.isfinite(v) and v > 0 for v in vals):
+        raise UserError(f"{what} {text!r}: expected positive numbers")
+    return vals
+
+
+def _ints(text: str, what: str) -> list[int]:
+    from .cli import UserError
+
+    vals = _floats(text, what)
+    if any(v != int(v) or v < 1 for v in vals):
+        raise UserError(f"{what} {text!r}: expected whole numbers >= 1")
+    return [int(v) for v in vals]
+
+
+def _fmt(v, spec=".2f") -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float) and not math.isfinite(v):
+        return "nan"
+    return format(v, spec)
+
+
+def _load(paths: list[Path]) -> list[dict]:
+    from .cli import UserError
+    from .report import ReportError, load_documents
+
+    try:
+        return [d for _, d in load_documents(paths)]
+    except ReportError as err:
+        raise UserError(str(err)) from None
+
+
+def bench(
+    out: Annotated[Path, typer.Option("--json", help="result JSON (written after every cell; resumed from)")] = Path("bench.json"),
+    backend: Annotated[Optional[list[str]], typer.Option(help="backend (repeatable); default: all installed")] = None,
+    roll: Annotated[str, typer.Option(help="roll angles, comma-separated (20-120)")] = "60",
+    rings: Annotated[str, typer.Option(help="mesh rings to sweep, comma-separated")] = "2,3,4,6",
+    dt_factors: Annotated[str, typer.Option(help="dt sweep, factors of each backend's default")] = "0.5,1,2,4",
+    substeps_factors: Annotated[str, typer.Option(help="substeps sweep, factors of the default")] = "0.5,1,2",
+    iterations_factors: Annotated[str, typer.Option(help="solver iterations sweep, factors of the default")] = "0.25,0.5,1,2",
+    effects: Annotated[bool, typer.Option("--effects/--no-effects", help="also time optional effects on and off")] = True,
+    effect_rings: Annotated[int, typer.Option(help="mesh rings of the effect-cost runs")] = 3,
+    no_gravity: Annotated[bool, typer.Option("--no-gravity", help="roll without gravity")] = False,
+    fresh: Annotated[bool, typer.Option("--fresh", help="ignore finished cells in the JSON and rerun all")] = False,
+    plot: Annotated[Optional[Path], typer.Option(help="folder for the speed-accuracy plots (default: beside the JSON)")] = None,
+) -> None:
+    """Accuracy versus time: sweep mesh, time step, substeps, iterations per backend; effect costs."""
+    from .bench import BenchConfig, plot_bench, run_bench
+    from .cli import _backends, _roll
+
+    rolls = [_roll(r.strip()) for r in roll.split(",") if r.strip()]
+    config = BenchConfig(backends=_backends(backend), rolls_deg=rolls, rings=_ints(rings, "--rings"),
+                         dt_factors=_floats(dt_factors, "--dt-factors"),
+                         substeps_factors=_floats(substeps_factors, "--substeps-factors"),
+                         iterations_factors=_floats(iterations_factors, "--iterations-factors"),
+                         gravity=not no_gravity, effects=effects, effect_rings=effect_rings)
+    with console.status("benchmarking") as status:
+        doc = run_bench(config, out, resume=not fresh,
+                        progress=lambda i, n, cid: status.update(f"[{i}/{n}] {cid}"))
+    t = Table(title="speed-accuracy (half-angle error in degrees)")
+    for col in ("backend", "roll", "cell", "status", "half-angle", "err cone", "err finest", "Chamfer finest mm",
+                "wall s", "settled"):
+        t.add_column(col, justify="right")
+    for c in sorted(doc["cells"].values(), key=lambda c: (c["roll_deg"], c["backend"], c.get("wall_s") or 0)):
+        t.add_row(c["backend"], f"{c['roll_deg']:g}", c["label"], c["status"], _fmt(c.get("half_angle_deg")),
+                  _fmt(c.get("half_angle_err_vs_cone_deg"), "+.2f"), _fmt(c.get("half_angle_err_vs_finest_deg"), "+.2f"),
+                  _fmt(c.get("chamfer_vs_finest_mm")), _fmt(c.get("wall_s"), ".1f"), _fmt(c.get("settled")))
+    console.print(t)
+    t = Table(title="wall time to a half-angle error <= 1 deg")
+    for col in ("backend", "roll", "vs developable cone", "vs own finest"):
+        t.add_column(col)
+    for name, per in doc["summary"]["time_to_1deg"].items():
+        for r, v in per.items():
+            t.add_row(name, r, *[f"{x['wall_s']:.1f} s ({x['label']})" if x else "never" for x in (v["vs_cone"], v["vs_finest"])])
+    console.print(t)
+    if doc.get("effects"):
+        t = Table(title="cost of optional effects (wall s per simulated s)")
+        for col in ("backend", "effect", "status", "without", "with", "ratio"):
+            t.add_column(col, justify="right")
+        for e in doc["effects"].values():
+            t.add_row(e["backend"], e["effect"], e["status"], _fmt(e.get("without", {}).get("wall_per_sim_s")),
+                      _fmt(e.get("with", {}).get("wall_per_sim_s")), _fmt(e.get("cost_ratio")))
+        console.print(t)
+    folder = plot or out.parent
+    for r in rolls:
+        path = folder / f"{out.stem}_roll{r:g}.png"
+        folder.mkdir(parents=True, exist_ok=True)
+        plot_bench(doc, r, path)
+        console.print(f"wrote {path}")
+    console.print(f"wrote {out} ({doc['resumed']} cells resumed)")
+
+
+def stability(
+    out: Annotated[Path, typer.Option("--json", help="result JSON (written after every cell; resumed from)")] = Path("stability.json"),
+    backend: Annotated[Optional[list[str]], typer.Option(help="backend (repeatable); default: all installed")] = None,
+    case: Annotated[Optional[list[str]], typer.Option(help="case (repeatable); default: all")] = None,
+    quick: Annotated[bool, typer.Option("--quick", help="only the default-settings subset the tests run")] = False,
+    roll: Annotated[str, typer.Option(help="base roll angle of cases that do not set their own")] = "60",
+    rings: Annotated[str, typer.Option(help="mesh rings (a number or coarse/default/fine)")] = "default",
+    fresh: Annotated[bool, typer.Option("--fresh", help="ignore finished cells in the JSON and rerun all")] = False,
+    list_cases: Annotated[bool, typer.Option("--list", help="list the cases and exit")] = False,
+) -> None:
+    """The hard-case suite on every backend: ok / NaN / blow-up / constraint violation / penetration / refused."""
+    from .cli import UserError, _backends, _roll
+    from .stability import CASES, QUICK_CASES, cell_text, run_stability
+
+    if list_cases:
+        t = Table(title="stability cases (* changes numerical settings)")
+        t.add_column("case")
+        t.add_column("what")
+        t.add_column("run")
+        for c in CASES.values():
+            t.add_row(c.name + ("" if c.default_settings else " *"), c.what, c.kind)
+        console.print(t)
+        return
+    if rings.isdigit():
+        ring_value: int | str = int(rings)
+    elif rings in ("coarse", "default", "fine"):
+        ring_value = rings
+    else:
+        raise UserError(f"--rings {rings}: a whole number or one of coarse, default, fine")
+    names = list(case) if case else (list(QUICK_CASES) if quick else list(CASES))
+    for n in names:
+        if n not in CASES:
+            raise UserError(f"--case {n}: unknown; allowed: {', '.join(CASES)}")
+    backends = _backends(backend)
+    with console.status("running the hard cases") as status:
+        doc = run_stability(backends, names, _roll(roll), ring_value, out, resume=not fresh,
+                            progress=lambda i, n, key: status.update(f"[{i}/{n}] {key}"))
+    t = Table(title="hard-case stability (* numerical settings changed)")
+    t.add_column("case")
+    for b in backends:
+        t.add_column(b)
+    colour = {"ok": "green", "refused": "yellow"}
+    for n in names:
+        row = [n + ("" if CASES[n].default_settings else " *")]
+        for b in backends:
+            c = doc["cells"][f"{n}|{b}"]
+            row.append(f"[{colour.get(c['status'], 'red')}]{cell_text(c)}[/]")
+        t.add_row(*row)
+    console.print(t)
+    for c in doc["cells"].values():
+        if c["status"] not in ("ok",) and c.get("reason"):
+            console.print(f"{c['case']} on {c['backend']}: {c['status']}: {c['reason']}", markup=False, highlight=False)
+    console.print(f"wrote {out}")
+
+
+def report(
+    results: Annotated[list[Path], typer.Argument(help="result JSON files (validate, bench, stability, scoop)")],
+    out: Annotated[Path, typer.Option("--out", help="output folder")] = Path("report"),
+    title: Annotated[str, typer.Option(help="report title")] = "xsim report",
+) -> None:
+    """A self-contained HTML report (with Markdown and JSON beside it) from result files."""
+    from .cli import UserError
+    from .report import ReportError, build_report
+
+    try:
+        summary = build_report(results, out, title=title)
+    except ReportError as err:
+        raise UserError(str(err)) from None
+    console.print(f"wrote {out / 'report.html'}, {out / 'report.md'}, {out / 'report.json'} "
+                  f"({len(summary['images'])} images; 3D: {', '.join(summary['renderer']) or 'none'})")
+
+
+def select(
+    results: Annotated[list[Path], typer.Argument(help="result JSON files (validate required; stability, bench)")],
+    task: Annotated[str, typer.Option(help="roll, cup or scoop: decides the effects the backend must do")] = "roll",
+    needs: Annotated[Optional[list[str]], typer.Option(help="another effect the task needs (repeatable)")] = None,
+    roll: Annotated[Optional[str], typer.Option(help="roll angle of the task (default: every validate result)")] = None,
+    accuracy_weight: Annotated[float, typer.Option(help="weight of fidelity to the cone and the reference")] = 1.0,
+    speed_weight: Annotated[float, typer.Option(help="weight of time per rollout")] = 0.5,
+    stability_weight: Annotated[float, typer.Option(help="weight of the hard-case suite")] = 0.5,
+    half_angle_tol: Annotated[float, typer.Option(help="tolerance, degrees")] = 1.0,
+    rim_tol: Annotated[float, typer.Option(help="tolerance, mm")] = 2.0,
+    out_of_round_tol: Annotated[float, typer.Option(help="tolerance, mm")] = 2.0,
+    max_wall_s: Annotated[Optional[float], typer.Option(help="budget: seconds of wall time per rollout")] = None,
+    any_tolerance: Annotated[bool, typer.Option("--any-tolerance", help="rank backends outside the tolerances with the rest")] = False,
+    json_path: Annotated[Optional[Path], typer.Option("--json", help="write the recommendation as JSON")] = None,
+) -> None:
+    """Recommend a backend for a task: fidelity, stability and cost, weighted; the reasons as a table."""
+    from .cli import UserError, _roll
+    from .io import write_json
+    from .scene import EFFECTS
+    from .select import Tolerances, select_backend
+
+    for n in needs or []:
+        if n not in EFFECTS:
+            raise UserError(f"--needs {n}: unknown effect; allowed: {', '.join(EFFECTS)}")
+    for v, n in ((half_angle_tol, "--half-angle-tol"), (rim_tol, "--rim-tol"), (out_of_round_tol, "--out-of-round-tol")):
+        if not (math.isfinite(v) and v > 0):
+            raise UserError(f"{n} {v}: must be > 0")
+    docs = _load(results)
+    try:
+        doc = select_backend(docs, task=task, needs=tuple(needs or ()), roll_deg=_roll(roll) if roll else None,
+                             accuracy_weight=accuracy_weight, speed_weight=speed_weight,
+                             stability_weight=stability_weight,
+                             tolerances=Tolerances(half_angle_tol, rim_tol, out_of_round_tol),
+                             require_tolerance=not any_tolerance, max_wall_s=max_wall_s)
+    except ValueError as err:
+        raise UserError(str(err)) from None
+    w = doc["weights"]
+    t = Table(title=f"backend for the {task} task (weights: accuracy {w['accuracy']:g}, speed {w['speed']:g}, "
+                    f"stability {w['stability']:g})")
+    for col in ("rank", "backend", "score", "accuracy", "speed", "stability", "s / rollout", "eligible",
+                "in tolerance", "reasons"):
+        t.add_column(col, justify="left" if col == "reasons" else "right")
+    for i, r in enumerate(doc["ranking"], 1):
+        t.add_row(str(i), r["backend"], _fmt(r["score"]), _fmt(r["accuracy"]), _fmt(r["speed"]), _fmt(r["stability"]),
+                  _fmt(r["wall_s"], ".1f"), _fmt(r["eligible"]), _fmt(r["within_tolerance"]), "; ".join(r["reasons"]))
+    console.print(t)
+    for note in doc["notes"]:
+        console.print(f"[yellow]note:[/] {note}")
+    console.print(f"choice: [bold]{doc['choice'] or 'none'}[/]")
+    if json_path is not None:
+        write_json(json_path, doc)
+        console.print(f"wrote {json_path}")
+
+
+def register(app: typer.Typer) -> None:
+    """Add the study commands to the main ``xsim`` app."""
+    app.command()(bench)
+    app.command()(stability)
+    app.command()(report)
+    app.command()(select)

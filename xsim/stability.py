@@ -1,0 +1,315 @@
+"""``xsim stability``: the hard-case suite, every case on every backend.
+
+Each cell (case x backend) is one of
+
+* ``ok``: stable, every active link gap within ``LINK_GAP_TOL_MM``, no penetration beyond
+  ``PENETRATION_TOL_MM`` and no ball through the sheet;
+* ``NaN``: non-finite positions;
+* ``blow-up``: a vertex farther than ``xsim.rollout.BLOWUP_M`` from its start, or an engine
+  instability warning;
+* ``constraint violation``: a roll link gap above ``LINK_GAP_TOL_MM`` at the end;
+* ``penetration``: a ball through the sheet, or balls / sheet deeper than ``PENETRATION_TOL_MM``
+  into the sheet, the table or the container;
+* ``refused``: the backend cannot do an effect the case needs (its own one-line reason);
+* ``crash``: the backend raised an exception (a bug, recorded with its message),
+
+always with its numbers. Failures are results in the table, not omissions.
+
+Penetration is measured by the backend's diagnostics (particles into sheet, container, table)
+and, for the sheet itself, at the end of the roll: vertices below the table plane (z = 0) or
+inside a container's wall or floor. The tolerances are issue 2's: link gaps under 1 mm, ball
+penetration at most 2 mm.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import platform
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from .backends.base import BackendUnavailable, get_backend
+from .io import write_json
+from .rollout import BLOWUP_M, roll_to_rest, run_cup
+from .scene import Scene, SceneError, cup_scene, roll_scene
+
+__all__ = ["Case", "CASES", "QUICK_CASES", "STATUSES", "LINK_GAP_TOL_MM", "PENETRATION_TOL_MM",
+           "run_case", "run_stability", "status_of"]
+
+LINK_GAP_TOL_MM = 1.0
+PENETRATION_TOL_MM = 2.0
+CUP_HOLD_S = 1.0  # s of holding the balls in the ball cases (the cup test holds 2 s)
+STATUSES = ("ok", "NaN", "blow-up", "constraint violation", "penetration", "refused", "crash")
+
+
+@dataclass(frozen=True)
+class Case:
+    """A hard case: ``build(base_roll_deg, rings, backend) -> Scene``; ``kind`` is the run."""
+
+    name: str
+    what: str
+    kind: str  # "roll": roll_to_rest; "cup": run_cup
+    build: Callable[[float, object, str], Scene]
+    default_settings: bool = True  # False: the case changes the backend's numerical settings
+
+
+def _roll(roll: float, rings, **updates) -> Scene:
+    s = roll_scene(roll).with_updates(**{"hand.sheet.rings": rings})
+    return s.with_updates(**updates) if updates else s
+
+
+def _cup(roll: float, rings, **updates) -> Scene:
+    s = cup_scene(roll).with_updates(**{"hand.sheet.rings": rings, "hold_s": CUP_HOLD_S})
+    return s.with_updates(**updates) if updates else s
+
+
+def _rice_balls() -> dict:
+    try:
+        from .media import media_spec
+    except ImportError:  # xsim.media not there yet: many small balls of the same total mass
+        return {"count": 300, "diameter": 0.006, "mass": 0.050 / 300, "friction": 0.4}
+    return media_spec("rice").model_dump()
+
+
+DEEP_CONTAINER = "square-small"  # 70 mm opening, 38 mm deep: the deepest narrow one
+
+
+def _deep_container(roll: float, rings, backend: str) -> Scene:
+    # Apex up, 30 mm above the rim: rolled to 120 degrees the cone's rim (66.7 mm) sinks into
+    # the box and is squeezed by its drafted walls; on the way it passes the rim top.
+    from .containers import get_container
+
+    c = get_container(DEEP_CONTAINER)
+    return _roll(120.0, rings, **{"container": DEEP_CONTAINER, "effects.container_contact": True,
+                                  "hand.position": (0.0, 0.0, c.height + 0.030)})
+
+
+def _table_press(roll: float, rings, backend: str) -> Scene:
+    # Apex up, 10 mm lower than the cone's depth above the table: the rolling rim is pressed
+    # 10 mm into the table (it must stay on it, not pass through).
+    depth = roll_scene(roll).hand_model().cone.depth
+    return _roll(roll, rings, **{"effects.table": True, "hand.position": (0.0, 0.0, depth - 0.010)})
+
+
+def _dt(value: float) -> Callable[[float, object, str], Scene]:
+    def build(roll, rings, backend):
+        return _roll(roll, rings, settings={backend: {"dt": value}})
+    return build
+
+
+CASES: dict[str, Case] = {c.name: c for c in [
+    Case("roll_20", "roll 20 deg (the least overlap)", "roll", lambda r, g, b: _roll(20.0, g)),
+    Case("roll_120", "roll 120 deg (the most overlap)", "roll", lambda r, g, b: _roll(120.0, g)),
+    Case("soft_0.5GPa", "E = 0.5 GPa", "roll",
+         lambda r, g, b: _roll(r, g, **{"hand.material.youngs_modulus": 0.5e9})),
+    Case("stiff_5GPa", "E = 5 GPa", "roll", lambda r, g, b: _roll(r, g, **{"hand.material.youngs_modulus": 5e9})),
+    Case("dt_2ms", "time step 2 ms", "roll", _dt(0.002), default_settings=False),
+    Case("dt_4ms", "time step 4 ms", "roll", _dt(0.004), default_settings=False),
+    Case("fast_roll", "fast roll: 10 ms per stage (10x faster)", "roll",
+         lambda r, g, b: _roll(r, g, stage_s=0.01)),
+    Case("zero_damping", "no damping (damping_s 0, mass_damping_per_s 0)", "roll",
+         lambda r, g, b: _roll(r, g, **{"hand.material.damping_s": 0.0, "hand.material.mass_damping_per_s": 0.0})),
+    Case("self_collision", "roll 120 with sheet self-collision", "roll",
+         lambda r, g, b: _roll(120.0, g, **{"effects.sheet_self_collision": True})),
+    Case("table_press", "the rolling rim pressed 10 mm into the table", "roll", _table_press),
+    Case("deep_container", f"rolled to 120 deg into the deep narrow {DEEP_CONTAINER} box", "roll", _deep_container),
+    Case("balls_10", "cup: 10 balls of 15 mm, 1.8 g", "cup", lambda r, g, b: _cup(r, g)),
+    Case("balls_20", "cup: 20 balls of 15 mm, 1.8 g", "cup", lambda r, g, b: _cup(r, g, **{"balls.count": 20})),
+    Case("heavy_balls", "cup: 10 balls of 15 mm, 18 g (10x)", "cup",
+         lambda r, g, b: _cup(r, g, **{"balls.mass": 0.018})),
+    Case("rice", "cup: rice (300 grains of 6 mm, 50 g)", "cup", lambda r, g, b: _cup(r, g, balls=_rice_balls())),
+]}
+
+# The subset the test suite runs on every backend: default numerical settings, cheap.
+QUICK_CASES = ("roll_20", "zero_damping", "stiff_5GPa")
+
+
+# ---- measuring --------------------------------------------------------------------------------
+def _sheet_penetration(sim, scene: Scene) -> float:
+    """m: deepest sheet vertex below the table plane or inside the container's wall or floor."""
+    x = sim.sheet_vertices()
+    if not np.isfinite(x).all():
+        return float("nan")
+    deepest = 0.0
+    if scene.effects.table:
+        deepest = max(deepest, float(-x[:, 2].min()))
+    c = scene.container_model()
+    if c is not None:
+        z = x[:, 2]
+        phi = np.arctan2(x[:, 1], x[:, 0])
+        rho = np.hypot(x[:, 0], x[:, 1])
+        inside_height = (z > c.base_thickness) & (z < c.height)
+        s = np.clip(c.level_frac(np.clip(z, c.base_thickness, c.height)), 0, 1)
+        wall = c.inner_radius(s, phi)
+        into_wall = np.where(inside_height, rho - wall, 0.0)
+        deepest = max(deepest, float(np.max(into_wall, initial=0.0)))
+        floor = (z < c.base_thickness) & (z > 0) & (rho < c.inner_radius(0.0, phi))
+        deepest = max(deepest, float(np.max(np.where(floor, c.base_thickness - z, 0.0), initial=0.0)))
+    return deepest
+
+
+def status_of(cell: dict) -> str:
+    """The cell's verdict from its numbers (precedence: NaN, blow-up, links, penetration)."""
+    if cell.get("non_finite"):
+        return "NaN"
+    if not cell.get("stable", False):
+        return "blow-up"
+    if cell.get("max_link_gap_mm", 0.0) > LINK_GAP_TOL_MM:
+        return "constraint violation"
+    pen = max(cell.get("max_penetration_mm", 0.0), cell.get("sheet_penetration_mm", 0.0))
+    if pen > PENETRATION_TOL_MM or cell.get("passed_through", 0) > 0:
+        return "penetration"
+    return "ok"
+
+
+def _nan_safe(v):
+    return float(v) if v is not None else float("nan")
+
+
+def run_case(case: Case, backend: str, roll_deg: float = 60.0, rings="default") -> dict:
+    """Run one cell and classify it."""
+    out = {"case": case.name, "backend": backend, "what": case.what, "kind": case.kind,
+           "default_settings": case.default_settings, "roll_deg_base": roll_deg, "rings": rings}
+    try:
+        b = get_backend(backend)
+        scene = case.build(roll_deg, rings, backend)
+        sim = b.build(scene)
+    except (SceneError, BackendUnavailable) as err:
+        return {**out, "status": "refused", "reason": str(err)}
+    except Exception as err:
+        return {**out, "status": "crash", "reason": f"{type(err).__name__}: {err}",
+                "traceback": traceback.format_exc(limit=3)}
+    out["roll_deg"] = scene.hand.roll_deg
+    out["settings"] = dict(sim.settings)
+    ideal = float(np.rad2deg(sim.hand.cone.half_angle))
+    try:
+        if case.kind == "cup":
+            c = run_cup(sim)
+            diag = sim.diagnostics()
+            out.update(half_angle_deg=c.half_angle_deg, out_of_round_mm=c.out_of_round_mm, wall_s=c.wall_s,
+                       sim_s=c.sim_s, kept=c.kept, n_balls=c.n_balls, passed_through=c.passed_through,
+                       spilled=c.spilled, max_penetration_mm=c.max_penetration_mm, stable=c.stable,
+                       settled=None, drift_deg_per_s=None)
+        else:
+            r = roll_to_rest(sim)
+            diag = sim.diagnostics()
+            out.update(half_angle_deg=r.half_angle_deg, rim_diameter_mm=r.rim_diameter_mm,
+                       out_of_round_mm=r.out_of_round_mm, wall_s=r.wall_s, sim_s=r.sim_s, stable=r.stable,
+                       settled=r.settled, drift_deg_per_s=r.half_angle_drift_deg_per_s,
+                       max_penetration_mm=1e3 * diag.max_penetration, failure=r.failure)
+    except Exception as err:
+        return {**out, "status": "crash", "reason": f"{type(err).__name__}: {err}",
+                "traceback": traceback.format_exc(limit=3)}
+    out["ideal_half_angle_deg"] = ideal
+    out["half_angle_err_deg"] = _nan_safe(out.get("half_angle_deg")) - ideal
+    out["non_finite"] = bool(diag.non_finite)
+    out["max_link_gap_mm"] = 1e3 * diag.max_link_gap if math.isfinite(diag.max_link_gap) else float("inf")
+    out["max_displacement_m"] = diag.max_displacement
+    out["warnings"] = list(diag.warnings)
+    out["sheet_penetration_mm"] = 1e3 * _sheet_penetration(sim, scene)
+    if not math.isfinite(out["sheet_penetration_mm"]):
+        out["sheet_penetration_mm"] = 0.0
+    out["status"] = status_of(out)
+    out["reason"] = _reason(out)
+    return out
+
+
+def _reason(cell: dict) -> str | None:
+    s = cell["status"]
+    if s == "ok":
+        return None
+    if s == "NaN":
+        return "non-finite positions"
+    if s == "blow-up":
+        return cell.get("failure") or f"max vertex displacement {cell['max_displacement_m']:.3f} m (limit {BLOWUP_M} m)"
+    if s == "constraint violation":
+        return f"link gap {cell['max_link_gap_mm']:.2f} mm > {LINK_GAP_TOL_MM} mm"
+    if s == "penetration":
+        return (f"penetration {max(cell.get('max_penetration_mm', 0), cell.get('sheet_penetration_mm', 0)):.2f} mm"
+                f" (limit {PENETRATION_TOL_MM} mm), {cell.get('passed_through', 0)} ball(s) through the sheet")
+    return None
+
+
+def _versions(backends: list[str]) -> dict:
+    out = {}
+    for name in backends:
+        try:
+            b = get_backend(name)
+            out[name] = {"version": b.version(), "default_settings": b.default_settings()}
+        except BackendUnavailable as err:
+            out[name] = {"version": None, "unavailable": str(err)}
+    return out
+
+
+def run_stability(backends: list[str], cases: list[str] | None = None, roll_deg: float = 60.0, rings="default",
+                  out: str | Path | None = None, resume: bool = True, progress=None) -> dict:
+    """Every case on every backend; written to ``out`` after each cell, resumed from it."""
+    names = list(cases or CASES)
+    for n in names:
+        if n not in CASES:
+            raise SceneError(f"unknown stability case '{n}'; allowed: {', '.join(CASES)}")
+    previous = {}
+    if out is not None and resume and Path(out).is_file():
+        try:
+            old = json.loads(Path(out).read_text(encoding="utf-8"))
+            if old.get("kind") == "stability":
+                previous = old.get("cells", {})
+        except (OSError, json.JSONDecodeError):
+            previous = {}
+    doc = {
+        "kind": "stability",
+        "config": {"backends": backends, "cases": names, "roll_deg": roll_deg, "rings": rings},
+        "tolerances": {"link_gap_mm": LINK_GAP_TOL_MM, "penetration_mm": PENETRATION_TOL_MM,
+                       "blowup_m": BLOWUP_M, "cup_hold_s": CUP_HOLD_S},
+        "cases": {n: {"what": CASES[n].what, "kind": CASES[n].kind,
+                      "default_settings": CASES[n].default_settings} for n in names},
+        "versions": _versions(backends),
+        "host": {"python": platform.python_version(), "machine": platform.machine(), "system": platform.system()},
+        "cells": {},
+    }
+    total = len(names) * len(backends)
+    i = 0
+    for n in names:
+        for b in backends:
+            i += 1
+            key = f"{n}|{b}"
+            old = previous.get(key)
+            if old and old.get("roll_deg_base") == roll_deg and old.get("rings") == rings and old["status"] != "crash":
+                doc["cells"][key] = old
+                continue
+            if progress:
+                progress(i, total, key)
+            doc["cells"][key] = run_case(CASES[n], b, roll_deg, rings)
+            if out is not None:
+                write_json(out, doc)
+    if out is not None:
+        write_json(out, doc)
+    return doc
+
+
+def cell_text(cell: dict) -> str:
+    """Short text for a table cell: status and its key numbers."""
+    s = cell["status"]
+    if s in ("refused", "crash"):
+        return s
+    bits = [s]
+    ha = cell.get("half_angle_deg")
+    if ha is not None and isinstance(ha, float) and math.isfinite(ha):
+        bits.append(f"{ha:.1f} deg ({cell['half_angle_err_deg']:+.1f})")
+    if cell.get("max_link_gap_mm") is not None and math.isfinite(cell["max_link_gap_mm"]):
+        bits.append(f"gap {cell['max_link_gap_mm']:.2f} mm")
+    pen = max(cell.get("max_penetration_mm") or 0.0, cell.get("sheet_penetration_mm") or 0.0)
+    if pen > 0:
+        bits.append(f"pen {pen:.1f} mm")
+    if cell.get("n_balls"):
+        bits.append(f"kept {cell['kept']}/{cell['n_balls']}")
+    if cell.get("settled") is False:
+        bits.append("unsettled")
+    if cell.get("wall_s") is not None:
+        bits.append(f"{cell['wall_s']:.0f} s")
+    return ", ".join(bits)
