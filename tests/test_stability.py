@@ -1,0 +1,88 @@
+"""xsim stability: the hard-case suite. The default-settings subset passes on every backend (at
+roll 20 on a 2-ring sheet, to keep the suite fast); verdicts follow the numbers; an effect a
+backend cannot do is a 'refused' result; the full suite is `xsim stability` (documented in
+reports/README.md)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from xsim.backends.base import get_backend, installed_backends
+from xsim.cli import main
+from xsim.stability import CASES, LINK_GAP_TOL_MM, PENETRATION_TOL_MM, QUICK_CASES, cell_text, run_case, status_of
+
+BACKENDS = installed_backends()
+
+
+def test_the_suite_has_at_least_twelve_hard_cases_covering_the_issue():
+    assert len(CASES) >= 12
+    for name in ("roll_20", "roll_120", "soft_0.5GPa", "stiff_5GPa", "dt_4ms", "fast_roll", "heavy_balls",
+                 "balls_20", "rice", "deep_container", "table_press", "zero_damping"):
+        assert name in CASES
+    assert all(CASES[c].default_settings for c in QUICK_CASES)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("case", list(CASES))
+def test_every_case_is_a_valid_scene_for_every_backend(case, backend):
+    scene = CASES[case].build(60.0, 2, backend)
+    assert scene.hand.sheet.rings == 2
+    if not CASES[case].default_settings:
+        assert scene.settings[backend]
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("case", QUICK_CASES)
+def test_default_settings_subset_passes_on_every_backend(case, backend):
+    cell = run_case(CASES[case], backend, roll_deg=20.0, rings=2)
+    assert cell["status"] == "ok", f"{case} on {backend}: {cell['status']}: {cell.get('reason')} ({cell_text(cell)})"
+    assert cell["max_link_gap_mm"] <= LINK_GAP_TOL_MM
+    assert not cell["non_finite"]
+
+
+def test_verdicts_follow_the_numbers():
+    ok = {"stable": True, "non_finite": False, "max_link_gap_mm": 0.2, "max_penetration_mm": 0.5}
+    assert status_of(ok) == "ok"
+    assert status_of({**ok, "non_finite": True, "stable": False}) == "NaN"
+    assert status_of({**ok, "stable": False}) == "blow-up"
+    assert status_of({**ok, "max_link_gap_mm": LINK_GAP_TOL_MM + 0.1}) == "constraint violation"
+    assert status_of({**ok, "max_penetration_mm": PENETRATION_TOL_MM + 0.1}) == "penetration"
+    assert status_of({**ok, "sheet_penetration_mm": PENETRATION_TOL_MM + 0.1}) == "penetration"
+    assert status_of({**ok, "passed_through": 1}) == "penetration"
+
+
+def test_an_effect_the_backend_cannot_do_is_refused_with_its_reason():
+    lacking = [b for b in BACKENDS if "sheet_self_collision" not in get_backend(b).CAPABILITIES]
+    if not lacking:
+        pytest.skip("every installed backend does self-collision")
+    cell = run_case(CASES["self_collision"], lacking[0], rings=2)
+    assert cell["status"] == "refused" and "sheet_self_collision" in cell["reason"]
+
+
+def test_a_failing_cell_keeps_its_numbers_in_the_table_text():
+    cell = {"status": "constraint violation", "half_angle_deg": 50.2, "half_angle_err_deg": -6.2,
+            "max_link_gap_mm": 7.5, "wall_s": 1.0, "settled": False}
+    assert cell_text(cell) == "constraint violation, 50.2 deg (-6.2), gap 7.50 mm, unsettled, 1 s"
+
+
+def test_stability_cli_writes_the_table_and_json(tmp_path, capsys):
+    out = tmp_path / "s.json"
+    b = "warp" if "warp" in BACKENDS else BACKENDS[0]
+    main(["stability", "--backend", b, "--case", "roll_20", "--case", "self_collision", "--rings", "2",
+          "--json", str(out)])
+    doc = json.loads(out.read_text())
+    assert doc["kind"] == "stability" and set(doc["cells"]) == {f"roll_20|{b}", f"self_collision|{b}"}
+    assert "roll_20" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as e:
+        main(["stability", "--case", "nosuch", "--json", str(out)])
+    assert e.value.code == 2
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("case", [c for c in CASES if CASES[c].default_settings])
+def test_every_default_settings_case_passes(case, backend):
+    cell = run_case(CASES[case], backend, rings="coarse")
+    assert cell["status"] in ("ok", "refused"), f"{cell['status']}: {cell.get('reason')} ({cell_text(cell)})"
