@@ -20,6 +20,7 @@ import pytest
 from xsim.cli import main
 from xsim.report import REFERENCE_DIR, build_report
 from xsim.scene import roll_scene
+from xsim.select import select_backend
 from xsim.validate import pairwise_gaps
 
 
@@ -116,6 +117,7 @@ def report(tmp_path_factory):
     paths = []
     for name, doc in (("validate.json", _validate_doc()), ("bench.json", _bench_doc()),
                       ("stability.json", _stability_doc()),
+                      ("select.json", select_backend([_validate_doc()])),
                       ("scoop.json", {"kind": "scoop", "results": [{"backend": "mujoco", "scooped": 7, "n_particles": 10}]})):
         (d / name).write_text(json.dumps(doc))
         paths.append(d / name)
@@ -145,7 +147,7 @@ def test_markdown_and_json_sit_beside_the_html_with_the_same_images(report):
     for rel in summary["images"]:
         assert f"]({rel})" in md and (out / rel).is_file()
     doc = json.loads((out / "report.json").read_text())
-    assert doc["kind"] == "report" and [k["kind"] for k in doc["inputs"]] == ["validate", "bench", "stability", "scoop"]
+    assert doc["kind"] == "report" and [k["kind"] for k in doc["inputs"]] == ["validate", "bench", "stability", "select", "scoop"]
 
 
 def test_every_shipped_reference_value_is_shown_with_its_source(report):
@@ -174,6 +176,12 @@ def test_engine_versions_settings_and_deviations_are_listed(report):
     html = (out / "report.html").read_text()
     assert "mujoco-9.9" in html and "dt=0.001, solver=CG" in html and "asked 1.0, used 0.5" in html
     assert "warp-lang 1.20.1" in html
+
+
+def test_the_recommendation_and_its_reasons_are_in_the_report(report):
+    out, _ = report
+    html = (out / "report.html").read_text()
+    assert "Recommended backend: mujoco" in html and "within tolerance" in html
 
 
 def test_report_says_how_the_3d_views_were_rendered(report):

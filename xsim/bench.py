@@ -312,8 +312,10 @@ def _versions(backends: list[str]) -> dict:
     return out
 
 
-def run_bench(config: BenchConfig, out: str | Path, resume: bool = True, progress=None) -> dict:
-    """Run every planned cell (skipping finished ones when resuming); write ``out`` after each."""
+def run_bench(config: BenchConfig, out: str | Path, resume: bool = True, progress=None,
+              rerun_backends: tuple[str, ...] = ()) -> dict:
+    """Run every planned cell (skipping finished ones when resuming, except those of
+    ``rerun_backends``); write ``out`` after each."""
     out = Path(out)
     previous = _load_previous(out) if resume else {}
     doc = {
@@ -337,7 +339,8 @@ def run_bench(config: BenchConfig, out: str | Path, resume: bool = True, progres
     for i, (kind, cell) in enumerate(jobs):
         key = "cells" if kind == "cell" else "effects"
         old = previous.get(cell["id"])
-        if old is not None and _same_spec(old, cell) and old.get("status") != "crash":
+        if (old is not None and _same_spec(old, cell) and old.get("status") != "crash"
+                and cell["backend"] not in rerun_backends):
             doc[key][cell["id"]] = old
             doc["resumed"] += 1
             continue

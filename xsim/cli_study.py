@@ -72,6 +72,7 @@ def bench(
     effect_rings: Annotated[int, typer.Option(help="mesh rings of the effect-cost runs")] = 3,
     no_gravity: Annotated[bool, typer.Option("--no-gravity", help="roll without gravity")] = False,
     fresh: Annotated[bool, typer.Option("--fresh", help="ignore finished cells in the JSON and rerun all")] = False,
+    rerun: Annotated[Optional[list[str]], typer.Option(help="rerun this backend's cells even if finished (repeatable)")] = None,
     plot: Annotated[Optional[Path], typer.Option(help="folder for the speed-accuracy plots (default: beside the JSON)")] = None,
 ) -> None:
     """Accuracy versus time: sweep mesh, time step, substeps, iterations per backend; effect costs."""
@@ -85,7 +86,7 @@ def bench(
                          iterations_factors=_floats(iterations_factors, "--iterations-factors"),
                          gravity=not no_gravity, effects=effects, effect_rings=effect_rings)
     with console.status("benchmarking") as status:
-        doc = run_bench(config, out, resume=not fresh,
+        doc = run_bench(config, out, resume=not fresh, rerun_backends=tuple(rerun or ()),
                         progress=lambda i, n, cid: status.update(f"[{i}/{n}] {cid}"))
     t = Table(title="speed-accuracy (half-angle error in degrees)")
     for col in ("backend", "roll", "cell", "status", "half-angle", "err cone", "err finest", "Chamfer finest mm",
@@ -128,6 +129,7 @@ def stability(
     roll: Annotated[str, typer.Option(help="base roll angle of cases that do not set their own")] = "60",
     rings: Annotated[str, typer.Option(help="mesh rings (a number or coarse/default/fine)")] = "default",
     fresh: Annotated[bool, typer.Option("--fresh", help="ignore finished cells in the JSON and rerun all")] = False,
+    rerun: Annotated[Optional[list[str]], typer.Option(help="rerun this backend's cells even if finished (repeatable)")] = None,
     list_cases: Annotated[bool, typer.Option("--list", help="list the cases and exit")] = False,
 ) -> None:
     """The hard-case suite on every backend: ok / NaN / blow-up / constraint violation / penetration / refused."""
@@ -156,6 +158,7 @@ def stability(
     backends = _backends(backend)
     with console.status("running the hard cases") as status:
         doc = run_stability(backends, names, _roll(roll), ring_value, out, resume=not fresh,
+                            rerun_backends=tuple(rerun or ()),
                             progress=lambda i, n, key: status.update(f"[{i}/{n}] {key}"))
     t = Table(title="hard-case stability (* numerical settings changed)")
     t.add_column("case")

@@ -474,6 +474,25 @@ def _stability_png(doc: dict, backends: list[str]) -> bytes:
     return _png(fig)
 
 
+def _select_section(doc: dict, src: Path) -> Section:
+    w, task = doc["weights"], doc["task"]
+    sec = Section(f"Recommended backend: {doc['choice'] or 'none'} ({src.name})")
+    sec.items.append(f"Task '{task['task']}' (needs {', '.join(task['needs'])}); weights accuracy {w['accuracy']:g}, "
+                     f"speed {w['speed']:g}, stability {w['stability']:g}; tolerances "
+                     + ", ".join(f"{k} {v:g}" for k, v in doc["tolerances"].items()) + ".")
+    rows, classes = [], []
+    for i, r in enumerate(doc["ranking"], 1):
+        rows.append([str(i), r["backend"], _f(r["score"]), _f(r["accuracy"]), _f(r["speed"]), _f(r["stability"]),
+                     _f(r["wall_s"], ".1f"), _f(r["eligible"]), _f(r["within_tolerance"]), "; ".join(r["reasons"])])
+        classes.append(["", "good" if r["backend"] == doc["choice"] else "", "", "", "", "", "",
+                        "good" if r["eligible"] else "bad", "good" if r["within_tolerance"] else "bad", ""])
+    sec.items.append(Table("ranking and reasons", ["rank", "backend", "score", "accuracy", "speed", "stability",
+                                                   "s / rollout", "eligible", "in tolerance", "reasons"], rows, classes))
+    for note in doc.get("notes", []):
+        sec.items.append("Note: " + note)
+    return sec
+
+
 def _other_section(doc: dict, src: Path) -> Section:
     sec = Section(f"Other results ({src.name}, {classify_document(doc)})")
     records = []
@@ -630,6 +649,8 @@ def build_report(paths: list[str | Path], out_dir: str | Path, title: str = "xsi
             sections.append(_bench_section(doc, path))
         elif kind == "stability":
             sections.append(_stability_section(doc, path))
+        elif kind == "select":
+            sections.append(_select_section(doc, path))
         else:
             sections.append(_other_section(doc, path))
     sections.append(_reference_section(validates))

@@ -247,7 +247,8 @@ def _versions(backends: list[str]) -> dict:
 
 
 def run_stability(backends: list[str], cases: list[str] | None = None, roll_deg: float = 60.0, rings="default",
-                  out: str | Path | None = None, resume: bool = True, progress=None) -> dict:
+                  out: str | Path | None = None, resume: bool = True, progress=None,
+                  rerun_backends: tuple[str, ...] = ()) -> dict:
     """Every case on every backend; written to ``out`` after each cell, resumed from it."""
     names = list(cases or CASES)
     for n in names:
@@ -279,7 +280,8 @@ def run_stability(backends: list[str], cases: list[str] | None = None, roll_deg:
             i += 1
             key = f"{n}|{b}"
             old = previous.get(key)
-            if old and old.get("roll_deg_base") == roll_deg and old.get("rings") == rings and old["status"] != "crash":
+            if (old and old.get("roll_deg_base") == roll_deg and old.get("rings") == rings
+                    and old["status"] != "crash" and b not in rerun_backends):
                 doc["cells"][key] = old
                 continue
             if progress:
