@@ -26,12 +26,27 @@ Why this method:
   gamma = damping_s / h per constraint (a stated deviation: the damping uses the Gauss-Newton
   part of K).
 
+Precision: positions, velocities and all solver arithmetic are float64 by default (setting
+``precision``). In float32 the positions are world coordinates of ~0.3 m (ulp 3e-8 m) and
+XPBD's velocity is a difference of positions, so at h = 25 us gravity's change per substep fell
+below float32 resolution (released balls never fell) and at h = 100 us velocities resolved
+only to ~3e-4 m/s. float64 costs ~10-20 % on this CPU (measured in benchmarks/bench_warp.py);
+``precision = "float32"`` stays available for GPU throughput.
+
+Angular momentum: an XPBD position update conserves angular momentum only to first order (it
+adds dlam sum_i grad_i C x v_i). Held by its apex alone, the hanging cone's spin about its axis
+is a free mode, and the stiff hinges' error drove it at ~0.2-0.5 rad/s (more with more
+substeps or iterations). Every hinge and spring update now cancels its own error with a rigid
+rotation of its free vertices about their centre of mass (``conserve_angular_momentum``); the
+spin stays below 0.002 rad/s (tests/test_warp.py).
+
 Roll links are zero-length hard constraints switched per stage; a newly switched link may close
 its gap at ``link_close_speed`` (so a 4 mm grid step closes in ~20 ms, not in one substep).
-Mount vertices (apex; ring 1 after ``engage_grip``) are kinematic and follow the hand frame.
+Mount vertices (apex; the grip after ``engage_grip``) are kinematic and follow the hand frame.
 Contacts exist only for the scene's effects: ball-sheet (closest point on every face of the
-world), ball-ball (``wp.HashGrid``), the table plane z = ``table_height``, Coulomb friction.
-Containers (``wp.Mesh``) are left for the scooping issue: see ``Engine._launch_contacts``.
+world), ball-ball (``wp.HashGrid``), the table plane z = ``table_height``, and balls and sheet
+vertices against the scene's container (a closed ``wp.Mesh``, ``mesh_query_point_sign_normal``),
+all with Coulomb friction. ``get_state`` / ``set_state`` snapshot and resume a simulation exactly.
 """
 
 from .backend import WarpBackend, WarpBatchSimulation, WarpSimulation, roll_batch_to_rest

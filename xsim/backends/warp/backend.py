@@ -42,7 +42,7 @@ class WarpBackend(Backend):
     name = "warp"
     CAPABILITIES = frozenset({
         "gravity", "sheet_stretch", "sheet_bending", "sheet_damping", "roll_links", "hand_motion",
-        "particles", "particle_contact", "particle_sheet_contact", "friction", "table",
+        "particles", "particle_contact", "particle_sheet_contact", "friction", "table", "container_contact",
     })
 
     @classmethod
@@ -56,6 +56,8 @@ class WarpBackend(Backend):
             "substeps": 10,  # XPBD substeps per step (h = dt / substeps = 100 us; see float32 note)
             "iterations": 2,  # constraint sweeps per substep
             "device": "cpu",  # "cpu", "cuda" or "cuda:N"
+            "precision": "float64",  # of positions and all solver arithmetic; "float32" on request
+            "conserve_angular_momentum": True,  # cancel XPBD's second-order spin error per constraint
             "graph": True,  # capture the step's launches as a graph and replay it
             "link_close_speed": 0.2,  # m/s: a newly switched link closes its gap at most this fast
             "grip_ramp_s": 0.02,  # s: engage_grip moves ring 1 onto the ideal cone over this time
@@ -82,6 +84,8 @@ class WarpBackend(Backend):
         if device != "cpu" and not device.startswith("cuda"):
             raise SceneError(f"warp setting 'device'={device!r}: use 'cpu', 'cuda' or 'cuda:N'")
         out["device"] = device
+        if out["precision"] not in ("float64", "float32"):
+            raise SceneError(f"warp setting 'precision'={out['precision']!r}: use 'float64' or 'float32'")
         return out
 
     @classmethod
@@ -297,6 +301,36 @@ class WarpBatchSimulation:
         """(W, P, 3) ball centres (a list if counts differ)."""
         return self._per_world(self.engine.positions(), self.model.ball_slice)
 
+    def get_state(self) -> dict:
+        """A snapshot of every world (plain NumPy arrays) from which ``set_state`` resumes exactly."""
+        return {
+            "backend": "warp",
+            "engine": self.engine.get_state(),
+            "steps_taken": self.steps_taken,
+            "hand_R": self._hand_R.copy(),
+            "hand_p": self._hand_p.copy(),
+            "grip_local": {int(w): t.copy() for w, t in self._grip_local.items()},
+            "ramps": [{"index": i.copy(), "start": a.copy(), "goal": g.copy(), "total": t, "done": d}
+                      for i, a, g, t, d in self._ramps],
+        }
+
+    def set_state(self, state: dict) -> None:
+        if state.get("backend") != "warp" or "engine" not in state:
+            raise ValueError("not a warp state: pass what get_state() of a warp simulation returned")
+        self.engine.set_state(state["engine"])
+        self.steps_taken = int(state["steps_taken"])
+        self._hand_R = np.asarray(state["hand_R"], float).copy()
+        self._hand_p = np.asarray(state["hand_p"], float).copy()
+        self._grip_local = {int(w): np.asarray(t, float).copy() for w, t in state["grip_local"].items()}
+        self._ramps = [(np.asarray(r["index"]).copy(), np.asarray(r["start"], float).copy(),
+                        np.asarray(r["goal"], float).copy(), int(r["total"]), int(r["done"]))
+                       for r in state["ramps"]]
+        for w, view in self._views.items():
+            view.stage = int(self.engine.stage[w])
+            view.steps_taken = self.steps_taken
+            view._hand_R = self._hand_R[w].copy()
+            view._hand_p = self._hand_p[w].copy()
+
     def diagnostics(self) -> list:
         return [self.world(w).diagnostics() for w in range(self.n_worlds)]
 
@@ -350,6 +384,22 @@ class WarpSimulation(Simulation):
             raise NotImplementedError("warp: this scene has no particles")
         self._batch.release_particles([self._world])
 
+    def get_state(self) -> dict:
+        """A snapshot (plain arrays) from which ``set_state`` resumes exactly, e.g. a rolled hand
+        reused by many rollouts. The state of a world inside a batch is the batch's."""
+        if not self._owns_batch:
+            raise RuntimeError("this world is part of a batch: snapshot the batch (WarpBatchSimulation.get_state)")
+        return self._batch.get_state()
+
+    def set_state(self, state: dict) -> None:
+        if not self._owns_batch:
+            raise RuntimeError("this world is part of a batch: restore the batch (WarpBatchSimulation.set_state)")
+        n = len(self._batch.model.x0)
+        if np.shape(state.get("engine", {}).get("x", ())) != (n, 3):
+            raise ValueError(f"warp state does not fit this simulation ({n} particles): "
+                             "snapshots resume only the scene they came from")
+        self._batch.set_state(state)
+
     def _max_penetration(self) -> float:
         m = self._batch.model
         pen = 0.0
@@ -359,6 +409,10 @@ class WarpSimulation(Simulation):
             if self.scene.effects.table:
                 z = self.particles()[:, 2] - m.ball_radius[mine]
                 pen = max(pen, float((self.settings["table_height"] - z).max()))
+        if self.scene.effects.container_contact:
+            s = int(m.particle_start[self._world])
+            n = int(m.n_sheet[self._world] + m.n_balls[self._world])
+            pen = max(pen, float(self.engine.container_penetration()[s:s + n].max()))
         return max(pen, 0.0)
 
     def max_edge_strain(self) -> float:

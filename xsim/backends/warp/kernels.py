@@ -119,30 +119,32 @@ def bending_energy_and_gradient(
 
 
 # ------------------------------------------------------------------------------------------
-# XPBD substep (float32)
+# XPBD substep (generic: float64 positions by default, float32 on request; see solver.py)
 # ------------------------------------------------------------------------------------------
 
 
 @wp.kernel
 def predict(
-    x: wp.array(dtype=wp.vec3),
-    v: wp.array(dtype=wp.vec3),
-    x_prev: wp.array(dtype=wp.vec3),
-    inv_mass: wp.array(dtype=float),
+    x: wp.array(dtype=Any),
+    v: wp.array(dtype=Any),
+    x_prev: wp.array(dtype=Any),
+    inv_mass: wp.array(dtype=Any),
     particle_world: wp.array(dtype=int),
-    gravity: wp.array(dtype=wp.vec3),
-    mass_damping_per_s: wp.array(dtype=float),
-    target_prev: wp.array(dtype=wp.vec3),
-    target: wp.array(dtype=wp.vec3),
-    alpha: float,
-    h: float,
+    gravity: wp.array(dtype=Any),
+    mass_damping_per_s: wp.array(dtype=Any),
+    target_prev: wp.array(dtype=Any),
+    target: wp.array(dtype=Any),
+    alpha: Any,
+    h: Any,
 ):
-    """Symplectic Euler prediction; kinematic particles (inverse mass 0) follow their target."""
+    """Symplectic Euler prediction; kinematic particles (inverse mass 0) follow their target.
+
+    The paper's mass damping -c v is implicit (v / (1 + h c)): unconditionally stable."""
     i = wp.tid()
     x_prev[i] = x[i]
-    if inv_mass[i] > 0.0:
+    if inv_mass[i] > type(h)(0.0):
         w = particle_world[i]
-        vi = (v[i] + h * gravity[w]) / (1.0 + h * mass_damping_per_s[w])
+        vi = (v[i] + h * gravity[w]) / (type(h)(1.0) + h * mass_damping_per_s[w])
         v[i] = vi
         x[i] = x[i] + h * vi
     else:
@@ -150,26 +152,27 @@ def predict(
 
 
 @wp.kernel
-def update_velocity(x: wp.array(dtype=wp.vec3), x_prev: wp.array(dtype=wp.vec3), v: wp.array(dtype=wp.vec3),
-                    inv_mass: wp.array(dtype=float), h: float):
+def update_velocity(x: wp.array(dtype=Any), x_prev: wp.array(dtype=Any), v: wp.array(dtype=Any),
+                    inv_mass: wp.array(dtype=Any), h: Any):
     i = wp.tid()
-    if inv_mass[i] > 0.0:
+    if inv_mass[i] > type(h)(0.0):
         v[i] = (x[i] - x_prev[i]) / h
     else:
-        v[i] = wp.vec3(0.0)
+        v[i] = type(v[i])()
 
 
 @wp.kernel
 def solve_stretch(
-    x: wp.array(dtype=wp.vec3),
-    x_prev: wp.array(dtype=wp.vec3),
-    inv_mass: wp.array(dtype=float),
+    x: wp.array(dtype=Any),
+    x_prev: wp.array(dtype=Any),
+    inv_mass: wp.array(dtype=Any),
     edges: wp.array(dtype=wp.vec2i),
-    rest: wp.array(dtype=float),
-    stiffness: wp.array(dtype=float),
-    lam: wp.array(dtype=float),
+    rest: wp.array(dtype=Any),
+    stiffness: wp.array(dtype=Any),
+    lam: wp.array(dtype=Any),
     offset: int,
-    h: float,
+    h: Any,
+    keep_spin: int,
 ):
     """One XPBD update (Macklin et al. 2016, eq. 18) of spring C = |xj - xi| - l0, compliance 1/k_s."""
     t = wp.tid() + offset
@@ -178,29 +181,70 @@ def solve_stretch(
     wi = inv_mass[i]
     wj = inv_mass[j]
     wsum = wi + wj
-    if wsum == 0.0:
+    zero = type(h)(0.0)
+    if wsum == zero:
         return
     c, n = spring_value_and_direction(x[i], x[j], rest[t])
-    alpha = 1.0 / (stiffness[t] * h * h)
+    alpha = type(h)(1.0) / (stiffness[t] * h * h)
     dlam = (-c - alpha * lam[t]) / (wsum + alpha)
     lam[t] = lam[t] + dlam
-    if wi > 0.0:
-        x[i] = x[i] - (wi * dlam) * n
-    if wj > 0.0:
-        x[j] = x[j] + (wj * dlam) * n
+    xi = x[i]
+    xj = x[j]
+    xi1 = xi - (wi * dlam) * n
+    xj1 = xj + (wj * dlam) * n
+    if keep_spin != 0:
+        xi1, xj1 = pair_without_spin(xi, xj, xi1, xj1, (xi - x_prev[i]) / h, (xj - x_prev[j]) / h,
+                                     mass_of(wi), mass_of(wj), h)
+    if wi > zero:
+        x[i] = xi1
+    if wj > zero:
+        x[j] = xj1
+
+
+@wp.func
+def mass_of(w: Any):
+    """1 / w for a free vertex, 0 for a kinematic one (w = 0)."""
+    if w > type(w)(0.0):
+        return type(w)(1.0) / w
+    return type(w)(0.0)
+
+
+@wp.func
+def inertia_of(m: Any, r: Any):
+    """Inertia tensor m (|r|^2 I - r r^T) of a point mass at r from the reference point."""
+    return m * (wp.dot(r, r) * wp.identity(n=3, dtype=type(m)) - wp.outer(r, r))
+
+
+@wp.func
+def pair_without_spin(xi: Any, xj: Any, xi1: Any, xj1: Any, vi: Any, vj: Any, mi: Any, mj: Any, h: Any):
+    """The updated pair (xi1, xj1) turned rigidly about its centre of mass so that the update
+    xi -> xi1, xj -> xj1 adds no angular momentum sum m (x1 - x) x v (see ``solve_bending``)."""
+    spin = mi * wp.cross(xi1 - xi, vi) + mj * wp.cross(xj1 - xj, vj)
+    msum = mi + mj
+    if mi == type(h)(0.0) or mj == type(h)(0.0):
+        return xi1, xj1
+    centre = (mi * xi1 + mj * xj1) / msum
+    inertia = inertia_of(mi, xi1 - centre) + inertia_of(mj, xj1 - centre)
+    tr = wp.trace(inertia)
+    if tr <= type(h)(0.0):
+        return xi1, xj1
+    inertia = inertia + (type(h)(1.0e-6) * tr) * wp.identity(n=3, dtype=type(h))
+    theta = -h * (wp.inverse(inertia) * spin)
+    return xi1 + wp.cross(theta, xi1 - centre), xj1 + wp.cross(theta, xj1 - centre)
 
 
 @wp.kernel
 def solve_bending(
-    x: wp.array(dtype=wp.vec3),
-    x_prev: wp.array(dtype=wp.vec3),
-    inv_mass: wp.array(dtype=float),
+    x: wp.array(dtype=Any),
+    x_prev: wp.array(dtype=Any),
+    inv_mass: wp.array(dtype=Any),
     hinges: wp.array(dtype=wp.vec4i),
-    rest_angle: wp.array(dtype=float),
-    stiffness: wp.array(dtype=float),
-    lam: wp.array(dtype=float),
+    rest_angle: wp.array(dtype=Any),
+    stiffness: wp.array(dtype=Any),
+    lam: wp.array(dtype=Any),
     offset: int,
-    h: float,
+    h: Any,
+    keep_spin: int,
 ):
     """One XPBD update of the dihedral constraint C = theta - theta0, compliance 1/k_b."""
     t = wp.tid() + offset
@@ -213,34 +257,64 @@ def solve_bending(
     w1 = inv_mass[hv[1]]
     w2 = inv_mass[hv[2]]
     w3 = inv_mass[hv[3]]
+    zero = type(h)(0.0)
     c = wrap_angle(dihedral_angle(p, q, a, b) - rest_angle[t])
     g0, g1, g2, g3 = dihedral_gradient(p, q, a, b)
     wgrad = w0 * wp.dot(g0, g0) + w1 * wp.dot(g1, g1) + w2 * wp.dot(g2, g2) + w3 * wp.dot(g3, g3)
-    if wgrad == 0.0:
+    if wgrad == zero:
         return
-    alpha = 1.0 / (stiffness[t] * h * h)
+    alpha = type(h)(1.0) / (stiffness[t] * h * h)
     dlam = (-c - alpha * lam[t]) / (wgrad + alpha)
     lam[t] = lam[t] + dlam
-    if w0 > 0.0:
-        x[hv[0]] = p + (w0 * dlam) * g0
-    if w1 > 0.0:
-        x[hv[1]] = q + (w1 * dlam) * g1
-    if w2 > 0.0:
-        x[hv[2]] = a + (w2 * dlam) * g2
-    if w3 > 0.0:
-        x[hv[3]] = b + (w3 * dlam) * g3
+    p1 = p + (w0 * dlam) * g0
+    q1 = q + (w1 * dlam) * g1
+    a1 = a + (w2 * dlam) * g2
+    b1 = b + (w3 * dlam) * g3
+    if keep_spin != 0:
+        # The update conserves angular momentum only to first order: it adds
+        # dlam sum_i g_i x v_i (v = (x - x_prev) / h before the update), which a stiff hinge
+        # turns into a steady spurious torque on the free spin of a cone held at one point.
+        # Cancel it with a rigid rotation of the hinge's free vertices about their centre of
+        # mass: their linear momentum and the hinge's angle (all vertices free) are unchanged.
+        spin = dlam * (wp.cross(g0, p - x_prev[hv[0]]) + wp.cross(g1, q - x_prev[hv[1]])
+                       + wp.cross(g2, a - x_prev[hv[2]]) + wp.cross(g3, b - x_prev[hv[3]])) / h
+        m0 = mass_of(w0)
+        m1 = mass_of(w1)
+        m2 = mass_of(w2)
+        m3 = mass_of(w3)
+        msum = m0 + m1 + m2 + m3
+        centre = (m0 * p1 + m1 * q1 + m2 * a1 + m3 * b1) / msum
+        inertia = (inertia_of(m0, p1 - centre) + inertia_of(m1, q1 - centre) + inertia_of(m2, a1 - centre)
+                   + inertia_of(m3, b1 - centre))
+        tr = wp.trace(inertia)
+        inertia = inertia + (type(h)(1.0e-6) * tr) * wp.identity(n=3, dtype=type(h))
+        theta = type(spin)()
+        if tr > type(h)(0.0):
+            theta = -h * (wp.inverse(inertia) * spin)
+        p1 = p1 + wp.cross(theta, p1 - centre) * wp.sign(w0)
+        q1 = q1 + wp.cross(theta, q1 - centre) * wp.sign(w1)
+        a1 = a1 + wp.cross(theta, a1 - centre) * wp.sign(w2)
+        b1 = b1 + wp.cross(theta, b1 - centre) * wp.sign(w3)
+    if w0 > zero:
+        x[hv[0]] = p1
+    if w1 > zero:
+        x[hv[1]] = q1
+    if w2 > zero:
+        x[hv[2]] = a1
+    if w3 > zero:
+        x[hv[3]] = b1
 
 
 @wp.kernel
 def damp_stretch(
-    x: wp.array(dtype=wp.vec3),
-    v: wp.array(dtype=wp.vec3),
-    inv_mass: wp.array(dtype=float),
+    x: wp.array(dtype=Any),
+    v: wp.array(dtype=Any),
+    inv_mass: wp.array(dtype=Any),
     edges: wp.array(dtype=wp.vec2i),
-    stiffness: wp.array(dtype=float),
-    damping_s: wp.array(dtype=float),
+    stiffness: wp.array(dtype=Any),
+    damping_s: wp.array(dtype=Any),
     offset: int,
-    h: float,
+    h: Any,
 ):
     """Rayleigh damping force -damping_s k grad C (grad C . v) of one spring, implicit in v.
 
@@ -254,27 +328,28 @@ def damp_stretch(
     wi = inv_mass[i]
     wj = inv_mass[j]
     wsum = wi + wj
-    if wsum == 0.0:
+    zero = type(h)(0.0)
+    if wsum == zero:
         return
-    c, n = spring_value_and_direction(x[i], x[j], float(0.0))
+    c, n = spring_value_and_direction(x[i], x[j], zero)
     hb = h * damping_s[t] * stiffness[t]
-    mu = hb * wp.dot(n, v[j] - v[i]) / (1.0 + hb * wsum)
-    if wi > 0.0:
+    mu = hb * wp.dot(n, v[j] - v[i]) / (type(h)(1.0) + hb * wsum)
+    if wi > zero:
         v[i] = v[i] + (wi * mu) * n
-    if wj > 0.0:
+    if wj > zero:
         v[j] = v[j] - (wj * mu) * n
 
 
 @wp.kernel
 def damp_bending(
-    x: wp.array(dtype=wp.vec3),
-    v: wp.array(dtype=wp.vec3),
-    inv_mass: wp.array(dtype=float),
+    x: wp.array(dtype=Any),
+    v: wp.array(dtype=Any),
+    inv_mass: wp.array(dtype=Any),
     hinges: wp.array(dtype=wp.vec4i),
-    stiffness: wp.array(dtype=float),
-    damping_s: wp.array(dtype=float),
+    stiffness: wp.array(dtype=Any),
+    damping_s: wp.array(dtype=Any),
     offset: int,
-    h: float,
+    h: Any,
 ):
     """Rayleigh damping of one hinge, implicit in v (as ``damp_stretch``, with grad theta)."""
     t = wp.tid() + offset
@@ -283,37 +358,38 @@ def damp_bending(
     w1 = inv_mass[hv[1]]
     w2 = inv_mass[hv[2]]
     w3 = inv_mass[hv[3]]
+    zero = type(h)(0.0)
     g0, g1, g2, g3 = dihedral_gradient(x[hv[0]], x[hv[1]], x[hv[2]], x[hv[3]])
     wgrad = w0 * wp.dot(g0, g0) + w1 * wp.dot(g1, g1) + w2 * wp.dot(g2, g2) + w3 * wp.dot(g3, g3)
-    if wgrad == 0.0:
+    if wgrad == zero:
         return
     hb = h * damping_s[t] * stiffness[t]
     rate = wp.dot(g0, v[hv[0]]) + wp.dot(g1, v[hv[1]]) + wp.dot(g2, v[hv[2]]) + wp.dot(g3, v[hv[3]])
-    mu = hb * rate / (1.0 + hb * wgrad)
-    if w0 > 0.0:
+    mu = hb * rate / (type(h)(1.0) + hb * wgrad)
+    if w0 > zero:
         v[hv[0]] = v[hv[0]] - (w0 * mu) * g0
-    if w1 > 0.0:
+    if w1 > zero:
         v[hv[1]] = v[hv[1]] - (w1 * mu) * g1
-    if w2 > 0.0:
+    if w2 > zero:
         v[hv[2]] = v[hv[2]] - (w2 * mu) * g2
-    if w3 > 0.0:
+    if w3 > zero:
         v[hv[3]] = v[hv[3]] - (w3 * mu) * g3
 
 
 @wp.kernel
-def shrink_link_gaps(gap: wp.array(dtype=float), active: wp.array(dtype=int), close_speed: float, h: float):
+def shrink_link_gaps(gap: wp.array(dtype=Any), active: wp.array(dtype=int), close_speed: Any, h: Any):
     """Active links close at ``close_speed`` (m/s) until their allowed gap is zero."""
     l = wp.tid()
     if active[l] != 0:
-        gap[l] = wp.max(gap[l] - close_speed * h, 0.0)
+        gap[l] = wp.max(gap[l] - close_speed * h, type(h)(0.0))
 
 
 @wp.kernel
 def solve_links(
-    x: wp.array(dtype=wp.vec3),
-    inv_mass: wp.array(dtype=float),
+    x: wp.array(dtype=Any),
+    inv_mass: wp.array(dtype=Any),
     links: wp.array(dtype=wp.vec2i),
-    gap: wp.array(dtype=float),
+    gap: wp.array(dtype=Any),
     active: wp.array(dtype=int),
 ):
     """Roll links: hard constraints |xj - xi| <= gap (gap -> 0: the pair coincides).
@@ -328,7 +404,8 @@ def solve_links(
     wi = inv_mass[i]
     wj = inv_mass[j]
     wsum = wi + wj
-    if wsum == 0.0:
+    zero = type(wsum)(0.0)
+    if wsum == zero:
         return
     d = x[j] - x[i]
     length = wp.length(d)
@@ -336,72 +413,81 @@ def solve_links(
     if length <= g:
         return
     corr = d * ((length - g) / length)
-    if wi > 0.0:
-        x[i] = x[i] + (wi / wsum) * corr
-    if wj > 0.0:
-        x[j] = x[j] - (wj / wsum) * corr
+    xi = x[i]
+    xj = x[j]
+    # No spin correction here: a closed link's pair coincides, and a pair at one point cannot be
+    # turned (its angular-momentum error, measured, is negligible next to the hinges').
+    xi1 = xi + (wi / wsum) * corr
+    xj1 = xj - (wj / wsum) * corr
+    if wi > zero:
+        x[i] = xi1
+    if wj > zero:
+        x[j] = xj1
 
 
 # ------------------------------------------------------------------------------------------
-# Contacts (Jacobi: accumulate with atomics, apply the average)
+# Contacts. Ball-sheet and ball-ball: Jacobi (accumulate with atomics, apply the average).
+# Table and container: each particle against static geometry, written in place.
 # ------------------------------------------------------------------------------------------
 
 
 @wp.func
-def closest_point_barycentric(p: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3):
+def closest_point_barycentric(p: Any, a: Any, b: Any, c: Any):
     """Barycentric weights of the point of triangle abc closest to p (Ericson 2005, 5.1.5)."""
     ab = b - a
     ac = c - a
     ap = p - a
     d1 = wp.dot(ab, ap)
     d2 = wp.dot(ac, ap)
-    if d1 <= 0.0 and d2 <= 0.0:
-        return wp.vec3(1.0, 0.0, 0.0)
+    zero = type(d1)(0.0)
+    one = type(d1)(1.0)
+    if d1 <= zero and d2 <= zero:
+        return type(p)(one, zero, zero)
     bp = p - b
     d3 = wp.dot(ab, bp)
     d4 = wp.dot(ac, bp)
-    if d3 >= 0.0 and d4 <= d3:
-        return wp.vec3(0.0, 1.0, 0.0)
+    if d3 >= zero and d4 <= d3:
+        return type(p)(zero, one, zero)
     vc = d1 * d4 - d3 * d2
-    if vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
+    if vc <= zero and d1 >= zero and d3 <= zero:
         s = d1 / (d1 - d3)
-        return wp.vec3(1.0 - s, s, 0.0)
+        return type(p)(one - s, s, zero)
     cp = p - c
     d5 = wp.dot(ab, cp)
     d6 = wp.dot(ac, cp)
-    if d6 >= 0.0 and d5 <= d6:
-        return wp.vec3(0.0, 0.0, 1.0)
+    if d6 >= zero and d5 <= d6:
+        return type(p)(zero, zero, one)
     vb = d5 * d2 - d1 * d6
-    if vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
+    if vb <= zero and d2 >= zero and d6 <= zero:
         s = d2 / (d2 - d6)
-        return wp.vec3(1.0 - s, 0.0, s)
+        return type(p)(one - s, zero, s)
     va = d3 * d6 - d5 * d4
-    if va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
+    if va <= zero and (d4 - d3) >= zero and (d5 - d6) >= zero:
         s = (d4 - d3) / ((d4 - d3) + (d5 - d6))
-        return wp.vec3(0.0, 1.0 - s, s)
-    denom = 1.0 / (va + vb + vc)
+        return type(p)(zero, one - s, s)
+    denom = one / (va + vb + vc)
     v = vb * denom
     w = vc * denom
-    return wp.vec3(1.0 - v - w, v, w)
+    return type(p)(one - v - w, v, w)
 
 
 @wp.kernel
 def ball_sheet_contacts(
-    x: wp.array(dtype=wp.vec3),
-    x_prev: wp.array(dtype=wp.vec3),
-    inv_mass: wp.array(dtype=float),
+    x: wp.array(dtype=Any),
+    x_prev: wp.array(dtype=Any),
+    inv_mass: wp.array(dtype=Any),
     ball_particle: wp.array(dtype=int),
-    ball_radius: wp.array(dtype=float),
+    ball_radius: wp.array(dtype=Any),
     ball_world: wp.array(dtype=int),
-    ball_friction: wp.array(dtype=float),
+    ball_friction: wp.array(dtype=Any),
     faces: wp.array(dtype=wp.vec3i),
     face_start: wp.array(dtype=int),
     face_count: wp.array(dtype=int),
-    face_reach: wp.array(dtype=float),
-    sheet_half_thickness: wp.array(dtype=float),
+    face_reach: wp.array(dtype=Any),
+    sheet_half_thickness: wp.array(dtype=Any),
     use_friction: int,
-    delta: wp.array(dtype=wp.vec3),
-    count: wp.array(dtype=float),
+    delta: wp.array(dtype=Any),
+    count: wp.array(dtype=Any),
 ):
     """Ball against every face of its world's sheet: push apart along the closest-point normal.
 
@@ -417,6 +503,8 @@ def ball_sheet_contacts(
     cb = x[ip]
     reach = ball_radius[b] + sheet_half_thickness[w]
     mu = ball_friction[b]
+    zero = type(reach)(0.0)
+    one = type(reach)(1.0)
     for f in range(face_start[w], face_start[w] + face_count[w]):
         tri = faces[f]
         x0 = x[tri[0]]
@@ -430,18 +518,18 @@ def ball_sheet_contacts(
         dist = wp.length(d)
         if dist >= reach:
             continue
-        n = wp.vec3(0.0)
-        if dist > 1.0e-9:
+        n = type(d)()
+        if dist > type(reach)(1.0e-9):
             n = d / dist
         else:
             n = wp.normalize(wp.cross(x1 - x0, x2 - x0))
-            if wp.dot(n, x_prev[ip] - p) < 0.0:
+            if wp.dot(n, x_prev[ip] - p) < zero:
                 n = -n
         w0 = inv_mass[tri[0]]
         w1 = inv_mass[tri[1]]
         w2 = inv_mass[tri[2]]
         wsum = wb + bc[0] * bc[0] * w0 + bc[1] * bc[1] * w1 + bc[2] * bc[2] * w2
-        if wsum == 0.0:
+        if wsum == zero:
             continue
         pen = reach - dist
         corr = (pen / wsum) * n
@@ -450,52 +538,54 @@ def ball_sheet_contacts(
                                       + bc[2] * (x2 - x_prev[tri[2]]))
             rel_t = rel - wp.dot(rel, n) * n
             lt = wp.length(rel_t)
-            if lt > 0.0:
-                corr = corr - (wp.min(mu * pen / lt, 1.0) / wsum) * rel_t
-        if wb > 0.0:
+            if lt > zero:
+                corr = corr - (wp.min(mu * pen / lt, one) / wsum) * rel_t
+        if wb > zero:
             wp.atomic_add(delta, ip, wb * corr)
-            wp.atomic_add(count, ip, 1.0)
-        if w0 > 0.0:
+            wp.atomic_add(count, ip, one)
+        if w0 > zero:
             wp.atomic_sub(delta, tri[0], (bc[0] * w0) * corr)
-            wp.atomic_add(count, tri[0], 1.0)
-        if w1 > 0.0:
+            wp.atomic_add(count, tri[0], one)
+        if w1 > zero:
             wp.atomic_sub(delta, tri[1], (bc[1] * w1) * corr)
-            wp.atomic_add(count, tri[1], 1.0)
-        if w2 > 0.0:
+            wp.atomic_add(count, tri[1], one)
+        if w2 > zero:
             wp.atomic_sub(delta, tri[2], (bc[2] * w2) * corr)
-            wp.atomic_add(count, tri[2], 1.0)
+            wp.atomic_add(count, tri[2], one)
 
 
 @wp.kernel
-def ball_grid_points(x: wp.array(dtype=wp.vec3), ball_particle: wp.array(dtype=int),
+def ball_grid_points(x: wp.array(dtype=Any), ball_particle: wp.array(dtype=int),
                      ball_world: wp.array(dtype=int), world_offset: wp.array(dtype=wp.vec3),
                      points: wp.array(dtype=wp.vec3)):
-    """Ball centres moved to a per-world place so that one hash grid serves every world."""
+    """Ball centres (float32) moved to a per-world place so that one hash grid serves every world."""
     b = wp.tid()
-    points[b] = x[ball_particle[b]] + world_offset[ball_world[b]]
+    points[b] = wp.vec3f(x[ball_particle[b]]) + world_offset[ball_world[b]]
 
 
 @wp.kernel
 def ball_ball_contacts(
     grid: wp.uint64,
     points: wp.array(dtype=wp.vec3),
-    x: wp.array(dtype=wp.vec3),
-    x_prev: wp.array(dtype=wp.vec3),
-    inv_mass: wp.array(dtype=float),
+    x: wp.array(dtype=Any),
+    x_prev: wp.array(dtype=Any),
+    inv_mass: wp.array(dtype=Any),
     ball_particle: wp.array(dtype=int),
-    ball_radius: wp.array(dtype=float),
+    ball_radius: wp.array(dtype=Any),
     ball_world: wp.array(dtype=int),
-    ball_friction: wp.array(dtype=float),
+    ball_friction: wp.array(dtype=Any),
     query_radius: float,
     use_friction: int,
-    delta: wp.array(dtype=wp.vec3),
-    count: wp.array(dtype=float),
+    delta: wp.array(dtype=Any),
+    count: wp.array(dtype=Any),
 ):
     """Ball-ball contacts from hash-grid neighbours; each ball moves only itself (its share)."""
     b = wp.tid()
     ip = ball_particle[b]
     wi = inv_mass[ip]
-    if wi == 0.0:
+    zero = type(wi)(0.0)
+    one = type(wi)(1.0)
+    if wi == zero:
         return
     w = ball_world[b]
     xi = x[ip]
@@ -510,79 +600,128 @@ def ball_ball_contacts(
         d = xi - x[jp]
         dist = wp.length(d)
         reach = ball_radius[b] + ball_radius[other]
-        if dist >= reach or dist < 1.0e-12:
+        if dist >= reach or dist < type(wi)(1.0e-12):
             continue
         n = d / dist
         wsum = wi + inv_mass[jp]
         pen = reach - dist
         corr = (pen / wsum) * n
         if use_friction != 0:
-            mu = 0.5 * (ball_friction[b] + ball_friction[other])
+            mu = type(wi)(0.5) * (ball_friction[b] + ball_friction[other])
             rel = (xi - x_prev[ip]) - (x[jp] - x_prev[jp])
             rel_t = rel - wp.dot(rel, n) * n
             lt = wp.length(rel_t)
-            if lt > 0.0:
-                corr = corr - (wp.min(mu * pen / lt, 1.0) / wsum) * rel_t
+            if lt > zero:
+                corr = corr - (wp.min(mu * pen / lt, one) / wsum) * rel_t
         wp.atomic_add(delta, ip, wi * corr)
-        wp.atomic_add(count, ip, 1.0)
+        wp.atomic_add(count, ip, one)
+
+
+@wp.func
+def static_contact(xi: Any, xp: Any, n: Any, pen: Any, mu: Any, use_friction: int):
+    """xi pushed out by ``pen`` along the unit normal n, Coulomb friction against a static body:
+    the tangential displacement of this substep is removed up to mu times the push."""
+    x_new = xi + pen * n
+    if use_friction != 0:
+        rel = x_new - xp
+        rel_t = rel - wp.dot(rel, n) * n
+        lt = wp.length(rel_t)
+        if lt > type(pen)(0.0):
+            x_new = x_new - wp.min(mu * pen / lt, type(pen)(1.0)) * rel_t
+    return x_new
 
 
 @wp.kernel
 def table_contacts(
-    x: wp.array(dtype=wp.vec3),
-    x_prev: wp.array(dtype=wp.vec3),
-    inv_mass: wp.array(dtype=float),
-    contact_radius: wp.array(dtype=float),
-    friction: wp.array(dtype=float),
-    table_height: float,
+    x: wp.array(dtype=Any),
+    x_prev: wp.array(dtype=Any),
+    inv_mass: wp.array(dtype=Any),
+    contact_radius: wp.array(dtype=Any),
+    friction: wp.array(dtype=Any),
+    table_height: Any,
     use_friction: int,
 ):
     """Particles against the table plane z = table_height (world), with Coulomb friction."""
     i = wp.tid()
-    if inv_mass[i] == 0.0:
+    zero = type(table_height)(0.0)
+    if inv_mass[i] == zero:
         return
     xi = x[i]
     pen = table_height + contact_radius[i] - xi[2]
-    if pen <= 0.0:
+    if pen <= zero:
         return
-    xi = wp.vec3(xi[0], xi[1], xi[2] + pen)
-    if use_friction != 0:
-        rel = xi - x_prev[i]
-        rel_t = wp.vec3(rel[0], rel[1], 0.0)
-        lt = wp.length(rel_t)
-        if lt > 0.0:
-            xi = xi - wp.min(friction[i] * pen / lt, 1.0) * rel_t
-    x[i] = xi
+    up = type(xi)(zero, zero, type(table_height)(1.0))
+    x[i] = static_contact(xi, x_prev[i], up, pen, friction[i], use_friction)
 
 
 @wp.kernel
-def apply_contact_deltas(x: wp.array(dtype=wp.vec3), delta: wp.array(dtype=wp.vec3), count: wp.array(dtype=float)):
+def container_contacts(
+    x: wp.array(dtype=Any),
+    x_prev: wp.array(dtype=Any),
+    inv_mass: wp.array(dtype=Any),
+    particle_world: wp.array(dtype=int),
+    contact_radius: wp.array(dtype=Any),
+    friction: wp.array(dtype=Any),
+    world_mesh: wp.array(dtype=wp.uint64),
+    max_dist: float,
+    use_friction: int,
+):
+    """Particles (balls and sheet vertices) against their world's container, a closed
+    ``wp.Mesh`` (outward normals): the signed distance to the wall is kept >= the particle's
+    contact radius. The query runs in float32 (the mesh's precision); the push in x's type."""
+    i = wp.tid()
+    r = contact_radius[i]
+    zero = type(r)(0.0)
+    if inv_mass[i] == zero:
+        return
+    mesh = world_mesh[particle_world[i]]
+    if mesh == wp.uint64(0):
+        return
+    xi = x[i]
+    p = wp.vec3f(xi)
+    q = wp.mesh_query_point_sign_normal(mesh, p, max_dist)
+    if not q.result:
+        return
+    on_wall = wp.mesh_eval_position(mesh, q.face, q.u, q.v)
+    d = p - on_wall
+    dist = wp.length(d)
+    n32 = wp.mesh_eval_face_normal(mesh, q.face)
+    if dist > 1.0e-7:
+        n32 = d / dist * q.sign  # outward: away from the wall's material
+    pen = r - type(r)(q.sign * dist)
+    if pen <= zero:
+        return
+    x[i] = static_contact(xi, x_prev[i], type(xi)(n32), pen, friction[i], use_friction)
+
+
+@wp.kernel
+def apply_contact_deltas(x: wp.array(dtype=Any), delta: wp.array(dtype=Any), count: wp.array(dtype=Any)):
     i = wp.tid()
     c = count[i]
-    if c > 0.0:
+    if c > type(c)(0.0):
         x[i] = x[i] + delta[i] / c
-        delta[i] = wp.vec3(0.0)
-        count[i] = 0.0
+        delta[i] = type(delta[i])()
+        count[i] = type(c)(0.0)
 
 
 @wp.kernel
 def ball_penetration(
-    x: wp.array(dtype=wp.vec3),
+    x: wp.array(dtype=Any),
     ball_particle: wp.array(dtype=int),
-    ball_radius: wp.array(dtype=float),
+    ball_radius: wp.array(dtype=Any),
     ball_world: wp.array(dtype=int),
     faces: wp.array(dtype=wp.vec3i),
     face_start: wp.array(dtype=int),
     face_count: wp.array(dtype=int),
-    sheet_half_thickness: wp.array(dtype=float),
-    out: wp.array(dtype=float),
+    sheet_half_thickness: wp.array(dtype=Any),
+    out: wp.array(dtype=Any),
 ):
     """Deepest overlap of each ball with its world's sheet (m; 0 when clear)."""
     b = wp.tid()
     w = ball_world[b]
     cb = x[ball_particle[b]]
     reach = ball_radius[b] + sheet_half_thickness[w]
-    deepest = float(0.0)
+    deepest = type(reach)(0.0)
     for f in range(face_start[w], face_start[w] + face_count[w]):
         tri = faces[f]
         x0 = x[tri[0]]
@@ -592,3 +731,26 @@ def ball_penetration(
         dist = wp.length(cb - (bc[0] * x0 + bc[1] * x1 + bc[2] * x2))
         deepest = wp.max(deepest, reach - dist)
     out[b] = deepest
+
+
+@wp.kernel
+def container_penetration(
+    x: wp.array(dtype=Any),
+    particle_world: wp.array(dtype=int),
+    contact_radius: wp.array(dtype=Any),
+    world_mesh: wp.array(dtype=wp.uint64),
+    max_dist: float,
+    out: wp.array(dtype=Any),
+):
+    """Overlap of each particle with its world's container (m; 0 when clear or no container)."""
+    i = wp.tid()
+    r = contact_radius[i]
+    out[i] = type(r)(0.0)
+    mesh = world_mesh[particle_world[i]]
+    if mesh == wp.uint64(0):
+        return
+    p = wp.vec3f(x[i])
+    q = wp.mesh_query_point_sign_normal(mesh, p, max_dist)
+    if q.result:
+        dist = wp.length(p - wp.mesh_eval_position(mesh, q.face, q.u, q.v))
+        out[i] = wp.max(r - type(r)(q.sign * dist), type(r)(0.0))

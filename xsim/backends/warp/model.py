@@ -97,6 +97,8 @@ class WorldsModel:
     hand_R: np.ndarray  # (W, 3, 3) hand -> world
     hand_p: np.ndarray  # (W, 3)
     effects: list = field(default_factory=list)
+    containers: list = field(default_factory=list)  # (W,) container name or None per world
+    container_meshes: dict = field(default_factory=dict)  # name -> closed trimesh, world frame
 
     def sheet_slice(self, w: int) -> slice:
         s = int(self.particle_start[w])
@@ -277,4 +279,7 @@ def assemble(scenes: list[Scene]) -> WorldsModel:
         hand_R=np.asarray(Rs),
         hand_p=np.asarray(pos),
         effects=[s.effects for s in scenes],
+        containers=[s.container if s.effects.container_contact else None for s in scenes],
+        container_meshes={s.container: s.container_model().mesh() for s in scenes
+                          if s.effects.container_contact},
     )

@@ -46,37 +46,43 @@ class Engine:
         self.substeps = int(settings["substeps"])
         self.iterations = int(settings["iterations"])
         self.h = self.dt / self.substeps
-        f32 = np.float32
+        self.precision = str(settings.get("precision", "float64"))
+        if self.precision == "float64":
+            self.real, self.vec, f = wp.float64, wp.vec3d, np.float64
+        else:
+            self.real, self.vec, f = wp.float32, wp.vec3, np.float32
+        self.np_real = f
+        R, V = self.real, self.vec
 
-        self.x = _vec(m.x0.astype(f32), wp.vec3, d)
+        self.x = _vec(m.x0.astype(f), V, d)
         self.v = wp.zeros_like(self.x)
         self.x_prev = wp.clone(self.x)
         self.target = wp.clone(self.x)
         self.target_prev = wp.clone(self.x)
-        self.inv_mass_host = m.inv_mass.astype(f32).copy()
-        self.inv_mass = _vec(self.inv_mass_host, float, d)
+        self.inv_mass_host = m.inv_mass.astype(f).copy()
+        self.inv_mass = _vec(self.inv_mass_host, R, d)
         self.particle_world = _vec(m.particle_world, int, d)
-        self.gravity = _vec(m.gravity.astype(f32), wp.vec3, d)
-        self.mass_damping = _vec(m.mass_damping_per_s.astype(f32), float, d)
-        self.contact_radius = _vec(m.contact_radius.astype(f32), float, d)
-        self.particle_friction = _vec(m.particle_friction.astype(f32), float, d)
+        self.gravity = _vec(m.gravity.astype(f), V, d)
+        self.mass_damping = _vec(m.mass_damping_per_s.astype(f), R, d)
+        self.contact_radius = _vec(m.contact_radius.astype(f), R, d)
+        self.particle_friction = _vec(m.particle_friction.astype(f), R, d)
 
         self.edges = _vec(m.edges, wp.vec2i, d)
-        self.edge_rest = _vec(m.edge_rest.astype(f32), float, d)
-        self.edge_k = _vec(m.edge_k.astype(f32), float, d)
-        self.edge_damping = _vec(m.edge_damping_s.astype(f32), float, d)
-        self.edge_lambda = wp.zeros(len(m.edges), dtype=float, device=d)
+        self.edge_rest = _vec(m.edge_rest.astype(f), R, d)
+        self.edge_k = _vec(m.edge_k.astype(f), R, d)
+        self.edge_damping = _vec(m.edge_damping_s.astype(f), R, d)
+        self.edge_lambda = wp.zeros(len(m.edges), dtype=R, device=d)
         self.hinges = _vec(m.hinges, wp.vec4i, d)
-        self.hinge_rest = _vec(m.hinge_rest.astype(f32), float, d)
-        self.hinge_k = _vec(m.hinge_k.astype(f32), float, d)
-        self.hinge_damping = _vec(m.hinge_damping_s.astype(f32), float, d)
-        self.hinge_lambda = wp.zeros(len(m.hinges), dtype=float, device=d)
+        self.hinge_rest = _vec(m.hinge_rest.astype(f), R, d)
+        self.hinge_k = _vec(m.hinge_k.astype(f), R, d)
+        self.hinge_damping = _vec(m.hinge_damping_s.astype(f), R, d)
+        self.hinge_lambda = wp.zeros(len(m.hinges), dtype=R, device=d)
 
         self.damped = bool((m.edge_damping_s > 0).any() or (m.hinge_damping_s > 0).any())
         self.links = _vec(m.links, wp.vec2i, d)
         self.link_active_host = np.zeros(len(m.links), np.int32)
         self.link_active = _vec(self.link_active_host, int, d)
-        self.link_gap = wp.zeros(len(m.links), dtype=float, device=d)
+        self.link_gap = wp.zeros(len(m.links), dtype=R, device=d)
         self.stage = np.zeros(m.n_worlds, np.int64)
 
         self.n_balls = len(m.ball_particle)
@@ -87,20 +93,20 @@ class Engine:
         self.table_height = float(settings.get("table_height", 0.0))
         if self.use_ball_sheet or self.use_ball_ball:
             self.delta = wp.zeros_like(self.x)
-            self.count = wp.zeros(len(m.x0), dtype=float, device=d)
+            self.count = wp.zeros(len(m.x0), dtype=R, device=d)
         if self.n_balls:
             self.ball_particle = _vec(m.ball_particle, int, d)
             self.ball_world = _vec(m.ball_world, int, d)
-            self.ball_radius = _vec(m.ball_radius.astype(f32), float, d)
-            self.ball_friction = _vec(m.ball_friction.astype(f32), float, d)
-            self.half_thickness = _vec(m.sheet_half_thickness.astype(f32), float, d)
+            self.ball_radius = _vec(m.ball_radius.astype(f), R, d)
+            self.ball_friction = _vec(m.ball_friction.astype(f), R, d)
+            self.half_thickness = _vec(m.sheet_half_thickness.astype(f), R, d)
             self.faces = _vec(m.faces.reshape(-1, 3), wp.vec3i, d)
             self.face_start = _vec(m.face_start, int, d)
             self.face_count = _vec(m.face_count, int, d)
-            self.face_reach = _vec(m.face_reach.astype(f32), float, d)
-            self.penetration = wp.zeros(self.n_balls, dtype=float, device=d)
+            self.face_reach = _vec(m.face_reach.astype(f), R, d)
+            self.penetration = wp.zeros(self.n_balls, dtype=R, device=d)
         if self.use_ball_ball:
-            self.world_offset = _vec(m.world_offset.astype(f32), wp.vec3, d)
+            self.world_offset = _vec(m.world_offset.astype(np.float32), wp.vec3, d)
             self.grid_points = wp.zeros(self.n_balls, dtype=wp.vec3, device=d)
             r_max = float(m.ball_radius.max())
             # Neighbours are found on positions from the step's start: leave room for a step's
@@ -108,21 +114,44 @@ class Engine:
             margin = 2.0 * float(settings["ball_speed_bound"]) * self.dt
             self.grid_query_radius = 2.0 * r_max + margin
             self.grid = wp.HashGrid(128, 128, 128, device=d)
+        self._build_containers()
+        self.keep_spin = int(bool(settings.get("conserve_angular_momentum", True)))
         self.graph = None
         self._want_graph = bool(settings["graph"])
         self.graph_used = False
 
+    def _build_containers(self) -> None:
+        """One ``wp.Mesh`` per distinct container; each world points at its own (0: none)."""
+        m, d = self.model, self.device
+        self.use_container = any(c is not None for c in m.containers)
+        self.container_meshes: dict[str, wp.Mesh] = {}
+        ids = np.zeros(m.n_worlds, np.uint64)
+        for w, name in enumerate(m.containers):
+            if name is None:
+                continue
+            if name not in self.container_meshes:
+                tm = m.container_meshes[name]
+                self.container_meshes[name] = wp.Mesh(
+                    points=wp.array(np.asarray(tm.vertices, np.float32), dtype=wp.vec3, device=d),
+                    indices=wp.array(np.asarray(tm.faces, np.int32).ravel(), dtype=int, device=d),
+                )
+            ids[w] = self.container_meshes[name].id
+        self.world_mesh = wp.array(ids, dtype=wp.uint64, device=d)
+        # Queries reach a little beyond the largest particle: deeper is never a contact.
+        self.container_query_m = float(m.contact_radius.max()) + 0.01 if len(m.contact_radius) else 0.01
+
     # ---- stepping ----------------------------------------------------------------------------
     def _launch_substep(self, k: int) -> None:
-        d, h = self.device, self.h
+        d, R = self.device, self.real
+        h = R(self.h)
         n = len(self.model.x0)
-        alpha = (k + 1) / self.substeps
+        alpha = R((k + 1) / self.substeps)
         wp.launch(K.predict, n, [self.x, self.v, self.x_prev, self.inv_mass, self.particle_world,
                                  self.gravity, self.mass_damping, self.target_prev, self.target,
                                  alpha, h], device=d)
         if len(self.model.links):
             wp.launch(K.shrink_link_gaps, len(self.model.links),
-                      [self.link_gap, self.link_active, float(self.settings["link_close_speed"]), h],
+                      [self.link_gap, self.link_active, R(self.settings["link_close_speed"]), h],
                       device=d)
         self.edge_lambda.zero_()
         self.hinge_lambda.zero_()
@@ -131,11 +160,11 @@ class Engine:
             for c in range(len(hs) - 1):
                 wp.launch(K.solve_bending, int(hs[c + 1] - hs[c]),
                           [self.x, self.x_prev, self.inv_mass, self.hinges, self.hinge_rest, self.hinge_k,
-                           self.hinge_lambda, int(hs[c]), h], device=d)
+                           self.hinge_lambda, int(hs[c]), h, self.keep_spin], device=d)
             for c in range(len(es) - 1):
                 wp.launch(K.solve_stretch, int(es[c + 1] - es[c]),
                           [self.x, self.x_prev, self.inv_mass, self.edges, self.edge_rest, self.edge_k,
-                           self.edge_lambda, int(es[c]), h], device=d)
+                           self.edge_lambda, int(es[c]), h, self.keep_spin], device=d)
             self._launch_contacts()
             if len(self.model.links):
                 wp.launch(K.solve_links, len(self.model.links),
@@ -165,13 +194,15 @@ class Engine:
                        self.use_friction, self.delta, self.count], device=d)
         if self.use_ball_sheet or self.use_ball_ball:
             wp.launch(K.apply_contact_deltas, len(self.model.x0), [self.x, self.delta, self.count], device=d)
-        # Hook for the scooping issue: container contacts (wp.Mesh queries against the container,
-        # ``wp.mesh_query_point_sign_normal``) belong here, accumulated into delta/count like the
-        # ball-sheet pass and applied by the same average.
+        if self.use_container:
+            wp.launch(K.container_contacts, len(self.model.x0),
+                      [self.x, self.x_prev, self.inv_mass, self.particle_world, self.contact_radius,
+                       self.particle_friction, self.world_mesh, self.container_query_m, self.use_friction],
+                      device=d)
         if self.use_table:
             wp.launch(K.table_contacts, len(self.model.x0),
                       [self.x, self.x_prev, self.inv_mass, self.contact_radius, self.particle_friction,
-                       self.table_height, self.use_friction], device=d)
+                       self.real(self.table_height), self.use_friction], device=d)
 
     def _launch_step(self) -> None:
         for k in range(self.substeps):
@@ -197,17 +228,16 @@ class Engine:
                 self._launch_step()
 
     def _capture(self) -> None:
+        """Record one step's launches as a graph (nothing runs: ``step`` replays it)."""
         try:
             with wp.ScopedCapture(device=self.device, force_module_load=True) as capture:
                 self._launch_step()
         except Exception as err:  # capture is an optimisation: fall back to plain launches
             self._want_graph = False
             self.capture_error = f"{type(err).__name__}: {err}"
-            self._launch_step()
             return
         self.graph = capture.graph
         self.graph_used = True
-        wp.capture_launch(self.graph)  # capturing records the launches without running them
 
     # ---- host access ----------------------------------------------------------------------
     def positions(self) -> np.ndarray:
@@ -246,6 +276,47 @@ class Engine:
         self.link_active.assign(active)
         self.link_gap.assign(gap)
         self.stage = stages.copy()
+
+    STATE_KEYS = ("x", "v", "target", "target_prev", "inv_mass", "link_active", "link_gap", "stage")
+
+    def get_state(self) -> dict[str, np.ndarray]:
+        """Everything the next substep reads (copies, in the engine's own precision).
+
+        Constraint multipliers, contact accumulators and the ball hash grid are rebuilt at every
+        substep or step, so they are not state."""
+        return {
+            "x": self.x.numpy().copy(), "v": self.v.numpy().copy(), "target": self.target.numpy().copy(),
+            "target_prev": self.target_prev.numpy().copy(), "inv_mass": self.inv_mass_host.copy(),
+            "link_active": self.link_active_host.copy(), "link_gap": self.link_gap.numpy().copy(),
+            "stage": self.stage.copy(),
+        }
+
+    def set_state(self, state: dict) -> None:
+        """Restore a ``get_state`` snapshot in place (the captured graph stays valid)."""
+        missing = [k for k in self.STATE_KEYS if k not in state]
+        if missing:
+            raise ValueError(f"warp state lacks '{missing[0]}'; a snapshot has {', '.join(self.STATE_KEYS)}")
+        if np.shape(state["x"]) != (len(self.model.x0), 3):
+            raise ValueError(f"warp state has {np.shape(state['x'])[0]} particles; this model has {len(self.model.x0)}")
+        f = self.np_real
+        for key in ("x", "v", "target", "target_prev"):
+            getattr(self, key).assign(np.asarray(state[key], f))
+        self.inv_mass_host = np.asarray(state["inv_mass"], f).copy()
+        self.inv_mass.assign(self.inv_mass_host)
+        self.link_active_host = np.asarray(state["link_active"], np.int32).copy()
+        self.link_active.assign(self.link_active_host)
+        self.link_gap.assign(np.asarray(state["link_gap"], f))
+        self.stage = np.asarray(state["stage"], np.int64).copy()
+
+    def container_penetration(self) -> np.ndarray:
+        """(P,) overlap of every particle with its world's container, m (0 without one)."""
+        if not self.use_container:
+            return np.zeros(len(self.model.x0))
+        out = wp.zeros(len(self.model.x0), dtype=self.real, device=self.device)
+        wp.launch(K.container_penetration, len(self.model.x0),
+                  [self.x, self.particle_world, self.contact_radius, self.world_mesh, self.container_query_m, out],
+                  device=self.device)
+        return out.numpy().astype(np.float64)
 
     def ball_penetration(self) -> np.ndarray:
         """(B,) deepest ball-sheet overlap per ball, m."""
