@@ -1,0 +1,55 @@
+"""CPU vs CUDA agreement of the Warp solver: roll 60 to rest on both, print both and the gaps.
+
+    python benchmarks/warp_cuda_check.py                # roll 60, default settings
+    python benchmarks/warp_cuda_check.py --roll 100 --precision float32
+
+Runs ``xsim.rollout.roll_to_rest(WarpBackend.build(roll_scene(roll), device=...))`` on "cpu" and
+on "cuda" and prints half-angle, rim, out-of-roundness, drift and wall time for each, then their
+differences and the largest distance between the two runs' vertices (mm). The runs use the same
+kernels; they differ by floating-point order (atomics, fused multiply-adds), which a stiff,
+slightly chaotic sheet amplifies over ~2 s of simulated time: compare the shape metrics with the
+acceptance tolerances (1 deg, 2 mm), not the vertices with float rounding.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import warp as wp
+
+from xsim.backends.warp import WarpBackend
+from xsim.rollout import roll_to_rest
+from xsim.scene import roll_scene
+
+FIELDS = ("half_angle_deg", "rim_diameter_mm", "out_of_round_mm", "half_angle_drift_deg_per_s", "wall_s")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--roll", type=float, default=60.0)
+    ap.add_argument("--cuda", default="cuda", help="the CUDA device to compare (cuda or cuda:N)")
+    ap.add_argument("--precision", choices=("float64", "float32"), default=None)
+    args = ap.parse_args()
+    wp.config.quiet = True
+    wp.init()
+    over = {"precision": args.precision} if args.precision else {}
+    results, sims = {}, {}
+    for device in ("cpu", args.cuda):
+        sim = WarpBackend.build(roll_scene(args.roll), device=device, **over)
+        results[device] = roll_to_rest(sim)
+        sims[device] = sim
+        dev = wp.get_device(device)
+        r = results[device]
+        print(f"{device:>6} ({dev.name}): " + ", ".join(f"{k} {getattr(r, k):.4f}" for k in FIELDS)
+              + f", stable {r.stable}, settled {r.settled}, graph {sim.engine.graph_used}", flush=True)
+    a, b = results["cpu"], results[args.cuda]
+    gap = np.linalg.norm(sims["cpu"].sheet_vertices() - sims[args.cuda].sheet_vertices(), axis=1)
+    print("difference (cuda - cpu): " + ", ".join(f"{k} {getattr(b, k) - getattr(a, k):+.4f}" for k in FIELDS[:4])
+          + f"; max vertex distance {1e3 * gap.max():.4f} mm, mean {1e3 * gap.mean():.4f} mm")
+    print(f"ideal: half-angle {np.rad2deg(sims['cpu'].hand.cone.half_angle):.3f} deg, "
+          f"rim {1e3 * sims['cpu'].hand.cone.rim_diameter:.2f} mm")
+
+
+if __name__ == "__main__":
+    main()
