@@ -1,0 +1,182 @@
+"""Claims about the scooping rollout: pose conventions, conservation of counts, determinism, the
+hand-set fixture scoops, the time budget, and one-line CLI errors."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from xsim.scene import TrajectorySpec
+from xsim.scoop import (RESULT_KEYS, ScoopConfig, classify_particles, flange_pose, hand_rotation, heading,
+                        plan_motion)
+
+FIXTURE = Path(__file__).parent.parent / "validation" / "fixtures" / "good_trajectory_bowl_medium.json"
+SOUTH = np.array([0.0, -1.0, 0.0])
+
+
+def test_pitch_zero_is_upright_and_positive_pitch_tips_the_opening_back():
+    R0 = hand_rotation(0.0, SOUTH)
+    assert np.allclose(R0[:, 2], [0, 0, 1])
+    R = hand_rotation(np.deg2rad(30), SOUTH)
+    assert np.allclose(R.T @ R, np.eye(3)) and np.linalg.det(R) == pytest.approx(1.0)
+    assert R[:, 2] @ SOUTH < 0 and R[:, 2][2] == pytest.approx(np.cos(np.deg2rad(30)))  # opening leans back
+    # pitch is a rotation about the motion-plane normal: the hand x axis, -n = up x f, stays put
+    assert np.allclose(R[:, 0], np.cross([0, 0, 1], SOUTH)) and np.allclose(R[:, 0], R0[:, 0])
+
+
+def test_flange_pose_goes_back_to_the_hand_through_the_45_degree_mount():
+    from xsim.hand_models import flange_to_hand
+
+    R, p = hand_rotation(-0.4, SOUTH), np.array([0.01, 0.02, 0.07])
+    T = flange_pose(R, p) @ flange_to_hand()
+    assert np.allclose(T[:3, :3], R) and np.allclose(T[:3, 3], p)
+
+
+def test_plan_moves_at_the_trajectory_speed_and_lifts_above_the_rim():
+    from xsim.media import scoop_scene
+
+    spec = TrajectorySpec(waypoints=[(0, 0.03, 0.03), (0, 0.0, 0.01), (0, -0.03, 0.03)], pitch_rad=[0, 0, 0], speed=0.1)
+    scene = scoop_scene("bowl-medium", "10-balls", spec)
+    cfg = ScoopConfig()
+    frames = plan_motion(scene, scene.hand_rotation(), np.asarray(scene.hand.position), cfg)
+    assert [f.waypoint for f in frames] == [None, 0, 1, 2, None]
+    leg = np.linalg.norm(frames[2].p - frames[1].p)
+    assert frames[2].t - frames[1].t == pytest.approx(leg / 0.1)
+    assert np.allclose(frames[1].p, np.array(spec.waypoints[0]) + [0, 0, cfg.apex_offset_m])
+    assert frames[-1].p[2] == pytest.approx(scene.container_model().height + cfg.lift_clearance_m)
+    assert np.allclose(heading(np.array(spec.waypoints)), SOUTH)
+
+
+def test_every_particle_is_exactly_one_of_scooped_remaining_overflow():
+    from xsim.media import scoop_scene
+
+    scene = scoop_scene("bowl-medium", "20-balls", {"waypoints": [(0, 0.05, 0.05), (0, -0.05, 0.05)],
+                                                    "pitch_rad": [0, 0]})
+    rng = np.random.default_rng(1)
+    pts = rng.uniform([-0.15, -0.15, -0.01], [0.15, 0.15, 0.25], size=(20, 3))
+    pts[0] = [0, 0, 0.15 + 0.01]  # in the raised hand's cone
+    pts[1] = [0, 0, 0.01]  # on the container floor
+    pts[2] = [0.2, 0, 0.0075]  # on the table
+    pts[3] = np.nan  # lost
+    cone = scene.hand_model().cone
+    R, p = np.eye(3), np.array([0, 0, 0.15])
+    sim = SimpleNamespace(scene=scene, hand=SimpleNamespace(cone=cone), particles=lambda: pts,
+                          world_to_hand=lambda x: (np.asarray(x) - p) @ R)
+    m = classify_particles(sim)
+    total = m["scooped"].astype(int) + m["remaining"] + m["overflow"]
+    assert np.all(total == 1)
+    assert m["scooped"][0] and m["remaining"][1] and m["overflow"][2] and m["overflow"][3]
+
+
+# --- rollouts on MuJoCo -------------------------------------------------------------------------
+mujoco = pytest.importorskip("mujoco")
+
+
+@pytest.fixture(scope="module")
+def seed_runs():
+    from xsim.scoop import scoop
+
+    return [scoop("mujoco", "bowl-medium", "10-balls", seed=0, use_cache=False) for _ in range(2)]
+
+
+def test_seed_rollout_conserves_counts_and_carries_the_json_keys(seed_runs):
+    r = seed_runs[0]
+    d = r.as_dict()
+    assert set(RESULT_KEYS) <= set(d)
+    assert r.scooped + r.overflow + r.remaining == r.n_particles == 10
+    assert r.stable, r.failure
+    json.dumps(d)  # plain JSON
+
+
+def test_same_seed_gives_the_same_counts_on_mujoco(seed_runs):
+    a, b = seed_runs
+    assert (a.scooped, a.overflow, a.remaining, a.collision, a.unreached) == \
+        (b.scooped, b.overflow, b.remaining, b.collision, b.unreached)
+    assert np.allclose(a.detail["particles_world"], b.detail["particles_world"], atol=1e-9)
+
+
+def test_one_bowl_medium_rollout_takes_at_most_60_s(seed_runs):
+    r = seed_runs[0]
+    print(f"bowl-medium/10-balls seed rollout: wall {r.wall_s:.1f} s, cpu {r.cpu_s:.1f} s, sim {r.sim_s:.2f} s")
+    assert not r.roll_cached
+    # CPU time of this process: the wall time on an otherwise idle core (other engineers' runs
+    # share this machine's two cores; wall_s is in the JSON too)
+    assert r.cpu_s <= 60.0
+
+
+def test_hand_set_fixture_scoops_at_least_5_of_10_balls_from_bowl_medium():
+    from xsim.scoop import scoop
+
+    doc = json.loads(FIXTURE.read_text())
+    spec = TrajectorySpec.model_validate(doc["trajectory"])
+    r = scoop("mujoco", doc["container"], doc["media"], spec, roll_deg=doc["roll_deg"], seed=doc["seed"])
+    assert r.scooped + r.overflow + r.remaining == 10
+    assert r.scooped >= 5, (r.scooped, r.overflow, r.remaining)
+    assert r.collision == 0 and r.unreached == 0
+
+
+# --- the command line ---------------------------------------------------------------------------
+def run_cli(*args):
+    # python -c (not -m xsim.cli): sub-commands are registered after cli.py's __main__ guard
+    return subprocess.run([sys.executable, "-c", "from xsim.cli import main; main()", *args],
+                          capture_output=True, text=True, timeout=300)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["scoop", "--container", "vase"], "--container vase: unknown; allowed: bowl-big"),
+    (["scoop", "--media", "sand"], "--media sand: unknown; allowed: 10-balls, 20-balls, rice"),
+    (["scoop", "--backend", "bullet"], "--backend bullet: unknown; registered: mujoco"),
+    (["scoop", "--params", "1,2,3"], "--params 1,2,3: need 5 comma-separated numbers"),
+    (["scoop", "--params", "1,2,x,4,5"], "--params 1,2,x,4,5: not numbers"),
+    (["scoop", "--params", "1,2,3,4,nan"], "values must be finite"),
+    (["trajectory-export", "t.txt"], "suffix must be .json or .csv"),
+])
+def test_bad_scoop_input_is_one_line_exit_2(args, message):
+    proc = run_cli(*args)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert "Traceback" not in proc.stderr and len(lines) == 1 and message in lines[0], proc.stderr
+
+
+def test_trajectory_export_writes_controller_csv_and_json(tmp_path):
+    for name in ("t.csv", "t.json"):
+        proc = run_cli("trajectory-export", str(tmp_path / name), "--container", "bowl-medium")
+        assert proc.returncode == 0, proc.stderr
+    header = (tmp_path / "t.csv").read_text().splitlines()[0].split(",")
+    for col in ("x_m", "pitch_rad", "apex_z_m", "hand_qw", "flange_x_m", "flange_qz", "roll_bucket_deg"):
+        assert col in header
+    doc = json.loads((tmp_path / "t.json").read_text())
+    assert len(doc["controller"]["rows"]) == len(doc["waypoints"]) == 21
+    assert doc["roll_bucket_deg"] == 20.0
+
+
+def test_containers_lists_all_twelve():
+    proc = run_cli("containers")
+    assert proc.returncode == 0 and proc.stdout.count("-medium") == 4
+
+
+# --- the sweep (slow) -----------------------------------------------------------------------------
+def _sweep_cases():
+    from xsim.backends.base import registered_backends
+    from xsim.containers import CONTAINERS
+
+    return [(b, c, m) for b in registered_backends() for c in CONTAINERS for m in ("10-balls", "20-balls")]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("backend, container, media", _sweep_cases())
+def test_sweep_every_backend_container_and_media(backend, container, media):
+    from xsim.backends.base import BackendUnavailable, get_backend
+    from xsim.scoop import scoop
+
+    try:
+        get_backend(backend)
+    except BackendUnavailable as err:
+        pytest.skip(str(err))
+    r = scoop(backend, container, media)
+    print(json.dumps({k: r.as_dict()[k] for k in RESULT_KEYS if k != "settings"}))
+    assert r.scooped + r.overflow + r.remaining == r.n_particles
