@@ -1,0 +1,458 @@
+"""Evaluate a population of theta: the objectives (the scoop rollout, a cheap stand-in) and the
+evaluators that run them (serial, process pool, Ray, batch), all behind one small interface.
+
+    objective = ScoopObjective("mujoco", "bowl-medium", "10-balls")   # picklable, theta -> Evaluation
+    with make_evaluator("local") as ev:                                # all cores, a process pool
+        evaluations = ev.evaluate(objective, thetas)                   # in the order of thetas
+
+An **objective** is a picklable callable ``theta -> Evaluation`` that depends on theta only: the
+particles' pour seed, the scene and the numerical settings are fields of the objective, so a
+candidate scores the same whichever worker runs it and in whichever order (what makes a resumed
+optimisation end where an uninterrupted one does). An objective may also have
+``batch(thetas) -> list[Evaluation]`` (one call for a whole population); the batch evaluator
+uses it.
+
+**Penalty.** A rollout that blows up or goes non-finite (``ScoopResult.failure`` set), returns a
+non-finite loss, or raises, scores ``penalty_loss(weights) = w1 + w2 + w3 + lam`` (3.0 with the
+default weights): worse than any finite rollout, whose loss is at most w2 + w3 + lam (everything
+spilled, a collision, no waypoint reached). The evaluation is marked ``penalised`` with the
+reason in ``failure``; the optimiser counts these per generation. A worker process that dies
+(a segfault in an engine) is restarted once per candidate; a candidate that kills it twice is
+penalised the same way.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+import traceback
+import zlib
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from functools import lru_cache
+from typing import Any, Callable, Protocol
+
+import numpy as np
+
+__all__ = [
+    "Evaluation",
+    "Objective",
+    "penalty_loss",
+    "ScoopObjective",
+    "AnalyticObjective",
+    "scoop_batch",
+    "Evaluator",
+    "SerialEvaluator",
+    "ProcessPoolEvaluator",
+    "RayEvaluator",
+    "BatchEvaluator",
+    "EXECUTORS",
+    "make_evaluator",
+    "EvaluatorError",
+]
+
+EXECUTORS = ("local", "serial", "ray", "batch")
+
+
+class EvaluatorError(ValueError):
+    """An evaluator cannot be made as asked (one line for the user)."""
+
+
+def penalty_loss(weights=None) -> float:
+    """Loss of a failed rollout: w1 + w2 + w3 + lam, above the worst finite loss w2 + w3 + lam."""
+    from .scoop import ScoopWeights
+
+    w = weights or ScoopWeights()
+    return float(w.w1 + w.w2 + w.w3 + w.lam)
+
+
+@dataclass
+class Evaluation:
+    """One candidate's score and the loss's terms (counts as in ``xsim.scoop``)."""
+
+    theta: list[float]
+    loss: float  # the loss the optimiser was told (the penalty where penalised)
+    scooped: int = 0
+    overflow: int = 0
+    remaining: int = 0
+    collision: int = 0
+    unreached: int = 0
+    n_particles: int = 0
+    n_waypoints: int = 0
+    roll_bucket_deg: float | None = None
+    raw_loss: float | None = None  # the rollout's own loss before any penalty
+    penalised: bool = False
+    failure: str | None = None
+    wall_s: float = 0.0
+    detail: dict = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Evaluation":
+        return cls(**d)
+
+
+def _penalised(ev: Evaluation, penalty: float) -> Evaluation:
+    """Apply the documented penalty to a failed or non-finite evaluation."""
+    if ev.failure is None and ev.raw_loss is not None and math.isfinite(ev.raw_loss):
+        ev.loss = float(ev.raw_loss)
+        return ev
+    if ev.failure is None:
+        ev.failure = f"non-finite loss {ev.raw_loss!r}"
+    ev.loss, ev.penalised = penalty, True
+    return ev
+
+
+class Objective(Protocol):
+    def __call__(self, theta: Sequence[float]) -> Evaluation: ...
+
+
+def safe_call(objective: Objective, theta: Sequence[float]) -> Evaluation:
+    """``objective(theta)``, with an exception turned into a penalised evaluation."""
+    start = time.perf_counter()
+    try:
+        ev = objective(theta)
+    except Exception as err:  # a rollout error must not end the run: it is a result
+        tb = traceback.extract_tb(err.__traceback__)
+        where = f" ({tb[-1].filename.rsplit('/', 1)[-1]}:{tb[-1].lineno})" if tb else ""
+        ev = Evaluation(theta=[float(t) for t in theta], loss=math.nan, raw_loss=None,
+                        failure=f"error: {type(err).__name__}: {err}{where}", wall_s=time.perf_counter() - start)
+    return _penalised(ev, getattr(objective, "penalty", penalty_loss()))
+
+
+# --- objectives -------------------------------------------------------------------------------
+@lru_cache(maxsize=32)
+def _seed(container: str, direction: str):
+    """(ScoopSeed, angle_initial_deg) of a container: perception once per process."""
+    from .containers import angle_initial_deg, get_container
+    from .perception import perceive_container
+    from .trajectory import fit_seed
+
+    c = get_container(container)
+    return fit_seed(perceive_container(c), direction), angle_initial_deg(c)
+
+
+def trajectory_of(container: str, theta, direction: str = "N", n_waypoints: int = 21):
+    """The paper's trajectory for theta (None: the seed), with the seed fitted once per process."""
+    from .trajectory import build_trajectory
+
+    seed, angle0 = _seed(container, direction)
+    return build_trajectory(seed, theta, angle0, n_waypoints)
+
+
+@dataclass(frozen=True)
+class ScoopObjective:
+    """theta -> one scoop rollout (``xsim.scoop.run_scoop``) on a fixed scene and pour seed."""
+
+    backend: str
+    container: str
+    media: str
+    media_seed: int = 0  # the particles' pour: the same for every candidate
+    direction: str = "N"
+    n_waypoints: int = 21
+    speed: float | None = None  # m/s; None: xsim.scoop.DEFAULT_SPEED
+    settings: tuple = ()  # ((backend, ((key, value), ...)), ...): hashable scene settings overrides
+    weights: tuple = ()  # ((name, value), ...) overriding ScoopWeights
+
+    @property
+    def penalty(self) -> float:
+        return penalty_loss(self._config().weights)
+
+    def _config(self):
+        from .scoop import ScoopConfig, with_weights
+
+        return with_weights(ScoopConfig(), **dict(self.weights)) if self.weights else ScoopConfig()
+
+    def scene(self, theta):
+        """(Scene, ScoopTrajectory) of theta."""
+        from .media import scoop_scene
+        from .scene import TrajectorySpec
+        from .scoop import DEFAULT_SPEED
+
+        traj = trajectory_of(self.container, theta, self.direction, self.n_waypoints)
+        spec = TrajectorySpec(waypoints=[tuple(map(float, p)) for p in traj.waypoints],
+                              pitch_rad=[float(p) for p in traj.pitch_rad],
+                              speed=DEFAULT_SPEED if self.speed is None else float(self.speed),
+                              params=[float(v) for v in traj.theta])
+        settings = {b: dict(kv) for b, kv in self.settings} or None
+        return scoop_scene(self.container, self.media, spec, seed=self.media_seed, roll_deg=traj.roll_bucket_deg,
+                           settings=settings), traj
+
+    def _evaluation(self, theta, r) -> Evaluation:
+        return Evaluation(
+            theta=[float(t) for t in theta], loss=float(r.loss), raw_loss=float(r.loss), scooped=r.scooped,
+            overflow=r.overflow, remaining=r.remaining, collision=r.collision, unreached=r.unreached,
+            n_particles=r.n_particles, n_waypoints=r.n_waypoints, roll_bucket_deg=r.roll_bucket_deg,
+            failure=r.failure, wall_s=r.wall_s,
+            detail={"cpu_s": r.cpu_s, "sim_s": r.sim_s, "roll_cached": r.roll_cached, "phase_wall_s": r.phase_wall_s,
+                    "min_mount_clearance_mm": r.detail.get("min_mount_clearance_mm")},
+        )
+
+    def __call__(self, theta) -> Evaluation:
+        from .scoop import run_scoop
+
+        scene, _ = self.scene(theta)
+        return self._evaluation(theta, run_scoop(self.backend, scene, self._config(), media=self.media))
+
+    def batch(self, thetas) -> list[Evaluation]:
+        """A whole population in one call (``scoop_batch``); failures penalised per candidate."""
+        scenes = [self.scene(t)[0] for t in thetas]
+        results = scoop_batch(self.backend, scenes, self._config(), media=self.media)
+        out = []
+        for theta, r in zip(thetas, results):
+            ev = self._evaluation(theta, r) if not isinstance(r, Exception) else Evaluation(
+                theta=[float(t) for t in theta], loss=math.nan, failure=f"error: {type(r).__name__}: {r}")
+            out.append(_penalised(ev, self.penalty))
+        return out
+
+
+@dataclass(frozen=True)
+class AnalyticObjective:
+    """A cheap, deterministic stand-in for the rollout (tests, and trying the tooling out).
+
+    In the unit box x = (theta - lower) / (upper - lower) the "scooped fraction" is
+    s = exp(-|x - x*|^2 / 0.15), with an optimum x* that depends on ``backend`` (so that the
+    transfer matrix has an off-diagonal). Counts: scooped = round(n s), overflow =
+    round(0.3 (n - scooped)), the rest remain; collision when x[4] > 0.95; loss =
+    -s + 0.15 (1 - s) + 0.5 collision. Where x[0] > ``blowup_above`` (an "unstable" sharp curve)
+    it reports a blow-up, which the evaluators penalise. ``delay_s`` sleeps per call to stand in
+    for a rollout's cost. No engine is imported.
+    """
+
+    backend: str
+    lower: tuple
+    upper: tuple
+    n_particles: int = 10
+    delay_s: float = 0.0
+    blowup_above: float = 0.97
+
+    @property
+    def penalty(self) -> float:
+        return penalty_loss()
+
+    def optimum(self) -> np.ndarray:
+        h = zlib.crc32(self.backend.encode())
+        return np.array([0.25 + 0.5 * (((h >> (5 * i)) & 31) / 31.0) for i in range(5)])
+
+    def __call__(self, theta) -> Evaluation:
+        if self.delay_s:
+            time.sleep(self.delay_s)
+        t = np.asarray(theta, float)
+        lo, hi = np.asarray(self.lower, float), np.asarray(self.upper, float)
+        x = (t - lo) / (hi - lo)
+        n = self.n_particles
+        if x[0] > self.blowup_above:
+            return Evaluation(theta=t.tolist(), loss=math.nan, raw_loss=math.nan, overflow=n, n_particles=n,
+                              failure="blow-up (analytic stand-in: x[k1] above its stable range)")
+        s = float(np.exp(-np.sum((x - self.optimum()) ** 2) / 0.15))
+        scooped = int(round(n * s))
+        overflow = int(round(0.3 * (n - scooped)))
+        collision = int(x[4] > 0.95)
+        loss = -s + 0.15 * (1.0 - s) + 0.5 * collision
+        return Evaluation(theta=t.tolist(), loss=loss, raw_loss=loss, scooped=scooped, overflow=overflow,
+                          remaining=n - scooped - overflow, collision=collision, n_particles=n, n_waypoints=21)
+
+    def batch(self, thetas) -> list[Evaluation]:
+        return [safe_call(self, t) for t in thetas]
+
+
+# --- a population in one engine call ----------------------------------------------------------
+def scoop_batch(backend: str, scenes: Sequence, config=None, media: str | None = None) -> list:
+    """One ``ScoopResult`` (or the exception it raised) per scene, for a whole population.
+
+    ``xsim.scoop`` has no batched rollout yet (its ``run_scoop`` takes one scene); until it has
+    one, this runs the scenes one after another through ``run_scoop`` (the rolled-hand cache
+    makes every rollout after the first skip roll-and-settle), on every backend, Warp included.
+    What a batched path needs from ``xsim.scoop``: ``run_scoop`` split into a per-world plan
+    (``plan_motion``, done), a lock-step control loop over ``WarpBackend.build_batch(scenes)``
+    with per-world poses (``WarpBatchSimulation.set_hand_pose(R, p, worlds=[k])``), and the
+    per-world metrics on ``batch.world(k)`` views (``classify_particles``, ``mount_clearance``).
+    """
+    from .scoop import ScoopConfig, run_scoop
+
+    config = config or ScoopConfig()
+    out = []
+    for scene in scenes:
+        try:
+            out.append(run_scoop(backend, scene, config, media=media))
+        except Exception as err:  # one bad world must not sink the population
+            out.append(err)
+    return out
+
+
+# --- evaluators -------------------------------------------------------------------------------
+class Evaluator:
+    """Runs an objective over a population; results come back in the order of ``thetas``."""
+
+    name = "base"
+
+    def evaluate(self, objective: Objective, thetas: Sequence[Sequence[float]]) -> list[Evaluation]:
+        raise NotImplementedError
+
+    def describe(self) -> dict:
+        return {"executor": self.name}
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class SerialEvaluator(Evaluator):
+    """One candidate after another in this process."""
+
+    name = "serial"
+
+    def evaluate(self, objective, thetas):
+        return [safe_call(objective, t) for t in thetas]
+
+
+def _mp_context(method: str | None = None):
+    import multiprocessing as mp
+
+    methods = mp.get_all_start_methods()
+    method = method or ("forkserver" if "forkserver" in methods else "spawn")
+    if method not in ("spawn", "forkserver"):
+        raise EvaluatorError(f"start method {method!r}: allowed 'spawn', 'forkserver' (fork is unsafe with engines)")
+    return mp.get_context(method)
+
+
+class ProcessPoolEvaluator(Evaluator):
+    """A ``concurrent.futures.ProcessPoolExecutor`` (forkserver, else spawn), kept for the run so
+    that each worker keeps its rolled-hand cache; ``max_workers`` None: every core."""
+
+    name = "local"
+
+    def __init__(self, max_workers: int | None = None, start_method: str | None = None):
+        if max_workers is not None and max_workers < 1:
+            raise EvaluatorError(f"workers {max_workers}: need at least 1")
+        self.max_workers = max_workers or os.cpu_count() or 1
+        self._ctx = _mp_context(start_method)
+        self._pool = None
+
+    def _executor(self):
+        from concurrent.futures import ProcessPoolExecutor
+
+        if self._pool is None:
+            self._pool = ProcessPoolExecutor(max_workers=self.max_workers, mp_context=self._ctx)
+        return self._pool
+
+    def _restart(self):
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+        self._pool = None
+
+    def evaluate(self, objective, thetas):
+        from concurrent.futures.process import BrokenProcessPool
+
+        futures = [self._executor().submit(safe_call, objective, t) for t in thetas]
+        out: list[Evaluation | None] = []
+        broken = []
+        for i, f in enumerate(futures):
+            try:
+                out.append(f.result())
+            except BrokenProcessPool:
+                out.append(None)
+                broken.append(i)
+        if broken:  # a worker died: retry each lost candidate alone in a fresh pool, once
+            for i in broken:
+                self._restart()
+                try:
+                    out[i] = self._executor().submit(safe_call, objective, thetas[i]).result()
+                except BrokenProcessPool:
+                    ev = Evaluation(theta=[float(t) for t in thetas[i]], loss=math.nan,
+                                    failure="worker process died twice on this candidate")
+                    out[i] = _penalised(ev, getattr(objective, "penalty", penalty_loss()))
+            self._restart()
+        return out
+
+    def describe(self):
+        return {"executor": self.name, "workers": self.max_workers, "start_method": self._ctx.get_start_method()}
+
+    def close(self):
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+
+class RayEvaluator(Evaluator):
+    """Ray tasks, one per candidate: a running cluster at ``address`` or, with no address, a
+    local instance (``ray.init(num_cpus=num_cpus)``). Needs the optional ``ray`` extra."""
+
+    name = "ray"
+
+    def __init__(self, address: str | None = None, num_cpus: int | None = None):
+        try:
+            import ray
+        except ImportError:
+            raise EvaluatorError("--executor ray needs Ray: pip install 'xsim[ray]'") from None
+        self._ray = ray
+        self.address = address
+        self._started = False
+        if not ray.is_initialized():
+            kwargs: dict[str, Any] = {"ignore_reinit_error": True, "include_dashboard": False,
+                                      "log_to_driver": False}
+            if address:
+                kwargs["address"] = address
+            elif num_cpus:
+                kwargs["num_cpus"] = int(num_cpus)
+            try:
+                ray.init(**kwargs)
+            except Exception as err:  # e.g. no cluster at that address
+                raise EvaluatorError(f"--executor ray: cannot connect ({address or 'local'}): "
+                                     f"{str(err).splitlines()[0] if str(err) else type(err).__name__}") from None
+            self._started = True
+        self._task = ray.remote(safe_call)
+
+    def evaluate(self, objective, thetas):
+        ref = self._ray.put(objective)
+        return self._ray.get([self._task.remote(ref, [float(v) for v in t]) for t in thetas])
+
+    def describe(self):
+        return {"executor": self.name, "address": self.address or "local",
+                "cpus": self._ray.cluster_resources().get("CPU")}
+
+    def close(self):
+        if self._started:
+            self._ray.shutdown()
+            self._started = False
+
+
+class BatchEvaluator(Evaluator):
+    """A whole population per call through ``objective.batch`` (Warp's many worlds); an
+    objective without ``batch`` runs serially."""
+
+    name = "batch"
+
+    def evaluate(self, objective, thetas):
+        batch: Callable | None = getattr(objective, "batch", None)
+        if batch is None:
+            return [safe_call(objective, t) for t in thetas]
+        try:
+            out = batch([list(map(float, t)) for t in thetas])
+        except Exception:  # the batch as a whole failed: score candidates one by one instead
+            return [safe_call(objective, t) for t in thetas]
+        pen = getattr(objective, "penalty", penalty_loss())
+        return [_penalised(ev, pen) for ev in out]
+
+
+def make_evaluator(executor: str = "local", address: str | None = None, workers: int | None = None) -> Evaluator:
+    """The evaluator named ``executor`` (one of ``EXECUTORS``)."""
+    if executor not in EXECUTORS:
+        raise EvaluatorError(f"--executor {executor}: unknown; allowed: {', '.join(EXECUTORS)}")
+    if address and executor != "ray":
+        raise EvaluatorError(f"--address is for --executor ray, not {executor}")
+    if executor == "serial":
+        return SerialEvaluator()
+    if executor == "local":
+        return ProcessPoolEvaluator(workers)
+    if executor == "ray":
+        return RayEvaluator(address, workers)
+    return BatchEvaluator()

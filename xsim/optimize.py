@@ -1,0 +1,710 @@
+"""CMA-ES over the paper's theta = (k1, k2, a1, b1, dangle), checkpointed every generation;
+the ablation (the paper's Table I) and the cross-backend transfer matrix.
+
+    problem = Problem("mujoco", "bowl-medium", "10-balls")
+    with make_evaluator("local") as ev:
+        result = optimize(problem, Budget(popsize=10, generations=30, seed=0), ev, out="runs/x")
+    result.best_theta, result.best, result.trajectory, result.history
+
+The loop is pycma's ask/tell and nothing else; evaluation is an ``xsim.evaluators.Evaluator``.
+
+**Bounds.** CMA-ES searches the unit box x in [0, 1]^d (d free parameters): theta_i = lower_i +
+x_i (upper_i - lower_i), with the paper's data-driven bounds (``xsim.trajectory.
+parameter_bounds``). pycma keeps candidates inside the box with its ``bounds`` option (its default
+``BoundTransform``: a smooth, piecewise-quadratic map of the sampled point into [0, 1], so the
+search distribution is not truncated and every ``ask()`` is feasible). The paper's bounds are
+half-open (k1, k2: sign(k) (2|k|, 20|k|], (0.8|k|, 1.2|k|]; b1: (b, b + 0.01]); pycma's box is
+closed, and the open end itself (reached only exactly at x = 0 or 1) is moved inside by
+``OPEN_END_EPS`` = 1e-9 of the width. CMA-ES starts at the box centre with step ``sigma0`` (in
+units of the box width; 0.3 by default). An ablation fixes excluded parameters at their **seed**
+values (k1 = k2 = k, a1 = a, b1 = b, dangle = 0), which may lie outside the box (the seed's k1
+and b1 do), and searches the others.
+
+**Failures.** A rollout that blows up, goes non-finite or raises gets the penalty loss of
+``xsim.evaluators.penalty_loss`` (w1 + w2 + w3 + lam = 3.0 by default, worse than any finite
+rollout); it is told to CMA-ES like any loss, counted per generation (``penalised``) and in
+the result, and never ends the run.
+
+**Checkpoints and resume.** The run folder holds ``manifest.json`` (what is optimised: problem,
+budget, bounds; written first) and, after the seed evaluation and after every generation,
+``checkpoint.json`` (history, best so far, the NumPy random state CMA-ES samples from) plus the
+strategy ``strategy-NNNN.pkl`` written with pycma's own serialisation (``es.pickle_dumps()``).
+Both are written atomically (temporary file + rename), the strategy first; ``checkpoint.json``
+names the strategy file and its SHA-256 and is the commit point, so a kill at any moment leaves
+the previous generation's pair intact: at most one generation is lost. The strategy file is a
+pickle: it is read back (``pickle.loads``) **only** from the run folder this tool wrote, only
+after the folder's manifest has been checked against the run asked for, and only when its
+SHA-256 matches the one recorded in ``checkpoint.json``; never point ``--resume`` at a folder
+from someone else.
+
+**Determinism.** CMA-ES draws from NumPy's global RandomState; the optimiser seeds its own state
+from ``seed``, swaps it in only around ``ask``/``tell`` and stores it in the checkpoint, so
+nothing else in the process (an engine, a serial rollout) perturbs the sampling. Every rollout
+uses the same pour seed (``Problem.media_seed``) and depends on theta alone, results are taken
+in candidate order, and the best is the first minimum in (generation, index) order. Hence a run
+resumed after a kill ends with the same best parameters as an uninterrupted run, and every
+executor gives the same result for the same seed (to the extent that the engine is itself
+deterministic for one scene).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import pickle
+import re
+import time
+import tomllib
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from .evaluators import AnalyticObjective, Evaluation, Evaluator, ScoopObjective, safe_call, trajectory_of
+from .io import atomic_write_bytes, atomic_write_text, write_json
+from .trajectory import THETA_NAMES, ParameterBounds, parameter_bounds
+
+__all__ = [
+    "OptimizeError",
+    "Budget",
+    "Problem",
+    "OptimizeResult",
+    "optimize",
+    "ABLATION_ROWS",
+    "ABLATION_CONTAINERS",
+    "ablate",
+    "transfer",
+    "paper_reference",
+    "OPEN_END_EPS",
+    "RUN_FORMAT",
+]
+
+OPEN_END_EPS = 1e-9
+RUN_FORMAT = "xsim-optimize-run/1"
+REFERENCE_FILE = Path(__file__).resolve().parents[1] / "validation" / "reference" / "scooping_paper.toml"
+OBJECTIVES = ("scoop", "analytic")
+
+
+class OptimizeError(ValueError):
+    """Bad optimiser input or an unusable run folder (one line for the user)."""
+
+
+@dataclass(frozen=True)
+class Budget:
+    """CMA-ES settings: population size, generations, initial step (unit-box widths), seed."""
+
+    popsize: int = 10
+    generations: int = 30
+    sigma0: float = 0.3
+    seed: int = 0
+
+    def check(self) -> None:
+        if not isinstance(self.popsize, int) or self.popsize < 2:
+            raise OptimizeError(f"popsize {self.popsize}: need an integer >= 2 (CMA-ES recombines at least 2)")
+        if not isinstance(self.generations, int) or self.generations < 1:
+            raise OptimizeError(f"generations {self.generations}: need an integer >= 1")
+        if not (math.isfinite(self.sigma0) and 0 < self.sigma0 <= 1):
+            raise OptimizeError(f"sigma0 {self.sigma0}: allowed 0 < sigma0 <= 1 (unit-box widths)")
+        if not isinstance(self.seed, int) or self.seed < 0:
+            raise OptimizeError(f"seed {self.seed}: need an integer >= 0")
+
+
+@dataclass(frozen=True)
+class Problem:
+    """What is optimised: the scene (backend, container, media, pour seed), the trajectory's
+    discretisation, parameters held at their seed values, bound overrides, and the objective
+    ("scoop": the rollout; "analytic": ``AnalyticObjective``, the cheap stand-in)."""
+
+    backend: str
+    container: str
+    media: str
+    media_seed: int = 0
+    direction: str = "N"
+    n_waypoints: int = 21
+    fixed: tuple[str, ...] = ()
+    bounds_override: tuple = ()  # ((name, lower, upper), ...) replacing the paper's bounds
+    objective: str = "scoop"
+    analytic_delay_s: float = 0.0
+
+    def __post_init__(self):
+        for name in self.fixed:
+            if name not in THETA_NAMES:
+                raise OptimizeError(f"fixed parameter {name!r}: allowed {', '.join(THETA_NAMES)}")
+        if len(set(self.fixed)) > len(THETA_NAMES) - 2:
+            raise OptimizeError("at most 3 of the 5 parameters may be fixed (CMA-ES needs 2 free)")
+        if self.objective not in OBJECTIVES:
+            raise OptimizeError(f"objective {self.objective!r}: allowed {', '.join(OBJECTIVES)}")
+        for entry in self.bounds_override:
+            name, lo, hi = entry
+            if name not in THETA_NAMES:
+                raise OptimizeError(f"bound {name}: unknown parameter; allowed {', '.join(THETA_NAMES)}")
+            if not (math.isfinite(lo) and math.isfinite(hi)):
+                raise OptimizeError(f"bound {name}={lo:g}:{hi:g}: both ends must be finite")
+            if not lo < hi:
+                raise OptimizeError(f"bound {name}={lo:g}:{hi:g}: inverted or empty (lower must be below upper)")
+
+    # the seed, the bounds, theta <-> unit box
+    def seed(self):
+        from .evaluators import _seed
+
+        return _seed(self.container, self.direction)[0]
+
+    def seed_theta(self) -> np.ndarray:
+        return self.seed().theta(0.0)
+
+    def bounds(self) -> ParameterBounds:
+        b = parameter_bounds(self.seed(), self.n_waypoints)
+        lower, upper = b.lower.copy(), b.upper.copy()
+        lo_open, hi_open = b.lower_open.copy(), b.upper_open.copy()
+        for name, lo, hi in self.bounds_override:
+            i = THETA_NAMES.index(name)
+            lower[i], upper[i], lo_open[i], hi_open[i] = lo, hi, False, False
+        bad = [n for n, lo, hi in zip(THETA_NAMES, lower, upper) if not lo < hi]
+        if bad:
+            raise OptimizeError(f"bounds of {bad[0]} are inverted or empty for {self.container}")
+        return ParameterBounds(lower, upper, lo_open, hi_open)
+
+    @property
+    def free(self) -> list[int]:
+        return [i for i, n in enumerate(THETA_NAMES) if n not in self.fixed]
+
+    def theta_of(self, x, bounds: ParameterBounds | None = None) -> np.ndarray:
+        """Full theta from a unit-box point of the free parameters (fixed ones at the seed)."""
+        b = bounds or self.bounds()
+        theta = self.seed_theta()
+        free = self.free
+        x = np.clip(np.asarray(x, float), 0.0, 1.0)
+        x = np.where(b.lower_open[free] & (x <= 0.0), OPEN_END_EPS, x)
+        x = np.where(b.upper_open[free] & (x >= 1.0), 1.0 - OPEN_END_EPS, x)
+        theta[free] = b.lower[free] + x * (b.upper[free] - b.lower[free])
+        return theta
+
+    def make_objective(self):
+        if self.objective == "analytic":
+            from .media import MEDIA
+
+            b = self.bounds()
+            n = MEDIA[self.media]["count"] if self.media in MEDIA else 10
+            return AnalyticObjective(self.backend, tuple(map(float, b.lower)), tuple(map(float, b.upper)), n,
+                                     self.analytic_delay_s)
+        return ScoopObjective(self.backend, self.container, self.media, self.media_seed, self.direction,
+                              self.n_waypoints)
+
+    def trajectory(self, theta):
+        return trajectory_of(self.container, theta, self.direction, self.n_waypoints)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["fixed"] = list(self.fixed)
+        d["bounds_override"] = [list(e) for e in self.bounds_override]
+        return d
+
+
+@dataclass
+class OptimizeResult:
+    """The best candidate, its trajectory and terms, the seed's score, and every generation."""
+
+    best_theta: dict
+    best_loss: float
+    best: dict  # Evaluation.as_dict() of the best candidate
+    best_generation: int
+    trajectory: dict  # ScoopTrajectory.to_dict() of the best
+    seed_evaluation: dict | None
+    history: list[dict]
+    evaluations: int
+    penalised: int
+    generations_done: int
+    stop: dict
+    wall_s: float  # summed over every session of the run (resumes included)
+    manifest: dict
+    run_dir: str | None = None
+    executor: dict = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+# --- the run folder ---------------------------------------------------------------------------
+def _canon(obj) -> Any:
+    return json.loads(json.dumps(obj, sort_keys=True, allow_nan=True))
+
+
+def _first_difference(a, b, path="") -> str | None:
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in sorted(set(a) | set(b)):
+            d = _first_difference(a.get(k), b.get(k), f"{path}.{k}" if path else k)
+            if d:
+                return d
+        return None
+    return None if a == b else f"{path}: that run has {a!r}, this one {b!r}"
+
+
+def manifest_of(problem: Problem, budget: Budget, evaluate_seed: bool) -> dict:
+    b = problem.bounds()
+    return _canon({"format": RUN_FORMAT, "problem": problem.to_dict(), "budget": asdict(budget),
+                   "bounds": b.to_dict(), "evaluate_seed": evaluate_seed, "open_end_eps": OPEN_END_EPS})
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as err:
+        raise OptimizeError(f"{path}: unreadable ({type(err).__name__}); the run folder is damaged") from None
+
+
+def _rng_to_json(state) -> list:
+    name, keys, pos, has_gauss, cached = state
+    return [name, [int(k) for k in keys], int(pos), int(has_gauss), float(cached)]
+
+
+def _rng_from_json(data) -> tuple:
+    name, keys, pos, has_gauss, cached = data
+    return (name, np.asarray(keys, dtype=np.uint32), int(pos), int(has_gauss), float(cached))
+
+
+class _Run:
+    """The mutable state of one optimisation: the strategy, its random state, history, best."""
+
+    def __init__(self, problem: Problem, budget: Budget, manifest: dict, out: Path | None):
+        self.problem, self.budget, self.manifest, self.out = problem, budget, manifest, out
+        self.history: list[dict] = []
+        self.seed_evaluation: dict | None = None
+        self.best: dict | None = None
+        self.best_generation = -1
+        self.wall_before = 0.0
+        self.es = None
+        self.rng_state = None
+
+    def new_strategy(self) -> None:
+        import cma
+
+        d = len(self.problem.free)
+        self.rng_state = np.random.RandomState(self.budget.seed).get_state()
+        opts = {
+            "bounds": [0.0, 1.0],
+            "popsize": self.budget.popsize,
+            "seed": float("nan"),  # NaN: pycma leaves the RandomState alone; we seed and swap it in
+            "maxiter": self.budget.generations,
+            "tolflatfitness": self.budget.generations + 1,  # integer counts give flat generations
+            "verbose": -9,
+            "verb_log": 0,
+            "verb_disp": 0,
+        }
+        with self.random():
+            self.es = cma.CMAEvolutionStrategy(np.full(d, 0.5), self.budget.sigma0, opts)
+
+    @contextmanager
+    def random(self):
+        outer = np.random.get_state()
+        np.random.set_state(self.rng_state)
+        try:
+            yield
+        finally:
+            self.rng_state = np.random.get_state()
+            np.random.set_state(outer)
+
+    def consider(self, ev: dict, generation: int) -> None:
+        if self.best is None or ev["loss"] < self.best["loss"]:
+            self.best, self.best_generation = ev, generation
+
+    # checkpoint / resume
+    def save(self, wall_s: float) -> None:
+        if self.out is None:
+            return
+        g = len(self.history)
+        blob = self.es.pickle_dumps()
+        name = f"strategy-{g:04d}.pkl"
+        atomic_write_bytes(self.out / name, blob)
+        write_json(self.out / "checkpoint.json", {
+            "format": RUN_FORMAT, "generation": g, "strategy_file": name,
+            "strategy_sha256": hashlib.sha256(blob).hexdigest(), "rng_state": _rng_to_json(self.rng_state),
+            "seed_evaluation": self.seed_evaluation, "best": self.best, "best_generation": self.best_generation,
+            "history": self.history, "wall_s": wall_s,
+        })
+        for old in self.out.glob("strategy-*.pkl"):
+            if old.name != name:
+                old.unlink(missing_ok=True)
+
+    def load(self) -> bool:
+        """Read the checkpoint back (manifest already checked); False when there is none."""
+        path = self.out / "checkpoint.json"
+        if not path.exists():
+            return False
+        ck = _read_json(path)
+        name = str(ck.get("strategy_file", ""))
+        if not re.fullmatch(r"strategy-\d{4}\.pkl", name):
+            raise OptimizeError(f"{path}: names no strategy file of this tool ({name!r})")
+        blob = (self.out / name).read_bytes()
+        if hashlib.sha256(blob).hexdigest() != ck.get("strategy_sha256"):
+            raise OptimizeError(f"{self.out / name}: SHA-256 differs from the one in checkpoint.json; not loading it")
+        self.es = pickle.loads(blob)  # trusted: written by this tool into this checked run folder
+        self.rng_state = _rng_from_json(ck["rng_state"])
+        self.history = ck["history"]
+        self.seed_evaluation = ck["seed_evaluation"]
+        self.best, self.best_generation = ck["best"], ck["best_generation"]
+        self.wall_before = float(ck.get("wall_s", 0.0))
+        return True
+
+
+def _prepare_folder(out: Path, manifest: dict, resume: bool) -> bool:
+    """Check or write the manifest; True when an earlier checkpoint is to be resumed."""
+    mpath = out / "manifest.json"
+    if resume:
+        if not mpath.exists():
+            if out.exists() and any(out.iterdir()):
+                raise OptimizeError(f"--resume {out}: no manifest.json there; not a run folder of xsim optimize")
+            write_json(mpath, manifest)  # killed before it wrote anything: start afresh
+            return False
+        theirs = _read_json(mpath)
+        diff = _first_difference(_canon(theirs), manifest)
+        if diff:
+            raise OptimizeError(f"--resume {out}: the folder holds another run ({diff})")
+        return (out / "checkpoint.json").exists()
+    if (out / "checkpoint.json").exists() or mpath.exists():
+        raise OptimizeError(f"--out {out} already holds a run; pass --resume to continue it or choose another --out")
+    write_json(mpath, manifest)
+    return False
+
+
+# --- the optimiser ----------------------------------------------------------------------------
+def optimize(
+    problem: Problem,
+    budget: Budget = Budget(),
+    evaluator: Evaluator | None = None,
+    out: str | Path | None = None,
+    resume: bool = False,
+    evaluate_seed: bool = True,
+    objective=None,
+    progress: Callable[[dict], None] | None = None,
+) -> OptimizeResult:
+    """CMA-ES (ask/tell) over the free parameters of ``problem``; see the module doc.
+
+    ``objective`` overrides ``problem.make_objective()`` (any picklable theta -> Evaluation).
+    ``progress`` is called with each finished generation's record.
+    """
+    from .evaluators import SerialEvaluator
+
+    budget.check()
+    evaluator = evaluator or SerialEvaluator()
+    objective = objective or problem.make_objective()
+    bounds = problem.bounds()
+    manifest = manifest_of(problem, budget, evaluate_seed)
+    out = Path(out) if out is not None else None
+    run = _Run(problem, budget, manifest, out)
+    resumed = _prepare_folder(out, manifest, resume) if out is not None else False
+    if not (resumed and run.load()):
+        run.new_strategy()
+    session_start = time.perf_counter()
+
+    def wall() -> float:
+        return run.wall_before + time.perf_counter() - session_start
+
+    if evaluate_seed and run.seed_evaluation is None:
+        run.seed_evaluation = evaluator.evaluate(objective, [problem.seed_theta()])[0].as_dict()
+        run.save(wall())
+    while len(run.history) < budget.generations and not run.es.stop():
+        g = len(run.history) + 1
+        t0 = time.perf_counter()
+        with run.random():
+            X = run.es.ask()
+        thetas = [problem.theta_of(x, bounds) for x in X]
+        evals = [e.as_dict() for e in evaluator.evaluate(objective, thetas)]
+        losses = [e["loss"] for e in evals]
+        with run.random():
+            run.es.tell(X, losses)
+        for e in evals:
+            run.consider(e, g)
+        i_best = int(np.argmin(losses))
+        record = {
+            "generation": g,
+            "x": [list(map(float, x)) for x in X],
+            "evaluations": evals,
+            "best_loss": float(losses[i_best]),
+            "median_loss": float(np.median(losses)),
+            "best_theta": evals[i_best]["theta"],
+            "best_so_far_loss": float(run.best["loss"]),
+            "sigma": float(run.es.sigma),
+            "penalised": int(sum(e["penalised"] for e in evals)),
+            "wall_s": time.perf_counter() - t0,
+        }
+        run.history.append(record)
+        run.save(wall())
+        if progress:
+            progress(record)
+    if run.best is None:  # zero generations run (stopped at once): the seed stands in
+        run.best, run.best_generation = run.seed_evaluation, 0
+    best_theta = np.asarray(run.best["theta"], float)
+    stop = {k: (v if isinstance(v, (int, float, str)) else str(v)) for k, v in dict(run.es.stop()).items()}
+    if len(run.history) >= budget.generations:
+        stop.setdefault("generations", budget.generations)
+    result = OptimizeResult(
+        best_theta=dict(zip(THETA_NAMES, map(float, best_theta))),
+        best_loss=float(run.best["loss"]),
+        best=run.best,
+        best_generation=run.best_generation,
+        trajectory=problem.trajectory(best_theta).to_dict(),
+        seed_evaluation=run.seed_evaluation,
+        history=run.history,
+        evaluations=sum(len(h["evaluations"]) for h in run.history) + (1 if run.seed_evaluation else 0),
+        penalised=sum(h["penalised"] for h in run.history) + int(bool(run.seed_evaluation and
+                                                                        run.seed_evaluation["penalised"])),
+        generations_done=len(run.history),
+        stop=stop,
+        wall_s=wall(),
+        manifest=manifest,
+        run_dir=str(out) if out is not None else None,
+        executor=evaluator.describe(),
+    )
+    if out is not None:
+        write_result_files(result, out)
+    return result
+
+
+# --- what a run folder shows ------------------------------------------------------------------
+def result_markdown(r: OptimizeResult) -> str:
+    p = r.manifest["problem"]
+    b = r.best
+    lines = [f"# xsim optimize: {p['container']}, {p['media']}, {p['backend']}", "",
+             f"popsize {r.manifest['budget']['popsize']}, generations {r.generations_done}/"
+             f"{r.manifest['budget']['generations']}, seed {r.manifest['budget']['seed']}, "
+             f"evaluations {r.evaluations} ({r.penalised} penalised), wall {r.wall_s:.1f} s", "",
+             "| | " + " | ".join(THETA_NAMES) + " | scooped | overflow | collision | unreached | loss |",
+             "|---" * (len(THETA_NAMES) + 6) + "|"]
+
+    def row(label, ev):
+        th = " | ".join(f"{v:.6g}" for v in ev["theta"])
+        return (f"| {label} | {th} | {ev['scooped']}/{ev['n_particles']} | {ev['overflow']} | {ev['collision']} | "
+                f"{ev['unreached']} | {ev['loss']:+.4f} |")
+
+    if r.seed_evaluation:
+        lines.append(row("seed", r.seed_evaluation))
+    lines.append(row(f"best (generation {r.best_generation})", b))
+    return "\n".join(lines) + "\n"
+
+
+def convergence_plot(history: list[dict], path: Path, seed_loss: float | None = None, title: str = "") -> Path:
+    """Best-so-far and per-generation best/median loss against generation (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    g = [h["generation"] for h in history]
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=110)
+    ax.plot(g, [h["best_so_far_loss"] for h in history], "-", lw=2, label="best so far")
+    ax.plot(g, [h["best_loss"] for h in history], ".", label="generation best")
+    ax.plot(g, [h["median_loss"] for h in history], "x", ms=4, label="generation median")
+    pen = [(h["generation"], h["penalised"]) for h in history if h["penalised"]]
+    if pen:
+        ax.plot([p[0] for p in pen], [h["best_so_far_loss"] for h in history if h["penalised"]], "rv",
+                label="generation with penalised rollouts")
+    if seed_loss is not None:
+        ax.axhline(seed_loss, color="grey", ls="--", label="seed trajectory")
+    ax.set_xlabel("generation")
+    ax.set_ylabel("loss (lower is better)")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    buf = __import__("io").BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    return atomic_write_bytes(path, buf.getvalue())
+
+
+def write_result_files(r: OptimizeResult, out: Path) -> None:
+    doc = r.as_dict()
+    write_json(out / "result.json", doc)
+    atomic_write_text(out / "result.md", result_markdown(r))
+    if r.history:
+        p = r.manifest["problem"]
+        seed_loss = r.seed_evaluation["loss"] if r.seed_evaluation else None
+        convergence_plot(r.history, out / "convergence.png", seed_loss,
+                         f"{p['container']} {p['media']} {p['backend']} (fixed: {', '.join(p['fixed']) or 'none'})")
+
+
+# --- the paper's numbers ----------------------------------------------------------------------
+def paper_reference(path: Path = REFERENCE_FILE) -> dict:
+    """The paper's Table I and Table II as stored in ``validation/reference/scooping_paper.toml``."""
+    with open(path, "rb") as fh:
+        return tomllib.load(fh)
+
+
+# --- ablation (Table I) -----------------------------------------------------------------------
+ABLATION_ROWS = ("Initialization", "No k1", "No k2", "No a1", "No b1", "No dangle", "Full")
+ABLATION_FIXED = {"No k1": ("k1",), "No k2": ("k2",), "No a1": ("a1",), "No b1": ("b1",),
+                  "No dangle": ("dangle_deg",), "Full": ()}
+ABLATION_CONTAINERS = {"big": "bowl-big", "medium": "bowl-medium", "small": "bowl-small"}
+
+
+def _slug(text: str) -> str:
+    return re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-")
+
+
+def ablate(
+    backend: str,
+    media: str = "10-balls",
+    budget: Budget = Budget(),
+    evaluator: Evaluator | None = None,
+    out: str | Path | None = None,
+    resume: bool = False,
+    containers: dict[str, str] = ABLATION_CONTAINERS,
+    objective: str = "scoop",
+    media_seed: int = 0,
+    progress: Callable[[str, dict], None] | None = None,
+) -> dict:
+    """The paper's Table I: per container, the seed (Initialization) and one optimisation per
+    row with the excluded parameter held at its seed value ("Full": none held).
+
+    Returns {"rows", "columns", "cells": {row: {column: {scooped, n_particles, loss, ...}}},
+    "paper": Table I, ...}; each optimisation keeps its own resumable run folder under ``out``.
+    """
+    paper = paper_reference()["table1_simulation"]
+    out = Path(out) if out is not None else None
+    cells: dict[str, dict[str, dict]] = {row: {} for row in ABLATION_ROWS}
+    start = time.perf_counter()
+    for column, container in containers.items():
+        for row in ABLATION_ROWS[1:]:
+            problem = Problem(backend, container, media, media_seed, fixed=ABLATION_FIXED[row], objective=objective)
+            folder = out / container / _slug(row) if out is not None else None
+            r = optimize(problem, budget, evaluator, folder, resume, evaluate_seed=(row == "Full"),
+                         progress=(lambda rec, _l=f"{column} {row}": progress(_l, rec)) if progress else None)
+            cells[row][column] = _cell(r.best, r)
+            if row == "Full":
+                cells["Initialization"][column] = _cell(r.seed_evaluation, None)
+    doc = {
+        "backend": backend, "media": media, "budget": asdict(budget), "objective": objective,
+        "rows": list(ABLATION_ROWS), "columns": list(containers), "containers": dict(containers),
+        "cells": cells, "paper": {row: dict(zip(paper["columns"], paper[row])) for row in ABLATION_ROWS},
+        "paper_source": paper["source"], "excluded_parameter": "held at its seed value (k1 = k2 = k, a1 = a, "
+                                                                "b1 = b, dangle = 0)",
+        "wall_s": time.perf_counter() - start,
+    }
+    if out is not None:
+        write_json(out / "ablation.json", doc)
+        atomic_write_text(out / "ablation.md", ablation_markdown(doc))
+    return doc
+
+
+def _cell(ev: dict, r: OptimizeResult | None) -> dict:
+    cell = {k: ev[k] for k in ("scooped", "n_particles", "overflow", "collision", "unreached", "loss", "penalised",
+                               "theta")}
+    if r is not None:
+        cell.update(evaluations=r.evaluations, wall_s=r.wall_s, run_dir=r.run_dir)
+    return cell
+
+
+def ablation_markdown(doc: dict) -> str:
+    cols = doc["columns"]
+    head = f"# Ablation (paper Table I layout): {doc['media']} on {doc['backend']}"
+    lines = [head, "", f"Balls scooped by the best trajectory: xsim (paper). Budget: popsize "
+                       f"{doc['budget']['popsize']}, generations {doc['budget']['generations']}, seed "
+                       f"{doc['budget']['seed']}; objective {doc['objective']}. An excluded parameter is "
+                       f"{doc['excluded_parameter']}. Paper: {doc['paper_source']}.", "",
+             "| | " + " | ".join(f"{c} ({doc['containers'][c]})" for c in cols) + " |", "|---" * (len(cols) + 1) + "|"]
+    for row in doc["rows"]:
+        vals = []
+        for c in cols:
+            cell = doc["cells"][row].get(c)
+            ours = "-" if cell is None else f"{cell['scooped']}/{cell['n_particles']}"
+            vals.append(f"{ours} ({doc['paper'][row].get(c, '-')})")
+        lines.append(f"| {row} | " + " | ".join(vals) + " |")
+    return "\n".join(lines) + "\n"
+
+
+# --- transfer matrix --------------------------------------------------------------------------
+def transfer(
+    backends: list[str],
+    container: str = "bowl-medium",
+    media: str = "10-balls",
+    budget: Budget = Budget(),
+    evaluator: Evaluator | None = None,
+    out: str | Path | None = None,
+    resume: bool = False,
+    objective: str = "scoop",
+    media_seed: int = 0,
+    progress: Callable[[str, dict], None] | None = None,
+) -> dict:
+    """Optimise on each backend, then evaluate every optimum on every backend.
+
+    ``matrix[i][j]``: particles scooped when the optimum found on ``backends[i]`` runs on
+    ``backends[j]`` (the diagonal re-runs each optimum on its own engine). The paper's
+    real-robot row (Table II, a MuJoCo-optimised trajectory) is reported beside it.
+    """
+    from .evaluators import SerialEvaluator
+
+    if not backends:
+        raise OptimizeError("transfer needs at least one backend")
+    evaluator = evaluator or SerialEvaluator()
+    out = Path(out) if out is not None else None
+    start = time.perf_counter()
+    optima, runs = {}, {}
+    for b in backends:
+        problem = Problem(b, container, media, media_seed, objective=objective)
+        r = optimize(problem, budget, evaluator, out / f"optimise-{b}" if out is not None else None, resume,
+                     evaluate_seed=False, progress=(lambda rec, _b=b: progress(f"optimise on {_b}", rec))
+                     if progress else None)
+        optima[b], runs[b] = r.best["theta"], r
+    cells: dict[str, dict[str, dict]] = {b: {} for b in backends}
+    cache = out / "cross-evaluations.json" if out is not None else None
+    done = _read_json(cache) if (cache is not None and resume and cache.exists()) else {}
+    for target in backends:
+        objective_j = Problem(target, container, media, media_seed, objective=objective).make_objective()
+        todo = [src for src in backends if f"{src}->{target}" not in done]
+        if todo:
+            evs = evaluator.evaluate(objective_j, [optima[src] for src in todo])
+            for src, ev in zip(todo, evs):
+                done[f"{src}->{target}"] = ev.as_dict()
+            if cache is not None:
+                write_json(cache, done)
+        for src in backends:
+            ev = done[f"{src}->{target}"]
+            cells[src][target] = {k: ev[k] for k in ("scooped", "n_particles", "loss", "penalised", "failure")}
+    real = _real_robot_row(media)
+    doc = {
+        "container": container, "media": media, "budget": asdict(budget), "objective": objective,
+        "backends": list(backends), "optima": optima,
+        "matrix": [[cells[s][t]["scooped"] for t in backends] for s in backends],
+        "cells": cells, "real_robot": real,
+        "optimised_on": {b: {"best_loss": runs[b].best_loss, "evaluations": runs[b].evaluations,
+                             "wall_s": runs[b].wall_s, "run_dir": runs[b].run_dir} for b in backends},
+        "wall_s": time.perf_counter() - start,
+    }
+    if out is not None:
+        write_json(out / "transfer.json", doc)
+        atomic_write_text(out / "transfer.md", transfer_markdown(doc))
+    return doc
+
+
+def _real_robot_row(media: str) -> dict:
+    t2 = paper_reference()["table2_real_robot"]
+    key = {"10-balls": ("balls_10_mean", "balls", 10), "20-balls": ("balls_20_mean", "balls", 20),
+           "rice": ("rice_50g_mean_g", "g of 50 g", 50.0)}.get(media)
+    if key is None:
+        return {"value": None, "note": f"the paper has no real-robot figure for {media}"}
+    return {"value": t2[key[0]], "unit": key[1], "of": key[2], "optimised_on": "mujoco (the paper's own model)",
+            "source": t2["source"]}
+
+
+def transfer_markdown(doc: dict) -> str:
+    bs = doc["backends"]
+    n = next(iter(doc["cells"][bs[0]].values()))["n_particles"]
+    lines = [f"# Transfer: {doc['container']}, {doc['media']}", "",
+             f"Particles scooped (of {n}) by the optimum found on the row's backend, run on the column's. Budget: "
+             f"popsize {doc['budget']['popsize']}, generations {doc['budget']['generations']}, seed "
+             f"{doc['budget']['seed']}; objective {doc['objective']}.", "",
+             "| optimised on \\ run on | " + " | ".join(bs) + " | real robot (paper) |",
+             "|---" * (len(bs) + 2) + "|"]
+    real = doc["real_robot"]
+    for s, row in zip(bs, doc["matrix"]):
+        cells = [f"{v}" + (" (penalised)" if doc["cells"][s][t]["penalised"] else "") for v, t in zip(row, bs)]
+        lines.append(f"| {s} | " + " | ".join(cells) + " | - |")
+    if real.get("value") is not None:
+        lines.append("| paper: MuJoCo (theirs) | " + " | ".join("-" for _ in bs) +
+                     f" | {real['value']:g} {real['unit']} (mean of 10 trials) |")
+        lines += ["", f"Real robot: {real['source']}."]
+    else:
+        lines += ["", real["note"]]
+    return "\n".join(lines) + "\n"
