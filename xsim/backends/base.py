@@ -262,7 +262,8 @@ def container_start_positions(scene: Scene) -> np.ndarray:
     out: list[np.ndarray] = []
     z = c.base_thickness + r + 1e-3
     while len(out) < b.count:
-        s = float(np.clip(c.level_frac(z), 0.0, 1.0))
+        # walls flare outwards: the narrowest section a ball spans is at its bottom
+        s = float(np.clip(c.level_frac(z - r), 0.0, 1.0))
         ring = c.inner_ring(s, n=256)[:, :2]
         centre = ring.mean(axis=0)
         # the largest disc about the ring's centre that stays inside the wall

@@ -207,7 +207,8 @@ class MujocoSimulation(Simulation):
         static_affinity = 1 | 16 | (2 if e.particles else 0)
         if e.table:
             world.add_geom(name="table", type=mj.mjtGeom.mjGEOM_PLANE, size=[1, 1, 0.01],
-                           contype=4, conaffinity=static_affinity, condim=condim)
+                           contype=4, conaffinity=static_affinity, condim=condim,
+                           solref=list(s["contact_solref"]))
         container = self.scene.container_model()
         if container is not None:
             # Mesh geoms collide as their convex hull: the concave container is built from
@@ -216,7 +217,8 @@ class MujocoSimulation(Simulation):
                 spec.add_mesh(name=f"container{k}", uservert=np.asarray(piece.vertices, float).ravel().tolist(),
                               userface=np.asarray(piece.faces).ravel().tolist())
                 world.add_geom(name=f"container{k}", type=mj.mjtGeom.mjGEOM_MESH, meshname=f"container{k}",
-                               contype=8, conaffinity=static_affinity, condim=condim, group=1)
+                               contype=8, conaffinity=static_affinity, condim=condim, group=1,
+                               solref=list(s["contact_solref"]))
         if e.particles:
             b = self.scene.balls
             affinity = (1 if e.particle_sheet_contact else 0) | (2 if e.particle_contact else 0) | \
