@@ -139,12 +139,13 @@ def predict(
 ):
     """Symplectic Euler prediction; kinematic particles (inverse mass 0) follow their target.
 
-    The paper's mass damping -c v is implicit (v / (1 + h c)): unconditionally stable."""
+    The paper's mass damping -c v (per particle: the sheet's air drag, 0 for balls) is implicit
+    (v / (1 + h c)): unconditionally stable."""
     i = wp.tid()
     x_prev[i] = x[i]
     if inv_mass[i] > type(h)(0.0):
         w = particle_world[i]
-        vi = (v[i] + h * gravity[w]) / (type(h)(1.0) + h * mass_damping_per_s[w])
+        vi = (v[i] + h * gravity[w]) / (type(h)(1.0) + h * mass_damping_per_s[i])
         v[i] = vi
         x[i] = x[i] + h * vi
     else:
@@ -218,18 +219,22 @@ def inertia_of(m: Any, r: Any):
 @wp.func
 def pair_without_spin(xi: Any, xj: Any, xi1: Any, xj1: Any, vi: Any, vj: Any, mi: Any, mj: Any, h: Any):
     """The updated pair (xi1, xj1) turned rigidly about its centre of mass so that the update
-    xi -> xi1, xj -> xj1 adds no angular momentum sum m (x1 - x) x v (see ``solve_bending``)."""
+    xi -> xi1, xj -> xj1 adds no angular momentum sum m (x1 - x) x v (see ``solve_bending``).
+
+    A pair's inertia about its centre is mu r^2 across the line (mu the reduced mass) and 0
+    along it, where the error has no component: the turn is closed-form, no 3x3 inverse."""
+    zero = type(h)(0.0)
+    if mi == zero or mj == zero:
+        return xi1, xj1
     spin = mi * wp.cross(xi1 - xi, vi) + mj * wp.cross(xj1 - xj, vj)
-    msum = mi + mj
-    if mi == type(h)(0.0) or mj == type(h)(0.0):
+    r = xj1 - xi1
+    r2 = wp.dot(r, r)
+    if r2 <= zero:
         return xi1, xj1
-    centre = (mi * xi1 + mj * xj1) / msum
-    inertia = inertia_of(mi, xi1 - centre) + inertia_of(mj, xj1 - centre)
-    tr = wp.trace(inertia)
-    if tr <= type(h)(0.0):
-        return xi1, xj1
-    inertia = inertia + (type(h)(1.0e-6) * tr) * wp.identity(n=3, dtype=type(h))
-    theta = -h * (wp.inverse(inertia) * spin)
+    mu = mi * mj / (mi + mj)
+    across = spin - (wp.dot(spin, r) / r2) * r
+    theta = -h * across / (mu * r2)
+    centre = (mi * xi1 + mj * xj1) / (mi + mj)
     return xi1 + wp.cross(theta, xi1 - centre), xj1 + wp.cross(theta, xj1 - centre)
 
 
@@ -287,7 +292,8 @@ def solve_bending(
         inertia = (inertia_of(m0, p1 - centre) + inertia_of(m1, q1 - centre) + inertia_of(m2, a1 - centre)
                    + inertia_of(m3, b1 - centre))
         tr = wp.trace(inertia)
-        inertia = inertia + (type(h)(1.0e-6) * tr) * wp.identity(n=3, dtype=type(h))
+        # Regularised: a hinge with two free vertices has no inertia along their line.
+        inertia = inertia + (type(h)(1.0e-3) * tr) * wp.identity(n=3, dtype=type(h))
         theta = type(spin)()
         if tr > type(h)(0.0):
             theta = -h * (wp.inverse(inertia) * spin)

@@ -63,7 +63,11 @@ class Engine:
         self.inv_mass = _vec(self.inv_mass_host, R, d)
         self.particle_world = _vec(m.particle_world, int, d)
         self.gravity = _vec(m.gravity.astype(f), V, d)
-        self.mass_damping = _vec(m.mass_damping_per_s.astype(f), R, d)
+        # The paper's c is the sheet's (air drag on a 1.4 g plate); balls get none.
+        damping_of = m.mass_damping_per_s[m.particle_world].copy()
+        for w in range(m.n_worlds):
+            damping_of[m.ball_slice(w)] = 0.0
+        self.mass_damping = _vec(damping_of.astype(f), R, d)
         self.contact_radius = _vec(m.contact_radius.astype(f), R, d)
         self.particle_friction = _vec(m.particle_friction.astype(f), R, d)
 
