@@ -190,3 +190,4 @@ if __name__ == "__main__":
     main()
 from .cli_study import register as _register_study; _register_study(app)
 from .cli_scoop import register as _register_scoop; _register_scoop(app)
+from .cli_optimize import register as _register_optimize; _register_optimize(app)

@@ -27,7 +27,7 @@ the result, and never ends the run.
 
 **Checkpoints and resume.** The run folder holds ``manifest.json`` (what is optimised: problem,
 budget, bounds; written first) and, after the seed evaluation and after every generation,
-``checkpoint.json`` (history, best so far, the NumPy random state CMA-ES samples from) plus the
+``checkpoint.json`` (history, best so far, the seed trajectory's score) plus the
 strategy ``strategy-NNNN.pkl`` written with pycma's own serialisation (``es.pickle_dumps()``).
 Both are written atomically (temporary file + rename), the strategy first; ``checkpoint.json``
 names the strategy file and its SHA-256 and is the commit point, so a kill at any moment leaves
@@ -37,9 +37,12 @@ after the folder's manifest has been checked against the run asked for, and only
 SHA-256 matches the one recorded in ``checkpoint.json``; never point ``--resume`` at a folder
 from someone else.
 
-**Determinism.** CMA-ES draws from NumPy's global RandomState; the optimiser seeds its own state
-from ``seed``, swaps it in only around ``ask``/``tell`` and stores it in the checkpoint, so
-nothing else in the process (an engine, a serial rollout) perturbs the sampling. Every rollout
+**Determinism.** CMA-ES draws its samples from a private ``numpy.random.RandomState(seed)``
+(pycma's ``randn`` option; pycma's own ``seed`` option is unused), which travels inside the
+pickled strategy, so nothing else in the process (an engine, a serial rollout) perturbs the
+sampling and a resumed strategy continues the very same stream. (Handing pycma the global
+``np.random.randn`` instead would not survive a resume: pickling a bound method of the global
+RandomState pickles a *copy* of it, frozen at whatever state the process was in.) Every rollout
 uses the same pour seed (``Problem.media_seed``) and depends on theta alone, results are taken
 in candidate order, and the best is the first minimum in (generation, index) order. Hence a run
 resumed after a kill ends with the same best parameters as an uninterrupted run, and every
@@ -56,14 +59,13 @@ import pickle
 import re
 import time
 import tomllib
-from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
-from .evaluators import AnalyticObjective, Evaluation, Evaluator, ScoopObjective, safe_call, trajectory_of
+from .evaluators import AnalyticObjective, Evaluator, ScoopObjective, trajectory_of
 from .io import atomic_write_bytes, atomic_write_text, write_json
 from .trajectory import THETA_NAMES, ParameterBounds, parameter_bounds
 
@@ -234,7 +236,8 @@ def _canon(obj) -> Any:
 
 def _first_difference(a, b, path="") -> str | None:
     if isinstance(a, dict) and isinstance(b, dict):
-        for k in sorted(set(a) | set(b)):
+        first = [k for k in ("problem", "budget") if k in a or k in b]
+        for k in first + sorted((set(a) | set(b)) - set(first)):
             d = _first_difference(a.get(k), b.get(k), f"{path}.{k}" if path else k)
             if d:
                 return d
@@ -255,18 +258,8 @@ def _read_json(path: Path) -> dict:
         raise OptimizeError(f"{path}: unreadable ({type(err).__name__}); the run folder is damaged") from None
 
 
-def _rng_to_json(state) -> list:
-    name, keys, pos, has_gauss, cached = state
-    return [name, [int(k) for k in keys], int(pos), int(has_gauss), float(cached)]
-
-
-def _rng_from_json(data) -> tuple:
-    name, keys, pos, has_gauss, cached = data
-    return (name, np.asarray(keys, dtype=np.uint32), int(pos), int(has_gauss), float(cached))
-
-
 class _Run:
-    """The mutable state of one optimisation: the strategy, its random state, history, best."""
+    """The mutable state of one optimisation: the strategy (with its random stream), history, best."""
 
     def __init__(self, problem: Problem, budget: Budget, manifest: dict, out: Path | None):
         self.problem, self.budget, self.manifest, self.out = problem, budget, manifest, out
@@ -276,35 +269,23 @@ class _Run:
         self.best_generation = -1
         self.wall_before = 0.0
         self.es = None
-        self.rng_state = None
 
     def new_strategy(self) -> None:
         import cma
 
         d = len(self.problem.free)
-        self.rng_state = np.random.RandomState(self.budget.seed).get_state()
         opts = {
             "bounds": [0.0, 1.0],
             "popsize": self.budget.popsize,
-            "seed": float("nan"),  # NaN: pycma leaves the RandomState alone; we seed and swap it in
+            "seed": float("nan"),  # NaN: pycma seeds nothing; it samples from randn below
+            "randn": np.random.RandomState(self.budget.seed).randn,
             "maxiter": self.budget.generations,
             "tolflatfitness": self.budget.generations + 1,  # integer counts give flat generations
             "verbose": -9,
             "verb_log": 0,
             "verb_disp": 0,
         }
-        with self.random():
-            self.es = cma.CMAEvolutionStrategy(np.full(d, 0.5), self.budget.sigma0, opts)
-
-    @contextmanager
-    def random(self):
-        outer = np.random.get_state()
-        np.random.set_state(self.rng_state)
-        try:
-            yield
-        finally:
-            self.rng_state = np.random.get_state()
-            np.random.set_state(outer)
+        self.es = cma.CMAEvolutionStrategy(np.full(d, 0.5), self.budget.sigma0, opts)
 
     def consider(self, ev: dict, generation: int) -> None:
         if self.best is None or ev["loss"] < self.best["loss"]:
@@ -320,7 +301,7 @@ class _Run:
         atomic_write_bytes(self.out / name, blob)
         write_json(self.out / "checkpoint.json", {
             "format": RUN_FORMAT, "generation": g, "strategy_file": name,
-            "strategy_sha256": hashlib.sha256(blob).hexdigest(), "rng_state": _rng_to_json(self.rng_state),
+            "strategy_sha256": hashlib.sha256(blob).hexdigest(),
             "seed_evaluation": self.seed_evaluation, "best": self.best, "best_generation": self.best_generation,
             "history": self.history, "wall_s": wall_s,
         })
@@ -341,7 +322,6 @@ class _Run:
         if hashlib.sha256(blob).hexdigest() != ck.get("strategy_sha256"):
             raise OptimizeError(f"{self.out / name}: SHA-256 differs from the one in checkpoint.json; not loading it")
         self.es = pickle.loads(blob)  # trusted: written by this tool into this checked run folder
-        self.rng_state = _rng_from_json(ck["rng_state"])
         self.history = ck["history"]
         self.seed_evaluation = ck["seed_evaluation"]
         self.best, self.best_generation = ck["best"], ck["best_generation"]
@@ -408,13 +388,11 @@ def optimize(
     while len(run.history) < budget.generations and not run.es.stop():
         g = len(run.history) + 1
         t0 = time.perf_counter()
-        with run.random():
-            X = run.es.ask()
+        X = run.es.ask()
         thetas = [problem.theta_of(x, bounds) for x in X]
         evals = [e.as_dict() for e in evaluator.evaluate(objective, thetas)]
         losses = [e["loss"] for e in evals]
-        with run.random():
-            run.es.tell(X, losses)
+        run.es.tell(X, losses)
         for e in evals:
             run.consider(e, g)
         i_best = int(np.argmin(losses))

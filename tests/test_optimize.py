@@ -1,0 +1,218 @@
+"""Claims about the CMA-ES optimiser: it stays in the paper's bounds, survives blow-ups, resumes
+after kill -9 to the same result, gives the same result on every executor, and its ablation and
+transfer commands write their tables; bad input is one line and exit code 2.
+
+The mechanism tests score candidates with ``AnalyticObjective`` (a cheap deterministic stand-in
+for the rollout, injected through the evaluator interface or the CLI's hidden ``--objective
+analytic``); one slow test runs real MuJoCo rollouts.
+"""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from xsim.evaluators import (AnalyticObjective, BatchEvaluator, Evaluation, ProcessPoolEvaluator, SerialEvaluator,
+                             penalty_loss)
+from xsim.optimize import Budget, OptimizeError, Problem, optimize
+from xsim.trajectory import THETA_NAMES
+
+PROBLEM = Problem("mujoco", "bowl-medium", "10-balls", objective="analytic")
+SMALL = Budget(popsize=6, generations=6, seed=3)
+
+
+# The console script's way in (``xsim.cli:main``); ``python -m xsim.cli`` would load xsim.cli twice.
+XSIM = [sys.executable, "-c", "from xsim.cli import main; main()"]
+
+
+def xsim(*args, **kw):
+    return subprocess.run([*XSIM, *args], capture_output=True, text=True, timeout=240, **kw)
+
+
+@pytest.fixture(scope="module")
+def serial_result():
+    return optimize(PROBLEM, SMALL, SerialEvaluator())
+
+
+def test_every_candidate_lies_inside_the_papers_bounds_with_open_ends_open(serial_result):
+    b = PROBLEM.bounds()
+    thetas = [e["theta"] for h in serial_result.history for e in h["evaluations"]]
+    assert len(thetas) == SMALL.popsize * SMALL.generations
+    assert all(b.contains(t) for t in thetas)
+    # the unit box's corners map onto the paper's ends; an open end is never reached
+    low, high = PROBLEM.theta_of(np.zeros(5)), PROBLEM.theta_of(np.ones(5))
+    assert low[0] > b.lower[0] and low[3] > b.lower[3] and low[2] == b.lower[2]  # k1, b1 open below; a1 closed
+    assert np.allclose(high, b.upper)
+
+
+def test_cma_es_beats_the_seed_and_nears_the_stand_ins_optimum():
+    r = optimize(PROBLEM, Budget(popsize=8, generations=15, seed=0), SerialEvaluator())
+    assert r.best_loss < r.seed_evaluation["loss"]
+    assert r.best_loss < -0.8  # the stand-in's optimum is -1
+    assert [h["best_so_far_loss"] for h in r.history] == sorted((h["best_so_far_loss"] for h in r.history),
+                                                                 reverse=True)
+    assert r.trajectory["theta"] == dict(zip(THETA_NAMES, r.best["theta"]))
+
+
+class _Raises:
+    """An objective whose every other candidate raises: an engine error is a result."""
+
+    penalty = 3.0
+
+    def __init__(self):
+        self.calls = 0
+
+    def __call__(self, theta):
+        self.calls += 1
+        if self.calls % 2:
+            raise RuntimeError("solver exploded")
+        return Evaluation(theta=list(theta), loss=0.0, raw_loss=0.0)
+
+
+def test_blow_ups_non_finite_losses_and_errors_are_penalised_and_counted_never_fatal():
+    b = PROBLEM.bounds()
+    blows = AnalyticObjective("mujoco", tuple(b.lower), tuple(b.upper), blowup_above=0.5)
+    r = optimize(PROBLEM, SMALL, SerialEvaluator(), objective=blows, evaluate_seed=False)
+    evs = [e for h in r.history for e in h["evaluations"]]
+    pen = [e for e in evs if e["penalised"]]
+    assert pen and r.penalised == len(pen) == sum(h["penalised"] for h in r.history)
+    assert all(e["loss"] == penalty_loss() and "blow-up" in e["failure"] for e in pen)
+    assert not r.best["penalised"]
+    r2 = optimize(PROBLEM, Budget(popsize=4, generations=2, seed=0), SerialEvaluator(), objective=_Raises(),
+                  evaluate_seed=False)
+    assert r2.penalised == 4 and all("solver exploded" in e["failure"] for h in r2.history for e in h["evaluations"]
+                                     if e["penalised"])
+
+
+def test_an_ablation_row_holds_its_parameter_at_the_seed_value():
+    p = Problem("mujoco", "bowl-medium", "10-balls", fixed=("k2", "dangle_deg"), objective="analytic")
+    r = optimize(p, Budget(popsize=4, generations=2, seed=0), SerialEvaluator(), evaluate_seed=False)
+    seed = p.seed_theta()
+    for h in r.history:
+        assert len(h["x"][0]) == 3
+        for e in h["evaluations"]:
+            assert e["theta"][1] == seed[1] and e["theta"][4] == 0.0
+
+
+def test_process_pool_and_batch_give_the_serial_result_for_the_same_seed(serial_result):
+    with ProcessPoolEvaluator(max_workers=2) as pool:
+        pooled = optimize(PROBLEM, SMALL, pool)
+    batched = optimize(PROBLEM, SMALL, BatchEvaluator())
+    assert pooled.best_theta == serial_result.best_theta == batched.best_theta
+    assert [h["x"] for h in pooled.history] == [h["x"] for h in serial_result.history]
+
+
+def test_ray_executor_and_process_pool_give_the_same_result_for_the_same_seed(serial_result):
+    pytest.importorskip("ray", reason="the optional 'ray' extra is not installed (pip install 'xsim[ray]')")
+    import ray
+
+    from xsim.evaluators import RayEvaluator
+
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        r = optimize(PROBLEM, SMALL, RayEvaluator())
+    finally:
+        ray.shutdown()
+    with ProcessPoolEvaluator(max_workers=2) as pool:
+        pooled = optimize(PROBLEM, SMALL, pool)
+    assert r.best_theta == pooled.best_theta == serial_result.best_theta
+    assert r.executor["executor"] == "ray"
+
+
+def _generation(folder: Path) -> int:
+    try:
+        return json.loads((folder / "checkpoint.json").read_text())["generation"]
+    except (OSError, ValueError, KeyError):
+        return -1
+
+
+def test_kill_9_mid_run_then_resume_ends_with_the_uninterrupted_best(tmp_path):
+    args = ["optimize", "--objective", "analytic", "--analytic-delay", "0.05", "--popsize", "5", "--generations", "8",
+            "--seed", "11", "--executor", "serial"]
+    whole, killed = tmp_path / "whole", tmp_path / "killed"
+    proc = subprocess.Popen([*XSIM, *args, "--out", str(killed)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while _generation(killed) < 2 and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.02)
+    seen = _generation(killed)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert seen >= 2 and not (killed / "result.json").exists(), "the run must be killed mid-way"
+    assert _generation(killed) >= seen  # nothing committed is lost; at most the generation in flight
+    assert xsim(*args, "--out", str(killed), "--resume").returncode == 0
+    assert xsim(*args, "--out", str(whole)).returncode == 0
+    a, b = (json.loads((d / "result.json").read_text()) for d in (killed, whole))
+    assert a["best_theta"] == b["best_theta"] and a["best_loss"] == b["best_loss"]
+    assert a["generations_done"] == b["generations_done"] == 8
+    assert [h["x"] for h in a["history"]] == [h["x"] for h in b["history"]]
+    assert (killed / "convergence.png").stat().st_size > 0 and len(list(killed.glob("strategy-*.pkl"))) == 1
+
+
+def test_resume_refuses_a_strategy_file_that_is_not_the_one_it_wrote(tmp_path):
+    optimize(PROBLEM, Budget(popsize=4, generations=2, seed=0), out=tmp_path)
+    pkl = next(tmp_path.glob("strategy-*.pkl"))
+    pkl.write_bytes(pkl.read_bytes() + b"x")
+    with pytest.raises(OptimizeError, match="SHA-256"):
+        optimize(PROBLEM, Budget(popsize=4, generations=2, seed=0), out=tmp_path, resume=True)
+
+
+def test_ablate_writes_table_i_with_the_papers_numbers_beside_ours(tmp_path):
+    r = xsim("ablate", "--objective", "analytic", "--popsize", "3", "--generations", "2", "--executor", "serial",
+             "--out", str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    doc = json.loads((tmp_path / "ablation.json").read_text())
+    assert doc["rows"] == ["Initialization", "No k1", "No k2", "No a1", "No b1", "No dangle", "Full"]
+    assert doc["columns"] == ["big", "medium", "small"]
+    assert doc["paper"]["Full"] == {"big": 10, "medium": 10, "small": 9}
+    assert all(isinstance(doc["cells"][row][c]["scooped"], int) for row in doc["rows"] for c in doc["columns"])
+    md = (tmp_path / "ablation.md").read_text()
+    assert "| No k1 |" in md and "(2)" in md  # the paper's "No k1, big" is 2
+
+
+def test_transfer_writes_a_backend_by_backend_matrix_and_the_real_robot_row(tmp_path):
+    r = xsim("transfer", "--backends", "mujoco,pybullet,warp", "--objective", "analytic", "--popsize", "4",
+             "--generations", "3", "--executor", "serial", "--out", str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    doc = json.loads((tmp_path / "transfer.json").read_text())
+    assert doc["backends"] == ["mujoco", "pybullet", "warp"]
+    m = np.array(doc["matrix"])
+    assert m.shape == (3, 3) and ((m >= 0) & (m <= 10)).all()
+    assert doc["real_robot"]["value"] == 7.9
+    assert "real robot (paper)" in (tmp_path / "transfer.md").read_text()
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--popsize", "1"], "popsize 1"),
+    (["--bound", "k1=300:20"], "inverted"),
+    (["--executor", "dask"], "--executor dask: unknown"),
+])
+def test_bad_input_is_one_line_and_exit_code_2(tmp_path, args, message):
+    r = xsim("optimize", "--objective", "analytic", "--out", str(tmp_path / "run"), *args)
+    assert r.returncode == 2 and message in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_resuming_a_folder_from_another_scene_is_one_line_and_exit_code_2(tmp_path):
+    optimize(PROBLEM, Budget(popsize=4, generations=1, seed=0), out=tmp_path)
+    r = xsim("optimize", "--objective", "analytic", "--container", "bowl-big", "--popsize", "4", "--generations",
+             "1", "--out", str(tmp_path), "--resume")
+    assert r.returncode == 2 and "problem.container" in r.stderr and "bowl-medium" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+@pytest.mark.slow
+def test_real_mujoco_rollouts_drive_a_tiny_optimisation(tmp_path):
+    """Three real rollouts (the seed and a population of 2, roll held so the rolled hand is
+    cached): counts add up and the run folder is complete."""
+    p = Problem("mujoco", "bowl-medium", "10-balls", fixed=("dangle_deg",))
+    r = optimize(p, Budget(popsize=2, generations=1, seed=0), SerialEvaluator(), out=tmp_path)
+    for e in [r.seed_evaluation, *r.history[0]["evaluations"]]:
+        assert e["scooped"] + e["overflow"] + e["remaining"] == e["n_particles"] == 10
+        assert e["wall_s"] > 0
+    assert r.evaluations == 3 and (tmp_path / "result.json").exists()

@@ -1,0 +1,270 @@
+"""``xsim optimize``, ``xsim ablate``, ``xsim transfer``: CMA-ES over the scoop trajectory.
+
+Registered on the main CLI by ``register(app)``. Every command writes a run folder (``--out``)
+that ``--resume`` continues after a kill; see ``xsim.optimize`` for bounds, penalties and
+checkpoints. Units at this edge: --bound takes theta's own units (k1, k2 in 1/m; a1, b1 in m;
+dangle_deg in degrees).
+"""
+
+from __future__ import annotations
+
+import math
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+__all__ = ["register", "optimize_cmd", "ablate_cmd", "transfer_cmd", "parse_bound"]
+
+console = Console()
+
+Executor = Annotated[str, typer.Option(help="local (process pool, all cores), serial, ray or batch")]
+Address = Annotated[Optional[str], typer.Option(help="Ray cluster address (with --executor ray); default: local")]
+Workers = Annotated[Optional[int], typer.Option(help="processes (local) or CPUs of a local Ray; default: all cores")]
+Popsize = Annotated[int, typer.Option(help="CMA-ES population size (>= 2)")]
+Generations = Annotated[int, typer.Option(help="CMA-ES generations")]
+Seed = Annotated[int, typer.Option(help="CMA-ES seed (the same seed gives the same run)")]
+Sigma0 = Annotated[float, typer.Option(help="initial step, in widths of the unit box (0-1]")]
+Resume = Annotated[bool, typer.Option("--resume", help="continue the run in --out after a kill")]
+MediaSeed = Annotated[int, typer.Option(help="seed of the particles' pour (the same for every candidate)")]
+# A cheap analytic stand-in for the rollout: for tests and for trying the tooling out.
+ObjectiveOpt = Annotated[str, typer.Option(hidden=True, help="scoop (the rollout) or analytic (a stand-in)")]
+DelayOpt = Annotated[float, typer.Option(hidden=True, help="seconds each analytic evaluation sleeps")]
+
+
+def _user_error(msg: str) -> Exception:
+    from .cli import UserError
+
+    return UserError(msg)
+
+
+def parse_bound(text: str) -> tuple[str, float, float]:
+    """("k1", lo, hi) from "k1=LO:HI" (theta's units), checked: finite and lo < hi."""
+    from .trajectory import THETA_NAMES
+
+    name, sep, rest = text.partition("=")
+    lo_s, sep2, hi_s = rest.partition(":")
+    if not sep or not sep2:
+        raise _user_error(f"--bound {text}: expected NAME=LOWER:UPPER, e.g. dangle_deg=-20:20")
+    name = name.strip()
+    if name not in THETA_NAMES:
+        raise _user_error(f"--bound {text}: unknown parameter {name!r}; allowed {', '.join(THETA_NAMES)}")
+    try:
+        lo, hi = float(lo_s), float(hi_s)
+    except ValueError:
+        raise _user_error(f"--bound {text}: LOWER and UPPER must be numbers") from None
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        raise _user_error(f"--bound {text}: LOWER and UPPER must be finite")
+    if not lo < hi:
+        raise _user_error(f"--bound {text}: inverted bounds, lower {lo:g} is not below upper {hi:g}")
+    return name, lo, hi
+
+
+def _check_common(backends: list[str], container: str | None, media: str, executor: str, objective: str) -> None:
+    from .cli_scoop import _check
+    from .evaluators import EXECUTORS
+
+    if executor not in EXECUTORS:
+        raise _user_error(f"--executor {executor}: unknown; allowed: {', '.join(EXECUTORS)}")
+    if objective not in ("scoop", "analytic"):
+        raise _user_error(f"--objective {objective}: allowed scoop, analytic")
+    for b in backends:
+        _check(b, container or "bowl-medium", media)
+
+
+@contextmanager
+def _translated():
+    """The optimiser's and evaluators' input errors as one-line user errors."""
+    from .evaluators import EvaluatorError
+    from .optimize import OptimizeError
+
+    try:
+        yield
+    except (OptimizeError, EvaluatorError) as err:
+        raise _user_error(str(err)) from None
+
+
+def _progress(total: int) -> Progress:
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
+                    TimeElapsedColumn(), console=console, transient=False)
+
+
+def _budget(popsize: int, generations: int, seed: int, sigma0: float):
+    from .optimize import Budget
+
+    b = Budget(popsize=popsize, generations=generations, sigma0=sigma0, seed=seed)
+    with _translated():
+        b.check()
+    return b
+
+
+def _default_out(kind: str, *parts) -> Path:
+    return Path("runs") / "-".join([kind, *map(str, parts)])
+
+
+def optimize_cmd(
+    backend: Annotated[str, typer.Option(help="backend name")] = "mujoco",
+    container: Annotated[str, typer.Option(help="container name (xsim containers)")] = "bowl-medium",
+    media: Annotated[str, typer.Option(help="10-balls, 20-balls or rice")] = "10-balls",
+    popsize: Popsize = 10,
+    generations: Generations = 30,
+    seed: Seed = 0,
+    sigma0: Sigma0 = 0.3,
+    executor: Executor = "local",
+    address: Address = None,
+    workers: Workers = None,
+    out: Annotated[Optional[Path], typer.Option(help="run folder; default runs/optimize-B-C-M-seedN")] = None,
+    resume: Resume = False,
+    bound: Annotated[Optional[list[str]], typer.Option(help="NAME=LOWER:UPPER replacing a paper bound (repeatable)")] = None,
+    fix: Annotated[Optional[list[str]], typer.Option(help="hold a parameter at its seed value (repeatable)")] = None,
+    media_seed: MediaSeed = 0,
+    objective: ObjectiveOpt = "scoop",
+    analytic_delay: DelayOpt = 0.0,
+) -> None:
+    """CMA-ES over (k1, k2, a1, b1, dangle) in the paper's bounds; checkpointed, resumable."""
+    from .evaluators import make_evaluator
+    from .optimize import Problem, optimize
+
+    _check_common([backend], container, media, executor, objective)
+    budget = _budget(popsize, generations, seed, sigma0)
+    bounds = tuple(parse_bound(b) for b in bound or [])
+    out = out or _default_out("optimize", backend, container, media, f"seed{seed}")
+    with _translated():
+        problem = Problem(backend, container, media, media_seed, fixed=tuple(fix or ()), bounds_override=bounds,
+                          objective=objective, analytic_delay_s=analytic_delay)
+        problem.bounds()
+        with make_evaluator(executor, address, workers) as ev, _progress(generations) as bar:
+            task = bar.add_task(f"{container} {media} {backend}", total=generations, info="")
+
+            def step(rec):
+                bar.update(task, completed=rec["generation"],
+                           info=f"best {rec['best_so_far_loss']:+.3f}, penalised {rec['penalised']}")
+
+            r = optimize(problem, budget, ev, out, resume, evaluate_seed=True, progress=step)
+            bar.update(task, completed=r.generations_done, info=f"best {r.best_loss:+.3f}")
+    t = Table(title=f"{container}, {media}, {backend}: {r.evaluations} rollouts ({r.penalised} penalised), "
+                    f"wall {r.wall_s:.1f} s")
+    for col in ("", "k1 1/m", "k2 1/m", "a1 mm", "b1 mm", "dangle deg", "roll", "scooped", "overflow", "collision",
+                "unreached", "loss"):
+        t.add_column(col, justify="right")
+    for label, e in (("seed", r.seed_evaluation), (f"best (gen {r.best_generation})", r.best)):
+        if e is None:
+            continue
+        k1, k2, a1, b1, da = e["theta"]
+        t.add_row(label, f"{k1:.2f}", f"{k2:.2f}", f"{1e3 * a1:.2f}", f"{1e3 * b1:.2f}", f"{da:+.1f}",
+                  "-" if e.get("roll_bucket_deg") is None else f"{e['roll_bucket_deg']:g}",
+                  f"{e['scooped']}/{e['n_particles']}", str(e["overflow"]), str(e["collision"]), str(e["unreached"]),
+                  f"{e['loss']:+.3f}" + (" (penalised)" if e["penalised"] else ""))
+    console.print(t)
+    console.print(f"wrote {out}/result.json, result.md, convergence.png (checkpoint: {out}/checkpoint.json)")
+
+
+def ablate_cmd(
+    backend: Annotated[str, typer.Option(help="backend name")] = "mujoco",
+    media: Annotated[str, typer.Option(help="10-balls, 20-balls or rice")] = "10-balls",
+    popsize: Popsize = 10,
+    generations: Generations = 30,
+    seed: Seed = 0,
+    sigma0: Sigma0 = 0.3,
+    executor: Executor = "local",
+    address: Address = None,
+    workers: Workers = None,
+    out: Annotated[Optional[Path], typer.Option(help="run folder; default runs/ablate-B-M-seedN")] = None,
+    resume: Resume = False,
+    media_seed: MediaSeed = 0,
+    objective: ObjectiveOpt = "scoop",
+    analytic_delay: DelayOpt = 0.0,
+) -> None:
+    """The paper's Table I: one optimisation per row (a parameter held at its seed value) and
+    bowl size, beside the paper's numbers."""
+    from .evaluators import make_evaluator
+    from .optimize import ABLATION_CONTAINERS, ABLATION_ROWS, ablate
+
+    _check_common([backend], None, media, executor, objective)
+    budget = _budget(popsize, generations, seed, sigma0)
+    out = out or _default_out("ablate", backend, media, f"seed{seed}")
+    n_runs = len(ABLATION_CONTAINERS) * (len(ABLATION_ROWS) - 1)
+    with _translated(), make_evaluator(executor, address, workers) as ev, _progress(n_runs * generations) as bar:
+        task = bar.add_task(f"ablation, {n_runs} optimisations", total=n_runs * generations, info="")
+        seen: dict[str, int] = {}
+
+        def step(label, rec):
+            seen[label] = rec["generation"]
+            bar.update(task, completed=sum(seen.values()), info=f"{label}: best {rec['best_so_far_loss']:+.3f}")
+
+        doc = ablate(backend, media, budget, ev, out, resume, objective=objective, media_seed=media_seed,
+                     progress=step)
+    t = Table(title=f"ablation (paper Table I layout), {media} on {backend}: balls scooped, xsim (paper)")
+    t.add_column("")
+    for c in doc["columns"]:
+        t.add_column(f"{c} bowl", justify="right")
+    for row in doc["rows"]:
+        t.add_row(row, *[f"{doc['cells'][row][c]['scooped']}/{doc['cells'][row][c]['n_particles']} "
+                         f"({doc['paper'][row][c]})" for c in doc["columns"]])
+    console.print(t)
+    console.print(f"wrote {out}/ablation.json and ablation.md ({doc['wall_s']:.1f} s)")
+
+
+def transfer_cmd(
+    backends: Annotated[Optional[list[str]], typer.Option(help="backends, comma-separated or repeated; default: all installed")] = None,
+    container: Annotated[str, typer.Option(help="container name")] = "bowl-medium",
+    media: Annotated[str, typer.Option(help="10-balls, 20-balls or rice")] = "10-balls",
+    popsize: Popsize = 10,
+    generations: Generations = 30,
+    seed: Seed = 0,
+    sigma0: Sigma0 = 0.3,
+    executor: Executor = "local",
+    address: Address = None,
+    workers: Workers = None,
+    out: Annotated[Optional[Path], typer.Option(help="run folder; default runs/transfer-C-M-seedN")] = None,
+    resume: Resume = False,
+    media_seed: MediaSeed = 0,
+    objective: ObjectiveOpt = "scoop",
+    analytic_delay: DelayOpt = 0.0,
+) -> None:
+    """Optimise on each backend, run every optimum on every backend: a matrix of scoop counts."""
+    from .backends.base import installed_backends
+    from .evaluators import make_evaluator
+    from .optimize import transfer
+
+    names = [n.strip() for entry in (backends or []) for n in entry.split(",") if n.strip()]
+    names = list(dict.fromkeys(names)) or installed_backends()
+    if not names:
+        raise _user_error("no backend is installed")
+    _check_common(names, container, media, executor, objective)
+    budget = _budget(popsize, generations, seed, sigma0)
+    out = out or _default_out("transfer", container, media, f"seed{seed}")
+    total = len(names) * generations
+    with _translated(), make_evaluator(executor, address, workers) as ev, _progress(total) as bar:
+        task = bar.add_task(f"transfer over {', '.join(names)}", total=total, info="")
+        seen: dict[str, int] = {}
+
+        def step(label, rec):
+            seen[label] = rec["generation"]
+            bar.update(task, completed=sum(seen.values()), info=f"{label}: best {rec['best_so_far_loss']:+.3f}")
+
+        doc = transfer(names, container, media, budget, ev, out, resume, objective=objective, media_seed=media_seed,
+                       progress=step)
+    n = doc["cells"][names[0]][names[0]]["n_particles"]
+    t = Table(title=f"transfer, {container}, {media}: particles scooped (of {n}); row: optimised on, column: run on")
+    t.add_column("optimised on")
+    for b in names:
+        t.add_column(b, justify="right")
+    t.add_column("real robot (paper)", justify="right")
+    for b, row in zip(names, doc["matrix"]):
+        t.add_row(b, *map(str, row), "-")
+    real = doc["real_robot"]
+    if real.get("value") is not None:
+        t.add_row("paper: MuJoCo (theirs)", *["-"] * len(names), f"{real['value']:g} {real['unit']}")
+    console.print(t)
+    console.print(f"wrote {out}/transfer.json and transfer.md ({doc['wall_s']:.1f} s)")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("optimize")(optimize_cmd)
+    app.command("ablate")(ablate_cmd)
+    app.command("transfer")(transfer_cmd)
