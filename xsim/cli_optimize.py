@@ -93,6 +93,11 @@ def _progress(total: int) -> Progress:
                     TimeElapsedColumn(), console=console, transient=False)
 
 
+def _note_objective(objective: str) -> None:
+    if objective == "analytic":
+        console.print("[yellow]objective: the analytic stand-in (xsim.evaluators.AnalyticObjective), not a rollout[/]")
+
+
 def _budget(popsize: int, generations: int, seed: int, sigma0: float):
     from .optimize import Budget
 
@@ -160,6 +165,7 @@ def optimize_cmd(
                   f"{e['scooped']}/{e['n_particles']}", str(e["overflow"]), str(e["collision"]), str(e["unreached"]),
                   f"{e['loss']:+.3f}" + (" (penalised)" if e["penalised"] else ""))
     console.print(t)
+    _note_objective(objective)
     console.print(f"wrote {out}/result.json, result.md, convergence.png (checkpoint: {out}/checkpoint.json)")
 
 
@@ -206,6 +212,7 @@ def ablate_cmd(
         t.add_row(row, *[f"{doc['cells'][row][c]['scooped']}/{doc['cells'][row][c]['n_particles']} "
                          f"({doc['paper'][row][c]})" for c in doc["columns"]])
     console.print(t)
+    _note_objective(objective)
     console.print(f"wrote {out}/ablation.json and ablation.md ({doc['wall_s']:.1f} s)")
 
 
@@ -261,6 +268,7 @@ def transfer_cmd(
     if real.get("value") is not None:
         t.add_row("paper: MuJoCo (theirs)", *["-"] * len(names), f"{real['value']:g} {real['unit']}")
     console.print(t)
+    _note_objective(objective)
     console.print(f"wrote {out}/transfer.json and transfer.md ({doc['wall_s']:.1f} s)")
 
 
