@@ -250,6 +250,7 @@ def solve_bending(
     offset: int,
     h: Any,
     keep_spin: int,
+    spin_reg: Any,
 ):
     """One XPBD update of the dihedral constraint C = theta - theta0, compliance 1/k_b."""
     t = wp.tid() + offset
@@ -292,8 +293,9 @@ def solve_bending(
         inertia = (inertia_of(m0, p1 - centre) + inertia_of(m1, q1 - centre) + inertia_of(m2, a1 - centre)
                    + inertia_of(m3, b1 - centre))
         tr = wp.trace(inertia)
-        # Regularised: a hinge with two free vertices has no inertia along their line.
-        inertia = inertia + (type(h)(1.0e-3) * tr) * wp.identity(n=3, dtype=type(h))
+        # Regularised (relative ``spin_reg``: 1e-6 in float64, 1e-3 in float32): a hinge with two
+        # free vertices has no inertia along their line.
+        inertia = inertia + (spin_reg * tr) * wp.identity(n=3, dtype=type(h))
         theta = type(spin)()
         if tr > type(h)(0.0):
             theta = -h * (wp.inverse(inertia) * spin)

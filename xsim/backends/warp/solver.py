@@ -164,7 +164,8 @@ class Engine:
             for c in range(len(hs) - 1):
                 wp.launch(K.solve_bending, int(hs[c + 1] - hs[c]),
                           [self.x, self.x_prev, self.inv_mass, self.hinges, self.hinge_rest, self.hinge_k,
-                           self.hinge_lambda, int(hs[c]), h, self.keep_spin], device=d)
+                           self.hinge_lambda, int(hs[c]), h, self.keep_spin,
+                           R(1e-6 if self.precision == "float64" else 1e-3)], device=d)
             for c in range(len(es) - 1):
                 wp.launch(K.solve_stretch, int(es[c + 1] - es[c]),
                           [self.x, self.x_prev, self.inv_mass, self.edges, self.edge_rest, self.edge_k,
