@@ -7,7 +7,7 @@ import pytest
 
 
 def run(*args, **kw):
-    return subprocess.run([sys.executable, "-m", "xsim.cli", *args], capture_output=True, text=True, timeout=300, **kw)
+    return subprocess.run([sys.executable, "-m", "xsim", *args], capture_output=True, text=True, timeout=300, **kw)
 
 
 @pytest.mark.parametrize(

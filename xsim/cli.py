@@ -129,7 +129,7 @@ def validate(
 def backends() -> None:
     """List registered backends, whether installed, versions and the capability table."""
     t = Table(title="backends")
-    t.add_column("effect")
+    t.add_column("effect", no_wrap=True, min_width=max(map(len, EFFECTS)))
     loaded = {}
     for name in REGISTRY:
         try:
@@ -179,15 +179,22 @@ def main(argv: list[str] | None = None) -> None:
     except (UserError, SceneError, BackendUnavailable) as err:
         err_console.print(f"xsim: error: {err}", markup=False, highlight=False)
         sys.exit(2)
-    except click_exc.Abort:
-        err_console.print("xsim: aborted")
+    except KeyboardInterrupt:
+        err_console.print("xsim: interrupted")
         sys.exit(130)
     except click_exc.Exit as e:
         sys.exit(e.exit_code)
 
 
+# Sub-commands that live in their own modules (each adds its typer commands to ``app``).
+from .cli_study import register as _register_study  # noqa: E402
+from .cli_scoop import register as _register_scoop  # noqa: E402
+from .cli_optimize import register as _register_optimize  # noqa: E402
+
+_register_study(app)
+_register_scoop(app)
+_register_optimize(app)
+
+
 if __name__ == "__main__":
     main()
-from .cli_study import register as _register_study; _register_study(app)
-from .cli_scoop import register as _register_scoop; _register_scoop(app)
-from .cli_optimize import register as _register_optimize; _register_optimize(app)

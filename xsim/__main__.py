@@ -1,0 +1,5 @@
+"""``python -m xsim``: the same entry point as the ``xsim`` console script."""
+
+from .cli import main
+
+main()
