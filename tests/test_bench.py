@@ -49,22 +49,33 @@ def test_bench_checkpoints_every_cell_and_resumes_without_rerunning(tmp_path):
     out = tmp_path / "bench.json"
     cfg = BenchConfig(backends=["warp"], rolls_deg=[20.0], rings=[2], base_rings=2, dt_factors=[1, 2],
                       substeps_factors=[1], iterations_factors=[1], effects=False)
+    lacking = [e for e in ("sheet_self_collision", "container_contact") if e not in get_backend("warp").CAPABILITIES]
+    if lacking:  # a refused effect cell costs nothing and must be resumed too
+        cfg.effects = True
+        import xsim.bench as bench
+
+        effect_cases = bench.EFFECT_CASES
+        bench.EFFECT_CASES = {lacking[0]: effect_cases[lacking[0]]}
     seen = []
 
     def progress(i, n, cid):
         on_disk = json.loads(out.read_text())["cells"] if out.exists() else {}
         seen.append(len(on_disk))
 
-    doc = run_bench(cfg, out, progress=progress)
-    assert seen == [0, 1]  # the file held every finished cell before the next one started
+    try:
+        doc = run_bench(cfg, out, progress=progress)
+        again = run_bench(cfg, out, progress=lambda *a: pytest.fail("a finished cell was run again"))
+    finally:
+        if lacking:
+            bench.EFFECT_CASES = effect_cases
+    assert seen[:2] == [0, 1]  # the file held every finished cell before the next one started
     assert set(doc["cells"]) == {"warp|roll20|finest", "warp|roll20|dt=0.002"}
     fin = doc["cells"]["warp|roll20|finest"]
     assert fin["status"] == "ok" and fin["half_angle_err_vs_finest_deg"] == 0.0
     assert abs(fin["half_angle_err_vs_cone_deg"]) < 1.0 and fin["wall_s"] > 0
     coarse = doc["cells"]["warp|roll20|dt=0.002"]
     assert coarse["chamfer_vs_finest_mm"] >= 0 and coarse["sheet"] is None  # only the finest keeps its sheet
-    again = run_bench(cfg, out, progress=lambda *a: pytest.fail("a finished cell was run again"))
-    assert again["resumed"] == 2
+    assert again["resumed"] == 2 + len(doc["effects"])
     assert again["cells"]["warp|roll20|finest"]["wall_s"] == fin["wall_s"]
     plot_bench(again, 20.0, tmp_path / "p.png")
     assert (tmp_path / "p.png").stat().st_size > 10_000

@@ -294,7 +294,7 @@ def _load_previous(path: Path) -> dict:
         return {}
     if doc.get("kind") != "bench":
         return {}
-    return doc.get("cells", {})
+    return {**doc.get("cells", {}), **doc.get("effects", {})}
 
 
 def _same_spec(old: dict, cell: dict) -> bool:
@@ -426,7 +426,8 @@ def summarise(doc: dict) -> dict:
             mine = [c for c in rc if c["backend"] == name]
             out["time_to_1deg"].setdefault(name, {})[f"{roll:g}"] = {
                 "vs_cone": time_to_error(mine, "half_angle_err_vs_cone_deg"),
-                "vs_finest": time_to_error(mine, "half_angle_err_vs_finest_deg"),
+                # the finest cell itself is excluded: its error against itself is 0 by definition
+                "vs_finest": time_to_error([c for c in mine if c["label"] != "finest"], "half_angle_err_vs_finest_deg"),
             }
     return out
 

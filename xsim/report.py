@@ -169,6 +169,7 @@ def _render_pyvista(sheets: dict[str, tuple[np.ndarray, np.ndarray]], ideal, tit
             p.add_mesh(mesh(*ideal), style="wireframe", color="#999999", line_width=0.5, opacity=0.5)
         p.add_text(name, font_size=11, color="black")
         p.camera_position = cam
+        p.camera.zoom(1.15)
     p.set_background("white")
     side = p.screenshot(return_img=True)
     p.close()
@@ -179,10 +180,11 @@ def _render_pyvista(sheets: dict[str, tuple[np.ndarray, np.ndarray]], ideal, tit
     if ideal is not None:
         q.add_mesh(mesh(*ideal), style="wireframe", color="black", line_width=0.6, opacity=0.6,
                    label="developable cone")
-    q.add_legend(bcolor="white", face="rectangle", size=(0.3, 0.2))
+    q.add_legend(bcolor="white", face="rectangle", size=(0.38, 0.18), loc="upper right")
     q.add_text(title, font_size=10, color="black")
     q.set_background("white")
     q.camera_position = cam
+    q.camera.zoom(1.2)
     over = q.screenshot(return_img=True)
     q.close()
     return _array_png(side), _array_png(over)
@@ -239,7 +241,9 @@ def _validate_section(doc: dict, src: Path, renderer: tuple[bool, str], images_o
         f"({ref.get('file', '-')}). Tolerances: half-angle {TOL.half_angle_deg:g} deg, rim {TOL.rim_diameter_mm:g} mm, "
         f"out-of-round {TOL.out_of_round_mm:g} mm.")
     header = ["backend", "half-angle deg", "err cone deg", "err ref deg", "rim mm", "err rim mm", "depth mm",
-              "out-of-round mm", "apex offset mm", "wall s", "sim s", "steps", "stable", "settled", "drift deg/s"]
+              "out-of-round mm", "apex offset mm", "axis tilt deg", "wall s", "sim s", "steps", "stable", "settled",
+              "drift deg/s"]
+    tilts = _axis_tilts(doc)
     rows, classes = [], []
     for name, r in doc["backends"].items():
         if "refused" in r:
@@ -251,14 +255,18 @@ def _validate_section(doc: dict, src: Path, renderer: tuple[bool, str], images_o
         rows.append([name, _f(r["half_angle_deg"]), _f(ei.get("half_angle_deg"), "+.2f"),
                      _f(er.get("half_angle_deg"), "+.2f"), _f(r["rim_diameter_mm"]),
                      _f(ei.get("rim_diameter_mm"), "+.2f"), _f(r["depth_mm"]), _f(r["out_of_round_mm"]),
-                     _f(r["apex_offset_mm"]), _f(r["wall_s"], ".1f"), _f(r["sim_s"]), str(r["steps"]),
+                     _f(r["apex_offset_mm"]), _f(tilts.get(name), ".1f"), _f(r["wall_s"], ".1f"), _f(r["sim_s"]),
+                     str(r["steps"]),
                      _f(r["stable"]), _f(r["settled"]), _f(r.get("half_angle_drift_deg_per_s"), "+.2f")])
         classes.append(["", "", _grade(ei.get("half_angle_deg"), TOL.half_angle_deg),
                         _grade(er.get("half_angle_deg"), TOL.half_angle_deg) if er else "", "",
                         _grade(ei.get("rim_diameter_mm"), TOL.rim_diameter_mm), "",
-                        _grade(r["out_of_round_mm"], TOL.out_of_round_mm), "", "", "", "",
+                        _grade(r["out_of_round_mm"], TOL.out_of_round_mm), "", "", "", "", "",
                         "good" if r["stable"] else "bad", "good" if r["settled"] else "bad", ""])
-    sec.items.append(Table("results", header, rows, classes))
+    sec.items.append(Table("results", header, rows, classes,
+                           note="axis tilt: angle between the fitted cone axis and the hand axis (the sheet hangs from "
+                                "its apex; a tilted cone has the right shape in the wrong pose, which the Chamfer gap "
+                                "below shows)"))
     if doc.get("pairwise"):
         rows, classes = [], []
         for g in doc["pairwise"]:
@@ -320,6 +328,24 @@ def _validate_section(doc: dict, src: Path, renderer: tuple[bool, str], images_o
     sec.items.append(Table("engines: version, settings used, deviations", ["backend", "version", "settings", "deviations"],
                            rows))
     return sec
+
+
+def _axis_tilts(doc: dict) -> dict[str, float]:
+    """deg: the fitted cone axis against the hand axis (+z of the hand frame), per backend."""
+    try:
+        from .metrics import fit_sheet_cone
+        from .scene import parse_scene
+
+        hand = parse_scene(doc["scene"]).hand_model()
+    except Exception:
+        return {}
+    out = {}
+    for name, r in doc["backends"].items():
+        v = np.asarray((r.get("sheet") or {}).get("vertices", []), float)
+        if r.get("stable") and v.shape == hand.mesh.vertices.shape and np.isfinite(v).all():
+            fit = fit_sheet_cone(hand, v)
+            out[name] = float(np.degrees(np.arccos(min(1.0, abs(float(fit.axis[2]))))))
+    return out
 
 
 def _ideal_sheet(doc: dict):
@@ -415,7 +441,9 @@ def _stability_section(doc: dict, src: Path) -> Section:
         f"Every case on every backend (base roll {cfg.get('roll_deg', '-')} deg, rings {cfg.get('rings', '-')}). "
         f"A cell is ok, NaN, blow-up, constraint violation (a link gap over {tol.get('link_gap_mm', '-')} mm), "
         f"penetration (over {tol.get('penetration_mm', '-')} mm or a ball through the sheet), refused (an effect the "
-        "backend cannot do) or crash (a backend exception). Cases marked * change numerical settings.")
+        "backend cannot do) or crash (a backend exception). Cases marked * change numerical settings. The verdict is "
+        "about stability; the half-angle and its error against the developable cone are beside it, and a stable "
+        f"cell whose half-angle is more than {TOL.half_angle_deg:g} deg off is yellow (stable, wrong shape).")
     backends = cfg.get("backends") or sorted({c["backend"] for c in doc["cells"].values()})
     rows, classes = [], []
     for case, info in doc["cases"].items():
@@ -428,7 +456,9 @@ def _stability_section(doc: dict, src: Path) -> Section:
                 cls.append("")
                 continue
             row.append(cell_text(c) + (f" ({c['reason'][:70]})" if c.get("reason") and c["status"] != "ok" else ""))
-            cls.append(_STATUS_CLASS.get(c["status"], "bad"))
+            off = c["status"] == "ok" and _finite(c.get("half_angle_err_deg")) and \
+                abs(c["half_angle_err_deg"]) > TOL.half_angle_deg
+            cls.append("warn" if off else _STATUS_CLASS.get(c["status"], "bad"))
         rows.append(row)
         classes.append(cls)
     sec.items.append(Table("case x backend", ["case", "what"] + backends, rows, classes))
