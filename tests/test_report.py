@@ -203,3 +203,19 @@ def test_report_cli_missing_file_is_one_line_exit_2(tmp_path, capsys):
     assert e.value.code == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("xsim: error:") and "nope.json" in err and "\n" not in err
+
+
+def test_stability_results_split_over_files_make_one_table(tmp_path):
+    a, b = _stability_doc(), _stability_doc()
+    b["cases"] = {"rice": {"what": "cup: rice", "kind": "cup", "default_settings": True}}
+    b["cells"] = {"rice|mujoco": {"case": "rice", "backend": "mujoco", "status": "penetration", "half_angle_deg": 56.0,
+                                  "half_angle_err_deg": -0.4, "max_link_gap_mm": 0.1, "max_penetration_mm": 3.5,
+                                  "n_balls": 300, "kept": 250, "wall_s": 90.0, "reason": "penetration 3.50 mm"}}
+    (tmp_path / "a.json").write_text(json.dumps(a))
+    (tmp_path / "b.json").write_text(json.dumps(b))
+    summary = build_report([tmp_path / "a.json", tmp_path / "b.json"], tmp_path / "o")
+    stab = [s for s in summary["sections"] if s["title"].startswith("Hard-case")]
+    assert len(stab) == 1 and "a.json + b.json" in stab[0]["title"]
+    rows = {r[0]: r for r in stab[0]["tables"][0]["rows"]}
+    assert set(rows) == {"roll_20", "dt_4ms *", "rice"}
+    assert rows["rice"][2].startswith("penetration, 56.0 deg (-0.4), gap 0.10 mm, pen 3.5 mm, kept 250/300")

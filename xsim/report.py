@@ -435,6 +435,7 @@ def _stability_section(doc: dict, src: Path) -> Section:
     from .stability import cell_text
 
     sec = Section(f"Hard-case stability suite ({src.name})")
+    stem = "".join(ch if ch.isalnum() else "_" for ch in src.stem)[:40]
     tol = doc.get("tolerances", {})
     cfg = doc.get("config", {})
     sec.items.append(
@@ -462,7 +463,7 @@ def _stability_section(doc: dict, src: Path) -> Section:
         rows.append(row)
         classes.append(cls)
     sec.items.append(Table("case x backend", ["case", "what"] + backends, rows, classes))
-    sec.items.append(Image(f"stability_{src.stem}", "status of every cell (numbers in the table above)",
+    sec.items.append(Image(f"stability_{stem}", "status of every cell (numbers in the table above)",
                            _stability_png(doc, backends)))
     # counts per backend
     rows = []
@@ -521,6 +522,27 @@ def _select_section(doc: dict, src: Path) -> Section:
     for note in doc.get("notes", []):
         sec.items.append("Note: " + note)
     return sec
+
+
+def _merge_stability(items: list[tuple[Path, dict]]) -> tuple[dict, Path] | None:
+    """Several stability documents (a suite split over runs) as one: cells and cases joined,
+    later files winning on the same cell."""
+    if not items:
+        return None
+    if len(items) == 1:
+        return items[0][1], items[0][0]
+    first = items[0][1]
+    doc = {**first, "cases": {}, "cells": {}, "config": dict(first.get("config", {}))}
+    backends: list[str] = []
+    for _, d in items:
+        doc["cases"].update(d.get("cases", {}))
+        doc["cells"].update(d.get("cells", {}))
+        for b in d.get("config", {}).get("backends", []):
+            if b not in backends:
+                backends.append(b)
+    doc["config"]["backends"] = backends
+    name = Path(" + ".join(p.name for p, _ in items))
+    return doc, name
 
 
 def _other_section(doc: dict, src: Path) -> Section:
@@ -670,9 +692,15 @@ def build_report(paths: list[str | Path], out_dir: str | Path, title: str = "xsi
     sections: list[Section] = []
     render_notes: list[str] = []
     kinds = []
+    merged_stability = _merge_stability([(p, d) for p, d in docs if classify_document(d) == "stability"])
     for path, doc in docs:
         kind = classify_document(doc)
         kinds.append({"file": str(path), "kind": kind})
+        if kind == "stability":
+            if merged_stability is not None:  # one table for every stability file, at the first one
+                sections.append(_stability_section(*merged_stability))
+                merged_stability = None
+            continue
         if kind == "validate":
             sections.append(_validate_section(doc, path, renderer, render_notes))
         elif kind == "bench":
