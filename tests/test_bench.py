@@ -83,7 +83,7 @@ def test_bench_checkpoints_every_cell_and_resumes_without_rerunning(tmp_path):
 
 @pytest.mark.parametrize("backend", installed_backends())
 def test_a_bench_cell_runs_and_is_classified_on_every_backend(backend):
-    dt = 2 * get_backend(backend).default_settings()["dt"]
+    dt = 4 * get_backend(backend).default_settings()["dt"]
     cell = {"id": "x", "backend": backend, "roll_deg": 20.0, "label": "dt", "axis": "dt", "rings": 2,
             "settings": {"dt": dt}}
     r = run_cell(cell)

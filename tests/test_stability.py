@@ -86,3 +86,9 @@ def test_stability_cli_writes_the_table_and_json(tmp_path, capsys):
 def test_every_default_settings_case_passes(case, backend):
     cell = run_case(CASES[case], backend, rings="coarse")
     assert cell["status"] in ("ok", "refused"), f"{cell['status']}: {cell.get('reason')} ({cell_text(cell)})"
+
+
+def test_a_cell_that_runs_too_long_is_a_timeout_result():
+    b = "mujoco" if "mujoco" in BACKENDS else BACKENDS[0]
+    cell = run_case(CASES["roll_120"], b, rings=2, timeout_s=0.5)
+    assert cell["status"] == "timeout" and "0.5 s" in cell["reason"]

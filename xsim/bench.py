@@ -301,6 +301,23 @@ def _same_spec(old: dict, cell: dict) -> bool:
     return all(old.get(k) == cell.get(k) for k in ("backend", "roll_deg", "rings", "settings", "effect"))
 
 
+def provenance() -> dict:
+    """The host and the xsim source a result came from (git commit, and whether the tree had
+    uncommitted changes: backends can change between runs)."""
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
+                                timeout=10).stdout.strip() or None
+        dirty = bool(subprocess.run(["git", "status", "--porcelain", "--", "xsim"], cwd=root, capture_output=True,
+                                    text=True, timeout=10).stdout.strip())
+    except (OSError, subprocess.SubprocessError):
+        commit, dirty = None, None
+    return {"python": platform.python_version(), "machine": platform.machine(), "system": platform.system(),
+            "xsim_commit": commit, "xsim_tree_dirty": dirty}
+
+
 def _versions(backends: list[str]) -> dict:
     out = {}
     for name in backends:
@@ -322,8 +339,7 @@ def run_bench(config: BenchConfig, out: str | Path, resume: bool = True, progres
         "kind": "bench",
         "config": config.as_dict(),
         "versions": _versions(config.backends),
-        "host": {"python": platform.python_version(), "machine": platform.machine(),
-                 "system": platform.system()},
+        "host": provenance(),
         "cells": {},
         "effects": {},
         "resumed": 0,

@@ -130,6 +130,7 @@ def stability(
     rings: Annotated[str, typer.Option(help="mesh rings (a number or coarse/default/fine)")] = "default",
     fresh: Annotated[bool, typer.Option("--fresh", help="ignore finished cells in the JSON and rerun all")] = False,
     rerun: Annotated[Optional[list[str]], typer.Option(help="rerun this backend's cells even if finished (repeatable)")] = None,
+    cell_timeout_s: Annotated[Optional[float], typer.Option(help="stop a cell after this many seconds (a 'timeout' result)")] = None,
     list_cases: Annotated[bool, typer.Option("--list", help="list the cases and exit")] = False,
 ) -> None:
     """The hard-case suite on every backend: ok / NaN / blow-up / constraint violation / penetration / refused."""
@@ -158,7 +159,7 @@ def stability(
     backends = _backends(backend)
     with console.status("running the hard cases") as status:
         doc = run_stability(backends, names, _roll(roll), ring_value, out, resume=not fresh,
-                            rerun_backends=tuple(rerun or ()),
+                            rerun_backends=tuple(rerun or ()), timeout_s=cell_timeout_s,
                             progress=lambda i, n, key: status.update(f"[{i}/{n}] {key}"))
     t = Table(title="hard-case stability (* numerical settings changed)")
     t.add_column("case")

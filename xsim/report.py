@@ -470,15 +470,16 @@ def _stability_section(doc: dict, src: Path) -> Section:
     for b in backends:
         cells = [c for c in doc["cells"].values() if c["backend"] == b]
         counts = {s: sum(c["status"] == s for c in cells) for s in
-                  ("ok", "NaN", "blow-up", "constraint violation", "penetration", "refused", "crash")}
+                  ("ok", "NaN", "blow-up", "constraint violation", "penetration", "refused", "crash", "timeout")}
         rows.append([b] + [str(v) for v in counts.values()])
     sec.items.append(Table("counts", ["backend", "ok", "NaN", "blow-up", "constraint violation", "penetration",
-                                      "refused", "crash"], rows))
+                                      "refused", "crash", "timeout"], rows))
     return sec
 
 
 _STATUS_COLOURS = {"ok": "#7fc97f", "refused": "#fdd835", "NaN": "#b2182b", "blow-up": "#d6604d",
-                   "constraint violation": "#f4a582", "penetration": "#9970ab", "crash": "#404040"}
+                   "constraint violation": "#f4a582", "penetration": "#9970ab", "crash": "#404040",
+                   "timeout": "#bdbdbd"}
 
 
 def _stability_png(doc: dict, backends: list[str]) -> bytes:

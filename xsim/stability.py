@@ -11,7 +11,8 @@ Each cell (case x backend) is one of
 * ``penetration``: a ball through the sheet, or balls / sheet deeper than ``PENETRATION_TOL_MM``
   into the sheet, the table or the container;
 * ``refused``: the backend cannot do an effect the case needs (its own one-line reason);
-* ``crash``: the backend raised an exception (a bug, recorded with its message),
+* ``crash``: the backend raised an exception (a bug, recorded with its message);
+* ``timeout``: the cell ran past ``timeout_s`` of wall time (checked between engine calls),
 
 always with its numbers. Failures are results in the table, not omissions.
 
@@ -25,7 +26,6 @@ from __future__ import annotations
 
 import json
 import math
-import platform
 import traceback
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,6 +34,7 @@ from typing import Callable
 import numpy as np
 
 from .backends.base import BackendUnavailable, get_backend
+from .bench import provenance
 from .io import write_json
 from .rollout import BLOWUP_M, roll_to_rest, run_cup
 from .scene import Scene, SceneError, cup_scene, roll_scene
@@ -44,7 +45,15 @@ __all__ = ["Case", "CASES", "QUICK_CASES", "STATUSES", "LINK_GAP_TOL_MM", "PENET
 LINK_GAP_TOL_MM = 1.0
 PENETRATION_TOL_MM = 2.0
 CUP_HOLD_S = 1.0  # s of holding the balls in the ball cases (the cup test holds 2 s)
-STATUSES = ("ok", "NaN", "blow-up", "constraint violation", "penetration", "refused", "crash")
+STATUSES = ("ok", "NaN", "blow-up", "constraint violation", "penetration", "refused", "crash", "timeout")
+
+
+class CellTimeout(BaseException):  # not an Exception: the cell's own handlers must not catch it
+    """A cell ran past its wall-time limit."""
+
+
+def _alarm(signum, frame):
+    raise CellTimeout()
 
 
 @dataclass(frozen=True)
@@ -171,8 +180,28 @@ def _nan_safe(v):
     return float(v) if v is not None else float("nan")
 
 
-def run_case(case: Case, backend: str, roll_deg: float = 60.0, rings="default") -> dict:
-    """Run one cell and classify it."""
+def run_case(case: Case, backend: str, roll_deg: float = 60.0, rings="default", timeout_s: float | None = None) -> dict:
+    """Run one cell and classify it; stop it after ``timeout_s`` of wall time (main thread only)."""
+    import signal
+    import threading
+
+    if not timeout_s or threading.current_thread() is not threading.main_thread():
+        return _run_case(case, backend, roll_deg, rings)
+    old = signal.signal(signal.SIGALRM, _alarm)
+    signal.setitimer(signal.ITIMER_REAL, float(timeout_s))
+    try:
+        return _run_case(case, backend, roll_deg, rings)
+    except CellTimeout:
+        return {"case": case.name, "backend": backend, "what": case.what, "kind": case.kind,
+                "default_settings": case.default_settings, "roll_deg_base": roll_deg, "rings": rings,
+                "status": "timeout", "wall_s": float(timeout_s),
+                "reason": f"did not finish within {timeout_s:g} s of wall time"}
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, old)
+
+
+def _run_case(case: Case, backend: str, roll_deg: float = 60.0, rings="default") -> dict:
     out = {"case": case.name, "backend": backend, "what": case.what, "kind": case.kind,
            "default_settings": case.default_settings, "roll_deg_base": roll_deg, "rings": rings}
     try:
@@ -248,7 +277,7 @@ def _versions(backends: list[str]) -> dict:
 
 def run_stability(backends: list[str], cases: list[str] | None = None, roll_deg: float = 60.0, rings="default",
                   out: str | Path | None = None, resume: bool = True, progress=None,
-                  rerun_backends: tuple[str, ...] = ()) -> dict:
+                  rerun_backends: tuple[str, ...] = (), timeout_s: float | None = None) -> dict:
     """Every case on every backend; written to ``out`` after each cell, resumed from it."""
     names = list(cases or CASES)
     for n in names:
@@ -264,13 +293,14 @@ def run_stability(backends: list[str], cases: list[str] | None = None, roll_deg:
             previous = {}
     doc = {
         "kind": "stability",
-        "config": {"backends": backends, "cases": names, "roll_deg": roll_deg, "rings": rings},
+        "config": {"backends": backends, "cases": names, "roll_deg": roll_deg, "rings": rings,
+                   "cell_timeout_s": timeout_s},
         "tolerances": {"link_gap_mm": LINK_GAP_TOL_MM, "penetration_mm": PENETRATION_TOL_MM,
                        "blowup_m": BLOWUP_M, "cup_hold_s": CUP_HOLD_S},
         "cases": {n: {"what": CASES[n].what, "kind": CASES[n].kind,
                       "default_settings": CASES[n].default_settings} for n in names},
         "versions": _versions(backends),
-        "host": {"python": platform.python_version(), "machine": platform.machine(), "system": platform.system()},
+        "host": provenance(),
         "cells": {},
     }
     total = len(names) * len(backends)
@@ -286,7 +316,7 @@ def run_stability(backends: list[str], cases: list[str] | None = None, roll_deg:
                 continue
             if progress:
                 progress(i, total, key)
-            doc["cells"][key] = run_case(CASES[n], b, roll_deg, rings)
+            doc["cells"][key] = run_case(CASES[n], b, roll_deg, rings, timeout_s)
             if out is not None:
                 write_json(out, doc)
     if out is not None:
