@@ -46,9 +46,22 @@ choice are in ``shared/notes/backend-facts.md``, and were re-measured for this m
   anchored to its own static body that follows the protocol's grip targets (hand frame) over
   ``pull_s`` per stage and moves with the hand; ring-1 link pairs are then left to the grip.
 * Collision objects only for the scene's effects: rigid spheres only with ``particles`` (held at
-  ``ball_start_positions`` until ``release_particles``), a plane only with ``table``; the roll
-  scene builds no collision shape at all. Ball-sheet contact is PyBullet's rigid-vs-deformable
-  contact with ``collision_margin``.
+  ``ball_start_positions`` until ``release_particles``), a plane only with ``table``, the
+  container only with ``container_contact``: the shared closed mesh
+  (``scene.container_model().mesh()``, standing on z = 0) as one static concave triangle mesh
+  (``GEOM_FORCE_CONCAVE_TRIMESH``); the roll scene builds no collision shape at all. Ball-sheet
+  and sheet-container contact are PyBullet's rigid-vs-deformable contact with
+  ``collision_margin`` (against a concave mesh, triangle by triangle).
+* Friction: Bullet multiplies the coefficients of the two bodies in contact (read: rigid pairs in
+  ``btManifoldResult::calculateCombinedFriction``, soft-rigid pairs as the soft body's kDF times
+  the rigid friction), so every body, sheet included, gets sqrt(mu) and every pair mu.
+* State: ``get_state``/``set_state`` raise ``NotImplementedError`` (``STATE_UNSUPPORTED`` says
+  why, measured); ``xsim.scoop`` then rolls afresh for every rollout instead of caching.
+* Cost (measured on the shared 2-core machine, pybullet 3.2.7, bowl-medium, 10 balls): the roll
+  and settle phase ~22 s of CPU; during the motion a step costs 17 ms rising to 50-230 ms as
+  the sheet deforms and nears the container even with sheet-container contact filtered out, and
+  with it on a single 5 ms control step took minutes once the sheet came near the 34k-triangle
+  bowl mesh: a full scoop did not finish in 15 min of wall time.
 """
 
 from __future__ import annotations
@@ -67,6 +80,15 @@ from .base import Backend, Deviation, Simulation
 __all__ = ["PybulletBackend", "PybulletSimulation", "split_apex_mesh", "bending_pairs"]
 
 _pybullet = None
+
+# Measured with pybullet 3.2.7: saveState/restoreState put the balls back but leave the sheet's
+# nodes where they are; getMeshData reads node positions only, and resetMeshData sets positions
+# while keeping the nodes' current velocities (a step after resetting to the same positions moved
+# them like an unreset step, to 7e-8 m).
+STATE_UNSUPPORTED = (
+    "pybullet cannot snapshot its state exactly: soft-body node velocities can be neither read nor set "
+    "(getMeshData gives positions, resetMeshData keeps the current velocities) and restoreState skips "
+    "deformable nodes; every rollout builds and rolls afresh")
 
 STRAIN_INSTABILITY = 1.0  # an edge stretched by 100 % or more: the explicit springs blew up
 
@@ -151,6 +173,7 @@ class PybulletBackend(Backend):
             "roll_links",
             "sheet_self_collision",
             "hand_motion",
+            "container_contact",
             "particles",
             "particle_contact",
             "particle_sheet_contact",
@@ -299,7 +322,7 @@ class PybulletSimulation(Simulation):
                 springElasticStiffness=c["k"], springDampingStiffness=c["kd"],
                 springBendingStiffness=c["kb"], springDampingAllDirections=int(s["damping_all_directions"]),
                 useSelfCollision=int(e.sheet_self_collision),
-                frictionCoeff=self.scene.balls.friction if (e.friction and self.scene.balls) else 0.0,
+                frictionCoeff=self._friction_root(),
                 collisionMargin=s["collision_margin"], useFaceContact=1, **kw)
         finally:
             os.unlink(path)
@@ -318,9 +341,14 @@ class PybulletSimulation(Simulation):
         for node in copies:
             self._attach(node, self.hand_body)
 
+        mu_root = self._friction_root()
         if e.table:
             plane = pb.createCollisionShape(pb.GEOM_PLANE, **kw)
             self.table = pb.createMultiBody(baseMass=0, baseCollisionShapeIndex=plane, **kw)
+            pb.changeDynamics(self.table, -1, lateralFriction=mu_root, **kw)
+        if e.container_contact:
+            self.container = self._build_container()
+            pb.changeDynamics(self.container, -1, lateralFriction=mu_root, **kw)
         if e.particles:
             b = self.scene.balls
             shape = pb.createCollisionShape(pb.GEOM_SPHERE, radius=b.diameter / 2, **kw)
@@ -328,7 +356,7 @@ class PybulletSimulation(Simulation):
             for pos in self._ball_start:
                 ball = pb.createMultiBody(baseMass=b.mass, baseCollisionShapeIndex=shape,
                                           basePosition=pos.tolist(), **kw)
-                pb.changeDynamics(ball, -1, lateralFriction=b.friction if e.friction else 0.0,
+                pb.changeDynamics(ball, -1, lateralFriction=mu_root,
                                   activationState=pb.ACTIVATION_STATE_DISABLE_SLEEPING, **kw)
                 self._balls.append(ball)
             for i, a in enumerate(self._balls):
@@ -339,6 +367,24 @@ class PybulletSimulation(Simulation):
                     pb.setCollisionFilterPair(a, self.sheet, -1, -1, 0, **kw)
         g = -9.81 if e.gravity else 0.0
         pb.setGravity(0, 0, g, **kw)
+
+    def _friction_root(self) -> float:
+        """sqrt(mu) for every body: Bullet multiplies the two coefficients of a contact pair
+        (rigid-rigid: btManifoldResult::calculateCombinedFriction; soft-rigid: the soft body's
+        kDF times the rigid body's friction), so every pair gets the scene's mu."""
+        e, b = self.scene.effects, self.scene.balls
+        return float(np.sqrt(b.friction)) if (e.friction and b is not None) else 0.0
+
+    def _build_container(self) -> int:
+        """The scene's container as one static concave triangle mesh (world frame, on z = 0)."""
+        pb, kw = _pb(), self._kw
+        mesh = self.scene.container_model().mesh()
+        shape = pb.createCollisionShape(pb.GEOM_MESH, vertices=np.asarray(mesh.vertices, float).tolist(),
+                                        indices=np.asarray(mesh.faces, np.int64).ravel().tolist(),
+                                        flags=pb.GEOM_FORCE_CONCAVE_TRIMESH, **kw)
+        if shape < 0:
+            raise RuntimeError(f"PyBullet refused the concave mesh of {self.scene.container}")
+        return pb.createMultiBody(baseMass=0, baseCollisionShapeIndex=shape, **kw)
 
     def close(self) -> None:
         """Disconnect from PyBullet (also done when the object is collected)."""
@@ -492,6 +538,13 @@ class PybulletSimulation(Simulation):
         for body, q in zip(self._grip["bodies"], self.hand_to_world(self._grip_now())):
             pb.resetBasePositionAndOrientation(body, q.tolist(), [0, 0, 0, 1], **kw)
 
+    def get_state(self) -> dict:
+        """Not available: PyBullet cannot restore a soft body exactly (see the message)."""
+        raise NotImplementedError(STATE_UNSUPPORTED)
+
+    def set_state(self, state: dict) -> None:
+        raise NotImplementedError(STATE_UNSUPPORTED)
+
     def release_particles(self) -> None:
         if not self._balls:
             raise NotImplementedError("pybullet scene has no particles")
@@ -520,7 +573,21 @@ class PybulletSimulation(Simulation):
             pen = max(pen, float(np.max(r - d)))
         if self.scene.effects.table:
             pen = max(pen, float(np.max(r - balls[:, 2])))
+        if self.scene.effects.container_contact:
+            d, _ = self._container_points().query(balls)
+            pen = max(pen, float(np.max(r - d)))
         return max(pen, 0.0)
+
+    def _container_points(self):
+        """KD-tree over the container surface, sampled about 0.85 mm apart (seeded)."""
+        if getattr(self, "_container_tree", None) is None:
+            import trimesh
+            from scipy.spatial import cKDTree
+
+            mesh = self.scene.container_model().mesh()
+            points, _ = trimesh.sample.sample_surface_even(mesh, int(mesh.area / 0.7e-6), seed=0)
+            self._container_tree = cKDTree(np.concatenate([points, mesh.vertices]))
+        return self._container_tree
 
     def _engine_warnings(self) -> list[str]:
         x = self.sheet_vertices()
