@@ -179,7 +179,7 @@ def _render_pyvista(sheets: dict[str, tuple[np.ndarray, np.ndarray]], ideal, tit
                    edge_color=_colour(name), line_width=0.6, label=name)
     if ideal is not None:
         q.add_mesh(mesh(*ideal), style="wireframe", color="black", line_width=0.6, opacity=0.6,
-                   label="developable cone")
+                   label="ideal cone")
     q.add_legend(bcolor="white", face="rectangle", size=(0.38, 0.18), loc="upper right")
     q.add_text(title, font_size=10, color="black")
     q.set_background("white")
@@ -288,7 +288,7 @@ def _validate_section(doc: dict, src: Path, renderer: tuple[bool, str], images_o
             vals = [r[key] if _finite(r[key]) else 0.0 for r in ok.values()]
             ax.bar(list(ok), vals, color=[_colour(n) for n in ok])
             if ik:
-                ax.axhline(ideal[ik], color="k", ls="--", lw=1, label="developable cone")
+                ax.axhline(ideal[ik], color="k", ls="--", lw=1, label="ideal cone")
                 ax.legend(fontsize=7)
             else:
                 ax.axhline(TOL.out_of_round_mm, color="r", ls=":", lw=1, label="tolerance")
@@ -614,7 +614,7 @@ body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;margin:24px;
 h1{font-size:22px} h2{font-size:18px;border-bottom:1px solid #ccc;padding-bottom:4px;margin-top:32px}
 table{border-collapse:collapse;margin:8px 0 16px 0;font-size:12px}
 th,td{border:1px solid #ccc;padding:3px 6px;text-align:right;vertical-align:top}
-th{background:#f0f0f0} td:first-child,th:first-child{text-align:left}
+th{background:#f0f0f0} td:first-child,th:first-child,td:last-child{text-align:left}
 td.good{background:#e3f4e3} td.bad{background:#f9d6d5;font-weight:600} td.warn{background:#fff3cd}
 caption{caption-side:top;text-align:left;font-weight:600;padding:4px 0}
 figure{margin:8px 0 20px 0} figcaption{font-size:12px;color:#555} img{max-width:100%;border:1px solid #eee}

@@ -255,7 +255,14 @@ def _reason(cell: dict) -> str | None:
     if s == "NaN":
         return "non-finite positions"
     if s == "blow-up":
-        return cell.get("failure") or f"max vertex displacement {cell['max_displacement_m']:.3f} m (limit {BLOWUP_M} m)"
+        if cell.get("failure"):
+            return cell["failure"]
+        bad = [w for w in cell.get("warnings", []) if w.startswith("instability")]
+        if cell.get("kind") == "cup":
+            return ("unstable while holding the balls (xsim.rollout.run_cup: non-finite, a vertex beyond "
+                    f"{BLOWUP_M} m or an engine instability warning); at the end: max vertex displacement "
+                    f"{cell['max_displacement_m']:.3f} m" + (f", {bad[0]}" if bad else ""))
+        return bad[0] if bad else f"max vertex displacement {cell['max_displacement_m']:.3f} m (limit {BLOWUP_M} m)"
     if s == "constraint violation":
         return f"link gap {cell['max_link_gap_mm']:.2f} mm > {LINK_GAP_TOL_MM} mm"
     if s == "penetration":
