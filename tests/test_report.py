@@ -47,7 +47,7 @@ def _validate_doc() -> dict:
             "reference": {"file": str(REFERENCE_DIR / "deformation.toml"), "roll_deg": 60.0, "half_angle_deg": 56.4427,
                           "rim_diameter_mm": 83.3333, "depth_mm": 27.6385,
                           "source": "derived from the developable-cone model"},
-            "backends": backends, "pairwise": pairwise_gaps(backends), "scene": scene.model_dump()}
+            "backends": backends, "pairwise": pairwise_gaps(backends, hand), "scene": scene.model_dump()}
 
 
 def _bench_doc() -> dict:

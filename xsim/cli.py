@@ -112,11 +112,12 @@ def validate(
             console.print(f"[yellow]{name} deviation:[/] {d['what']}: asked {d['asked']}, used {d['used']} ({d['why']})")
     if doc["pairwise"]:
         p = Table(title="sim-to-sim gaps")
-        for col in ("pair", "half-angle diff deg", "rim diff mm", "Chamfer mm"):
+        for col in ("pair", "half-angle diff deg", "rim diff mm", "Chamfer mm (hand frame)", "Chamfer mm (shape)"):
             p.add_column(col, justify="right")
         for g in doc["pairwise"]:
             p.add_row(f"{g['a']} - {g['b']}", _fmt(g["half_angle_diff_deg"], "+.2f"),
-                      _fmt(g["rim_diameter_diff_mm"], "+.2f"), _fmt(g["chamfer_mm"]))
+                      _fmt(g["rim_diameter_diff_mm"], "+.2f"), _fmt(g["chamfer_mm"]),
+                      _fmt(g["chamfer_aligned_mm"]))
         console.print(p)
     src = doc["reference"]
     console.print(f"reference: {src.get('source', src.get('note'))} ({src['file']})")

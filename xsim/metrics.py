@@ -18,7 +18,7 @@ from scipy.spatial import cKDTree
 
 from .hand_models import Hand
 
-__all__ = ["ConeFit", "fit_cone", "RimFit", "fit_rim", "fit_sheet_cone", "chamfer", "unique_rim", "ShapeMetrics", "shape_metrics"]
+__all__ = ["ConeFit", "fit_cone", "RimFit", "fit_rim", "fit_sheet_cone", "cone_aligned", "chamfer", "unique_rim", "ShapeMetrics", "shape_metrics"]
 
 
 @dataclass(frozen=True)
@@ -143,6 +143,25 @@ def fit_sheet_cone(hand: Hand, x: np.ndarray, rim: RimFit | None = None) -> Cone
         axis0 = rim.normal
     body = np.arange(len(x)) != hand.mesh.apex
     return fit_cone(x[body], apex0=apex, axis0=axis0)
+
+
+def cone_aligned(hand: Hand, x: np.ndarray) -> tuple[np.ndarray, float]:
+    """The sheet moved rigidly into its own fitted cone's frame, and the axis tilt (degrees).
+
+    Frame: apex at the origin, the fitted axis along +z, the seam (the rim vertex at psi = 0)
+    at azimuth 0. A sheet held only by its apex may hang tilted or turned about the apex; in
+    this frame two sheets are compared by shape alone. The tilt is the angle between the fitted
+    axis and the frame's own +z (the hand axis when ``x`` is in the hand frame).
+    """
+    x = np.asarray(x, float)
+    fit = fit_sheet_cone(hand, x)
+    z = fit.axis
+    seam = x[hand.mesh.vertex_at(hand.mesh.n_rings, 0)] - fit.apex
+    e1 = seam - (seam @ z) * z
+    e1 /= np.linalg.norm(e1)
+    R = np.stack([e1, np.cross(z, e1), z])  # rows: the new axes
+    tilt = float(np.rad2deg(np.arccos(np.clip(z[2], -1.0, 1.0))))
+    return (x - fit.apex) @ R.T, tilt
 
 
 def shape_metrics(hand: Hand, x: np.ndarray) -> ShapeMetrics:

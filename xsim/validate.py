@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from .backends.base import BackendUnavailable, get_backend
-from .metrics import chamfer
+from .metrics import chamfer, cone_aligned
 from .reference import load_reference
 from .rollout import roll_to_rest
 from .scene import Scene, SceneError
@@ -29,7 +29,7 @@ def _errors(result: dict, target: dict | None) -> dict | None:
     }
 
 
-def pairwise_gaps(results: dict[str, dict]) -> list[dict]:
+def pairwise_gaps(results: dict[str, dict], hand) -> list[dict]:
     """Sim-to-sim gaps between every two backends that produced a shape."""
     out = []
     ok = {k: v for k, v in results.items() if v.get("stable") and "sheet" in v}
@@ -44,7 +44,9 @@ def pairwise_gaps(results: dict[str, dict]) -> list[dict]:
                 "half_angle_diff_deg": ra["half_angle_deg"] - rb["half_angle_deg"],
                 "rim_diameter_diff_mm": ra["rim_diameter_mm"] - rb["rim_diameter_mm"],
                 "depth_diff_mm": ra["depth_mm"] - rb["depth_mm"],
-                "chamfer_mm": 1e3 * chamfer(xa, xb),
+                "chamfer_mm": 1e3 * chamfer(xa, xb),  # in the hand frame, as the sheets hang
+                # shape alone: each sheet in its own fitted cone's frame (see metrics.cone_aligned)
+                "chamfer_aligned_mm": 1e3 * chamfer(cone_aligned(hand, xa)[0], cone_aligned(hand, xb)[0]),
             }
         )
     return out
@@ -84,6 +86,8 @@ def validate(
         r["error_vs_ideal"] = _errors(r, ideal)
         r["error_vs_reference"] = _errors(r, entry.model_dump() if entry else None)
         r["roll_quantisation_deg"] = hand.schedule.quantisation_deg
+        if r["stable"]:
+            r["axis_tilt_deg"] = cone_aligned(hand, np.asarray(r["sheet"]["vertices"]))[1]
         results[name] = r
 
     return {
@@ -91,7 +95,7 @@ def validate(
         "ideal": ideal,
         "reference": reference,
         "backends": results,
-        "pairwise": pairwise_gaps(results),
+        "pairwise": pairwise_gaps(results, hand),
         "scene": scene.model_dump(),
         "host": {"python": platform.python_version(), "machine": platform.machine(), "system": platform.system()},
     }

@@ -144,8 +144,10 @@ class MujocoSimulation(Simulation):
         damping = mat.damping_s if e.sheet_damping else 0.0
         gravity = "0 0 -9.81" if e.gravity else "0 0 0"
         # Collision bits: 1 sheet, 2 balls, 4 table, 8 container, 16 rim proxies.
-        sheet_contype = 1 if (e.particle_sheet_contact or e.container_contact or e.table) else 0
-        sheet_affinity = (4 if e.table else 0) | (8 if e.container_contact else 0)
+        sheet_contype = 1 if (e.particle_sheet_contact or e.container_contact or e.table
+                              or e.sheet_self_collision) else 0
+        sheet_affinity = (1 if e.sheet_self_collision else 0) | (4 if e.table else 0) | \
+            (8 if e.container_contact else 0)
         selfcollide = "auto" if e.sheet_self_collision else "none"
         condim = 3 if e.friction else 1
         xml = f"""

@@ -90,7 +90,19 @@ class WarpBackend(Backend):
 
     @classmethod
     def _build(cls, scene: Scene, settings: dict) -> "WarpSimulation":
-        return WarpSimulation(scene, cls._validated(settings))
+        asked = settings["precision"]
+        if asked == "float64" and scene.effects.particles and \
+                "precision" not in scene.settings.get(cls.name, {}):
+            # Open bug: in float64 the ball contact path turns the sheet non-finite within the
+            # first steps (measured on the cup scene); float32 holds the cup (10/10 kept).
+            settings = {**settings, "precision": "float32"}
+        sim = WarpSimulation(scene, cls._validated(settings))
+        if settings["precision"] != asked:
+            sim.deviations.append(Deviation(
+                what="precision", asked=asked, used=settings["precision"],
+                why="float64 ball contacts go non-finite in this version (open bug); ball scenes run in "
+                    "float32, whose positions resolve velocities to ~3e-4 m/s at h = 100 us"))
+        return sim
 
     @classmethod
     def build_batch(cls, scenes: Sequence[Scene], **overrides: Any) -> "WarpBatchSimulation":

@@ -194,7 +194,7 @@ class Engine:
                        self.half_thickness, self.use_friction, self.delta, self.count], device=d)
         if self.use_ball_ball:
             wp.launch(K.ball_ball_contacts, self.n_balls,
-                      [self.grid.id, self.grid_points, self.x, self.x_prev, self.inv_mass, self.ball_particle,
+                      [wp.uint64(self.grid.id), self.grid_points, self.x, self.x_prev, self.inv_mass, self.ball_particle,
                        self.ball_radius, self.ball_world, self.ball_friction, self.grid_query_radius,
                        self.use_friction, self.delta, self.count], device=d)
         if self.use_ball_sheet or self.use_ball_ball:
