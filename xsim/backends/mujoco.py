@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from ..scene import Scene, SceneError
+from ..scene import EFFECTS, Scene, SceneError
 from .base import Backend, Deviation, Simulation
 
 __all__ = ["MujocoBackend", "MujocoSimulation"]
@@ -53,23 +53,7 @@ def _vec(values) -> str:
 
 class MujocoBackend(Backend):
     name = "mujoco"
-    CAPABILITIES = frozenset(
-        {
-            "gravity",
-            "sheet_stretch",
-            "sheet_bending",
-            "sheet_damping",
-            "roll_links",
-            "sheet_self_collision",
-            "hand_motion",
-            "container_contact",
-            "particles",
-            "particle_contact",
-            "particle_sheet_contact",
-            "friction",
-            "table",
-        }
-    )
+    CAPABILITIES = frozenset(EFFECTS)  # every effect a scene can name
 
     @classmethod
     def version(cls) -> str:

@@ -74,7 +74,7 @@ import numpy as np
 
 from ..hand_models import dihedral_angles
 from ..io import atomic_write_text
-from ..scene import Scene, SceneError
+from ..scene import EFFECTS, Scene, SceneError
 from .base import Backend, Deviation, Simulation
 
 __all__ = ["PybulletBackend", "PybulletSimulation", "split_apex_mesh", "bending_pairs"]
@@ -164,23 +164,7 @@ def _point_triangle_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.
 
 class PybulletBackend(Backend):
     name = "pybullet"
-    CAPABILITIES = frozenset(
-        {
-            "gravity",
-            "sheet_stretch",
-            "sheet_bending",
-            "sheet_damping",
-            "roll_links",
-            "sheet_self_collision",
-            "hand_motion",
-            "container_contact",
-            "particles",
-            "particle_contact",
-            "particle_sheet_contact",
-            "friction",
-            "table",
-        }
-    )
+    CAPABILITIES = frozenset(EFFECTS)  # every effect a scene can name
 
     @classmethod
     def version(cls) -> str:
