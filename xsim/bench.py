@@ -33,7 +33,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .backends.base import BackendUnavailable, get_backend
+from .backends.base import BackendUnavailable, backend_versions, get_backend
 from .io import write_json
 from .metrics import chamfer
 from .rollout import roll_to_rest
@@ -318,17 +318,6 @@ def provenance() -> dict:
             "xsim_commit": commit, "xsim_tree_dirty": dirty}
 
 
-def _versions(backends: list[str]) -> dict:
-    out = {}
-    for name in backends:
-        try:
-            b = get_backend(name)
-            out[name] = {"version": b.version(), "default_settings": b.default_settings()}
-        except BackendUnavailable as err:
-            out[name] = {"version": None, "unavailable": str(err)}
-    return out
-
-
 def run_bench(config: BenchConfig, out: str | Path, resume: bool = True, progress=None,
               rerun_backends: tuple[str, ...] = ()) -> dict:
     """Run every planned cell (skipping finished ones when resuming, except those of
@@ -338,7 +327,7 @@ def run_bench(config: BenchConfig, out: str | Path, resume: bool = True, progres
     doc = {
         "kind": "bench",
         "config": config.as_dict(),
-        "versions": _versions(config.backends),
+        "versions": backend_versions(config.backends),
         "host": provenance(),
         "cells": {},
         "effects": {},

@@ -33,7 +33,7 @@ from typing import Callable
 
 import numpy as np
 
-from .backends.base import BackendUnavailable, get_backend
+from .backends.base import BackendUnavailable, backend_versions, get_backend
 from .bench import provenance
 from .io import write_json
 from .rollout import BLOWUP_M, roll_to_rest, run_cup
@@ -271,17 +271,6 @@ def _reason(cell: dict) -> str | None:
     return None
 
 
-def _versions(backends: list[str]) -> dict:
-    out = {}
-    for name in backends:
-        try:
-            b = get_backend(name)
-            out[name] = {"version": b.version(), "default_settings": b.default_settings()}
-        except BackendUnavailable as err:
-            out[name] = {"version": None, "unavailable": str(err)}
-    return out
-
-
 def run_stability(backends: list[str], cases: list[str] | None = None, roll_deg: float = 60.0, rings="default",
                   out: str | Path | None = None, resume: bool = True, progress=None,
                   rerun_backends: tuple[str, ...] = (), timeout_s: float | None = None) -> dict:
@@ -306,7 +295,7 @@ def run_stability(backends: list[str], cases: list[str] | None = None, roll_deg:
                        "blowup_m": BLOWUP_M, "cup_hold_s": CUP_HOLD_S},
         "cases": {n: {"what": CASES[n].what, "kind": CASES[n].kind,
                       "default_settings": CASES[n].default_settings} for n in names},
-        "versions": _versions(backends),
+        "versions": backend_versions(backends),
         "host": provenance(),
         "cells": {},
     }

@@ -33,6 +33,7 @@ __all__ = [
     "get_backend",
     "registered_backends",
     "installed_backends",
+    "backend_versions",
     "merge_settings",
 ]
 
@@ -342,6 +343,18 @@ def get_backend(name: str) -> type[Backend]:
         return getattr(importlib.import_module(module), cls)
     except ImportError as err:
         raise BackendUnavailable(f"backend '{name}' is not installed here: {err}") from None
+
+
+def backend_versions(names: list[str]) -> dict:
+    """Version and default settings of each named backend (or why it is unavailable)."""
+    out = {}
+    for name in names:
+        try:
+            b = get_backend(name)
+            out[name] = {"version": b.version(), "default_settings": b.default_settings()}
+        except BackendUnavailable as err:
+            out[name] = {"version": None, "unavailable": str(err)}
+    return out
 
 
 def installed_backends() -> list[str]:
