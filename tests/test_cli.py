@@ -18,6 +18,8 @@ def run(*args, **kw):
         (["validate", "--backend", "nosuch"], "--backend nosuch: unknown; registered: mujoco"),
         (["validate", "--rol", "60"], "No such option: --rol"),
         (["export", "x.xml", "--backend", "nosuch"], "--backend nosuch: unknown"),
+        (["validate", "--backend", "warp", "--device", "gpu"], "--device gpu: allowed cpu, cuda or cuda:N"),
+        (["validate", "--backend", "mujoco", "--device", "cuda"], "none of the chosen backends (mujoco) has a device"),
     ],
 )
 def test_bad_input_is_one_line_exit_2(args, message):

@@ -60,6 +60,22 @@ def _fmt(v, spec=".2f") -> str:
     return format(v, spec)
 
 
+def _with_device(spec, names: list[str], device: str):
+    """``spec`` with ``device`` set for every chosen backend that has a device setting."""
+    import re
+
+    if not re.fullmatch(r"cpu|cuda(:\d+)?", device):
+        raise UserError(f"--device {device}: allowed cpu, cuda or cuda:N")
+    with_device = [n for n in names if "device" in get_backend(n).default_settings()]
+    if not with_device:
+        raise UserError(f"--device {device}: none of the chosen backends ({', '.join(names)}) has a device "
+                        "setting; only warp runs on cuda")
+    settings = {k: dict(v) for k, v in spec.settings.items()}
+    for n in with_device:
+        settings.setdefault(n, {})["device"] = device
+    return spec.with_updates(settings=settings)
+
+
 @app.command()
 def validate(
     roll: Annotated[str, typer.Option(help="roll angle in degrees (20-120, any value)")] = "60",
@@ -68,6 +84,8 @@ def validate(
     scene: Annotated[Optional[Path], typer.Option(help="scene file (TOML or JSON) instead of the roll scene")] = None,
     reference: Annotated[Optional[Path], typer.Option(help="reference values (TOML) instead of the shipped ones")] = None,
     json_path: Annotated[Optional[Path], typer.Option("--json", help="write the full result as JSON")] = None,
+    device: Annotated[Optional[str], typer.Option(help="compute device of backends that have one (warp): "
+                                                       "cpu, cuda or cuda:N")] = None,
 ) -> None:
     """Roll the hand to rest on each backend and compare with the developable cone."""
     from .io import write_json
@@ -80,6 +98,8 @@ def validate(
             spec = spec.with_updates(**{"effects.gravity": False})
     else:
         spec = roll_scene(_roll(roll), gravity=not no_gravity)
+    if device is not None:
+        spec = _with_device(spec, names, device)
 
     with console.status("rolling") as status:
         doc = run_validate(spec, names, reference, progress=lambda n: status.update(f"rolling on {n}"))
