@@ -138,7 +138,9 @@ def test_hard_cases_stay_stable(case):
 
 @pytest.mark.slow
 def test_cup_holds_all_ten_balls():
-    r = run_cup(WarpBackend.build(cup_scene()))
+    sim = WarpBackend.build(cup_scene())
+    assert sim.settings["precision"] == "float64" and not [d for d in sim.deviations if d.what == "precision"]
+    r = run_cup(sim)
     assert r.stable and r.kept == 10, r
 
 

@@ -26,6 +26,7 @@ from __future__ import annotations
 import math
 import os
 import time
+import warnings
 import traceback
 import zlib
 from collections.abc import Sequence
@@ -263,17 +264,19 @@ class AnalyticObjective:
 def scoop_batch(backend: str, scenes: Sequence, config=None, media: str | None = None) -> list:
     """One ``ScoopResult`` (or the exception it raised) per scene, for a whole population.
 
-    ``xsim.scoop`` has no batched rollout yet (its ``run_scoop`` takes one scene); until it has
-    one, this runs the scenes one after another through ``run_scoop`` (the rolled-hand cache
-    makes every rollout after the first skip roll-and-settle), on every backend, Warp included.
-    What a batched path needs from ``xsim.scoop``: ``run_scoop`` split into a per-world plan
-    (``plan_motion``, done), a lock-step control loop over ``WarpBackend.build_batch(scenes)``
-    with per-world poses (``WarpBatchSimulation.set_hand_pose(R, p, worlds=[k])``), and the
-    per-world metrics on ``batch.world(k)`` views (``classify_particles``, ``mount_clearance``).
+    On Warp the population runs as one batch of worlds (``xsim.scoop.run_scoop_batch``: one set
+    of launches per step, every world measured as alone); if the batch as a whole raises, and on
+    every other backend, the scenes run one after another through ``run_scoop`` (the
+    rolled-hand cache makes every rollout after the first of a roll bucket skip roll-and-settle).
     """
-    from .scoop import ScoopConfig, run_scoop
+    from .scoop import ScoopConfig, run_scoop, run_scoop_batch
 
     config = config or ScoopConfig()
+    if backend == "warp" and len(scenes) > 1:
+        try:
+            return run_scoop_batch(list(scenes), config, media=media)
+        except Exception as err:  # noqa: BLE001 - fall back to one world at a time, each caught alone
+            warnings.warn(f"warp batch failed ({type(err).__name__}: {err}); running the worlds one by one")
     out = []
     for scene in scenes:
         try:

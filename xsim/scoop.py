@@ -83,6 +83,7 @@ __all__ = [
     "flange_pose",
     "plan_motion",
     "run_scoop",
+    "run_scoop_batch",
     "scoop",
     "seed_trajectory",
     "classify_particles",
@@ -277,7 +278,7 @@ def _loss(scooped: int, overflow: int, collision: int, unreached: int, n: int, n
 
 # --- the rolled-hand cache --------------------------------------------------------------------
 _ROLL_CACHE: "OrderedDict[str, tuple[Simulation, dict, dict]]" = OrderedDict()
-_ROLL_CACHE_SIZE = 4
+_ROLL_CACHE_SIZE = 32  # an optimiser's population visits a few of the 21 roll buckets
 
 
 def clear_roll_cache() -> None:
@@ -319,97 +320,180 @@ def _rolled(backend: str, scene: Scene, use_cache: bool) -> tuple[Simulation, di
 
 
 # --- the rollout ------------------------------------------------------------------------------
-def run_scoop(backend: str, scene: Scene, config: ScoopConfig = ScoopConfig(), use_cache: bool = True,
-              media: str | None = None) -> ScoopResult:
-    """Roll, settle, follow the scene's trajectory, lift; count and score (see module doc)."""
+def _check_scoop_scene(scene: Scene) -> None:
     if scene.trajectory is None or scene.container is None or scene.balls is None:
         raise SceneError("a scoop needs a scene with a container, particles and a trajectory")
     if not scene.hand.grip:
         raise SceneError("a scoop needs hand.grip = true (the mount holds the moving cone)")
+
+
+class _Motion:
+    """One world's phases 2-4: its timed poses, and what is measured at each control step.
+
+    ``pose(k)`` is the hand pose commanded at control step k (1-based); ``observe(k, sim)``
+    checks the state after that step (finite, no blow-up, mount clearance, waypoint arrivals);
+    once ``done`` (the last control step observed or a failure), ``result`` counts and scores.
+    The single rollout and the batched one share this, so a world in a batch is measured
+    exactly as it is alone."""
+
+    def __init__(self, scene: Scene, config: ScoopConfig, dt: float, roll: dict):
+        self.scene, self.config, self.roll = scene, config, roll
+        self.frames = plan_motion(scene, scene.hand_rotation(), np.asarray(scene.hand.position, float), config)
+        self.n_wp = len(scene.trajectory.waypoints)
+        self.chunk = max(1, int(round(config.control_dt / dt)))
+        self.control_dt = self.chunk * dt
+        self.t_end = self.frames[-1].t + config.hold_s
+        self.arrivals = {fr.waypoint: fr for fr in self.frames if fr.waypoint is not None}
+        self.arrival_steps = {int(round(fr.t / self.control_dt)): i for i, fr in self.arrivals.items()}
+        self.n_control = int(np.ceil(self.t_end / self.control_dt))
+        self.reached = np.zeros(self.n_wp, bool)
+        self.apex_error = np.full(self.n_wp, np.nan)
+        self.min_clear, self.first_hit = np.inf, None
+        self.failure = roll["failure"] if not roll["stable"] else None
+        self.centre = np.array([0.0, 0.0, scene.container_model().height])
+        self.steps_observed = 0
+        self.final: dict | None = None  # masks, particle positions, diagnostics at the end
+
+    @property
+    def done(self) -> bool:
+        return self.final is not None
+
+    def pose(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        return _pose_at(self.frames, k * self.control_dt)
+
+    def observe(self, k: int, sim: Simulation) -> None:
+        self.steps_observed = k
+        x, parts = sim.sheet_vertices(), sim.particles()
+        if not (np.isfinite(x).all() and np.isfinite(parts).all()):
+            self.failure = f"non-finite state at t = {k * self.control_dt:.3f} s of the motion"
+        else:
+            far = max(np.linalg.norm(x - self.centre, axis=1).max(), np.linalg.norm(parts - self.centre, axis=1).max())
+            if far > BLOWUP_M:
+                self.failure = f"blow-up at t = {k * self.control_dt:.3f} s: a body {far:.2f} m from the container"
+        if self.failure is None:
+            clear = mount_clearance(sim)
+            self.min_clear = min(self.min_clear, clear)
+            if self.first_hit is None and clear < self.config.collision_dist_m:
+                self.first_hit = k * self.control_dt
+            i = self.arrival_steps.get(k)
+            if i is not None:
+                self.apex_error[i] = float(np.linalg.norm(x[sim.hand.mount.apex] - self.arrivals[i].p))
+                self.reached[i] = self.apex_error[i] <= self.config.unreached_tol_m
+        if self.failure is not None or k >= self.n_control:
+            self.finish(sim)
+
+    def finish(self, sim: Simulation) -> None:
+        parts = sim.particles()
+        self.final = {"masks": classify_particles(sim, self.config), "diag": sim.diagnostics(),
+                      "particles_world": np.where(np.isfinite(parts), parts, np.nan).tolist()}
+
+    def result(self, backend: str, media: str | None, sim: Simulation, *, wall_s: float, cpu_s: float,
+               cached: bool, phase_wall_s: dict) -> ScoopResult:
+        config, scene = self.config, self.scene
+        counts = {k: int(v.sum()) for k, v in self.final["masks"].items()}
+        n = scene.balls.count
+        assert sum(counts.values()) == n
+        collision = int(self.first_hit is not None)
+        unreached = int(self.n_wp - self.reached.sum())
+        diag = self.final["diag"]
+        return ScoopResult(
+            backend=backend, container=scene.container, media=media, **counts, collision=collision,
+            unreached=unreached,
+            loss=_loss(counts["scooped"], counts["overflow"], collision, unreached, n, self.n_wp, config.weights),
+            n_particles=n, n_waypoints=self.n_wp, wall_s=wall_s, cpu_s=cpu_s,
+            sim_s=float(self.roll["sim_s"]) + self.steps_observed * self.control_dt,
+            settings=dict(sim.settings), roll_bucket_deg=scene.hand.roll_deg, seed=scene.balls.seed,
+            stable=self.failure is None, failure=self.failure, roll_cached=cached, phase_wall_s=phase_wall_s,
+            detail={
+                "roll": self.roll,
+                "motion_s": self.t_end,
+                "control_dt": self.control_dt,
+                "min_mount_clearance_mm": 1e3 * self.min_clear if np.isfinite(self.min_clear) else None,
+                "first_collision_s": self.first_hit,
+                "apex_error_mm": [None if np.isnan(e) else 1e3 * e for e in self.apex_error],
+                "particles_world": self.final["particles_world"],
+                "max_penetration_mm": 1e3 * diag.max_penetration,
+                "warnings": diag.warnings,
+                "config": asdict(config),
+                "definitions": "see xsim/scoop.py module docstring",
+            },
+            deviations=[asdict(d) for d in sim.deviations],
+        )
+
+
+def run_scoop(backend: str, scene: Scene, config: ScoopConfig = ScoopConfig(), use_cache: bool = True,
+              media: str | None = None) -> ScoopResult:
+    """Roll, settle, follow the scene's trajectory, lift; count and score (see module doc)."""
+    _check_scoop_scene(scene)
     t_start, cpu_start = time.perf_counter(), time.process_time()
     sim, roll, cached, roll_wall = _rolled(backend, scene, use_cache)
     t_motion = time.perf_counter()
-    start_R, start_p = scene.hand_rotation(), np.asarray(scene.hand.position, float)
-    frames = plan_motion(scene, start_R, start_p, config)
-    n_wp = len(scene.trajectory.waypoints)
-    chunk = max(1, int(round(config.control_dt / sim.dt)))
-    control_dt = chunk * sim.dt
-    t_end = frames[-1].t + config.hold_s
-    arrivals = {fr.waypoint: fr for fr in frames if fr.waypoint is not None}
-    arrival_steps = {i: int(round(fr.t / control_dt)) for i, fr in arrivals.items()}
-    n_control = int(np.ceil(t_end / control_dt))
-    reached = np.zeros(n_wp, bool)
-    apex_error = np.full(n_wp, np.nan)
-    min_clear, first_hit = np.inf, None
-    failure = roll["failure"] if not roll["stable"] else None
-    centre = np.array([0.0, 0.0, scene.container_model().height])
-    apex_vertex = sim.hand.mount.apex
-    if failure is None:
-        for k in range(1, n_control + 1):
-            R, p = _pose_at(frames, k * control_dt)
-            sim.set_hand_pose(R, p)
-            sim.step(chunk)
-            x = sim.sheet_vertices()
-            parts = sim.particles()
-            if not (np.isfinite(x).all() and np.isfinite(parts).all()):
-                failure = f"non-finite state at t = {k * control_dt:.3f} s of the motion"
-                break
-            far = max(np.linalg.norm(x - centre, axis=1).max(), np.linalg.norm(parts - centre, axis=1).max())
-            if far > BLOWUP_M:
-                failure = f"blow-up at t = {k * control_dt:.3f} s: a body {far:.2f} m from the container"
-                break
-            clear = mount_clearance(sim)
-            if clear < min_clear:
-                min_clear = clear
-            if first_hit is None and clear < config.collision_dist_m:
-                first_hit = k * control_dt
-            for i, step in arrival_steps.items():
-                if step == k:
-                    apex_error[i] = float(np.linalg.norm(x[apex_vertex] - arrivals[i].p))
-                    reached[i] = apex_error[i] <= config.unreached_tol_m
-    motion_wall = time.perf_counter() - t_motion
-    masks = classify_particles(sim, config)
-    counts = {k: int(v.sum()) for k, v in masks.items()}
-    n = scene.balls.count
-    assert sum(counts.values()) == n
-    collision = int(first_hit is not None)
-    unreached = int(n_wp - reached.sum())
-    diag = sim.diagnostics()
-    return ScoopResult(
-        backend=backend,
-        container=scene.container,
-        media=media,
-        **counts,
-        collision=collision,
-        unreached=unreached,
-        loss=_loss(counts["scooped"], counts["overflow"], collision, unreached, n, n_wp, config.weights),
-        n_particles=n,
-        n_waypoints=n_wp,
-        wall_s=time.perf_counter() - t_start,
-        cpu_s=time.process_time() - cpu_start,
-        sim_s=sim.time,
-        settings=dict(sim.settings),
-        roll_bucket_deg=scene.hand.roll_deg,
-        seed=scene.balls.seed,
-        stable=failure is None,
-        failure=failure,
-        roll_cached=cached,
-        phase_wall_s={"roll_and_settle": roll_wall, "motion": motion_wall},
-        detail={
-            "roll": roll,
-            "motion_s": t_end,
-            "control_dt": control_dt,
-            "min_mount_clearance_mm": 1e3 * min_clear if np.isfinite(min_clear) else None,
-            "first_collision_s": first_hit,
-            "apex_error_mm": [None if np.isnan(e) else 1e3 * e for e in apex_error],
-            "particles_world": np.where(np.isfinite(sim.particles()), sim.particles(), np.nan).tolist(),
-            "max_penetration_mm": 1e3 * diag.max_penetration,
-            "warnings": diag.warnings,
-            "config": asdict(config),
-            "definitions": "see xsim/scoop.py module docstring",
-        },
-        deviations=[asdict(d) for d in sim.deviations],
-    )
+    motion = _Motion(scene, config, sim.dt, roll)
+    if motion.failure is not None:
+        motion.finish(sim)
+    k = 0
+    while not motion.done:
+        k += 1
+        sim.set_hand_pose(*motion.pose(k))
+        sim.step(motion.chunk)
+        motion.observe(k, sim)
+    return motion.result(backend, media, sim, wall_s=time.perf_counter() - t_start,
+                         cpu_s=time.process_time() - cpu_start, cached=cached,
+                         phase_wall_s={"roll_and_settle": roll_wall, "motion": time.perf_counter() - t_motion})
+
+
+def run_scoop_batch(scenes: list[Scene], config: ScoopConfig = ScoopConfig(), media: str | None = None,
+                    use_cache: bool = True, **overrides: Any) -> list[ScoopResult]:
+    """``run_scoop`` on Warp for many scenes at once: one engine, one set of launches per step.
+
+    Phase 1 is each scene's own single-world roll (cached per scene without its trajectory, as
+    in ``run_scoop``; an optimiser's population shares a few roll buckets), loaded into its
+    world of one ``WarpBackend.build_batch``. Phases 2-4 run in lock-step at the shared control
+    step; a world is counted at its own last control step (``_Motion``), so every world is
+    measured at the same moment as alone. A world that fails (non-finite, blow-up) is counted
+    at the failure and then put back to its rolled state to idle there, finite.
+    ``wall_s`` of each result is the batch's wall time divided by the number of worlds.
+    Worlds differ from separate runs only by floating-point order (the same kernels; a test
+    states the tolerance)."""
+    from .backends.warp import WarpBackend
+
+    scenes = list(scenes)
+    for sc in scenes:
+        _check_scoop_scene(sc)
+    t_start, cpu_start = time.perf_counter(), time.process_time()
+    rolled = [_rolled("warp", sc, use_cache) for sc in scenes]
+    roll_wall = time.perf_counter() - t_start
+    settings = {**rolled[0][0].settings, **overrides}  # e.g. float32 for ball scenes, as alone
+    for w, r in enumerate(rolled):
+        if {**r[0].settings, **overrides} != settings:
+            raise SceneError(f"batched scoops must share numerical settings; scene {w} differs")
+    batch = WarpBackend.build_batch(scenes, **settings)
+    states = {w: r[0].get_state() for w, r in enumerate(rolled)}
+    batch.load_worlds(states)
+    t_motion = time.perf_counter()
+    views = [batch.world(w) for w in range(len(scenes))]
+    for v, r in zip(views, rolled):
+        v.deviations = list(r[0].deviations)
+    motions = [_Motion(sc, config, batch.dt, r[1]) for sc, r in zip(scenes, rolled)]
+    for m, v in zip(motions, views):
+        if m.failure is not None:
+            m.finish(v)
+    chunk = motions[0].chunk
+    k = 0
+    while not all(m.done for m in motions):
+        k += 1
+        live = [w for w, m in enumerate(motions) if not m.done]
+        for w in live:
+            batch.set_hand_pose(*motions[w].pose(k), worlds=[w])
+        batch.step(chunk)
+        for w in live:
+            motions[w].observe(k, views[w])
+            if motions[w].failure is not None:  # idle at its rolled state from now on
+                batch.load_worlds({w: states[w]})
+    wall, cpu = time.perf_counter() - t_start, time.process_time() - cpu_start
+    phases = {"roll_and_settle": roll_wall, "motion": time.perf_counter() - t_motion, "worlds": len(scenes)}
+    return [m.result("warp", media, v, wall_s=wall / len(scenes), cpu_s=cpu / len(scenes), cached=r[2],
+                     phase_wall_s=phases) for m, v, r in zip(motions, views, rolled)]
 
 
 def seed_trajectory(container: str, theta=None, direction: str = "N", n_waypoints: int = 21,

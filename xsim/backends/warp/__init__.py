@@ -38,7 +38,10 @@ adds dlam sum_i grad_i C x v_i). Held by its apex alone, the hanging cone's spin
 is a free mode, and the stiff hinges' error drove it at ~0.2-0.5 rad/s (more with more
 substeps or iterations). Every hinge and spring update now cancels its own error with a rigid
 rotation of its free vertices about their centre of mass (``conserve_angular_momentum``); the
-spin stays below 0.002 rad/s (tests/test_warp.py).
+spin stays below 0.002 rad/s (tests/test_warp.py). Only free vertices count: a kinematic
+vertex does not move, so it adds no momentum, and a hinge with one free vertex has nothing to
+turn (its "inertia" about itself is rounding noise; inverting it blew up every float64 run with
+a gripped sheet within one step, the ball scenes' former "float64 contact bug").
 
 Roll links are zero-length hard constraints switched per stage; a newly switched link may close
 its gap at ``link_close_speed`` (so a 4 mm grid step closes in ~20 ms, not in one substep).

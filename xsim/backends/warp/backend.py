@@ -90,19 +90,7 @@ class WarpBackend(Backend):
 
     @classmethod
     def _build(cls, scene: Scene, settings: dict) -> "WarpSimulation":
-        asked = settings["precision"]
-        if asked == "float64" and scene.effects.particles and \
-                "precision" not in scene.settings.get(cls.name, {}):
-            # Open bug: in float64 the ball contact path turns the sheet non-finite within the
-            # first steps (measured on the cup scene); float32 holds the cup (10/10 kept).
-            settings = {**settings, "precision": "float32"}
-        sim = WarpSimulation(scene, cls._validated(settings))
-        if settings["precision"] != asked:
-            sim.deviations.append(Deviation(
-                what="precision", asked=asked, used=settings["precision"],
-                why="float64 ball contacts go non-finite in this version (open bug); ball scenes run in "
-                    "float32, whose positions resolve velocities to ~3e-4 m/s at h = 100 us"))
-        return sim
+        return WarpSimulation(scene, cls._validated(settings))
 
     @classmethod
     def build_batch(cls, scenes: Sequence[Scene], **overrides: Any) -> "WarpBatchSimulation":
@@ -342,6 +330,36 @@ class WarpBatchSimulation:
             view.steps_taken = self.steps_taken
             view._hand_R = self._hand_R[w].copy()
             view._hand_p = self._hand_p[w].copy()
+
+    def load_worlds(self, states: dict[int, dict]) -> None:
+        """Put ``states[w]`` (what ``get_state()`` of a one-world simulation of a scene like
+        ``scenes[w]`` returned, e.g. a cached rolled hand) into world w; other worlds keep theirs.
+
+        The one-world model and world w of this batch are assembled alike (the same mesh, links,
+        balls and order), so the snapshot's arrays are world w's slices here."""
+        full = self.get_state()
+        eng = full["engine"]
+        m = self.model
+        for w, st in states.items():
+            one = st["engine"]
+            part = np.arange(m.particle_start[w], m.particle_start[w] + m.n_sheet[w] + m.n_balls[w])
+            links = np.flatnonzero(m.link_world == w)
+            if np.shape(one["x"]) != (len(part), 3) or np.shape(one["link_gap"]) != (len(links),):
+                raise ValueError(f"world {w}: the snapshot has {np.shape(one['x'])[0]} particles and "
+                                 f"{np.shape(one['link_gap'])[0]} links; this world has {len(part)} and {len(links)}")
+            for key in ("x", "v", "target", "target_prev", "inv_mass"):
+                eng[key][part] = one[key]
+            for key in ("link_active", "link_gap"):
+                eng[key][links] = one[key]
+            eng["stage"][w] = one["stage"][0]
+            full["hand_R"][w], full["hand_p"][w] = st["hand_R"][0], st["hand_p"][0]
+            full["grip_local"].pop(w, None)
+            if 0 in st["grip_local"]:
+                full["grip_local"][w] = st["grip_local"][0]
+            offset = int(m.particle_start[w])
+            full["ramps"] = [r for r in full["ramps"] if not np.isin(r["index"], part).any()]
+            full["ramps"] += [{**r, "index": r["index"] + offset} for r in st["ramps"]]
+        self.set_state(full)
 
     def diagnostics(self) -> list:
         return [self.world(w).diagnostics() for w in range(self.n_worlds)]

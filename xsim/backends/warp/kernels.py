@@ -276,14 +276,22 @@ def solve_bending(
     q1 = q + (w1 * dlam) * g1
     a1 = a + (w2 * dlam) * g2
     b1 = b + (w3 * dlam) * g3
-    if keep_spin != 0:
+    f0 = wp.where(w0 > zero, type(h)(1.0), zero)  # 1 for a free vertex, 0 for a kinematic one
+    f1 = wp.where(w1 > zero, type(h)(1.0), zero)
+    f2 = wp.where(w2 > zero, type(h)(1.0), zero)
+    f3 = wp.where(w3 > zero, type(h)(1.0), zero)
+    n_free = f0 + f1 + f2 + f3
+    if keep_spin != 0 and n_free > type(h)(1.5):
         # The update conserves angular momentum only to first order: it adds
-        # dlam sum_i g_i x v_i (v = (x - x_prev) / h before the update), which a stiff hinge
-        # turns into a steady spurious torque on the free spin of a cone held at one point.
-        # Cancel it with a rigid rotation of the hinge's free vertices about their centre of
-        # mass: their linear momentum and the hinge's angle (all vertices free) are unchanged.
-        spin = dlam * (wp.cross(g0, p - x_prev[hv[0]]) + wp.cross(g1, q - x_prev[hv[1]])
-                       + wp.cross(g2, a - x_prev[hv[2]]) + wp.cross(g3, b - x_prev[hv[3]])) / h
+        # dlam sum_free g_i x v_i (v = (x - x_prev) / h before the update; kinematic vertices
+        # do not move, so they add nothing), which a stiff hinge turns into a steady spurious
+        # torque on the free spin of a cone held at one point. Cancel it with a rigid rotation
+        # of the hinge's free vertices about their centre of mass: their linear momentum and
+        # the hinge's angle (all vertices free) are unchanged. One free vertex cannot turn about
+        # itself: nothing to cancel (and its "inertia" would be rounding noise, which blew up
+        # float64 runs with a gripped sheet).
+        spin = dlam * (f0 * wp.cross(g0, p - x_prev[hv[0]]) + f1 * wp.cross(g1, q - x_prev[hv[1]])
+                       + f2 * wp.cross(g2, a - x_prev[hv[2]]) + f3 * wp.cross(g3, b - x_prev[hv[3]])) / h
         m0 = mass_of(w0)
         m1 = mass_of(w1)
         m2 = mass_of(w2)
@@ -292,17 +300,30 @@ def solve_bending(
         centre = (m0 * p1 + m1 * q1 + m2 * a1 + m3 * b1) / msum
         inertia = (inertia_of(m0, p1 - centre) + inertia_of(m1, q1 - centre) + inertia_of(m2, a1 - centre)
                    + inertia_of(m3, b1 - centre))
+        if n_free < type(h)(2.5):
+            # Two free vertices have no inertia along their line and cannot turn about it:
+            # drop that component (as ``pair_without_spin``).
+            d = b1 - centre
+            if f0 > zero:
+                d = p1 - centre
+            elif f1 > zero:
+                d = q1 - centre
+            elif f2 > zero:
+                d = a1 - centre
+            dd = wp.dot(d, d)
+            if dd > zero:
+                spin = spin - (wp.dot(spin, d) / dd) * d
         tr = wp.trace(inertia)
-        # Regularised (relative ``spin_reg``: 1e-6 in float64, 1e-3 in float32): a hinge with two
-        # free vertices has no inertia along their line.
+        # Regularised (relative ``spin_reg``: 1e-6 in float64, 1e-3 in float32) for the
+        # direction along two free vertices' line, where the spin now has no component.
         inertia = inertia + (spin_reg * tr) * wp.identity(n=3, dtype=type(h))
         theta = type(spin)()
-        if tr > type(h)(0.0):
+        if tr > zero:
             theta = -h * (wp.inverse(inertia) * spin)
-        p1 = p1 + wp.cross(theta, p1 - centre) * wp.sign(w0)
-        q1 = q1 + wp.cross(theta, q1 - centre) * wp.sign(w1)
-        a1 = a1 + wp.cross(theta, a1 - centre) * wp.sign(w2)
-        b1 = b1 + wp.cross(theta, b1 - centre) * wp.sign(w3)
+        p1 = p1 + wp.cross(theta, p1 - centre) * f0
+        q1 = q1 + wp.cross(theta, q1 - centre) * f1
+        a1 = a1 + wp.cross(theta, a1 - centre) * f2
+        b1 = b1 + wp.cross(theta, b1 - centre) * f3
     if w0 > zero:
         x[hv[0]] = p1
     if w1 > zero:

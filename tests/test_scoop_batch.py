@@ -1,0 +1,72 @@
+"""Claims about the batched scoop rollout on Warp: a population in one engine, every world
+measured exactly as it is alone (issue 6's batch evaluator)."""
+
+import numpy as np
+import pytest
+
+pytest.importorskip("warp")
+
+import xsim.scoop  # noqa: E402
+from xsim.evaluators import BatchEvaluator, ScoopObjective, trajectory_of  # noqa: E402
+from xsim.scoop import run_scoop  # noqa: E402
+
+# Fast enough for the default run: the smallest roll bucket (one stage) and a quick pass.
+OBJ = ScoopObjective("warp", "bowl-medium", "10-balls", n_waypoints=7, speed=0.4)
+# Worlds run the same kernels as alone, per world in the same order (colours are per world),
+# so on the CPU a world matches its single run to rounding; a mismatch means shared state.
+TOL_M = 1e-9
+
+
+def _thetas():
+    t0 = np.asarray(trajectory_of("bowl-medium", None).theta, float)
+    t1 = t0.copy()
+    t1[3] -= 0.004  # b1: the vertex 4 mm lower, a deeper pass through the balls
+    return [t0.tolist(), t1.tolist()]
+
+
+@pytest.fixture(scope="module")
+def pair():
+    """Two separate rollouts, and the same two as one population through the batch evaluator
+    (whose ``run_scoop_batch`` results are kept on the way through)."""
+    scenes = [OBJ.scene(t)[0] for t in _thetas()]
+    assert {s.hand.roll_deg for s in scenes} == {20.0}, "the test assumes the one-stage bucket"
+    singles = [run_scoop("warp", s, media="10-balls") for s in scenes]
+    seen, real = [], xsim.scoop.run_scoop_batch
+
+    def spy(*args, **kw):
+        seen.append(real(*args, **kw))
+        return seen[-1]
+
+    mp = pytest.MonkeyPatch()
+    mp.setattr(xsim.scoop, "run_scoop_batch", spy)
+    try:
+        evaluations = BatchEvaluator().evaluate(OBJ, _thetas())
+    finally:
+        mp.undo()
+    assert len(seen) == 1, "the population did not run as one warp batch"
+    return singles, seen[0], evaluations
+
+
+def test_batched_worlds_count_and_move_exactly_as_separate_runs(pair):
+    singles, batched, _ = pair
+    assert [s.wall_s > 0 for s in singles] == [True, True]
+    for s, b in zip(singles, batched):
+        for key in ("scooped", "overflow", "remaining", "collision", "unreached", "loss", "stable"):
+            assert getattr(b, key) == getattr(s, key), key
+        gap = np.abs(np.asarray(b.detail["particles_world"]) - np.asarray(s.detail["particles_world"])).max()
+        assert gap <= TOL_M, gap
+        assert np.allclose(b.detail["apex_error_mm"], s.detail["apex_error_mm"], atol=1e-6)
+        assert b.detail["min_mount_clearance_mm"] == pytest.approx(s.detail["min_mount_clearance_mm"], abs=1e-6)
+        assert b.sim_s == pytest.approx(s.sim_s)
+        assert b.phase_wall_s["worlds"] == 2
+
+
+def test_the_two_worlds_differ_so_the_comparison_means_something(pair):
+    _, (a, b), _ = pair
+    assert np.abs(np.asarray(a.detail["particles_world"]) - np.asarray(b.detail["particles_world"])).max() > 1e-4
+
+
+def test_batch_evaluator_scores_a_population_through_one_warp_batch(pair):
+    singles, _, evs = pair
+    assert [e.loss for e in evs] == [s.loss for s in singles]
+    assert [e.scooped for e in evs] == [s.scooped for s in singles]
