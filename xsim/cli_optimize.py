@@ -107,6 +107,19 @@ def _budget(popsize: int, generations: int, seed: int, sigma0: float):
     return b
 
 
+def _device(backend: str, device: str | None) -> tuple:
+    """Problem settings for ``--device`` (only warp has a compute device)."""
+    import re
+
+    if device is None:
+        return ()
+    if not re.fullmatch(r"cpu|cuda(:\d+)?", device):
+        raise _user_error(f"--device {device}: allowed cpu, cuda or cuda:N")
+    if backend != "warp":
+        raise _user_error(f"--device {device}: only the warp backend has a compute device, not {backend}")
+    return (("warp", (("device", device),)),)
+
+
 def _default_out(kind: str, *parts) -> Path:
     return Path("runs") / "-".join([kind, *map(str, parts)])
 
@@ -127,6 +140,7 @@ def optimize_cmd(
     bound: Annotated[Optional[list[str]], typer.Option(help="NAME=LOWER:UPPER replacing a paper bound (repeatable)")] = None,
     fix: Annotated[Optional[list[str]], typer.Option(help="hold a parameter at its seed value (repeatable)")] = None,
     media_seed: MediaSeed = 0,
+    device: Annotated[Optional[str], typer.Option(help="warp's compute device: cpu, cuda or cuda:N")] = None,
     objective: ObjectiveOpt = "scoop",
     analytic_delay: DelayOpt = 0.0,
 ) -> None:
@@ -140,7 +154,7 @@ def optimize_cmd(
     out = out or _default_out("optimize", backend, container, media, f"seed{seed}")
     with _translated():
         problem = Problem(backend, container, media, media_seed, fixed=tuple(fix or ()), bounds_override=bounds,
-                          objective=objective, analytic_delay_s=analytic_delay)
+                          objective=objective, analytic_delay_s=analytic_delay, settings=_device(backend, device))
         problem.bounds()
         with make_evaluator(executor, address, workers) as ev, _progress(generations) as bar:
             task = bar.add_task(f"{container} {media} {backend}", total=generations, info="")

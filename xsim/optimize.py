@@ -130,6 +130,7 @@ class Problem:
     bounds_override: tuple = ()  # ((name, lower, upper), ...) replacing the paper's bounds
     objective: str = "scoop"
     analytic_delay_s: float = 0.0
+    settings: tuple = ()  # ((backend, ((key, value), ...)), ...): scene settings, e.g. warp's device
 
     def __post_init__(self):
         for name in self.fixed:
@@ -193,7 +194,7 @@ class Problem:
             return AnalyticObjective(self.backend, tuple(map(float, b.lower)), tuple(map(float, b.upper)), n,
                                      self.analytic_delay_s)
         return ScoopObjective(self.backend, self.container, self.media, self.media_seed, self.direction,
-                              self.n_waypoints)
+                              self.n_waypoints, settings=self.settings)
 
     def trajectory(self, theta):
         return trajectory_of(self.container, theta, self.direction, self.n_waypoints)
@@ -202,6 +203,7 @@ class Problem:
         d = asdict(self)
         d["fixed"] = list(self.fixed)
         d["bounds_override"] = [list(e) for e in self.bounds_override]
+        d["settings"] = {b: dict(kv) for b, kv in self.settings}
         return d
 
 

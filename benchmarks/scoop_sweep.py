@@ -1,0 +1,93 @@
+"""Issue 5's sweep: ``xsim scoop`` (the seed trajectory) on every backend x container x media.
+
+    python benchmarks/scoop_sweep.py --out reports/scoop-sweep            # everything, resumable
+    python benchmarks/scoop_sweep.py --backend warp --media 10-balls --timeout 600
+
+Each combination runs as its own ``python -m xsim scoop --json`` process under a wall-time limit,
+so a run that stalls or crashes is recorded as a result ("timeout after N s", "exit 1: ...")
+instead of stopping the sweep. Finished combinations are kept in ``OUT/<backend>-<container>-
+<media>.json`` (written atomically by ``xsim scoop``) and skipped on the next start, so a killed
+sweep resumes. ``OUT/summary.md`` and ``OUT/summary.json`` are rewritten after every run, with
+the check ``scooped + overflow + remaining == n_particles`` per row.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from xsim.containers import CONTAINERS  # noqa: E402
+from xsim.io import atomic_write_text, write_json  # noqa: E402
+
+BACKENDS = ("mujoco", "warp", "pybullet")
+MEDIA = ("10-balls", "20-balls")
+KEYS = ("scooped", "overflow", "remaining", "collision", "unreached", "loss", "n_particles", "wall_s")
+
+
+def run_one(out: Path, backend: str, container: str, media: str, timeout: float) -> dict:
+    path = out / f"{backend}-{container}-{media}.json"
+    failed = out / f"{backend}-{container}-{media}.failed.json"
+    if path.exists():
+        return {"backend": backend, "container": container, "media": media, **json.loads(path.read_text())}
+    if failed.exists():
+        return json.loads(failed.read_text())
+    cmd = [sys.executable, "-m", "xsim", "scoop", "--backend", backend, "--container", container, "--media", media,
+           "--json", str(path)]
+    start = time.perf_counter()
+    try:
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+        err = None if proc.returncode == 0 else f"exit {proc.returncode}: {(proc.stderr or proc.stdout).strip()[-300:]}"
+    except subprocess.TimeoutExpired:
+        err = f"timeout after {timeout:.0f} s (killed)"
+    if err is None and path.exists():
+        return {"backend": backend, "container": container, "media": media, **json.loads(path.read_text())}
+    row = {"backend": backend, "container": container, "media": media, "error": err,
+           "wall_s": time.perf_counter() - start}
+    write_json(failed, row)
+    return row
+
+
+def summary(rows: list[dict]) -> str:
+    lines = ["| backend | container | media | scooped | overflow | remaining | n | sum ok | collision | unreached "
+             "| loss | wall s | note |", "|" + "---|" * 13]
+    for r in rows:
+        if r.get("error"):
+            lines.append(f"| {r['backend']} | {r['container']} | {r['media']} | - | - | - | - | - | - | - | - | "
+                         f"{r['wall_s']:.0f} | {r['error']} |")
+            continue
+        ok = r["scooped"] + r["overflow"] + r["remaining"] == r["n_particles"]
+        note = r.get("failure") or ""
+        lines.append(f"| {r['backend']} | {r['container']} | {r['media']} | {r['scooped']} | {r['overflow']} | "
+                     f"{r['remaining']} | {r['n_particles']} | {'yes' if ok else 'NO'} | {r['collision']} | "
+                     f"{r['unreached']} | {r['loss']:+.3f} | {r['wall_s']:.0f} | {note} |")
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, default=Path("reports/scoop-sweep"))
+    ap.add_argument("--backend", nargs="*", default=list(BACKENDS))
+    ap.add_argument("--container", nargs="*", default=list(CONTAINERS))
+    ap.add_argument("--media", nargs="*", default=list(MEDIA))
+    ap.add_argument("--timeout", type=float, default=900.0, help="wall seconds per run before it is killed")
+    args = ap.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for backend in args.backend:
+        for container in args.container:
+            for media in args.media:
+                r = run_one(args.out, backend, container, media, args.timeout)
+                rows.append({k: r.get(k) for k in ("backend", "container", "media", "error", "failure", *KEYS)})
+                print(json.dumps(rows[-1]), flush=True)
+                atomic_write_text(args.out / "summary.md", summary(rows))
+                write_json(args.out / "summary.json", rows)
+
+
+if __name__ == "__main__":
+    main()
