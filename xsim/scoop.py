@@ -483,8 +483,8 @@ def run_scoop_batch(scenes: list[Scene], config: ScoopConfig = ScoopConfig(), me
     while not all(m.done for m in motions):
         k += 1
         live = [w for w, m in enumerate(motions) if not m.done]
-        for w in live:
-            batch.set_hand_pose(*motions[w].pose(k), worlds=[w])
+        poses = [motions[w].pose(k) for w in live]
+        batch.set_hand_pose(np.array([R for R, _ in poses]), np.array([p for _, p in poses]), worlds=live)
         batch.step(chunk)
         for w in live:
             motions[w].observe(k, views[w])

@@ -188,6 +188,9 @@ class PybulletBackend(Backend):
             "pull_s": 0.03,  # s, time to pull a stage's link pairs together
             "link_mass": 1e-6,  # kg, the body that merges a linked pair
             "collision_margin": 0.001,  # m, soft-body contact margin
+            # "convex_pieces": the shared convex decomposition as one compound (as MuJoCo's);
+            # "concave": the shared closed mesh as one static concave triangle mesh
+            "container_shape": "convex_pieces",
         }
 
     @classmethod
@@ -198,6 +201,9 @@ class PybulletBackend(Backend):
             raise SceneError(f"pybullet setting bending_share={settings['bending_share']}: allowed 0 <= x < 1")
         if not settings["stability_ratio"] > 0 or not settings["dt"] > 0:
             raise SceneError("pybullet settings dt and stability_ratio must be > 0")
+        if settings["container_shape"] not in ("convex_pieces", "concave"):
+            raise SceneError(f"pybullet setting container_shape={settings['container_shape']!r}: "
+                             "allowed convex_pieces, concave")
         return PybulletSimulation(scene, settings)
 
 
@@ -332,7 +338,8 @@ class PybulletSimulation(Simulation):
             pb.changeDynamics(self.table, -1, lateralFriction=mu_root, **kw)
         if e.container_contact:
             self.container = self._build_container()
-            pb.changeDynamics(self.container, -1, lateralFriction=mu_root, **kw)
+            for body in self.container:
+                pb.changeDynamics(body, -1, lateralFriction=mu_root, **kw)
         if e.particles:
             b = self.scene.balls
             shape = pb.createCollisionShape(pb.GEOM_SPHERE, radius=b.diameter / 2, **kw)
@@ -359,16 +366,23 @@ class PybulletSimulation(Simulation):
         e, b = self.scene.effects, self.scene.balls
         return float(np.sqrt(b.friction)) if (e.friction and b is not None) else 0.0
 
-    def _build_container(self) -> int:
-        """The scene's container as one static concave triangle mesh (world frame, on z = 0)."""
+    def _build_container(self) -> list[int]:
+        """The scene's container, static, in the world frame on z = 0: one body per convex piece
+        of the shared decomposition (setting ``container_shape``, default; as MuJoCo's), or one
+        body with the closed mesh as a concave triangle mesh."""
         pb, kw = _pb(), self._kw
-        mesh = self.scene.container_model().mesh()
-        shape = pb.createCollisionShape(pb.GEOM_MESH, vertices=np.asarray(mesh.vertices, float).tolist(),
-                                        indices=np.asarray(mesh.faces, np.int64).ravel().tolist(),
-                                        flags=pb.GEOM_FORCE_CONCAVE_TRIMESH, **kw)
-        if shape < 0:
-            raise RuntimeError(f"PyBullet refused the concave mesh of {self.scene.container}")
-        return pb.createMultiBody(baseMass=0, baseCollisionShapeIndex=shape, **kw)
+        model = self.scene.container_model()
+        if self.settings["container_shape"] == "concave":
+            mesh = model.mesh()
+            shapes = [pb.createCollisionShape(pb.GEOM_MESH, vertices=np.asarray(mesh.vertices, float).tolist(),
+                                              indices=np.asarray(mesh.faces, np.int64).ravel().tolist(),
+                                              flags=pb.GEOM_FORCE_CONCAVE_TRIMESH, **kw)]
+        else:  # a GEOM_MESH from vertices alone is their convex hull
+            shapes = [pb.createCollisionShape(pb.GEOM_MESH, vertices=np.asarray(piece.vertices, float).tolist(), **kw)
+                      for piece in model.convex_pieces()]
+        if min(shapes) < 0:
+            raise RuntimeError(f"PyBullet refused the {self.settings['container_shape']} shape of {self.scene.container}")
+        return [pb.createMultiBody(baseMass=0, baseCollisionShapeIndex=shape, **kw) for shape in shapes]
 
     def close(self) -> None:
         """Disconnect from PyBullet (also done when the object is collected)."""

@@ -55,6 +55,7 @@ class Engine:
         R, V = self.real, self.vec
 
         self.x = _vec(m.x0.astype(f), V, d)
+        self._x_host = None  # positions() cache, dropped whenever x changes
         self.v = wp.zeros_like(self.x)
         self.x_prev = wp.clone(self.x)
         self.target = wp.clone(self.x)
@@ -222,6 +223,7 @@ class Engine:
         self.grid.build(self.grid_points, self.grid_query_radius)
 
     def step(self, n: int) -> None:
+        self._x_host = None
         for _ in range(int(n)):
             if self.use_ball_ball:
                 self._rebuild_grid()
@@ -246,7 +248,10 @@ class Engine:
 
     # ---- host access ----------------------------------------------------------------------
     def positions(self) -> np.ndarray:
-        return self.x.numpy().astype(np.float64)
+        """All positions (float64 copy); read from the device once per step, however often asked."""
+        if self._x_host is None:
+            self._x_host = self.x.numpy().astype(np.float64)
+        return self._x_host.copy()
 
     def velocities(self) -> np.ndarray:
         return self.v.numpy().astype(np.float64)
@@ -304,6 +309,7 @@ class Engine:
         if np.shape(state["x"]) != (len(self.model.x0), 3):
             raise ValueError(f"warp state has {np.shape(state['x'])[0]} particles; this model has {len(self.model.x0)}")
         f = self.np_real
+        self._x_host = None
         for key in ("x", "v", "target", "target_prev"):
             getattr(self, key).assign(np.asarray(state[key], f))
         self.inv_mass_host = np.asarray(state["inv_mass"], f).copy()
