@@ -47,21 +47,22 @@ choice are in ``shared/notes/backend-facts.md``, and were re-measured for this m
   ``pull_s`` per stage and moves with the hand; ring-1 link pairs are then left to the grip.
 * Collision objects only for the scene's effects: rigid spheres only with ``particles`` (held at
   ``ball_start_positions`` until ``release_particles``), a plane only with ``table``, the
-  container only with ``container_contact``: the shared closed mesh
-  (``scene.container_model().mesh()``, standing on z = 0) as one static concave triangle mesh
-  (``GEOM_FORCE_CONCAVE_TRIMESH``); the roll scene builds no collision shape at all. Ball-sheet
-  and sheet-container contact are PyBullet's rigid-vs-deformable contact with
-  ``collision_margin`` (against a concave mesh, triangle by triangle).
+  container only with ``container_contact``: by default one static body per piece of the
+  shared convex decomposition (``container_model().convex_pieces()``, as MuJoCo's; setting
+  ``container_shape = "convex_pieces"``), or the shared closed mesh as one static concave
+  triangle mesh (``"concave"``, ``GEOM_FORCE_CONCAVE_TRIMESH``); the roll scene builds no
+  collision shape at all. Ball-sheet and sheet-container contact are PyBullet's
+  rigid-vs-deformable contact with ``collision_margin``.
 * Friction: Bullet multiplies the coefficients of the two bodies in contact (read: rigid pairs in
   ``btManifoldResult::calculateCombinedFriction``, soft-rigid pairs as the soft body's kDF times
   the rigid friction), so every body, sheet included, gets sqrt(mu) and every pair mu.
 * State: ``get_state``/``set_state`` raise ``NotImplementedError`` (``STATE_UNSUPPORTED`` says
   why, measured); ``xsim.scoop`` then rolls afresh for every rollout instead of caching.
-* Cost (measured on the shared 2-core machine, pybullet 3.2.7, bowl-medium, 10 balls): the roll
-  and settle phase ~22 s of CPU; during the motion a step costs 17 ms rising to 50-230 ms as
-  the sheet deforms and nears the container even with sheet-container contact filtered out, and
-  with it on a single 5 ms control step took minutes once the sheet came near the 34k-triangle
-  bowl mesh: a full scoop did not finish in 15 min of wall time.
+* Cost (measured on the shared 2-core machine, pybullet 3.2.7, bowl-medium, 10 balls, seed
+  trajectory, bucket 60): roll and settle ~12-22 s; the motion 391 s of wall time with the
+  convex pieces (403 s in all, another job sharing the cores). Against the concave 34k-triangle
+  bowl mesh a single 5 ms control step took minutes once the sheet came near the wall, and a
+  full scoop did not finish in 15 min: hence the convex default.
 """
 
 from __future__ import annotations
