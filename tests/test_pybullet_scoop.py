@@ -1,8 +1,9 @@
-"""PyBullet in the scooping scene: the container as a static concave mesh, balls that settle in
-it, friction per pair, and a state snapshot that is refused (with the reason) rather than faked.
+"""PyBullet in the scooping scene: the container as the shared convex pieces (or, as a setting,
+one static concave mesh), balls that settle in it, friction per pair, and a state snapshot that
+is refused (with the reason) rather than faked.
 
-A full scoop on PyBullet is a slow test: it did not finish within 15 min on the shared 2-core
-machine (see the backend's module docstring).
+A full scoop on PyBullet is a slow test: ~400 s on the shared 2-core machine with the convex
+pieces; with the concave mesh it did not finish in 15 min (the backend's module docstring).
 """
 
 import numpy as np
@@ -22,10 +23,13 @@ def _scene(container="bowl-medium", media="10-balls", trajectory=SHORT_PATH):
     return scoop_scene(container, media, trajectory)
 
 
-def test_scoop_scene_builds_balls_table_and_one_container():
+def test_scoop_scene_builds_balls_table_and_the_container_and_nothing_else():
     scene = _scene()
+    pieces = len(scene.container_model().convex_pieces())
     sim = PybulletBackend.build(scene)
-    assert sim.collision_shape_count() == scene.balls.count + 2  # balls, table, container
+    assert sim.collision_shape_count() == scene.balls.count + 1 + pieces  # balls, table, container pieces
+    concave = scene.with_updates(settings={"pybullet": {"container_shape": "concave"}})
+    assert PybulletBackend.build(concave).collision_shape_count() == scene.balls.count + 2
     no_box = scene.with_updates(**{"effects.container_contact": False, "container": None})
     assert PybulletBackend.build(no_box).collision_shape_count() == scene.balls.count + 1
 
@@ -36,14 +40,14 @@ def test_every_pair_gets_the_scene_friction():
     scene = _scene()
     sim = PybulletBackend.build(scene)
     mu = scene.balls.friction
-    for body in (sim._balls[0], sim.table, sim.container):
+    for body in (sim._balls[0], sim.table, *sim.container):
         root = pb.getDynamicsInfo(body, -1, physicsClientId=sim._client)[1]
         assert root * root == pytest.approx(mu)
 
 
 def test_balls_settle_inside_the_bowl_without_passing_through():
     # The hand is raised out of reach: the unrolled sheet sags under gravity, and PyBullet's
-    # sheet-vs-concave-mesh contact near the bowl costs minutes per step (module docstring).
+    # sheet-vs-container contact near the bowl is slow (module docstring).
     scene = _scene().with_updates(**{"hand.position": (0.0, 0.0, 0.5)})
     sim = PybulletBackend.build(scene)
     sim.release_particles()
