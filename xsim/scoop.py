@@ -94,7 +94,11 @@ __all__ = [
 RESULT_KEYS = ("scooped", "overflow", "remaining", "collision", "unreached", "loss", "n_particles", "wall_s",
                "settings")
 UP = np.array([0.0, 0.0, 1.0])
-BLOWUP_M = 1.0  # a particle or vertex farther than this from the container: the run blew up
+BLOWUP_M = 1.0  # a sheet vertex farther than this from the container: the run blew up
+# A particle may leave the container and roll on across the table (no rolling resistance in the
+# engines): that is overflow, not a blow-up (measured: MuJoCo balls knocked out of bowl-small
+# rolled 1 m in 1.2 s at table height). Only a particle this far away counts as a blow-up.
+PARTICLE_LOST_M = 10.0
 
 
 @dataclass(frozen=True)
@@ -367,9 +371,12 @@ class _Motion:
         if not (np.isfinite(x).all() and np.isfinite(parts).all()):
             self.failure = f"non-finite state at t = {k * self.control_dt:.3f} s of the motion"
         else:
-            far = max(np.linalg.norm(x - self.centre, axis=1).max(), np.linalg.norm(parts - self.centre, axis=1).max())
+            far = np.linalg.norm(x - self.centre, axis=1).max()
+            lost = np.linalg.norm(parts - self.centre, axis=1).max() if len(parts) else 0.0
             if far > BLOWUP_M:
-                self.failure = f"blow-up at t = {k * self.control_dt:.3f} s: a body {far:.2f} m from the container"
+                self.failure = f"blow-up at t = {k * self.control_dt:.3f} s: a sheet vertex {far:.2f} m from the container"
+            elif lost > PARTICLE_LOST_M:
+                self.failure = f"blow-up at t = {k * self.control_dt:.3f} s: a particle {lost:.1f} m from the container"
         if self.failure is None:
             clear = mount_clearance(sim)
             self.min_clear = min(self.min_clear, clear)
