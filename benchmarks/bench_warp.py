@@ -47,7 +47,7 @@ def main() -> None:
     ap.add_argument("--substeps", type=int, default=None)
     ap.add_argument("--iterations", type=int, default=None)
     args = ap.parse_args()
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
     wp.init()
     worlds = args.worlds or ([1, 4, 16] if args.device == "cpu" else [1, 64, 1024, 8192])
     steps = args.steps or (50 if args.device == "cpu" else 200)

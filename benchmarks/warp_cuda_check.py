@@ -31,7 +31,7 @@ def main() -> None:
     ap.add_argument("--cuda", default="cuda", help="the CUDA device to compare (cuda or cuda:N)")
     ap.add_argument("--precision", choices=("float64", "float32"), default=None)
     args = ap.parse_args()
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
     wp.init()
     over = {"precision": args.precision} if args.precision else {}
     results, sims = {}, {}

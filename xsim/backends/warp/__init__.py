@@ -52,8 +52,19 @@ vertices against the scene's container (a closed ``wp.Mesh``, ``mesh_query_point
 all with Coulomb friction. ``get_state`` / ``set_state`` snapshot and resume a simulation exactly.
 """
 
-from .backend import WarpBackend, WarpBatchSimulation, WarpSimulation, roll_batch_to_rest
-from .solver import elastic_energy_and_gradient
+import os as _os
+
+try:
+    import warp as _wp
+except ImportError:  # backend.py says so in the registry's terms
+    _wp = None
+
+# Warp's banner and per-module load lines are noise in xsim's output; XSIM_WARP_VERBOSE=1 keeps them.
+if _wp is not None and not _os.environ.get("XSIM_WARP_VERBOSE"):
+    _wp.config.log_level = _wp.LOG_WARNING
+
+from .backend import WarpBackend, WarpBatchSimulation, WarpSimulation, roll_batch_to_rest  # noqa: E402
+from .solver import elastic_energy_and_gradient  # noqa: E402
 
 __all__ = ["WarpBackend", "WarpSimulation", "WarpBatchSimulation", "roll_batch_to_rest",
            "elastic_energy_and_gradient"]

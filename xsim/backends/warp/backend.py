@@ -35,7 +35,6 @@ from .solver import Engine
 
 __all__ = ["WarpBackend", "WarpSimulation", "WarpBatchSimulation", "roll_batch_to_rest"]
 
-wp.config.quiet = True
 
 
 class WarpBackend(Backend):
