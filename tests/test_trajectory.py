@@ -239,3 +239,18 @@ def test_bad_theta_and_trim_are_rejected(bowl):
         build_trajectory(seed, trim="sideways")
     with pytest.raises(ValueError, match="compass direction"):
         fit_seed(sk, "UP")
+
+
+def test_the_flange_carries_the_papers_band_pitch_and_the_hand_the_45_degree_mount():
+    """pitch_rad is the hand's: band pitch - 45 deg; mapped to the flange it is the band pitch."""
+    from xsim.scoop import flange_pose, hand_rotation, heading, seed_trajectory
+    from xsim.trajectory import MOUNT_PITCH_DEG
+
+    traj, _ = seed_trajectory("bowl-medium")
+    band = pitch_band_deg(np.append(traj.tilt_deg, traj.tilt_deg[-1]), traj.roll_bucket_deg)
+    assert MOUNT_PITCH_DEG == -45.0
+    assert np.allclose(np.rad2deg(traj.pitch_rad), band - 45.0)
+    f = heading(traj.waypoints)
+    for p_hand, p_band in zip(traj.pitch_rad, np.deg2rad(band)):
+        R_flange = flange_pose(hand_rotation(p_hand, f), np.zeros(3))[:3, :3]
+        assert np.allclose(R_flange, hand_rotation(p_band, f), atol=1e-12)

@@ -33,10 +33,14 @@ Hand pose from a waypoint (the definition every backend shares):
   seam side), hand y = z_h x x_h (= -f at p = 0). With this, ``trajectory.pitch_offset_deg``
   (alpha_20 - alpha_bucket) keeps the *trailing* generator at the 20-degree bucket's angle to
   the ground (90 - 70.8 = 19.2 deg) at zero band pitch, for every bucket.
-* the 45-degree tool mount (``hand_models.mount.flange_to_hand``) only maps this hand pose to
-  the robot flange for export (``flange_pose``): flange = hand * inverse(flange_to_hand). Its
-  tilt axis is the hand's x axis, i.e. the motion-plane normal, so the flange stays in the
-  motion plane and pitch is one wrist rotation.
+* the 45-degree tool mount (``hand_models.mount.flange_to_hand``): the paper's pitch
+  m(tilt; angle) is the end-effector's, so ``trajectory.build_trajectory`` gives the hand the
+  band pitch plus ``trajectory.MOUNT_PITCH_DEG`` (-45: the opening tipped 45 deg towards the
+  travel at zero flange pitch), and ``flange_pose`` (flange = hand * inverse(flange_to_hand))
+  returns exactly the band pitch at the flange. Its tilt axis is the hand's x axis, i.e. the
+  motion-plane normal, so the flange stays in the motion plane and pitch is one wrist rotation.
+  A trajectory given explicitly (``TrajectorySpec``, e.g. the hand-set fixture) states the
+  hand's pitch itself.
 
 Metrics at the end (positions only, from the protocol):
 

@@ -33,6 +33,7 @@ from scipy.optimize import newton
 
 from .hand_models.actuation import ROLL_MAX_DEG, ROLL_MIN_DEG, roll_bucket
 from .hand_models.cone import ideal_cone
+from .hand_models.mount import TOOL_TILT_DEG
 from .io import atomic_write_text
 from .perception import RingCompassSkeleton
 
@@ -79,6 +80,14 @@ THETA_NAMES = ("k1", "k2", "a1", "b1", "dangle_deg")
 # bucket adds pitch_offset_deg (below). Tilt: the motion's angle above horizontal, degrees.
 PITCH_BAND_TILT_DEG = (-90.0, -45.0, -10.0, 10.0, 45.0, 90.0)
 PITCH_BAND_PITCH_DEG = (-45.0, -30.0, 0.0, 0.0, 30.0, 45.0)
+
+# The paper's m(tilt; angle) is the pitch of the *end-effector*, and the hand is "mounted at a
+# 45 deg angle relative to the manipulator" (hand_models.TOOL_TILT_DEG). A trajectory's pitch_rad
+# is the *hand's* pitch (xsim.scoop's pose definition, p < 0 tips the opening forward): at zero
+# end-effector pitch the mount holds the opening tipped 45 deg towards the travel. Measured on
+# MuJoCo, bowl-medium, 10 balls, the seed trajectory: 0/10 scooped without the mount's tilt,
+# 7/10 with it (xsim.scoop.flange_pose then gives back exactly the band's pitch at the flange).
+MOUNT_PITCH_DEG = -TOOL_TILT_DEG
 
 
 # --- seed path and plane ----------------------------------------------------------------------
@@ -350,7 +359,8 @@ class ScoopTrajectory:
             "angle_initial_deg": self.angle_initial_deg,
             "theta": dict(zip(THETA_NAMES, map(float, self.theta))),
             "motion_plane": self.plane.to_dict(),
-            "pitch_axis": "motion-plane normal (right-handed about it); 0 = the bucket's reference pose",
+            "pitch_axis": "motion-plane normal (right-handed about it); the hand's pitch: the end-effector's "
+                          "band pitch plus the 45-deg mount (MOUNT_PITCH_DEG)",
             "waypoints": self.waypoints.tolist(),
             "pitch_rad": self.pitch_rad.tolist(),
         }
@@ -402,7 +412,7 @@ def build_trajectory(
     tilts = tilt_deg(waypoints, seed.plane)
     bucket = roll_bucket(angle_initial_deg, dangle)
     per_waypoint_tilt = np.append(tilts, tilts[-1])  # a waypoint takes the tilt of the segment leaving it
-    pitch = np.deg2rad(pitch_band_deg(per_waypoint_tilt, bucket))
+    pitch = np.deg2rad(pitch_band_deg(per_waypoint_tilt, bucket) + MOUNT_PITCH_DEG)
     return ScoopTrajectory(
         waypoints=waypoints, u=u, pitch_rad=pitch, tilt_deg=tilts, roll_bucket_deg=float(bucket),
         theta=theta.copy(), angle_initial_deg=float(angle_initial_deg), direction=seed.path.direction,
