@@ -23,6 +23,9 @@ from xsim.rollout import roll_to_rest
 from xsim.scene import roll_scene
 
 FIELDS = ("half_angle_deg", "rim_diameter_mm", "out_of_round_mm", "half_angle_drift_deg_per_s", "wall_s")
+# The stated CPU-CUDA tolerance: 10x what float32 instead of float64 changes on the CPU at roll 60
+# (measured: half-angle 0.004 deg, rim 0.002 mm, out-of-round 0.009 mm).
+TOLERANCE = {"half_angle_deg": 0.05, "rim_diameter_mm": 0.05, "out_of_round_mm": 0.1}
 
 
 def main() -> None:
@@ -47,6 +50,9 @@ def main() -> None:
     gap = np.linalg.norm(sims["cpu"].sheet_vertices() - sims[args.cuda].sheet_vertices(), axis=1)
     print("difference (cuda - cpu): " + ", ".join(f"{k} {getattr(b, k) - getattr(a, k):+.4f}" for k in FIELDS[:4])
           + f"; max vertex distance {1e3 * gap.max():.4f} mm, mean {1e3 * gap.mean():.4f} mm")
+    within = {k: abs(getattr(b, k) - getattr(a, k)) <= tol for k, tol in TOLERANCE.items()}
+    print("within the stated tolerance " + ", ".join(f"{k} {TOLERANCE[k]:g}: {'yes' if ok else 'NO'}"
+                                                     for k, ok in within.items()))
     print(f"ideal: half-angle {np.rad2deg(sims['cpu'].hand.cone.half_angle):.3f} deg, "
           f"rim {1e3 * sims['cpu'].hand.cone.rim_diameter:.2f} mm")
 
