@@ -7,7 +7,7 @@ Each combination runs as its own ``python -m xsim scoop --json`` process under a
 so a run that stalls or crashes is recorded as a result ("timeout after N s", "exit 1: ...")
 instead of stopping the sweep. Finished combinations are kept in ``OUT/<backend>-<container>-
 <media>.json`` (written atomically by ``xsim scoop``) and skipped on the next start, so a killed
-sweep resumes. ``OUT/summary.md`` and ``OUT/summary.json`` are rewritten after every run, with
+sweep resumes (``--summarise-only`` tabulates what is there, "not run" for the rest). ``OUT/summary.md`` and ``OUT/summary.json`` are rewritten after every run, with
 the check ``scooped + overflow + remaining == n_particles`` per row.
 """
 
@@ -30,13 +30,15 @@ MEDIA = ("10-balls", "20-balls")
 KEYS = ("scooped", "overflow", "remaining", "collision", "unreached", "loss", "n_particles", "wall_s")
 
 
-def run_one(out: Path, backend: str, container: str, media: str, timeout: float) -> dict:
+def run_one(out: Path, backend: str, container: str, media: str, timeout: float, run: bool = True) -> dict:
     path = out / f"{backend}-{container}-{media}.json"
     failed = out / f"{backend}-{container}-{media}.failed.json"
     if path.exists():
         return {"backend": backend, "container": container, "media": media, **json.loads(path.read_text())}
     if failed.exists():
         return json.loads(failed.read_text())
+    if not run:
+        return {"backend": backend, "container": container, "media": media, "error": "not run", "wall_s": 0.0}
     cmd = [sys.executable, "-m", "xsim", "scoop", "--backend", backend, "--container", container, "--media", media,
            "--json", str(path)]
     start = time.perf_counter()
@@ -76,13 +78,14 @@ def main() -> None:
     ap.add_argument("--container", nargs="*", default=list(CONTAINERS))
     ap.add_argument("--media", nargs="*", default=list(MEDIA))
     ap.add_argument("--timeout", type=float, default=900.0, help="wall seconds per run before it is killed")
+    ap.add_argument("--summarise-only", action="store_true", help="run nothing: tabulate what OUT holds")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     rows = []
     for backend in args.backend:
         for container in args.container:
             for media in args.media:
-                r = run_one(args.out, backend, container, media, args.timeout)
+                r = run_one(args.out, backend, container, media, args.timeout, run=not args.summarise_only)
                 rows.append({k: r.get(k) for k in ("backend", "container", "media", "error", "failure", *KEYS)})
                 print(json.dumps(rows[-1]), flush=True)
                 atomic_write_text(args.out / "summary.md", summary(rows))
