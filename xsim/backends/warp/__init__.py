@@ -38,10 +38,14 @@ adds dlam sum_i grad_i C x v_i). Held by its apex alone, the hanging cone's spin
 is a free mode, and the stiff hinges' error drove it at ~0.2-0.5 rad/s (more with more
 substeps or iterations). Every hinge and spring update now cancels its own error with a rigid
 rotation of its free vertices about their centre of mass (``conserve_angular_momentum``); the
-spin stays below 0.002 rad/s (tests/test_warp.py). Only free vertices count: a kinematic
-vertex does not move, so it adds no momentum, and a hinge with one free vertex has nothing to
-turn (its "inertia" about itself is rounding noise; inverting it blew up every float64 run with
-a gripped sheet within one step, the ball scenes' former "float64 contact bug").
+spin stays below 0.002 rad/s (tests/test_warp.py). Only free vertices count and turn, and only
+in hinges with at most one held vertex: a point hold (the apex) takes no torque about axes
+through it, while a hinge with two held vertices (an edge on the grip) is held against turning.
+(An earlier version corrected every hinge and counted held vertices: it inverted a
+one-free-vertex "inertia" of rounding noise, which blew up every float64 run with a gripped
+sheet within one step, the ball scenes' former "float64 contact bug", and turned pairs of free
+vertices against the springs, which blew up Warp scoops of bowl-big: measured, 0 -> 9 of 10
+scooped and stable after the fix.)
 
 Roll links are zero-length hard constraints switched per stage; a newly switched link may close
 its gap at ``link_close_speed`` (so a 4 mm grid step closes in ~20 ms, not in one substep).

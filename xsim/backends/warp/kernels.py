@@ -217,6 +217,19 @@ def inertia_of(m: Any, r: Any):
 
 
 @wp.func
+def limit_turn(theta: Any):
+    """The spin correction's turn (rad), at most 0.01 rad: it cancels a second-order error,
+    normally ~1e-6 rad per update; a larger one (nearly collinear free vertices, or a sheet
+    crushed against a wall) is no longer a small correction, and unlimited (measured: 30-170 mm
+    moves in one sweep) it blew up scoops."""
+    norm = wp.length(theta)
+    cap = type(norm)(1.0e-2)
+    if norm > cap:
+        return theta * (cap / norm)
+    return theta
+
+
+@wp.func
 def pair_without_spin(xi: Any, xj: Any, xi1: Any, xj1: Any, vi: Any, vj: Any, mi: Any, mj: Any, h: Any):
     """The updated pair (xi1, xj1) turned rigidly about its centre of mass so that the update
     xi -> xi1, xj -> xj1 adds no angular momentum sum m (x1 - x) x v (see ``solve_bending``).
@@ -233,7 +246,7 @@ def pair_without_spin(xi: Any, xj: Any, xi1: Any, xj1: Any, vi: Any, vj: Any, mi
         return xi1, xj1
     mu = mi * mj / (mi + mj)
     across = spin - (wp.dot(spin, r) / r2) * r
-    theta = -h * across / (mu * r2)
+    theta = limit_turn(-h * across / (mu * r2))
     centre = (mi * xi1 + mj * xj1) / (mi + mj)
     return xi1 + wp.cross(theta, xi1 - centre), xj1 + wp.cross(theta, xj1 - centre)
 
@@ -280,16 +293,18 @@ def solve_bending(
     f1 = wp.where(w1 > zero, type(h)(1.0), zero)
     f2 = wp.where(w2 > zero, type(h)(1.0), zero)
     f3 = wp.where(w3 > zero, type(h)(1.0), zero)
-    n_free = f0 + f1 + f2 + f3
-    if keep_spin != 0 and n_free > type(h)(1.5):
+    if keep_spin != 0 and f0 + f1 + f2 + f3 > type(h)(2.5):
         # The update conserves angular momentum only to first order: it adds
-        # dlam sum_free g_i x v_i (v = (x - x_prev) / h before the update; kinematic vertices
-        # do not move, so they add nothing), which a stiff hinge turns into a steady spurious
-        # torque on the free spin of a cone held at one point. Cancel it with a rigid rotation
-        # of the hinge's free vertices about their centre of mass: their linear momentum and
-        # the hinge's angle (all vertices free) are unchanged. One free vertex cannot turn about
-        # itself: nothing to cancel (and its "inertia" would be rounding noise, which blew up
-        # float64 runs with a gripped sheet).
+        # dlam sum_free g_i x v_i (v = (x - x_prev) / h before the update), which a stiff hinge
+        # turns into a steady spurious torque on the free spin of a cone held at one point.
+        # Cancel it with a rigid rotation of the hinge's free vertices about their centre of
+        # mass (their linear momentum is unchanged; so is the angle when all four are free).
+        # At most one vertex may be kinematic: a point hold (the apex) takes no torque about
+        # axes through it, so the spin error stays spurious; a hinge with two held vertices
+        # (an edge on the grip) is held against turning. (An earlier version corrected every
+        # hinge: it inverted a one-free-vertex "inertia" of rounding noise, which blew up every
+        # float64 gripped sheet within one step, the former "float64 contact bug", and turned
+        # two free vertices against the springs, which blew up scoops of bowl-big.)
         spin = dlam * (f0 * wp.cross(g0, p - x_prev[hv[0]]) + f1 * wp.cross(g1, q - x_prev[hv[1]])
                        + f2 * wp.cross(g2, a - x_prev[hv[2]]) + f3 * wp.cross(g3, b - x_prev[hv[3]])) / h
         m0 = mass_of(w0)
@@ -300,26 +315,13 @@ def solve_bending(
         centre = (m0 * p1 + m1 * q1 + m2 * a1 + m3 * b1) / msum
         inertia = (inertia_of(m0, p1 - centre) + inertia_of(m1, q1 - centre) + inertia_of(m2, a1 - centre)
                    + inertia_of(m3, b1 - centre))
-        if n_free < type(h)(2.5):
-            # Two free vertices have no inertia along their line and cannot turn about it:
-            # drop that component (as ``pair_without_spin``).
-            d = b1 - centre
-            if f0 > zero:
-                d = p1 - centre
-            elif f1 > zero:
-                d = q1 - centre
-            elif f2 > zero:
-                d = a1 - centre
-            dd = wp.dot(d, d)
-            if dd > zero:
-                spin = spin - (wp.dot(spin, d) / dd) * d
         tr = wp.trace(inertia)
-        # Regularised (relative ``spin_reg``: 1e-6 in float64, 1e-3 in float32) for the
-        # direction along two free vertices' line, where the spin now has no component.
+        # Regularised (relative ``spin_reg``: 1e-6 in float64, 1e-3 in float32) for free
+        # vertices on one line.
         inertia = inertia + (spin_reg * tr) * wp.identity(n=3, dtype=type(h))
         theta = type(spin)()
         if tr > zero:
-            theta = -h * (wp.inverse(inertia) * spin)
+            theta = limit_turn(-h * (wp.inverse(inertia) * spin))
         p1 = p1 + wp.cross(theta, p1 - centre) * f0
         q1 = q1 + wp.cross(theta, q1 - centre) * f1
         a1 = a1 + wp.cross(theta, a1 - centre) * f2
@@ -592,6 +594,32 @@ def ball_grid_points(x: wp.array(dtype=Any), ball_particle: wp.array(dtype=int),
     points[b] = wp.vec3f(x[ball_particle[b]]) + world_offset[ball_world[b]]
 
 
+@wp.func
+def ball_pair_push(xi: Any, xpi: Any, wi: Any, ri: Any, mui: Any, xj: Any, xpj: Any, wj: Any, rj: Any, muj: Any,
+                   use_friction: int):
+    """Ball i's share of the push apart from ball j (zero when clear), with Coulomb friction."""
+    zero = type(wi)(0.0)
+    one = type(wi)(1.0)
+    d = xi - xj
+    dist = wp.length(d)
+    reach = ri + rj
+    corr = type(d)()
+    if dist >= reach or dist < type(wi)(1.0e-12):
+        return corr, zero
+    n = d / dist
+    wsum = wi + wj
+    pen = reach - dist
+    corr = (pen / wsum) * n
+    if use_friction != 0:
+        mu = type(wi)(0.5) * (mui + muj)
+        rel = (xi - xpi) - (xj - xpj)
+        rel_t = rel - wp.dot(rel, n) * n
+        lt = wp.length(rel_t)
+        if lt > zero:
+            corr = corr - (wp.min(mu * pen / lt, one) / wsum) * rel_t
+    return wi * corr, one
+
+
 @wp.kernel
 def ball_ball_contacts(
     grid: wp.uint64,
@@ -608,42 +636,61 @@ def ball_ball_contacts(
     delta: wp.array(dtype=Any),
     count: wp.array(dtype=Any),
 ):
-    """Ball-ball contacts from hash-grid neighbours; each ball moves only itself (its share)."""
+    """Ball-ball contacts from hash-grid neighbours; each ball moves only itself (its share).
+    The grid's neighbour order depends on absolute positions, so a world's floating-point sums
+    differ between a batch and a separate run: ``ball_ball_contacts_direct`` is used where
+    worlds have few balls."""
     b = wp.tid()
     ip = ball_particle[b]
     wi = inv_mass[ip]
-    zero = type(wi)(0.0)
-    one = type(wi)(1.0)
-    if wi == zero:
+    if wi == type(wi)(0.0):
         return
     w = ball_world[b]
-    xi = x[ip]
     query = wp.hash_grid_query(grid, points[b], query_radius)
     other = int(0)
     while wp.hash_grid_query_next(query, other):
-        if other == b:
-            continue
-        if ball_world[other] != w:
+        if other == b or ball_world[other] != w:
             continue
         jp = ball_particle[other]
-        d = xi - x[jp]
-        dist = wp.length(d)
-        reach = ball_radius[b] + ball_radius[other]
-        if dist >= reach or dist < type(wi)(1.0e-12):
+        push, hit = ball_pair_push(x[ip], x_prev[ip], wi, ball_radius[b], ball_friction[b], x[jp], x_prev[jp],
+                                   inv_mass[jp], ball_radius[other], ball_friction[other], use_friction)
+        if hit > type(wi)(0.0):
+            wp.atomic_add(delta, ip, push)
+            wp.atomic_add(count, ip, hit)
+
+
+@wp.kernel
+def ball_ball_contacts_direct(
+    x: wp.array(dtype=Any),
+    x_prev: wp.array(dtype=Any),
+    inv_mass: wp.array(dtype=Any),
+    ball_particle: wp.array(dtype=int),
+    ball_radius: wp.array(dtype=Any),
+    ball_world: wp.array(dtype=int),
+    ball_friction: wp.array(dtype=Any),
+    world_ball_start: wp.array(dtype=int),
+    world_ball_count: wp.array(dtype=int),
+    use_friction: int,
+    delta: wp.array(dtype=Any),
+    count: wp.array(dtype=Any),
+):
+    """Ball-ball contacts against every other ball of the world, in index order: the same sums
+    in a batch as alone (worlds with few balls; the hash grid serves many)."""
+    b = wp.tid()
+    ip = ball_particle[b]
+    wi = inv_mass[ip]
+    if wi == type(wi)(0.0):
+        return
+    w = ball_world[b]
+    for other in range(world_ball_start[w], world_ball_start[w] + world_ball_count[w]):
+        if other == b:
             continue
-        n = d / dist
-        wsum = wi + inv_mass[jp]
-        pen = reach - dist
-        corr = (pen / wsum) * n
-        if use_friction != 0:
-            mu = type(wi)(0.5) * (ball_friction[b] + ball_friction[other])
-            rel = (xi - x_prev[ip]) - (x[jp] - x_prev[jp])
-            rel_t = rel - wp.dot(rel, n) * n
-            lt = wp.length(rel_t)
-            if lt > zero:
-                corr = corr - (wp.min(mu * pen / lt, one) / wsum) * rel_t
-        wp.atomic_add(delta, ip, wi * corr)
-        wp.atomic_add(count, ip, one)
+        jp = ball_particle[other]
+        push, hit = ball_pair_push(x[ip], x_prev[ip], wi, ball_radius[b], ball_friction[b], x[jp], x_prev[jp],
+                                   inv_mass[jp], ball_radius[other], ball_friction[other], use_friction)
+        if hit > type(wi)(0.0):
+            wp.atomic_add(delta, ip, push)
+            wp.atomic_add(count, ip, hit)
 
 
 @wp.func

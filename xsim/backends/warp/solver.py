@@ -30,6 +30,11 @@ from .model import WorldsModel
 __all__ = ["Engine", "elastic_energy_and_gradient"]
 
 
+# Worlds with at most this many balls test every ball pair directly (deterministic, and cheaper
+# than a hash grid for a handful of balls); more use wp.HashGrid.
+DIRECT_BALLS = 64
+
+
 def _vec(a, dtype, device):
     return wp.array(np.ascontiguousarray(a), dtype=dtype, device=device)
 
@@ -110,7 +115,13 @@ class Engine:
             self.face_count = _vec(m.face_count, int, d)
             self.face_reach = _vec(m.face_reach.astype(f), R, d)
             self.penetration = wp.zeros(self.n_balls, dtype=R, device=d)
-        if self.use_ball_ball:
+        # Worlds of at most DIRECT_BALLS balls test every pair (in index order: a batch sums as a
+        # separate run does); more balls use the hash grid.
+        self.ball_direct = self.use_ball_ball and int(np.max(m.n_balls)) <= DIRECT_BALLS
+        if self.ball_direct:
+            self.world_ball_start = _vec(np.concatenate([[0], np.cumsum(m.n_balls)[:-1]]).astype(np.int32), int, d)
+            self.world_ball_count = _vec(np.asarray(m.n_balls, np.int32), int, d)
+        if self.use_ball_ball and not self.ball_direct:
             self.world_offset = _vec(m.world_offset.astype(np.float32), wp.vec3, d)
             self.grid_points = wp.zeros(self.n_balls, dtype=wp.vec3, device=d)
             r_max = float(m.ball_radius.max())
@@ -193,7 +204,12 @@ class Engine:
                       [self.x, self.x_prev, self.inv_mass, self.ball_particle, self.ball_radius, self.ball_world,
                        self.ball_friction, self.faces, self.face_start, self.face_count, self.face_reach,
                        self.half_thickness, self.use_friction, self.delta, self.count], device=d)
-        if self.use_ball_ball:
+        if self.ball_direct:
+            wp.launch(K.ball_ball_contacts_direct, self.n_balls,
+                      [self.x, self.x_prev, self.inv_mass, self.ball_particle, self.ball_radius, self.ball_world,
+                       self.ball_friction, self.world_ball_start, self.world_ball_count, self.use_friction,
+                       self.delta, self.count], device=d)
+        elif self.use_ball_ball:
             wp.launch(K.ball_ball_contacts, self.n_balls,
                       [wp.uint64(self.grid.id), self.grid_points, self.x, self.x_prev, self.inv_mass, self.ball_particle,
                        self.ball_radius, self.ball_world, self.ball_friction, self.grid_query_radius,
@@ -225,7 +241,7 @@ class Engine:
     def step(self, n: int) -> None:
         self._x_host = None
         for _ in range(int(n)):
-            if self.use_ball_ball:
+            if self.use_ball_ball and not self.ball_direct:
                 self._rebuild_grid()
             if self.graph is None and self._want_graph:
                 self._capture()
