@@ -60,12 +60,18 @@ def _fmt(v, spec=".2f") -> str:
     return format(v, spec)
 
 
-def _with_device(spec, names: list[str], device: str):
-    """``spec`` with ``device`` set for every chosen backend that has a device setting."""
+def check_device(device: str) -> str:
+    """``device`` if it names a compute device (cpu, cuda, cuda:N), else a one-line user error."""
     import re
 
     if not re.fullmatch(r"cpu|cuda(:\d+)?", device):
         raise UserError(f"--device {device}: allowed cpu, cuda or cuda:N")
+    return device
+
+
+def _with_device(spec, names: list[str], device: str):
+    """``spec`` with ``device`` set for every chosen backend that has a device setting."""
+    check_device(device)
     with_device = [n for n in names if "device" in get_backend(n).default_settings()]
     if not with_device:
         raise UserError(f"--device {device}: none of the chosen backends ({', '.join(names)}) has a device "

@@ -109,12 +109,11 @@ def _budget(popsize: int, generations: int, seed: int, sigma0: float):
 
 def _device(backend: str, device: str | None) -> tuple:
     """Problem settings for ``--device`` (only warp has a compute device)."""
-    import re
+    from .cli import check_device
 
     if device is None:
         return ()
-    if not re.fullmatch(r"cpu|cuda(:\d+)?", device):
-        raise _user_error(f"--device {device}: allowed cpu, cuda or cuda:N")
+    check_device(device)
     if backend != "warp":
         raise _user_error(f"--device {device}: only the warp backend has a compute device, not {backend}")
     return (("warp", (("device", device),)),)
