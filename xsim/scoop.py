@@ -479,7 +479,11 @@ def run_scoop_batch(scenes: list[Scene], config: ScoopConfig = ScoopConfig(), me
         if {**r[0].settings, **overrides} != settings:
             raise SceneError(f"batched scoops must share numerical settings; scene {w} differs")
     batch = WarpBackend.build_batch(scenes, **settings)
-    states = {w: r[0].get_state() for w, r in enumerate(rolled)}
+    snapshots: dict[int, dict] = {}  # one per rolled simulation: the worlds of one bucket share it
+    for sim, *_ in rolled:
+        if id(sim) not in snapshots:
+            snapshots[id(sim)] = sim.get_state()
+    states = {w: snapshots[id(r[0])] for w, r in enumerate(rolled)}
     batch.load_worlds(states)
     t_motion = time.perf_counter()
     views = [batch.world(w) for w in range(len(scenes))]

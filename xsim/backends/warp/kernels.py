@@ -620,6 +620,20 @@ def ball_pair_push(xi: Any, xpi: Any, wi: Any, ri: Any, mui: Any, xj: Any, xpj: 
     return wi * corr, one
 
 
+@wp.func
+def add_ball_pair(b: int, other: int, ip: int, wi: Any, x: wp.array(dtype=Any), x_prev: wp.array(dtype=Any),
+                  inv_mass: wp.array(dtype=Any), ball_particle: wp.array(dtype=int), ball_radius: wp.array(dtype=Any),
+                  ball_friction: wp.array(dtype=Any), use_friction: int, delta: wp.array(dtype=Any),
+                  count: wp.array(dtype=Any)):
+    """Accumulate ball b's share of its push from ball ``other`` (both kernels below)."""
+    jp = ball_particle[other]
+    push, hit = ball_pair_push(x[ip], x_prev[ip], wi, ball_radius[b], ball_friction[b], x[jp], x_prev[jp],
+                               inv_mass[jp], ball_radius[other], ball_friction[other], use_friction)
+    if hit > type(wi)(0.0):
+        wp.atomic_add(delta, ip, push)
+        wp.atomic_add(count, ip, hit)
+
+
 @wp.kernel
 def ball_ball_contacts(
     grid: wp.uint64,
@@ -651,12 +665,8 @@ def ball_ball_contacts(
     while wp.hash_grid_query_next(query, other):
         if other == b or ball_world[other] != w:
             continue
-        jp = ball_particle[other]
-        push, hit = ball_pair_push(x[ip], x_prev[ip], wi, ball_radius[b], ball_friction[b], x[jp], x_prev[jp],
-                                   inv_mass[jp], ball_radius[other], ball_friction[other], use_friction)
-        if hit > type(wi)(0.0):
-            wp.atomic_add(delta, ip, push)
-            wp.atomic_add(count, ip, hit)
+        add_ball_pair(b, other, ip, wi, x, x_prev, inv_mass, ball_particle, ball_radius, ball_friction, use_friction,
+                      delta, count)
 
 
 @wp.kernel
@@ -685,12 +695,8 @@ def ball_ball_contacts_direct(
     for other in range(world_ball_start[w], world_ball_start[w] + world_ball_count[w]):
         if other == b:
             continue
-        jp = ball_particle[other]
-        push, hit = ball_pair_push(x[ip], x_prev[ip], wi, ball_radius[b], ball_friction[b], x[jp], x_prev[jp],
-                                   inv_mass[jp], ball_radius[other], ball_friction[other], use_friction)
-        if hit > type(wi)(0.0):
-            wp.atomic_add(delta, ip, push)
-            wp.atomic_add(count, ip, hit)
+        add_ball_pair(b, other, ip, wi, x, x_prev, inv_mass, ball_particle, ball_radius, ball_friction, use_friction,
+                      delta, count)
 
 
 @wp.func
