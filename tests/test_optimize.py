@@ -75,6 +75,30 @@ class _Raises:
         return Evaluation(theta=list(theta), loss=0.0, raw_loss=0.0)
 
 
+class _FloorAt:
+    """Scores -1 (the floor) for candidates whose first box coordinate x exceeds ``x0``, else -x/2."""
+
+    penalty = 3.0
+    floor = -1.0
+
+    def __init__(self, x0):
+        self.x0, self.lower, self.upper = x0, PROBLEM.bounds().lower, PROBLEM.bounds().upper
+
+    def __call__(self, theta):
+        x = (theta[0] - self.lower[0]) / (self.upper[0] - self.lower[0])
+        loss = -1.0 if x > self.x0 else -0.5 * x
+        return Evaluation(theta=list(theta), loss=loss, raw_loss=loss)
+
+
+def test_a_run_stops_in_the_generation_that_reaches_the_losss_floor():
+    # half the first generation lies above the box centre: the floor is hit at once
+    r = optimize(PROBLEM, SMALL, SerialEvaluator(), objective=_FloorAt(0.5), evaluate_seed=False)
+    assert r.generations_done == 1 and "ftarget" in r.stop and r.best_loss == -1.0
+    # out of reach (x > 2 never happens in the unit box): the whole budget runs
+    r = optimize(PROBLEM, SMALL, SerialEvaluator(), objective=_FloorAt(2.0), evaluate_seed=False)
+    assert r.generations_done == SMALL.generations and "ftarget" not in r.stop
+
+
 def test_blow_ups_non_finite_losses_and_errors_are_penalised_and_counted_never_fatal():
     b = PROBLEM.bounds()
     blows = AnalyticObjective("mujoco", tuple(b.lower), tuple(b.upper), blowup_above=0.5)

@@ -39,6 +39,7 @@ import numpy as np
 __all__ = [
     "Evaluation",
     "Objective",
+    "loss_floor",
     "penalty_loss",
     "ScoopObjective",
     "AnalyticObjective",
@@ -66,6 +67,15 @@ def penalty_loss(weights=None) -> float:
 
     w = weights or ScoopWeights()
     return float(w.w1 + w.w2 + w.w3 + w.lam)
+
+
+def loss_floor(weights=None) -> float:
+    """The least loss a rollout can have: -w1 (every particle scooped, no spill, no collision,
+    every waypoint reached; the other terms are non-negative). No candidate can improve on it."""
+    from .scoop import ScoopWeights
+
+    w = weights or ScoopWeights()
+    return -float(w.w1)
 
 
 @dataclass
@@ -162,6 +172,10 @@ class ScoopObjective:
     def penalty(self) -> float:
         return penalty_loss(self._config().weights)
 
+    @property
+    def floor(self) -> float:
+        return loss_floor(self._config().weights)
+
     def _config(self):
         from .scoop import ScoopConfig, with_weights
 
@@ -233,6 +247,10 @@ class AnalyticObjective:
     @property
     def penalty(self) -> float:
         return penalty_loss()
+
+    @property
+    def floor(self) -> float:
+        return -1.0  # s = 1 at the optimum, no collision
 
     def optimum(self) -> np.ndarray:
         h = zlib.crc32(self.backend.encode())

@@ -25,6 +25,11 @@ and b1 do), and searches the others.
 rollout); it is told to CMA-ES like any loss, counted per generation (``penalised``) and in
 the result, and never ends the run.
 
+**Early stop at the floor.** The loss cannot go below ``xsim.evaluators.loss_floor`` = -w1
+(every particle scooped, nothing spilled, no collision, every waypoint reached). Once a candidate
+reaches it the run stops (pycma's ``ftarget``; the result's ``stop`` says ``ftarget``): no later
+generation could find a better one. The budget's generations are an upper limit.
+
 **Checkpoints and resume.** The run folder holds ``manifest.json`` (what is optimised: problem,
 budget, bounds; written first) and, after the seed evaluation and after every generation,
 ``checkpoint.json`` (history, best so far, the seed trajectory's score) plus the
@@ -272,7 +277,7 @@ class _Run:
         self.wall_before = 0.0
         self.es = None
 
-    def new_strategy(self) -> None:
+    def new_strategy(self, floor: float) -> None:
         import cma
 
         d = len(self.problem.free)
@@ -283,6 +288,7 @@ class _Run:
             "randn": np.random.RandomState(self.budget.seed).randn,
             "maxiter": self.budget.generations,
             "tolflatfitness": self.budget.generations + 1,  # integer counts give flat generations
+            "ftarget": floor,  # the loss's floor: stop once a candidate reaches it
             "verbose": -9,
             "verb_log": 0,
             "verb_disp": 0,
@@ -377,8 +383,11 @@ def optimize(
     out = Path(out) if out is not None else None
     run = _Run(problem, budget, manifest, out)
     resumed = _prepare_folder(out, manifest, resume) if out is not None else False
-    if not (resumed and run.load()):
-        run.new_strategy()
+    floor = float(getattr(objective, "floor", -math.inf))
+    if resumed and run.load():
+        run.es.opts["ftarget"] = floor  # a strategy saved before the floor existed
+    else:
+        run.new_strategy(floor)
     session_start = time.perf_counter()
 
     def wall() -> float:
