@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 import sys
 from pathlib import Path
 from typing import Annotated, Optional
@@ -209,8 +210,11 @@ def main(argv: list[str] | None = None) -> None:
     except KeyboardInterrupt:
         err_console.print("xsim: interrupted")
         sys.exit(130)
-    except click_exc.Exit as e:
+    except typer.Exit as e:
         sys.exit(e.exit_code)
+    except BrokenPipeError:  # output piped into `head` and the like: not an error of ours
+        sys.stderr = open(os.devnull, "w")
+        sys.exit(0)
 
 
 # Sub-commands that live in their own modules (each adds its typer commands to ``app``).
