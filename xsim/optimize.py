@@ -453,6 +453,10 @@ def optimize(
 
 
 # --- what a run folder shows ------------------------------------------------------------------
+_STOP_WORDS = {"ftarget": "the loss's floor reached", "maxiter": "CMA-ES maxiter",
+               "generations": "the budget's generations"}
+
+
 def result_markdown(r: OptimizeResult) -> str:
     p = r.manifest["problem"]
     b = r.best
@@ -460,6 +464,7 @@ def result_markdown(r: OptimizeResult) -> str:
              f"popsize {r.manifest['budget']['popsize']}, generations {r.generations_done}/"
              f"{r.manifest['budget']['generations']}, seed {r.manifest['budget']['seed']}, "
              f"evaluations {r.evaluations} ({r.penalised} penalised), wall {r.wall_s:.1f} s", "",
+             "stopped by: " + ", ".join(_STOP_WORDS.get(k, k) + f" ({v})" for k, v in r.stop.items()), "",
              "| | " + " | ".join(THETA_NAMES) + " | scooped | overflow | collision | unreached | loss |",
              "|---" * (len(THETA_NAMES) + 6) + "|"]
 
