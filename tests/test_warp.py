@@ -30,9 +30,10 @@ def test_warp_is_registered_and_lists_its_capabilities():
     assert "sheet_self_collision" not in backend.CAPABILITIES
 
 
-# Out-of-roundness of the abstract sheet's own rest shape at these buckets, measured (mm): it
-# does not shrink with 2x substeps, 2x iterations or a 1.5 s settle (drift 0.001 deg/s), and is
-# the same without gravity, so it is the model's equilibrium, not the solver's (see the issue).
+# Out-of-roundness allowed at these buckets (mm): the abstract sheet's own static equilibrium,
+# found without dynamics by minimising the NumPy reference energy with the links eliminated
+# (benchmarks/static_equilibrium.py), is 2.27 mm out of round at 80 and 2.22 mm at 100 (Warp:
+# 2.26, 2.25), so the 2 mm tolerance is below what the model itself gives at these buckets.
 ROUNDNESS_GAP_MM = {80: 2.5, 100: 2.4}
 
 
