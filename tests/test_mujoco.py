@@ -48,10 +48,12 @@ def test_cone_matches_the_developable_cone_at_every_bucket(roll):
     assert abs(r.half_angle_deg - ideal["half_angle_deg"]) <= 1.0
     assert abs(r.rim_diameter_mm - ideal["rim_diameter_mm"]) <= 2.0
     if roll >= 80 and r.out_of_round_mm > 2.0:
-        # Known and reported: the abstract sheet's own equilibrium is out of round by more than
-        # 2 mm here (a static energy minimisation gave 2.21 mm at roll 100; the Warp solver
-        # 2.2-2.3 mm): the doubled overlap is twice as stiff in bending. Not hidden: xfail.
-        pytest.xfail(f"out-of-round {r.out_of_round_mm:.2f} mm > 2 mm at roll {roll:g} (model equilibrium)")
+        # Known and reported. At 80 and 100 the abstract sheet's own static equilibrium is out of
+        # round by more than 2 mm (2.27, 2.22 mm: benchmarks/static_equilibrium.py; the doubled
+        # overlap is twice as stiff in bending); at 120 it is 1.42 mm and MuJoCo's excess is its
+        # own (flex + equality links). Not hidden: xfail, with the reason.
+        why = "model equilibrium 2.27/2.22 mm" if roll in (80, 100) else "MuJoCo's own; the model gives 1.42 mm"
+        pytest.xfail(f"out-of-round {r.out_of_round_mm:.2f} mm > 2 mm at roll {roll:g} ({why})")
     assert r.out_of_round_mm <= 2.0
     # roll 120 is also the first hard case: no instability warning, links closed below 1 mm
     assert not [w for w in r.diagnostics["warnings"] if w.startswith("instability")]
@@ -79,7 +81,9 @@ HARD_CASES = {
 }
 
 
-@pytest.mark.parametrize("case", HARD_CASES)
+# The stiffest case runs by default; the others are -m slow (test_stability's default subset
+# covers zero damping on every backend on a coarse sheet).
+@pytest.mark.parametrize("case", [c if c == "E 3 GPa" else pytest.param(c, marks=pytest.mark.slow) for c in HARD_CASES])
 def test_hard_cases_stay_stable(case):
     updates, settings = HARD_CASES[case]
     scene = roll_scene(60).with_updates(**updates, settings={"mujoco": settings} if settings else {})

@@ -105,8 +105,10 @@ HARD_CASES = {
 }
 
 
+# The stiffest case runs by default; the others are -m slow (test_stability's default subset
+# covers zero damping on every backend on a coarse sheet).
 @pytest.mark.parametrize("case", [
-    pytest.param(name, marks=pytest.mark.slow) if name == "roll_120" else name for name in HARD_CASES
+    name if name == "stiff_3GPa" else pytest.param(name, marks=pytest.mark.slow) for name in HARD_CASES
 ])
 def test_hard_cases_stay_stable_at_default_settings(case):
     scene = roll_scene(60, gravity=False).with_updates(**HARD_CASES[case])

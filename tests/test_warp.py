@@ -125,7 +125,9 @@ HARD_CASES = {
 }
 
 
-@pytest.mark.parametrize("case", list(HARD_CASES))
+# The stiffest case runs by default; the others are -m slow (test_stability's default subset
+# covers zero damping on every backend on a coarse sheet).
+@pytest.mark.parametrize("case", [c if c == "E_3GPa" else pytest.param(c, marks=pytest.mark.slow) for c in HARD_CASES])
 def test_hard_cases_stay_stable(case):
     scene, overrides = HARD_CASES[case]
     sim = WarpBackend.build(scene, **overrides)
