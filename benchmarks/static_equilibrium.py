@@ -282,6 +282,8 @@ def main() -> None:
     ap.add_argument("--from-warp", action="store_true", help="also start from the Warp backend's rest shape")
     ap.add_argument("--jitter", type=float, default=0.0, help="also start from the ideal cone + noise (mm)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--rings", default=None, help="sheet rings: an integer, coarse, default or fine")
+    ap.add_argument("--rim-steps", type=int, default=None, help="vertices around the rim (default 72)")
     ap.add_argument("--maxiter", type=int, default=5000, help="L-BFGS-B iterations before the Newton polish")
     args = ap.parse_args()
     gravity = not args.no_gravity
@@ -292,6 +294,10 @@ def main() -> None:
             f"{'E J':>12} {'lam_min':>10} {'null'}")
     for roll in args.rolls:
         scene = roll_scene(roll, gravity=gravity)
+        if args.rings is not None:
+            scene = scene.with_updates(**{"hand.sheet.rings": int(args.rings) if args.rings.isdigit() else args.rings})
+        if args.rim_steps is not None:
+            scene = scene.with_updates(**{"hand.sheet.rim_steps": args.rim_steps})
         red = Reduced(scene, gravity)
         hand = red.hand
         cone = hand.cone

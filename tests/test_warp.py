@@ -33,7 +33,8 @@ def test_warp_is_registered_and_lists_its_capabilities():
 # Out-of-roundness allowed at these buckets (mm): the abstract sheet's own static equilibrium,
 # found without dynamics by minimising the NumPy reference energy with the links eliminated
 # (benchmarks/static_equilibrium.py), is 2.27 mm out of round at 80 and 2.22 mm at 100 (Warp:
-# 2.26, 2.25), so the 2 mm tolerance is below what the model itself gives at these buckets.
+# 2.26, 2.25), and stays 2.26 mm at roll 80 on a finer mesh (6 rings, or 144 rim steps), so the
+# 2 mm tolerance is below what the model itself gives at these buckets.
 ROUNDNESS_GAP_MM = {80: 2.5, 100: 2.4}
 
 
