@@ -180,3 +180,21 @@ def test_sweep_every_backend_container_and_media(backend, container, media):
     r = scoop(backend, container, media)
     print(json.dumps({k: r.as_dict()[k] for k in RESULT_KEYS if k != "settings"}))
     assert r.scooped + r.overflow + r.remaining == r.n_particles
+
+
+# Determinism of the other CPU backends (MuJoCo's is a default test above). Measured: Warp
+# bowl-medium about 2 x 40 s, PyBullet square-big about 2 x 5 min on this machine.
+@pytest.mark.slow
+@pytest.mark.parametrize("backend, container", [("warp", "bowl-medium"), ("pybullet", "square-big")])
+def test_same_seed_gives_the_same_counts_on_every_cpu_backend(backend, container):
+    from xsim.backends.base import BackendUnavailable, get_backend
+    from xsim.scoop import scoop
+
+    try:
+        get_backend(backend)
+    except BackendUnavailable as err:
+        pytest.skip(str(err))
+    a, b = (scoop(backend, container, "10-balls", seed=0, use_cache=False) for _ in range(2))
+    assert (a.scooped, a.overflow, a.remaining, a.collision, a.unreached) == \
+        (b.scooped, b.overflow, b.remaining, b.collision, b.unreached)
+    assert np.allclose(a.detail["particles_world"], b.detail["particles_world"], atol=1e-9)
