@@ -28,8 +28,11 @@ def test_scoop_scene_builds_balls_table_and_the_container_and_nothing_else():
     pieces = len(scene.container_model().convex_pieces())
     sim = PybulletBackend.build(scene)
     assert sim.collision_shape_count() == scene.balls.count + 1 + pieces  # balls, table, container pieces
-    concave = scene.with_updates(settings={"pybullet": {"container_shape": "concave"}})
-    assert PybulletBackend.build(concave).collision_shape_count() == scene.balls.count + 2
+    shape = [d for d in sim.deviations if d.what == "container collision shape"]
+    assert len(shape) == 1 and f"{pieces} convex pieces" in shape[0].used  # reported, not hidden
+    concave = PybulletBackend.build(scene.with_updates(settings={"pybullet": {"container_shape": "concave"}}))
+    assert concave.collision_shape_count() == scene.balls.count + 2
+    assert not [d for d in concave.deviations if d.what == "container collision shape"]
     no_box = scene.with_updates(**{"effects.container_contact": False, "container": None})
     assert PybulletBackend.build(no_box).collision_shape_count() == scene.balls.count + 1
 

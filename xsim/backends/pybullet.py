@@ -379,8 +379,14 @@ class PybulletSimulation(Simulation):
                                               indices=np.asarray(mesh.faces, np.int64).ravel().tolist(),
                                               flags=pb.GEOM_FORCE_CONCAVE_TRIMESH, **kw)]
         else:  # a GEOM_MESH from vertices alone is their convex hull
+            pieces = model.convex_pieces()
             shapes = [pb.createCollisionShape(pb.GEOM_MESH, vertices=np.asarray(piece.vertices, float).tolist(), **kw)
-                      for piece in model.convex_pieces()]
+                      for piece in pieces]
+            self.deviations.append(Deviation(
+                "container collision shape", f"the closed {len(model.mesh().faces)}-triangle mesh, static concave",
+                f"{len(pieces)} convex pieces (the shared decomposition, as MuJoCo's)",
+                "against the concave mesh a scoop did not finish in 15 min (with the pieces: about 400 s); "
+                "setting container_shape = 'concave' builds the mesh"))
         if min(shapes) < 0:
             raise RuntimeError(f"PyBullet refused the {self.settings['container_shape']} shape of {self.scene.container}")
         return [pb.createMultiBody(baseMass=0, baseCollisionShapeIndex=shape, **kw) for shape in shapes]
