@@ -7,9 +7,9 @@ export PYTHONUNBUFFERED=1
 budget="${1:-560}"; t0=$SECONDS
 left() { echo $(( budget - (SECONDS - t0) )); }
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv | tee "$out/card.txt"
-timeout 150 python3 benchmarks/bench_warp.py --device cuda --worlds 1 64 1024 8192 2>&1 | tee "$out/bench_float64.txt"
-timeout 120 python3 benchmarks/warp_cuda_check.py 2>&1 | tee "$out/cuda_check.txt"
-timeout 60 python3 -m xsim validate --roll 60 --backend warp --device cuda --json "$out/validate_cuda.json" 2>&1 | tail -n 12 | tee "$out/validate_cuda.txt"
+timeout $(( budget * 27 / 100 )) python3 benchmarks/bench_warp.py --device cuda --worlds 1 64 1024 8192 2>&1 | tee "$out/bench_float64.txt"
+timeout $(( budget * 20 / 100 )) python3 benchmarks/warp_cuda_check.py 2>&1 | tee "$out/cuda_check.txt"
+timeout $(( budget * 12 / 100 )) python3 -m xsim validate --roll 60 --backend warp --device cuda --json "$out/validate_cuda.json" 2>&1 | tail -n 12 | tee "$out/validate_cuda.txt"
 run=/tmp/xsim-gpu-optimize
 lim=$(( $(left) - 15 )); echo "optimize gets ${lim} s"
 timeout "$lim" python3 -m xsim optimize --backend warp --container bowl-medium --media 10-balls \
