@@ -183,7 +183,7 @@ def test_sweep_every_backend_container_and_media(backend, container, media):
 
 
 # Determinism of the other CPU backends (MuJoCo's is a default test above). Measured: Warp
-# bowl-medium about 2 x 40 s, PyBullet square-big about 2 x 5 min on this machine.
+# bowl-medium 72 s, PyBullet square-big 614 s (both runs) on this machine; both pass.
 @pytest.mark.slow
 @pytest.mark.parametrize("backend, container", [("warp", "bowl-medium"), ("pybullet", "square-big")])
 def test_same_seed_gives_the_same_counts_on_every_cpu_backend(backend, container):
