@@ -250,7 +250,7 @@ class AnalyticObjective:
 
     @property
     def floor(self) -> float:
-        return -1.0  # s = 1 at the optimum, no collision
+        return loss_floor()  # -1: s = 1 at the optimum, no collision
 
     def optimum(self) -> np.ndarray:
         h = zlib.crc32(self.backend.encode())

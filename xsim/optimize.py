@@ -385,7 +385,7 @@ def optimize(
     resumed = _prepare_folder(out, manifest, resume) if out is not None else False
     floor = float(getattr(objective, "floor", -math.inf))
     if resumed and run.load():
-        run.es.opts["ftarget"] = floor  # a strategy saved before the floor existed
+        run.es.opts["ftarget"] = floor  # also for strategies saved before the floor existed
     else:
         run.new_strategy(floor)
     session_start = time.perf_counter()
