@@ -1,19 +1,35 @@
 #!/usr/bin/env bash
-# Every GPU measurement of issues 4 and 6 in one device call (after the wheels are installed;
-# README "GPU"), each step under its own time limit so that the call ends inside `budget`
-# seconds (default 560). Logs and the optimisation's run folder go to $OUT (or ./gpu-out).
+# GPU measurements, one step per device call, each under its own time limit so that the call
+# ends inside `budget` seconds (default 540). Logs and run folders go to $OUT (or ./gpu-out).
+#   bash benchmarks/gpu_session.sh warp [budget]      # Warp bench f64/f32, CPU-CUDA check, validate
+#   bash benchmarks/gpu_session.sh optimize [budget]  # paper-scale CMA-ES on CUDA (popsize 10, 30 gen)
+#   bash benchmarks/gpu_session.sh mjwarp [budget]    # MJWarp on the MuJoCo backend's roll-60 model
+# Needs the GPU wheels installed first (README, "GPU"), and PYTHONPATH=~/gpu-site:$PWD.
+step="${1:?usage: gpu_session.sh warp|optimize|mjwarp [budget]}"
 out="${OUT:-gpu-out}"; mkdir -p "$out"
 export PYTHONUNBUFFERED=1
-budget="${1:-560}"; t0=$SECONDS
+budget="${2:-540}"; t0=$SECONDS
 left() { echo $(( budget - (SECONDS - t0) )); }
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv | tee "$out/card.txt"
-timeout $(( budget * 27 / 100 )) python3 benchmarks/bench_warp.py --device cuda --worlds 1 64 1024 8192 2>&1 | tee "$out/bench_float64.txt"
-timeout $(( budget * 20 / 100 )) python3 benchmarks/warp_cuda_check.py 2>&1 | tee "$out/cuda_check.txt"
-timeout $(( budget * 12 / 100 )) python3 -m xsim validate --roll 60 --backend warp --device cuda --json "$out/validate_cuda.json" 2>&1 | tail -n 12 | tee "$out/validate_cuda.txt"
-run=/tmp/xsim-gpu-optimize
-lim=$(( $(left) - 15 )); echo "optimize gets ${lim} s"
-timeout "$lim" python3 -m xsim optimize --backend warp --container bowl-medium --media 10-balls \
-  --popsize 10 --generations 30 --executor batch --device cuda --out "$run" 2>&1 | tail -n 25 | tee "$out/optimize.txt"
-echo "optimize exit: ${PIPESTATUS[0]} after $SECONDS s of the call" | tee -a "$out/optimize.txt"
-tar -czf "$out/optimize-run.tar.gz" -C /tmp "$(basename $run)" 2>/dev/null
+case "$step" in
+warp)
+  timeout $(( budget * 30 / 100 )) python3 benchmarks/bench_warp.py --device cuda --worlds 1 64 1024 8192 2>&1 | tee "$out/bench_float64.txt"
+  timeout $(( budget * 25 / 100 )) python3 benchmarks/bench_warp.py --device cuda --precision float32 --worlds 1 64 1024 8192 2>&1 | tee "$out/bench_float32.txt"
+  timeout $(( budget * 25 / 100 )) python3 benchmarks/warp_cuda_check.py 2>&1 | tee "$out/cuda_check.txt"
+  timeout $(( $(left) - 10 )) python3 -m xsim validate --roll 60 --backend warp --device cuda --json "$out/validate_cuda.json" 2>&1 | tail -n 12 | tee "$out/validate_cuda.txt"
+  ;;
+optimize)
+  run=/tmp/xsim-gpu-optimize
+  lim=$(( $(left) - 20 )); echo "optimize gets ${lim} s"
+  timeout "$lim" python3 -m xsim optimize --backend warp --container bowl-medium --media 10-balls \
+    --popsize 10 --generations 30 --executor batch --device cuda --out "$run" 2>&1 | tail -n 25 | tee "$out/optimize.txt"
+  echo "optimize exit: ${PIPESTATUS[0]} after $SECONDS s of the call" | tee -a "$out/optimize.txt"
+  tar -czf "$out/optimize-run.tar.gz" -C /tmp "$(basename $run)" 2>/dev/null
+  ;;
+mjwarp)
+  timeout $(( $(left) - 10 )) python3 benchmarks/bench_mjwarp.py --device cuda --worlds 1 64 1024 8192 \
+    --json "$out/mjwarp.json" > "$out/mjwarp.log" 2>&1; grep -v "solver iterations limit\|warn_overflow\|^Warp " "$out/mjwarp.log"; echo "iteration-limit warnings: $(grep -c "solver iterations limit" "$out/mjwarp.log")"
+  ;;
+*) echo "unknown step $step: allowed warp, optimize, mjwarp" >&2; exit 2 ;;
+esac
 ls -la "$out"
