@@ -3,7 +3,9 @@
 Question: is the out-of-roundness of the Warp backend's rolled cone (about 2.2 mm at rolls 80
 and 100) the abstract sheet model's own rest shape, or a solver that has not reached it?
 This script finds the model's static equilibrium without any time stepping and measures it
-with the same function every roll result uses (``xsim.metrics.shape_metrics``).
+with the same function every roll result uses (``xsim.metrics.shape_metrics``). The method lives
+in the package: ``xsim.hand_models.equilibrium`` (the minimiser) and ``xsim.backends.static`` (the
+scene -> problem mapping; also the ``static`` backend of ``xsim validate``); this is a thin caller.
 
 What is minimised (hand frame, SI units):
 
@@ -17,8 +19,9 @@ What is minimised (hand frame, SI units):
 * Held vertices are those the backend makes kinematic in this scene: the apex always
   (inverse mass 0, at the hand-frame origin), the grip vertices only in scenes with
   ``hand.grip`` (not the roll scene); they keep their hand-frame places.
-* Gravity: scene.effects.gravity, 9.81 m/s^2 along world -z; R, p from ``scene.hand_rotation()``
-  and ``scene.hand.position`` (the roll scene hangs the hand apex up, cone axis pointing down).
+* Gravity: scene.effects.gravity, ``xsim.hand_models.equilibrium.GRAVITY`` (9.81 m/s^2) along
+  world -z; R, p from ``scene.hand_rotation()`` and ``scene.hand.position`` (the roll scene
+  hangs the hand apex up, cone axis pointing down).
 * Minimiser: scipy L-BFGS-B (jac=True, ftol 0, gtol 1e-10 x the largest force component on the
   ideal cone, the same tolerance for every start), then scipy trust-exact and Newton steps with
   an energy line search, both with a finite-difference Hessian of the analytic gradient
@@ -48,205 +51,13 @@ from __future__ import annotations
 
 import argparse
 import time
-from dataclasses import replace
 
 import numpy as np
-from scipy.optimize import minimize
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
-from xsim.hand_models import reference_energy_and_gradient
+from xsim.backends.static import force_scale, reduced_sheet
+from xsim.hand_models.equilibrium import energy_split, minimise
 from xsim.metrics import shape_metrics
 from xsim.scene import roll_scene
-
-GRAVITY = 9.81  # m/s^2, the magnitude every backend uses (xsim/backends/warp/model.py)
-
-
-class Reduced:
-    """The sheet with linked groups merged and held vertices fixed; variables are (n_free, 3)."""
-
-    def __init__(self, scene, gravity: bool):
-        self.scene = scene
-        self.hand = hand = scene.hand_model()
-        self.params = hand.params
-        n = hand.mesh.n_vertices
-        pairs = hand.schedule.final_pairs if scene.effects.roll_links else np.zeros((0, 2), int)
-        graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-        self.n_groups, self.label = connected_components(graph, directed=False)
-        held = [hand.mesh.apex]
-        if scene.hand.grip:
-            held += list(hand.mount.grip)
-        self.held_vertices = np.asarray(held, int)
-        held_groups = np.unique(self.label[self.held_vertices])
-        self.is_free_group = np.ones(self.n_groups, bool)
-        self.is_free_group[held_groups] = False
-        self.free_groups = np.flatnonzero(self.is_free_group)
-        self.group_size = np.bincount(self.label, minlength=self.n_groups)
-        # Gravity in the hand frame: the potential of vertex i is -m_i g_w . (R x_i + p).
-        R = scene.hand_rotation()
-        p = np.asarray(scene.hand.position, float)
-        g_world = np.array([0.0, 0.0, -GRAVITY]) if (gravity and scene.effects.gravity) else np.zeros(3)
-        self.g_hand = R.T @ g_world
-        self.g_const = -float(self.params.mass.sum() * (g_world @ p))
-        self.held_x = None
-
-    # --- mapping between the full sheet and the reduced variables ---------------------------
-    def groups_from_full(self, x: np.ndarray) -> np.ndarray:
-        """Group positions: the mean of each group's members (coincident when links are closed)."""
-        acc = np.zeros((self.n_groups, 3))
-        np.add.at(acc, self.label, x)
-        return acc / self.group_size[:, None]
-
-    def set_held(self, x_full: np.ndarray) -> None:
-        """Held groups keep these positions (the apex at the hand origin; the grip, if any)."""
-        groups = self.groups_from_full(x_full)
-        groups[self.label[self.hand.mesh.apex]] = 0.0  # the hand holds the apex at its origin
-        self.held_x = groups
-
-    def full(self, z: np.ndarray) -> np.ndarray:
-        groups = self.held_x.copy()
-        groups[self.free_groups] = z.reshape(-1, 3)
-        return groups[self.label]
-
-    def energy_and_gradient(self, z: np.ndarray) -> tuple[float, np.ndarray]:
-        x = self.full(z)
-        e, g = reference_energy_and_gradient(x, self.params)
-        m = self.params.mass
-        e += -float(m @ (x @ self.g_hand)) + self.g_const
-        g = g - m[:, None] * self.g_hand[None, :]
-        gg = np.zeros((self.n_groups, 3))
-        np.add.at(gg, self.label, g)
-        return e, gg[self.free_groups].ravel()
-
-    def null_axes(self) -> np.ndarray:
-        """Axes of rotation about the held apex that leave E unchanged (rows, unit)."""
-        if len(np.unique(self.label[self.held_vertices])) > 1:
-            return np.zeros((0, 3))  # held beyond the apex: no rigid freedom
-        if np.linalg.norm(self.g_hand) > 0:
-            return (self.g_hand / np.linalg.norm(self.g_hand))[None]  # spin about the vertical
-        return np.eye(3)
-
-    def _colouring(self) -> tuple[np.ndarray, np.ndarray]:
-        """Distance-2 colouring of the free groups (for a compressed finite-difference Hessian)
-        and the (row, column) group pairs that can hold a nonzero Hessian block."""
-        if hasattr(self, "_col"):
-            return self._col
-        index = -np.ones(self.n_groups, int)
-        index[self.free_groups] = np.arange(len(self.free_groups))
-        n = len(self.free_groups)
-        elements = [self.params.hinges, self.params.edges]
-        A = np.eye(n, dtype=bool)
-        for el in elements:
-            gi = index[self.label[el]]
-            for a in range(el.shape[1]):
-                for b in range(el.shape[1]):
-                    ok = (gi[:, a] >= 0) & (gi[:, b] >= 0)
-                    A[gi[ok, a], gi[ok, b]] = True
-        A2 = (A.astype(np.int64) @ A.astype(np.int64)) > 0
-        colour = -np.ones(n, int)
-        for k in range(n):
-            taken = set(colour[A2[k] & (colour >= 0)])
-            c = 0
-            while c in taken:
-                c += 1
-            colour[k] = c
-        rows, cols = np.nonzero(A)
-        self._col = (colour, np.stack([rows, cols], axis=1))
-        return self._col
-
-    def hessian(self, z: np.ndarray, h: float = 1e-7) -> np.ndarray:
-        """Central finite differences of the analytic gradient (N/m), compressed by a distance-2
-        colouring: all groups of one colour are perturbed together; symmetrised."""
-        colour, pairs = self._colouring()
-        n = len(self.free_groups)
-        H = np.zeros((3 * n, 3 * n))
-        zr = z.reshape(n, 3)
-        for c in range(colour.max() + 1):
-            sel = colour == c
-            pc = pairs[sel[pairs[:, 1]]]
-            for d in range(3):
-                zp = zr.copy()
-                zp[sel, d] += h
-                zm = zr.copy()
-                zm[sel, d] -= h
-                diff = (self.energy_and_gradient(zp.ravel())[1]
-                        - self.energy_and_gradient(zm.ravel())[1]).reshape(n, 3) / (2 * h)
-                for e in range(3):
-                    H[3 * pc[:, 0] + e, 3 * pc[:, 1] + d] = diff[pc[:, 0], e]
-        return 0.5 * (H + H.T)
-
-
-def null_basis(red: Reduced, z: np.ndarray) -> np.ndarray:
-    """Orthonormal basis (columns) of the complement of the rigid rotations at z."""
-    zr = z.reshape(-1, 3)
-    Q = np.stack([np.cross(a, zr).ravel() for a in red.null_axes()], axis=1) if len(red.null_axes()) \
-        else np.zeros((len(z), 0))
-    if Q.shape[1] == 0:
-        return np.eye(len(z))
-    Qo, _ = np.linalg.qr(Q)
-    # Complement: the last n - k left singular vectors of I - Qo Qo^T.
-    U, _, _ = np.linalg.svd(np.eye(len(z)) - Qo @ Qo.T)
-    return U[:, : len(z) - Q.shape[1]]
-
-
-def minimise(red: Reduced, x_start: np.ndarray, maxiter: int, force_scale: float, rel_gtol: float = 1e-10):
-    """L-BFGS-B into the basin, then Newton steps (FD Hessian, energy line search) on the slice
-    transverse to the rigid rotations about the apex."""
-    red.set_held(x_start)
-    z0 = red.groups_from_full(x_start)[red.free_groups].ravel()
-    gtol = rel_gtol * force_scale
-    t0 = time.perf_counter()
-    sol = minimize(red.energy_and_gradient, z0, jac=True, method="L-BFGS-B",
-                   options={"maxiter": maxiter, "maxfun": 4 * maxiter, "gtol": gtol, "ftol": 0.0,
-                            "maxcor": 50})
-    z1 = sol.x
-    B = null_basis(red, z1)
-
-    def fy(y):
-        e, g = red.energy_and_gradient(z1 + B @ y)
-        return e, B.T @ g
-
-    def hy(y):
-        return B.T @ red.hessian(z1 + B @ y) @ B
-
-    # Newton with an energy line search. The merit must be E, not |grad|: a linear step along
-    # the soft (rotation-like, bending) modes stretches the stiff springs to second order, which
-    # raises |grad| for one step although E falls as the quadratic model predicts.
-    # First a trust region (scipy trust-exact), robust far from the minimum, where the
-    # Hessian may be indefinite; it stops early near the minimum ("bad approximation"), where
-    # the line-searched Newton steps below finish.
-    tr = minimize(fy, np.zeros(B.shape[1]), jac=True, hess=hy, method="trust-exact",
-                  options={"gtol": gtol, "maxiter": 400})
-    y = tr.x
-    e, gy = fy(y)
-    newton = 0
-    rounding = 8 * np.finfo(float).eps * abs(e)
-    for _ in range(30):
-        if np.abs(gy).max() < gtol:
-            break
-        lam, V = np.linalg.eigh(hy(y))
-        c = V.T @ gy
-        p = -V @ (c / np.maximum(np.abs(lam), 1e-12 * np.abs(lam).max()))  # |lambda|: descent
-        t, accepted = 1.0, False
-        while t > 1e-8:
-            e1, g1 = fy(y + t * p)
-            if e1 < e - rounding or (e1 <= e + rounding and np.abs(g1).max() < np.abs(gy).max()):
-                accepted = True
-                break
-            t *= 0.5
-        if not accepted:
-            break
-        y, e, gy = y + t * p, e1, g1
-        newton += 1
-    z = z1 + B @ y
-    e, g = red.energy_and_gradient(z)
-    lam = np.linalg.eigvalsh(hy(y))
-    return {
-        "x": red.full(z), "energy": e, "gmax": float(np.abs(g).max()),
-        "lbfgs_nit": int(sol.nit), "lbfgs_gmax": float(np.abs(sol.jac).max()), "gtol": gtol, "newton": newton, "tr_nit": int(tr.nit),
-        "lam_min": float(lam.min()), "n_null": red.null_axes().shape[0], "lam_max": float(lam.max()),
-        "wall_s": time.perf_counter() - t0,
-    }
 
 
 def warp_rest(roll: float, gravity: bool):
@@ -260,11 +71,7 @@ def warp_rest(roll: float, gravity: bool):
 
 def split(hand, x) -> str:
     """Stretch and bending parts of the reference energy and the largest edge strain."""
-    prm = hand.params
-    e_s = reference_energy_and_gradient(x, replace(prm, k_bend=0 * prm.k_bend), gradient=False)[0]
-    e_b = reference_energy_and_gradient(x, replace(prm, k_stretch=0 * prm.k_stretch), gradient=False)[0]
-    length = np.linalg.norm(x[prm.edges[:, 1]] - x[prm.edges[:, 0]], axis=1)
-    strain = np.abs(length / prm.rest_length - 1).max()
+    e_s, e_b, strain = energy_split(hand.params, x)
     return f"E_stretch {e_s:.2e} J, E_bend {e_b:.3e} J, max strain {strain:.1e}"
 
 
@@ -298,8 +105,8 @@ def main() -> None:
             scene = scene.with_updates(**{"hand.sheet.rings": int(args.rings) if args.rings.isdigit() else args.rings})
         if args.rim_steps is not None:
             scene = scene.with_updates(**{"hand.sheet.rim_steps": args.rim_steps})
-        red = Reduced(scene, gravity)
-        hand = red.hand
+        hand = scene.hand_model()
+        red = reduced_sheet(scene, hand)
         cone = hand.cone
         print()
         print(f"roll {roll:g} deg: ideal half-angle {np.rad2deg(cone.half_angle):.3f} deg, rim "
@@ -307,10 +114,9 @@ def main() -> None:
               f"{len(hand.schedule.final_pairs)} links -> {len(red.free_groups)} free positions")
         print(head)
         x_cone = cone.positions(hand.mesh)
-        red.set_held(x_cone)
-        e, g = red.energy_and_gradient(red.groups_from_full(x_cone)[red.free_groups].ravel())
-        force_scale = float(np.abs(g).max())  # gtol of every start is relative to this
-        print(row("ideal cone (start a)", shape_metrics(hand, x_cone), float(np.abs(g).max()), e,
+        scale = force_scale(red, x_cone)  # gtol of every start is relative to this
+        e, _ = red.energy_and_gradient(red.reduce(x_cone))
+        print(row("ideal cone (start a)", shape_metrics(hand, x_cone), scale, e,
                   extra=f"({split(hand, x_cone)})"))
         starts = [("min from ideal cone", x_cone)]
         if args.jitter > 0:
@@ -321,20 +127,20 @@ def main() -> None:
             t0 = time.perf_counter()
             xw, res = warp_rest(roll, gravity)
             red.set_held(xw)
-            e, g = red.energy_and_gradient(red.groups_from_full(xw)[red.free_groups].ravel())
+            e, g = red.energy_and_gradient(red.reduce(xw))
             print(row("warp roll_to_rest", shape_metrics(hand, xw), float(np.abs(g).max()), e,
                       extra=f"({split(hand, xw)}; settled {res.settled}, drift {res.half_angle_drift_deg_per_s:+.3f} deg/s, "
                             f"link gap {res.max_link_gap_mm:.3f} mm, oor in result {res.out_of_round_mm:.3f}, "
                             f"{time.perf_counter() - t0:.0f} s)"))
             starts.append(("min from warp", xw))
         for label, x0 in starts:
-            out = minimise(red, x0, args.maxiter, force_scale)
-            gap = np.linalg.norm(out["x"][hand.schedule.final_pairs[:, 0]] - out["x"][hand.schedule.final_pairs[:, 1]],
-                                 axis=1).max()
-            print(row(label, shape_metrics(hand, out["x"]), out["gmax"], out["energy"], out["lam_min"], out["n_null"],
-                      extra=f"({split(hand, out['x'])}; L-BFGS {out['lbfgs_nit']} it, max|F| {out['lbfgs_gmax']:.1e} N; gtol "
-                            f"{out['gtol']:.1e} N; trust-exact {out['tr_nit']} + Newton {out['newton']} it; eig max {out['lam_max']:.1e}; "
-                            f"link gap {1e3 * gap:.0e} mm; {out['wall_s']:.0f} s)"))
+            out = minimise(red, x0, 1e-10 * scale, lbfgs_maxiter=args.maxiter)
+            pairs = hand.schedule.final_pairs
+            gap = np.linalg.norm(out.x[pairs[:, 0]] - out.x[pairs[:, 1]], axis=1).max()
+            print(row(label, shape_metrics(hand, out.x), out.gmax, out.energy, out.lam_min, out.n_null,
+                      extra=f"({split(hand, out.x)}; L-BFGS {out.lbfgs_nit} it, max|F| {out.lbfgs_gmax:.1e} N; gtol "
+                            f"{out.gtol:.1e} N; trust-exact {out.trust_nit} + Newton {out.newton} it; eig max {out.lam_max:.1e}; "
+                            f"link gap {1e3 * gap:.0e} mm; {out.wall_s:.0f} s)"))
 
 
 if __name__ == "__main__":

@@ -9,7 +9,7 @@ import json
 import pytest
 
 from xsim.backends.base import get_backend, installed_backends
-from xsim.bench import (BenchConfig, pareto_front, plan_cells, plot_bench, run_bench, run_cell, run_effect_cell,
+from xsim.studies.bench import (BenchConfig, pareto_front, plan_cells, plot_bench, run_bench, run_cell, run_effect_cell,
                         time_to_error)
 
 
@@ -52,7 +52,7 @@ def test_bench_checkpoints_every_cell_and_resumes_without_rerunning(tmp_path):
     lacking = [e for e in ("sheet_self_collision", "container_contact") if e not in get_backend("warp").CAPABILITIES]
     if lacking:  # a refused effect cell costs nothing and must be resumed too
         cfg.effects = True
-        import xsim.bench as bench
+        import xsim.studies.bench as bench
 
         effect_cases = bench.EFFECT_CASES
         bench.EFFECT_CASES = {lacking[0]: effect_cases[lacking[0]]}

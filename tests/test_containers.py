@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from xsim.containers import (
+from xsim.scoop.containers import (
     CONTAINERS,
     KINDS,
     SIZES,

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from xsim.media import MEDIA, SCOOP_EFFECTS, media_spec, scoop_scene
+from xsim.scoop.media import MEDIA, SCOOP_EFFECTS, media_spec, scoop_scene
 from xsim.scene import EFFECTS, SceneError
 
 TRAJ = {"waypoints": [(0.0, 0.05, 0.05), (0.0, -0.05, 0.05)], "pitch_rad": [0.0, 0.0], "speed": 0.1}
@@ -45,7 +45,7 @@ def test_scoop_scene_rejects_unknown_container():
 
 def test_every_medium_fits_every_container():
     from xsim.backends.base import container_start_positions
-    from xsim.containers import CONTAINERS
+    from xsim.scoop.containers import CONTAINERS
 
     for c in CONTAINERS:
         for m in MEDIA:

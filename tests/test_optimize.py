@@ -18,10 +18,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from xsim.evaluators import (AnalyticObjective, BatchEvaluator, Evaluation, ProcessPoolEvaluator, SerialEvaluator,
+from xsim.optimize.evaluators import (AnalyticObjective, BatchEvaluator, Evaluation, ProcessPoolEvaluator, SerialEvaluator,
                              penalty_loss)
-from xsim.optimize import Budget, OptimizeError, Problem, optimize
-from xsim.trajectory import THETA_NAMES
+from xsim.optimize.cmaes import Budget, OptimizeError, Problem, optimize
+from xsim.scoop.trajectory import THETA_NAMES
 
 PROBLEM = Problem("mujoco", "bowl-medium", "10-balls", objective="analytic")
 SMALL = Budget(popsize=6, generations=6, seed=3)
@@ -136,7 +136,7 @@ def test_ray_executor_and_process_pool_give_the_same_result_for_the_same_seed(se
     pytest.importorskip("ray", reason="the optional 'ray' extra is not installed (pip install 'xsim[ray]')")
     import ray
 
-    from xsim.evaluators import RayEvaluator
+    from xsim.optimize.evaluators import RayEvaluator
 
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:

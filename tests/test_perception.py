@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from xsim.containers import CONTAINERS, COMPASS_DIRECTIONS, get_container
-from xsim.perception import (
+from xsim.scoop.containers import CONTAINERS, COMPASS_DIRECTIONS, get_container
+from xsim.scoop.perception import (
     DEFAULT_LEVEL_FRACS,
     camera_over,
     container_mask,

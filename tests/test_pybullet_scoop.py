@@ -12,8 +12,8 @@ import pytest
 pytest.importorskip("pybullet")
 
 from xsim.backends.base import get_backend  # noqa: E402
-from xsim.media import scoop_scene  # noqa: E402
-from xsim.scoop import run_scoop  # noqa: E402
+from xsim.scoop.media import scoop_scene  # noqa: E402
+from xsim.scoop.rollout import run_scoop  # noqa: E402
 
 PybulletBackend = get_backend("pybullet")
 SHORT_PATH = {"waypoints": [(0.0, 0.03, 0.05), (0.0, -0.03, 0.05)], "pitch_rad": [0.0, 0.0]}
@@ -77,7 +77,7 @@ def test_state_snapshot_is_refused_with_its_reason():
 @pytest.mark.slow
 def test_a_scoop_counts_every_ball_and_repeats():
     """Conservation and determinism on CPU (uncached: the snapshot is refused)."""
-    from xsim.scoop import seed_trajectory
+    from xsim.scoop.rollout import seed_trajectory
 
     _, spec = seed_trajectory("bowl-medium")
     scene = scoop_scene("bowl-medium", "10-balls", spec)

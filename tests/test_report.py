@@ -18,10 +18,10 @@ import numpy as np
 import pytest
 
 from xsim.cli import main
-from xsim.report import REFERENCE_DIR, build_report
+from xsim.studies.report import REFERENCE_DIR, build_report
 from xsim.scene import roll_scene
-from xsim.select import select_backend
-from xsim.validate import pairwise_gaps
+from xsim.studies.select import select_backend
+from xsim.studies.validate import pairwise_gaps
 
 
 def _validate_doc() -> dict:

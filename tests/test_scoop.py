@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from xsim.scene import TrajectorySpec
-from xsim.scoop import (RESULT_KEYS, ScoopConfig, classify_particles, flange_pose, hand_rotation, heading,
+from xsim.scoop.rollout import (RESULT_KEYS, ScoopConfig, classify_particles, flange_pose, hand_rotation, heading,
                         plan_motion)
 
 FIXTURE = Path(__file__).parent.parent / "validation" / "fixtures" / "good_trajectory_bowl_medium.json"
@@ -37,7 +37,7 @@ def test_flange_pose_goes_back_to_the_hand_through_the_45_degree_mount():
 
 
 def test_plan_moves_at_the_trajectory_speed_and_lifts_above_the_rim():
-    from xsim.media import scoop_scene
+    from xsim.scoop.media import scoop_scene
 
     spec = TrajectorySpec(waypoints=[(0, 0.03, 0.03), (0, 0.0, 0.01), (0, -0.03, 0.03)], pitch_rad=[0, 0, 0], speed=0.1)
     scene = scoop_scene("bowl-medium", "10-balls", spec)
@@ -52,7 +52,7 @@ def test_plan_moves_at_the_trajectory_speed_and_lifts_above_the_rim():
 
 
 def test_every_particle_is_exactly_one_of_scooped_remaining_overflow():
-    from xsim.media import scoop_scene
+    from xsim.scoop.media import scoop_scene
 
     scene = scoop_scene("bowl-medium", "20-balls", {"waypoints": [(0, 0.05, 0.05), (0, -0.05, 0.05)],
                                                     "pitch_rad": [0, 0]})
@@ -78,7 +78,7 @@ mujoco = pytest.importorskip("mujoco")
 
 @pytest.fixture(scope="module")
 def seed_runs():
-    from xsim.scoop import scoop
+    from xsim.scoop.rollout import scoop
 
     return [scoop("mujoco", "bowl-medium", "10-balls", seed=0, use_cache=False) for _ in range(2)]
 
@@ -109,7 +109,7 @@ def test_one_bowl_medium_rollout_takes_at_most_60_s(seed_runs):
 
 
 def test_hand_set_fixture_scoops_at_least_5_of_10_balls_from_bowl_medium():
-    from xsim.scoop import scoop
+    from xsim.scoop.rollout import scoop
 
     doc = json.loads(FIXTURE.read_text())
     spec = TrajectorySpec.model_validate(doc["trajectory"])
@@ -162,7 +162,7 @@ def test_containers_lists_all_twelve():
 # --- the sweep (slow) -----------------------------------------------------------------------------
 def _sweep_cases():
     from xsim.backends.base import registered_backends
-    from xsim.containers import CONTAINERS
+    from xsim.scoop.containers import CONTAINERS
 
     return [(b, c, m) for b in registered_backends() for c in CONTAINERS for m in ("10-balls", "20-balls")]
 
@@ -171,7 +171,7 @@ def _sweep_cases():
 @pytest.mark.parametrize("backend, container, media", _sweep_cases())
 def test_sweep_every_backend_container_and_media(backend, container, media):
     from xsim.backends.base import BackendUnavailable, get_backend
-    from xsim.scoop import scoop
+    from xsim.scoop.rollout import scoop
 
     try:
         get_backend(backend)
@@ -188,7 +188,7 @@ def test_sweep_every_backend_container_and_media(backend, container, media):
 @pytest.mark.parametrize("backend, container", [("warp", "bowl-medium"), ("pybullet", "square-big")])
 def test_same_seed_gives_the_same_counts_on_every_cpu_backend(backend, container):
     from xsim.backends.base import BackendUnavailable, get_backend
-    from xsim.scoop import scoop
+    from xsim.scoop.rollout import scoop
 
     try:
         get_backend(backend)

@@ -6,9 +6,9 @@ import pytest
 
 pytest.importorskip("warp")
 
-import xsim.scoop  # noqa: E402
-from xsim.evaluators import BatchEvaluator, ScoopObjective, trajectory_of  # noqa: E402
-from xsim.scoop import run_scoop  # noqa: E402
+import xsim.scoop.rollout  # noqa: E402
+from xsim.optimize.evaluators import BatchEvaluator, ScoopObjective, trajectory_of  # noqa: E402
+from xsim.scoop.rollout import run_scoop  # noqa: E402
 
 # Fast enough for the default run: the smallest roll bucket (one stage) and a quick pass.
 OBJ = ScoopObjective("warp", "bowl-medium", "10-balls", n_waypoints=7, speed=0.4)
@@ -31,14 +31,14 @@ def pair():
     scenes = [OBJ.scene(t)[0] for t in _thetas()]
     assert {s.hand.roll_deg for s in scenes} == {20.0}, "the test assumes the one-stage bucket"
     singles = [run_scoop("warp", scenes[0], media="10-balls")]  # world 1 is compared with world 0 only
-    seen, real = [], xsim.scoop.run_scoop_batch
+    seen, real = [], xsim.scoop.rollout.run_scoop_batch
 
     def spy(*args, **kw):
         seen.append(real(*args, **kw))
         return seen[-1]
 
     mp = pytest.MonkeyPatch()
-    mp.setattr(xsim.scoop, "run_scoop_batch", spy)
+    mp.setattr(xsim.scoop.rollout, "run_scoop_batch", spy)
     try:
         evaluations = BatchEvaluator().evaluate(OBJ, _thetas())
     finally:

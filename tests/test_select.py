@@ -11,7 +11,7 @@ import json
 import pytest
 
 from xsim.cli import main
-from xsim.select import select_backend
+from xsim.studies.select import select_backend
 
 
 def _run(name, half_err, rim_err, oor, wall, stable=True, settled=True):
@@ -76,7 +76,7 @@ def test_backend_outside_tolerance_ranks_below_those_within_even_when_it_is_fast
 
 
 def test_a_task_needing_container_contact_excludes_backends_that_cannot_do_it():
-    from xsim.select import TASK_EFFECTS
+    from xsim.studies.select import TASK_EFFECTS
 
     caps = {"mujoco": set(TASK_EFFECTS["scoop"]), "pybullet": set(TASK_EFFECTS["cup"]),
             "warp": set(TASK_EFFECTS["cup"])}

@@ -11,7 +11,7 @@ import pytest
 
 from xsim.backends.base import get_backend, installed_backends
 from xsim.cli import main
-from xsim.stability import CASES, LINK_GAP_TOL_MM, PENETRATION_TOL_MM, QUICK_CASES, cell_text, run_case, status_of
+from xsim.studies.stability import CASES, LINK_GAP_TOL_MM, PENETRATION_TOL_MM, QUICK_CASES, cell_text, run_case, status_of
 
 BACKENDS = installed_backends()
 

@@ -9,10 +9,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.integrate import quad
 
-from xsim.containers import angle_initial_deg, get_container
+from xsim.scoop.containers import angle_initial_deg, get_container
 from xsim.hand_models.actuation import BUCKETS_DEG
-from xsim.perception import perceive_container
-from xsim.trajectory import (
+from xsim.scoop.perception import perceive_container
+from xsim.scoop.trajectory import (
     DELTA_ANGLE_MAX_DEG,
     DELTA_B_M,
     MotionPlane,
@@ -243,8 +243,8 @@ def test_bad_theta_and_trim_are_rejected(bowl):
 
 def test_the_flange_carries_the_papers_band_pitch_and_the_hand_the_45_degree_mount():
     """pitch_rad is the hand's: band pitch - 45 deg; mapped to the flange it is the band pitch."""
-    from xsim.scoop import flange_pose, hand_rotation, heading, seed_trajectory
-    from xsim.trajectory import MOUNT_PITCH_DEG
+    from xsim.scoop.rollout import flange_pose, hand_rotation, heading, seed_trajectory
+    from xsim.scoop.trajectory import MOUNT_PITCH_DEG
 
     traj, _ = seed_trajectory("bowl-medium")
     band = pitch_band_deg(np.append(traj.tilt_deg, traj.tilt_deg[-1]), traj.roll_bucket_deg)

@@ -1,5 +1,5 @@
 """``python -m xsim``: the same entry point as the ``xsim`` console script."""
 
-from .cli import main
+from .cli.main import main
 
 main()

@@ -57,7 +57,7 @@ choice are in ``shared/notes/backend-facts.md``, and were re-measured for this m
   ``btManifoldResult::calculateCombinedFriction``, soft-rigid pairs as the soft body's kDF times
   the rigid friction), so every body, sheet included, gets sqrt(mu) and every pair mu.
 * State: ``get_state``/``set_state`` raise ``NotImplementedError`` (``STATE_UNSUPPORTED`` says
-  why, measured); ``xsim.scoop`` then rolls afresh for every rollout instead of caching.
+  why, measured); ``xsim.scoop.rollout`` then rolls afresh for every rollout instead of caching.
 * Cost (measured on the shared 2-core machine, pybullet 3.2.7, bowl-medium, 10 balls, seed
   trajectory, bucket 60): roll and settle ~12-22 s; the motion 391 s of wall time with the
   convex pieces (403 s in all, another job sharing the cores). Against the concave 34k-triangle

@@ -31,10 +31,10 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import newton
 
-from .hand_models.actuation import ROLL_MAX_DEG, ROLL_MIN_DEG, roll_bucket
-from .hand_models.cone import ideal_cone
-from .hand_models.mount import TOOL_TILT_DEG
-from .io import atomic_write_text
+from ..hand_models.actuation import ROLL_MAX_DEG, ROLL_MIN_DEG, roll_bucket
+from ..hand_models.cone import ideal_cone
+from ..hand_models.mount import TOOL_TILT_DEG
+from ..io import atomic_write_text
 from .perception import RingCompassSkeleton
 
 __all__ = [
@@ -83,10 +83,10 @@ PITCH_BAND_PITCH_DEG = (-45.0, -30.0, 0.0, 0.0, 30.0, 45.0)
 
 # The paper's m(tilt; angle) is the pitch of the *end-effector*, and the hand is "mounted at a
 # 45 deg angle relative to the manipulator" (hand_models.TOOL_TILT_DEG). A trajectory's pitch_rad
-# is the *hand's* pitch (xsim.scoop's pose definition, p < 0 tips the opening forward): at zero
+# is the *hand's* pitch (xsim.scoop.rollout's pose definition, p < 0 tips the opening forward): at zero
 # end-effector pitch the mount holds the opening tipped 45 deg towards the travel. Measured on
 # MuJoCo, bowl-medium, 10 balls, the seed trajectory: 0/10 scooped without the mount's tilt,
-# 7/10 with it (xsim.scoop.flange_pose then gives back exactly the band's pitch at the flange).
+# 7/10 with it (xsim.scoop.rollout.flange_pose then gives back exactly the band's pitch at the flange).
 MOUNT_PITCH_DEG = -TOOL_TILT_DEG
 
 

@@ -2,7 +2,7 @@
 
 No public measurement of the real SCU-Hand's cone exists, so the shipped file
 ``validation/reference/deformation.toml`` holds values derived from the developable-cone model,
-marked as such, and written by ``python -m xsim.reference`` (so they cannot drift from the
+marked as such, and written by ``python -m xsim.studies.reference`` (so they cannot drift from the
 model; a test checks it). A user with measurements of their own hand writes the same format and
 passes it with ``xsim validate --reference FILE``:
 
@@ -21,9 +21,9 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from .hand_models import BUCKETS_DEG, ideal_cone
-from .io import atomic_write_text
-from .scene import SceneError
+from ..hand_models import BUCKETS_DEG, ideal_cone
+from ..io import atomic_write_text
+from ..scene import SceneError
 
 __all__ = ["ReferenceEntry", "ReferenceSet", "load_reference", "default_reference_path", "derived_reference_toml"]
 
@@ -76,7 +76,7 @@ def derived_reference_toml(radius: float = 0.050) -> str:
     lines = [
         "# Shape of the rolled SCU-Hand per roll bucket. NOT a measurement: every value here is",
         "# derived from the developable-cone model (xsim.hand_models.cone) for a 100 mm disc.",
-        "# Written by `python -m xsim.reference`; replace with measurements of your own hand",
+        "# Written by `python -m xsim.studies.reference`; replace with measurements of your own hand",
         "# (same format, a source per entry) and pass it with `xsim validate --reference FILE`.",
         'description = "derived from the developable-cone model, R = 50 mm"',
         "",

@@ -22,7 +22,7 @@ console = Console()
 
 
 def _user_error(msg: str) -> Exception:
-    from .cli import UserError
+    from .common import UserError
 
     return UserError(msg)
 
@@ -44,9 +44,9 @@ def parse_params(text: str | None):
 
 
 def _check(backend: str, container: str, media: str | None) -> None:
-    from .backends.base import REGISTRY
-    from .containers import CONTAINERS
-    from .media import MEDIA
+    from ..backends.base import REGISTRY
+    from ..scoop.containers import CONTAINERS
+    from ..scoop.media import MEDIA
 
     if backend not in REGISTRY:
         raise _user_error(f"--backend {backend}: unknown; registered: {', '.join(REGISTRY)}")
@@ -57,7 +57,7 @@ def _check(backend: str, container: str, media: str | None) -> None:
 
 
 def _trajectory(container: str, params, direction: str, n_waypoints: int, speed: float | None):
-    from .scoop import seed_trajectory
+    from ..scoop.rollout import seed_trajectory
 
     try:
         return seed_trajectory(container, params, direction, n_waypoints, speed)
@@ -77,8 +77,8 @@ def scoop(
     seed: Annotated[int, typer.Option(help="seed of the particles' pour")] = 0,
 ) -> None:
     """Roll the hand, let the media settle, follow the scoop trajectory, lift; count and score."""
-    from .io import write_json
-    from .scoop import scoop as run
+    from ..io import write_json
+    from ..scoop.rollout import scoop as run
 
     _check(backend, container, media)
     theta = parse_params(params)
@@ -110,7 +110,7 @@ def _load_trajectory(path: Path):
     """(TrajectorySpec, roll_deg or None) from a TrajectorySpec JSON or a fixture holding one."""
     from pydantic import ValidationError
 
-    from .scene import TrajectorySpec
+    from ..scene import TrajectorySpec
 
     if not path.is_file():
         raise _user_error(f"--trajectory {path}: no such file")
@@ -129,7 +129,7 @@ def _load_trajectory(path: Path):
 @app.command()
 def containers() -> None:
     """The twelve containers and their sizes (mm) and prior roll."""
-    from .containers import containers_table
+    from ..scoop.containers import containers_table
 
     rows = containers_table()
     t = Table(title="containers (mm)")
@@ -153,7 +153,7 @@ def trajectory_export(
 ) -> None:
     """Write the scoop trajectory for a robot controller: per waypoint the path point, the hand
     (apex) pose and the flange pose (the 45-degree mount), pitch and the roll bucket."""
-    from .io import atomic_write_text
+    from ..io import atomic_write_text
 
     _check("mujoco", container, None)
     if n_waypoints < 2:
@@ -190,7 +190,7 @@ def controller_rows(spec, roll_bucket_deg: float) -> list[dict]:
     import numpy as np
     from scipy.spatial.transform import Rotation
 
-    from .scoop import ScoopConfig, flange_pose, hand_rotation, heading
+    from ..scoop.rollout import ScoopConfig, flange_pose, hand_rotation, heading
 
     w = np.asarray(spec.waypoints, float)
     f = heading(w)

@@ -17,14 +17,14 @@ stated once here:
 
 Particles start as a seeded loose pour above the container floor
 (``xsim.backends.base.container_start_positions``) and settle under gravity while the hand rolls
-(``xsim.scoop``): the settling phase.
+(``xsim.scoop.rollout``): the settling phase.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
-from .scene import BallsSpec, Scene, SceneError, TrajectorySpec, parse_scene
+from ..scene import BallsSpec, Scene, SceneError, TrajectorySpec, parse_scene
 
 __all__ = ["MEDIA", "media_spec", "scoop_scene", "SCOOP_EFFECTS", "SCOOP_SETTINGS", "ROLL_CLEARANCE_M"]
 

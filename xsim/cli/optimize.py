@@ -1,7 +1,7 @@
 """``xsim optimize``, ``xsim ablate``, ``xsim transfer``: CMA-ES over the scoop trajectory.
 
 Registered on the main CLI by ``register(app)``. Every command writes a run folder (``--out``)
-that ``--resume`` continues after a kill; see ``xsim.optimize`` for bounds, penalties and
+that ``--resume`` continues after a kill; see ``xsim.optimize.cmaes`` for bounds, penalties and
 checkpoints. Units at this edge: --bound takes theta's own units (k1, k2 in 1/m; a1, b1 in m;
 dangle_deg in degrees).
 """
@@ -37,14 +37,14 @@ DelayOpt = Annotated[float, typer.Option(hidden=True, help="seconds each analyti
 
 
 def _user_error(msg: str) -> Exception:
-    from .cli import UserError
+    from .common import UserError
 
     return UserError(msg)
 
 
 def parse_bound(text: str) -> tuple[str, float, float]:
     """("k1", lo, hi) from "k1=LO:HI" (theta's units), checked: finite and lo < hi."""
-    from .trajectory import THETA_NAMES
+    from ..scoop.trajectory import THETA_NAMES
 
     name, sep, rest = text.partition("=")
     lo_s, sep2, hi_s = rest.partition(":")
@@ -65,8 +65,8 @@ def parse_bound(text: str) -> tuple[str, float, float]:
 
 
 def _check_common(backends: list[str], container: str | None, media: str, executor: str, objective: str) -> None:
-    from .cli_scoop import _check
-    from .evaluators import EXECUTORS
+    from .scoop import _check
+    from ..optimize.evaluators import EXECUTORS
 
     if executor not in EXECUTORS:
         raise _user_error(f"--executor {executor}: unknown; allowed: {', '.join(EXECUTORS)}")
@@ -79,8 +79,8 @@ def _check_common(backends: list[str], container: str | None, media: str, execut
 @contextmanager
 def _translated():
     """The optimiser's and evaluators' input errors as one-line user errors."""
-    from .evaluators import EvaluatorError
-    from .optimize import OptimizeError
+    from ..optimize.evaluators import EvaluatorError
+    from ..optimize.cmaes import OptimizeError
 
     try:
         yield
@@ -95,11 +95,11 @@ def _progress(total: int) -> Progress:
 
 def _note_objective(objective: str) -> None:
     if objective == "analytic":
-        console.print("[yellow]objective: the analytic stand-in (xsim.evaluators.AnalyticObjective), not a rollout[/]")
+        console.print("[yellow]objective: the analytic stand-in (xsim.optimize.evaluators.AnalyticObjective), not a rollout[/]")
 
 
 def _budget(popsize: int, generations: int, seed: int, sigma0: float):
-    from .optimize import Budget
+    from ..optimize.cmaes import Budget
 
     b = Budget(popsize=popsize, generations=generations, sigma0=sigma0, seed=seed)
     with _translated():
@@ -109,7 +109,7 @@ def _budget(popsize: int, generations: int, seed: int, sigma0: float):
 
 def _device(backend: str, device: str | None) -> tuple:
     """Problem settings for ``--device`` (only warp has a compute device)."""
-    from .cli import check_device
+    from .common import check_device
 
     if device is None:
         return ()
@@ -144,8 +144,8 @@ def optimize_cmd(
     analytic_delay: DelayOpt = 0.0,
 ) -> None:
     """CMA-ES over (k1, k2, a1, b1, dangle) in the paper's bounds; checkpointed, resumable."""
-    from .evaluators import make_evaluator
-    from .optimize import Problem, optimize
+    from ..optimize.evaluators import make_evaluator
+    from ..optimize.cmaes import Problem, optimize
 
     _check_common([backend], container, media, executor, objective)
     budget = _budget(popsize, generations, seed, sigma0)
@@ -200,8 +200,8 @@ def ablate_cmd(
 ) -> None:
     """The paper's Table I: one optimisation per row (a parameter held at its seed value) and
     bowl size, beside the paper's numbers."""
-    from .evaluators import make_evaluator
-    from .optimize import ABLATION_CONTAINERS, ABLATION_ROWS, ablate
+    from ..optimize.evaluators import make_evaluator
+    from ..optimize.cmaes import ABLATION_CONTAINERS, ABLATION_ROWS, ablate
 
     _check_common([backend], None, media, executor, objective)
     budget = _budget(popsize, generations, seed, sigma0)
@@ -247,9 +247,9 @@ def transfer_cmd(
     analytic_delay: DelayOpt = 0.0,
 ) -> None:
     """Optimise on each backend, run every optimum on every backend: a matrix of scoop counts."""
-    from .backends.base import installed_backends
-    from .evaluators import make_evaluator
-    from .optimize import transfer
+    from ..backends.base import installed_backends
+    from ..optimize.evaluators import make_evaluator
+    from ..optimize.cmaes import transfer
 
     names = [n.strip() for entry in (backends or []) for n in entry.split(",") if n.strip()]
     names = list(dict.fromkeys(names)) or installed_backends()

@@ -8,7 +8,7 @@ Markdown references the same images as files in ``img/``. 3D renders of each bac
 a subprocess first, since a broken OpenGL stack can crash the process); otherwise with matplotlib
 3D, and the report says which.
 
-Highlighting: a value outside the stated tolerance (``xsim.select.Tolerances``) or a sim-to-sim
+Highlighting: a value outside the stated tolerance (``xsim.studies.select.Tolerances``) or a sim-to-sim
 gap beyond it is marked ``bad`` (red), within it ``good`` (green).
 """
 
@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .io import atomic_write_bytes, atomic_write_text, write_json
+from ..io import atomic_write_bytes, atomic_write_text, write_json
 from .select import Tolerances, classify_document
 
 __all__ = ["build_report", "load_documents", "pyvista_can_render", "ReportError"]
@@ -333,8 +333,8 @@ def _validate_section(doc: dict, src: Path, renderer: tuple[bool, str], images_o
 def _axis_tilts(doc: dict) -> dict[str, float]:
     """deg: the fitted cone axis against the hand axis (+z of the hand frame), per backend."""
     try:
-        from .metrics import fit_sheet_cone
-        from .scene import parse_scene
+        from ..metrics import fit_sheet_cone
+        from ..scene import parse_scene
 
         hand = parse_scene(doc["scene"]).hand_model()
     except Exception:
@@ -350,7 +350,7 @@ def _axis_tilts(doc: dict) -> dict[str, float]:
 
 def _ideal_sheet(doc: dict):
     try:
-        from .scene import parse_scene
+        from ..scene import parse_scene
 
         scene = parse_scene(doc["scene"]) if "scene" in doc else None
         if scene is None:

@@ -33,11 +33,11 @@ from typing import Callable
 
 import numpy as np
 
-from .backends.base import BackendUnavailable, backend_versions, get_backend
+from ..backends.base import BackendUnavailable, backend_versions, get_backend
 from .bench import provenance
-from .io import write_json
-from .rollout import BLOWUP_M, roll_to_rest, run_cup
-from .scene import Scene, SceneError, cup_scene, roll_scene
+from ..io import write_json
+from ..rollout import BLOWUP_M, roll_to_rest, run_cup
+from ..scene import Scene, SceneError, cup_scene, roll_scene
 
 __all__ = ["Case", "CASES", "QUICK_CASES", "STATUSES", "LINK_GAP_TOL_MM", "PENETRATION_TOL_MM",
            "run_case", "run_stability", "status_of"]
@@ -79,8 +79,8 @@ def _cup(roll: float, rings, **updates) -> Scene:
 
 def _rice_balls() -> dict:
     try:
-        from .media import media_spec
-    except ImportError:  # xsim.media not there yet: many small balls of the same total mass
+        from ..scoop.media import media_spec
+    except ImportError:  # xsim.scoop.media not there yet: many small balls of the same total mass
         return {"count": 300, "diameter": 0.006, "mass": 0.050 / 300, "friction": 0.4}
     return media_spec("rice").model_dump()
 
@@ -91,7 +91,7 @@ DEEP_CONTAINER = "square-small"  # 70 mm opening, 38 mm deep: the deepest narrow
 def _deep_container(roll: float, rings, backend: str) -> Scene:
     # Apex up, 30 mm above the rim: rolled to 120 degrees the cone's rim (66.7 mm) sinks into
     # the box and is squeezed by its drafted walls; on the way it passes the rim top.
-    from .containers import get_container
+    from ..scoop.containers import get_container
 
     c = get_container(DEEP_CONTAINER)
     return _roll(120.0, rings, **{"container": DEEP_CONTAINER, "effects.container_contact": True,

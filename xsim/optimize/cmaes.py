@@ -6,10 +6,10 @@ the ablation (the paper's Table I) and the cross-backend transfer matrix.
         result = optimize(problem, Budget(popsize=10, generations=30, seed=0), ev, out="runs/x")
     result.best_theta, result.best, result.trajectory, result.history
 
-The loop is pycma's ask/tell and nothing else; evaluation is an ``xsim.evaluators.Evaluator``.
+The loop is pycma's ask/tell and nothing else; evaluation is an ``xsim.optimize.evaluators.Evaluator``.
 
 **Bounds.** CMA-ES searches the unit box x in [0, 1]^d (d free parameters): theta_i = lower_i +
-x_i (upper_i - lower_i), with the paper's data-driven bounds (``xsim.trajectory.
+x_i (upper_i - lower_i), with the paper's data-driven bounds (``xsim.scoop.trajectory.
 parameter_bounds``). pycma keeps candidates inside the box with its ``bounds`` option (its default
 ``BoundTransform``: a smooth, piecewise-quadratic map of the sampled point into [0, 1], so the
 search distribution is not truncated and every ``ask()`` is feasible). The paper's bounds are
@@ -21,11 +21,11 @@ values (k1 = k2 = k, a1 = a, b1 = b, dangle = 0), which may lie outside the box 
 and b1 do), and searches the others.
 
 **Failures.** A rollout that blows up, goes non-finite or raises gets the penalty loss of
-``xsim.evaluators.penalty_loss`` (w1 + w2 + w3 + lam = 3.0 by default, worse than any finite
+``xsim.optimize.evaluators.penalty_loss`` (w1 + w2 + w3 + lam = 3.0 by default, worse than any finite
 rollout); it is told to CMA-ES like any loss, counted per generation (``penalised``) and in
 the result, and never ends the run.
 
-**Early stop at the floor.** The loss cannot go below ``xsim.evaluators.loss_floor`` = -w1
+**Early stop at the floor.** The loss cannot go below ``xsim.optimize.evaluators.loss_floor`` = -w1
 (every particle scooped, nothing spilled, no collision, every waypoint reached). Once a candidate
 reaches it the run stops (pycma's ``ftarget``; the result's ``stop`` says ``ftarget``): no later
 generation could find a better one. The budget's generations are an upper limit.
@@ -71,8 +71,8 @@ from typing import Any, Callable
 import numpy as np
 
 from .evaluators import AnalyticObjective, Evaluator, ScoopObjective, trajectory_of
-from .io import atomic_write_bytes, atomic_write_text, write_json
-from .trajectory import THETA_NAMES, ParameterBounds, parameter_bounds
+from ..io import atomic_write_bytes, atomic_write_text, write_json
+from ..scoop.trajectory import THETA_NAMES, ParameterBounds, parameter_bounds
 
 __all__ = [
     "OptimizeError",
@@ -192,7 +192,7 @@ class Problem:
 
     def make_objective(self):
         if self.objective == "analytic":
-            from .media import MEDIA
+            from ..scoop.media import MEDIA
 
             b = self.bounds()
             n = MEDIA[self.media]["count"] if self.media in MEDIA else 10

@@ -38,7 +38,7 @@ import trimesh
 from scipy import ndimage
 
 from .containers import COMPASS_AZIMUTH_RAD, COMPASS_DIRECTIONS, Container, _polygon_area_centroid
-from .io import atomic_write_bytes, atomic_write_text
+from ..io import atomic_write_bytes, atomic_write_text
 
 __all__ = [
     "DEFAULT_LEVEL_FRACS",

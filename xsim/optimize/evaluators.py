@@ -63,7 +63,7 @@ class EvaluatorError(ValueError):
 
 def penalty_loss(weights=None) -> float:
     """Loss of a failed rollout: w1 + w2 + w3 + lam, above the worst finite loss w2 + w3 + lam."""
-    from .scoop import ScoopWeights
+    from ..scoop.rollout import ScoopWeights
 
     w = weights or ScoopWeights()
     return float(w.w1 + w.w2 + w.w3 + w.lam)
@@ -72,7 +72,7 @@ def penalty_loss(weights=None) -> float:
 def loss_floor(weights=None) -> float:
     """The least loss a rollout can have: -w1 (every particle scooped, no spill, no collision,
     every waypoint reached; the other terms are non-negative). No candidate can improve on it."""
-    from .scoop import ScoopWeights
+    from ..scoop.rollout import ScoopWeights
 
     w = weights or ScoopWeights()
     return -float(w.w1)
@@ -80,7 +80,7 @@ def loss_floor(weights=None) -> float:
 
 @dataclass
 class Evaluation:
-    """One candidate's score and the loss's terms (counts as in ``xsim.scoop``)."""
+    """One candidate's score and the loss's terms (counts as in ``xsim.scoop.rollout``)."""
 
     theta: list[float]
     loss: float  # the loss the optimiser was told (the penalty where penalised)
@@ -138,9 +138,9 @@ def safe_call(objective: Objective, theta: Sequence[float]) -> Evaluation:
 @lru_cache(maxsize=32)
 def _seed(container: str, direction: str):
     """(ScoopSeed, angle_initial_deg) of a container: perception once per process."""
-    from .containers import angle_initial_deg, get_container
-    from .perception import perceive_container
-    from .trajectory import fit_seed
+    from ..scoop.containers import angle_initial_deg, get_container
+    from ..scoop.perception import perceive_container
+    from ..scoop.trajectory import fit_seed
 
     c = get_container(container)
     return fit_seed(perceive_container(c), direction), angle_initial_deg(c)
@@ -148,7 +148,7 @@ def _seed(container: str, direction: str):
 
 def trajectory_of(container: str, theta, direction: str = "N", n_waypoints: int = 21):
     """The paper's trajectory for theta (None: the seed), with the seed fitted once per process."""
-    from .trajectory import build_trajectory
+    from ..scoop.trajectory import build_trajectory
 
     seed, angle0 = _seed(container, direction)
     return build_trajectory(seed, theta, angle0, n_waypoints)
@@ -156,7 +156,7 @@ def trajectory_of(container: str, theta, direction: str = "N", n_waypoints: int 
 
 @dataclass(frozen=True)
 class ScoopObjective:
-    """theta -> one scoop rollout (``xsim.scoop.run_scoop``) on a fixed scene and pour seed."""
+    """theta -> one scoop rollout (``xsim.scoop.rollout.run_scoop``) on a fixed scene and pour seed."""
 
     backend: str
     container: str
@@ -164,7 +164,7 @@ class ScoopObjective:
     media_seed: int = 0  # the particles' pour: the same for every candidate
     direction: str = "N"
     n_waypoints: int = 21
-    speed: float | None = None  # m/s; None: xsim.scoop.DEFAULT_SPEED
+    speed: float | None = None  # m/s; None: xsim.scoop.rollout.DEFAULT_SPEED
     settings: tuple = ()  # ((backend, ((key, value), ...)), ...): hashable scene settings overrides
     weights: tuple = ()  # ((name, value), ...) overriding ScoopWeights
 
@@ -177,15 +177,15 @@ class ScoopObjective:
         return loss_floor(self._config().weights)
 
     def _config(self):
-        from .scoop import ScoopConfig, with_weights
+        from ..scoop.rollout import ScoopConfig, with_weights
 
         return with_weights(ScoopConfig(), **dict(self.weights)) if self.weights else ScoopConfig()
 
     def scene(self, theta):
         """(Scene, ScoopTrajectory) of theta."""
-        from .media import scoop_scene
-        from .scene import TrajectorySpec
-        from .scoop import DEFAULT_SPEED
+        from ..scoop.media import scoop_scene
+        from ..scene import TrajectorySpec
+        from ..scoop.rollout import DEFAULT_SPEED
 
         traj = trajectory_of(self.container, theta, self.direction, self.n_waypoints)
         spec = TrajectorySpec(waypoints=[tuple(map(float, p)) for p in traj.waypoints],
@@ -207,7 +207,7 @@ class ScoopObjective:
         )
 
     def __call__(self, theta) -> Evaluation:
-        from .scoop import run_scoop
+        from ..scoop.rollout import run_scoop
 
         scene, _ = self.scene(theta)
         return self._evaluation(theta, run_scoop(self.backend, scene, self._config(), media=self.media))
@@ -282,12 +282,12 @@ class AnalyticObjective:
 def scoop_batch(backend: str, scenes: Sequence, config=None, media: str | None = None) -> list:
     """One ``ScoopResult`` (or the exception it raised) per scene, for a whole population.
 
-    On Warp the population runs as one batch of worlds (``xsim.scoop.run_scoop_batch``: one set
+    On Warp the population runs as one batch of worlds (``xsim.scoop.rollout.run_scoop_batch``: one set
     of launches per step, every world measured as alone); if the batch as a whole raises, and on
     every other backend, the scenes run one after another through ``run_scoop`` (the
     rolled-hand cache makes every rollout after the first of a roll bucket skip roll-and-settle).
     """
-    from .scoop import ScoopConfig, run_scoop, run_scoop_batch
+    from ..scoop.rollout import ScoopConfig, run_scoop, run_scoop_batch
 
     config = config or ScoopConfig()
     if backend == "warp" and len(scenes) > 1:

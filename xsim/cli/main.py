@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import os
 import sys
 from pathlib import Path
@@ -14,60 +13,14 @@ try:  # typer >= 0.26 vendors click
     from typer._click import exceptions as click_exc
 except ImportError:  # pragma: no cover
     from click import exceptions as click_exc
-from rich.console import Console
 from rich.table import Table
 
-from .backends.base import REGISTRY, BackendUnavailable, get_backend, installed_backends
-from .hand_models import ROLL_MAX_DEG, ROLL_MIN_DEG
-from .scene import EFFECTS, SceneError, load_scene, roll_scene
+from ..backends.base import REGISTRY, BackendUnavailable, get_backend
+from ..scene import EFFECTS, SceneError, load_scene, roll_scene
+from .common import UserError, _backends, _fmt, _roll, check_device, console, err_console
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Cross-validate physics engines on the SCU-Hand soft scooping hand.")
-console = Console()
-err_console = Console(stderr=True, soft_wrap=True)
-
-
-class UserError(Exception):
-    """Bad input: printed as one line, exit code 2."""
-
-
-def _roll(text: str | float) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise UserError(f"--roll {text}: not a number; allowed {ROLL_MIN_DEG:g} to {ROLL_MAX_DEG:g} degrees") from None
-    if not (math.isfinite(value) and ROLL_MIN_DEG <= value <= ROLL_MAX_DEG):
-        raise UserError(f"--roll {value:g}: allowed {ROLL_MIN_DEG:g} to {ROLL_MAX_DEG:g} degrees")
-    return value
-
-
-def _backends(names: list[str] | None) -> list[str]:
-    if not names:
-        found = installed_backends()
-        if not found:
-            raise UserError("no backend is installed; registered: " + ", ".join(REGISTRY))
-        return found
-    for n in names:
-        if n not in REGISTRY:
-            raise UserError(f"--backend {n}: unknown; registered: {', '.join(REGISTRY)}")
-    return list(dict.fromkeys(names))
-
-
-def _fmt(v, spec=".2f") -> str:
-    if v is None:
-        return "-"
-    if isinstance(v, float) and not math.isfinite(v):
-        return "nan"
-    return format(v, spec)
-
-
-def check_device(device: str) -> str:
-    """``device`` if it names a compute device (cpu, cuda, cuda:N), else a one-line user error."""
-    import re
-
-    if not re.fullmatch(r"cpu|cuda(:\d+)?", device):
-        raise UserError(f"--device {device}: allowed cpu, cuda or cuda:N")
-    return device
 
 
 def _with_device(spec, names: list[str], device: str):
@@ -95,8 +48,8 @@ def validate(
                                                        "cpu, cuda or cuda:N")] = None,
 ) -> None:
     """Roll the hand to rest on each backend and compare with the developable cone."""
-    from .io import write_json
-    from .validate import validate as run_validate
+    from ..io import write_json
+    from ..studies.validate import validate as run_validate
 
     names = _backends(backend)
     if scene is not None:
@@ -181,7 +134,7 @@ def export(
     scene: Annotated[Optional[Path], typer.Option(help="scene file instead of the roll scene")] = None,
 ) -> None:
     """Write the built model (MuJoCo: MJCF for its viewer) and the sheet as OBJ beside it."""
-    from .io import atomic_write_text
+    from ..io import atomic_write_text
 
     if backend not in REGISTRY:
         raise UserError(f"--backend {backend}: unknown; registered: {', '.join(REGISTRY)}")
@@ -218,9 +171,9 @@ def main(argv: list[str] | None = None) -> None:
 
 
 # Sub-commands that live in their own modules (each adds its typer commands to ``app``).
-from .cli_study import register as _register_study  # noqa: E402
-from .cli_scoop import register as _register_scoop  # noqa: E402
-from .cli_optimize import register as _register_optimize  # noqa: E402
+from .study import register as _register_study  # noqa: E402
+from .scoop import register as _register_scoop  # noqa: E402
+from .optimize import register as _register_optimize  # noqa: E402
 
 _register_study(app)
 _register_scoop(app)

@@ -75,8 +75,8 @@ from typing import Any
 
 import numpy as np
 
-from .backends.base import Simulation, get_backend
-from .scene import Scene, SceneError, TrajectorySpec
+from ..backends.base import Simulation, get_backend
+from ..scene import Scene, SceneError, TrajectorySpec
 
 __all__ = [
     "ScoopWeights",
@@ -183,7 +183,7 @@ def hand_rotation(pitch_rad: float, f: np.ndarray) -> np.ndarray:
 
 def flange_pose(R: np.ndarray, p: np.ndarray) -> np.ndarray:
     """4x4 world pose of the robot flange for hand pose (R, apex p): T_hand inv(flange_to_hand)."""
-    from .hand_models import flange_to_hand
+    from ..hand_models import flange_to_hand
 
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R, p
@@ -299,7 +299,7 @@ def _cache_key(backend: str, scene: Scene) -> str:
 
 def _rolled(backend: str, scene: Scene, use_cache: bool) -> tuple[Simulation, dict, bool, float]:
     """A simulation whose hand is rolled and whose particles have settled (phase 1)."""
-    from .rollout import roll_to_rest
+    from ..rollout import roll_to_rest
 
     key = _cache_key(backend, scene)
     if use_cache and key in _ROLL_CACHE:
@@ -466,7 +466,7 @@ def run_scoop_batch(scenes: list[Scene], config: ScoopConfig = ScoopConfig(), me
     ``wall_s`` of each result is the batch's wall time divided by the number of worlds.
     Worlds differ from separate runs only by floating-point order (the same kernels; a test
     states the tolerance)."""
-    from .backends.warp import WarpBackend
+    from ..backends.warp import WarpBackend
 
     scenes = list(scenes)
     for sc in scenes:
@@ -543,7 +543,7 @@ def scoop(backend: str, container: str, media: str, trajectory: TrajectorySpec |
     """One scoop: the seed trajectory (perception -> trajectory) unless ``trajectory`` is given;
     ``roll_deg`` defaults to the trajectory's bucket (the container's angle_initial)."""
     from .containers import angle_initial_deg, get_container
-    from .hand_models import roll_bucket
+    from ..hand_models import roll_bucket
     from .containers import CONTAINERS
     from .media import scoop_scene
 

@@ -72,7 +72,7 @@ class _Entry:
 
 
 def _capabilities(name: str):
-    from .backends.base import REGISTRY, BackendUnavailable, get_backend
+    from ..backends.base import REGISTRY, BackendUnavailable, get_backend
 
     if name not in REGISTRY:
         return None

@@ -33,11 +33,11 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .backends.base import BackendUnavailable, backend_versions, get_backend
-from .io import write_json
-from .metrics import chamfer
-from .rollout import roll_to_rest
-from .scene import Scene, SceneError, cup_scene, roll_scene
+from ..backends.base import BackendUnavailable, backend_versions, get_backend
+from ..io import write_json
+from ..metrics import chamfer
+from ..rollout import roll_to_rest
+from ..scene import Scene, SceneError, cup_scene, roll_scene
 
 __all__ = [
     "BenchConfig",
@@ -79,7 +79,7 @@ class BenchConfig:
 
 # ---- planning ---------------------------------------------------------------------------------
 def _default_rings() -> int:
-    from .hand_models.geometry import RESOLUTIONS
+    from ..hand_models.geometry import RESOLUTIONS
 
     return RESOLUTIONS[roll_scene().hand.sheet.rings]
 

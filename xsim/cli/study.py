@@ -20,7 +20,7 @@ console = Console()
 
 
 def _floats(text: str, what: str) -> list[float]:
-    from .cli import UserError
+    from .common import UserError
 
     try:
         vals = [float(x) for x in text.split(",") if x.strip()]
@@ -32,7 +32,7 @@ def _floats(text: str, what: str) -> list[float]:
 
 
 def _ints(text: str, what: str) -> list[int]:
-    from .cli import UserError
+    from .common import UserError
 
     vals = _floats(text, what)
     if any(v != int(v) or v < 1 for v in vals):
@@ -51,8 +51,8 @@ def _fmt(v, spec=".2f") -> str:
 
 
 def _load(paths: list[Path]) -> list[dict]:
-    from .cli import UserError
-    from .report import ReportError, load_documents
+    from .common import UserError
+    from ..studies.report import ReportError, load_documents
 
     try:
         return [d for _, d in load_documents(paths)]
@@ -76,8 +76,8 @@ def bench(
     plot: Annotated[Optional[Path], typer.Option(help="folder for the speed-accuracy plots (default: beside the JSON)")] = None,
 ) -> None:
     """Accuracy versus time: sweep mesh, time step, substeps, iterations per backend; effect costs."""
-    from .bench import BenchConfig, plot_bench, run_bench
-    from .cli import _backends, _roll
+    from ..studies.bench import BenchConfig, plot_bench, run_bench
+    from .common import _backends, _roll
 
     rolls = [_roll(r.strip()) for r in roll.split(",") if r.strip()]
     config = BenchConfig(backends=_backends(backend), rolls_deg=rolls, rings=_ints(rings, "--rings"),
@@ -134,8 +134,8 @@ def stability(
     list_cases: Annotated[bool, typer.Option("--list", help="list the cases and exit")] = False,
 ) -> None:
     """The hard-case suite on every backend: ok / NaN / blow-up / constraint violation / penetration / refused."""
-    from .cli import UserError, _backends, _roll
-    from .stability import CASES, QUICK_CASES, cell_text, run_stability
+    from .common import UserError, _backends, _roll
+    from ..studies.stability import CASES, QUICK_CASES, cell_text, run_stability
 
     if list_cases:
         t = Table(title="stability cases (* changes numerical settings)")
@@ -185,8 +185,8 @@ def report(
     title: Annotated[str, typer.Option(help="report title")] = "xsim report",
 ) -> None:
     """A self-contained HTML report (with Markdown and JSON beside it) from result files."""
-    from .cli import UserError
-    from .report import ReportError, build_report
+    from .common import UserError
+    from ..studies.report import ReportError, build_report
 
     try:
         summary = build_report(results, out, title=title)
@@ -212,10 +212,10 @@ def select(
     json_path: Annotated[Optional[Path], typer.Option("--json", help="write the recommendation as JSON")] = None,
 ) -> None:
     """Recommend a backend for a task: fidelity, stability and cost, weighted; the reasons as a table."""
-    from .cli import UserError, _roll
-    from .io import write_json
-    from .scene import EFFECTS
-    from .select import Tolerances, select_backend
+    from .common import UserError, _roll
+    from ..io import write_json
+    from ..scene import EFFECTS
+    from ..studies.select import Tolerances, select_backend
 
     for n in needs or []:
         if n not in EFFECTS:

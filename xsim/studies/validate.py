@@ -9,11 +9,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .backends.base import BackendUnavailable, get_backend
-from .metrics import chamfer, cone_aligned
+from ..backends.base import BackendUnavailable, get_backend
+from ..metrics import chamfer, cone_aligned
 from .reference import load_reference
-from .rollout import roll_to_rest
-from .scene import Scene, SceneError
+from ..rollout import roll_to_rest
+from ..scene import Scene, SceneError
 
 __all__ = ["validate", "pairwise_gaps", "SHAPE_KEYS"]
 
