@@ -19,7 +19,7 @@ What is minimised (hand frame, SI units):
 * Held vertices are those the backend makes kinematic in this scene: the apex always
   (inverse mass 0, at the hand-frame origin), the grip vertices only in scenes with
   ``hand.grip`` (not the roll scene); they keep their hand-frame places.
-* Gravity: scene.effects.gravity, ``xsim.hand_models.equilibrium.GRAVITY`` (9.81 m/s^2) along
+* Gravity: scene.effects.gravity, ``xsim.hand_models.GRAVITY`` (9.81 m/s^2) along
   world -z; R, p from ``scene.hand_rotation()`` and ``scene.hand.position`` (the roll scene
   hangs the hand apex up, cone axis pointing down).
 * Minimiser: scipy L-BFGS-B (jac=True, ftol 0, gtol 1e-10 x the largest force component on the
@@ -60,11 +60,11 @@ from xsim.metrics import shape_metrics
 from xsim.scene import roll_scene
 
 
-def warp_rest(roll: float, gravity: bool):
+def warp_rest(scene):
     from xsim.backends.warp import WarpBackend
     from xsim.rollout import roll_to_rest
 
-    sim = WarpBackend.build(roll_scene(roll, gravity=gravity))
+    sim = WarpBackend.build(scene)
     res = roll_to_rest(sim)
     return sim.sheet_in_hand_frame(), res
 
@@ -125,7 +125,7 @@ def main() -> None:
             starts.append((f"min from cone+{args.jitter:g}mm noise", xj))
         if args.from_warp:
             t0 = time.perf_counter()
-            xw, res = warp_rest(roll, gravity)
+            xw, res = warp_rest(scene)  # the same sheet (--rings, --rim-steps) as the minimum
             red.set_held(xw)
             e, g = red.energy_and_gradient(red.reduce(xw))
             print(row("warp roll_to_rest", shape_metrics(hand, xw), float(np.abs(g).max()), e,

@@ -41,7 +41,7 @@ def test_scene_file_with_unknown_key_is_one_line_exit_2(tmp_path):
 def test_backends_lists_mujoco_with_its_capabilities():
     proc = run("backends")
     assert proc.returncode == 0
-    assert "mujoco 4." in proc.stdout and "particle_sheet_contact" in proc.stdout
+    assert "mujoco: 4." in proc.stdout and "particle_sheet_contact" in proc.stdout
 
 
 def test_export_writes_a_model_that_mujoco_loads(tmp_path):

@@ -44,10 +44,10 @@ def test_scoop_scene_rejects_unknown_container():
 
 
 def test_every_medium_fits_every_container():
-    from xsim.backends.base import container_start_positions
+    from xsim.placement import container_starts
     from xsim.scoop.containers import CONTAINERS
 
     for c in CONTAINERS:
         for m in MEDIA:
-            x = container_start_positions(scoop_scene(c, m, TRAJ))
+            x = container_starts(scoop_scene(c, m, TRAJ))
             assert len(x) == media_spec(m).count

@@ -217,7 +217,7 @@ def test_transfer_writes_a_backend_by_backend_matrix_and_the_real_robot_row(tmp_
     (["--bound", "k1=300:20"], "inverted"),
     (["--executor", "dask"], "--executor dask: unknown"),
     (["--device", "gpu"], "--device gpu: allowed cpu, cuda or cuda:N"),
-    (["--device", "cuda"], "only the warp backend has a compute device, not mujoco"),
+    (["--device", "cuda"], "backend mujoco has no compute device setting"),
 ])
 def test_bad_input_is_one_line_and_exit_code_2(tmp_path, args, message):
     r = xsim("optimize", "--objective", "analytic", "--out", str(tmp_path / "run"), *args)

@@ -1,7 +1,8 @@
 """PyBullet backend: the shared hand in PyBullet's deformable world, its limits measured.
 
-Each test is a claim about what PyBullet does with the SCU-Hand; numbers are in the backend's
-module docstring and issue 3. Slow tests (``-m slow``) sweep every roll bucket.
+Each test is a claim about what PyBullet does with the SCU-Hand beyond the shared contract
+(tests/backends); numbers are in the backend's module docstring. Slow tests (``-m slow``) sweep
+every roll bucket without gravity.
 """
 
 import numpy as np
@@ -11,8 +12,8 @@ pytest.importorskip("pybullet")
 
 from xsim.backends.base import get_backend  # noqa: E402
 from xsim.hand_models import BUCKETS_DEG  # noqa: E402
-from xsim.rollout import roll_to_rest, run_cup  # noqa: E402
-from xsim.scene import cup_scene, roll_scene  # noqa: E402
+from xsim.rollout import roll_to_rest  # noqa: E402
+from xsim.scene import roll_scene  # noqa: E402
 
 PybulletBackend = get_backend("pybullet")
 
@@ -33,11 +34,6 @@ def roll60_no_gravity():
     scene = roll_scene(60, gravity=False)
     sim = PybulletBackend.build(scene)
     return scene, sim, roll_to_rest(sim)
-
-
-def test_registry_imports_pybullet_only_when_asked():
-    assert PybulletBackend.name == "pybullet"
-    assert "dt" in PybulletBackend.default_settings()
 
 
 def test_split_apex_keeps_the_shared_vertex_order():
@@ -68,23 +64,6 @@ def test_stiffness_caps_are_listed_as_deviations(roll60_no_gravity):
     assert used * h**2 / sim.constants["m_node"] <= sim.settings["stability_ratio"] + 1e-12
 
 
-def test_roll_scene_builds_no_collision_objects(roll60_no_gravity):
-    _, sim, _ = roll60_no_gravity
-    assert sim.particles().shape == (0, 3)
-    assert sim.collision_shape_count() == 0
-
-
-def test_cup_scene_builds_only_its_balls():
-    scene = cup_scene()
-    sim = PybulletBackend.build(scene)
-    assert sim.collision_shape_count() == scene.balls.count  # balls, no table
-    assert np.allclose(sim.particles(), sim.ball_start_positions())
-    sim.step(50)
-    assert np.allclose(sim.particles(), sim.ball_start_positions()), "balls must wait for release"
-    table = PybulletBackend.build(scene.with_updates(**{"effects.table": True}))
-    assert table.collision_shape_count() == scene.balls.count + 1
-
-
 def test_gravity_result_says_the_cone_did_not_hold():
     """PyBullet cannot carry a real PP cone under gravity; the result must say so, not hide it."""
     scene = roll_scene(60)  # gravity on, the default
@@ -97,30 +76,6 @@ def test_gravity_result_says_the_cone_did_not_hold():
     assert (not result.settled) or abs(result.half_angle_deg - ideal) > HALF_ANGLE_TOL_DEG
 
 
-HARD_CASES = {
-    "roll_120": {"hand.roll_deg": 120.0},
-    "stiff_3GPa": {"hand.material.youngs_modulus": 3e9},
-    "no_damping": {"hand.material.damping_s": 0.0},
-    "high_damping": {"hand.material.damping_s": 0.02},
-}
-
-
-# The stiffest case runs by default; the others are -m slow (test_stability's default subset
-# covers zero damping on every backend on a coarse sheet).
-@pytest.mark.parametrize("case", [
-    name if name == "stiff_3GPa" else pytest.param(name, marks=pytest.mark.slow) for name in HARD_CASES
-])
-def test_hard_cases_stay_stable_at_default_settings(case):
-    scene = roll_scene(60, gravity=False).with_updates(**HARD_CASES[case])
-    sim = PybulletBackend.build(scene)
-    result = roll_to_rest(sim)
-    diag = sim.diagnostics()
-    assert not diag.non_finite
-    assert diag.max_displacement < 0.2
-    assert result.max_link_gap_mm < 2.0
-    assert result.stable, result.failure
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("roll_deg", BUCKETS_DEG)
 def test_every_bucket_without_gravity_is_the_developable_cone(roll_deg):
@@ -128,10 +83,3 @@ def test_every_bucket_without_gravity_is_the_developable_cone(roll_deg):
     _check_cone(roll_to_rest(PybulletBackend.build(scene)), scene)
 
 
-@pytest.mark.slow
-def test_cup_test_is_reported():
-    """The cup outcome is reported whatever it is: every ball counted, nothing non-finite."""
-    result = run_cup(PybulletBackend.build(cup_scene()))
-    assert result.stable
-    assert result.kept + result.passed_through + result.spilled == result.n_balls
-    assert np.isfinite(result.max_penetration_mm)

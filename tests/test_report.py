@@ -12,7 +12,6 @@ import io
 import json
 import tomllib
 from html.parser import HTMLParser
-from pathlib import Path
 
 import numpy as np
 import pytest

@@ -13,7 +13,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from .backends.base import Simulation
+from .backends.base import Batch, SerialBatch, Simulation
 from .metrics import fit_sheet_cone, shape_metrics
 
 __all__ = ["RollResult", "roll_to_rest", "CupResult", "run_cup", "DRIFT_WINDOW_S", "SETTLED_DEG_PER_S",
@@ -73,64 +73,65 @@ def _half_angle_deg(sim: Simulation) -> float:
     return float(np.rad2deg(fit_sheet_cone(sim.hand, x).half_angle))
 
 
-def roll_to_rest(sim: Simulation) -> RollResult:
-    """Run the staged roll and the settle phase; measure the shape at the end."""
-    scene = sim.scene
-    start = time.perf_counter()
-    stage_steps = _steps_for(sim, scene.stage_s)
-    failure = None
-    for stage in range(1, sim.hand.schedule.steps + 1):
-        sim.set_roll_stage(stage)
-        sim.step(stage_steps)
-        if not np.isfinite(sim.sheet_vertices()).all():
-            failure = f"non-finite positions in stage {stage}"
-            break
-    drift = float("nan")
-    if failure is None:
-        settle_steps = _steps_for(sim, scene.settle_s)
-        window_steps = _steps_for(sim, DRIFT_WINDOW_S)
-        sim.step(settle_steps - window_steps)
-        times, angles = [], []
-        chunk = max(1, window_steps // (SAMPLES_IN_WINDOW - 1))
-        done = 0
-        times.append(sim.time)
-        angles.append(_half_angle_deg(sim))
-        while done < window_steps:
-            n = min(chunk, window_steps - done)
-            sim.step(n)
-            done += n
-            times.append(sim.time)
-            angles.append(_half_angle_deg(sim))
-        if np.isfinite(angles).all():
-            drift = float(np.polyfit(times, angles, 1)[0])
-    wall = time.perf_counter() - start
+def _nan_metrics() -> dict:
+    return {k: float("nan") for k in
+            ("half_angle_deg", "rim_diameter_mm", "depth_mm", "out_of_round_mm", "apex_offset_mm", "cone_rms_mm")}
 
-    diag = sim.diagnostics()
-    stable, why = _is_stable(diag)
-    failure = failure or why
-    x_hand = sim.sheet_in_hand_frame()
-    if stable and failure is None:
-        m = shape_metrics(sim.hand, x_hand).as_dict()
-    else:
-        m = {k: float("nan") for k in
-             ("half_angle_deg", "rim_diameter_mm", "depth_mm", "out_of_round_mm", "apex_offset_mm", "cone_rms_mm")}
-    settled = bool(stable and np.isfinite(drift) and abs(drift) < SETTLED_DEG_PER_S)
-    return RollResult(
-        backend=sim.backend,
-        **m,
-        wall_s=wall,
-        sim_s=sim.time,
-        steps=sim.steps_taken,
-        stable=bool(stable and failure is None),
-        settled=settled,
-        half_angle_drift_deg_per_s=drift,
-        max_link_gap_mm=1e3 * diag.max_link_gap,
-        diagnostics=diag.as_dict(),
-        settings=dict(sim.settings),
-        deviations=[asdict(d) for d in sim.deviations],
-        sheet={"vertices": x_hand.tolist(), "faces": sim.hand.mesh.faces.tolist(), "frame": "hand", "units": "m"},
-        failure=failure,
-    )
+
+def roll_to_rest(sim: Simulation | Batch) -> RollResult | list[RollResult]:
+    """Run the staged roll and the settle phase; measure the shape at the end.
+
+    One simulation gives one ``RollResult``; a ``Batch`` gives one per world, all stepped
+    together: the batch runs max_w(stages_w) stages of ``stage_s``, world w holds its final
+    stage once it has reached it (so a world with fewer stages settles longer than it would
+    alone), then all settle ``settle_s``. ``wall_s`` of a batch is shared by its worlds."""
+    if isinstance(sim, Simulation):
+        return roll_to_rest(SerialBatch([sim]))[0]
+    batch = sim
+    scene = batch.scenes[0]
+    start = time.perf_counter()
+    views = [batch.world(w) for w in range(batch.n_worlds)]
+    steps_of = [v.hand.schedule.steps for v in views]
+    stage_steps = max(1, int(round(scene.stage_s / batch.dt)))
+    failure: list[str | None] = [None] * batch.n_worlds
+    for k in range(1, max(steps_of) + 1):
+        batch.set_roll_stage([min(k, s) for s in steps_of])
+        batch.step(stage_steps)
+        for w, v in enumerate(views):
+            if failure[w] is None and k <= steps_of[w] and not np.isfinite(v.sheet_vertices()).all():
+                failure[w] = f"non-finite positions in stage {k}"
+    settle = max(1, int(round(scene.settle_s / batch.dt)))
+    window = max(1, int(round(DRIFT_WINDOW_S / batch.dt)))
+    batch.step(settle - window)
+    times, angles = [batch.time], [[_half_angle_deg(v) for v in views]]
+    chunk = max(1, window // (SAMPLES_IN_WINDOW - 1))
+    done = 0
+    while done < window:
+        n = min(chunk, window - done)
+        batch.step(n)
+        done += n
+        times.append(batch.time)
+        angles.append([_half_angle_deg(v) for v in views])
+    wall = time.perf_counter() - start
+    angles = np.asarray(angles)
+    out = []
+    for w, v in enumerate(views):
+        drift = float(np.polyfit(times, angles[:, w], 1)[0]) if np.isfinite(angles[:, w]).all() else float("nan")
+        diag = v.diagnostics()
+        stable, why = _is_stable(diag)
+        fail = failure[w] or why
+        x_hand = v.sheet_in_hand_frame()
+        m = shape_metrics(v.hand, x_hand).as_dict() if stable and fail is None else _nan_metrics()
+        out.append(RollResult(
+            backend=v.backend, **m, wall_s=wall, sim_s=v.time, steps=v.steps_taken,
+            stable=bool(stable and fail is None),
+            settled=bool(stable and np.isfinite(drift) and abs(drift) < SETTLED_DEG_PER_S),
+            half_angle_drift_deg_per_s=drift, max_link_gap_mm=1e3 * diag.max_link_gap,
+            diagnostics=diag.as_dict(), settings=dict(v.settings), deviations=[asdict(d) for d in v.deviations],
+            sheet={"vertices": x_hand.tolist(), "faces": v.hand.mesh.faces.tolist(), "frame": "hand", "units": "m"},
+            failure=fail,
+        ))
+    return out
 
 
 @dataclass

@@ -21,7 +21,10 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from .hand_models import ROLL_MAX_DEG, ROLL_MIN_DEG, Hand, Material, build_sheet
+from .hand_models import (GRAVITY, PRECONE_SLOPE, RIM_STEPS, ROLL_MAX_DEG, ROLL_MIN_DEG, SHEET_RADIUS, SHEET_THICKNESS,
+                          Hand, Material, build_sheet)
+
+_MATERIAL = Material()  # the defaults, defined once in xsim.hand_models.material
 
 __all__ = [
     "EFFECTS",
@@ -97,26 +100,26 @@ class Effects(_Spec):
 
 
 class SheetSpec(_Spec):
-    radius: float = Field(0.050, gt=0, le=0.5, description="m")
-    thickness: float = Field(0.2e-3, gt=0, le=0.01, description="m")
+    radius: float = Field(SHEET_RADIUS, gt=0, le=0.5, description="m")
+    thickness: float = Field(SHEET_THICKNESS, gt=0, le=0.01, description="m")
     rings: int | Literal["coarse", "default", "fine"] = "default"
-    rim_steps: int = Field(72, ge=12, le=720)
+    rim_steps: int = Field(RIM_STEPS, ge=12, le=720)
     notch_deg: float = Field(0.0, ge=0, lt=180)
 
 
 class MaterialSpec(_Spec):
-    youngs_modulus: float = Field(1.5e9, gt=0, le=1e12, description="Pa")
-    poisson: float = Field(0.4, gt=-1, lt=0.5)
-    density: float = Field(905.0, gt=0, le=1e5, description="kg/m^3")
-    damping_s: float = Field(0.002, ge=0, le=10, description="s, stiffness-proportional")
-    mass_damping_per_s: float = Field(4.0, ge=0, le=1000, description="1/s, the paper's c per unit mass")
+    youngs_modulus: float = Field(_MATERIAL.youngs_modulus, gt=0, le=1e12, description="Pa")
+    poisson: float = Field(_MATERIAL.poisson, gt=-1, lt=0.5)
+    density: float = Field(_MATERIAL.density, gt=0, le=1e5, description="kg/m^3")
+    damping_s: float = Field(_MATERIAL.damping_s, ge=0, le=10, description="s, stiffness-proportional")
+    mass_damping_per_s: float = Field(_MATERIAL.mass_damping_per_s, ge=0, le=1000, description="1/s, the paper's c per unit mass")
 
 
 class HandSpec(_Spec):
     roll_deg: float = Field(60.0, ge=ROLL_MIN_DEG, le=ROLL_MAX_DEG)
     sheet: SheetSpec = SheetSpec()
     material: MaterialSpec = MaterialSpec()
-    precone_slope: float = Field(0.05, ge=0, le=1, description="initial z/s lift, 1:20")
+    precone_slope: float = Field(PRECONE_SLOPE, ge=0, le=1, description="initial z/s lift, 1:20")
     # World pose of the hand frame: apex position (m) and the direction of the cone axis.
     position: tuple[float, float, float] = (0.0, 0.0, 0.30)
     axis: tuple[float, float, float] = (0.0, 0.0, -1.0)
@@ -195,6 +198,10 @@ class Scene(_Spec):
         mesh = build_sheet(s.rings, s.radius, s.thickness, s.rim_steps, s.notch_deg)
         material = Material(m.youngs_modulus, m.poisson, m.density, m.damping_s, m.mass_damping_per_s)
         return Hand(mesh, material, float(np.deg2rad(self.hand.roll_deg)))
+
+    def gravity(self) -> np.ndarray:
+        """World gravity acceleration (m/s^2): ``GRAVITY`` along -z, or zero without the effect."""
+        return np.array([0.0, 0.0, -GRAVITY if self.effects.gravity else 0.0])
 
     def hand_rotation(self) -> np.ndarray:
         """3x3 rotation taking hand-frame vectors to world (hand +z onto ``hand.axis``)."""

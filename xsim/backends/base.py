@@ -1,9 +1,21 @@
 """The backend protocol: one small interface every engine implements.
 
     backend = get_backend("mujoco")          # imported only now
-    sim = backend.build(scene)               # refuses effects it cannot do
+    sim = backend.build(scene)               # one world; refuses effects it cannot do
     sim.set_roll_stage(k); sim.step(n)       # staged roll links, n steps of settings["dt"]
     sim.sheet_vertices(); sim.particles(); sim.set_hand_pose(R, p); sim.diagnostics()
+    batch = backend.build([scene_a, ...])    # W worlds behind one interface (``Batch``)
+    batch.world(k)                           # world k as a ``Simulation``, for metrics
+
+What a backend can do is data, ``Backend.CAPABILITIES``: the scene effects it can simulate
+(``xsim.scene.EFFECTS``) and the features in ``FEATURES``. Callers ask ``backend.can(name)``,
+never for a backend's name:
+
+* ``batch``: ``build(scenes)`` steps all worlds in one engine (one set of launches per step);
+  without it, ``build(scenes)`` gives a ``SerialBatch`` that steps them one after another.
+* ``snapshot``: ``get_state`` / ``set_state`` resume a simulation exactly (the rolled-hand cache).
+* ``export``: ``export_model()`` returns the engine's own model file (MuJoCo: MJCF).
+* ``cuda``: the ``device`` setting accepts ``cuda`` / ``cuda:N``.
 
 A backend translates the scene into its engine and back. Physics decisions shared by all
 backends (the stage schedule, the metrics, what "stable" means) live outside the backends
@@ -16,15 +28,20 @@ from __future__ import annotations
 import importlib
 from abc import ABC, abstractmethod
 from dataclasses import asdict, dataclass, field
+from collections.abc import Sequence
 from typing import Any, ClassVar
 
 import numpy as np
 
+from .. import placement
 from ..hand_models import Hand, reference_energy
 from ..scene import EFFECTS, Scene, SceneError
 
 __all__ = [
     "Backend",
+    "Batch",
+    "SerialBatch",
+    "FEATURES",
     "Simulation",
     "Deviation",
     "Diagnostics",
@@ -36,6 +53,9 @@ __all__ = [
     "backend_versions",
     "merge_settings",
 ]
+
+
+FEATURES = ("batch", "snapshot", "export", "cuda")
 
 
 class BackendUnavailable(RuntimeError):
@@ -128,17 +148,8 @@ class Simulation(ABC):
         raise NotImplementedError(f"{self.backend} cannot grip")
 
     def grip_targets(self, stage: int) -> np.ndarray:
-        """Hand-frame places of the grip ring at ``stage``: on the ideal cone of that stage's
-        overlap (the pre-cone at stage 0). The mount rolls the sheet's inner ring with the
-        links, as the real hand's frame and rollers do; scenes without ``hand.grip`` hold only
-        the apex and leave the whole shape to the sheet."""
-        from ..hand_models import ideal_cone
-
-        grip = self.hand.mount.grip
-        if stage == 0:
-            return self.hand.start_positions(self.scene.hand.precone_slope)[grip]
-        cone = ideal_cone(stage * self.hand.schedule.step_rad, self.hand.mesh.radius)
-        return cone.positions(self.hand.mesh)[grip]
+        """Hand-frame places of the grip ring at ``stage`` (``xsim.placement.grip_targets``)."""
+        return placement.grip_targets(self.scene, self.hand, stage)
 
     def engage_grip(self) -> None:
         """Hold the grip ring at its place for the current stage (scenes with ``hand.grip``)."""
@@ -157,6 +168,15 @@ class Simulation(ABC):
 
     def set_state(self, state: dict) -> None:
         raise NotImplementedError(f"{self.backend} cannot restore a state")
+
+    @abstractmethod
+    def contact_objects(self) -> dict[str, int]:
+        """What the engine built for contact, counted: ``balls``, ``table`` (0/1), ``container``
+        (collision shapes of the container), ``self_collision`` (0/1, sheet against itself). A scene gets only what its effects name."""
+
+    def export_model(self) -> tuple[str, str]:
+        """The engine's own model file as (text, file suffix) (capability ``export``)."""
+        raise SceneError(f"backend '{self.backend}' cannot export its model")
 
     def _max_penetration(self) -> float:
         return 0.0
@@ -203,32 +223,8 @@ class Simulation(ABC):
         return self.world_to_hand(self.sheet_vertices())
 
     def ball_start_positions(self) -> np.ndarray:
-        """(P, 3) world start centres of the scene's balls: layers above the cone's opening.
-
-        Shared by every backend so that all of them drop the same balls from the same places:
-        a sunflower pattern inside the ideal rim, layers 1.1 diameters apart, starting
-        ``drop_height`` above the rim plane, with a seeded jitter of 0.5 mm.
-        """
-        b = self.scene.balls
-        if b is None:
-            return np.zeros((0, 3))
-        if self.scene.container is not None:
-            return container_start_positions(self.scene)
-        rng = np.random.default_rng(b.seed)
-        r_ball = b.diameter / 2
-        cone = self.hand.cone
-        usable = max(cone.rim_diameter / 2 - 1.2 * r_ball, 0.0)
-        per_layer = max(1, int((usable / (1.1 * r_ball)) ** 2 * 0.8))
-        out = []
-        for i in range(b.count):
-            layer, k = divmod(i, per_layer)
-            n = min(per_layer, b.count - layer * per_layer)
-            rad = usable * np.sqrt((k + 0.5) / n)
-            ang = k * np.pi * (3 - np.sqrt(5))
-            z = cone.depth + b.drop_height + layer * 1.1 * b.diameter
-            out.append((rad * np.cos(ang), rad * np.sin(ang), z))
-        x = np.asarray(out) + rng.uniform(-5e-4, 5e-4, size=(b.count, 3))
-        return self.hand_to_world(x)
+        """(P, 3) world start centres of the scene's balls (``xsim.placement.ball_starts``)."""
+        return placement.ball_starts(self.scene, self.hand, self._hand_R, self._hand_p)
 
     def link_gaps(self) -> np.ndarray:
         if self.stage == 0:
@@ -252,47 +248,129 @@ class Simulation(ABC):
         )
 
 
-def container_start_positions(scene: Scene) -> np.ndarray:
-    """(P, 3) world start centres of balls poured into the scene's container: a seeded random
-    loose packing, in layers 1.05 diameters apart from just above the inner floor, each ball at
-    least one radius plus 1 mm inside the wall of its layer. They fall and settle once released
-    (the rollout's settling phase)."""
-    b, c = scene.balls, scene.container_model()
-    rng = np.random.default_rng(b.seed)
-    r = b.diameter / 2
-    out: list[np.ndarray] = []
-    z = c.base_thickness + r + 1e-3
-    while len(out) < b.count:
-        # walls flare outwards: the narrowest section a ball spans is at its bottom
-        s = float(np.clip(c.level_frac(z - r), 0.0, 1.0))
-        ring = c.inner_ring(s, n=256)[:, :2]
-        centre = ring.mean(axis=0)
-        # the largest disc about the ring's centre that stays inside the wall
-        reach = np.min(np.linalg.norm(ring - centre, axis=1)) - r - 1e-3
-        layer: list[np.ndarray] = []
-        for _ in range(2000):
-            if len(out) + len(layer) >= b.count or reach <= 0:
-                break
-            p = centre + rng.uniform(-reach, reach, 2)
-            if np.linalg.norm(p - centre) > reach:
-                continue
-            if all(np.linalg.norm(p - q[:2]) >= 2.02 * r for q in layer):
-                layer.append(np.array([p[0], p[1], z]))
-        if not layer:
-            z += 1.05 * b.diameter
-            if z > 10 * c.height + 0.5:
-                raise SceneError(f"cannot place {b.count} balls of {b.diameter * 1e3:g} mm in {c.name}")
-            continue
-        out += layer
-        z += 1.05 * b.diameter
-    return np.asarray(out[: b.count])
+class Batch(ABC):
+    """W worlds of one backend behind one interface; world ``k`` is ``world(k)``, a ``Simulation``.
+
+    Arrays come per world: ``sheet_vertices()`` is (W, N, 3) (a list if meshes differ). Control
+    calls take a value for all worlds or one per world, and ``worlds=`` to address a subset."""
+
+    backend: str
+    scenes: list[Scene]
+    settings: dict
+    steps_taken: int
+
+    @property
+    def n_worlds(self) -> int:
+        return len(self.scenes)
+
+    @property
+    def dt(self) -> float:
+        return float(self.settings["dt"])
+
+    @property
+    def time(self) -> float:
+        return self.steps_taken * self.dt
+
+    def _worlds(self, worlds) -> np.ndarray:
+        return np.arange(self.n_worlds) if worlds is None else np.atleast_1d(np.asarray(worlds, int))
+
+    @abstractmethod
+    def world(self, k: int) -> Simulation: ...
+
+    @abstractmethod
+    def step(self, n: int = 1) -> None: ...
+
+    @abstractmethod
+    def set_roll_stage(self, stages: int | Sequence[int]) -> None: ...
+
+    @abstractmethod
+    def set_hand_pose(self, R: np.ndarray, p: np.ndarray, worlds=None) -> None: ...
+
+    @abstractmethod
+    def release_particles(self, worlds=None) -> None: ...
+
+    @abstractmethod
+    def engage_grip(self, worlds=None) -> None: ...
+
+    @abstractmethod
+    def load_worlds(self, states: dict[int, dict]) -> None:
+        """Put ``states[w]`` (a one-world snapshot of a scene like ``scenes[w]``) into world w."""
+
+    def sheet_vertices(self):
+        return _stacked([self.world(w).sheet_vertices() for w in range(self.n_worlds)])
+
+    def particles(self):
+        return _stacked([self.world(w).particles() for w in range(self.n_worlds)])
+
+    def diagnostics(self) -> list[Diagnostics]:
+        return [self.world(w).diagnostics() for w in range(self.n_worlds)]
+
+
+def _stacked(parts: list[np.ndarray]):
+    return np.stack(parts) if len({np.shape(p) for p in parts}) == 1 else parts
+
+
+class SerialBatch(Batch):
+    """The batch of a backend without the ``batch`` capability: its one-world simulations,
+    stepped one after another (every world exactly as alone)."""
+
+    def __init__(self, sims: Sequence[Simulation]):
+        self.sims = list(sims)
+        if not self.sims:
+            raise SceneError("a batch needs at least one world")
+        self.backend = self.sims[0].backend
+        self.scenes = [s.scene for s in self.sims]
+        self.settings = self.sims[0].settings
+        self.steps_taken = self.sims[0].steps_taken
+
+    @property
+    def dt(self) -> float:
+        return self.sims[0].dt
+
+    def world(self, k: int) -> Simulation:
+        if not 0 <= k < self.n_worlds:
+            raise IndexError(f"world {k} outside 0..{self.n_worlds - 1}")
+        return self.sims[k]
+
+    def step(self, n: int = 1) -> None:
+        for s in self.sims:
+            s.step(n)
+        self.steps_taken += int(n)
+
+    def set_roll_stage(self, stages) -> None:
+        for s, k in zip(self.sims, np.broadcast_to(np.asarray(stages, int), (self.n_worlds,))):
+            s.set_roll_stage(int(k))
+
+    def set_hand_pose(self, R, p, worlds=None) -> None:
+        ws = self._worlds(worlds)
+        R = np.broadcast_to(np.asarray(R, float), (len(ws), 3, 3))
+        p = np.broadcast_to(np.asarray(p, float), (len(ws), 3))
+        for k, w in enumerate(ws):
+            self.sims[w].set_hand_pose(R[k], p[k])
+
+    def release_particles(self, worlds=None) -> None:
+        for w in self._worlds(worlds):
+            self.sims[w].release_particles()
+
+    def engage_grip(self, worlds=None) -> None:
+        for w in self._worlds(worlds):
+            self.sims[w].engage_grip()
+
+    def load_worlds(self, states: dict[int, dict]) -> None:
+        for w, state in states.items():
+            self.sims[w].set_state(state)
 
 
 class Backend(ABC):
     """An engine: its name, version, capabilities and default numerical settings."""
 
     name: ClassVar[str]
-    CAPABILITIES: ClassVar[frozenset[str]]
+    CAPABILITIES: ClassVar[frozenset[str]]  # effects (xsim.scene.EFFECTS) and FEATURES
+    # Measured limits of the engine on the shared contract (see tests/backends): claim -> why,
+    # with the number. A contract test that a backend lists here is expected to fail (xfail).
+    KNOWN_LIMITS: ClassVar[dict[str, str]] = {}
+    # Contract claims too slow for the default test run on two CPU cores (measured): -m slow.
+    SLOW_CLAIMS: ClassVar[frozenset[str]] = frozenset()
 
     @classmethod
     @abstractmethod
@@ -301,6 +379,22 @@ class Backend(ABC):
     @classmethod
     @abstractmethod
     def default_settings(cls) -> dict[str, Any]: ...
+
+    @classmethod
+    def can(cls, name: str) -> bool:
+        """Whether this backend has the effect or feature ``name``."""
+        if name not in EFFECTS and name not in FEATURES:
+            raise ValueError(f"unknown capability {name!r}; effects: {', '.join(EFFECTS)}; "
+                             f"features: {', '.join(FEATURES)}")
+        return name in cls.CAPABILITIES
+
+    @classmethod
+    def require(cls, feature: str, what: str) -> None:
+        """A one-line SceneError unless the backend has ``feature`` (``what`` asked for it)."""
+        if not cls.can(feature):
+            able = [b for b in REGISTRY if b != cls.name]
+            raise SceneError(f"{what}: backend '{cls.name}' cannot ({feature}); "
+                             f"registered backends: {', '.join(able)}")
 
     @classmethod
     def check_effects(cls, scene: Scene) -> None:
@@ -312,11 +406,27 @@ class Backend(ABC):
             )
 
     @classmethod
-    def build(cls, scene: Scene, **overrides: Any) -> Simulation:
-        cls.check_effects(scene)
+    def settings_for(cls, scene: Scene, **overrides: Any) -> dict:
+        """The settings a build of ``scene`` uses: defaults, the scene's, then ``overrides``."""
         settings = merge_settings(cls.default_settings(), scene, cls.name)
         settings.update(overrides)
-        return cls._build(scene, settings)
+        return settings
+
+    @classmethod
+    def build(cls, scene: Scene | Sequence[Scene], **overrides: Any) -> Simulation | Batch:
+        """One scene: a ``Simulation``. A sequence of scenes: a ``Batch`` of that many worlds."""
+        if not isinstance(scene, Scene):
+            return cls.build_batch(scene, **overrides)
+        cls.check_effects(scene)
+        return cls._build(scene, cls.settings_for(scene, **overrides))
+
+    @classmethod
+    def build_batch(cls, scenes: Sequence[Scene], **overrides: Any) -> Batch:
+        """W worlds; with the ``batch`` capability in one engine, else a ``SerialBatch``."""
+        scenes = list(scenes)
+        if not scenes:
+            raise SceneError("a batch needs at least one scene")
+        return SerialBatch([cls.build(s, **overrides) for s in scenes])
 
     @classmethod
     @abstractmethod
@@ -328,6 +438,7 @@ REGISTRY: dict[str, str] = {
     "mujoco": "xsim.backends.mujoco:MujocoBackend",
     "warp": "xsim.backends.warp:WarpBackend",
     "pybullet": "xsim.backends.pybullet:PybulletBackend",
+    "static": "xsim.backends.static:StaticBackend",
 }
 
 

@@ -53,7 +53,7 @@ def _vec(values) -> str:
 
 class MujocoBackend(Backend):
     name = "mujoco"
-    CAPABILITIES = frozenset(EFFECTS)  # every effect a scene can name
+    CAPABILITIES = frozenset(EFFECTS) | {"snapshot", "export"}  # every effect a scene can name
 
     @classmethod
     def version(cls) -> str:
@@ -126,7 +126,7 @@ class MujocoSimulation(Simulation):
         if elastic2d != s["elastic2d"]:
             self.settings = {**s, "elastic2d": elastic2d}
         damping = mat.damping_s if e.sheet_damping else 0.0
-        gravity = "0 0 -9.81" if e.gravity else "0 0 0"
+        gravity = _vec(self.scene.gravity())
         # Collision bits: 1 sheet, 2 balls, 4 table, 8 container, 16 rim proxies.
         sheet_contype = 1 if (e.particle_sheet_contact or e.container_contact or e.table
                               or e.sheet_self_collision) else 0
@@ -195,7 +195,7 @@ class MujocoSimulation(Simulation):
             world.add_geom(name="table", type=mj.mjtGeom.mjGEOM_PLANE, size=[1, 1, 0.01],
                            contype=4, conaffinity=static_affinity, condim=condim,
                            solref=list(s["contact_solref"]))
-        container = self.scene.container_model()
+        container = self.scene.container_model() if e.container_contact else None
         if container is not None:
             # Mesh geoms collide as their convex hull: the concave container is built from
             # convex pieces (base slab + wall cells), each its own static mesh geom.
@@ -290,6 +290,8 @@ class MujocoSimulation(Simulation):
         d = self.data
         return {
             "qpos": np.array(d.qpos), "qvel": np.array(d.qvel), "act": np.array(d.act),
+            # the constraint solver's warm start: without it a resumed run takes other CG iterates
+            "qacc_warmstart": np.array(d.qacc_warmstart),
             "eq_active": np.array(d.eq_active), "mocap_pos": np.array(d.mocap_pos),
             "mocap_quat": np.array(d.mocap_quat), "site_pos": np.array(self.model.site_pos),
             "gravcomp": np.array(self.model.body_gravcomp), "time": float(d.time),
@@ -308,6 +310,7 @@ class MujocoSimulation(Simulation):
         self.stage, self.steps_taken = state["stage"], state["steps_taken"]
         self._hand_R, self._hand_p = state["hand_R"].copy(), state["hand_p"].copy()
         _mj().mj_forward(m, d)
+        d.qacc_warmstart[:] = state["qacc_warmstart"]
 
     def _max_penetration(self) -> float:
         """Deepest ball penetration (m) into the sheet, container or table.
@@ -348,6 +351,13 @@ class MujocoSimulation(Simulation):
                 out.append(f"{label} ({n}x)")
         return out
 
-    def export_xml(self) -> str:
+    def contact_objects(self) -> dict[str, int]:
+        mj, m = _mj(), self.model
+        names = [mj.mj_id2name(m, mj.mjtObj.mjOBJ_GEOM, g) or "" for g in range(m.ngeom)]
+        return {"balls": sum(n.startswith("ball") for n in names), "table": int("table" in names),
+                "container": sum(n.startswith("container") for n in names),
+                "self_collision": int(m.flex_selfcollide[0] != 0)}
+
+    def export_model(self) -> tuple[str, str]:
         """The built model as MJCF, for MuJoCo's own viewer."""
-        return self.spec.to_xml()
+        return self.spec.to_xml(), ".xml"

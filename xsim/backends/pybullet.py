@@ -166,6 +166,12 @@ def _point_triangle_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.
 class PybulletBackend(Backend):
     name = "pybullet"
     CAPABILITIES = frozenset(EFFECTS)  # every effect a scene can name
+    KNOWN_LIMITS = {
+        "roll_bucket": "under gravity the capped sheet collapses (roll 60: 18.3 deg against 56.4, "
+                       "rim 30.3 mm against 83.3, measured); without gravity it reaches the cone",
+        "cup": "kept 7 of 10 at roll 60 (3 spilled over the rim, measured): the soft sheet sags",
+    }
+    SLOW_CLAIMS = frozenset({"roll_bucket", "cup"})  # 14 s per roll, minutes per cup on 2 cores
 
     @classmethod
     def version(cls) -> str:
@@ -223,6 +229,8 @@ class PybulletSimulation(Simulation):
         self._anchors: dict[int, dict[int, int]] = {}  # node -> {body: anchor id}
         self._grip: dict | None = None
         self._balls: list[int] = []
+        self.table: int | None = None
+        self.container: list[int] = []
         try:
             self._build_world()
         except BaseException:
@@ -271,8 +279,8 @@ class PybulletSimulation(Simulation):
         self.deviations.append(Deviation(
             "spring damping (N s/m)", damping_asked, kd,
             "Rayleigh damping_s k_s is four orders too viscous for the capped springs; PyBullet damps "
-            f"the springs' relative velocity (all directions): damping_gain * damping_s, floored at "
-            f"damping_min (without damping the sheet crumpled)"))
+            "the springs' relative velocity (all directions): damping_gain * damping_s, floored at "
+            "damping_min (without damping the sheet crumpled)"))
         if e.gravity:
             self.deviations.append(Deviation(
                 "bending stiffness under gravity", f"plate rigidity D = {hand.material.bending_rigidity(mesh.thickness):.3g} N m",
@@ -357,8 +365,7 @@ class PybulletSimulation(Simulation):
                         pb.setCollisionFilterPair(a, other, -1, -1, 0, **kw)
                 if not e.particle_sheet_contact:
                     pb.setCollisionFilterPair(a, self.sheet, -1, -1, 0, **kw)
-        g = -9.81 if e.gravity else 0.0
-        pb.setGravity(0, 0, g, **kw)
+        pb.setGravity(*self.scene.gravity(), **kw)
 
     def _friction_root(self) -> float:
         """sqrt(mu) for every body: Bullet multiplies the two coefficients of a contact pair
@@ -603,6 +610,11 @@ class PybulletSimulation(Simulation):
         if strain.max() > STRAIN_INSTABILITY:
             return [f"instability: an edge is stretched {100 * strain.max():.0f} %"]
         return []
+
+    def contact_objects(self) -> dict[str, int]:
+        e = self.scene.effects
+        return {"balls": len(self._balls), "table": int(self.table is not None), "container": len(self.container),
+                "self_collision": int(e.sheet_self_collision)}
 
     def collision_shape_count(self) -> int:
         """Rigid bodies with a collision shape (the sheet is not counted)."""

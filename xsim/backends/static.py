@@ -6,7 +6,7 @@ hand frame, SI units, minimise
     E(x) = reference_energy(x, params) - sum_i m_i g . (R x_i + p)
 
 (``xsim.hand_models.reference_energy_and_gradient``: stretch + bending; the gravity potential
-m g z_world with g = ``equilibrium.GRAVITY`` along world -z, only with effects.gravity; R, p the
+m g z_world with g = ``xsim.hand_models.GRAVITY`` along world -z, only with effects.gravity; R, p the
 scene's hand pose). The roll stage's links are zero-length hard constraints, eliminated: every
 connected group of linked vertices shares one position. scipy L-BFGS-B, then a trust-exact +
 Newton polish with a finite-difference Hessian; the smallest non-null eigenvalue of the reduced
@@ -54,9 +54,12 @@ result is honest only through what the final stage reports:
 Solver figures (iterations, residual force, gtol, eigenvalues, energy, solve time, cache) are in
 ``diagnostics().static`` (the result's ``diagnostics["static"]`` in JSON).
 
-Cost (one core, ``OMP_NUM_THREADS=1``, this 2-core machine; ``xsim validate --roll R --backend
-static`` with ``XSIM_NO_CACHE=1``): roll 20: 29 s, 60: 127 s, 80: 96 s, 100: 121 s, 120: 197 s
-(each dominated by the polish: ~0.5 s per finite-difference Hessian). From the cache: ~0.1 s.
+Cost of one roll, cold, default sheet (293 vertices), one core (``OMP_NUM_THREADS=1``) of a
+2-core machine with other work on the other core, ``roll_to_rest(StaticBackend.build(
+roll_scene(R)))``: roll 20: 129 s, 60: 118 s, 80: 94 s, 100: 78 s, 120: 85 s (``xsim validate
+--roll 80 --backend static``: 76 s in the row, 79 s for the command); from the cache 0.1-0.2 s.
+About a quarter is L-BFGS-B's 5000 iterations (which never reach gtol alone), the rest the
+trust-exact polish (130-155 iterations at ~0.5 s per finite-difference Hessian).
 
 Cache: a final-stage (or any solved) minimum is stored in ``$XDG_CACHE_HOME/xsim/static`` (else
 ``~/.cache/xsim/static``) as JSON (floats written with repr, so the positions load back bit for
@@ -81,16 +84,25 @@ from typing import Any
 
 import numpy as np
 
-from ..hand_models import Hand, ideal_cone
-from ..hand_models.equilibrium import GRAVITY, EquilibriumResult, ReducedSheet, minimise
+from ..hand_models import GRAVITY, Hand, ideal_cone
+from ..hand_models.equilibrium import EquilibriumResult, ReducedSheet, minimise
 from ..io import atomic_write_bytes
 from ..scene import Scene, SceneError
 from .base import Backend, Diagnostics, Simulation
 
-__all__ = ["StaticBackend", "StaticSimulation", "StaticDiagnostics", "cache_folder", "sheet_parameters",
-           "reduced_sheet", "start_positions", "force_scale", "METHOD_VERSION"]
+__all__ = [
+    "METHOD_VERSION",
+    "StaticBackend",
+    "StaticDiagnostics",
+    "StaticSimulation",
+    "cache_folder",
+    "force_scale",
+    "reduced_sheet",
+    "sheet_parameters",
+    "start_positions",
+]
 
-METHOD_VERSION = "xsim-static-1"  # part of the cache key: change it when the method changes
+METHOD_VERSION = "xsim-static-2"  # part of the cache key: change it when the method changes
 _SOLVER_KEYS = ("gtol_rel", "lbfgs_maxiter", "lbfgs_maxcor", "newton_polish", "trust_maxiter",
                 "newton_maxiter", "fd_step")
 
@@ -159,6 +171,7 @@ def force_scale(red: ReducedSheet, x: np.ndarray, targets: np.ndarray | None = N
 class StaticBackend(Backend):
     name = "static"
     CAPABILITIES = frozenset({"gravity", "sheet_stretch", "sheet_bending", "sheet_damping", "roll_links"})
+    SLOW_CLAIMS = frozenset({"roll_bucket"})  # 80-130 s per cold roll of the default sheet on one core
 
     @classmethod
     def version(cls) -> str:
@@ -180,7 +193,7 @@ class StaticBackend(Backend):
         }
 
     @classmethod
-    def _build(cls, scene: Scene, settings: dict) -> "StaticSimulation":
+    def _build(cls, scene: Scene, settings: dict) -> StaticSimulation:
         if scene.trajectory is not None:
             raise SceneError("backend 'static' cannot simulate effect hand_motion: the scene has a "
                              "trajectory and a static minimum has no moving hand")
@@ -237,6 +250,9 @@ class StaticSimulation(Simulation):
     def sheet_vertices(self) -> np.ndarray:
         return self.hand_to_world(self._shape(self.stage).report)
 
+    def contact_objects(self) -> dict[str, int]:
+        return {"balls": 0, "table": 0, "container": 0, "self_collision": 0}  # no contact at all
+
     def last_iterate(self) -> np.ndarray:
         """Hand-frame positions the minimiser ended at for the current stage (also when not converged)."""
         return self._shape(self.stage).x.copy()
@@ -247,14 +263,6 @@ class StaticSimulation(Simulation):
     def diagnostics(self) -> StaticDiagnostics:
         d = super().diagnostics()
         return StaticDiagnostics(**asdict(d), static=json.loads(json.dumps(self._shape(self.stage).info)))
-
-    def get_state(self) -> dict:
-        return {"stage": self.stage, "steps_taken": self.steps_taken,
-                "grip": None if self._grip is None else self._grip.copy()}
-
-    def set_state(self, state: dict) -> None:
-        self.stage, self.steps_taken = int(state["stage"]), int(state["steps_taken"])
-        self._grip = None if state["grip"] is None else np.asarray(state["grip"], float).copy()
 
     # ---- the shapes ----------------------------------------------------------------------------
     def _held_targets(self, stage: int) -> np.ndarray | None:

@@ -26,10 +26,10 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
 def _with_device(spec, names: list[str], device: str):
     """``spec`` with ``device`` set for every chosen backend that has a device setting."""
     check_device(device)
-    with_device = [n for n in names if "device" in get_backend(n).default_settings()]
+    with_device = [n for n in names if get_backend(n).can("cuda")]
     if not with_device:
         raise UserError(f"--device {device}: none of the chosen backends ({', '.join(names)}) has a device "
-                        "setting; only warp runs on cuda")
+                        "setting (capability cuda)")
     settings = {k: dict(v) for k, v in spec.settings.items()}
     for n in with_device:
         settings.setdefault(n, {})["device"] = device
@@ -109,20 +109,22 @@ def validate(
 @app.command()
 def backends() -> None:
     """List registered backends, whether installed, versions and the capability table."""
-    t = Table(title="backends")
-    t.add_column("effect", no_wrap=True, min_width=max(map(len, EFFECTS)))
+    from ..backends.base import FEATURES
+
     loaded = {}
     for name in REGISTRY:
         try:
-            b = get_backend(name)
-            loaded[name] = b
-            t.add_column(f"{name} {b.version()}", justify="center")
+            loaded[name] = get_backend(name)
+            console.print(f"{name}: {loaded[name].version()}", markup=False, highlight=False)
         except BackendUnavailable as err:
-            t.add_column(f"{name} (not installed)", justify="center")
-            console.print(f"[yellow]{err}[/]")
             loaded[name] = None
-    for effect in EFFECTS:
-        t.add_row(effect, *[("yes" if b and effect in b.CAPABILITIES else ("-" if b else "?")) for b in loaded.values()])
+            console.print(f"{name}: not installed ({err})", markup=False, highlight=False)
+    t = Table(title="capabilities (yes / - ; ? = not installed)")
+    t.add_column("effect or feature", no_wrap=True)
+    for name in loaded:
+        t.add_column(name, justify="center")
+    for cap in (*EFFECTS, *FEATURES):
+        t.add_row(cap, *[("yes" if b.can(cap) else "-") if b else "?" for b in loaded.values()])
     console.print(t)
 
 
@@ -139,10 +141,11 @@ def export(
     if backend not in REGISTRY:
         raise UserError(f"--backend {backend}: unknown; registered: {', '.join(REGISTRY)}")
     spec = load_scene(scene) if scene else roll_scene(_roll(roll))
-    sim = get_backend(backend).build(spec)
-    if not hasattr(sim, "export_xml"):
-        raise UserError(f"--backend {backend}: export is available for mujoco only")
-    atomic_write_text(out, sim.export_xml())
+    engine = get_backend(backend)
+    engine.require("export", f"--backend {backend}: export")
+    sim = engine.build(spec)
+    text, _suffix = sim.export_model()
+    atomic_write_text(out, text)
     obj = out.with_suffix(".obj")
     sim.hand.mesh.export_obj(obj)
     console.print(f"wrote {out} and {obj}")

@@ -108,15 +108,16 @@ def _budget(popsize: int, generations: int, seed: int, sigma0: float):
 
 
 def _device(backend: str, device: str | None) -> tuple:
-    """Problem settings for ``--device`` (only warp has a compute device)."""
+    """Problem settings for ``--device`` (backends with the ``cuda`` capability)."""
+    from ..backends.base import get_backend
     from .common import check_device
 
     if device is None:
         return ()
     check_device(device)
-    if backend != "warp":
-        raise _user_error(f"--device {device}: only the warp backend has a compute device, not {backend}")
-    return (("warp", (("device", device),)),)
+    if not get_backend(backend).can("cuda"):
+        raise _user_error(f"--device {device}: backend {backend} has no compute device setting (no cuda)")
+    return ((backend, (("device", device),)),)
 
 
 def _default_out(kind: str, *parts) -> Path:

@@ -5,7 +5,6 @@ Added to the main app by ``register(app)``; heavy work is imported inside each c
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 from typing import Annotated, Optional

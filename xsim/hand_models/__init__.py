@@ -12,6 +12,7 @@ import numpy as np
 
 from .actuation import (
     BUCKETS_DEG,
+    PRECONE_SLOPE,
     ROLL_MAX_DEG,
     ROLL_MIN_DEG,
     RollSchedule,
@@ -21,18 +22,21 @@ from .actuation import (
     roll_schedule,
 )
 from .cone import IdealCone, ideal_cone
-from .energy import dihedral_angles, reference_energy, reference_energy_and_gradient
-from .geometry import RESOLUTIONS, SheetMesh, build_sheet
+from .energy import reference_energy, reference_energy_and_gradient
+from .geometry import RESOLUTIONS, RIM_STEPS, SHEET_RADIUS, SHEET_THICKNESS, SheetMesh, build_sheet, dihedral_angles
 from .material import Material, SheetParameters, discretise
 from .mount import HandMount, flange_to_hand, hand_mount
 
 __all__ = [
-    "BUCKETS_DEG", "ROLL_MAX_DEG", "ROLL_MIN_DEG", "RESOLUTIONS",
+    "BUCKETS_DEG", "GRAVITY", "PRECONE_SLOPE", "RIM_STEPS", "ROLL_MAX_DEG", "ROLL_MIN_DEG", "RESOLUTIONS",
+    "SHEET_RADIUS", "SHEET_THICKNESS",
     "Hand", "HandMount", "IdealCone", "Material", "RollSchedule", "SheetMesh", "SheetParameters",
     "build_sheet", "dihedral_angles", "discretise", "flange_to_hand", "hand_mount", "ideal_cone",
     "link_pairs", "precone_positions", "reference_energy", "reference_energy_and_gradient",
     "roll_bucket", "roll_schedule",
 ]
+
+GRAVITY = 9.81  # m/s^2 along world -z: the one value every backend and the static model use
 
 
 @dataclass(frozen=True)
@@ -59,5 +63,5 @@ class Hand:
     def mount(self) -> HandMount:
         return hand_mount(self.mesh)
 
-    def start_positions(self, precone_slope: float = 0.05) -> np.ndarray:
+    def start_positions(self, precone_slope: float = PRECONE_SLOPE) -> np.ndarray:
         return precone_positions(self.mesh, precone_slope)

@@ -32,11 +32,15 @@ __all__ = [
     "RollSchedule",
     "roll_schedule",
     "precone_positions",
+    "PRECONE_SLOPE",
 ]
 
 ROLL_MIN_DEG = 20.0
 ROLL_MAX_DEG = 120.0
 BUCKETS_DEG = (20.0, 40.0, 60.0, 80.0, 100.0, 120.0)
+
+
+PRECONE_SLOPE = 0.05  # initial lift z / s of the flat sheet (1:20): the out-of-plane seed of the roll
 
 
 def roll_bucket(angle_initial_deg: float, delta_deg: float = 0.0) -> float:
@@ -98,7 +102,7 @@ def roll_schedule(mesh: SheetMesh, roll_rad: float) -> RollSchedule:
     return RollSchedule(float(roll_rad), mesh.step_rad, stages)
 
 
-def precone_positions(mesh: SheetMesh, slope: float = 0.05) -> np.ndarray:
+def precone_positions(mesh: SheetMesh, slope: float = PRECONE_SLOPE) -> np.ndarray:
     """The flat disc lifted into a shallow cone (z = slope * s, 1:20 by default), hand frame.
 
     An exactly flat sheet has no out-of-plane direction to roll into: links closing on it only

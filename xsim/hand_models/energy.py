@@ -11,26 +11,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from .geometry import _hinge_frames, dihedral_angles
 from .material import SheetParameters
 
-__all__ = ["dihedral_angles", "reference_energy", "reference_energy_and_gradient"]
-
-
-def _hinge_frames(x: np.ndarray, hinges: np.ndarray):
-    p, q, a, b = (x[hinges[:, k]] for k in range(4))
-    e = q - p
-    n1 = np.cross(e, a - p)  # normal of face (p, q, a)
-    n2 = np.cross(b - p, e)  # normal of face (q, p, b), same side when flat
-    return p, q, a, b, e, n1, n2
-
-
-def dihedral_angles(x: np.ndarray, hinges: np.ndarray) -> np.ndarray:
-    """Signed dihedral angle of every hinge in radians (0 when flat), via atan2."""
-    _, _, _, _, e, n1, n2 = _hinge_frames(np.asarray(x, float), hinges)
-    e_hat = e / np.linalg.norm(e, axis=1, keepdims=True)
-    sin = np.einsum("ij,ij->i", np.cross(n1, n2), e_hat)
-    cos = np.einsum("ij,ij->i", n1, n2)
-    return np.arctan2(sin, cos)
+__all__ = ["reference_energy", "reference_energy_and_gradient"]
 
 
 def _dihedral_gradient(x: np.ndarray, hinges: np.ndarray):

@@ -18,8 +18,7 @@ Backend-free maths of the shared model (hand frame, SI units). What is minimised
   smallest eigenvalue of that reduced Hessian at the end tells whether the point is a strict
   local minimum (> 0).
 
-``GRAVITY`` is the magnitude of gravity for this module and its callers (the static backend and
-``benchmarks/static_equilibrium.py``); it moved here from that benchmark.
+Callers pass gravity in the hand frame (``g_hand``); its magnitude is ``xsim.hand_models.GRAVITY``.
 """
 
 from __future__ import annotations
@@ -35,10 +34,7 @@ from scipy.sparse.csgraph import connected_components
 from .energy import reference_energy_and_gradient
 from .material import SheetParameters
 
-__all__ = ["GRAVITY", "ReducedSheet", "EquilibriumResult", "null_basis", "minimise", "energy_split"]
-
-GRAVITY = 9.81  # m/s^2, the magnitude every backend uses (also xsim/backends/warp/model.py)
-
+__all__ = ["EquilibriumResult", "ReducedSheet", "energy_split", "minimise", "null_basis"]
 
 class ReducedSheet:
     """The sheet with linked groups merged and held groups fixed; variables are (n_free, 3).
@@ -239,9 +235,13 @@ def minimise(red: ReducedSheet, x_start: np.ndarray, gtol: float, *, lbfgs_maxit
     z1 = sol.x
     B = null_basis(red, z1)
 
-    def fy(y):
+    def fyz(y):
         e, g = red.energy_and_gradient(z1 + B @ y)
-        return e, B.T @ g
+        return e, B.T @ g, g
+
+    def fy(y):
+        e, gy, _ = fyz(y)
+        return e, gy
 
     def hy(y):
         return B.T @ red.hessian(z1 + B @ y, fd_step) @ B
@@ -258,24 +258,26 @@ def minimise(red: ReducedSheet, x_start: np.ndarray, gtol: float, *, lbfgs_maxit
         tr = minimize(fy, y, jac=True, hess=hy, method="trust-exact",
                       options={"gtol": gtol, "maxiter": trust_maxiter})
         y, tr_nit = tr.x, int(tr.nit)
-        e, gy = fy(y)
+        e, gy, gz = fyz(y)
         rounding = 8 * np.finfo(float).eps * abs(e)
         for _ in range(newton_maxiter):
-            if np.abs(gy).max() < gtol:
+            # Done when the forces are below gtol both on the slice (y) and on the free
+            # positions (z, what ``converged`` tests): B is orthonormal, but not in the max norm.
+            if max(np.abs(gy).max(), np.abs(gz).max()) < gtol:
                 break
             lam, V = np.linalg.eigh(hy(y))
             c = V.T @ gy
             p = -V @ (c / np.maximum(np.abs(lam), 1e-12 * np.abs(lam).max()))  # |lambda|: descent
             t, accepted = 1.0, False
             while t > 1e-8:
-                e1, g1 = fy(y + t * p)
+                e1, g1, gz1 = fyz(y + t * p)
                 if e1 < e - rounding or (e1 <= e + rounding and np.abs(g1).max() < np.abs(gy).max()):
                     accepted = True
                     break
                 t *= 0.5
             if not accepted:
                 break
-            y, e, gy = y + t * p, e1, g1
+            y, e, gy, gz = y + t * p, e1, g1, gz1
             newton += 1
     z = z1 + B @ y
     e, g = red.energy_and_gradient(z)

@@ -25,7 +25,11 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-__all__ = ["SheetMesh", "build_sheet", "RESOLUTIONS"]
+__all__ = ["SheetMesh", "build_sheet", "RESOLUTIONS", "dihedral_angles", "SHEET_RADIUS", "SHEET_THICKNESS", "RIM_STEPS"]
+
+SHEET_RADIUS = 0.050  # m, the SCU-Hand's 100 mm disc
+SHEET_THICKNESS = 0.2e-3  # m, its polypropylene sheet
+RIM_STEPS = 72  # vertices per ring: one every 5 degrees, the roll schedule's grid
 
 # Presets trade accuracy for time: rings between the apex and the rim.
 RESOLUTIONS: dict[str, int] = {"coarse": 3, "default": 4, "fine": 6}
@@ -121,9 +125,9 @@ class SheetMesh:
 
 def build_sheet(
     rings: int | str = "default",
-    radius: float = 0.050,
-    thickness: float = 0.2e-3,
-    rim_steps: int = 72,
+    radius: float = SHEET_RADIUS,
+    thickness: float = SHEET_THICKNESS,
+    rim_steps: int = RIM_STEPS,
     notch_deg: float = 0.0,
 ) -> SheetMesh:
     """Triangulate the slit disc: ``rings`` concentric rings of ``rim_steps`` + 1 vertices each."""
@@ -192,3 +196,20 @@ def build_sheet(
         notch_deg=notch_deg,
         _grid=grid,
     )
+
+
+def _hinge_frames(x: np.ndarray, hinges: np.ndarray):
+    p, q, a, b = (x[hinges[:, k]] for k in range(4))
+    e = q - p
+    n1 = np.cross(e, a - p)  # normal of face (p, q, a)
+    n2 = np.cross(b - p, e)  # normal of face (q, p, b), same side when flat
+    return p, q, a, b, e, n1, n2
+
+
+def dihedral_angles(x: np.ndarray, hinges: np.ndarray) -> np.ndarray:
+    """Signed dihedral angle of every hinge in radians (0 when flat), via atan2."""
+    _, _, _, _, e, n1, n2 = _hinge_frames(np.asarray(x, float), hinges)
+    e_hat = e / np.linalg.norm(e, axis=1, keepdims=True)
+    sin = np.einsum("ij,ij->i", np.cross(n1, n2), e_hat)
+    cos = np.einsum("ij,ij->i", n1, n2)
+    return np.arctan2(sin, cos)

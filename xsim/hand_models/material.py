@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import SheetMesh
+from .geometry import SheetMesh, dihedral_angles
 
 __all__ = ["Material", "SheetParameters", "discretise", "BENDING_CONSTANT"]
 
@@ -89,8 +89,6 @@ class SheetParameters:
 
 def discretise(mesh: SheetMesh, material: Material) -> SheetParameters:
     """Derive k_s, k_b and lumped masses from the material (formulas in the module docstring)."""
-    from .energy import dihedral_angles
-
     x = mesh.vertices
     t = mesh.thickness
     E, nu = material.youngs_modulus, material.poisson

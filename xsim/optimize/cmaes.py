@@ -71,6 +71,7 @@ from typing import Any, Callable
 import numpy as np
 
 from .evaluators import AnalyticObjective, Evaluator, ScoopObjective, trajectory_of
+from ..studies.reference import VALIDATION_DIR
 from ..io import atomic_write_bytes, atomic_write_text, write_json
 from ..scoop.trajectory import THETA_NAMES, ParameterBounds, parameter_bounds
 
@@ -91,7 +92,7 @@ __all__ = [
 
 OPEN_END_EPS = 1e-9
 RUN_FORMAT = "xsim-optimize-run/1"
-REFERENCE_FILE = Path(__file__).resolve().parents[1] / "validation" / "reference" / "scooping_paper.toml"
+REFERENCE_FILE = VALIDATION_DIR / "reference" / "scooping_paper.toml"
 OBJECTIVES = ("scoop", "analytic")
 
 

@@ -282,19 +282,22 @@ class AnalyticObjective:
 def scoop_batch(backend: str, scenes: Sequence, config=None, media: str | None = None) -> list:
     """One ``ScoopResult`` (or the exception it raised) per scene, for a whole population.
 
-    On Warp the population runs as one batch of worlds (``xsim.scoop.rollout.run_scoop_batch``: one set
-    of launches per step, every world measured as alone); if the batch as a whole raises, and on
-    every other backend, the scenes run one after another through ``run_scoop`` (the
-    rolled-hand cache makes every rollout after the first of a roll bucket skip roll-and-settle).
+    On a backend with the ``batch`` and ``snapshot`` capabilities the population runs as one
+    batch of worlds (``xsim.scoop.rollout.run_scoop_batch``: one set of launches per step, every
+    world measured as alone); if the batch as a whole raises, and on every other backend, the
+    scenes run one after another through ``run_scoop`` (the rolled-hand cache makes every
+    rollout after the first of a roll bucket skip roll-and-settle).
     """
+    from ..backends.base import get_backend
     from ..scoop.rollout import ScoopConfig, run_scoop, run_scoop_batch
 
     config = config or ScoopConfig()
-    if backend == "warp" and len(scenes) > 1:
+    engine = get_backend(backend)
+    if engine.can("batch") and engine.can("snapshot") and len(scenes) > 1:
         try:
-            return run_scoop_batch(list(scenes), config, media=media)
+            return run_scoop_batch(backend, list(scenes), config, media=media)
         except Exception as err:  # noqa: BLE001 - fall back to one world at a time, each caught alone
-            warnings.warn(f"warp batch failed ({type(err).__name__}: {err}); running the worlds one by one")
+            warnings.warn(f"{backend} batch failed ({type(err).__name__}: {err}); running the worlds one by one")
     out = []
     for scene in scenes:
         try:

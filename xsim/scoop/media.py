@@ -16,7 +16,7 @@ stated once here:
   spill. Friction 0.4 (rice on plastic, handbook 0.35-0.5). Cheap enough to run: 300 spheres.
 
 Particles start as a seeded loose pour above the container floor
-(``xsim.backends.base.container_start_positions``) and settle under gravity while the hand rolls
+(``xsim.placement.container_starts``) and settle under gravity while the hand rolls
 (``xsim.scoop.rollout``): the settling phase.
 """
 

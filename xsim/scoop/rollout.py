@@ -315,15 +315,10 @@ def _rolled(backend: str, scene: Scene, use_cache: bool) -> tuple[Simulation, di
     roll = {k: getattr(r, k) for k in ("half_angle_deg", "rim_diameter_mm", "out_of_round_mm", "stable", "failure",
                                        "sim_s")}
     roll["ideal"] = sim.hand.cone.summary()
-    if use_cache:
-        try:
-            state = sim.get_state()
-        except NotImplementedError:
-            state = None
-        if state is not None:
-            _ROLL_CACHE[key] = (sim, state, roll)
-            while len(_ROLL_CACHE) > _ROLL_CACHE_SIZE:
-                _ROLL_CACHE.popitem(last=False)
+    if use_cache and get_backend(backend).can("snapshot"):
+        _ROLL_CACHE[key] = (sim, sim.get_state(), roll)
+        while len(_ROLL_CACHE) > _ROLL_CACHE_SIZE:
+            _ROLL_CACHE.popitem(last=False)
     return sim, roll, False, time.perf_counter() - start
 
 
@@ -453,32 +448,34 @@ def run_scoop(backend: str, scene: Scene, config: ScoopConfig = ScoopConfig(), u
                          phase_wall_s={"roll_and_settle": roll_wall, "motion": time.perf_counter() - t_motion})
 
 
-def run_scoop_batch(scenes: list[Scene], config: ScoopConfig = ScoopConfig(), media: str | None = None,
-                    use_cache: bool = True, **overrides: Any) -> list[ScoopResult]:
-    """``run_scoop`` on Warp for many scenes at once: one engine, one set of launches per step.
+def run_scoop_batch(backend: str, scenes: list[Scene], config: ScoopConfig = ScoopConfig(),
+                    media: str | None = None, use_cache: bool = True, **overrides: Any) -> list[ScoopResult]:
+    """``run_scoop`` for many scenes at once on a backend with the ``batch`` and ``snapshot``
+    capabilities: one engine, one set of launches per step.
 
     Phase 1 is each scene's own single-world roll (cached per scene without its trajectory, as
     in ``run_scoop``; an optimiser's population shares a few roll buckets), loaded into its
-    world of one ``WarpBackend.build_batch``. Phases 2-4 run in lock-step at the shared control
+    world of one ``Backend.build(scenes)``. Phases 2-4 run in lock-step at the shared control
     step; a world is counted at its own last control step (``_Motion``), so every world is
     measured at the same moment as alone. A world that fails (non-finite, blow-up) is counted
     at the failure and then put back to its rolled state to idle there, finite.
     ``wall_s`` of each result is the batch's wall time divided by the number of worlds.
     Worlds differ from separate runs only by floating-point order (the same kernels; a test
     states the tolerance)."""
-    from ..backends.warp import WarpBackend
-
+    engine = get_backend(backend)
+    engine.require("batch", "a batched scoop")
+    engine.require("snapshot", "a batched scoop (it loads each world's rolled hand)")
     scenes = list(scenes)
     for sc in scenes:
         _check_scoop_scene(sc)
     t_start, cpu_start = time.perf_counter(), time.process_time()
-    rolled = [_rolled("warp", sc, use_cache) for sc in scenes]
+    rolled = [_rolled(backend, sc, use_cache) for sc in scenes]
     roll_wall = time.perf_counter() - t_start
     settings = {**rolled[0][0].settings, **overrides}  # e.g. float32 for ball scenes, as alone
     for w, r in enumerate(rolled):
         if {**r[0].settings, **overrides} != settings:
             raise SceneError(f"batched scoops must share numerical settings; scene {w} differs")
-    batch = WarpBackend.build_batch(scenes, **settings)
+    batch = engine.build(scenes, **settings)
     snapshots: dict[int, dict] = {}  # one per rolled simulation: the worlds of one bucket share it
     for sim, *_ in rolled:
         if id(sim) not in snapshots:
@@ -507,7 +504,7 @@ def run_scoop_batch(scenes: list[Scene], config: ScoopConfig = ScoopConfig(), me
                 batch.load_worlds({w: states[w]})
     wall, cpu = time.perf_counter() - t_start, time.process_time() - cpu_start
     phases = {"roll_and_settle": roll_wall, "motion": time.perf_counter() - t_motion, "worlds": len(scenes)}
-    return [m.result("warp", media, v, wall_s=wall / len(scenes), cpu_s=cpu / len(scenes), cached=r[2],
+    return [m.result(backend, media, v, wall_s=wall / len(scenes), cpu_s=cpu / len(scenes), cached=r[2],
                      phase_wall_s=phases) for m, v, r in zip(motions, views, rolled)]
 
 

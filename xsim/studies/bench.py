@@ -306,7 +306,8 @@ def provenance() -> dict:
     uncommitted changes: backends can change between runs)."""
     import subprocess
 
-    root = Path(__file__).resolve().parents[1]
+    from .reference import REPO_ROOT as root
+
     try:
         commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
                                 timeout=10).stdout.strip() or None

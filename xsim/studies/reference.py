@@ -27,7 +27,7 @@ from ..scene import SceneError
 
 __all__ = ["ReferenceEntry", "ReferenceSet", "load_reference", "default_reference_path", "derived_reference_toml"]
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
+REPO_ROOT = Path(__file__).resolve().parents[2]  # the checkout: xsim/studies/reference.py
 VALIDATION_DIR = REPO_ROOT / "validation"
 
 

@@ -29,12 +29,13 @@ from pathlib import Path
 import numpy as np
 
 from ..io import atomic_write_bytes, atomic_write_text, write_json
+from .bench import backend_colour as _colour
+from .reference import VALIDATION_DIR
 from .select import Tolerances, classify_document
 
 __all__ = ["build_report", "load_documents", "pyvista_can_render", "ReportError"]
 
-REFERENCE_DIR = Path(__file__).resolve().parents[1] / "validation" / "reference"
-BACKEND_COLOURS = {"mujoco": "#1f77b4", "pybullet": "#d62728", "warp": "#2ca02c"}
+REFERENCE_DIR = VALIDATION_DIR / "reference"
 TOL = Tolerances()
 
 
@@ -56,10 +57,6 @@ def load_documents(paths: list[str | Path]) -> list[tuple[Path, dict]]:
             raise ReportError(f"result file '{p}': expected a JSON object at the top")
         out.append((p, doc))
     return out
-
-
-def _colour(name: str) -> str:
-    return BACKEND_COLOURS.get(name, "#7f7f7f")
 
 
 def _finite(v) -> bool:

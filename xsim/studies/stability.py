@@ -123,6 +123,8 @@ CASES: dict[str, Case] = {c.name: c for c in [
          lambda r, g, b: _roll(r, g, stage_s=0.01)),
     Case("zero_damping", "no damping (damping_s 0, mass_damping_per_s 0)", "roll",
          lambda r, g, b: _roll(r, g, **{"hand.material.damping_s": 0.0, "hand.material.mass_damping_per_s": 0.0})),
+    Case("high_damping", "stiffness-proportional damping 0.05 s (25x the default)", "roll",
+         lambda r, g, b: _roll(r, g, **{"hand.material.damping_s": 0.05})),
     Case("self_collision", "roll 120 with sheet self-collision", "roll",
          lambda r, g, b: _roll(120.0, g, **{"effects.sheet_self_collision": True})),
     Case("table_press", "the rolling rim pressed 10 mm into the table", "roll", _table_press),

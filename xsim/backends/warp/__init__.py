@@ -68,8 +68,8 @@ except ImportError:  # backend.py says so in the registry's terms
 if _wp is not None and not _os.environ.get("XSIM_WARP_VERBOSE"):
     _wp.config.log_level = _wp.LOG_WARNING
 
-from .backend import WarpBackend, WarpBatchSimulation, WarpSimulation, roll_batch_to_rest  # noqa: E402
+from .backend import WarpBackend, WarpBatchSimulation, WarpSimulation  # noqa: E402
 from .solver import elastic_energy_and_gradient  # noqa: E402
 
-__all__ = ["WarpBackend", "WarpSimulation", "WarpBatchSimulation", "roll_batch_to_rest",
+__all__ = ["WarpBackend", "WarpSimulation", "WarpBatchSimulation",
            "elastic_energy_and_gradient"]

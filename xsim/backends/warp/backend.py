@@ -4,7 +4,7 @@
     sim = WarpBackend.build(scene, device="cuda")            # or scene.settings["warp"]["device"]
     batch = WarpBackend.build_batch([scene_a, scene_b, ...]) # W worlds, one set of launches
     batch.set_roll_stage([3, 5, ...]); batch.step(100); batch.sheet_vertices()  # (W, N, 3)
-    results = roll_batch_to_rest(batch)                      # one RollResult per world
+    results = roll_to_rest(batch)                            # xsim.rollout: one RollResult per world
 
 The sheet is exactly the abstract model of ``xsim.hand_models`` (the same k_s, k_b, masses,
 damping); see ``xsim.backends.warp`` for the solver choice.
@@ -12,18 +12,14 @@ damping); see ``xsim.backends.warp`` for the solver choice.
 
 from __future__ import annotations
 
-import time
 from collections.abc import Sequence
-from dataclasses import asdict
-from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 
-from ...metrics import shape_metrics
-from ...rollout import DRIFT_WINDOW_S, SAMPLES_IN_WINDOW, SETTLED_DEG_PER_S, RollResult, _half_angle_deg, _is_stable
+from ...placement import grip_targets
 from ...scene import Scene, SceneError
-from ..base import Backend, BackendUnavailable, Deviation, Simulation, merge_settings
+from ..base import Backend, BackendUnavailable, Batch, Deviation, Simulation
 
 try:
     import warp as wp
@@ -33,16 +29,19 @@ except ImportError as err:  # pragma: no cover - the registry turns this into Ba
 from .model import assemble
 from .solver import Engine
 
-__all__ = ["WarpBackend", "WarpSimulation", "WarpBatchSimulation", "roll_batch_to_rest"]
+__all__ = ["WarpBackend", "WarpSimulation", "WarpBatchSimulation"]
 
 
 
 class WarpBackend(Backend):
     name = "warp"
     CAPABILITIES = frozenset({
+        "batch", "snapshot", "cuda",
         "gravity", "sheet_stretch", "sheet_bending", "sheet_damping", "roll_links", "hand_motion",
         "particles", "particle_contact", "particle_sheet_contact", "friction", "table", "container_contact",
     })
+
+    SLOW_CLAIMS = frozenset({"cup"})  # float64 ball contacts on the CPU: minutes per cup
 
     @classmethod
     def version(cls) -> str:
@@ -100,8 +99,7 @@ class WarpBackend(Backend):
         merged = None
         for k, scene in enumerate(scenes):
             cls.check_effects(scene)
-            s = merge_settings(cls.default_settings(), scene, cls.name)
-            s.update(overrides)
+            s = cls.settings_for(scene, **overrides)
             if merged is None:
                 merged = s
             elif s != merged:
@@ -133,7 +131,7 @@ def _deviations(scene: Scene) -> list[Deviation]:
     return out
 
 
-class WarpBatchSimulation:
+class WarpBatchSimulation(Batch):
     """W independent worlds in one engine: one set of launches advances them all.
 
     Arrays come back per world: ``sheet_vertices()`` is (W, N, 3) (world frame, mesh order) when
@@ -158,18 +156,6 @@ class WarpBatchSimulation:
         self.engine.set_targets(apex, self._hand_p, jump=True)
 
     # ---- bookkeeping -----------------------------------------------------------------------
-    @property
-    def n_worlds(self) -> int:
-        return self.model.n_worlds
-
-    @property
-    def dt(self) -> float:
-        return float(self.settings["dt"])
-
-    @property
-    def time(self) -> float:
-        return self.steps_taken * self.dt
-
     def _apex(self, w: int) -> int:
         return int(self.model.particle_start[w]) + self.model.hands[w].mesh.apex
 
@@ -177,12 +163,7 @@ class WarpBatchSimulation:
         return int(self.model.particle_start[w]) + self.model.hands[w].mount.grip
 
     def _grip_targets(self, w: int, stage: int) -> np.ndarray:
-        # The shared per-stage grip places are defined once, on Simulation; borrow them.
-        view = SimpleNamespace(hand=self.model.hands[w], scene=self.scenes[w])
-        return Simulation.grip_targets(view, stage)
-
-    def _worlds(self, worlds) -> np.ndarray:
-        return np.arange(self.n_worlds) if worlds is None else np.atleast_1d(np.asarray(worlds, int))
+        return grip_targets(self.scenes[w], self.model.hands[w], stage)
 
     def world(self, k: int) -> "WarpSimulation":
         """The protocol view of world ``k`` (created once)."""
@@ -360,8 +341,6 @@ class WarpBatchSimulation:
             full["ramps"] += [{**r, "index": r["index"] + offset} for r in st["ramps"]]
         self.set_state(full)
 
-    def diagnostics(self) -> list:
-        return [self.world(w).diagnostics() for w in range(self.n_worlds)]
 
 
 class WarpSimulation(Simulation):
@@ -444,6 +423,12 @@ class WarpSimulation(Simulation):
             pen = max(pen, float(self.engine.container_penetration()[s:s + n].max()))
         return max(pen, 0.0)
 
+    def contact_objects(self) -> dict[str, int]:
+        m, w = self._batch.model, self._world
+        return {"balls": int(m.n_balls[w]), "table": int(m.effects[w].table),
+                "container": int(m.containers[w] is not None),
+                "self_collision": 0}
+
     def max_edge_strain(self) -> float:
         prm = self.hand.params
         x = self.sheet_vertices()
@@ -467,55 +452,3 @@ class WarpSimulation(Simulation):
         from .solver import elastic_energy_and_gradient
 
         return elastic_energy_and_gradient(self.sheet_in_hand_frame(), self.hand.params, dtype)
-
-
-def roll_batch_to_rest(batch: WarpBatchSimulation) -> list[RollResult]:
-    """``xsim.rollout.roll_to_rest`` for every world of a batch at once.
-
-    The batch runs max_w(stages_w) stages of ``stage_s``; world w holds its final stage once it
-    has reached it (so a world with fewer stages settles longer than it would alone), then all
-    settle ``settle_s``. ``wall_s`` is the batch's wall time, shared by its worlds.
-    """
-    scene = batch.scenes[0]
-    start = time.perf_counter()
-    steps_of = [h.schedule.steps for h in batch.model.hands]
-    stage_steps = max(1, int(round(scene.stage_s / batch.dt)))
-    for k in range(1, max(steps_of) + 1):
-        batch.set_roll_stage([min(k, s) for s in steps_of])
-        batch.step(stage_steps)
-    settle = max(1, int(round(scene.settle_s / batch.dt)))
-    window = max(1, int(round(DRIFT_WINDOW_S / batch.dt)))
-    batch.step(settle - window)
-    views = [batch.world(w) for w in range(batch.n_worlds)]
-    times, angles = [batch.time], [[_half_angle_deg(v) for v in views]]
-    chunk = max(1, window // (SAMPLES_IN_WINDOW - 1))
-    done = 0
-    while done < window:
-        n = min(chunk, window - done)
-        batch.step(n)
-        done += n
-        times.append(batch.time)
-        angles.append([_half_angle_deg(v) for v in views])
-    wall = time.perf_counter() - start
-    angles = np.asarray(angles)
-    out = []
-    for w, sim in enumerate(views):
-        drift = float(np.polyfit(times, angles[:, w], 1)[0]) if np.isfinite(angles[:, w]).all() else float("nan")
-        diag = sim.diagnostics()
-        stable, failure = _is_stable(diag)
-        x_hand = sim.sheet_in_hand_frame()
-        if stable:
-            m = shape_metrics(sim.hand, x_hand).as_dict()
-        else:
-            m = {k: float("nan") for k in ("half_angle_deg", "rim_diameter_mm", "depth_mm", "out_of_round_mm",
-                                           "apex_offset_mm", "cone_rms_mm")}
-        out.append(RollResult(
-            backend="warp", **m, wall_s=wall, sim_s=batch.time, steps=batch.steps_taken, stable=stable,
-            settled=bool(stable and np.isfinite(drift) and abs(drift) < SETTLED_DEG_PER_S),
-            half_angle_drift_deg_per_s=drift, max_link_gap_mm=1e3 * diag.max_link_gap,
-            diagnostics=diag.as_dict(), settings=dict(batch.settings),
-            deviations=[asdict(d) for d in sim.deviations],
-            sheet={"vertices": x_hand.tolist(), "faces": sim.hand.mesh.faces.tolist(), "frame": "hand", "units": "m"},
-            failure=failure,
-        ))
-    return out

@@ -12,17 +12,15 @@ Nothing here imports warp: the arrays are plain NumPy so they can be checked in 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from types import SimpleNamespace
 
 import numpy as np
 
 from ...hand_models import Hand
 from ...scene import Scene
-from ..base import Simulation
+from ...placement import ball_starts
 
 __all__ = ["WorldsModel", "assemble", "greedy_colouring", "hand_key"]
 
-GRAVITY = 9.81  # m/s^2, the same magnitude every backend uses
 WORLD_SPACING_M = 2.0  # worlds laid on a lattice this far apart for the shared ball hash grid
 
 
@@ -117,12 +115,6 @@ def _sorted_by_colour(colour: np.ndarray, world: np.ndarray) -> tuple[np.ndarray
     return order, starts.astype(np.int64)
 
 
-def _ball_starts(scene: Scene, hand: Hand, R: np.ndarray, p: np.ndarray) -> np.ndarray:
-    # The shared drop pattern is defined once, on Simulation; borrow it without building one.
-    view = SimpleNamespace(scene=scene, hand=hand, hand_to_world=lambda x: np.asarray(x) @ R.T + p)
-    return Simulation.ball_start_positions(view)
-
-
 def assemble(scenes: list[Scene]) -> WorldsModel:
     """Flatten ``scenes`` (one per world) into a ``WorldsModel``; equal hands are built once."""
     hands: dict[str, Hand] = {}
@@ -144,7 +136,7 @@ def assemble(scenes: list[Scene]) -> WorldsModel:
             )
         R = scene.hand_rotation()
         p = np.asarray(scene.hand.position, float)
-        balls = _ball_starts(scene, hand, R, p) if scene.effects.particles else np.zeros((0, 3))
+        balls = ball_starts(scene, hand, R, p) if scene.effects.particles else np.zeros((0, 3))
         per_world.append((scene, hand, topo_colours[topo], R, p, balls, start))
         start += hand.mesh.n_vertices + len(balls)
 
@@ -211,8 +203,7 @@ def assemble(scenes: list[Scene]) -> WorldsModel:
             b_world.append(w)
             b_radius.append(scene.balls.diameter / 2)
             b_fric.append(scene.balls.friction)
-        g = -GRAVITY * np.array([0.0, 0.0, 1.0]) if eff.gravity else np.zeros(3)
-        gravity.append(g)
+        gravity.append(scene.gravity())
         mass_damp.append(prm.mass_damping_per_s if eff.sheet_damping else 0.0)
         half_t.append(mesh.thickness / 2)
         Rs.append(R)

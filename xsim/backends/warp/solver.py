@@ -232,7 +232,6 @@ class Engine:
         wp.copy(self.target_prev, self.target)
 
     def _rebuild_grid(self) -> None:
-        m = self.model
         wp.launch(K.ball_grid_points, self.n_balls,
                   [self.x, self.ball_particle, self.ball_world, self.world_offset, self.grid_points],
                   device=self.device)
@@ -349,7 +348,6 @@ class Engine:
         """(B,) deepest ball-sheet overlap per ball, m."""
         if not self.use_ball_sheet:
             return np.zeros(self.n_balls)
-        m = self.model
         wp.launch(K.ball_penetration, self.n_balls,
                   [self.x, self.ball_particle, self.ball_radius, self.ball_world, self.faces, self.face_start,
                    self.face_count, self.half_thickness, self.penetration], device=self.device)

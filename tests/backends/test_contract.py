@@ -1,0 +1,258 @@
+"""The backend contract: every claim here runs on every registered backend from one body.
+
+Adding a backend to ``xsim.backends.base.REGISTRY`` adds its rows to this file's report; a
+backend that is not installed here is skipped row by row. What a backend cannot do is data it
+declares: a missing effect or feature (``CAPABILITIES``) skips the claims that need it, a measured
+limit (``KNOWN_LIMITS``: claim -> why, with its number) turns a failed claim into an xfail that
+prints the measured value, and ``SLOW_CLAIMS`` moves a claim that is too slow on two CPU cores to
+``-m slow``. ``python -m pytest tests/backends --collect-only -q`` lists the rows per backend.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from xsim.backends.base import Batch, BackendUnavailable, get_backend, registered_backends
+from xsim.hand_models import BUCKETS_DEG
+from xsim.rollout import roll_to_rest, run_cup
+from xsim.scene import EFFECTS, SceneError, cup_scene, roll_scene
+from xsim.studies.stability import CASES, QUICK_CASES, cell_text, run_case
+
+BACKENDS = registered_backends()
+HALF_ANGLE_TOL_DEG = 1.0  # against the developable cone
+RIM_TOL_MM = 2.0
+LINK_GAP_TOL_MM = 1.0
+PENETRATION_TOL_MM = 2.0
+BATCH_TOL_M = 1e-6  # worlds in a batch against separate runs: floating-point order only
+
+
+def engine(name: str):
+    try:
+        return get_backend(name)
+    except BackendUnavailable as err:
+        pytest.skip(str(err))
+
+
+def rows(claim: str, params=(None,)):
+    """One row per (backend, param); ``-m slow`` where the backend lists the claim as slow."""
+    out = []
+    for name in BACKENDS:
+        try:
+            slow = claim in get_backend(name).SLOW_CLAIMS
+        except BackendUnavailable:
+            slow = False
+        for p in params:
+            values = (name,) if p is None else (name, p)
+            out.append(pytest.param(*values, marks=[pytest.mark.slow] if slow else [],
+                                    id="-".join(map(str, values))))
+    return out
+
+
+def needs(b, *capabilities: str) -> None:
+    missing = [c for c in capabilities if not b.can(c)]
+    if missing:
+        pytest.skip(f"{b.name} lacks {', '.join(missing)} (CAPABILITIES)")
+
+
+def claim(b, name: str, ok: bool, measured: str, key: str | None = None) -> None:
+    """Assert ``ok``; a failure that the backend declares in KNOWN_LIMITS is an xfail."""
+    if ok:
+        return
+    for k in (key, name):
+        if k and k in b.KNOWN_LIMITS:
+            pytest.xfail(f"{b.name} {k}: {measured} (known limit: {b.KNOWN_LIMITS[k]})")
+    pytest.fail(f"{b.name} {name}: {measured}")
+
+
+# ---- the roll ---------------------------------------------------------------------------------
+@pytest.mark.parametrize("backend, roll", rows("roll_bucket", BUCKETS_DEG))
+def test_the_roll_reaches_the_developable_cone_at_every_bucket(backend, roll):
+    b = engine(backend)
+    sim = b.build(roll_scene(roll))
+    r = roll_to_rest(sim)
+    ideal = sim.hand.cone.summary()
+    assert r.stable, r.failure
+    claim(b, "roll_bucket", r.settled, f"not settled, drift {r.half_angle_drift_deg_per_s:.2f} deg/s at roll {roll:g}",
+          f"roll_bucket[{roll:g}]")
+    claim(b, "roll_bucket", abs(r.half_angle_deg - ideal["half_angle_deg"]) <= HALF_ANGLE_TOL_DEG
+          and abs(r.rim_diameter_mm - ideal["rim_diameter_mm"]) <= RIM_TOL_MM,
+          f"half-angle {r.half_angle_deg:.2f} deg (ideal {ideal['half_angle_deg']:.2f}), rim {r.rim_diameter_mm:.2f} mm "
+          f"(ideal {ideal['rim_diameter_mm']:.2f}) at roll {roll:g}", f"roll_bucket[{roll:g}]")
+    claim(b, "roll_bucket", r.max_link_gap_mm < LINK_GAP_TOL_MM, f"link gap {r.max_link_gap_mm:.2f} mm",
+          f"roll_bucket[{roll:g}]")
+
+
+# ---- hard cases (the cases of xsim.studies.stability: one list) --------------------------------
+def _case_rows():
+    quick = [(c, True) for c in QUICK_CASES]
+    rest = [(c, False) for c in CASES if c not in QUICK_CASES]
+    out = []
+    for name in BACKENDS:
+        for case, is_quick in quick + rest:
+            out.append(pytest.param(name, case, marks=[] if is_quick else [pytest.mark.slow], id=f"{name}-{case}"))
+    return out
+
+
+@pytest.mark.parametrize("backend, case", _case_rows())
+def test_hard_cases_stay_stable_or_are_refused_by_name(backend, case):
+    """Quick cases at roll 20 on a 2-ring sheet (default run); the rest at roll 60, coarse (slow)."""
+    b = engine(backend)
+    quick = case in QUICK_CASES
+    cell = run_case(CASES[case], backend, roll_deg=20.0 if quick else 60.0, rings=2 if quick else "coarse")
+    lacking = [e for e in CASES[case].build(60.0, 2, backend).effects.enabled() if not b.can(e)]
+    if lacking:
+        assert cell["status"] == "refused" and lacking[0] in cell["reason"], cell
+        return
+    claim(b, "hard_case", cell["status"] == "ok", f"{case}: {cell['status']}: {cell.get('reason')} ({cell_text(cell)})",
+          f"hard_case[{case}]")
+
+
+# ---- the cup test -----------------------------------------------------------------------------
+@pytest.mark.parametrize("backend", rows("cup"))
+def test_the_cup_holds_ten_balls_without_one_passing_through(backend):
+    b = engine(backend)
+    needs(b, *cup_scene().effects.enabled())
+    r = run_cup(b.build(cup_scene()))
+    assert r.stable
+    assert r.kept + r.passed_through + r.spilled == r.n_balls == 10
+    claim(b, "cup", r.kept == 10 and r.passed_through == 0 and r.max_penetration_mm <= PENETRATION_TOL_MM,
+          f"kept {r.kept}, through {r.passed_through}, spilled {r.spilled}, penetration {r.max_penetration_mm:.2f} mm")
+
+
+# ---- only the effects a scene names ------------------------------------------------------------
+@pytest.mark.parametrize("backend", rows("built_objects"))
+def test_a_scene_gets_only_the_contact_objects_its_effects_name(backend):
+    b = engine(backend)
+    none = {"balls": 0, "table": 0, "container": 0, "self_collision": 0}
+    assert b.build(roll_scene(60)).contact_objects() == none
+    if b.can("container_contact"):
+        boxed = roll_scene(60).with_updates(**{"container": "bowl-medium", "effects.container_contact": True})
+        built = b.build(boxed).contact_objects()
+        assert built["container"] >= 1 and built["balls"] == 0 and built["table"] == 0
+    if all(b.can(e) for e in cup_scene().effects.enabled()):
+        cup = cup_scene()
+        assert b.build(cup).contact_objects() == {**none, "balls": cup.balls.count}
+        if b.can("table"):
+            table = b.build(cup.with_updates(**{"effects.table": True})).contact_objects()
+            assert table == {**none, "balls": cup.balls.count, "table": 1}
+
+
+@pytest.mark.parametrize("backend", rows("balls_wait"))
+def test_balls_stay_at_their_shared_start_until_released(backend):
+    b = engine(backend)
+    needs(b, *cup_scene().effects.enabled())
+    from xsim.placement import ball_starts
+
+    sim = b.build(cup_scene())
+    start = ball_starts(sim.scene, sim.hand)
+    assert np.allclose(sim.particles(), start, atol=1e-9)
+    sim.step(50)
+    assert np.allclose(sim.particles(), start, atol=1e-6), "balls moved before release_particles"
+    sim.release_particles()
+    sim.step(50)
+    assert np.abs(sim.particles() - start).max() > 1e-4, "released balls did not fall"
+
+
+@pytest.mark.parametrize("backend", rows("refuses_effects"))
+def test_an_effect_the_backend_cannot_do_is_refused_by_name(backend):
+    b = engine(backend)
+    lacking = [e for e in EFFECTS if not b.can(e)]
+    if not lacking:
+        pytest.skip(f"{backend} can do every effect")
+    with pytest.raises(SceneError, match=lacking[0]):
+        b.build(roll_scene(60).with_updates(**{f"effects.{lacking[0]}": True}))
+
+
+# ---- settings ---------------------------------------------------------------------------------
+@pytest.mark.parametrize("backend", rows("bad_settings"))
+def test_a_bad_setting_is_a_one_line_error_naming_it(backend):
+    b = engine(backend)
+    with pytest.raises(SceneError, match=f"unknown {backend} setting 'nosuch'; allowed: .*dt") as err:
+        b.build(roll_scene(60).with_updates(settings={backend: {"nosuch": 1}}))
+    assert "\n" not in str(err.value)
+    with pytest.raises(SceneError, match="'dt'") as err:
+        b.build(roll_scene(60).with_updates(settings={backend: {"dt": "fast"}}))
+    assert "\n" not in str(err.value)
+
+
+# ---- determinism, snapshots, batches ----------------------------------------------------------
+def _short_scene(b):
+    """The cup scene where the backend can do it (balls, sheet and contacts), else the roll."""
+    scene = cup_scene() if all(b.can(e) for e in cup_scene().effects.enabled()) else roll_scene(60)
+    return scene.with_updates(stage_s=0.02)
+
+
+def _advance(sim, steps: int) -> None:
+    sim.set_roll_stage(1)
+    sim.step(steps)
+    if sim.scene.effects.particles:
+        sim.release_particles()
+    sim.step(steps)
+
+
+def _state(sim) -> np.ndarray:
+    return np.concatenate([sim.sheet_vertices(), sim.particles()])
+
+
+@pytest.mark.parametrize("backend", rows("same_seed"))
+def test_the_same_scene_gives_the_same_positions_twice(backend):
+    b = engine(backend)
+    scene = _short_scene(b)
+    runs = []
+    for _ in range(2):
+        sim = b.build(scene)
+        _advance(sim, 40)
+        runs.append(_state(sim))
+    assert np.isfinite(runs[0]).all()
+    assert np.array_equal(runs[0], runs[1]), float(np.abs(runs[0] - runs[1]).max())
+
+
+@pytest.mark.parametrize("backend", rows("snapshot"))
+def test_a_snapshot_resumes_exactly_or_is_refused_by_name(backend):
+    b = engine(backend)
+    sim = b.build(_short_scene(b))
+    if not b.can("snapshot"):
+        with pytest.raises((NotImplementedError, SceneError), match=backend):
+            sim.get_state()
+        return
+    sim.set_roll_stage(1)
+    sim.step(20)
+    state = sim.get_state()
+    _advance(sim, 20)
+    first = _state(sim)
+    sim.set_state(state)
+    _advance(sim, 20)
+    assert np.array_equal(first, _state(sim))
+    fresh = b.build(sim.scene)  # a new simulation of the same scene takes the snapshot too
+    fresh.set_state(state)
+    _advance(fresh, 20)
+    assert np.array_equal(first, _state(fresh))
+
+
+@pytest.mark.parametrize("backend", rows("batch"))
+def test_a_batch_of_worlds_matches_separate_runs(backend):
+    b = engine(backend)
+    scenes = [roll_scene(60).with_updates(stage_s=0.02), roll_scene(80).with_updates(stage_s=0.02)]
+    batch = b.build(scenes)
+    assert isinstance(batch, Batch) and batch.n_worlds == 2
+    batch.set_roll_stage([1, 2])
+    batch.step(30)
+    for w, (scene, stage) in enumerate(zip(scenes, (1, 2))):
+        alone = b.build(scene)
+        alone.set_roll_stage(stage)
+        alone.step(30)
+        gap = np.abs(batch.world(w).sheet_vertices() - alone.sheet_vertices()).max()
+        assert gap <= BATCH_TOL_M, f"world {w}: {gap:.3g} m from its separate run"
+
+
+@pytest.mark.parametrize("backend", rows("export"))
+def test_export_writes_the_engine_model_or_is_refused_by_name(backend):
+    b = engine(backend)
+    sim = b.build(roll_scene(60))
+    if not b.can("export"):
+        with pytest.raises(SceneError, match=backend):
+            sim.export_model()
+        return
+    text, suffix = sim.export_model()
+    assert suffix.startswith(".") and len(text) > 1000

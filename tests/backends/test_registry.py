@@ -1,0 +1,71 @@
+"""The registry and the house rules around it: engines load only when asked, and nothing outside
+``xsim/backends`` decides by a backend's name."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from xsim.backends.base import FEATURES, REGISTRY, BackendUnavailable, get_backend
+from xsim.scene import EFFECTS
+
+PACKAGE = Path(__file__).resolve().parents[2] / "xsim"
+ENGINES = ("mujoco", "pybullet", "warp")
+# The claims of tests/backends/test_contract.py that a backend may name in KNOWN_LIMITS or
+# SLOW_CLAIMS (a limit may name one parameter: "roll_bucket[120]").
+CLAIMS = {"roll_bucket", "model_gap", "hard_case", "cup", "built_objects", "balls_wait", "refuses_effects",
+          "bad_settings", "same_seed", "snapshot", "batch", "export"}
+
+
+def test_importing_the_package_and_its_cli_loads_no_engine():
+    code = ("import sys, xsim.cli, xsim.backends.base, xsim.rollout, xsim.scene; "
+            f"print([m for m in {ENGINES!r} if m in sys.modules])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]", out.stdout
+
+
+@pytest.mark.parametrize("name", list(REGISTRY))
+def test_asking_for_one_backend_loads_no_other_engine(name):
+    others = [m for m in ("mujoco", "pybullet", "warp") if m != name]
+    code = (f"import sys; from xsim.backends.base import get_backend\n"
+            f"try:\n    get_backend({name!r})\nexcept Exception as e:\n    print('unavailable', e); raise SystemExit\n"
+            f"print([m for m in {others!r} if m in sys.modules])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    if out.stdout.startswith("unavailable"):
+        pytest.skip(out.stdout.strip())
+    assert out.stdout.strip().splitlines()[-1] == "[]", out.stdout
+
+
+@pytest.mark.parametrize("name", list(REGISTRY))
+def test_capabilities_and_limits_are_data_the_contract_knows(name):
+    try:
+        b = get_backend(name)
+    except BackendUnavailable as err:
+        pytest.skip(str(err))
+    assert b.CAPABILITIES <= set(EFFECTS) | set(FEATURES)
+    for key, why in b.KNOWN_LIMITS.items():
+        assert key.split("[")[0] in CLAIMS, key
+        assert re.search(r"\d", why), f"{key}: a known limit states its measured number"
+    assert b.SLOW_CLAIMS <= CLAIMS
+
+
+# A backend's name compared, or a backend's method looked for, outside xsim/backends: the
+# dispatch the capabilities replace.
+DISPATCH = re.compile(r"""backend\s*[!=]=\s*["']|hasattr\(\s*(sim|backend|engine|b)\b|["'](mujoco|warp|pybullet|static)["']\s*(==|!=|in)\s*backend""")
+
+
+def test_no_code_outside_the_backends_dispatches_on_a_backend_name():
+    hits = []
+    for path in PACKAGE.rglob("*.py"):
+        if PACKAGE / "backends" in path.parents:
+            continue
+        for k, line in enumerate(path.read_text().splitlines(), 1):
+            if DISPATCH.search(line):
+                hits.append(f"{path.relative_to(PACKAGE.parent)}:{k}: {line.strip()}")
+    assert not hits, "\n".join(hits)
