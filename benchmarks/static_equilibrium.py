@@ -22,13 +22,15 @@ What is minimised (hand frame, SI units):
 * Gravity: scene.effects.gravity, ``xsim.hand_models.GRAVITY`` (9.81 m/s^2) along
   world -z; R, p from ``scene.hand_rotation()`` and ``scene.hand.position`` (the roll scene
   hangs the hand apex up, cone axis pointing down).
-* Minimiser: scipy L-BFGS-B (jac=True, ftol 0, gtol 1e-10 x the largest force component on the
-  ideal cone, the same tolerance for every start), then scipy trust-exact and Newton steps with
-  an energy line search, both with a finite-difference Hessian of the analytic gradient
-  (central differences, compressed by a distance-2 colouring), on the slice transverse to the
-  rigid rotations about the held apex (all three without gravity, the spin about the vertical
-  with it: null modes of E). The smallest eigenvalue of that Hessian at the end tells whether
-  the point is a strict local minimum.
+* Minimiser: Newton's method with the exact sparse Hessian of E (``reference_hessian``; springs
+  and hinges, the hinges' second derivative of the dihedral angle included), a sparse LDL^T
+  (SuperLU, diagonal pivots; shifted where the Hessian is indefinite) and a non-monotone energy
+  line search, to gtol 1e-10 x the largest force component on the ideal cone (the same tolerance
+  for every start), on a slice transverse to the rigid rotations about the held apex (all
+  three without gravity, the spin about the vertical with it: null modes of E); ``--maxiter N``
+  runs N scipy L-BFGS-B iterations first (default none). The smallest eigenvalue of the
+  Hessian on the complement of those rotations at the end (sparse shift-invert ARPACK) tells
+  whether the point is a strict local minimum.
 
 Starts: (a) the ideal developable cone ``hand.cone.positions(mesh)`` (already in the hand frame:
 apex at the origin, axis +z); (b) with ``--from-warp``, the Warp backend's own rolled rest shape
@@ -91,7 +93,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--rings", default=None, help="sheet rings: an integer, coarse, default or fine")
     ap.add_argument("--rim-steps", type=int, default=None, help="vertices around the rim (default 72)")
-    ap.add_argument("--maxiter", type=int, default=5000, help="L-BFGS-B iterations before the Newton polish")
+    ap.add_argument("--maxiter", type=int, default=0, help="L-BFGS-B iterations before Newton (default none)")
     args = ap.parse_args()
     gravity = not args.no_gravity
 
@@ -139,8 +141,9 @@ def main() -> None:
             gap = np.linalg.norm(out.x[pairs[:, 0]] - out.x[pairs[:, 1]], axis=1).max()
             print(row(label, shape_metrics(hand, out.x), out.gmax, out.energy, out.lam_min, out.n_null,
                       extra=f"({split(hand, out.x)}; L-BFGS {out.lbfgs_nit} it, max|F| {out.lbfgs_gmax:.1e} N; gtol "
-                            f"{out.gtol:.1e} N; trust-exact {out.trust_nit} + Newton {out.newton} it; eig max {out.lam_max:.1e}; "
-                            f"link gap {1e3 * gap:.0e} mm; {out.wall_s:.0f} s)"))
+                            f"{out.gtol:.1e} N; Newton {out.newton} it ({out.newton_shifted} shifted, "
+                            f"{out.newton_message}); eig max {out.lam_max:.1e}; "
+                            f"link gap {1e3 * gap:.0e} mm; {out.wall_s:.1f} s)"))
 
 
 if __name__ == "__main__":

@@ -160,3 +160,77 @@ def test_roll_outside_the_hands_range_is_refused(roll, mesh):
 )
 def test_bucket_mapping_clamps_then_takes_the_nearest(initial, delta, bucket):
     assert roll_bucket(initial, delta) == bucket
+
+
+def test_dihedral_hessian_of_one_hinge_matches_finite_differences():
+    """d^2 theta / dx^2 (the closed form's Jacobian) against central differences of the analytic
+    d theta / dx, on a hinge in general position (folded ~100 degrees)."""
+    from xsim.hand_models.energy import (
+        _dihedral_gradient,
+        _dihedral_hessian,
+        _frames,
+        _gradient_parts,
+    )
+
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(4, 3))
+    hinge = np.array([[0, 1, 2, 3]])
+    frames = _frames(x, hinge)
+    exact = _dihedral_hessian(*frames, _gradient_parts(*frames)[1])[0]
+    h = 1e-6
+    fd = np.empty((12, 12))
+    for k in range(12):
+        d = np.zeros(12)
+        d[k] = h
+        fd[:, k] = (_dihedral_gradient((x.ravel() + d).reshape(4, 3), hinge)
+                    - _dihedral_gradient((x.ravel() - d).reshape(4, 3), hinge)).ravel() / (2 * h)
+    np.testing.assert_allclose(exact, fd, rtol=0, atol=1e-6 * np.abs(fd).max())
+    np.testing.assert_allclose(exact, exact.T, atol=1e-12)
+
+
+@pytest.mark.parametrize("term", ["stretch and bending", "bending alone"])
+def test_reference_hessian_matches_finite_differences_of_the_gradient(term, mesh, params):
+    """The sparse analytic Hessian equals central differences of the analytic gradient to 1e-6
+    relative, on a loaded state (the roll-80 cone, 2 % stretched, 0.1 mm noise). Bending alone
+    too: its entries are ~1e-7 of the springs' and would hide in the full matrix."""
+    from xsim.hand_models.energy import reference_hessian
+
+    p = params if term == "stretch and bending" else dataclasses.replace(params, k_stretch=0 * params.k_stretch)
+    rng = np.random.default_rng(1)
+    x = 1.02 * Hand(mesh, Material(), np.deg2rad(80)).cone.positions(mesh)
+    x += rng.normal(scale=1e-4, size=x.shape)
+    H = reference_hessian(x, p)
+    n = 3 * mesh.n_vertices
+    assert H.shape == (n, n) and H.nnz < 0.05 * n * n
+    Hd = H.toarray()
+    np.testing.assert_allclose(Hd, Hd.T, rtol=0, atol=1e-12 * np.abs(Hd).max())
+    h = 1e-7
+    for k in rng.choice(n, 40, replace=False):
+        xp, xm = x.copy().ravel(), x.copy().ravel()
+        xp[k] += h
+        xm[k] -= h
+        fd = (reference_energy_and_gradient(xp.reshape(-1, 3), p)[1]
+              - reference_energy_and_gradient(xm.reshape(-1, 3), p)[1]).ravel() / (2 * h)
+        np.testing.assert_allclose(Hd[:, k], fd, rtol=0, atol=1e-6 * np.abs(Hd).max())
+
+
+def test_gradient_is_unchanged_by_the_vectorised_scatter(mesh, params):
+    """The bincount scatter gives the same gradient as the per-element sum it replaced."""
+    from xsim.hand_models.energy import _dihedral_gradient
+
+    rng = np.random.default_rng(2)
+    x = Hand(mesh, Material(), np.deg2rad(60)).cone.positions(mesh) + rng.normal(scale=1e-4, size=mesh.vertices.shape)
+    _, grad = reference_energy_and_gradient(x, params)
+    i, j = params.edges.T
+    d = x[j] - x[i]
+    length = np.linalg.norm(d, axis=1)
+    f = (params.k_stretch * (length - params.rest_length) / length)[:, None] * d
+    theta = dihedral_angles(x, params.hinges)
+    bend = (theta - params.rest_angle + np.pi) % (2 * np.pi) - np.pi
+    g = _dihedral_gradient(x, params.hinges) * (params.k_bend * bend)[:, None, None]
+    ref = np.zeros_like(x)
+    np.add.at(ref, j, f)
+    np.add.at(ref, i, -f)
+    for k in range(4):
+        np.add.at(ref, params.hinges[:, k], g[:, k])
+    np.testing.assert_allclose(grad, ref, rtol=0, atol=1e-12 * np.abs(ref).max())

@@ -9,18 +9,18 @@ collapsing must not pass as a result.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 
 from .backends.base import Batch, SerialBatch, Simulation
-from .metrics import fit_sheet_cone, shape_metrics
+from .metrics import ShapeMetrics, fit_sheet_cone, shape_metrics
 
 __all__ = ["RollResult", "roll_to_rest", "CupResult", "run_cup", "DRIFT_WINDOW_S", "SETTLED_DEG_PER_S",
            "BLOWUP_M"]
 
 DRIFT_WINDOW_S = 0.2
-SETTLED_DEG_PER_S = 1.0  # |d half-angle / dt| below this over the drift window: settled
+SETTLED_DEG_PER_S = 1.0  # |d half-angle / dt| and the axis' turn rate below this over the drift window: settled
 BLOWUP_M = 0.2  # a vertex farther than this from its start: blown up
 SAMPLES_IN_WINDOW = 5
 
@@ -40,6 +40,8 @@ class RollResult:
     stable: bool
     settled: bool
     half_angle_drift_deg_per_s: float
+    axis_tilt_deg: float  # fitted cone axis against the hand axis (the sheet hangs from its apex)
+    axis_turn_deg_per_s: float  # how fast the fitted axis still turns over the drift window
     max_link_gap_mm: float
     diagnostics: dict
     settings: dict
@@ -66,16 +68,25 @@ def _is_stable(diag) -> tuple[bool, str | None]:
     return True, None
 
 
-def _half_angle_deg(sim: Simulation) -> float:
-    x = sim.sheet_vertices()
+def _half_angle_and_axis(sim: Simulation) -> tuple[float, np.ndarray]:
+    """Fitted half-angle (deg) and cone axis (hand frame) of the current sheet."""
+    x = sim.sheet_in_hand_frame()
     if not np.isfinite(x).all():
+        return float("nan"), np.full(3, np.nan)
+    fit = fit_sheet_cone(sim.hand, x)
+    return float(np.rad2deg(fit.half_angle)), fit.axis
+
+
+def _turn_rate_deg_per_s(times: list[float], axes: np.ndarray) -> float:
+    """Largest angle the axis has turned from its first sample, per second since then."""
+    if not np.isfinite(axes).all():
         return float("nan")
-    return float(np.rad2deg(fit_sheet_cone(sim.hand, x).half_angle))
+    cos = np.clip(axes[1:] @ axes[0], -1.0, 1.0)
+    return float(np.max(np.rad2deg(np.arccos(cos)) / (np.asarray(times[1:]) - times[0])))
 
 
 def _nan_metrics() -> dict:
-    return {k: float("nan") for k in
-            ("half_angle_deg", "rim_diameter_mm", "depth_mm", "out_of_round_mm", "apex_offset_mm", "cone_rms_mm")}
+    return {f.name: float("nan") for f in fields(ShapeMetrics)}
 
 
 def roll_to_rest(sim: Simulation | Batch) -> RollResult | list[RollResult]:
@@ -103,7 +114,8 @@ def roll_to_rest(sim: Simulation | Batch) -> RollResult | list[RollResult]:
     settle = max(1, int(round(scene.settle_s / batch.dt)))
     window = max(1, int(round(DRIFT_WINDOW_S / batch.dt)))
     batch.step(settle - window)
-    times, angles = [batch.time], [[_half_angle_deg(v) for v in views]]
+    samples = [[_half_angle_and_axis(v) for v in views]]
+    times = [batch.time]
     chunk = max(1, window // (SAMPLES_IN_WINDOW - 1))
     done = 0
     while done < window:
@@ -111,13 +123,17 @@ def roll_to_rest(sim: Simulation | Batch) -> RollResult | list[RollResult]:
         batch.step(n)
         done += n
         times.append(batch.time)
-        angles.append([_half_angle_deg(v) for v in views])
+        samples.append([_half_angle_and_axis(v) for v in views])
     wall = time.perf_counter() - start
-    angles = np.asarray(angles)
+    angles = np.array([[a for a, _ in row] for row in samples])  # (samples, W)
+    axes = np.array([[ax for _, ax in row] for row in samples])  # (samples, W, 3)
     out = []
     for w, v in enumerate(views):
         drift = float(np.polyfit(times, angles[:, w], 1)[0]) if np.isfinite(angles[:, w]).all() else float("nan")
+        turn = _turn_rate_deg_per_s(times, axes[:, w])
+        tilt = float(np.rad2deg(np.arccos(np.clip(axes[-1, w, 2], -1.0, 1.0)))) if np.isfinite(turn) else float("nan")
         diag = v.diagnostics()
+        converged = not [m for m in diag.warnings if m.startswith("not converged")]
         stable, why = _is_stable(diag)
         fail = failure[w] or why
         x_hand = v.sheet_in_hand_frame()
@@ -125,8 +141,10 @@ def roll_to_rest(sim: Simulation | Batch) -> RollResult | list[RollResult]:
         out.append(RollResult(
             backend=v.backend, **m, wall_s=wall, sim_s=v.time, steps=v.steps_taken,
             stable=bool(stable and fail is None),
-            settled=bool(stable and np.isfinite(drift) and abs(drift) < SETTLED_DEG_PER_S),
-            half_angle_drift_deg_per_s=drift, max_link_gap_mm=1e3 * diag.max_link_gap,
+            settled=bool(stable and converged and np.isfinite(drift) and abs(drift) < SETTLED_DEG_PER_S
+                         and np.isfinite(turn) and turn < SETTLED_DEG_PER_S),
+            half_angle_drift_deg_per_s=drift, axis_tilt_deg=tilt, axis_turn_deg_per_s=turn,
+            max_link_gap_mm=1e3 * diag.max_link_gap,
             diagnostics=diag.as_dict(), settings=dict(v.settings), deviations=[asdict(d) for d in v.deviations],
             sheet={"vertices": x_hand.tolist(), "faces": v.hand.mesh.faces.tolist(), "frame": "hand", "units": "m"},
             failure=fail,

@@ -199,6 +199,13 @@ class Scene(_Spec):
         material = Material(m.youngs_modulus, m.poisson, m.density, m.damping_s, m.mass_damping_per_s)
         return Hand(mesh, material, float(np.deg2rad(self.hand.roll_deg)))
 
+    def friction_coefficient(self) -> float:
+        """Coulomb coefficient of the scene's contacts: the balls' where there are balls, else the
+        balls' default (the sheet against table or container); 0 without the ``friction`` effect."""
+        if not self.effects.friction:
+            return 0.0
+        return (self.balls or BallsSpec()).friction
+
     def gravity(self) -> np.ndarray:
         """World gravity acceleration (m/s^2): ``GRAVITY`` along -z, or zero without the effect."""
         return np.array([0.0, 0.0, -GRAVITY if self.effects.gravity else 0.0])

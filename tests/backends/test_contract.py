@@ -10,6 +10,8 @@ prints the measured value, and ``SLOW_CLAIMS`` moves a claim that is too slow on
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import pytest
 
@@ -66,21 +68,65 @@ def claim(b, name: str, ok: bool, measured: str, key: str | None = None) -> None
 
 
 # ---- the roll ---------------------------------------------------------------------------------
+@functools.cache
+def rolled(backend: str, roll: float):
+    """(result, ideal cone) of the roll scene at ``roll``: rolled once per test session."""
+    sim = get_backend(backend).build(roll_scene(roll))
+    return roll_to_rest(sim), sim.hand.cone.summary()
+
+
+@functools.cache
+def model(roll: float):
+    """The shared model's own answer at ``roll`` (the backend with the ``exact`` capability)."""
+    for name in BACKENDS:
+        try:
+            if get_backend(name).can("exact"):
+                return rolled(name, roll)[0]
+        except BackendUnavailable:
+            continue
+    pytest.skip("no backend with the exact capability is installed")
+
+
 @pytest.mark.parametrize("backend, roll", rows("roll_bucket", BUCKETS_DEG))
 def test_the_roll_reaches_the_developable_cone_at_every_bucket(backend, roll):
     b = engine(backend)
-    sim = b.build(roll_scene(roll))
-    r = roll_to_rest(sim)
-    ideal = sim.hand.cone.summary()
+    r, ideal = rolled(backend, roll)
     assert r.stable, r.failure
-    claim(b, "roll_bucket", r.settled, f"not settled, drift {r.half_angle_drift_deg_per_s:.2f} deg/s at roll {roll:g}",
-          f"roll_bucket[{roll:g}]")
+    claim(b, "roll_bucket", r.settled, f"not settled at roll {roll:g}: half-angle drift "
+          f"{r.half_angle_drift_deg_per_s:+.2f} deg/s, axis turning {r.axis_turn_deg_per_s:.2f} deg/s "
+          f"(tilt {r.axis_tilt_deg:.1f} deg)", f"roll_bucket[{roll:g}]")
     claim(b, "roll_bucket", abs(r.half_angle_deg - ideal["half_angle_deg"]) <= HALF_ANGLE_TOL_DEG
           and abs(r.rim_diameter_mm - ideal["rim_diameter_mm"]) <= RIM_TOL_MM,
           f"half-angle {r.half_angle_deg:.2f} deg (ideal {ideal['half_angle_deg']:.2f}), rim {r.rim_diameter_mm:.2f} mm "
           f"(ideal {ideal['rim_diameter_mm']:.2f}) at roll {roll:g}", f"roll_bucket[{roll:g}]")
     claim(b, "roll_bucket", r.max_link_gap_mm < LINK_GAP_TOL_MM, f"link gap {r.max_link_gap_mm:.2f} mm",
           f"roll_bucket[{roll:g}]")
+
+
+# The shared model's static minimum: what every backend claims to simulate. Per backend, the
+# gaps allowed on half-angle (deg), rim (mm), out-of-round (mm) and tilt (deg).
+MODEL_TOL = {"warp": (0.3, 0.3, 0.3, 2.0)}
+MODEL_TOL_DEFAULT = (0.5, 0.5, 0.5, 2.0)
+
+
+@pytest.mark.parametrize("backend, roll", rows("model_gap", BUCKETS_DEG))
+def test_the_roll_matches_the_models_static_minimum(backend, roll):
+    b = engine(backend)
+    if b.can("exact"):
+        pytest.skip(f"{backend} is the model")
+    m = model(roll)
+    r, _ = rolled(backend, roll)
+    assert r.stable, r.failure
+    d_angle, d_rim, d_round, d_tilt = MODEL_TOL.get(backend, MODEL_TOL_DEFAULT)
+    gaps = (r.half_angle_deg - m.half_angle_deg, r.rim_diameter_mm - m.rim_diameter_mm,
+            r.out_of_round_mm - m.out_of_round_mm, r.axis_tilt_deg - m.axis_tilt_deg)
+    text = (f"roll {roll:g}: half-angle {gaps[0]:+.2f} deg, rim {gaps[1]:+.2f} mm, out-of-round {gaps[2]:+.2f} mm, "
+            f"tilt {gaps[3]:+.1f} deg from the model ({m.half_angle_deg:.2f} deg, {m.rim_diameter_mm:.2f} mm, "
+            f"{m.out_of_round_mm:.2f} mm, tilt {m.axis_tilt_deg:.1f} deg)")
+    claim(b, "model_gap", abs(gaps[0]) <= d_angle and abs(gaps[1]) <= d_rim and abs(gaps[2]) <= d_round,
+          text, f"model_gap[{roll:g}]")
+    # a cone that hangs at another tilt than the model's must not call itself settled
+    assert abs(gaps[3]) <= d_tilt or not r.settled, text
 
 
 # ---- hard cases (the cases of xsim.studies.stability: one list) --------------------------------

@@ -16,6 +16,8 @@ never for a backend's name:
 * ``snapshot``: ``get_state`` / ``set_state`` resume a simulation exactly (the rolled-hand cache).
 * ``export``: ``export_model()`` returns the engine's own model file (MuJoCo: MJCF).
 * ``cuda``: the ``device`` setting accepts ``cuda`` / ``cuda:N``.
+* ``exact``: the backend gives the shared model's own answer (its static equilibrium, no
+  dynamics): the yardstick the others are measured against (``error_vs_model`` in validate).
 
 A backend translates the scene into its engine and back. Physics decisions shared by all
 backends (the stage schedule, the metrics, what "stable" means) live outside the backends
@@ -55,7 +57,7 @@ __all__ = [
 ]
 
 
-FEATURES = ("batch", "snapshot", "export", "cuda")
+FEATURES = ("batch", "snapshot", "export", "cuda", "exact")
 
 
 class BackendUnavailable(RuntimeError):
@@ -104,7 +106,22 @@ def merge_settings(defaults: dict, scene: Scene, backend: str) -> dict:
     return merged
 
 
-class Simulation(ABC):
+class _Clock:
+    """Simulated time from the steps taken at ``settings["dt"]``."""
+
+    settings: dict
+    steps_taken: int
+
+    @property
+    def dt(self) -> float:
+        return float(self.settings["dt"])
+
+    @property
+    def time(self) -> float:
+        return self.steps_taken * self.dt
+
+
+class Simulation(_Clock, ABC):
     """A built scene in one engine. Positions are world-frame metres."""
 
     backend: str
@@ -185,14 +202,6 @@ class Simulation(ABC):
         return []
 
     # ---- shared ------------------------------------------------------------------------------
-    @property
-    def dt(self) -> float:
-        return float(self.settings["dt"])
-
-    @property
-    def time(self) -> float:
-        return self.steps_taken * self.dt
-
     def step(self, n: int = 1) -> None:
         self._step(int(n))
         self.steps_taken += int(n)
@@ -248,7 +257,7 @@ class Simulation(ABC):
         )
 
 
-class Batch(ABC):
+class Batch(_Clock, ABC):
     """W worlds of one backend behind one interface; world ``k`` is ``world(k)``, a ``Simulation``.
 
     Arrays come per world: ``sheet_vertices()`` is (W, N, 3) (a list if meshes differ). Control
@@ -262,14 +271,6 @@ class Batch(ABC):
     @property
     def n_worlds(self) -> int:
         return len(self.scenes)
-
-    @property
-    def dt(self) -> float:
-        return float(self.settings["dt"])
-
-    @property
-    def time(self) -> float:
-        return self.steps_taken * self.dt
 
     def _worlds(self, worlds) -> np.ndarray:
         return np.arange(self.n_worlds) if worlds is None else np.atleast_1d(np.asarray(worlds, int))

@@ -134,6 +134,8 @@ class MujocoSimulation(Simulation):
             (8 if e.container_contact else 0)
         selfcollide = "auto" if e.sheet_self_collision else "none"
         condim = 3 if e.friction else 1
+        # MuJoCo takes the larger coefficient of a pair: every geom gets the scene's one.
+        friction = [self.scene.friction_coefficient(), 0.005, 0.0001]
         xml = f"""
 <mujoco model="xsim-{self.scene.name}">
   <option timestep="{s['dt']}" integrator="discrete" solver="{s['solver']}"
@@ -145,7 +147,7 @@ class MujocoSimulation(Simulation):
               radius="{s['flex_radius']}" mass="{params.total_mass}">
       <elasticity young="{mat.youngs_modulus}" poisson="{mat.poisson}"
                   thickness="{mesh.thickness}" damping="{damping}" elastic2d="{elastic2d}"/>
-      <contact contype="{sheet_contype}" conaffinity="{sheet_affinity}" condim="{condim}"
+      <contact contype="{sheet_contype}" conaffinity="{sheet_affinity}" condim="{condim}" friction="{_vec(friction)}"
                selfcollide="{selfcollide}" solref="{_vec(s['contact_solref'])}"/>
     </flexcomp>
   </worldbody>
@@ -188,12 +190,12 @@ class MujocoSimulation(Simulation):
             for i in mesh.rim[: mesh.rim_steps]:
                 spec.body(f"sheet_{i}").add_geom(
                     name=f"proxy{i}", type=mj.mjtGeom.mjGEOM_SPHERE, size=[s["proxy_radius"], 0, 0],
-                    contype=16, conaffinity=0, condim=condim, mass=0, density=0,
+                    contype=16, conaffinity=0, condim=condim, mass=0, density=0, friction=friction,
                 )
         static_affinity = 1 | 16 | (2 if e.particles else 0)
         if e.table:
             world.add_geom(name="table", type=mj.mjtGeom.mjGEOM_PLANE, size=[1, 1, 0.01],
-                           contype=4, conaffinity=static_affinity, condim=condim,
+                           contype=4, conaffinity=static_affinity, condim=condim, friction=friction,
                            solref=list(s["contact_solref"]))
         container = self.scene.container_model() if e.container_contact else None
         if container is not None:
@@ -203,7 +205,7 @@ class MujocoSimulation(Simulation):
                 spec.add_mesh(name=f"container{k}", uservert=np.asarray(piece.vertices, float).ravel().tolist(),
                               userface=np.asarray(piece.faces).ravel().tolist())
                 world.add_geom(name=f"container{k}", type=mj.mjtGeom.mjGEOM_MESH, meshname=f"container{k}",
-                               contype=8, conaffinity=static_affinity, condim=condim, group=1,
+                               contype=8, conaffinity=static_affinity, condim=condim, group=1, friction=friction,
                                solref=list(s["contact_solref"]))
         if e.particles:
             b = self.scene.balls
@@ -215,7 +217,7 @@ class MujocoSimulation(Simulation):
                 body.add_geom(
                     name=f"ball{n}", type=mj.mjtGeom.mjGEOM_SPHERE, size=[b.diameter / 2, 0, 0],
                     mass=b.mass, contype=2, conaffinity=affinity, condim=condim,
-                    friction=[b.friction, 0.005, 0.0001], solref=list(s["contact_solref"]),
+                    friction=friction, solref=list(s["contact_solref"]),
                 )
                 body.gravcomp = 1.0  # held still (gravity compensated) until release_particles
         return spec

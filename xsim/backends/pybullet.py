@@ -170,8 +170,9 @@ class PybulletBackend(Backend):
         "roll_bucket": "under gravity the capped sheet collapses (roll 60: 18.3 deg against 56.4, "
                        "rim 30.3 mm against 83.3, measured); without gravity it reaches the cone",
         "cup": "kept 7 of 10 at roll 60 (3 spilled over the rim, measured): the soft sheet sags",
+        "model_gap": "under gravity the capped sheet collapses (roll 60: 18.3 deg against the model's 56.2)",
     }
-    SLOW_CLAIMS = frozenset({"roll_bucket", "cup"})  # 14 s per roll, minutes per cup on 2 cores
+    SLOW_CLAIMS = frozenset({"roll_bucket", "model_gap", "cup"})  # 14 s per roll, minutes per cup on 2 cores
 
     @classmethod
     def version(cls) -> str:
@@ -371,8 +372,7 @@ class PybulletSimulation(Simulation):
         """sqrt(mu) for every body: Bullet multiplies the two coefficients of a contact pair
         (rigid-rigid: btManifoldResult::calculateCombinedFriction; soft-rigid: the soft body's
         kDF times the rigid body's friction), so every pair gets the scene's mu."""
-        e, b = self.scene.effects, self.scene.balls
-        return float(np.sqrt(b.friction)) if (e.friction and b is not None) else 0.0
+        return float(np.sqrt(self.scene.friction_coefficient()))
 
     def _build_container(self) -> list[int]:
         """The scene's container, static, in the world frame on z = 0: one body per convex piece

@@ -8,10 +8,10 @@ hand frame, SI units, minimise
 (``xsim.hand_models.reference_energy_and_gradient``: stretch + bending; the gravity potential
 m g z_world with g = ``xsim.hand_models.GRAVITY`` along world -z, only with effects.gravity; R, p the
 scene's hand pose). The roll stage's links are zero-length hard constraints, eliminated: every
-connected group of linked vertices shares one position. scipy L-BFGS-B, then a trust-exact +
-Newton polish with a finite-difference Hessian; the smallest non-null eigenvalue of the reduced
-Hessian checks for a strict local minimum. ``benchmarks/static_equilibrium.py`` calls the same
-functions.
+connected group of linked vertices shares one position. Newton's method with the exact sparse
+Hessian (modified where indefinite, non-monotone line search), from the start shape; the
+smallest non-null eigenvalue of the reduced Hessian checks for a strict local minimum.
+``benchmarks/static_equilibrium.py`` calls the same functions.
 
 Held: the apex always, at the hand origin; the grip vertices only in scenes with ``hand.grip``,
 at ``Simulation.grip_targets(stage)``. An effect with no bearing on a rest state is accepted as
@@ -33,7 +33,7 @@ Time and stages, shaped so that ``xsim.rollout.roll_to_rest`` runs unchanged:
 * Stage 0 returns the flat pre-cone start; an intermediate stage k returns the ideal developable
   cone of its overlap (k grid steps), which closes its links exactly, but is not minimised:
   roll_to_rest asks for vertices after every stage (a finiteness check) and a minimisation
-  costs tens of seconds per stage, while the final minimum does not depend on them (it starts
+  costs about a second per stage, while the final minimum does not depend on them (it starts
   from the ideal cone, not from the previous stage). ``solve_intermediate = true`` minimises
   every stage from its own ideal cone instead; ``diagnostics().static["kind"]`` says which the
   current stage's shape is ("start", "ideal cone" or "minimum").
@@ -56,10 +56,11 @@ Solver figures (iterations, residual force, gtol, eigenvalues, energy, solve tim
 
 Cost of one roll, cold, default sheet (293 vertices), one core (``OMP_NUM_THREADS=1``) of a
 2-core machine with other work on the other core, ``roll_to_rest(StaticBackend.build(
-roll_scene(R)))``: roll 20: 129 s, 60: 118 s, 80: 94 s, 100: 78 s, 120: 85 s (``xsim validate
---roll 80 --backend static``: 76 s in the row, 79 s for the command); from the cache 0.1-0.2 s.
-About a quarter is L-BFGS-B's 5000 iterations (which never reach gtol alone), the rest the
-trust-exact polish (130-155 iterations at ~0.5 s per finite-difference Hessian).
+roll_scene(R)))``: about 1 s for every roll 20-120 (26-45 Newton iterations at ~15 ms for the
+Hessian and ~7 ms for its factorisation, plus the line search's energies); from the cache
+0.1-0.2 s. The earlier solver (5000 L-BFGS-B iterations + a trust-exact polish with a
+finite-difference Hessian, ``xsim-static-2``) took 80-160 s and found the same minima (to
+~1e-14 m, up to a spin about the vertical: a null mode, fixed differently).
 
 Cache: a final-stage (or any solved) minimum is stored in ``$XDG_CACHE_HOME/xsim/static`` (else
 ``~/.cache/xsim/static``) as JSON (floats written with repr, so the positions load back bit for
@@ -102,9 +103,9 @@ __all__ = [
     "start_positions",
 ]
 
-METHOD_VERSION = "xsim-static-2"  # part of the cache key: change it when the method changes
-_SOLVER_KEYS = ("gtol_rel", "lbfgs_maxiter", "lbfgs_maxcor", "newton_polish", "trust_maxiter",
-                "newton_maxiter", "fd_step")
+METHOD_VERSION = "xsim-static-3"  # part of the cache key: change it when the method changes
+_SOLVER_KEYS = ("gtol_rel", "lbfgs_maxiter", "lbfgs_maxcor", "newton_polish", "newton_maxiter",
+                "newton_memory")
 
 
 def _scipy_version() -> str:
@@ -170,8 +171,7 @@ def force_scale(red: ReducedSheet, x: np.ndarray, targets: np.ndarray | None = N
 # ---- backend --------------------------------------------------------------------------------------
 class StaticBackend(Backend):
     name = "static"
-    CAPABILITIES = frozenset({"gravity", "sheet_stretch", "sheet_bending", "sheet_damping", "roll_links"})
-    SLOW_CLAIMS = frozenset({"roll_bucket"})  # 80-130 s per cold roll of the default sheet on one core
+    CAPABILITIES = frozenset({"gravity", "sheet_stretch", "sheet_bending", "sheet_damping", "roll_links", "exact"})
 
     @classmethod
     def version(cls) -> str:
@@ -182,12 +182,11 @@ class StaticBackend(Backend):
         return {
             "dt": 0.01,  # s, nominal: step() only counts time (the minimum does not move)
             "gtol_rel": 1e-10,  # force tolerance, relative to the largest force on the start cone
-            "lbfgs_maxiter": 5000,
+            "lbfgs_maxiter": 0,  # L-BFGS-B iterations before Newton (0: none, Newton from the start)
             "lbfgs_maxcor": 50,
-            "newton_polish": True,  # trust-exact + Newton after L-BFGS-B
-            "trust_maxiter": 400,
-            "newton_maxiter": 30,
-            "fd_step": 1e-7,  # m, central-difference step of the Hessian
+            "newton_polish": True,  # Newton with the exact sparse Hessian (after L-BFGS-B, if any)
+            "newton_maxiter": 300,
+            "newton_memory": 10,  # iterates the non-monotone line search looks back on (1: monotone)
             "solve_intermediate": False,  # minimise every stage, not only the final one
             "cache": True,
         }
@@ -197,14 +196,15 @@ class StaticBackend(Backend):
         if scene.trajectory is not None:
             raise SceneError("backend 'static' cannot simulate effect hand_motion: the scene has a "
                              "trajectory and a static minimum has no moving hand")
-        for key in ("dt", "gtol_rel", "fd_step"):
+        for key in ("dt", "gtol_rel"):
             if not settings[key] > 0:
                 raise SceneError(f"static setting {key}={settings[key]!r}: must be > 0")
-        for key in ("lbfgs_maxiter", "lbfgs_maxcor", "trust_maxiter"):
+        for key in ("lbfgs_maxcor", "newton_memory"):
             if settings[key] < 1:
                 raise SceneError(f"static setting {key}={settings[key]!r}: must be >= 1")
-        if settings["newton_maxiter"] < 0:
-            raise SceneError(f"static setting newton_maxiter={settings['newton_maxiter']!r}: must be >= 0")
+        for key in ("lbfgs_maxiter", "newton_maxiter"):
+            if settings[key] < 0:
+                raise SceneError(f"static setting {key}={settings[key]!r}: must be >= 0")
         return StaticSimulation(scene, settings)
 
 
@@ -310,8 +310,8 @@ class StaticSimulation(Simulation):
         else:
             res: EquilibriumResult = minimise(
                 red, x0, gtol, lbfgs_maxiter=s["lbfgs_maxiter"], lbfgs_maxcor=s["lbfgs_maxcor"],
-                polish=s["newton_polish"], trust_maxiter=s["trust_maxiter"],
-                newton_maxiter=s["newton_maxiter"], fd_step=s["fd_step"], held_targets=targets)
+                polish=s["newton_polish"], newton_maxiter=s["newton_maxiter"],
+                newton_memory=s["newton_memory"], held_targets=targets)
             x, summary = res.x, res.summary()
             if path is not None:
                 try:
@@ -325,8 +325,8 @@ class StaticSimulation(Simulation):
             report = np.full_like(x, np.nan)
             warnings.insert(0, f"not converged: static minimum of stage {stage}: largest residual force "
                                f"{summary['max_force_N']:.2e} N > gtol {summary['gtol_N']:.2e} N after "
-                               f"{summary['lbfgs_iterations']} L-BFGS-B, {summary['trust_exact_iterations']} "
-                               f"trust-exact and {summary['newton_iterations']} Newton iterations")
+                               f"{summary['lbfgs_iterations']} L-BFGS-B and {summary['newton_iterations']} "
+                               f"Newton iterations (Newton: {summary['newton_message']})")
         elif not summary["strict_minimum"]:
             warnings.insert(0, f"instability: the static equilibrium of stage {stage} is not a strict "
                                f"minimum (smallest non-null Hessian eigenvalue {summary['lam_min_N_per_m']:.3g} N/m)")

@@ -23,6 +23,11 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
                   help="Cross-validate physics engines on the SCU-Hand soft scooping hand.")
 
 
+def _val(v) -> str:
+    """A deviation's value for the terminal: floats to 4 significant digits."""
+    return format(v, ".4g") if isinstance(v, float) else str(v)
+
+
 def _with_device(spec, names: list[str], device: str):
     """``spec`` with ``device`` set for every chosen backend that has a device setting."""
     check_device(device)
@@ -46,8 +51,10 @@ def validate(
     json_path: Annotated[Optional[Path], typer.Option("--json", help="write the full result as JSON")] = None,
     device: Annotated[Optional[str], typer.Option(help="compute device of backends that have one (warp): "
                                                        "cpu, cuda or cuda:N")] = None,
+    wide: Annotated[bool, typer.Option("--wide", help="every column (the default fits 80 columns)")] = False,
 ) -> None:
-    """Roll the hand to rest on each backend and compare with the developable cone."""
+    """Roll the hand to rest on each backend; compare with the model's static minimum, the
+    developable cone, the reference values and each other."""
     from ..io import write_json
     from ..studies.validate import validate as run_validate
 
@@ -65,23 +72,31 @@ def validate(
         doc = run_validate(spec, names, reference, progress=lambda n: status.update(f"rolling on {n}"))
 
     ideal = doc["ideal"]
-    t = Table(title=f"roll {doc['roll_deg']:g} deg   ideal cone: half-angle {ideal['half_angle_deg']:.2f} deg, "
-                    f"rim {ideal['rim_diameter_mm']:.1f} mm, depth {ideal['depth_mm']:.1f} mm")
-    for col in ("backend", "half-angle deg", "rim mm", "depth mm", "out-of-round mm", "apex offset mm",
-                "err ideal deg", "err ref deg", "wall s", "sim s", "steps", "stable", "settled", "drift deg/s"):
+    console.print(f"roll {doc['roll_deg']:g} deg; developable cone: half-angle {ideal['half_angle_deg']:.2f} deg, "
+                  f"rim {ideal['rim_diameter_mm']:.1f} mm, depth {ideal['depth_mm']:.1f} mm", highlight=False)
+    t = Table()
+    cols = ["backend", "half-angle deg", "rim mm", "out-of-round mm", "err model deg", "tilt deg", "settled", "wall s"]
+    if wide:
+        cols[4:4] = ["depth mm", "apex offset mm", "err model mm", "err ideal deg", "err ref deg"]
+        cols += ["sim s", "steps", "stable", "drift deg/s", "turn deg/s"]
+    for col in cols:
         t.add_column(col, justify="right")
     for name, r in doc["backends"].items():
         if "refused" in r:
-            t.add_row(name, *["-"] * 10, "refused", "-", "-")
+            t.add_row(name, "refused", *["-"] * (len(cols) - 2))
             continue
-        ei, er = r["error_vs_ideal"], r["error_vs_reference"]
-        t.add_row(
-            name, _fmt(r["half_angle_deg"]), _fmt(r["rim_diameter_mm"]), _fmt(r["depth_mm"]),
-            _fmt(r["out_of_round_mm"]), _fmt(r["apex_offset_mm"]), _fmt(ei["half_angle_deg"], "+.2f"),
-            _fmt(er["half_angle_deg"] if er else None, "+.2f"), _fmt(r["wall_s"], ".1f"), _fmt(r["sim_s"]),
-            str(r["steps"]), "yes" if r["stable"] else "NO", "yes" if r["settled"] else "NO",
-            _fmt(r["half_angle_drift_deg_per_s"], "+.2f"),
-        )
+        em, ei, er = r.get("error_vs_model") or {}, r["error_vs_ideal"], r["error_vs_reference"]
+        cell = {"backend": name, "half-angle deg": _fmt(r["half_angle_deg"]), "rim mm": _fmt(r["rim_diameter_mm"]),
+                "out-of-round mm": _fmt(r["out_of_round_mm"]), "err model deg": _fmt(em.get("half_angle_deg"), "+.2f"),
+                "tilt deg": _fmt(r["axis_tilt_deg"], ".1f"), "settled": "yes" if r["settled"] else "NO",
+                "wall s": _fmt(r["wall_s"], ".1f"), "depth mm": _fmt(r["depth_mm"]),
+                "apex offset mm": _fmt(r["apex_offset_mm"]), "err model mm": _fmt(em.get("rim_diameter_mm"), "+.2f"),
+                "err ideal deg": _fmt(ei["half_angle_deg"], "+.2f"),
+                "err ref deg": _fmt(er["half_angle_deg"] if er else None, "+.2f"), "sim s": _fmt(r["sim_s"]),
+                "steps": str(r["steps"]), "stable": "yes" if r["stable"] else "NO",
+                "drift deg/s": _fmt(r["half_angle_drift_deg_per_s"], "+.2f"),
+                "turn deg/s": _fmt(r["axis_turn_deg_per_s"], ".1f")}
+        t.add_row(*[cell[c] for c in cols])
     console.print(t)
     for name, r in doc["backends"].items():
         if "refused" in r:
@@ -89,9 +104,11 @@ def validate(
         elif r.get("failure"):
             console.print(f"[red]{name} failed:[/] {r['failure']}")
         for d in r.get("deviations", []):
-            console.print(f"[yellow]{name} deviation:[/] {d['what']}: asked {d['asked']}, used {d['used']} ({d['why']})")
+            console.print(f"[yellow]{name} deviation:[/] {d['what']}: asked {_val(d['asked'])}, used {_val(d['used'])} "
+                          f"({d['why']})")
     if doc["pairwise"]:
-        p = Table(title="sim-to-sim gaps")
+        p = Table(title="sim-to-sim gaps", caption="Chamfer (hand frame) includes how each cone hangs (its tilt); "
+                                                     "Chamfer (shape) compares each in its own fitted cone's frame")
         for col in ("pair", "half-angle diff deg", "rim diff mm", "Chamfer mm (hand frame)", "Chamfer mm (shape)"):
             p.add_column(col, justify="right")
         for g in doc["pairwise"]:

@@ -52,6 +52,21 @@ def pairwise_gaps(results: dict[str, dict], hand) -> list[dict]:
     return out
 
 
+def _error_vs_model(r: dict, model: dict, hand) -> dict:
+    """A backend's result against the shared model's own answer (the ``exact`` backend)."""
+    xa = np.asarray(r["sheet"]["vertices"])
+    xm = np.asarray(model["sheet"]["vertices"])
+    return {
+        "backend": model["backend"],
+        "half_angle_deg": r["half_angle_deg"] - model["half_angle_deg"],
+        "rim_diameter_mm": r["rim_diameter_mm"] - model["rim_diameter_mm"],
+        "out_of_round_mm": r["out_of_round_mm"] - model["out_of_round_mm"],
+        "axis_tilt_deg": r["axis_tilt_deg"] - model["axis_tilt_deg"],
+        # shape alone: each sheet in its own fitted cone's frame
+        "chamfer_aligned_mm": 1e3 * chamfer(cone_aligned(hand, xa)[0], cone_aligned(hand, xm)[0]),
+    }
+
+
 def validate(
     scene: Scene,
     backends: list[str],
@@ -61,7 +76,9 @@ def validate(
     """Run ``scene`` on each backend; return the validation document.
 
     A backend that refuses the scene (an effect it cannot do) or is not installed appears with
-    ``refused`` and the reason, not as a crash.
+    ``refused`` and the reason, not as a crash. Where a backend with the ``exact`` capability
+    (the shared model's static minimum) ran, every other row gains ``error_vs_model``, and the
+    model's row comes first.
     """
     hand = scene.hand_model()
     ideal = hand.cone.summary()
@@ -72,6 +89,7 @@ def validate(
         reference["note"] = f"no reference entry at roll {scene.hand.roll_deg:g} deg"
 
     results: dict[str, dict] = {}
+    exact = []
     for name in backends:
         if progress:
             progress(name)
@@ -83,12 +101,18 @@ def validate(
             continue
         r = roll_to_rest(sim).as_dict()
         r["version"] = backend.version()
+        if backend.can("exact"):
+            exact.append(name)
         r["error_vs_ideal"] = _errors(r, ideal)
         r["error_vs_reference"] = _errors(r, entry.model_dump() if entry else None)
         r["roll_quantisation_deg"] = hand.schedule.quantisation_deg
-        if r["stable"]:
-            r["axis_tilt_deg"] = cone_aligned(hand, np.asarray(r["sheet"]["vertices"]))[1]
         results[name] = r
+    model = next((results[n] for n in exact if results[n]["stable"]), None)
+    for name, r in results.items():
+        if model is not None and r.get("stable") and r is not model:
+            r["error_vs_model"] = _error_vs_model(r, model, hand)
+    # the model's row first
+    results = {**{n: results[n] for n in exact}, **{n: r for n, r in results.items() if n not in exact}}
 
     return {
         "roll_deg": scene.hand.roll_deg,

@@ -170,8 +170,7 @@ def assemble(scenes: list[Scene]) -> WorldsModel:
         pw_world.append(np.full(n + len(balls), w))
         radius += [np.full(n, mesh.thickness / 2),
                    np.full(len(balls), scene.balls.diameter / 2 if len(balls) else 0.0)]
-        mu = scene.balls.friction if scene.balls is not None else 0.5
-        fric.append(np.full(n + len(balls), mu))
+        fric.append(np.full(n + len(balls), scene.friction_coefficient()))
         if eff.sheet_stretch:
             e_idx.append(prm.edges + off)
             e_rest.append(prm.rest_length)
@@ -202,7 +201,7 @@ def assemble(scenes: list[Scene]) -> WorldsModel:
             b_part.append(off + n + b)
             b_world.append(w)
             b_radius.append(scene.balls.diameter / 2)
-            b_fric.append(scene.balls.friction)
+            b_fric.append(scene.friction_coefficient())
         gravity.append(scene.gravity())
         mass_damp.append(prm.mass_damping_per_s if eff.sheet_damping else 0.0)
         half_t.append(mesh.thickness / 2)

@@ -1,0 +1,41 @@
+"""Claims about ``xsim validate``'s document: the model's own answer is the first row and every
+other row carries its error against it."""
+
+from __future__ import annotations
+
+import pytest
+
+from xsim.backends.base import BackendUnavailable, get_backend
+from xsim.scene import roll_scene
+from xsim.studies.validate import validate
+
+# A small sheet (2 rings x 24 rim steps): the static minimum takes seconds instead of minutes.
+SMALL = {"hand.sheet.rings": 2, "hand.sheet.rim_steps": 24}
+
+
+def test_the_model_row_comes_first_and_others_carry_their_error_against_it(monkeypatch, tmp_path):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    try:
+        get_backend("warp")
+    except BackendUnavailable as err:
+        pytest.skip(str(err))
+    doc = validate(roll_scene(60).with_updates(**SMALL), ["warp", "static"])
+    names = list(doc["backends"])
+    assert names == ["static", "warp"]
+    model, warp = doc["backends"]["static"], doc["backends"]["warp"]
+    assert model["stable"] and model["settled"] and "error_vs_model" not in model
+    err = warp["error_vs_model"]
+    assert err["backend"] == "static"
+    assert err["half_angle_deg"] == pytest.approx(warp["half_angle_deg"] - model["half_angle_deg"])
+    assert err["out_of_round_mm"] == pytest.approx(warp["out_of_round_mm"] - model["out_of_round_mm"])
+    assert err["axis_tilt_deg"] == pytest.approx(warp["axis_tilt_deg"] - model["axis_tilt_deg"])
+    assert 0.0 <= err["chamfer_aligned_mm"] < 5.0
+
+
+def test_without_the_model_no_row_claims_an_error_against_it():
+    try:
+        get_backend("warp")
+    except BackendUnavailable as err:
+        pytest.skip(str(err))
+    doc = validate(roll_scene(60).with_updates(**SMALL), ["warp"])
+    assert "error_vs_model" not in doc["backends"]["warp"]
