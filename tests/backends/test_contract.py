@@ -210,6 +210,38 @@ def test_an_effect_the_backend_cannot_do_is_refused_by_name(backend):
         b.build(roll_scene(60).with_updates(**{f"effects.{lacking[0]}": True}))
 
 
+# ---- the shared material: used, or named as a deviation ----------------------------------------
+MATERIAL_FIELDS = {
+    "youngs_modulus": ("hand.material.youngs_modulus", 2.0),
+    "poisson": ("hand.material.poisson", 0.5),
+    "density": ("hand.material.density", 2.0),
+    "damping_s": ("hand.material.damping_s", 5.0),
+    "mass_damping_per_s": ("hand.material.mass_damping_per_s", 5.0),
+    "thickness": ("hand.sheet.thickness", 1.5),
+}
+
+
+@pytest.mark.parametrize("backend, field", rows("material_fields", list(MATERIAL_FIELDS)))
+def test_every_material_field_changes_the_run_or_is_named_as_a_deviation(backend, field):
+    """Changing a field of the shared material must change what the backend does (its sheet
+    after 30 steps of the final roll stage), unless the backend names the field in a Deviation."""
+    b = engine(backend)
+    path, factor = MATERIAL_FIELDS[field]
+    base = roll_scene(60)
+    value = base.model_dump()
+    for key in path.split("."):
+        value = value[key]
+    runs = []
+    for scene in (base, base.with_updates(**{path: value * factor})):
+        sim = b.build(scene)
+        sim.set_roll_stage(sim.hand.schedule.steps)
+        sim.step(30)
+        runs.append(sim)
+    moved = float(np.abs(runs[0].sheet_vertices() - runs[1].sheet_vertices()).max())
+    named = [d for d in runs[1].deviations if field in f"{d.what} {d.asked}"]
+    assert moved > 1e-9 or named, f"{backend} ignores {field} (x{factor}: sheet moved {moved:.2g} m) without a Deviation"
+
+
 # ---- settings ---------------------------------------------------------------------------------
 @pytest.mark.parametrize("backend", rows("bad_settings"))
 def test_a_bad_setting_is_a_one_line_error_naming_it(backend):

@@ -18,7 +18,7 @@ ENGINES = ("mujoco", "pybullet", "warp")
 # The claims of tests/backends/test_contract.py that a backend may name in KNOWN_LIMITS or
 # SLOW_CLAIMS (a limit may name one parameter: "roll_bucket[120]").
 CLAIMS = {"roll_bucket", "model_gap", "hard_case", "cup", "built_objects", "balls_wait", "refuses_effects",
-          "bad_settings", "same_seed", "snapshot", "batch", "export"}
+          "bad_settings", "same_seed", "snapshot", "batch", "export", "material_fields"}
 
 
 def test_importing_the_package_and_its_cli_loads_no_engine():

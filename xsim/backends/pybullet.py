@@ -269,6 +269,13 @@ class PybulletSimulation(Simulation):
                 "spring stiffness (N/m)", k_asked, k,
                 why + f"; shared k_s ranges {params.k_stretch.min():.3g}-{params.k_stretch.max():.3g} N/m, "
                 "PyBullet has one value for every spring"))
+        if k < k_asked and kb < kb_asked:
+            mat = hand.material
+            self.deviations.append(Deviation(
+                "youngs_modulus, poisson", f"E {mat.youngs_modulus:.4g} Pa, nu {mat.poisson:g}",
+                "not used: both spring stiffnesses are at their stability cap",
+                "with both caps active the sheet's stiffness follows the time step and node mass, not "
+                "the material: changing E or nu changes nothing in this run"))
         if kb < kb_asked:
             self.deviations.append(Deviation(
                 "bending-spring stiffness (N/m)", kb_asked, kb,
@@ -289,6 +296,11 @@ class PybulletSimulation(Simulation):
                 "PyBullet's only bending term is distance springs between second neighbours, which resist "
                 "bending of a curved sheet only at second order, and they are capped for stability: the "
                 "sheet sags and collapses under its own weight (see settled and half_angle_drift_deg_per_s)"))
+        if e.sheet_damping and params.mass_damping_per_s > 0:
+            self.deviations.append(Deviation(
+                "mass_damping_per_s (1/s)", params.mass_damping_per_s, 0.0,
+                "PyBullet's soft bodies take no per-node mass damping from Python (loadSoftBody has "
+                "spring damping only); the paper's -c x_dot is left out"))
         self.deviations.append(Deviation(
             "node masses (kg)", f"area-lumped {params.mass.min():.3g}-{params.mass.max():.3g}",
             f"equal {m_node:.3g} per node",

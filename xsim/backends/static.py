@@ -89,7 +89,7 @@ from ..hand_models import GRAVITY, Hand, ideal_cone
 from ..hand_models.equilibrium import EquilibriumResult, ReducedSheet, minimise
 from ..io import atomic_write_bytes
 from ..scene import Scene, SceneError
-from .base import Backend, Diagnostics, Simulation
+from .base import Backend, Deviation, Diagnostics, Simulation
 
 __all__ = [
     "METHOD_VERSION",
@@ -227,6 +227,11 @@ class StaticSimulation(Simulation):
 
     def __init__(self, scene: Scene, settings: dict):
         super().__init__(scene, settings)
+        mat = self.hand.material
+        if scene.effects.sheet_damping and (mat.damping_s > 0 or mat.mass_damping_per_s > 0):
+            self.deviations.append(Deviation(
+                "damping_s, mass_damping_per_s", f"{mat.damping_s:g} s, {mat.mass_damping_per_s:g} 1/s", "not used",
+                "a rest state has no velocity: damping changes how a sheet comes to rest, not where"))
         self._pose = (self._hand_R.copy(), self._hand_p.copy())
         self._params = sheet_parameters(scene, self.hand)
         self._grip = None  # hand-frame grip targets, set per stage in scenes with hand.grip
