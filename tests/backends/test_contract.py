@@ -92,15 +92,16 @@ def test_the_roll_reaches_the_developable_cone_at_every_bucket(backend, roll):
     b = engine(backend)
     r, ideal = rolled(backend, roll)
     assert r.stable, r.failure
-    claim(b, "roll_bucket", r.settled, f"not settled at roll {roll:g}: half-angle drift "
-          f"{r.half_angle_drift_deg_per_s:+.2f} deg/s, axis turning {r.axis_turn_deg_per_s:.2f} deg/s "
-          f"(tilt {r.axis_tilt_deg:.1f} deg)", f"roll_bucket[{roll:g}]")
     claim(b, "roll_bucket", abs(r.half_angle_deg - ideal["half_angle_deg"]) <= HALF_ANGLE_TOL_DEG
           and abs(r.rim_diameter_mm - ideal["rim_diameter_mm"]) <= RIM_TOL_MM,
           f"half-angle {r.half_angle_deg:.2f} deg (ideal {ideal['half_angle_deg']:.2f}), rim {r.rim_diameter_mm:.2f} mm "
           f"(ideal {ideal['rim_diameter_mm']:.2f}) at roll {roll:g}", f"roll_bucket[{roll:g}]")
     claim(b, "roll_bucket", r.max_link_gap_mm < LINK_GAP_TOL_MM, f"link gap {r.max_link_gap_mm:.2f} mm",
           f"roll_bucket[{roll:g}]")
+    # last: at rest (half-angle drift and the axis' turn rate below 1 deg/s over the last 0.2 s)
+    claim(b, "settled", r.settled, f"not settled at roll {roll:g}: half-angle drift "
+          f"{r.half_angle_drift_deg_per_s:+.2f} deg/s, axis turning {r.axis_turn_deg_per_s:.2f} deg/s "
+          f"(tilt {r.axis_tilt_deg:.1f} deg)", f"settled[{roll:g}]")
 
 
 # The shared model's static minimum: what every backend claims to simulate. Per backend, the

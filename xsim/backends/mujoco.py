@@ -54,6 +54,15 @@ def _vec(values) -> str:
 class MujocoBackend(Backend):
     name = "mujoco"
     CAPABILITIES = frozenset(EFFECTS) | {"snapshot", "export"}  # every effect a scene can name
+    KNOWN_LIMITS = {
+        "settled": "held by its apex the cone hangs 44-66 deg from the hand axis (the model: 9-13 deg) and "
+                   "its axis still turns 28-254 deg/s at the end of the settle (measured, every bucket, gravity "
+                   "on); the flex's passive forces had a net torque about the apex of 0.022 mN m against "
+                   "gravity's 0.12 mN m (measured once, roll 60, stage 4): they do not conserve angular momentum",
+        "model_gap": "out-of-round 0.58 / 0.56 / 1.30 mm above the model's at rolls 20 / 80 / 120 (half-angle "
+                     "within 0.26 deg, rim within 0.08 mm, measured): MuJoCo's own elastic2d membrane and "
+                     "bending from E, nu, t, not the shared k_s, k_b",
+    }
 
     @classmethod
     def version(cls) -> str:

@@ -169,6 +169,8 @@ class PybulletBackend(Backend):
     KNOWN_LIMITS = {
         "roll_bucket": "under gravity the capped sheet collapses (roll 60: 18.3 deg against 56.4, "
                        "rim 30.3 mm against 83.3, measured); without gravity it reaches the cone",
+        "settled": "under gravity the capped sheet is still collapsing at the end of the settle (roll 60: 18.3 deg "
+                   "against the model's 56.2, measured)",
         "cup": "kept 7 of 10 at roll 60 (3 spilled over the rim, measured): the soft sheet sags",
         "model_gap": "under gravity the capped sheet collapses (roll 60: 18.3 deg against the model's 56.2)",
     }
