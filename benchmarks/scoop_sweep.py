@@ -22,7 +22,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from xsim.scoop.containers import CONTAINERS  # noqa: E402
+from xsim.containers import CONTAINERS  # noqa: E402
 from xsim.io import atomic_write_text, write_json  # noqa: E402
 
 BACKENDS = ("mujoco", "warp", "pybullet")

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from xsim.scoop.containers import (
+from xsim.containers import (
     CONTAINERS,
     KINDS,
     SIZES,

@@ -45,7 +45,7 @@ def test_scoop_scene_rejects_unknown_container():
 
 def test_every_medium_fits_every_container():
     from xsim.placement import container_starts
-    from xsim.scoop.containers import CONTAINERS
+    from xsim.containers import CONTAINERS
 
     for c in CONTAINERS:
         for m in MEDIA:

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from xsim.scoop.containers import CONTAINERS, COMPASS_DIRECTIONS, get_container
+from xsim.containers import CONTAINERS, COMPASS_DIRECTIONS, get_container
 from xsim.scoop.perception import (
     DEFAULT_LEVEL_FRACS,
     camera_over,

@@ -162,7 +162,7 @@ def test_containers_lists_all_twelve():
 # --- the sweep (slow) -----------------------------------------------------------------------------
 def _sweep_cases():
     from xsim.backends.base import registered_backends
-    from xsim.scoop.containers import CONTAINERS
+    from xsim.containers import CONTAINERS
 
     return [(b, c, m) for b in registered_backends() for c in CONTAINERS for m in ("10-balls", "20-balls")]
 

@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.integrate import quad
 
-from xsim.scoop.containers import angle_initial_deg, get_container
+from xsim.containers import angle_initial_deg, get_container
 from xsim.hand_models.actuation import BUCKETS_DEG
 from xsim.scoop.perception import perceive_container
 from xsim.scoop.trajectory import (

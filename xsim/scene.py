@@ -157,7 +157,7 @@ class Scene(_Spec):
     hand: HandSpec = HandSpec()
     effects: Effects = Effects()
     balls: BallsSpec | None = None
-    container: str | None = Field(None, description="a name from xsim.scoop.containers.CONTAINERS")
+    container: str | None = Field(None, description="a name from xsim.containers.CONTAINERS")
     trajectory: TrajectorySpec | None = None
     stage_s: float = Field(0.1, gt=0, le=10, description="simulated time per roll stage")
     settle_s: float = Field(0.5, ge=0.2, le=60, description="simulated time after the last stage")
@@ -179,17 +179,17 @@ class Scene(_Spec):
         if e.container_contact != (self.container is not None):
             raise ValueError("effects.container_contact and a container must come together")
         if self.container is not None:
-            from .scoop.containers import CONTAINERS
+            from .containers import CONTAINERS
 
             if self.container not in CONTAINERS:
                 raise ValueError(f"unknown container {self.container!r}; allowed: {', '.join(CONTAINERS)}")
         return self
 
     def container_model(self):
-        """The scene's ``xsim.scoop.containers.Container`` (None without one)."""
+        """The scene's ``xsim.containers.Container`` (None without one)."""
         if self.container is None:
             return None
-        from .scoop.containers import get_container
+        from .containers import get_container
 
         return get_container(self.container)
 

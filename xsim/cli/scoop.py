@@ -45,7 +45,7 @@ def parse_params(text: str | None):
 
 def _check(backend: str, container: str, media: str | None) -> None:
     from ..backends.base import REGISTRY
-    from ..scoop.containers import CONTAINERS
+    from ..containers import CONTAINERS
     from ..scoop.media import MEDIA
 
     if backend not in REGISTRY:
@@ -129,7 +129,7 @@ def _load_trajectory(path: Path):
 @app.command()
 def containers() -> None:
     """The twelve containers and their sizes (mm) and prior roll."""
-    from ..scoop.containers import containers_table
+    from ..containers import containers_table
 
     rows = containers_table()
     t = Table(title="containers (mm)")

@@ -138,7 +138,7 @@ def safe_call(objective: Objective, theta: Sequence[float]) -> Evaluation:
 @lru_cache(maxsize=32)
 def _seed(container: str, direction: str):
     """(ScoopSeed, angle_initial_deg) of a container: perception once per process."""
-    from ..scoop.containers import angle_initial_deg, get_container
+    from ..containers import angle_initial_deg, get_container
     from ..scoop.perception import perceive_container
     from ..scoop.trajectory import fit_seed
 

@@ -72,7 +72,7 @@ def scoop_scene(
     The hand starts at its roll pose: apex ``ROLL_CLEARANCE_M`` above the rim over the container
     centre, opening up. ``settings`` overrides ``SCOOP_SETTINGS`` per backend (key by key).
     """
-    from .containers import CONTAINERS
+    from ..containers import CONTAINERS
 
     if container not in CONTAINERS:
         raise SceneError(f"unknown container {container!r}; allowed: {', '.join(CONTAINERS)}")

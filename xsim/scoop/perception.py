@@ -37,7 +37,7 @@ import numpy as np
 import trimesh
 from scipy import ndimage
 
-from .containers import COMPASS_AZIMUTH_RAD, COMPASS_DIRECTIONS, Container, _polygon_area_centroid
+from ..containers import COMPASS_AZIMUTH_RAD, COMPASS_DIRECTIONS, Container, _polygon_area_centroid
 from ..io import atomic_write_bytes, atomic_write_text
 
 __all__ = [

@@ -244,7 +244,7 @@ def _container_surface(name: str):
     import trimesh
     from scipy.spatial import cKDTree
 
-    from .containers import get_container
+    from ..containers import get_container
 
     mesh = get_container(name).mesh()
     points, _ = trimesh.sample.sample_surface_even(mesh, int(mesh.area / 0.7e-6), seed=0)
@@ -514,7 +514,7 @@ def seed_trajectory(container: str, theta=None, direction: str = "N", n_waypoint
 
     Returns (ScoopTrajectory, TrajectorySpec).
     """
-    from .containers import angle_initial_deg, get_container
+    from ..containers import angle_initial_deg, get_container
     from .perception import perceive_container
     from .trajectory import build_trajectory, fit_seed
 
@@ -539,9 +539,9 @@ def scoop(backend: str, container: str, media: str, trajectory: TrajectorySpec |
           settings: dict | None = None, use_cache: bool = True) -> ScoopResult:
     """One scoop: the seed trajectory (perception -> trajectory) unless ``trajectory`` is given;
     ``roll_deg`` defaults to the trajectory's bucket (the container's angle_initial)."""
-    from .containers import angle_initial_deg, get_container
+    from ..containers import angle_initial_deg, get_container
     from ..hand_models import roll_bucket
-    from .containers import CONTAINERS
+    from ..containers import CONTAINERS
     from .media import scoop_scene
 
     if container not in CONTAINERS:

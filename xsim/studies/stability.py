@@ -91,7 +91,7 @@ DEEP_CONTAINER = "square-small"  # 70 mm opening, 38 mm deep: the deepest narrow
 def _deep_container(roll: float, rings, backend: str) -> Scene:
     # Apex up, 30 mm above the rim: rolled to 120 degrees the cone's rim (66.7 mm) sinks into
     # the box and is squeezed by its drafted walls; on the way it passes the rim top.
-    from ..scoop.containers import get_container
+    from ..containers import get_container
 
     c = get_container(DEEP_CONTAINER)
     return _roll(120.0, rings, **{"container": DEEP_CONTAINER, "effects.container_contact": True,
