@@ -107,6 +107,14 @@ class MujocoSimulation(Simulation):
         self.model = self.spec.compile()
         self.data = mj.MjData(self.model)
         self._index_equalities()
+        if self.scene.effects.sheet_stretch or self.scene.effects.sheet_bending:
+            self.deviations.append(Deviation(
+                what="membrane and bending stiffness",
+                asked="the shared k_s per edge and k_b per hinge (xsim.hand_models.material, C = 1)",
+                used=f"MuJoCo's own elastic2d={self.settings['elastic2d']!r} from E, nu, t",
+                why="MuJoCo builds its flex elasticity itself; measured at roll 120 its rest state carries "
+                    "1.40x the shared model's minimum elastic energy (11.9 mJ against 8.48 mJ) and is "
+                    "2.72 mm out of round against the model's 1.42"))
         for key in ("eq_solref", "contact_solref"):
             timeconst = self.settings[key][0]
             if 0 < timeconst < 2 * self.dt:
