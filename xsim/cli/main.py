@@ -13,6 +13,7 @@ try:  # typer >= 0.26 vendors click
     from typer._click import exceptions as click_exc
 except ImportError:  # pragma: no cover
     from click import exceptions as click_exc
+from rich import box
 from rich.table import Table
 
 from ..backends.base import REGISTRY, BackendUnavailable, get_backend
@@ -74,10 +75,11 @@ def validate(
     ideal = doc["ideal"]
     console.print(f"roll {doc['roll_deg']:g} deg; developable cone: half-angle {ideal['half_angle_deg']:.2f} deg, "
                   f"rim {ideal['rim_diameter_mm']:.1f} mm, depth {ideal['depth_mm']:.1f} mm", highlight=False)
-    t = Table()
-    cols = ["backend", "half-angle deg", "rim mm", "out-of-round mm", "err model deg", "tilt deg", "settled", "wall s"]
+    t = Table(box=box.SIMPLE_HEAD, caption="half-angle, err model (its error against the model's row), tilt (cone axis from the hand "
+                      "axis): deg; rim, out-of-round: mm; wall: s")
+    cols = ["backend", "half-angle", "rim", "out-of-round", "err model", "tilt", "settled", "wall"]
     if wide:
-        cols[4:4] = ["depth mm", "apex offset mm", "err model mm", "err ideal deg", "err ref deg"]
+        cols[4:4] = ["depth mm", "apex offset mm", "err model rim mm", "err ideal deg", "err ref deg"]
         cols += ["sim s", "steps", "stable", "drift deg/s", "turn deg/s"]
     for col in cols:
         t.add_column(col, justify="right")
@@ -86,11 +88,11 @@ def validate(
             t.add_row(name, "refused", *["-"] * (len(cols) - 2))
             continue
         em, ei, er = r.get("error_vs_model") or {}, r["error_vs_ideal"], r["error_vs_reference"]
-        cell = {"backend": name, "half-angle deg": _fmt(r["half_angle_deg"]), "rim mm": _fmt(r["rim_diameter_mm"]),
-                "out-of-round mm": _fmt(r["out_of_round_mm"]), "err model deg": _fmt(em.get("half_angle_deg"), "+.2f"),
-                "tilt deg": _fmt(r["axis_tilt_deg"], ".1f"), "settled": "yes" if r["settled"] else "NO",
-                "wall s": _fmt(r["wall_s"], ".1f"), "depth mm": _fmt(r["depth_mm"]),
-                "apex offset mm": _fmt(r["apex_offset_mm"]), "err model mm": _fmt(em.get("rim_diameter_mm"), "+.2f"),
+        cell = {"backend": name, "half-angle": _fmt(r["half_angle_deg"]), "rim": _fmt(r["rim_diameter_mm"]),
+                "out-of-round": _fmt(r["out_of_round_mm"]), "err model": _fmt(em.get("half_angle_deg"), "+.2f"),
+                "tilt": _fmt(r["axis_tilt_deg"], ".1f"), "settled": "yes" if r["settled"] else "NO",
+                "wall": _fmt(r["wall_s"], ".1f"), "depth mm": _fmt(r["depth_mm"]),
+                "apex offset mm": _fmt(r["apex_offset_mm"]), "err model rim mm": _fmt(em.get("rim_diameter_mm"), "+.2f"),
                 "err ideal deg": _fmt(ei["half_angle_deg"], "+.2f"),
                 "err ref deg": _fmt(er["half_angle_deg"] if er else None, "+.2f"), "sim s": _fmt(r["sim_s"]),
                 "steps": str(r["steps"]), "stable": "yes" if r["stable"] else "NO",
