@@ -76,8 +76,8 @@ def validate(
     console.print(f"roll {doc['roll_deg']:g} deg; developable cone: half-angle {ideal['half_angle_deg']:.2f} deg, "
                   f"rim {ideal['rim_diameter_mm']:.1f} mm, depth {ideal['depth_mm']:.1f} mm", highlight=False)
     t = Table(box=box.SIMPLE_HEAD, caption="half-angle, err model (its error against the model's row), tilt (cone axis from the hand "
-                      "axis): deg; rim, out-of-round: mm; wall: s")
-    cols = ["backend", "half-angle", "rim", "out-of-round", "err model", "tilt", "settled", "wall"]
+                      "axis): deg; rim, round (out-of-round): mm; wall: s")
+    cols = ["backend", "half-angle", "rim", "round", "err model", "tilt", "settled", "wall"]
     if wide:
         cols[4:4] = ["depth mm", "apex offset mm", "err model rim mm", "err ideal deg", "err ref deg"]
         cols += ["sim s", "steps", "stable", "drift deg/s", "turn deg/s"]
@@ -89,7 +89,7 @@ def validate(
             continue
         em, ei, er = r.get("error_vs_model") or {}, r["error_vs_ideal"], r["error_vs_reference"]
         cell = {"backend": name, "half-angle": _fmt(r["half_angle_deg"]), "rim": _fmt(r["rim_diameter_mm"]),
-                "out-of-round": _fmt(r["out_of_round_mm"]), "err model": _fmt(em.get("half_angle_deg"), "+.2f"),
+                "round": _fmt(r["out_of_round_mm"]), "err model": _fmt(em.get("half_angle_deg"), "+.2f"),
                 "tilt": _fmt(r["axis_tilt_deg"], ".1f"), "settled": "yes" if r["settled"] else "NO",
                 "wall": _fmt(r["wall_s"], ".1f"), "depth mm": _fmt(r["depth_mm"]),
                 "apex offset mm": _fmt(r["apex_offset_mm"]), "err model rim mm": _fmt(em.get("rim_diameter_mm"), "+.2f"),
