@@ -36,8 +36,13 @@ def engine(name: str):
         pytest.skip(str(err))
 
 
-def rows(claim: str, params=(None,)):
-    """One row per (backend, param); ``-m slow`` where the backend lists the claim as slow."""
+# Buckets of the default run (the rest are -m slow): both ends of the roll range and the middle.
+DEFAULT_BUCKETS = (20.0, 60.0, 120.0)
+
+
+def rows(claim: str, params=(None,), default_params=None):
+    """One row per (backend, param); ``-m slow`` where the backend lists the claim as slow, or
+    for a param outside ``default_params`` (when given)."""
     out = []
     for name in BACKENDS:
         try:
@@ -46,7 +51,8 @@ def rows(claim: str, params=(None,)):
             slow = False
         for p in params:
             values = (name,) if p is None else (name, p)
-            out.append(pytest.param(*values, marks=[pytest.mark.slow] if slow else [],
+            slow_p = slow or (default_params is not None and p not in default_params)
+            out.append(pytest.param(*values, marks=[pytest.mark.slow] if slow_p else [],
                                     id="-".join(map(str, values))))
     return out
 
@@ -87,7 +93,7 @@ def model(roll: float):
     pytest.skip("no backend with the exact capability is installed")
 
 
-@pytest.mark.parametrize("backend, roll", rows("roll_bucket", BUCKETS_DEG))
+@pytest.mark.parametrize("backend, roll", rows("roll_bucket", BUCKETS_DEG, DEFAULT_BUCKETS))
 def test_the_roll_reaches_the_developable_cone_at_every_bucket(backend, roll):
     b = engine(backend)
     r, ideal = rolled(backend, roll)
@@ -110,7 +116,7 @@ MODEL_TOL = {"warp": (0.3, 0.3, 0.3, 2.0)}
 MODEL_TOL_DEFAULT = (0.5, 0.5, 0.5, 2.0)
 
 
-@pytest.mark.parametrize("backend, roll", rows("model_gap", BUCKETS_DEG))
+@pytest.mark.parametrize("backend, roll", rows("model_gap", BUCKETS_DEG, DEFAULT_BUCKETS))
 def test_the_roll_matches_the_models_static_minimum(backend, roll):
     b = engine(backend)
     if b.can("exact"):
