@@ -59,6 +59,8 @@ class MujocoBackend(Backend):
                    "its axis still turns 28-254 deg/s at the end of the settle (measured, every bucket, gravity "
                    "on); the flex's passive forces had a net torque about the apex of 0.022 mN m against "
                    "gravity's 0.12 mN m (measured once, roll 60, stage 4): they do not conserve angular momentum",
+        "cup": "kept 9 of 10 (1 spilled over the rim, none through, penetration 0.69 mm; measured) at the scene's "
+               "friction 0.5; it kept 10 of 10 while its pairs met MuJoCo's default friction of 1.0",
         "model_gap": "out-of-round 0.58 / 0.56 / 1.30 mm above the model's at rolls 20 / 80 / 120 (half-angle "
                      "within 0.26 deg, rim within 0.08 mm, measured): MuJoCo's own elastic2d membrane and "
                      "bending from E, nu, t, not the shared k_s, k_b",
