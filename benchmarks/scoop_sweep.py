@@ -1,4 +1,4 @@
-"""Issue 5's sweep: ``xsim scoop`` (the seed trajectory) on every backend x container x media.
+"""The scoop sweep: ``xsim scoop`` (the seed trajectory) on every backend x container x media.
 
     python benchmarks/scoop_sweep.py --out reports/scoop-sweep            # everything, resumable
     python benchmarks/scoop_sweep.py --backend warp --media 10-balls --timeout 600

@@ -1,5 +1,5 @@
 """Claims about the batched scoop rollout on Warp: a population in one engine, every world
-measured exactly as it is alone (issue 6's batch evaluator)."""
+measured exactly as it is alone (the batch evaluator of ``xsim optimize --executor batch``)."""
 
 import numpy as np
 import pytest

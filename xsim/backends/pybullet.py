@@ -1,7 +1,7 @@
 """PyBullet backend: the sheet as a mass-spring soft body in PyBullet's deformable world.
 
-Mapping of the abstract sheet (``xsim.hand_models``) onto PyBullet 3.2.x (the facts behind each
-choice are in ``shared/notes/backend-facts.md``, and were re-measured for this module):
+Mapping of the abstract sheet (``xsim.hand_models``) onto PyBullet 3.2.x (each choice below
+was measured for this module; the numbers are stated where they are used):
 
 * World: ``resetSimulation(RESET_USE_DEFORMABLE_WORLD)``; only that world uses the mass-spring
   parameters. Sleeping is disabled on the sheet.

@@ -35,7 +35,7 @@ TASK_EFFECTS: dict[str, tuple[str, ...]] = {
 
 @dataclass(frozen=True)
 class Tolerances:
-    """Issue 2's acceptance tolerances for a rolled cone."""
+    """The acceptance tolerances for a rolled cone (against the developable cone)."""
 
     half_angle_deg: float = 1.0
     rim_diameter_mm: float = 2.0

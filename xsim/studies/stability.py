@@ -18,7 +18,7 @@ always with its numbers. Failures are results in the table, not omissions.
 
 Penetration is measured by the backend's diagnostics (particles into sheet, container, table)
 and, for the sheet itself, at the end of the roll: vertices below the table plane (z = 0) or
-inside a container's wall or floor. The tolerances are issue 2's: link gaps under 1 mm, ball
+inside a container's wall or floor. The tolerances are the roll validation's: link gaps under 1 mm, ball
 penetration at most 2 mm.
 """
 
