@@ -393,9 +393,8 @@ class Backend(ABC):
     def require(cls, feature: str, what: str) -> None:
         """A one-line SceneError unless the backend has ``feature`` (``what`` asked for it)."""
         if not cls.can(feature):
-            able = [b for b in REGISTRY if b != cls.name]
-            raise SceneError(f"{what}: backend '{cls.name}' cannot ({feature}); "
-                             f"registered backends: {', '.join(able)}")
+            raise SceneError(f"{what}: backend '{cls.name}' lacks the '{feature}' capability "
+                             "(xsim backends lists who has it)")
 
     @classmethod
     def check_effects(cls, scene: Scene) -> None:
