@@ -65,3 +65,11 @@ def test_unknown_backend_setting_is_an_error():
     scene = Scene(settings={"rollonly": {"dtt": 0.1}})
     with pytest.raises(SceneError, match="unknown rollonly setting 'dtt'; allowed: dt"):
         merge_settings({"dt": 0.001}, scene, "rollonly")
+
+
+@pytest.mark.parametrize("name, text", [("empty.toml", ""), ("blank.json", "\n  \n"),
+                                        ("comments.toml", "# a scene, one day\n"), ("empty.json", "{}")])
+def test_an_empty_scene_file_is_an_error_not_the_default_scene(tmp_path, name, text):
+    (tmp_path / name).write_text(text)
+    with pytest.raises(SceneError, match=f"scene file '.*{name}' (is empty|holds no keys)"):
+        load_scene(tmp_path / name)

@@ -258,6 +258,9 @@ def load_scene(path: str | Path) -> Scene:
     if not path.is_file():
         raise SceneError(f"scene file '{path}' does not exist")
     text = path.read_text(encoding="utf-8")
+    if not text.strip():
+        raise SceneError(f"scene file '{path}' is empty; a scene names at least one key, e.g. "
+                         "[hand] roll_deg = 60 (the roll scene itself needs no file)")
     try:
         if path.suffix.lower() == ".toml":
             data = tomllib.loads(text)
@@ -267,6 +270,11 @@ def load_scene(path: str | Path) -> Scene:
             raise SceneError(f"scene file '{path}': suffix must be .toml or .json")
     except (tomllib.TOMLDecodeError, json.JSONDecodeError) as err:
         raise SceneError(f"scene file '{path}' is not valid {path.suffix[1:]}: {err}") from None
+    if not isinstance(data, dict):
+        raise SceneError(f"scene file '{path}': expected a table of keys, got {type(data).__name__}")
+    if not data:
+        raise SceneError(f"scene file '{path}' holds no keys (only comments); a scene names at least one, "
+                         "e.g. [hand] roll_deg = 60")
     return parse_scene(data)
 
 
