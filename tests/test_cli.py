@@ -44,10 +44,65 @@ def test_backends_lists_mujoco_with_its_capabilities():
     assert "mujoco: 4." in proc.stdout and "particle_sheet_contact" in proc.stdout
 
 
-def test_export_writes_a_model_that_mujoco_loads(tmp_path):
+def test_export_as_built_writes_a_model_that_mujoco_loads(tmp_path):
     mujoco = pytest.importorskip("mujoco")
-    proc = run("export", "--backend", "mujoco", "--roll", "60", str(tmp_path / "hand.xml"))
+    proc = run("export", "--backend", "mujoco", "--roll", "60", "--as-built", str(tmp_path / "hand.xml"))
     assert proc.returncode == 0, proc.stderr
     model = mujoco.MjModel.from_xml_path(str(tmp_path / "hand.xml"))
     assert model.nflex == 1 and model.flex_vertnum[0] == 293
+    assert model.eq_active0.sum() == 1  # the mount alone: no roll link before the roll
     assert (tmp_path / "hand.obj").read_text().count("\nv ") == 293
+
+
+@pytest.mark.parametrize("args, message", [
+    (["validate", "--roll", "60", "--json", "{dir}"], "--json {dir}: is a folder"),
+    (["validate", "--roll", "60", "--json", "{file}/out.json"], "cannot create it: '{file}' is a file"),
+    (["export", "--backend", "mujoco", "{dir}"], "{dir}: is a folder"),
+    (["export", "--backend", "mujoco", "{file}/hand.xml"], "cannot create it: '{file}' is a file"),
+    (["scoop", "--json", "{dir}"], "--json {dir}: is a folder"),
+    (["stability", "--json", "{file}/s.json"], "cannot create it: '{file}' is a file"),
+    (["bench", "--json", "{dir}"], "--json {dir}: is a folder"),
+    (["select", "x.json", "--json", "{dir}"], "--json {dir}: is a folder"),
+    (["trajectory-export", "{file}/t.csv"], "cannot create it: '{file}' is a file"),
+    (["optimize", "--objective", "analytic", "--out", "{file}"], "--out {file}: is a file"),
+    (["report", "x.json", "--out", "{file}"], "--out {file}: is a file"),
+])
+def test_a_bad_output_path_fails_in_one_line_before_any_simulation(tmp_path, capsys, args, message):
+    """In-process (no start-up cost to hide): each command here would simulate for 30 s or more
+    before writing, so the path check must come first."""
+    import time
+
+    from xsim.cli.main import main
+
+    (tmp_path / "afile").write_text("x")
+    fill = {"dir": str(tmp_path), "file": str(tmp_path / "afile")}
+    start = time.perf_counter()
+    with pytest.raises(SystemExit) as exit_:
+        main([a.format(**fill) for a in args])
+    elapsed = time.perf_counter() - start
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and "Traceback" not in err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and message.format(**fill) in lines[0], err
+    assert elapsed < 5, f"{elapsed:.1f} s: the path was checked after some work"
+
+
+def test_validate_json_into_a_folder_fails_at_once_from_the_shell():
+    import time
+
+    start = time.perf_counter()
+    proc = run("validate", "--roll", "60", "--json", "/tmp")
+    assert proc.returncode == 2 and proc.stderr.strip() == \
+        "xsim: error: --json /tmp: is a folder; give a file name, e.g. /tmp/result.json"
+    assert time.perf_counter() - start < 15  # the start-up alone; a roll on every backend takes over 30 s
+
+
+def test_files_written_by_xsim_have_the_umasks_mode(tmp_path):
+    import os
+    import stat
+
+    out = tmp_path / "traj.csv"
+    proc = subprocess.run([sys.executable, "-m", "xsim", "trajectory-export", str(out)], capture_output=True,
+                          text=True, timeout=120, preexec_fn=lambda: os.umask(0o027))
+    assert proc.returncode == 0, proc.stderr
+    assert stat.S_IMODE(out.stat().st_mode) == 0o640

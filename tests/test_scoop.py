@@ -146,9 +146,20 @@ def test_trajectory_export_writes_controller_csv_and_json(tmp_path):
     for name in ("t.csv", "t.json"):
         proc = run_cli("trajectory-export", str(tmp_path / name), "--container", "bowl-medium")
         assert proc.returncode == 0, proc.stderr
-    header = (tmp_path / "t.csv").read_text().splitlines()[0].split(",")
+    lines = (tmp_path / "t.csv").read_text().splitlines()
+    comments = [line for line in lines if line.startswith("#")]
+    assert lines[:len(comments)] == comments  # the comments head the file
+    assert "frame: world, z up" in comments[1] and "units" in comments[1]
+    header = lines[len(comments)].split(",")
     for col in ("x_m", "pitch_rad", "apex_z_m", "hand_qw", "flange_x_m", "flange_qz", "roll_bucket_deg"):
         assert col in header
+    cells = [c for line in lines[len(comments) + 1:] for c in line.split(",")]
+    assert len(cells) == 21 * len(header)
+    # rounded per unit: metres to 0.1 um, no 1e-18 noise and no negative zero
+    assert not [c for c in cells if "e" in c or c.startswith("-0") and float(c) == 0]
+    for col in ("x_m", "apex_z_m", "flange_y_m"):
+        k = header.index(col)
+        assert all(len(line.split(",")[k].partition(".")[2]) <= 7 for line in lines[len(comments) + 1:])
     doc = json.loads((tmp_path / "t.json").read_text())
     assert len(doc["controller"]["rows"]) == len(doc["waypoints"]) == 21
     assert doc["roll_bucket_deg"] == 20.0

@@ -18,7 +18,8 @@ from scipy.spatial import cKDTree
 
 from .hand_models import Hand
 
-__all__ = ["ConeFit", "fit_cone", "RimFit", "fit_rim", "fit_sheet_cone", "cone_aligned", "chamfer", "unique_rim", "ShapeMetrics", "shape_metrics"]
+__all__ = ["ConeFit", "fit_cone", "RimFit", "fit_rim", "fit_sheet_cone", "cone_aligned", "chamfer", "unique_rim", "ShapeMetrics", "shape_metrics",
+           "vertex_strain"]
 
 
 @dataclass(frozen=True)
@@ -181,3 +182,15 @@ def shape_metrics(hand: Hand, x: np.ndarray) -> ShapeMetrics:
         apex_offset_mm=1e3 * float(offset),
         cone_rms_mm=1e3 * cone.rms,
     )
+
+
+def vertex_strain(hand: Hand, x: np.ndarray) -> np.ndarray:
+    """(N,) mean engineering strain (length / rest length - 1) of the edges at each vertex of the
+    sheet at ``x``; negative where the sheet is compressed."""
+    p = hand.params
+    e = np.linalg.norm(x[p.edges[:, 1]] - x[p.edges[:, 0]], axis=1) / p.rest_length - 1
+    total, count = np.zeros(len(x)), np.zeros(len(x))
+    for side in (0, 1):
+        np.add.at(total, p.edges[:, side], e)
+        np.add.at(count, p.edges[:, side], 1)
+    return total / np.maximum(count, 1)

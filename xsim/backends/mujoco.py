@@ -380,5 +380,28 @@ class MujocoSimulation(Simulation):
                 "self_collision": int(m.flex_selfcollide[0] != 0)}
 
     def export_model(self) -> tuple[str, str]:
-        """The built model as MJCF, for MuJoCo's own viewer."""
-        return self.spec.to_xml(), ".xml"
+        """The model in its current state as MJCF, for MuJoCo's own viewer.
+
+        The state is the keyframe ``state`` (every position, velocities zero, the hand's pose) and
+        the links of the current roll stage are the equalities active at load (every other
+        stage's inactive), so a model exported after a roll opens as the rolled cone and holds it.
+        Grip targets and held balls are written as they are now. Not in the file: the mass
+        damping -c m v, which this backend applies outside MuJoCo before every step.
+        """
+        mj, m, d = _mj(), self.model, self.data
+        spec = mj.MjSpec.from_string(self.spec.to_xml())
+        active = {mj.mj_id2name(m, mj.mjtObj.mjOBJ_EQUALITY, k): bool(d.eq_active[k]) for k in range(m.neq)}
+        for eq in spec.equalities:
+            eq.active = active[eq.name]
+        for k in self._grip_site:
+            spec.site(mj.mj_id2name(m, mj.mjtObj.mjOBJ_SITE, int(k))).pos = m.site_pos[k].tolist()
+        for b in self._ball_body:
+            spec.body(mj.mj_id2name(m, mj.mjtObj.mjOBJ_BODY, int(b))).gravcomp = float(m.body_gravcomp[b])
+        spec.add_key(name="state", qpos=d.qpos.tolist(), qvel=[0.0] * m.nv,
+                     mpos=d.mocap_pos.ravel().tolist(), mquat=d.mocap_quat.ravel().tolist())
+        spec.comment = (f"xsim {self.scene.name} scene at roll stage {self.stage} of {self.hand.schedule.steps}, "
+                        f"{self.time:.4g} s simulated: load keyframe 'state' to start from it. Not in this file: "
+                        f"the mass damping c = {self.hand.material.mass_damping_per_s:g}/s that xsim applies "
+                        "outside MuJoCo")
+        spec.compile()
+        return spec.to_xml(), ".xml"

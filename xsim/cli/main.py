@@ -18,7 +18,9 @@ from rich.table import Table
 
 from ..backends.base import REGISTRY, BackendUnavailable, get_backend
 from ..scene import EFFECTS, SceneError, load_scene, roll_scene
-from .common import UserError, _backends, _fmt, _roll, check_device, console, err_console
+from ..io import atomic_write_text
+from .common import (ROLL_HELP, UserError, _backends, _fmt, _roll, check_device, check_output_file, console,
+                     err_console)
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Cross-validate physics engines on the SCU-Hand soft scooping hand.")
@@ -44,7 +46,7 @@ def _with_device(spec, names: list[str], device: str):
 
 @app.command()
 def validate(
-    roll: Annotated[str, typer.Option(help="roll angle in degrees (20-120, any value)")] = "60",
+    roll: Annotated[str, typer.Option(help=ROLL_HELP)] = "60",
     backend: Annotated[Optional[list[str]], typer.Option(help="backend (repeatable); default: all installed")] = None,
     no_gravity: Annotated[bool, typer.Option("--no-gravity", help="switch gravity off (diagnosis)")] = False,
     scene: Annotated[Optional[Path], typer.Option(help="scene file (TOML or JSON) instead of the roll scene")] = None,
@@ -59,6 +61,8 @@ def validate(
     from ..io import write_json
     from ..studies.validate import validate as run_validate
 
+    if json_path is not None:
+        check_output_file(json_path, "--json")
     names = _backends(backend)
     if scene is not None:
         spec = load_scene(scene)
@@ -147,27 +151,65 @@ def backends() -> None:
     console.print(t)
 
 
+SHEET_FILES = (".obj", ".ply")
+_HAND_FRAME = "hand frame: the cone's apex (the mount) at the origin, +z the hand axis; metres"
+
+
 @app.command()
 def export(
-    out: Annotated[Path, typer.Argument(help="output model file (MJCF .xml for mujoco)")],
-    backend: Annotated[str, typer.Option(help="backend whose built model to write")] = "mujoco",
-    roll: Annotated[str, typer.Option(help="roll angle in degrees (20-120)")] = "60",
+    out: Annotated[Path, typer.Argument(help="output file: the backend's own model (MJCF .xml for mujoco; "
+                                             "the rolled sheet as .obj beside it), or only the sheet as .obj, "
+                                             "or as .ply with per-vertex strain")],
+    backend: Annotated[str, typer.Option(help="backend whose rolled hand to write")] = "mujoco",
+    roll: Annotated[str, typer.Option(help=ROLL_HELP)] = "60",
     scene: Annotated[Optional[Path], typer.Option(help="scene file instead of the roll scene")] = None,
+    as_built: Annotated[bool, typer.Option("--as-built", help="write the model as built, before the roll "
+                                                              "(the pre-coned disc, no links active)")] = False,
 ) -> None:
-    """Write the built model (MuJoCo: MJCF for its viewer) and the sheet as OBJ beside it."""
-    from ..io import atomic_write_text
+    """Roll the hand to rest and write it: the engine's model holding the rolled state (MuJoCo:
+    MJCF with keyframe 'state' and the final stage's links active), and the rolled sheet in the
+    hand frame as OBJ (or PLY with per-vertex strain)."""
+    from ..metrics import vertex_strain
+    from ..rollout import roll_to_rest
 
     if backend not in REGISTRY:
         raise UserError(f"--backend {backend}: unknown; registered: {', '.join(REGISTRY)}")
+    sheet_only = out.suffix.lower() in SHEET_FILES
+    sheet = out if sheet_only else out.with_suffix(".obj")
+    check_output_file(out, "")
+    if sheet != out:
+        check_output_file(sheet, "")
     spec = load_scene(scene) if scene else roll_scene(_roll(roll))
     engine = get_backend(backend)
-    engine.require("export", f"--backend {backend}: export")
+    if not sheet_only and not engine.can("export"):
+        raise UserError(f"--backend {backend}: cannot write its own model file (capability export); "
+                        f"give a {' or '.join(SHEET_FILES)} file for its rolled sheet")
     sim = engine.build(spec)
-    text, _suffix = sim.export_model()
-    atomic_write_text(out, text)
-    obj = out.with_suffix(".obj")
-    sim.hand.mesh.export_obj(obj)
-    console.print(f"wrote {out} and {obj}")
+    if as_built:
+        state = f"as built (roll stage 0 of {sim.hand.schedule.steps})"
+    else:
+        with console.status(f"rolling on {backend}"):
+            r = roll_to_rest(sim)
+        if not r.stable:
+            raise UserError(f"--backend {backend}: the roll failed ({r.failure}); nothing written")
+        state = (f"rolled to rest on {backend} {engine.version()}: half-angle {r.half_angle_deg:.2f} deg, "
+                 f"rim {r.rim_diameter_mm:.2f} mm, depth {r.depth_mm:.2f} mm, tilt {r.axis_tilt_deg:.1f} deg"
+                 f"{'' if r.settled else ' (not settled)'}")
+    written = []
+    if not sheet_only:
+        text, _suffix = sim.export_model()
+        written.append(atomic_write_text(out, text))
+    x = sim.sheet_in_hand_frame()
+    note = f"{spec.name} scene, roll {spec.hand.roll_deg:g} deg, {state}\n{_HAND_FRAME}"
+    if sheet.suffix.lower() == ".ply":
+        written.append(sim.hand.mesh.export_ply(sheet, x, {"strain": vertex_strain(sim.hand, x)},
+                                                note + "\nstrain: mean of (length / rest length - 1) "
+                                                       "over the vertex's edges"))
+    else:
+        written.append(sim.hand.mesh.export_obj(sheet, x, note))
+    console.print(state, highlight=False, soft_wrap=True)
+    console.print(f"wrote {' and '.join(map(str, written))} ({_HAND_FRAME.split(':')[0]} for the sheet)",
+                  highlight=False, soft_wrap=True)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -120,6 +120,12 @@ def _device(backend: str, device: str | None) -> tuple:
     return ((backend, (("device", device),)),)
 
 
+def _check_out(out: Path) -> None:
+    from .common import check_output_dir
+
+    check_output_dir(out, "--out")
+
+
 def _default_out(kind: str, *parts) -> Path:
     return Path("runs") / "-".join([kind, *map(str, parts)])
 
@@ -152,6 +158,7 @@ def optimize_cmd(
     budget = _budget(popsize, generations, seed, sigma0)
     bounds = tuple(parse_bound(b) for b in bound or [])
     out = out or _default_out("optimize", backend, container, media, f"seed{seed}")
+    _check_out(out)
     with _translated():
         problem = Problem(backend, container, media, media_seed, fixed=tuple(fix or ()), bounds_override=bounds,
                           objective=objective, analytic_delay_s=analytic_delay, settings=_device(backend, device))
@@ -207,6 +214,7 @@ def ablate_cmd(
     _check_common([backend], None, media, executor, objective)
     budget = _budget(popsize, generations, seed, sigma0)
     out = out or _default_out("ablate", backend, media, f"seed{seed}")
+    _check_out(out)
     n_runs = len(ABLATION_CONTAINERS) * (len(ABLATION_ROWS) - 1)
     with _translated(), make_evaluator(executor, address, workers) as ev, _progress(n_runs * generations) as bar:
         task = bar.add_task(f"ablation, {n_runs} optimisations", total=n_runs * generations, info="")
@@ -259,6 +267,7 @@ def transfer_cmd(
     _check_common(names, container, media, executor, objective)
     budget = _budget(popsize, generations, seed, sigma0)
     out = out or _default_out("transfer", container, media, f"seed{seed}")
+    _check_out(out)
     total = len(names) * generations
     with _translated(), make_evaluator(executor, address, workers) as ev, _progress(total) as bar:
         task = bar.add_task(f"transfer over {', '.join(names)}", total=total, info="")

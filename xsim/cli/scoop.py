@@ -80,7 +80,11 @@ def scoop(
     from ..io import write_json
     from ..scoop.rollout import scoop as run
 
+    from .common import check_output_file
+
     _check(backend, container, media)
+    if json_path is not None:
+        check_output_file(json_path, "--json")
     theta = parse_params(params)
     roll = None
     if trajectory is not None:
@@ -161,6 +165,9 @@ def trajectory_export(
     suffix = out.suffix.lower()
     if suffix not in (".json", ".csv"):
         raise _user_error(f"{out}: suffix must be .json or .csv")
+    from .common import check_output_file
+
+    check_output_file(out, "")
     traj, spec = _trajectory(container, parse_params(params), direction, n_waypoints, None)
     rows = controller_rows(spec, traj.roll_bucket_deg)
     if suffix == ".json":
@@ -176,17 +183,36 @@ def trajectory_export(
         atomic_write_text(out, json.dumps(doc, indent=2) + "\n")
     else:
         cols = list(rows[0])
-        lines = [",".join(cols)] + [",".join(_fmt(row[c]) for c in cols) for row in rows]
+        lines = [f"# {line}" for line in CSV_HEADER] + [",".join(cols)]
+        lines += [",".join(_fmt(row[c]) for c in cols) for row in rows]
         atomic_write_text(out, "\n".join(lines) + "\n")
     console.print(f"wrote {out} ({len(rows)} waypoints, roll bucket {traj.roll_bucket_deg:g} deg)")
+
+
+# Decimals per unit: 0.1 um in metres; 1e-9 rad and 1e-9 of a unit quaternion (a few nm at the flange).
+DECIMALS = {"m": 7, "rad": 9, "q": 9}
+CSV_HEADER = (
+    "xsim scoop trajectory for a robot controller, one row per waypoint (lines starting with # are comments)",
+    "frame: world, z up, table at z = 0, N = +y, E = +x; units in the column names (m, rad, deg);",
+    f"positions rounded to {DECIMALS['m']} decimals of a metre, angles and quaternions to {DECIMALS['rad']}",
+    "hand_q*: the hand (apex) orientation, hand -> world, (w, x, y, z); flange_*: the robot flange pose, "
+    "the tool mounted 45 deg, 150 mm",
+)
 
 
 def _fmt(v) -> str:
     return f"{v:.9g}" if isinstance(v, float) else str(v)
 
 
+def _rounded(name: str, value: float) -> float:
+    """``value`` of column ``name`` rounded to its unit's decimals (no negative zero)."""
+    unit = "q" if "_q" in name else name.rsplit("_", 1)[-1]
+    return round(value, DECIMALS[unit]) + 0.0 if unit in DECIMALS else value
+
+
 def controller_rows(spec, roll_bucket_deg: float) -> list[dict]:
-    """One flat dict per waypoint: path point, apex and flange position and quaternion, pitch."""
+    """One flat dict per waypoint: path point, apex and flange position and quaternion, pitch;
+    rounded per unit (``DECIMALS``)."""
     import numpy as np
     from scipy.spatial.transform import Rotation
 
@@ -208,7 +234,7 @@ def controller_rows(spec, roll_bucket_deg: float) -> list[dict]:
         row.update({f"flange_{k}_m": float(v) for k, v in zip("xyz", T[:3, 3])})
         row.update({f"flange_q{k}": float(v) for k, v in zip("wxyz", qf)})
         row["roll_bucket_deg"] = float(roll_bucket_deg)
-        rows.append(row)
+        rows.append({k: _rounded(k, v) if isinstance(v, float) else v for k, v in row.items()})
     return rows
 
 

@@ -76,8 +76,11 @@ def bench(
 ) -> None:
     """Accuracy versus time: sweep mesh, time step, substeps, iterations per backend; effect costs."""
     from ..studies.bench import BenchConfig, plot_bench, run_bench
-    from .common import _backends, _roll
+    from .common import _backends, _roll, check_output_dir, check_output_file
 
+    check_output_file(out, "--json")
+    if plot is not None:
+        check_output_dir(plot, "--plot")
     rolls = [_roll(r.strip()) for r in roll.split(",") if r.strip()]
     config = BenchConfig(backends=_backends(backend), rolls_deg=rolls, rings=_ints(rings, "--rings"),
                          dt_factors=_floats(dt_factors, "--dt-factors"),
@@ -133,7 +136,7 @@ def stability(
     list_cases: Annotated[bool, typer.Option("--list", help="list the cases and exit")] = False,
 ) -> None:
     """The hard-case suite on every backend: ok / NaN / blow-up / constraint violation / penetration / refused."""
-    from .common import UserError, _backends, _roll
+    from .common import UserError, _backends, _roll, check_output_file
     from ..studies.stability import CASES, QUICK_CASES, cell_text, run_stability
 
     if list_cases:
@@ -151,6 +154,7 @@ def stability(
         ring_value = rings
     else:
         raise UserError(f"--rings {rings}: a whole number or one of coarse, default, fine")
+    check_output_file(out, "--json")
     names = list(case) if case else (list(QUICK_CASES) if quick else list(CASES))
     for n in names:
         if n not in CASES:
@@ -184,9 +188,10 @@ def report(
     title: Annotated[str, typer.Option(help="report title")] = "xsim report",
 ) -> None:
     """A self-contained HTML report (with Markdown and JSON beside it) from result files."""
-    from .common import UserError
+    from .common import UserError, check_output_dir
     from ..studies.report import ReportError, build_report
 
+    check_output_dir(out, "--out")
     try:
         summary = build_report(results, out, title=title)
     except ReportError as err:
@@ -211,8 +216,11 @@ def select(
     json_path: Annotated[Optional[Path], typer.Option("--json", help="write the recommendation as JSON")] = None,
 ) -> None:
     """Recommend a backend for a task: fidelity, stability and cost, weighted; the reasons as a table."""
-    from .common import UserError, _roll
+    from .common import UserError, _roll, check_output_file
     from ..io import write_json
+
+    if json_path is not None:
+        check_output_file(json_path, "--json")
     from ..scene import EFFECTS
     from ..studies.select import Tolerances, select_backend
 

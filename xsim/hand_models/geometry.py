@@ -112,14 +112,37 @@ class SheetMesh:
     def area(self) -> float:
         return float(self.face_areas.sum())
 
-    def export_obj(self, path: str | Path, vertices: np.ndarray | None = None) -> Path:
-        """Write the sheet (or the sheet at ``vertices``) as Wavefront OBJ, vertex order kept."""
+    def export_obj(self, path: str | Path, vertices: np.ndarray | None = None, note: str = "") -> Path:
+        """Write the sheet (or the sheet at ``vertices``) as Wavefront OBJ, vertex order kept;
+        ``note`` (e.g. the frame) becomes a comment line of the header."""
         from xsim.io import atomic_write_text
 
         v = self.vertices if vertices is None else np.asarray(vertices)
         lines = [f"# xsim SCU-Hand sheet: {self.n_vertices} vertices, {len(self.faces)} faces, metres"]
+        lines += [f"# {line}" for line in note.splitlines()]
         lines += [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in v]
         lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in self.faces]
+        return atomic_write_text(path, "\n".join(lines) + "\n")
+
+    def export_ply(self, path: str | Path, vertices: np.ndarray, values: dict[str, np.ndarray] | None = None,
+                   note: str = "") -> Path:
+        """Write the sheet at ``vertices`` (metres) as ASCII PLY, vertex order kept, with one
+        float property per vertex for each entry of ``values`` (e.g. ``{"strain": ...}``)."""
+        from xsim.io import atomic_write_text
+
+        v = np.asarray(vertices, float)
+        values = {k: np.asarray(a, float) for k, a in (values or {}).items()}
+        for k, a in values.items():
+            if a.shape != (len(v),) or not k.isidentifier():
+                raise ValueError(f"PLY property {k!r}: need a name and one value per vertex ({len(v)})")
+        lines = ["ply", "format ascii 1.0", "comment xsim SCU-Hand sheet, metres"]
+        lines += [f"comment {line}" for line in note.splitlines()]
+        lines += [f"element vertex {len(v)}", "property double x", "property double y", "property double z"]
+        lines += [f"property double {k}" for k in values]
+        lines += [f"element face {len(self.faces)}", "property list uchar int vertex_indices", "end_header"]
+        columns = np.column_stack([v, *values.values()]) if values else v
+        lines += [" ".join(f"{c:.9g}" for c in row) for row in columns]
+        lines += [f"3 {a} {b} {c}" for a, b, c in self.faces]
         return atomic_write_text(path, "\n".join(lines) + "\n")
 
 
