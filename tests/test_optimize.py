@@ -9,6 +9,7 @@ analytic``); one slow test runs real MuJoCo rollouts.
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -242,3 +243,46 @@ def test_real_mujoco_rollouts_drive_a_tiny_optimisation(tmp_path):
         assert e["scooped"] + e["overflow"] + e["remaining"] == e["n_particles"] == 10
         assert e["wall_s"] > 0
     assert r.evaluations == 3 and (tmp_path / "result.json").exists()
+
+
+def test_a_resume_with_more_generations_continues_to_the_uninterrupted_runs_best(tmp_path):
+    """2 generations, then resumed with 5: no generation is rerun, and the run ends as one of 5."""
+    calls = []
+
+    class Counting(SerialEvaluator):
+        def evaluate(self, objective, thetas):
+            calls.append(len(thetas))
+            return super().evaluate(objective, thetas)
+
+    short, longer = Budget(popsize=4, generations=2, seed=5), Budget(popsize=4, generations=5, seed=5)
+    first = optimize(PROBLEM, short, Counting(), out=tmp_path)
+    assert first.generations_done == 2 and first.budget_extensions == []
+    calls.clear()
+    extended = optimize(PROBLEM, longer, Counting(), out=tmp_path, resume=True)
+    whole = optimize(PROBLEM, longer, SerialEvaluator())
+    assert calls == [4, 4, 4]  # generations 3 to 5 only; the seed is not evaluated again
+    assert extended.best_theta == whole.best_theta and extended.best_loss == whole.best_loss
+    assert [h["x"] for h in extended.history] == [h["x"] for h in whole.history]
+    assert extended.budget_extensions == [{"generations_from": 2, "generations_to": 5, "at_generation": 2}]
+    assert json.loads((tmp_path / "manifest.json").read_text())["budget"]["generations"] == 5
+    assert "extended on resume: generations 2 -> 5" in (tmp_path / "result.md").read_text()
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"generations": 1}, "budget.generations: that run has 2, this one 1); a resume may raise the generations"),
+    ({"popsize": 5, "generations": 3}, "budget.popsize: that run has 4, this one 5"),
+    ({"seed": 1, "generations": 3}, "budget.seed: that run has 0, this one 1"),
+])
+def test_a_resume_still_refuses_another_budget_than_more_generations(tmp_path, change, message):
+    optimize(PROBLEM, Budget(popsize=4, generations=2, seed=0), out=tmp_path)
+    with pytest.raises(OptimizeError, match=re.escape(message)):
+        optimize(PROBLEM, Budget(**{"popsize": 4, "generations": 2, "seed": 0, **change}), out=tmp_path, resume=True)
+
+
+def test_cli_resume_with_more_generations_says_the_run_was_extended(tmp_path):
+    args = ["optimize", "--objective", "analytic", "--popsize", "3", "--executor", "serial", "--out", str(tmp_path)]
+    assert xsim(*args, "--generations", "2").returncode == 0
+    r = xsim(*args, "--generations", "3", "--resume")
+    assert r.returncode == 0, r.stderr
+    assert "extended on resume: generations 2 -> 3" in r.stdout
+    assert json.loads((tmp_path / "result.json").read_text())["generations_done"] == 3

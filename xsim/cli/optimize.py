@@ -29,7 +29,8 @@ Popsize = Annotated[int, typer.Option(help="CMA-ES population size (>= 2)")]
 Generations = Annotated[int, typer.Option(help="CMA-ES generations")]
 Seed = Annotated[int, typer.Option(help="CMA-ES seed (the same seed gives the same run)")]
 Sigma0 = Annotated[float, typer.Option(help="initial step, in widths of the unit box (0-1]")]
-Resume = Annotated[bool, typer.Option("--resume", help="continue the run in --out after a kill")]
+Resume = Annotated[bool, typer.Option("--resume", help="continue the run in --out after a kill, or extend it "
+                                                      "to a larger --generations")]
 MediaSeed = Annotated[int, typer.Option(help="seed of the particles' pour (the same for every candidate)")]
 # A cheap analytic stand-in for the rollout: for tests and for trying the tooling out.
 ObjectiveOpt = Annotated[str, typer.Option(hidden=True, help="scoop (the rollout) or analytic (a stand-in)")]
@@ -186,6 +187,9 @@ def optimize_cmd(
                   f"{e['scooped']}/{e['n_particles']}", str(e["overflow"]), str(e["collision"]), str(e["unreached"]),
                   f"{e['loss']:+.3f}" + (" (penalised)" if e["penalised"] else ""))
     console.print(t)
+    for e in r.budget_extensions:
+        console.print(f"extended on resume: generations {e['generations_from']} -> {e['generations_to']} "
+                      f"(continued after generation {e['at_generation']}; none rerun)", highlight=False)
     _note_objective(objective)
     console.print(f"wrote {out}/result.json, result.md, convergence.png (checkpoint: {out}/checkpoint.json)")
 

@@ -40,7 +40,10 @@ the previous generation's pair intact: at most one generation is lost. The strat
 pickle: it is read back (``pickle.loads``) **only** from the run folder this tool wrote, only
 after the folder's manifest has been checked against the run asked for, and only when its
 SHA-256 matches the one recorded in ``checkpoint.json``; never point ``--resume`` at a folder
-from someone else.
+from someone else. A resume may raise the budget's generations (nothing else: the same problem,
+popsize, sigma0 and seed): the strategy continues from its checkpoint with the stop criteria a
+fresh run of the larger budget has, so it ends where that run ends; the manifest then names the
+larger budget and the result lists the extension (``budget_extensions``).
 
 **Determinism.** CMA-ES draws its samples from a private ``numpy.random.RandomState(seed)``
 (pycma's ``randn`` option; pycma's own ``seed`` option is unused), which travels inside the
@@ -232,6 +235,8 @@ class OptimizeResult:
     manifest: dict
     run_dir: str | None = None
     executor: dict = field(default_factory=dict)
+    # each resume that raised the budget: {"generations_from", "generations_to", "at_generation"}
+    budget_extensions: list[dict] = field(default_factory=list)
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -277,6 +282,7 @@ class _Run:
         self.best_generation = -1
         self.wall_before = 0.0
         self.es = None
+        self.extensions: list[dict] = []
 
     def new_strategy(self, floor: float) -> None:
         import cma
@@ -312,7 +318,7 @@ class _Run:
             "format": RUN_FORMAT, "generation": g, "strategy_file": name,
             "strategy_sha256": hashlib.sha256(blob).hexdigest(),
             "seed_evaluation": self.seed_evaluation, "best": self.best, "best_generation": self.best_generation,
-            "history": self.history, "wall_s": wall_s,
+            "history": self.history, "wall_s": wall_s, "budget_extensions": self.extensions,
         })
         for old in self.out.glob("strategy-*.pkl"):
             if old.name != name:
@@ -335,27 +341,53 @@ class _Run:
         self.seed_evaluation = ck["seed_evaluation"]
         self.best, self.best_generation = ck["best"], ck["best_generation"]
         self.wall_before = float(ck.get("wall_s", 0.0))
+        self.extensions = list(ck.get("budget_extensions", []))
         return True
 
+    def extend(self, generations_from: int) -> None:
+        """Continue the loaded strategy to this budget's (larger) generation count: the stop
+        criteria that hold the count are raised as a fresh run of this budget would set them."""
+        self.es.opts["maxiter"] = self.budget.generations
+        self.es.opts["tolflatfitness"] = self.budget.generations + 1
+        self.extensions.append({"generations_from": generations_from, "generations_to": self.budget.generations,
+                                "at_generation": len(self.history)})
 
-def _prepare_folder(out: Path, manifest: dict, resume: bool) -> bool:
-    """Check or write the manifest; True when an earlier checkpoint is to be resumed."""
+
+def _resume_check(out: Path, theirs: dict, manifest: dict) -> int | None:
+    """None when ``manifest`` is the folder's run; the folder's generation count when it is that
+    run with more generations; else a one-line OptimizeError naming the first other difference."""
+    diff = _first_difference(theirs, manifest)
+    if diff is None:
+        return None
+    old = theirs["budget"].get("generations") if isinstance(theirs.get("budget"), dict) else None
+    new = manifest["budget"]["generations"]
+    other = diff if old is None else _first_difference(
+        {**theirs, "budget": {**theirs["budget"], "generations": new}}, manifest)
+    if other is not None:
+        raise OptimizeError(f"--resume {out}: the folder holds another run ({other}); a resume may change only "
+                            "budget.generations (to a larger count)")
+    if not (isinstance(old, int) and old < new):
+        raise OptimizeError(f"--resume {out}: the folder holds another run ({diff}); a resume may raise the "
+                            "generations, not lower them")
+    return old
+
+
+def _prepare_folder(out: Path, manifest: dict, resume: bool) -> tuple[bool, int | None]:
+    """Check or write the manifest: (whether an earlier checkpoint is to be resumed, the folder's
+    generation count when this run extends it, else None)."""
     mpath = out / "manifest.json"
     if resume:
         if not mpath.exists():
             if out.exists() and any(out.iterdir()):
                 raise OptimizeError(f"--resume {out}: no manifest.json there; not a run folder of xsim optimize")
             write_json(mpath, manifest)  # killed before it wrote anything: start afresh
-            return False
-        theirs = _read_json(mpath)
-        diff = _first_difference(_canon(theirs), manifest)
-        if diff:
-            raise OptimizeError(f"--resume {out}: the folder holds another run ({diff})")
-        return (out / "checkpoint.json").exists()
+            return False, None
+        extended_from = _resume_check(out, _canon(_read_json(mpath)), manifest)
+        return (out / "checkpoint.json").exists(), extended_from
     if (out / "checkpoint.json").exists() or mpath.exists():
         raise OptimizeError(f"--out {out} already holds a run; pass --resume to continue it or choose another --out")
     write_json(mpath, manifest)
-    return False
+    return False, None
 
 
 # --- the optimiser ----------------------------------------------------------------------------
@@ -383,12 +415,16 @@ def optimize(
     manifest = manifest_of(problem, budget, evaluate_seed)
     out = Path(out) if out is not None else None
     run = _Run(problem, budget, manifest, out)
-    resumed = _prepare_folder(out, manifest, resume) if out is not None else False
+    resumed, extended_from = _prepare_folder(out, manifest, resume) if out is not None else (False, None)
     floor = float(getattr(objective, "floor", -math.inf))
     if resumed and run.load():
         run.es.opts["ftarget"] = floor  # also for strategies saved before the floor existed
+        if extended_from is not None:
+            run.extend(extended_from)
     else:
         run.new_strategy(floor)
+    if extended_from is not None:
+        write_json(out / "manifest.json", manifest)  # the checkpoint is loaded: the folder now holds this run
     session_start = time.perf_counter()
 
     def wall() -> float:
@@ -447,6 +483,7 @@ def optimize(
         manifest=manifest,
         run_dir=str(out) if out is not None else None,
         executor=evaluator.describe(),
+        budget_extensions=list(run.extensions),
     )
     if out is not None:
         write_result_files(result, out)
@@ -466,6 +503,9 @@ def result_markdown(r: OptimizeResult) -> str:
              f"{r.manifest['budget']['generations']}, seed {r.manifest['budget']['seed']}, "
              f"evaluations {r.evaluations} ({r.penalised} penalised), wall {r.wall_s:.1f} s", "",
              "stopped by: " + ", ".join(_STOP_WORDS.get(k, k) + f" ({v})" for k, v in r.stop.items()), "",
+             *[f"extended on resume: generations {e['generations_from']} -> {e['generations_to']} "
+               f"(after generation {e['at_generation']})" for e in r.budget_extensions],
+             *([""] if r.budget_extensions else []),
              "| | " + " | ".join(THETA_NAMES) + " | scooped | overflow | collision | unreached | loss |",
              "|---" * (len(THETA_NAMES) + 6) + "|"]
 
