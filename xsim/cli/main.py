@@ -26,6 +26,22 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
                   help="Cross-validate physics engines on the SCU-Hand soft scooping hand.")
 
 
+def _print_version(value: bool) -> None:
+    if value:
+        from importlib.metadata import version
+
+        console.print(f"xsim {version('xsim')}", highlight=False)
+        raise typer.Exit()
+
+
+@app.callback()
+def _options(
+    version: Annotated[bool, typer.Option("--version", callback=_print_version, is_eager=True,
+                                          help="print xsim's version and exit")] = False,
+) -> None:
+    pass
+
+
 def _val(v) -> str:
     """A deviation's value for the terminal: floats to 4 significant digits."""
     return format(v, ".4g") if isinstance(v, float) else str(v)
@@ -42,6 +58,41 @@ def _with_device(spec, names: list[str], device: str):
     for n in with_device:
         settings.setdefault(n, {})["device"] = device
     return spec.with_updates(settings=settings)
+
+
+def validate_table(doc: dict, wide: bool = False) -> Table:
+    """The main table of ``xsim validate``: one row per backend (``wide``: every column)."""
+    derived = doc["reference"].get("derived_from_cone", False)
+    caption = ("half-angle, err model (its error against the model's row), tilt (cone axis from the hand "
+               "axis): deg; rim, round (out-of-round): mm; wall: s")
+    if wide and derived:
+        caption += ("; no err ref column: the reference at this roll is the developable cone itself (err ideal), "
+                    "pass --reference FILE with measurements")
+    t = Table(box=box.SIMPLE_HEAD, caption=caption)
+    cols = ["backend", "half-angle", "rim", "round", "err model", "tilt", "settled", "wall"]
+    if wide:
+        cols[4:4] = ["depth mm", "apex offset mm", "err model rim mm", "err ideal deg",
+                     *([] if derived else ["err ref deg"])]
+        cols += ["sim s", "steps", "stable", "drift deg/s", "turn deg/s"]
+    for col in cols:
+        t.add_column(col, justify="right")
+    for name, r in doc["backends"].items():
+        if "refused" in r:
+            t.add_row(name, "refused", *["-"] * (len(cols) - 2))
+            continue
+        em, ei, er = r.get("error_vs_model") or {}, r["error_vs_ideal"], r["error_vs_reference"]
+        cell = {"backend": name, "half-angle": _fmt(r["half_angle_deg"]), "rim": _fmt(r["rim_diameter_mm"]),
+                "round": _fmt(r["out_of_round_mm"]), "err model": _fmt(em.get("half_angle_deg"), "+.2f"),
+                "tilt": _fmt(r["axis_tilt_deg"], ".1f"), "settled": "yes" if r["settled"] else "NO",
+                "wall": _fmt(r["wall_s"], ".1f"), "depth mm": _fmt(r["depth_mm"]),
+                "apex offset mm": _fmt(r["apex_offset_mm"]), "err model rim mm": _fmt(em.get("rim_diameter_mm"), "+.2f"),
+                "err ideal deg": _fmt(ei["half_angle_deg"], "+.2f"),
+                "err ref deg": _fmt(er["half_angle_deg"] if er else None, "+.2f"), "sim s": _fmt(r["sim_s"]),
+                "steps": str(r["steps"]), "stable": "yes" if r["stable"] else "NO",
+                "drift deg/s": _fmt(r["half_angle_drift_deg_per_s"], "+.2f"),
+                "turn deg/s": _fmt(r["axis_turn_deg_per_s"], ".1f")}
+        t.add_row(*[cell[c] for c in cols])
+    return t
 
 
 @app.command()
@@ -79,30 +130,11 @@ def validate(
     ideal = doc["ideal"]
     console.print(f"roll {doc['roll_deg']:g} deg; developable cone: half-angle {ideal['half_angle_deg']:.2f} deg, "
                   f"rim {ideal['rim_diameter_mm']:.1f} mm, depth {ideal['depth_mm']:.1f} mm", highlight=False)
-    t = Table(box=box.SIMPLE_HEAD, caption="half-angle, err model (its error against the model's row), tilt (cone axis from the hand "
-                      "axis): deg; rim, round (out-of-round): mm; wall: s")
-    cols = ["backend", "half-angle", "rim", "round", "err model", "tilt", "settled", "wall"]
-    if wide:
-        cols[4:4] = ["depth mm", "apex offset mm", "err model rim mm", "err ideal deg", "err ref deg"]
-        cols += ["sim s", "steps", "stable", "drift deg/s", "turn deg/s"]
-    for col in cols:
-        t.add_column(col, justify="right")
-    for name, r in doc["backends"].items():
-        if "refused" in r:
-            t.add_row(name, "refused", *["-"] * (len(cols) - 2))
-            continue
-        em, ei, er = r.get("error_vs_model") or {}, r["error_vs_ideal"], r["error_vs_reference"]
-        cell = {"backend": name, "half-angle": _fmt(r["half_angle_deg"]), "rim": _fmt(r["rim_diameter_mm"]),
-                "round": _fmt(r["out_of_round_mm"]), "err model": _fmt(em.get("half_angle_deg"), "+.2f"),
-                "tilt": _fmt(r["axis_tilt_deg"], ".1f"), "settled": "yes" if r["settled"] else "NO",
-                "wall": _fmt(r["wall_s"], ".1f"), "depth mm": _fmt(r["depth_mm"]),
-                "apex offset mm": _fmt(r["apex_offset_mm"]), "err model rim mm": _fmt(em.get("rim_diameter_mm"), "+.2f"),
-                "err ideal deg": _fmt(ei["half_angle_deg"], "+.2f"),
-                "err ref deg": _fmt(er["half_angle_deg"] if er else None, "+.2f"), "sim s": _fmt(r["sim_s"]),
-                "steps": str(r["steps"]), "stable": "yes" if r["stable"] else "NO",
-                "drift deg/s": _fmt(r["half_angle_drift_deg_per_s"], "+.2f"),
-                "turn deg/s": _fmt(r["axis_turn_deg_per_s"], ".1f")}
-        t.add_row(*[cell[c] for c in cols])
+    snap = next((r["roll_quantisation_deg"] for r in doc["backends"].values() if "roll_quantisation_deg" in r), 0.0)
+    if abs(snap) > 1e-9:
+        console.print(f"the links realise roll {doc['roll_deg'] + snap:g} deg ({snap:+.2f} deg): they snap to the "
+                      f"mesh's {360 / spec.hand.sheet.rim_steps:g}-degree grid", highlight=False)
+    t = validate_table(doc, wide)
     console.print(t)
     for name, r in doc["backends"].items():
         if "refused" in r:

@@ -103,11 +103,32 @@ def scoop(
     t.add_row(str(r.scooped), str(r.overflow), str(r.remaining), str(r.collision), str(r.unreached),
               f"{r.loss:+.3f}", str(r.n_particles), f"{r.wall_s:.1f}", f"{r.sim_s:.2f}")
     console.print(t)
+    for line in loss_explained(r):
+        console.print(line, highlight=False, markup=False, soft_wrap=True)
     if r.failure:
         console.print(f"[red]failed:[/] {r.failure}")
     if json_path is not None:
         write_json(json_path, doc)
         console.print(f"wrote {json_path}")
+
+
+def loss_explained(r) -> list[str]:
+    """What the scoop table's columns mean, and the loss as its four weighted terms."""
+    from ..scoop.rollout import ScoopConfig, loss_terms
+
+    c = ScoopConfig()
+    w = c.weights
+    terms = loss_terms(r.scooped, r.overflow, r.collision, r.unreached, r.n_particles, r.n_waypoints, w)
+    return [
+        f"scooped: held in the cone above the rim; overflow: outside the container; remaining: still in it; "
+        f"collision: the mount came within {1e3 * c.collision_dist_m:g} mm of the container or table; "
+        f"unreached: waypoints the apex missed by more than {1e3 * c.unreached_tol_m:g} mm",
+        f"loss {r.loss:+.3f} = -{w.w1:g} x {r.scooped}/{r.n_particles} scooped ({terms['scooped']:+.3f}) "
+        f"+ {w.w2:g} x {r.overflow}/{r.n_particles} overflow ({terms['overflow']:+.3f}) "
+        f"+ {w.w3:g} x {r.collision} collision ({terms['collision']:+.3f}) "
+        f"+ {w.lam:g} x {r.unreached}/{r.n_waypoints} unreached ({terms['unreached']:+.3f}); "
+        f"the best is {-w.w1:+g}: every particle scooped, nothing spilled, no collision, every waypoint reached",
+    ]
 
 
 def _load_trajectory(path: Path):
@@ -136,7 +157,8 @@ def containers() -> None:
     from ..containers import containers_table
 
     rows = containers_table()
-    t = Table(title="containers (mm)")
+    t = Table(title="containers (mm)", caption="sizes are xsim's assumptions: the paper gives no container "
+                                                "dimensions (validation/containers.md)")
     cols = ("name", "opening_x_mm", "opening_y_mm", "min_opening_mm", "floor_scale_mm", "height_mm",
             "inner_depth_mm", "wall_thickness_mm", "base_thickness_mm", "angle_initial_deg")
     heads = ("name", "open x", "open y", "min open", "floor", "height", "depth", "wall", "base", "roll0 deg")

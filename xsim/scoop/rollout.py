@@ -90,6 +90,7 @@ __all__ = [
     "run_scoop_batch",
     "scoop",
     "seed_trajectory",
+    "loss_terms",
     "classify_particles",
     "clear_roll_cache",
     "RESULT_KEYS",
@@ -280,8 +281,16 @@ def classify_particles(sim: Simulation, config: ScoopConfig = ScoopConfig()) -> 
     return {"scooped": scooped, "remaining": remaining, "overflow": ~scooped & ~remaining}
 
 
+def loss_terms(scooped: int, overflow: int, collision: int, unreached: int, n: int, n_wp: int,
+               w: ScoopWeights = ScoopWeights()) -> dict[str, float]:
+    """The loss's four terms (they sum to the loss): -w1 scooped/n, w2 overflow/n, w3 collision,
+    lam unreached/n_waypoints."""
+    return {"scooped": -w.w1 * scooped / n, "overflow": w.w2 * overflow / n, "collision": w.w3 * collision,
+            "unreached": w.lam * unreached / n_wp}
+
+
 def _loss(scooped: int, overflow: int, collision: int, unreached: int, n: int, n_wp: int, w: ScoopWeights) -> float:
-    return float(-w.w1 * scooped / n + w.w2 * overflow / n + w.w3 * collision + w.lam * unreached / n_wp)
+    return float(sum(loss_terms(scooped, overflow, collision, unreached, n, n_wp, w).values()))
 
 
 # --- the rolled-hand cache --------------------------------------------------------------------

@@ -89,7 +89,7 @@ def derived_reference_toml(radius: float = 0.050) -> str:
             f"half_angle_deg = {c['half_angle_deg']:.4f}",
             f"rim_diameter_mm = {c['rim_diameter_mm']:.4f}",
             f"depth_mm = {c['depth_mm']:.4f}",
-            'source = "derived from the developable-cone model"',
+            f'source = "{c["source"]}"',
             "",
         ]
     return "\n".join(lines)

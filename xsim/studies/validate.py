@@ -87,6 +87,8 @@ def validate(
     reference = {"file": str(ref_path), **(entry.model_dump() if entry else {})}
     if entry is None:
         reference["note"] = f"no reference entry at roll {scene.hand.roll_deg:g} deg"
+    # the shipped values are the developable cone itself: error_vs_reference then repeats error_vs_ideal
+    reference["derived_from_cone"] = entry is not None and entry.source == ideal["source"]
 
     results: dict[str, dict] = {}
     exact = []
