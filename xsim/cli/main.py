@@ -60,29 +60,47 @@ def _with_device(spec, names: list[str], device: str):
     return spec.with_updates(settings=settings)
 
 
+def _natural_width(table: Table) -> int:
+    """Columns ``table`` takes when nothing is shrunk or wrapped."""
+    import io
+
+    from rich.console import Console
+    from rich.measure import Measurement
+
+    probe = Console(width=10_000, file=io.StringIO())
+    return Measurement.get(probe, probe.options, table).maximum
+
+
 def validate_table(doc: dict, wide: bool = False) -> Table:
     """The main table of ``xsim validate``: one row per backend (``wide``: every column)."""
     derived = doc["reference"].get("derived_from_cone", False)
-    caption = ("half-angle, err model (its error against the model's row), tilt (cone axis from the hand "
-               "axis): deg; rim, round (out-of-round): mm; wall: s")
+    judged: dict[str, list[str]] = {}
+    for name, r in doc["backends"].items():
+        if r["verdict"]["against"]:
+            judged.setdefault(r["verdict"]["against"], []).append(name)
+    against = "; ".join(f"{a} ({', '.join(names)})" for a, names in judged.items()) or "-"
+    caption = (f"half-angle, tilt (cone axis from the hand axis), err (the half-angle's error as the verdict judges "
+               f"it, against {against}): deg; rim, round (out-of-round): mm; wall: s")
     if wide and derived:
         caption += ("; no err ref column: the reference at this roll is the developable cone itself (err ideal), "
                     "pass --reference FILE with measurements")
-    t = Table(box=box.SIMPLE_HEAD, caption=caption)
-    cols = ["backend", "half-angle", "rim", "round", "err model", "tilt", "settled", "wall"]
+    t = Table(box=box.SIMPLE_HEAD, caption=caption, collapse_padding=True, pad_edge=False)
+    cols = ["backend", "verdict", "half-angle", "rim", "round", "err", "tilt", "wall"]
     if wide:
-        cols[4:4] = ["depth mm", "apex offset mm", "err model rim mm", "err ideal deg",
+        cols[5:5] = ["depth mm", "apex offset mm", "err model deg", "err model rim mm", "err ideal deg",
                      *([] if derived else ["err ref deg"])]
-        cols += ["sim s", "steps", "stable", "drift deg/s", "turn deg/s"]
+        cols += ["settled", "sim s", "steps", "stable", "drift deg/s", "turn deg/s"]
     for col in cols:
-        t.add_column(col, justify="right")
+        t.add_column(col, justify="left" if col == "verdict" else "right")
     for name, r in doc["backends"].items():
         if "refused" in r:
             t.add_row(name, "refused", *["-"] * (len(cols) - 2))
             continue
         em, ei, er = r.get("error_vs_model") or {}, r["error_vs_ideal"], r["error_vs_reference"]
-        cell = {"backend": name, "half-angle": _fmt(r["half_angle_deg"]), "rim": _fmt(r["rim_diameter_mm"]),
-                "round": _fmt(r["out_of_round_mm"]), "err model": _fmt(em.get("half_angle_deg"), "+.2f"),
+        cell = {"backend": name, "verdict": r["verdict"]["text"], "half-angle": _fmt(r["half_angle_deg"]),
+                "rim": _fmt(r["rim_diameter_mm"]),
+                "round": _fmt(r["out_of_round_mm"]), "err": _fmt(r["verdict"]["errors"].get("half_angle_deg"), "+.2f"),
+                "err model deg": _fmt(em.get("half_angle_deg"), "+.2f"),
                 "tilt": _fmt(r["axis_tilt_deg"], ".1f"), "settled": "yes" if r["settled"] else "NO",
                 "wall": _fmt(r["wall_s"], ".1f"), "depth mm": _fmt(r["depth_mm"]),
                 "apex offset mm": _fmt(r["apex_offset_mm"]), "err model rim mm": _fmt(em.get("rim_diameter_mm"), "+.2f"),
@@ -95,6 +113,56 @@ def validate_table(doc: dict, wide: bool = False) -> Table:
     return t
 
 
+def print_validate(doc: dict, wide: bool, out) -> None:
+    """``xsim validate``'s report of ``doc`` on the rich console ``out``."""
+    ideal = doc["ideal"]
+    out.print(f"roll {doc['roll_deg']:g} deg; developable cone: half-angle {ideal['half_angle_deg']:.2f} deg, "
+                  f"rim {ideal['rim_diameter_mm']:.1f} mm, depth {ideal['depth_mm']:.1f} mm", highlight=False)
+    snap = next((r["roll_quantisation_deg"] for r in doc["backends"].values() if "roll_quantisation_deg" in r), 0.0)
+    if abs(snap) > 1e-9:
+        out.print(f"the links realise roll {doc['roll_deg'] + snap:g} deg ({snap:+.2f} deg): they snap to the "
+                      f"mesh's {360 / doc['scene']['hand']['sheet']['rim_steps']:g}-degree grid", highlight=False)
+    t = validate_table(doc, wide=True)
+    natural = _natural_width(t)
+    if wide:  # every column uncut, wider than the terminal if need be (e.g. for `less -S`)
+        from rich.console import Console
+
+        Console(width=max(out.width, natural), file=out.file, color_system=out.color_system,
+                force_terminal=out.is_terminal).print(t)
+    else:  # the full table where the terminal is wide enough, else the one that fits 80 columns
+        out.print(t if natural <= out.width else validate_table(doc, wide=False))
+    tol = doc["tolerances"]
+    out.print(f"verdict: tolerances half-angle {tol['half_angle_deg']:g} deg, rim {tol['rim_diameter_mm']:g} mm, "
+                  f"out-of-round {tol['out_of_round_mm']:g} mm ({tol['from']}); collapsed: half-angle or depth "
+                  f"below half the developable cone's", highlight=False)
+    for name, r in doc["backends"].items():
+        v = r["verdict"]
+        if "refused" in r:
+            out.print(f"[yellow]{name} refused:[/] {r['refused']}")
+        elif r.get("failure"):
+            out.print(f"[red]{name} failed:[/] {r['failure']}")
+        elif v["why"]:
+            colour = "red" if v["fails_check"] else "yellow"
+            out.print(f"[{colour}]{name} {v['kind']}:[/] {'; '.join(v['why'])}", highlight=False)
+        for d in r.get("deviations", []):
+            out.print(f"[yellow]{name} deviation:[/] {d['what']}: asked {_val(d['asked'])}, used {_val(d['used'])} "
+                          f"({d['why']})")
+    if doc["pairwise"]:
+        p = Table(title="sim-to-sim gaps", box=box.SIMPLE_HEAD, collapse_padding=True, pad_edge=False,
+                  caption="differences: half-angle deg, rim mm; Chamfer mm: hand frame includes how each cone hangs "
+                          "(the tilt column above, which dominates it), shape compares each in its own fitted "
+                          "cone's frame")
+        for col in ("pair", "half-angle", "rim", "Chamfer hand", "Chamfer shape"):
+            p.add_column(col, justify="left" if col == "pair" else "right", no_wrap=col == "pair")
+        for g in doc["pairwise"]:
+            p.add_row(f"{g['a']} - {g['b']}", _fmt(g["half_angle_diff_deg"], "+.2f"),
+                      _fmt(g["rim_diameter_diff_mm"], "+.2f"), _fmt(g["chamfer_mm"]),
+                      _fmt(g["chamfer_aligned_mm"]))
+        out.print(p)
+    src = doc["reference"]
+    out.print(f"reference: {src.get('source', src.get('note'))} ({src['file']})")
+
+
 @app.command()
 def validate(
     roll: Annotated[str, typer.Option(help=ROLL_HELP)] = "60",
@@ -105,10 +173,13 @@ def validate(
     json_path: Annotated[Optional[Path], typer.Option("--json", help="write the full result as JSON")] = None,
     device: Annotated[Optional[str], typer.Option(help="compute device of backends that have one (warp): "
                                                        "cpu, cuda or cuda:N")] = None,
-    wide: Annotated[bool, typer.Option("--wide", help="every column (the default fits 80 columns)")] = False,
+    wide: Annotated[bool, typer.Option("--wide", help="every column, however narrow the terminal (default: every "
+                                                      "column where they fit, else a table that fits 80 columns)")] = False,
+    check: Annotated[bool, typer.Option("--check", help="exit 1 when a backend is refused, unstable, collapsed or "
+                                                        "outside tolerance (for CI; not settled alone passes)")] = False,
 ) -> None:
     """Roll the hand to rest on each backend; compare with the model's static minimum, the
-    developable cone, the reference values and each other."""
+    developable cone, the reference values and each other; a verdict per backend."""
     from ..io import write_json
     from ..studies.validate import validate as run_validate
 
@@ -127,38 +198,14 @@ def validate(
     with console.status("rolling") as status:
         doc = run_validate(spec, names, reference, progress=lambda n: status.update(f"rolling on {n}"))
 
-    ideal = doc["ideal"]
-    console.print(f"roll {doc['roll_deg']:g} deg; developable cone: half-angle {ideal['half_angle_deg']:.2f} deg, "
-                  f"rim {ideal['rim_diameter_mm']:.1f} mm, depth {ideal['depth_mm']:.1f} mm", highlight=False)
-    snap = next((r["roll_quantisation_deg"] for r in doc["backends"].values() if "roll_quantisation_deg" in r), 0.0)
-    if abs(snap) > 1e-9:
-        console.print(f"the links realise roll {doc['roll_deg'] + snap:g} deg ({snap:+.2f} deg): they snap to the "
-                      f"mesh's {360 / spec.hand.sheet.rim_steps:g}-degree grid", highlight=False)
-    t = validate_table(doc, wide)
-    console.print(t)
-    for name, r in doc["backends"].items():
-        if "refused" in r:
-            console.print(f"[yellow]{name} refused:[/] {r['refused']}")
-        elif r.get("failure"):
-            console.print(f"[red]{name} failed:[/] {r['failure']}")
-        for d in r.get("deviations", []):
-            console.print(f"[yellow]{name} deviation:[/] {d['what']}: asked {_val(d['asked'])}, used {_val(d['used'])} "
-                          f"({d['why']})")
-    if doc["pairwise"]:
-        p = Table(title="sim-to-sim gaps", caption="Chamfer (hand frame) includes how each cone hangs (its tilt); "
-                                                     "Chamfer (shape) compares each in its own fitted cone's frame")
-        for col in ("pair", "half-angle diff deg", "rim diff mm", "Chamfer mm (hand frame)", "Chamfer mm (shape)"):
-            p.add_column(col, justify="right")
-        for g in doc["pairwise"]:
-            p.add_row(f"{g['a']} - {g['b']}", _fmt(g["half_angle_diff_deg"], "+.2f"),
-                      _fmt(g["rim_diameter_diff_mm"], "+.2f"), _fmt(g["chamfer_mm"]),
-                      _fmt(g["chamfer_aligned_mm"]))
-        console.print(p)
-    src = doc["reference"]
-    console.print(f"reference: {src.get('source', src.get('note'))} ({src['file']})")
+    print_validate(doc, wide, console)
     if json_path is not None:
         write_json(json_path, doc)
         console.print(f"wrote {json_path}")
+    if check and not doc["check_passed"]:
+        bad = [f"{n} ({r['verdict']['text']})" for n, r in doc["backends"].items() if r["verdict"]["fails_check"]]
+        err_console.print(f"xsim: check failed: {', '.join(bad)}", markup=False, highlight=False)
+        raise typer.Exit(1)
 
 
 @app.command()
@@ -247,7 +294,9 @@ def export(
 def main(argv: list[str] | None = None) -> None:
     """Entry point: typer's usage errors and xsim's own errors become one line, exit code 2."""
     try:
-        app(args=argv, standalone_mode=False)
+        code = app(args=argv, standalone_mode=False)  # a command's typer.Exit(n) comes back as n here
+        if isinstance(code, int) and code:
+            sys.exit(code)
     except click_exc.NoArgsIsHelpError:
         sys.exit(0)
     except click_exc.UsageError as err:

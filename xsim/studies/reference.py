@@ -11,6 +11,9 @@ passes it with ``xsim validate --reference FILE``:
     half_angle_deg = 56.4     # any of half_angle_deg, rim_diameter_mm, depth_mm may be given
     rim_diameter_mm = 83.3
     source = "our caliper measurement, 2027-01-10"     # required
+
+    [tolerances]            # optional: overrides xsim.studies.tolerances.Tolerances for the verdict
+    half_angle_deg = 0.5
 """
 
 from __future__ import annotations
@@ -45,10 +48,20 @@ class ReferenceEntry(BaseModel):
     source: str = Field(min_length=3)
 
 
+class ToleranceOverrides(BaseModel):
+    """A reference file's own acceptance tolerances (any subset of ``Tolerances``' keys)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    half_angle_deg: float | None = Field(None, gt=0, description="deg")
+    rim_diameter_mm: float | None = Field(None, gt=0, description="mm")
+    out_of_round_mm: float | None = Field(None, gt=0, description="mm")
+
+
 class ReferenceSet(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
     description: str = ""
     deformation: list[ReferenceEntry]
+    tolerances: ToleranceOverrides | None = None
 
     def at(self, roll_deg: float) -> ReferenceEntry | None:
         for entry in self.deformation:

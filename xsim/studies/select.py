@@ -22,6 +22,8 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, field
 
+from .tolerances import Tolerances
+
 __all__ = ["Tolerances", "TASK_EFFECTS", "select_backend", "classify_document"]
 
 TASK_EFFECTS: dict[str, tuple[str, ...]] = {
@@ -31,15 +33,6 @@ TASK_EFFECTS: dict[str, tuple[str, ...]] = {
     "scoop": ("gravity", "sheet_stretch", "sheet_bending", "sheet_damping", "roll_links", "hand_motion",
               "container_contact", "particles", "particle_contact", "particle_sheet_contact", "friction", "table"),
 }
-
-
-@dataclass(frozen=True)
-class Tolerances:
-    """The acceptance tolerances for a rolled cone (against the developable cone)."""
-
-    half_angle_deg: float = 1.0
-    rim_diameter_mm: float = 2.0
-    out_of_round_mm: float = 2.0
 
 
 def classify_document(doc: dict) -> str:

@@ -12,10 +12,16 @@ import numpy as np
 from ..backends.base import BackendUnavailable, get_backend
 from ..metrics import chamfer, cone_aligned
 from .reference import load_reference
+from .tolerances import COLLAPSED_FRACTION, LABELS, Tolerances
 from ..rollout import roll_to_rest
 from ..scene import Scene, SceneError
 
-__all__ = ["validate", "pairwise_gaps", "SHAPE_KEYS"]
+__all__ = ["validate", "pairwise_gaps", "SHAPE_KEYS", "verdict", "VERDICTS", "FAILS_CHECK"]
+
+VERDICTS = ("ok", "not settled", "outside tolerance", "collapsed", "unstable", "refused")
+# What `xsim validate --check` fails on; "not settled" alone is reported, not failed: a cone whose
+# shape is within tolerance but whose axis still turns slowly is a usable result.
+FAILS_CHECK = ("outside tolerance", "collapsed", "unstable", "refused")
 
 SHAPE_KEYS = ("half_angle_deg", "rim_diameter_mm", "depth_mm")
 
@@ -67,6 +73,61 @@ def _error_vs_model(r: dict, model: dict, hand) -> dict:
     }
 
 
+def verdict(r: dict, ideal: dict, target: dict, tolerances: Tolerances) -> dict:
+    """One backend's verdict: ``kind`` (one of ``VERDICTS``), the text the table prints, why, and
+    whether ``--check`` fails on it.
+
+    ``target`` holds the values the shape is judged against (``against`` names them; a key it
+    lacks is not judged); a collapse is judged against the developable cone ``ideal``.
+    """
+    why: list[str] = []
+    outside: list[str] = []
+    errors: dict[str, float] = {}
+    if "refused" in r:
+        kind, why = "refused", [r["refused"]]
+    elif not r.get("stable"):
+        kind, why = "unstable", [r.get("failure") or "not stable"]
+    else:
+        lost = [f"{LABELS.get(k, k)} {r[k]:.1f} {unit} is below {COLLAPSED_FRACTION:g} of the developable cone's "
+                f"{ideal[k]:.1f}" for k, unit in (("half_angle_deg", "deg"), ("depth_mm", "mm"))
+                if not r[k] >= COLLAPSED_FRACTION * ideal[k]]
+        for key, tol in tolerances.as_dict().items():
+            if target.get(key) is None:
+                continue
+            err = errors[key] = r[key] - target[key]
+            if not abs(err) <= tol:
+                outside.append(key)
+                unit = "deg" if key.endswith("_deg") else "mm"
+                why.append(f"{LABELS[key]} {err:+.2f} {unit} against {target['against']} (tolerance {tol:g} {unit})")
+        if lost:
+            kind, why = "collapsed", lost + why
+        elif outside:
+            kind = "outside tolerance"
+        elif not r.get("settled"):
+            kind = "not settled"
+            why = [f"half-angle drift {r['half_angle_drift_deg_per_s']:+.2f} deg/s, axis turn "
+                   f"{r['axis_turn_deg_per_s']:.1f} deg/s over the last 0.2 s (settled: both below 1 deg/s)"]
+        else:
+            kind = "ok"
+    text = f"outside tolerance: {', '.join(LABELS[k] for k in outside)}" if kind == "outside tolerance" else kind
+    return {"kind": kind, "text": text, "why": why, "against": target.get("against"), "errors": errors,
+            "outside": outside, "fails_check": kind in FAILS_CHECK}
+
+
+def _targets(ideal: dict, entry, model: dict | None) -> tuple[dict, dict]:
+    """What rows are judged against: (every row but the model's: the model's own row when it ran;
+    the model's row and the rest: the reference file's values where it gives them, else the
+    developable cone, whose out-of-round is 0 mm)."""
+    base = {"against": "the developable cone", "half_angle_deg": ideal["half_angle_deg"],
+            "rim_diameter_mm": ideal["rim_diameter_mm"], "out_of_round_mm": 0.0}
+    given = {k: getattr(entry, k) for k in LABELS if entry is not None and getattr(entry, k) is not None}
+    if given and entry.source != ideal["source"]:
+        base.update(given, against="the reference")
+    if model is None:
+        return base, base
+    return {"against": model["backend"], **{k: model[k] for k in LABELS}}, base
+
+
 def validate(
     scene: Scene,
     backends: list[str],
@@ -113,6 +174,10 @@ def validate(
     for name, r in results.items():
         if model is not None and r.get("stable") and r is not model:
             r["error_vs_model"] = _error_vs_model(r, model, hand)
+    tolerances = Tolerances().with_overrides(refs.tolerances.model_dump() if refs.tolerances else None)
+    vs_model, vs_rest = _targets(ideal, entry, model)
+    for name, r in results.items():
+        r["verdict"] = verdict(r, ideal, vs_rest if r is model else vs_model, tolerances)
     # the model's row first
     results = {**{n: results[n] for n in exact}, **{n: r for n, r in results.items() if n not in exact}}
 
@@ -122,6 +187,8 @@ def validate(
         "reference": reference,
         "backends": results,
         "pairwise": pairwise_gaps(results, hand),
+        "tolerances": {**tolerances.as_dict(), "from": "the reference file" if refs.tolerances else "xsim's defaults"},
+        "check_passed": not any(r["verdict"]["fails_check"] for r in results.values()),
         "scene": scene.model_dump(),
         "host": {"python": platform.python_version(), "machine": platform.machine(), "system": platform.system()},
     }
