@@ -1,9 +1,5 @@
-"""Claims about the MuJoCo flex backend's internals (the shared claims are the contract,
-tests/backends): the validate document, and what its model holds for each scene."""
-
-import json
-import subprocess
-import sys
+"""Claims about the MuJoCo flex backend's internals (the shared claims, the roll's shape among
+them, are the contract, tests/backends): what its model holds for each scene."""
 
 import pytest
 
@@ -11,29 +7,6 @@ pytest.importorskip("mujoco")
 
 from xsim.backends.mujoco import MujocoBackend  # noqa: E402
 from xsim.scene import cup_scene, roll_scene  # noqa: E402
-
-
-def test_validate_roll_60_meets_the_foundation_tolerances_in_60_s(tmp_path):
-    out = tmp_path / "out.json"
-    proc = subprocess.run(
-        [sys.executable, "-m", "xsim", "validate", "--roll", "60", "--backend", "mujoco", "--json", str(out)],
-        capture_output=True, text=True, timeout=600,
-    )
-    assert proc.returncode == 0, proc.stderr
-    doc = json.loads(out.read_text())
-    assert set(doc) >= {"roll_deg", "ideal", "reference", "backends", "pairwise"}
-    r = doc["backends"]["mujoco"]
-    for key in ("half_angle_deg", "rim_diameter_mm", "depth_mm", "out_of_round_mm", "apex_offset_mm", "wall_s",
-                "sim_s", "steps", "stable", "settled", "half_angle_drift_deg_per_s", "settings", "deviations", "sheet"):
-        assert key in r, key
-    assert abs(r["half_angle_deg"] - 56.44) <= 1.0
-    assert abs(r["rim_diameter_mm"] - 83.3) <= 2.0
-    assert r["out_of_round_mm"] <= 2.0
-    assert r["stable"]  # settled: a contract claim (tests/backends), a measured MuJoCo limit
-    assert r["wall_s"] <= 60.0
-    assert r["settings"]["dt"] == MujocoBackend.default_settings()["dt"]
-    assert len(r["sheet"]["vertices"]) == 293 and len(r["sheet"]["faces"]) == 504
-    assert doc["reference"]["source"] == "derived from the developable-cone model"
 
 
 def test_roll_scene_builds_no_contact_geometry():

@@ -75,6 +75,30 @@ def test_every_particle_is_exactly_one_of_scooped_remaining_overflow():
 # --- rollouts on MuJoCo -------------------------------------------------------------------------
 mujoco = pytest.importorskip("mujoco")
 
+# A coarse sheet (2 rings x 24 rim steps) for the default run: the counts' bookkeeping and the
+# result's keys do not depend on the mesh, and a scoop costs ~35 s instead of ~2 min of CPU.
+COARSE = {"hand.sheet.rings": 2, "hand.sheet.rim_steps": 24}
+
+
+@pytest.fixture(scope="module")
+def coarse_run():
+    from xsim.scoop.media import scoop_scene
+    from xsim.scoop.rollout import run_scoop, seed_trajectory
+
+    traj, spec = seed_trajectory("bowl-medium")
+    scene = scoop_scene("bowl-medium", "10-balls", spec, roll_deg=traj.roll_bucket_deg).with_updates(**COARSE)
+    return run_scoop("mujoco", scene, media="10-balls", use_cache=False)
+
+
+def test_seed_rollout_conserves_counts_and_carries_the_json_keys(coarse_run):
+    r = coarse_run
+    d = r.as_dict()
+    assert set(RESULT_KEYS) <= set(d)
+    assert r.scooped + r.overflow + r.remaining == r.n_particles == 10
+    assert r.stable, r.failure
+    assert not r.roll_cached
+    json.dumps(d)  # plain JSON
+
 
 @pytest.fixture(scope="module")
 def seed_runs():
@@ -83,15 +107,7 @@ def seed_runs():
     return [scoop("mujoco", "bowl-medium", "10-balls", seed=0, use_cache=False) for _ in range(2)]
 
 
-def test_seed_rollout_conserves_counts_and_carries_the_json_keys(seed_runs):
-    r = seed_runs[0]
-    d = r.as_dict()
-    assert set(RESULT_KEYS) <= set(d)
-    assert r.scooped + r.overflow + r.remaining == r.n_particles == 10
-    assert r.stable, r.failure
-    json.dumps(d)  # plain JSON
-
-
+@pytest.mark.slow
 def test_same_seed_gives_the_same_counts_on_mujoco(seed_runs):
     a, b = seed_runs
     assert (a.scooped, a.overflow, a.remaining, a.collision, a.unreached) == \
@@ -99,6 +115,7 @@ def test_same_seed_gives_the_same_counts_on_mujoco(seed_runs):
     assert np.allclose(a.detail["particles_world"], b.detail["particles_world"], atol=1e-9)
 
 
+@pytest.mark.slow
 def test_one_bowl_medium_rollout_takes_at_most_60_s(seed_runs):
     r = seed_runs[0]
     print(f"bowl-medium/10-balls seed rollout: wall {r.wall_s:.1f} s, cpu {r.cpu_s:.1f} s, sim {r.sim_s:.2f} s")
@@ -108,6 +125,7 @@ def test_one_bowl_medium_rollout_takes_at_most_60_s(seed_runs):
     assert r.cpu_s <= 60.0
 
 
+@pytest.mark.slow
 def test_hand_set_fixture_scoops_at_least_5_of_10_balls_from_bowl_medium():
     from xsim.scoop.rollout import scoop
 
@@ -193,7 +211,7 @@ def test_sweep_every_backend_container_and_media(backend, container, media):
     assert r.scooped + r.overflow + r.remaining == r.n_particles
 
 
-# Determinism of the other CPU backends (MuJoCo's is a default test above). Measured: Warp
+# Determinism of the other CPU backends (MuJoCo's is above). Measured: Warp
 # bowl-medium 72 s, PyBullet square-big 614 s (both runs) on this machine; both pass.
 @pytest.mark.slow
 @pytest.mark.parametrize("backend, container", [("warp", "bowl-medium"), ("pybullet", "square-big")])

@@ -10,8 +10,10 @@ import xsim.scoop.rollout  # noqa: E402
 from xsim.optimize.evaluators import BatchEvaluator, ScoopObjective, trajectory_of  # noqa: E402
 from xsim.scoop.rollout import run_scoop  # noqa: E402
 
-# Fast enough for the default run: the smallest roll bucket (one stage) and a quick pass.
-OBJ = ScoopObjective("warp", "bowl-medium", "10-balls", n_waypoints=7, speed=0.4)
+# Fast enough for the default run: the smallest roll bucket (one stage), a quick pass and a coarse
+# sheet (2 rings x 24 rim steps; whether worlds share state does not depend on the mesh).
+OBJ = ScoopObjective("warp", "bowl-medium", "10-balls", n_waypoints=7, speed=0.4,
+                     sheet=(("rings", 2), ("rim_steps", 24)))
 # Worlds run the same kernels as alone, per world in the same order (colours are per world),
 # so on the CPU a world matches its single run to rounding; a mismatch means shared state.
 TOL_M = 1e-9
@@ -30,6 +32,7 @@ def pair():
     (whose ``run_scoop_batch`` results are kept on the way through)."""
     scenes = [OBJ.scene(t)[0] for t in _thetas()]
     assert {s.hand.roll_deg for s in scenes} == {20.0}, "the test assumes the one-stage bucket"
+    assert {s.hand.sheet.rings for s in scenes} == {2}
     singles = [run_scoop("warp", scenes[0], media="10-balls")]  # world 1 is compared with world 0 only
     seen, real = [], xsim.scoop.rollout.run_scoop_batch
 

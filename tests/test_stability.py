@@ -1,6 +1,7 @@
-"""xsim stability: the hard-case suite. The default-settings subset passes on every backend (at
-roll 20 on a 2-ring sheet, to keep the suite fast); verdicts follow the numbers; an effect a
-backend cannot do is a 'refused' result; the full suite is `xsim stability` (documented in
+"""xsim stability: the hard-case suite's cases and verdicts. That each case stays stable on every
+backend is a contract claim (tests/backends/test_contract.py, the quick cases in the default run);
+here: every case is a valid scene, verdicts follow the numbers, an effect a backend cannot do is a
+'refused' result, and the CLI writes its table (the full suite is `xsim stability`, documented in
 reports/README.md)."""
 
 from __future__ import annotations
@@ -31,15 +32,6 @@ def test_every_case_is_a_valid_scene_for_every_backend(case, backend):
     assert scene.hand.sheet.rings == 2
     if not CASES[case].default_settings:
         assert scene.settings[backend]
-
-
-@pytest.mark.parametrize("backend", BACKENDS)
-@pytest.mark.parametrize("case", QUICK_CASES)
-def test_default_settings_subset_passes_on_every_backend(case, backend):
-    cell = run_case(CASES[case], backend, roll_deg=20.0, rings=2)
-    assert cell["status"] == "ok", f"{case} on {backend}: {cell['status']}: {cell.get('reason')} ({cell_text(cell)})"
-    assert cell["max_link_gap_mm"] <= LINK_GAP_TOL_MM
-    assert not cell["non_finite"]
 
 
 def test_verdicts_follow_the_numbers():

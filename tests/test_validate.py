@@ -3,6 +3,11 @@ other row carries its error against it."""
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
+
 import pytest
 
 from xsim.backends.base import BackendUnavailable, get_backend
@@ -39,3 +44,25 @@ def test_without_the_model_no_row_claims_an_error_against_it():
         pytest.skip(str(err))
     doc = validate(roll_scene(60).with_updates(**SMALL), ["warp"])
     assert "error_vs_model" not in doc["backends"]["warp"]
+
+
+def test_validate_from_the_shell_writes_the_document_with_every_key(tmp_path):
+    """The main job end to end through the shell, on the model's own backend (about a second of
+    solving; the engines' rolls are contract claims, tests/backends)."""
+    out = tmp_path / "out.json"
+    proc = subprocess.run([sys.executable, "-m", "xsim", "validate", "--roll", "60", "--backend", "static",
+                           "--json", str(out)], capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "XDG_CACHE_HOME": str(tmp_path / "cache")})
+    assert proc.returncode == 0, proc.stderr
+    doc = json.loads(out.read_text())
+    assert set(doc) >= {"roll_deg", "ideal", "reference", "backends", "pairwise"}
+    r = doc["backends"]["static"]
+    for key in ("half_angle_deg", "rim_diameter_mm", "depth_mm", "out_of_round_mm", "apex_offset_mm", "wall_s",
+                "sim_s", "steps", "stable", "settled", "half_angle_drift_deg_per_s", "axis_tilt_deg", "settings",
+                "deviations", "sheet", "verdict"):
+        assert key in r, key
+    assert abs(r["half_angle_deg"] - doc["ideal"]["half_angle_deg"]) <= 1.0
+    assert abs(r["rim_diameter_mm"] - doc["ideal"]["rim_diameter_mm"]) <= 2.0
+    assert r["stable"] and r["settled"]
+    assert len(r["sheet"]["vertices"]) == 293 and len(r["sheet"]["faces"]) == 504
+    assert doc["reference"]["source"] == "derived from the developable-cone model"

@@ -36,8 +36,9 @@ def engine(name: str):
         pytest.skip(str(err))
 
 
-# Buckets of the default run (the rest are -m slow): both ends of the roll range and the middle.
-DEFAULT_BUCKETS = (20.0, 60.0, 120.0)
+# Buckets of the default run (the rest are -m slow): the one-stage end of the range and the main
+# job's 60. A MuJoCo roll costs ~45 / 100 / 175 s of CPU at 20 / 60 / 120 on one core.
+DEFAULT_BUCKETS = (20.0, 60.0)
 
 
 def rows(claim: str, params=(None,), default_params=None):

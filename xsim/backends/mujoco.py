@@ -54,6 +54,7 @@ def _vec(values) -> str:
 class MujocoBackend(Backend):
     name = "mujoco"
     CAPABILITIES = frozenset(EFFECTS) | {"snapshot", "export"}  # every effect a scene can name
+    SLOW_CLAIMS = frozenset({"cup"})  # 6 min of CPU per cup (dt 0.125 ms where balls touch the sheet)
     KNOWN_LIMITS = {
         "settled": "held by its apex the cone hangs 44-66 deg from the hand axis (the model: 9-13 deg) and "
                    "its axis still turns 28-254 deg/s at the end of the settle (measured, every bucket, gravity "

@@ -11,7 +11,6 @@ exact second derivative as a sparse matrix (the static backend's Newton solver u
 from __future__ import annotations
 
 import numpy as np
-import scipy.sparse as sp
 
 from .material import SheetParameters
 
@@ -187,7 +186,7 @@ def element_dofs(params: SheetParameters) -> tuple[np.ndarray, np.ndarray]:
             (3 * params.hinges[:, :, None] + c).reshape(-1, 12))
 
 
-def reference_hessian(x: np.ndarray, params: SheetParameters) -> sp.csr_matrix:
+def reference_hessian(x: np.ndarray, params: SheetParameters) -> "scipy.sparse.csr_matrix":  # noqa: F821
     """The exact Hessian d^2 E / dx^2 of ``reference_energy`` (3N x 3N, N/m, flat coordinates
     3 v + c), a scipy.sparse CSR matrix."""
     Ks, Kh = hessian_blocks(x, params)
@@ -195,4 +194,6 @@ def reference_hessian(x: np.ndarray, params: SheetParameters) -> sp.csr_matrix:
     rows = np.concatenate([np.repeat(ds, 6, axis=1).ravel(), np.repeat(dh, 12, axis=1).ravel()])
     cols = np.concatenate([np.tile(ds, (1, 6)).ravel(), np.tile(dh, (1, 12)).ravel()])
     n = 3 * len(x)
+    import scipy.sparse as sp  # on first use: the command line need not pay its import
+
     return sp.coo_matrix((np.concatenate([Ks.ravel(), Kh.ravel()]), (rows, cols)), shape=(n, n)).tocsr()

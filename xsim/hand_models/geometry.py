@@ -23,7 +23,6 @@ from functools import cached_property
 from pathlib import Path
 
 import numpy as np
-import trimesh
 
 __all__ = ["SheetMesh", "build_sheet", "RESOLUTIONS", "dihedral_angles", "SHEET_RADIUS", "SHEET_THICKNESS", "RIM_STEPS"]
 
@@ -74,7 +73,9 @@ class SheetMesh:
         return idx[np.argsort(self.psi[idx])]
 
     @cached_property
-    def trimesh(self) -> trimesh.Trimesh:
+    def trimesh(self) -> "trimesh.Trimesh":  # noqa: F821
+        import trimesh  # on first use: importing it costs ~1 s that the command line need not pay
+
         return trimesh.Trimesh(self.vertices, self.faces, process=False)
 
     @cached_property

@@ -167,6 +167,7 @@ class ScoopObjective:
     speed: float | None = None  # m/s; None: xsim.scoop.rollout.DEFAULT_SPEED
     settings: tuple = ()  # ((backend, ((key, value), ...)), ...): hashable scene settings overrides
     weights: tuple = ()  # ((name, value), ...) overriding ScoopWeights
+    sheet: tuple = ()  # ((field, value), ...) overriding the hand's SheetSpec, e.g. (("rings", 2),): a coarser fidelity
 
     @property
     def penalty(self) -> float:
@@ -193,8 +194,11 @@ class ScoopObjective:
                               speed=DEFAULT_SPEED if self.speed is None else float(self.speed),
                               params=[float(v) for v in traj.theta])
         settings = {b: dict(kv) for b, kv in self.settings} or None
-        return scoop_scene(self.container, self.media, spec, seed=self.media_seed, roll_deg=traj.roll_bucket_deg,
-                           settings=settings), traj
+        scene = scoop_scene(self.container, self.media, spec, seed=self.media_seed, roll_deg=traj.roll_bucket_deg,
+                            settings=settings)
+        if self.sheet:
+            scene = scene.with_updates(**{f"hand.sheet.{k}": v for k, v in self.sheet})
+        return scene, traj
 
     def _evaluation(self, theta, r) -> Evaluation:
         return Evaluation(
