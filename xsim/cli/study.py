@@ -70,41 +70,60 @@ def bench(
     effects: Annotated[bool, typer.Option("--effects/--no-effects", help="also time optional effects on and off")] = True,
     effect_rings: Annotated[int, typer.Option(help="mesh rings of the effect-cost runs")] = 3,
     no_gravity: Annotated[bool, typer.Option("--no-gravity", help="roll without gravity")] = False,
+    grid: Annotated[Optional[str], typer.Option(help="settings axes swept as a full grid, comma-separated "
+                                                     "(e.g. substeps,iterations); the others one at a time")] = None,
+    model: Annotated[bool, typer.Option("--model/--no-model", help="compare every cell with the shared model's "
+                                                                 "static minimum (the exact backend)")] = True,
     fresh: Annotated[bool, typer.Option("--fresh", help="ignore finished cells in the JSON and rerun all")] = False,
     rerun: Annotated[Optional[list[str]], typer.Option(help="rerun this backend's cells even if finished (repeatable)")] = None,
     plot: Annotated[Optional[Path], typer.Option(help="folder for the speed-accuracy plots (default: beside the JSON)")] = None,
 ) -> None:
     """Accuracy versus time: sweep mesh, time step, substeps, iterations per backend; effect costs."""
     from ..studies.bench import BenchConfig, plot_bench, run_bench
-    from .common import _backends, _roll, check_output_dir, check_output_file
+    from .common import UserError, _backends, _roll, check_output_dir, check_output_file
 
     check_output_file(out, "--json")
     if plot is not None:
         check_output_dir(plot, "--plot")
     rolls = [_roll(r.strip()) for r in roll.split(",") if r.strip()]
+    grid_axes = [a.strip() for a in (grid or "").split(",") if a.strip()]
+    allowed = ("dt", "substeps", "iterations")
+    bad = [a for a in grid_axes if a not in allowed]
+    if bad or len(grid_axes) == 1 or len(set(grid_axes)) != len(grid_axes):
+        raise UserError(f"--grid {grid!r}: expected two or more distinct axes of {', '.join(allowed)}, "
+                        "comma-separated")
     config = BenchConfig(backends=_backends(backend), rolls_deg=rolls, rings=_ints(rings, "--rings"),
                          dt_factors=_floats(dt_factors, "--dt-factors"),
                          substeps_factors=_floats(substeps_factors, "--substeps-factors"),
                          iterations_factors=_floats(iterations_factors, "--iterations-factors"),
-                         gravity=not no_gravity, effects=effects, effect_rings=effect_rings)
+                         gravity=not no_gravity, effects=effects, effect_rings=effect_rings, grid=grid_axes,
+                         model=model)
     with console.status("benchmarking") as status:
         doc = run_bench(config, out, resume=not fresh, rerun_backends=tuple(rerun or ()),
                         progress=lambda i, n, cid: status.update(f"[{i}/{n}] {cid}"))
-    t = Table(title="speed-accuracy (half-angle error in degrees)")
+    t = Table(title="speed-accuracy (errors: half-angle deg, out-of-round mm; energy: elastic energy over the model's)")
     for col in ("backend", "roll", "cell", "status", "half-angle", "err cone", "err finest", "Chamfer finest mm",
-                "wall s", "settled"):
+                "err model", "round err model", "energy", "wall s", "cpu s", "settled"):
         t.add_column(col, justify="right")
-    for c in sorted(doc["cells"].values(), key=lambda c: (c["roll_deg"], c["backend"], c.get("wall_s") or 0)):
+    for c in sorted(doc["cells"].values(), key=lambda c: (c["roll_deg"], c["backend"], c.get("cpu_s") or 0)):
         t.add_row(c["backend"], f"{c['roll_deg']:g}", c["label"], c["status"], _fmt(c.get("half_angle_deg")),
                   _fmt(c.get("half_angle_err_vs_cone_deg"), "+.2f"), _fmt(c.get("half_angle_err_vs_finest_deg"), "+.2f"),
-                  _fmt(c.get("chamfer_vs_finest_mm")), _fmt(c.get("wall_s"), ".1f"), _fmt(c.get("settled")))
+                  _fmt(c.get("chamfer_vs_finest_mm")), _fmt(c.get("half_angle_err_vs_model_deg"), "+.2f"),
+                  _fmt(c.get("out_of_round_err_vs_model_mm"), "+.2f"), _fmt(c.get("elastic_energy_ratio_vs_model")),
+                  _fmt(c.get("wall_s"), ".1f"), _fmt(c.get("cpu_s"), ".1f"), _fmt(c.get("settled")))
     console.print(t)
-    t = Table(title="wall time to a half-angle error <= 1 deg")
-    for col in ("backend", "roll", "vs developable cone", "vs own finest"):
+    t = Table(title="time to a half-angle error <= 1 deg (wall s); to the model's targets (CPU s)")
+    for col in ("backend", "roll", "vs developable cone", "vs own finest", "within the model's targets"):
         t.add_column(col)
+    within = doc["summary"].get("within_model_targets", {})
     for name, per in doc["summary"]["time_to_1deg"].items():
         for r, v in per.items():
-            t.add_row(name, r, *[f"{x['wall_s']:.1f} s ({x['label']})" if x else "never" for x in (v["vs_cone"], v["vs_finest"])])
+            w = within.get(name, {}).get(r, {})
+            best = w.get("settled") or w.get("any")
+            tail = ("never" if best is None else
+                    f"{best['cpu_s']:.1f} s ({best['label']}{'' if w.get('settled') else ', not settled'})")
+            t.add_row(name, r, *[f"{x['wall_s']:.1f} s ({x['label']})" if x else "never" for x in (v["vs_cone"], v["vs_finest"])],
+                      tail)
     console.print(t)
     if doc.get("effects"):
         t = Table(title="cost of optional effects (wall s per simulated s)")

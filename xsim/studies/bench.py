@@ -6,22 +6,38 @@ at a set of numerical settings and mesh resolutions and measures:
 * the error of the rolled sheet against the backend's own finest setting (half-angle difference
   and symmetric Chamfer distance between the sheets, hand frame) and against the developable
   cone (half-angle error and Chamfer to the ideal cone's vertex positions);
-* the wall time of the roll.
+* the error against the shared model's own answer: the rolled sheet of the backend with the
+  ``exact`` capability (the ``static`` backend: the static minimum of the reference energy) for
+  the same roll, mesh rings and gravity, solved once per (roll, rings, gravity) and kept in
+  ``models``. Half-angle, rim, out-of-round and axis-tilt differences and the Chamfer distance
+  in the cone frame are ``xsim validate``'s ``error_vs_model``; the bench adds the Chamfer in the
+  hand frame and the elastic energy ratio: ``reference_energy`` (stretch + bending, eq. (2); no
+  gravity potential) of the cell's final sheet over that of the model's minimum. The minimum is
+  of elastic energy plus gravity potential, so the elastic part alone may sit a little below 1;
+  a ratio well above 1 is elastic energy the backend has not relaxed (a too-soft solver);
+* the wall time and the CPU time (``time.process_time``, all threads of this process) of the
+  roll: on a shared machine the CPU time is the robust cost.
 
 The sweep is one axis at a time around the backend's defaults (a full factorial is too long):
 mesh rings, then each of ``dt``, ``substeps``, ``iterations`` that the backend's
-``default_settings()`` has. The backend's "finest" cell combines the finest value of every axis.
-A cell that fails (NaN, blow-up, refused) is a result with its reason, never an omission.
+``default_settings()`` has; ``BenchConfig.grid`` names settings axes to sweep as a full grid
+instead (e.g. substeps x iterations), the other axes still one at a time. The backend's
+"finest" cell combines the finest value of every axis. A cell that fails (NaN, blow-up,
+refused) is a result with its reason, never an omission.
 
 It also measures the cost of optional effects: the same scene with and without self-collision,
 container contact, particle (ball-ball) contact and friction, where a backend can do them.
 
 Every finished cell is written to the output JSON at once (atomically), and a rerun with the same
-path resumes: cells whose spec matches are not run again.
+path resumes: cells whose spec matches are not run again. A roll cell written before the model
+comparison and the CPU time were measured (no ``cell_version``, or an older one) is stale and is
+run again: the sheets of non-finest cells are not kept, so its model comparison cannot be redone
+from the JSON.
 """
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import platform
@@ -33,11 +49,13 @@ from typing import Any, Callable
 
 import numpy as np
 
-from ..backends.base import BackendUnavailable, backend_versions, get_backend
+from ..backends.base import REGISTRY, BackendUnavailable, backend_versions, get_backend
+from ..hand_models import reference_energy
 from ..io import write_json
 from ..metrics import chamfer
 from ..rollout import roll_to_rest
 from ..scene import Scene, SceneError, cup_scene, roll_scene
+from .validate import _error_vs_model
 
 __all__ = [
     "BenchConfig",
@@ -49,12 +67,31 @@ __all__ = [
     "pareto_front",
     "time_to_error",
     "plot_bench",
+    "cheapest_within",
+    "model_result",
+    "model_backend",
     "HALF_ANGLE_TARGET_DEG",
+    "MODEL_KEYS",
+    "MODEL_TARGETS",
+    "CELL_VERSION",
 ]
 
 SWEEP_AXES = ("rings", "dt", "substeps", "iterations")
 HALF_ANGLE_TARGET_DEG = 1.0  # "wall time to reach a half-angle error of at most 1 degree"
 SHEET_DECIMALS = 7  # sheets stored to 0.1 um
+CELL_VERSION = 2  # of a roll cell's keys: 2 added the model comparison and cpu_s (older ones are rerun)
+
+# cell key -> key of validate's error_vs_model (the cell's value minus the model's)
+MODEL_KEYS = {
+    "half_angle_err_vs_model_deg": "half_angle_deg",
+    "rim_err_vs_model_mm": "rim_diameter_mm",
+    "out_of_round_err_vs_model_mm": "out_of_round_mm",
+    "axis_tilt_err_vs_model_deg": "axis_tilt_deg",
+    "chamfer_aligned_vs_model_mm": "chamfer_aligned_mm",  # each sheet in its own fitted cone's frame
+}
+# How close to the model a converged solver of it should come (half-angle deg, rim and
+# out-of-round mm): the bench's "cheapest cell within the model's reach".
+MODEL_TARGETS = {"half_angle_err_vs_model_deg": 0.3, "rim_err_vs_model_mm": 0.3, "out_of_round_err_vs_model_mm": 0.3}
 
 
 @dataclass
@@ -72,6 +109,8 @@ class BenchConfig:
     effects: bool = True  # also measure the cost of optional effects
     effect_rings: int = 3
     effect_hold_s: float = 0.5  # s of ball contact timed in the particle effects
+    grid: list[str] = field(default_factory=list)  # settings axes swept as a full grid, not one at a time
+    model: bool = True  # compare every roll cell with the shared model's static minimum
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -102,6 +141,9 @@ def _finest(axis: str, values: list):
 
 def plan_cells(config: BenchConfig) -> list[dict]:
     """Every cell of the sweep: id, backend, roll, label, rings and settings overrides."""
+    bad = [a for a in config.grid if a not in SWEEP_AXES[1:]]
+    if bad:
+        raise ValueError(f"grid axis {bad[0]!r}: allowed {', '.join(SWEEP_AXES[1:])}")
     cells = []
     base_rings = config.base_rings or _default_rings()
     for name in config.backends:
@@ -144,6 +186,14 @@ def plan_cells(config: BenchConfig) -> list[dict]:
                         add(f"rings={v}", axis, v, {})
                     elif v != defaults[axis]:
                         add(f"{axis}={v:g}", axis, base_rings, {axis: v})
+            grid = [a for a in config.grid if a in axes and a != "rings"]
+            if len(grid) > 1:
+                # a cell that differs from the defaults on one grid axis only is the one-axis
+                # cell above (same spec, same label): run once
+                for combo in itertools.product(*(axes[a] for a in grid)):
+                    settings = {a: v for a, v in zip(grid, combo) if v != defaults[a]}
+                    label = ",".join(f"{a}={v:g}" for a, v in zip(grid, combo))
+                    add(label, ",".join(grid), base_rings, settings)
     return cells
 
 
@@ -155,14 +205,77 @@ def _cell_scene(cell: dict, gravity: bool) -> Scene:
     return scene.with_updates(**updates)
 
 
-# ---- running ----------------------------------------------------------------------------------
 def _round_sheet(x: np.ndarray) -> list:
     return np.round(np.asarray(x, float), SHEET_DECIMALS).tolist()
 
 
-def run_cell(cell: dict, gravity: bool = True) -> dict:
-    """Roll one cell to rest; a failure is recorded with its reason."""
+# ---- the shared model's answer ----------------------------------------------------------------
+_MODELS: dict[tuple, dict] = {}  # (roll, rings, gravity) -> model_result, for this process
+
+
+def model_backend() -> str | None:
+    """The installed backend with the ``exact`` capability (the shared model's static minimum)."""
+    for name in REGISTRY:
+        try:
+            if get_backend(name).can("exact"):
+                return name
+        except BackendUnavailable:
+            continue
+    return None
+
+
+def model_result(roll_deg: float, rings: int, gravity: bool = True) -> dict:
+    """The shared model's rolled sheet for (roll, rings, gravity), solved once per process (the
+    static backend also keeps its minima in its own disk cache): validate's result keys, the
+    sheet at full precision, ``elastic_energy_J`` and ``cpu_s``; ``status`` is "ok" or why not."""
+    key = (float(roll_deg), int(rings), bool(gravity))
+    if key in _MODELS:
+        return _MODELS[key]
+    name = model_backend()
+    if name is None:
+        out = {"status": "unavailable", "reason": "no installed backend has the 'exact' capability"}
+    else:
+        backend = get_backend(name)
+        sim = backend.build(roll_scene(roll_deg, gravity=gravity).with_updates(**{"hand.sheet.rings": int(rings)}))
+        cpu = time.process_time()
+        r = roll_to_rest(sim)
+        cpu = time.process_time() - cpu
+        out = {**r.as_dict(), "cpu_s": cpu, "status": "ok" if r.stable else "failed",
+               "cached": bool((r.diagnostics.get("static") or {}).get("cache", {}).get("hit"))}
+        out["elastic_energy_J"] = (reference_energy(np.asarray(r.sheet["vertices"]), sim.hand.params)
+                                   if r.stable else float("nan"))
+    _MODELS[key] = out
+    return out
+
+
+def _model_summary(model: dict) -> dict:
+    """What the bench JSON keeps of a model result (no sheet)."""
+    keys = ("backend", "status", "failure", "reason", "half_angle_deg", "rim_diameter_mm", "out_of_round_mm",
+            "axis_tilt_deg", "elastic_energy_J", "wall_s", "cpu_s", "cached")
+    return {k: model[k] for k in keys if k in model}
+
+
+def _vs_model(r, x: np.ndarray, hand, params, model: dict) -> dict:
+    """The cell's errors against the model: validate's error_vs_model, the hand-frame Chamfer
+    and the elastic energy ratio."""
+    if model.get("status") != "ok":
+        return {k: float("nan") for k in (*MODEL_KEYS, "chamfer_vs_model_mm", "elastic_energy_ratio_vs_model")}
+    rd = {k: getattr(r, k) for k in ("half_angle_deg", "rim_diameter_mm", "out_of_round_mm", "axis_tilt_deg")}
+    err = _error_vs_model({**rd, "sheet": {"vertices": x}}, model, hand)
+    out = {cell_key: err[key] for cell_key, key in MODEL_KEYS.items()}
+    out["chamfer_vs_model_mm"] = 1e3 * chamfer(x, np.asarray(model["sheet"]["vertices"]))  # hand frame, as they hang
+    energy = reference_energy(x, params)
+    out["elastic_energy_J"] = energy
+    out["elastic_energy_ratio_vs_model"] = energy / model["elastic_energy_J"]
+    return out
+
+
+# ---- running ----------------------------------------------------------------------------------
+def run_cell(cell: dict, gravity: bool = True, model: bool = True) -> dict:
+    """Roll one cell to rest and compare it with the shared model (``model``); a failure is
+    recorded with its reason."""
     out = {k: cell[k] for k in ("id", "backend", "roll_deg", "label", "axis", "rings", "settings")}
+    out["cell_version"] = CELL_VERSION
     if "unavailable" in cell:
         return {**out, "status": "refused", "reason": cell["unavailable"], "stable": False}
     try:
@@ -175,7 +288,9 @@ def run_cell(cell: dict, gravity: bool = True) -> dict:
         return {**out, "status": "crash", "reason": f"{type(err).__name__}: {err}", "stable": False,
                 "traceback": traceback.format_exc(limit=3)}
     try:
+        cpu = time.process_time()
         r = roll_to_rest(sim)
+        cpu = time.process_time() - cpu
     except Exception as err:
         return {**out, "status": "crash", "reason": f"{type(err).__name__}: {err}", "stable": False,
                 "traceback": traceback.format_exc(limit=3)}
@@ -183,6 +298,12 @@ def run_cell(cell: dict, gravity: bool = True) -> dict:
     ideal = hand.cone.positions(hand.mesh)
     x = np.asarray(r.sheet["vertices"])
     ok = bool(r.stable)
+    vs_model = {}
+    if model:
+        m = model_result(cell["roll_deg"], cell["rings"], gravity)
+        vs_model = {"model": _model_summary(m)}
+        if ok:
+            vs_model.update(_vs_model(r, x, hand, hand.params, m))
     return {
         **out,
         "status": "ok" if ok else "failed",
@@ -193,16 +314,20 @@ def run_cell(cell: dict, gravity: bool = True) -> dict:
         "rim_diameter_mm": r.rim_diameter_mm,
         "out_of_round_mm": r.out_of_round_mm,
         "drift_deg_per_s": r.half_angle_drift_deg_per_s,
+        "axis_tilt_deg": r.axis_tilt_deg,
+        "axis_turn_deg_per_s": r.axis_turn_deg_per_s,
         "max_link_gap_mm": r.max_link_gap_mm,
         "ideal_half_angle_deg": float(np.rad2deg(hand.cone.half_angle)),
         "half_angle_err_vs_cone_deg": r.half_angle_deg - float(np.rad2deg(hand.cone.half_angle)),
         "chamfer_vs_cone_mm": 1e3 * chamfer(x, ideal) if ok else float("nan"),
         "wall_s": r.wall_s,
+        "cpu_s": cpu,
         "sim_s": r.sim_s,
         "steps": r.steps,
         "n_vertices": int(len(x)),
         "settings_used": r.settings,
         "deviations": r.deviations,
+        **vs_model,
         "sheet": {"vertices": _round_sheet(x)} if ok else None,
     }
 
@@ -345,7 +470,10 @@ def run_bench(config: BenchConfig, out: str | Path, resume: bool = True, progres
     for i, (kind, cell) in enumerate(jobs):
         key = "cells" if kind == "cell" else "effects"
         old = previous.get(cell["id"])
-        if (old is not None and _same_spec(old, cell) and old.get("status") != "crash"
+        stale = kind == "cell" and old is not None and (
+            old.get("cell_version") != CELL_VERSION or (config.model and "model" not in old
+                                                        and old.get("status") in ("ok", "failed")))
+        if (old is not None and not stale and _same_spec(old, cell) and old.get("status") != "crash"
                 and cell["backend"] not in rerun_backends):
             doc[key][cell["id"]] = old
             doc["resumed"] += 1
@@ -353,7 +481,7 @@ def run_bench(config: BenchConfig, out: str | Path, resume: bool = True, progres
         if progress:
             progress(i + 1, len(jobs), cell["id"])
         if kind == "cell":
-            result = run_cell(cell, config.gravity)
+            result = run_cell(cell, config.gravity, model=config.model)
         else:
             result = run_effect_cell(cell["backend"], cell["effect"], cell["roll_deg"], config)
             result["settings"] = {}
@@ -405,15 +533,27 @@ def pareto_front(points: list[tuple[float, float]]) -> list[int]:
     return sorted(front, key=lambda i: points[i][0])
 
 
-def time_to_error(cells: list[dict], key: str = "half_angle_err_vs_cone_deg",
-                  target: float = HALF_ANGLE_TARGET_DEG) -> dict | None:
-    """The cheapest stable, settled cell whose |error| is at most ``target``: its wall time and label."""
-    good = [c for c in cells if c.get("status") == "ok" and c.get("settled") and _finite(c.get(key))
-            and abs(c[key]) <= target]
+def cheapest_within(cells: list[dict], targets: dict[str, float], cost: str = "cpu_s",
+                    settled: bool = True) -> dict | None:
+    """The cheapest stable cell (and settled, with ``settled``) whose |value| of every key of
+    ``targets`` is at most its target: its label, ``wall_s``, ``cpu_s`` and errors; None if no cell is."""
+    good = [c for c in cells if c.get("status") == "ok" and (c.get("settled") or not settled) and _finite(c.get(cost))
+            and all(_finite(c.get(k)) and abs(c[k]) <= t for k, t in targets.items())]
     if not good:
         return None
-    best = min(good, key=lambda c: c["wall_s"])
-    return {"wall_s": best["wall_s"], "label": best["label"], "error": best[key]}
+    best = min(good, key=lambda c: c[cost])
+    return {"label": best["label"], "wall_s": best.get("wall_s"), "cpu_s": best.get("cpu_s"),
+            "errors": {k: best[k] for k in targets}}
+
+
+def time_to_error(cells: list[dict], key: str = "half_angle_err_vs_cone_deg",
+                  target: float = HALF_ANGLE_TARGET_DEG, cost: str = "wall_s") -> dict | None:
+    """The cheapest (by ``cost``: ``wall_s`` or ``cpu_s``) stable, settled cell whose |error| ``key``
+    is at most ``target``: its wall and CPU time, label and error."""
+    best = cheapest_within(cells, {key: target}, cost=cost)
+    if best is None:
+        return None
+    return {"wall_s": best["wall_s"], "cpu_s": best["cpu_s"], "label": best["label"], "error": best["errors"][key]}
 
 
 def summarise(doc: dict) -> dict:
@@ -434,6 +574,14 @@ def summarise(doc: dict) -> dict:
                 "vs_cone": time_to_error(mine, "half_angle_err_vs_cone_deg"),
                 # the finest cell itself is excluded: its error against itself is 0 by definition
                 "vs_finest": time_to_error([c for c in mine if c["label"] != "finest"], "half_angle_err_vs_finest_deg"),
+                "vs_model": time_to_error(mine, "half_angle_err_vs_model_deg"),
+            }
+            # every key of MODEL_TARGETS at once, by CPU time; also among unsettled cells (a cone
+            # still turning slowly about the vertical can have the model's shape)
+            out.setdefault("within_model_targets", {}).setdefault(name, {})[f"{roll:g}"] = {
+                "targets": MODEL_TARGETS,
+                "settled": cheapest_within(mine, MODEL_TARGETS),
+                "any": cheapest_within(mine, MODEL_TARGETS, settled=False),
             }
     return out
 
@@ -446,9 +594,42 @@ def backend_colour(name: str) -> str:
     return BACKEND_COLOURS.get(name, "#7f7f7f")
 
 
+def _panel(ax, cells: list[dict], key: str, cost: str, marker: str = "o", label_points: bool = True,
+           pareto: bool = True, suffix: str = "") -> list[float]:
+    """One speed-accuracy scatter: |cell[key]| against cell[cost], per backend; returns the errors."""
+    pts = []
+    for c in cells:
+        err = abs(c.get(key, float("nan"))) if c.get("status") == "ok" else float("nan")
+        if key == "half_angle_err_vs_finest_deg" and c["label"] == "finest":
+            err = float("nan")  # zero by definition
+        pts.append((c.get(cost, float("nan")) if c.get("status") == "ok" else float("nan"), err))
+    finite_err = [e for _, e in pts if _finite(e)]
+    top = max(finite_err + [1.0]) * 1.5
+    for name in sorted({c["backend"] for c in cells}):
+        mine = [(p, c) for p, c in zip(pts, cells) if c["backend"] == name and _finite(p[0]) and _finite(p[1])]
+        ax.scatter([p[0] for p, _ in mine], [max(p[1], 1e-3) for p, _ in mine], color=backend_colour(name),
+                   label=name + suffix, s=36, zorder=3, marker=marker)
+        bad = [c for p, c in zip(pts, cells) if c["backend"] == name and c.get("status") != "ok"]
+        if bad:
+            costs = [c.get(cost, 1.0) or 1.0 for c in bad]
+            ax.scatter(costs, [top] * len(bad), color=backend_colour(name), marker="x", s=50, zorder=3)
+        if label_points:
+            for p, c in mine:
+                ax.annotate(c["label"], (p[0], max(p[1], 1e-3)), fontsize=6, xytext=(3, 2), textcoords="offset points")
+    front = pareto_front(pts) if pareto else []
+    if front:
+        ax.step([pts[i][0] for i in front], [max(pts[i][1], 1e-3) for i in front], where="post",
+                color="k", lw=1.2, ls="--", label="Pareto front", zorder=2)
+        ax.scatter([pts[i][0] for i in front], [max(pts[i][1], 1e-3) for i in front], facecolors="none",
+                   edgecolors="k", s=110, zorder=4)
+    return finite_err
+
+
 def plot_bench(doc: dict, roll: float, path: str | Path | None = None):
     """Speed-accuracy plot at ``roll``: |half-angle error| against wall time, vs the developable
-    cone and vs each backend's own finest setting; Pareto front marked. Returns the figure."""
+    cone and vs each backend's own finest setting, Pareto front marked; and, where the cells carry
+    it, the error against the shared model (half-angle deg, out-of-round mm) against CPU time.
+    Returns the figure."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -456,45 +637,32 @@ def plot_bench(doc: dict, roll: float, path: str | Path | None = None):
     import matplotlib.ticker
 
     cells = [c for c in doc["cells"].values() if c["roll_deg"] == roll]
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), constrained_layout=True)
+    with_model = any(_finite(c.get("half_angle_err_vs_model_deg")) for c in cells)
+    fig, axes = plt.subplots(1, 3 if with_model else 2, figsize=(16.5 if with_model else 11, 4.2),
+                             constrained_layout=True)
     for ax, key, title in ((axes[0], "half_angle_err_vs_cone_deg", "vs the developable cone"),
                            (axes[1], "half_angle_err_vs_finest_deg", "vs the backend's finest setting")):
-        pts = []
-        for c in cells:
-            err = abs(c.get(key, float("nan"))) if c.get("status") == "ok" else float("nan")
-            if key == "half_angle_err_vs_finest_deg" and c["label"] == "finest":
-                err = float("nan")  # zero by definition
-            pts.append((c.get("wall_s", float("nan")) if c.get("status") == "ok" else float("nan"), err))
-        finite_err = [e for _, e in pts if _finite(e)]
-        top = max(finite_err + [1.0]) * 1.5
-        for name in sorted({c["backend"] for c in cells}):
-            xs = [p[0] for p, c in zip(pts, cells) if c["backend"] == name and _finite(p[0]) and _finite(p[1])]
-            ys = [max(p[1], 1e-3) for p, c in zip(pts, cells) if c["backend"] == name and _finite(p[0]) and _finite(p[1])]
-            ax.scatter(xs, ys, color=backend_colour(name), label=name, s=36, zorder=3)
-            bad = [c for p, c in zip(pts, cells) if c["backend"] == name and c.get("status") != "ok"]
-            if bad:
-                walls = [c.get("wall_s", 1.0) or 1.0 for c in bad]
-                ax.scatter(walls, [top] * len(bad), color=backend_colour(name), marker="x", s=50, zorder=3)
-            for p, c in zip(pts, cells):
-                if c["backend"] == name and _finite(p[0]) and _finite(p[1]):
-                    ax.annotate(c["label"], (p[0], max(p[1], 1e-3)), fontsize=6, xytext=(3, 2),
-                                textcoords="offset points")
-        front = pareto_front(pts)
-        if front:
-            ax.step([pts[i][0] for i in front], [max(pts[i][1], 1e-3) for i in front], where="post",
-                    color="k", lw=1.2, ls="--", label="Pareto front", zorder=2)
-            ax.scatter([pts[i][0] for i in front], [max(pts[i][1], 1e-3) for i in front], facecolors="none",
-                       edgecolors="k", s=110, zorder=4)
+        _panel(ax, cells, key, "wall_s")
         ax.axhline(HALF_ANGLE_TARGET_DEG, color="0.5", lw=0.8, ls=":")
-        ax.set_xscale("log")
-        ax.set_yscale("log")
-        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set_xlabel("wall time of the roll (s)")
         ax.set_ylabel("|half-angle error| (deg)")
         ax.set_title(f"roll {roll:g} deg: {title}", fontsize=10)
+    if with_model:
+        ax = axes[2]
+        _panel(ax, cells, "half_angle_err_vs_model_deg", "cpu_s", suffix=": half-angle (deg)")
+        _panel(ax, cells, "out_of_round_err_vs_model_mm", "cpu_s", marker="^", label_points=False, pareto=False,
+               suffix=": out-of-round (mm)")
+        ax.axhline(MODEL_TARGETS["half_angle_err_vs_model_deg"], color="0.5", lw=0.8, ls=":")
+        ax.set_xlabel("CPU time of the roll (s)")
+        ax.set_ylabel("|error| against the model (deg; mm)")
+        ax.set_title(f"roll {roll:g} deg: vs the shared model's static minimum", fontsize=10)
+    for ax in axes:
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=7, loc="best")
-    fig.text(0.01, 0.01, "x at the top: failed / unstable cells", fontsize=7, color="0.3")
+    fig.text(0.01, 0.01, "x at the top: failed / unstable cells; dotted: the target", fontsize=7, color="0.3")
     if path is not None:
         fig.savefig(path, dpi=90)
         plt.close(fig)
