@@ -5,6 +5,9 @@ import numpy as np
 import pytest
 
 pytest.importorskip("warp")
+# ~2 min of CPU (three ball-contact scoops on Warp's CPU kernels): -m slow. The default run keeps
+# the contract's batch claim (roll scenes) and the batch executor's plumbing (tests/test_optimize.py).
+pytestmark = pytest.mark.slow
 
 import xsim.scoop.rollout  # noqa: E402
 from xsim.optimize.evaluators import BatchEvaluator, ScoopObjective, trajectory_of  # noqa: E402

@@ -20,8 +20,13 @@ Mapping of the abstract sheet (``xsim.hand_models``) onto MuJoCo 4.x:
   ``particle_sheet_contact``; balls are free bodies with sphere geoms only with ``particles``;
   the table plane only with ``table``; 72 rim proxy spheres (the paper's contact proxies) only
   with ``container_contact`` or ``table``; friction is zero (condim 1) without ``friction``.
-* Integrator ``discrete`` (4.x; implicit integrators refuse flex elasticity), CG solver. Equality
-  solref/solimp far stiffer than the defaults: a 1.4 g sheet has vertex masses of ~5 mg.
+* Integrator ``discrete`` (4.x; implicit integrators refuse flex elasticity), Newton solver: it
+  converges in one iteration per step on this sheet. CG stopped at its 100-iteration cap on every
+  step (MuJoCo warns that the flex stiffness is too ill-conditioned for its preconditioner), and
+  the unconverged forces left the apex-held cone hanging 44-66 deg from the hand axis and turning
+  at up to 254 deg/s (the model: 9-13 deg, at rest), at the same cost per step (measured, MuJoCo
+  4.0.1, rolls 20-120). Equality solref/solimp far stiffer than the defaults: a 1.4 g sheet has
+  vertex masses of ~5 mg.
 """
 
 from __future__ import annotations
@@ -56,15 +61,9 @@ class MujocoBackend(Backend):
     CAPABILITIES = frozenset(EFFECTS) | {"snapshot", "export"}  # every effect a scene can name
     SLOW_CLAIMS = frozenset({"cup"})  # 6 min of CPU per cup (dt 0.125 ms where balls touch the sheet)
     KNOWN_LIMITS = {
-        "settled": "held by its apex the cone hangs 44-66 deg from the hand axis (the model: 9-13 deg) and "
-                   "its axis still turns 28-254 deg/s at the end of the settle (measured, every bucket, gravity "
-                   "on); the flex's passive forces had a net torque about the apex of 0.022 mN m against "
-                   "gravity's 0.12 mN m (measured once, roll 60, stage 4): they do not conserve angular momentum",
-        "cup": "kept 9 of 10 (1 spilled over the rim, none through, penetration 0.69 mm; measured) at the scene's "
-               "friction 0.5; it kept 10 of 10 while its pairs met MuJoCo's default friction of 1.0",
-        "model_gap": "out-of-round 0.58 / 0.56 / 1.30 mm above the model's at rolls 20 / 80 / 120 (half-angle "
-                     "within 0.26 deg, rim within 0.08 mm, measured): MuJoCo's own elastic2d membrane and "
-                     "bending from E, nu, t, not the shared k_s, k_b",
+        "settled": "its apex-held cone hangs within 1.0 deg of the model's tilt but its axis still turns "
+                   "1.2 / 2.1 / 4.6 deg/s at rolls 60 / 80 / 120 at the end of the 0.5 s settle (0.2-0.3 "
+                   "deg/s at 20 and 40; measured, Newton solver)",
     }
 
     @classmethod
@@ -78,7 +77,7 @@ class MujocoBackend(Backend):
             # Step used instead of dt when balls touch the sheet (and dt is not set by the scene):
             # the cup test kept 8 of 10 balls at 0.25 ms and 10 of 10 at 0.125 ms (measured).
             "dt_particle_sheet": 0.000125,
-            "solver": "CG",
+            "solver": "Newton",  # CG does not converge here (module docstring)
             "tolerance": 1e-6,
             "iterations": 100,
             "eq_solref": [0.0005, 1.0],
@@ -115,9 +114,10 @@ class MujocoSimulation(Simulation):
                 what="membrane and bending stiffness",
                 asked="the shared k_s per edge and k_b per hinge (xsim.hand_models.material, C = 1)",
                 used=f"MuJoCo's own elastic2d={self.settings['elastic2d']!r} from E, nu, t",
-                why="MuJoCo builds its flex elasticity itself; measured at roll 120 its rest state carries "
-                    "1.40x the shared model's minimum elastic energy (11.9 mJ against 8.48 mJ) and is "
-                    "2.72 mm out of round against the model's 1.42"))
+                why="MuJoCo builds its flex elasticity itself; measured at roll 120 (Newton solver) its rest "
+                    "state carries 1.42x the shared model's minimum elastic energy (12.0 mJ against 8.48 mJ, "
+                    "3.9 mJ of it stretch: edges strained up to 0.13 %, the model's 0.01 %) and is 1.84 mm "
+                    "out of round against the model's 1.42"))
         for key in ("eq_solref", "contact_solref"):
             timeconst = self.settings[key][0]
             if 0 < timeconst < 2 * self.dt:
