@@ -649,9 +649,15 @@ def plot_bench(doc: dict, roll: float, path: str | Path | None = None):
         ax.set_title(f"roll {roll:g} deg: {title}", fontsize=10)
     if with_model:
         ax = axes[2]
-        _panel(ax, cells, "half_angle_err_vs_model_deg", "cpu_s", suffix=": half-angle (deg)")
+        # no Pareto front here: the model's targets are three errors at once, not the half-angle alone
+        _panel(ax, cells, "half_angle_err_vs_model_deg", "cpu_s", pareto=False, suffix=": half-angle (deg)")
         _panel(ax, cells, "out_of_round_err_vs_model_mm", "cpu_s", marker="^", label_points=False, pareto=False,
                suffix=": out-of-round (mm)")
+        for name in sorted({c["backend"] for c in cells}):
+            best = cheapest_within([c for c in cells if c["backend"] == name], MODEL_TARGETS, settled=False)
+            if best is not None:
+                ax.axvline(best["cpu_s"], color=backend_colour(name), lw=1.0, ls="--",
+                           label=f"{name}: cheapest within the targets ({best['label']})")
         ax.axhline(MODEL_TARGETS["half_angle_err_vs_model_deg"], color="0.5", lw=0.8, ls=":")
         ax.set_xlabel("CPU time of the roll (s)")
         ax.set_ylabel("|error| against the model (deg; mm)")
