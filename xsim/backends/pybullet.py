@@ -97,10 +97,16 @@ STRAIN_INSTABILITY = 1.0  # an edge stretched by 100 % or more: the explicit spr
 def _pb():
     global _pybullet
     if _pybullet is None:
-        import pybullet
+        from .native_output import captured
+
+        with captured("pybullet", drop=[r"^pybullet build time:"]):  # its C-level banner on stdout
+            import pybullet
 
         _pybullet = pybullet
     return _pybullet
+
+
+_pb()  # loaded with this module: its banner is captured before any progress display draws
 
 
 def split_apex_mesh(vertices: np.ndarray, faces: np.ndarray, apex: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

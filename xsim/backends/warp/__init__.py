@@ -57,16 +57,24 @@ and balls and sheet vertices against the scene's container (a closed ``wp.Mesh``
 all with Coulomb friction. ``get_state`` / ``set_state`` snapshot and resume a simulation exactly.
 """
 
+import contextlib as _contextlib
 import os as _os
 
-try:
-    import warp as _wp
-except ImportError:  # backend.py says so in the registry's terms
-    _wp = None
+from ..native_output import captured as _captured
 
 # Warp's banner and per-module load lines are noise in xsim's output; XSIM_WARP_VERBOSE=1 keeps them.
-if _wp is not None and not _os.environ.get("XSIM_WARP_VERBOSE"):
-    _wp.config.log_level = _wp.LOG_WARNING
+# Warp initialises here, not at the first build: its C-level warnings (no CUDA driver) are printed
+# then, and are kept in the result documents (``native_output.messages()``), off the terminal.
+_VERBOSE = bool(_os.environ.get("XSIM_WARP_VERBOSE"))
+try:
+    with _contextlib.nullcontext() if _VERBOSE else _captured("warp"):
+        import warp as _wp
+
+        if not _VERBOSE:
+            _wp.config.log_level = _wp.LOG_WARNING
+        _wp.init()
+except ImportError:  # backend.py says so in the registry's terms
+    _wp = None
 
 from .backend import WarpBackend, WarpBatchSimulation, WarpSimulation  # noqa: E402
 from .solver import elastic_energy_and_gradient  # noqa: E402
