@@ -9,6 +9,7 @@ collapsing must not pass as a result.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
@@ -16,7 +17,7 @@ import numpy as np
 from .backends.base import Batch, SerialBatch, Simulation
 from .metrics import ShapeMetrics, fit_sheet_cone, shape_metrics
 
-__all__ = ["RollResult", "roll_to_rest", "CupResult", "run_cup", "DRIFT_WINDOW_S", "SETTLED_DEG_PER_S",
+__all__ = ["RollResult", "RollProgress", "roll_to_rest", "CupResult", "run_cup", "DRIFT_WINDOW_S", "SETTLED_DEG_PER_S",
            "BLOWUP_M"]
 
 DRIFT_WINDOW_S = 0.2
@@ -51,6 +52,19 @@ class RollResult:
 
     def as_dict(self) -> dict:
         return asdict(self)
+
+
+@dataclass(frozen=True)
+class RollProgress:
+    """Where a staged roll is: roll ``stage`` of ``n_stages`` (the last one while ``settling``),
+    ``sim_s`` of ``total_sim_s`` simulated since the roll began, ``wall_s`` of wall-clock time."""
+
+    stage: int
+    n_stages: int
+    settling: bool
+    sim_s: float
+    total_sim_s: float
+    wall_s: float
 
 
 def _steps_for(sim: Simulation, seconds: float) -> int:
@@ -89,31 +103,55 @@ def _nan_metrics() -> dict:
     return {f.name: float("nan") for f in fields(ShapeMetrics)}
 
 
-def roll_to_rest(sim: Simulation | Batch) -> RollResult | list[RollResult]:
+SETTLE_REPORTS = 4  # progress reports in the settle before the drift window
+
+
+def roll_to_rest(sim: Simulation | Batch, progress: Callable[[RollProgress], None] | None = None
+                 ) -> RollResult | list[RollResult]:
     """Run the staged roll and the settle phase; measure the shape at the end.
 
     One simulation gives one ``RollResult``; a ``Batch`` gives one per world, all stepped
     together: the batch runs max_w(stages_w) stages of ``stage_s``, world w holds its final
     stage once it has reached it (so a world with fewer stages settles longer than it would
-    alone), then all settle ``settle_s``. ``wall_s`` of a batch is shared by its worlds."""
+    alone), then all settle ``settle_s``. ``wall_s`` of a batch is shared by its worlds.
+
+    ``progress``, if given, is called with a ``RollProgress`` as each stage starts, a few times
+    during the settle and once at the end (``sim_s == total_sim_s``); it does not change the run."""
     if isinstance(sim, Simulation):
-        return roll_to_rest(SerialBatch([sim]))[0]
+        return roll_to_rest(SerialBatch([sim]), progress)[0]
     batch = sim
     scene = batch.scenes[0]
     start = time.perf_counter()
     views = [batch.world(w) for w in range(batch.n_worlds)]
     steps_of = [v.hand.schedule.steps for v in views]
+    n_stages = max(steps_of)
     stage_steps = max(1, int(round(scene.stage_s / batch.dt)))
+    settle = max(1, int(round(scene.settle_s / batch.dt)))
+    window = max(1, int(round(DRIFT_WINDOW_S / batch.dt)))
+    total = n_stages * stage_steps + settle
+    done_steps = 0
+
+    def report(stage: int, settling: bool) -> None:
+        if progress is not None:
+            progress(RollProgress(stage=stage, n_stages=n_stages, settling=settling, sim_s=done_steps * batch.dt,
+                                  total_sim_s=total * batch.dt, wall_s=time.perf_counter() - start))
+
     failure: list[str | None] = [None] * batch.n_worlds
-    for k in range(1, max(steps_of) + 1):
+    for k in range(1, n_stages + 1):
+        report(k, False)
         batch.set_roll_stage([min(k, s) for s in steps_of])
         batch.step(stage_steps)
+        done_steps += stage_steps
         for w, v in enumerate(views):
             if failure[w] is None and k <= steps_of[w] and not np.isfinite(v.sheet_vertices()).all():
                 failure[w] = f"non-finite positions in stage {k}"
-    settle = max(1, int(round(scene.settle_s / batch.dt)))
-    window = max(1, int(round(DRIFT_WINDOW_S / batch.dt)))
-    batch.step(settle - window)
+    report(n_stages, True)
+    before = settle - window  # in a few chunks when reporting, so that a long settle reports as it goes
+    chunk = max(1, -(-before // SETTLE_REPORTS)) if progress is not None else max(1, before)
+    for i in range(0, before, chunk):
+        batch.step(min(chunk, before - i))
+        done_steps += min(chunk, before - i)
+        report(n_stages, True)
     samples = [[_half_angle_and_axis(v) for v in views]]
     times = [batch.time]
     chunk = max(1, window // (SAMPLES_IN_WINDOW - 1))
@@ -122,9 +160,13 @@ def roll_to_rest(sim: Simulation | Batch) -> RollResult | list[RollResult]:
         n = min(chunk, window - done)
         batch.step(n)
         done += n
+        done_steps += n
         times.append(batch.time)
         samples.append([_half_angle_and_axis(v) for v in views])
+        if done < window:
+            report(n_stages, True)
     wall = time.perf_counter() - start
+    report(n_stages, True)  # the last: sim_s == total_sim_s
     angles = np.array([[a for a, _ in row] for row in samples])  # (samples, W)
     axes = np.array([[ax for _, ax in row] for row in samples])  # (samples, W, 3)
     out = []

@@ -163,6 +163,37 @@ def print_validate(doc: dict, wide: bool, out) -> None:
     out.print(f"reference: {src.get('source', src.get('note'))} ({src['file']})")
 
 
+class _validate_progress:
+    """A rich progress display for ``validate``: a row per backend (its bar in simulated time,
+    the stage, the ETA); cleared when done. Called with each ``ValidateProgress``."""
+
+    def __enter__(self):
+        from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn
+        from rich.table import Column
+
+        self.bar = Progress(SpinnerColumn(), TextColumn("{task.description}", table_column=Column(no_wrap=True)),
+                            BarColumn(bar_width=12),
+                            TextColumn("{task.fields[status]}"), console=console, transient=True)
+        self.tasks: dict[str, int] = {}
+        self.bar.__enter__()
+        return self
+
+    def __exit__(self, *exc):
+        return self.bar.__exit__(*exc)
+
+    def __call__(self, p) -> None:
+        if p.backend not in self.tasks:
+            self.tasks[p.backend] = self.bar.add_task(f"{p.backend} {p.index}/{p.n_backends}", total=None,
+                                                      status=p.text)
+        task = self.tasks[p.backend]
+        if p.roll is not None:
+            self.bar.update(task, completed=p.roll.sim_s, total=p.roll.total_sim_s, status=p.text)
+        elif p.state in ("done", "refused"):
+            self.bar.update(task, total=1, completed=1, status=p.text)
+        else:
+            self.bar.update(task, status=p.text)
+
+
 @app.command()
 def validate(
     roll: Annotated[str, typer.Option(help=ROLL_HELP)] = "60",
@@ -200,8 +231,13 @@ def validate(
     if device is not None:
         spec = _with_device(spec, names, device)
 
-    with console.status("rolling") as status:
-        doc = run_validate(spec, names, reference, progress=lambda n: status.update(f"rolling on {n}"))
+    for n in names:  # engines load (and print from C, captured) before the progress display draws
+        try:
+            get_backend(n)
+        except BackendUnavailable:
+            pass  # its row says refused
+    with _validate_progress() as show:
+        doc = run_validate(spec, names, reference, progress=show)
 
     print_validate(doc, wide, console)
     if json_path is not None:

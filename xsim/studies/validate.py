@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import itertools
 import platform
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -13,10 +15,11 @@ from ..backends.base import BackendUnavailable, get_backend
 from ..metrics import chamfer, cone_aligned
 from .reference import load_reference
 from .tolerances import COLLAPSED_FRACTION, LABELS, Tolerances
-from ..rollout import roll_to_rest
+from ..backends import native_output
+from ..rollout import RollProgress, roll_to_rest
 from ..scene import Scene, SceneError
 
-__all__ = ["validate", "pairwise_gaps", "SHAPE_KEYS", "verdict", "VERDICTS", "FAILS_CHECK"]
+__all__ = ["validate", "ValidateProgress", "RollEta", "COLD_START", "pairwise_gaps", "SHAPE_KEYS", "verdict", "VERDICTS", "FAILS_CHECK"]
 
 VERDICTS = ("ok", "not settled", "outside tolerance", "collapsed", "unstable", "refused")
 # What `xsim validate --check` fails on; "not settled" alone is reported, not failed: a cone whose
@@ -24,6 +27,59 @@ VERDICTS = ("ok", "not settled", "outside tolerance", "collapsed", "unstable", "
 FAILS_CHECK = ("outside tolerance", "collapsed", "unstable", "refused")
 
 SHAPE_KEYS = ("half_angle_deg", "rim_diameter_mm", "depth_mm")
+
+
+# What a backend's first run in a process does before its first stage ends, said while it does.
+COLD_START = {"warp": "compiling Warp kernels (first run)"}
+_ran: set[str] = set()  # backends validate has rolled in this process
+
+
+class RollEta:
+    """Seconds left in a roll, from the rate measured since its first stage ended (the first
+    stage also pays for compiling or loading an engine's kernels)."""
+
+    def __init__(self) -> None:
+        self._ref: tuple[float, float] | None = None  # (wall_s, sim_s) at the first report past stage 1
+
+    def __call__(self, p: RollProgress) -> float | None:
+        if p.sim_s <= 0:
+            return None
+        if self._ref is None:
+            self._ref = (p.wall_s, p.sim_s)
+            return None
+        wall, sim = p.wall_s - self._ref[0], p.sim_s - self._ref[1]
+        if wall <= 0 or sim <= 0:
+            return None
+        return max(0.0, (p.total_sim_s - p.sim_s) * wall / sim)
+
+
+@dataclass(frozen=True)
+class ValidateProgress:
+    """One backend's progress in ``validate``: ``state`` building, rolling, done or refused;
+    while rolling, where the roll is, the seconds left (None until measured) and a note (a cold
+    start)."""
+
+    backend: str
+    index: int  # 1-based, of n_backends
+    n_backends: int
+    state: str
+    roll: RollProgress | None = None
+    eta_s: float | None = None
+    note: str | None = None
+
+    @property
+    def text(self) -> str:
+        """The state in words, for a progress line: 'stage 3 of 7, 0.40 of 1.90 s simulated, ETA 12 s'."""
+        r = self.roll
+        if self.state == "done" and r is not None:
+            return f"done in {r.wall_s:.1f} s"
+        if self.state != "rolling" or r is None:
+            return f"{self.state}: {self.note}" if self.note else self.state
+        where = "settling" if r.settling else f"stage {r.stage} of {r.n_stages}"
+        if self.note:  # what the first stage is busy with; no rate measured yet
+            return f"{where}, {self.note}"
+        eta = f", ETA {self.eta_s:.0f} s" if self.eta_s is not None else ""
+        return f"{where}, {r.sim_s:.2f} of {r.total_sim_s:.2f} s simulated{eta}"
 
 
 def _errors(result: dict, target: dict | None) -> dict | None:
@@ -132,14 +188,16 @@ def validate(
     scene: Scene,
     backends: list[str],
     reference_path: str | Path | None = None,
-    progress=None,
+    progress: Callable[[ValidateProgress], None] | None = None,
 ) -> dict:
     """Run ``scene`` on each backend; return the validation document.
 
     A backend that refuses the scene (an effect it cannot do) or is not installed appears with
     ``refused`` and the reason, not as a crash. Where a backend with the ``exact`` capability
     (the shared model's static minimum) ran, every other row gains ``error_vs_model``, and the
-    model's row comes first.
+    model's row comes first. ``progress``, if given, hears of each backend as it is built, as
+    its roll goes (``ValidateProgress``) and when it is done. What engines printed from C as they
+    loaded is in ``engine_messages``.
     """
     hand = scene.hand_model()
     ideal = hand.cone.summary()
@@ -153,16 +211,31 @@ def validate(
 
     results: dict[str, dict] = {}
     exact = []
-    for name in backends:
-        if progress:
-            progress(name)
+    for i, name in enumerate(backends, 1):
+        cold = None if name in _ran else COLD_START.get(name)
+
+        def tell(state: str, roll: RollProgress | None = None, eta_s: float | None = None,
+                 note: str | None = None, name=name, i=i) -> None:
+            if progress is not None:
+                progress(ValidateProgress(name, i, len(backends), state, roll, eta_s, note))
+
+        tell("building", note=cold)
         try:
             backend = get_backend(name)
             sim = backend.build(scene)
         except (SceneError, BackendUnavailable) as err:
             results[name] = {"refused": str(err), "stable": False}
+            tell("refused")
             continue
-        r = roll_to_rest(sim).as_dict()
+        eta, last = RollEta(), []
+
+        def on_roll(p: RollProgress, tell=tell, eta=eta, cold=cold, last=last) -> None:
+            last[:] = [p]
+            tell("rolling", p, eta(p), cold if p.sim_s <= 0 else None)
+
+        r = roll_to_rest(sim, on_roll if progress is not None else None).as_dict()
+        _ran.add(name)
+        tell("done", last[0] if last else None)
         r["version"] = backend.version()
         if backend.can("exact"):
             exact.append(name)
@@ -189,6 +262,7 @@ def validate(
         "pairwise": pairwise_gaps(results, hand),
         "tolerances": {**tolerances.as_dict(), "from": "the reference file" if refs.tolerances else "xsim's defaults"},
         "check_passed": not any(r["verdict"]["fails_check"] for r in results.values()),
+        "engine_messages": {n: m for n, m in native_output.messages().items() if n in results},
         "scene": scene.model_dump(),
         "host": {"python": platform.python_version(), "machine": platform.machine(), "system": platform.system()},
     }
