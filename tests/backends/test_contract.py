@@ -36,9 +36,9 @@ def engine(name: str):
         pytest.skip(str(err))
 
 
-# Buckets of the default run (the rest are -m slow): the one-stage end of the range and the main
-# job's 60. A MuJoCo roll costs ~45 / 100 / 175 s of CPU at 20 / 60 / 120 on one core.
-DEFAULT_BUCKETS = (20.0, 60.0)
+# Bucket of the default run (the rest are -m slow): the main job's 60. A MuJoCo roll costs ~45 /
+# 100 / 175 s of CPU at 20 / 60 / 120 on one core; roll 20 is also a quick hard case below.
+DEFAULT_BUCKETS = (60.0,)
 
 
 def rows(claim: str, params=(None,), default_params=None):
@@ -150,10 +150,12 @@ def _case_rows():
 
 @pytest.mark.parametrize("backend, case", _case_rows())
 def test_hard_cases_stay_stable_or_are_refused_by_name(backend, case):
-    """Quick cases at roll 20 on a 2-ring sheet (default run); the rest at roll 60, coarse (slow)."""
+    """Quick cases at roll 20 on a 2-ring sheet of 36 rim steps (a 10-degree grid: roll 20 lies on
+    it; default run); the rest at roll 60, coarse (slow)."""
     b = engine(backend)
     quick = case in QUICK_CASES
-    cell = run_case(CASES[case], backend, roll_deg=20.0 if quick else 60.0, rings=2 if quick else "coarse")
+    cell = run_case(CASES[case], backend, roll_deg=20.0 if quick else 60.0, rings=2 if quick else "coarse",
+                    rim_steps=36 if quick else None)
     lacking = [e for e in CASES[case].build(60.0, 2, backend).effects.enabled() if not b.can(e)]
     if lacking:
         assert cell["status"] == "refused" and lacking[0] in cell["reason"], cell

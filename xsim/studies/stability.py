@@ -182,17 +182,19 @@ def _nan_safe(v):
     return float(v) if v is not None else float("nan")
 
 
-def run_case(case: Case, backend: str, roll_deg: float = 60.0, rings="default", timeout_s: float | None = None) -> dict:
-    """Run one cell and classify it; stop it after ``timeout_s`` of wall time (main thread only)."""
+def run_case(case: Case, backend: str, roll_deg: float = 60.0, rings="default", timeout_s: float | None = None,
+             rim_steps: int | None = None) -> dict:
+    """Run one cell and classify it; stop it after ``timeout_s`` of wall time (main thread only).
+    ``rim_steps`` (vertices per ring) coarsens the sheet further than ``rings`` alone."""
     import signal
     import threading
 
     if not timeout_s or threading.current_thread() is not threading.main_thread():
-        return _run_case(case, backend, roll_deg, rings)
+        return _run_case(case, backend, roll_deg, rings, rim_steps)
     old = signal.signal(signal.SIGALRM, _alarm)
     signal.setitimer(signal.ITIMER_REAL, float(timeout_s))
     try:
-        return _run_case(case, backend, roll_deg, rings)
+        return _run_case(case, backend, roll_deg, rings, rim_steps)
     except CellTimeout:
         return {"case": case.name, "backend": backend, "what": case.what, "kind": case.kind,
                 "default_settings": case.default_settings, "roll_deg_base": roll_deg, "rings": rings,
@@ -203,12 +205,16 @@ def run_case(case: Case, backend: str, roll_deg: float = 60.0, rings="default", 
         signal.signal(signal.SIGALRM, old)
 
 
-def _run_case(case: Case, backend: str, roll_deg: float = 60.0, rings="default") -> dict:
+def _run_case(case: Case, backend: str, roll_deg: float = 60.0, rings="default", rim_steps: int | None = None) -> dict:
     out = {"case": case.name, "backend": backend, "what": case.what, "kind": case.kind,
            "default_settings": case.default_settings, "roll_deg_base": roll_deg, "rings": rings}
+    if rim_steps is not None:
+        out["rim_steps"] = rim_steps
     try:
         b = get_backend(backend)
         scene = case.build(roll_deg, rings, backend)
+        if rim_steps is not None:
+            scene = scene.with_updates(**{"hand.sheet.rim_steps": rim_steps})
         sim = b.build(scene)
     except (SceneError, BackendUnavailable) as err:
         return {**out, "status": "refused", "reason": str(err)}
