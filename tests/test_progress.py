@@ -95,8 +95,12 @@ def test_validate_tells_each_backend_from_building_to_done(monkeypatch, tmp_path
 
 
 def _xsim(cache, *args) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "xsim", *args], capture_output=True, text=True, timeout=300,
-                          env={**os.environ, "COLUMNS": "80", "XDG_CACHE_HOME": str(cache)})
+    """xsim in a subprocess; ``cache``: a fresh XDG cache folder (the static minima), or None to keep
+    the user's (Warp's compiled kernels live there too: a fresh one recompiles them, ~1 min)."""
+    env = {**os.environ, "COLUMNS": "80"}
+    if cache is not None:
+        env["XDG_CACHE_HOME"] = str(cache)
+    return subprocess.run([sys.executable, "-m", "xsim", *args], capture_output=True, text=True, timeout=300, env=env)
 
 
 @pytest.fixture(scope="module")
@@ -109,7 +113,7 @@ def tiny_scene_file(tmp_path_factory):
 def test_warp_validate_prints_no_cuda_driver_warning(tiny_scene_file, tmp_path):
     pytest.importorskip("warp")
     out = tmp_path / "v.json"
-    proc = _xsim(tmp_path, "validate", "--scene", str(tiny_scene_file), "--backend", "warp", "--json", str(out))
+    proc = _xsim(None, "validate", "--scene", str(tiny_scene_file), "--backend", "warp", "--json", str(out))
     assert proc.returncode == 0, proc.stderr
     both = proc.stdout + proc.stderr
     assert "CUDA driver" not in both and "Warp CUDA" not in both

@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..backends.native_output import captured
 from ..io import atomic_write_bytes, atomic_write_text, write_json
 from .bench import backend_colour as _colour
 from .reference import VALIDATION_DIR
@@ -301,7 +302,10 @@ def _validate_section(doc: dict, src: Path, renderer: tuple[bool, str], images_o
         title = f"roll {roll:g} deg, hand frame"
         try:
             if renderer[0]:
-                side, over = _render_pyvista(sheets, ideal_mesh, title)
+                # VTK writes its warnings (no X server, OpenGL fallbacks) straight to the
+                # descriptors: kept in the engine messages and the log, off the terminal
+                with captured("vtk"):
+                    side, over = _render_pyvista(sheets, ideal_mesh, title)
                 how = "pyvista offscreen"
             else:
                 side, over = _render_matplotlib(sheets, ideal_mesh, title)
