@@ -64,6 +64,7 @@ def test_stiffness_caps_are_listed_as_deviations(roll60_no_gravity):
     assert used * h**2 / sim.constants["m_node"] <= sim.settings["stability_ratio"] + 1e-12
 
 
+@pytest.mark.slow  # a second full PyBullet roll (30 s); the collapse verdict is tested on documents (test_verdict.py)
 def test_gravity_result_says_the_cone_did_not_hold():
     """PyBullet cannot carry a real PP cone under gravity; the result must say so, not hide it."""
     scene = roll_scene(60)  # gravity on, the default

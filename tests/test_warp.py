@@ -11,7 +11,9 @@ from xsim.hand_models import reference_energy_and_gradient  # noqa: E402
 from xsim.scene import SceneError, parse_scene, roll_scene  # noqa: E402
 
 
-@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+# float32 compiles Warp's kernels a second time (about half a minute on a fresh machine, where the
+# default run otherwise uses only float64): -m slow.
+@pytest.mark.parametrize("dtype", [np.float64, pytest.param(np.float32, marks=pytest.mark.slow)])
 def test_solver_energy_and_forces_equal_the_numpy_reference(dtype):
     hand = roll_scene(60).hand_model()
     rng = np.random.default_rng(1)
