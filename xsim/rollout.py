@@ -146,8 +146,8 @@ def roll_to_rest(sim: Simulation | Batch, progress: Callable[[RollProgress], Non
             if failure[w] is None and k <= steps_of[w] and not np.isfinite(v.sheet_vertices()).all():
                 failure[w] = f"non-finite positions in stage {k}"
     report(n_stages, True)
-    before = settle - window  # in a few chunks when reporting, so that a long settle reports as it goes
-    chunk = max(1, -(-before // SETTLE_REPORTS)) if progress is not None else max(1, before)
+    before = settle - window  # in a few chunks, so that a long settle reports as it goes
+    chunk = max(1, -(-before // SETTLE_REPORTS))
     for i in range(0, before, chunk):
         batch.step(min(chunk, before - i))
         done_steps += min(chunk, before - i)
