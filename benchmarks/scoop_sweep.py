@@ -8,7 +8,8 @@ so a run that stalls or crashes is recorded as a result ("timeout after N s", "e
 instead of stopping the sweep. Finished combinations are kept in ``OUT/<backend>-<container>-
 <media>.json`` (written atomically by ``xsim scoop``) and skipped on the next start, so a killed
 sweep resumes (``--summarise-only`` tabulates what is there, "not run" for the rest). ``OUT/summary.md`` and ``OUT/summary.json`` are rewritten after every run, with
-the check ``scooped + overflow + remaining == n_particles`` per row.
+the check ``scooped + overflow + remaining + through_sheet == n_particles`` per row (a result
+written before ``through_sheet`` existed counts it 0) and each row's verdict.
 """
 
 from __future__ import annotations
@@ -27,7 +28,8 @@ from xsim.io import atomic_write_text, write_json  # noqa: E402
 
 BACKENDS = ("mujoco", "warp", "pybullet")
 MEDIA = ("10-balls", "20-balls")
-KEYS = ("scooped", "overflow", "remaining", "collision", "unreached", "loss", "n_particles", "wall_s")
+KEYS = ("scooped", "overflow", "remaining", "through_sheet", "verdict", "collision", "unreached", "loss", "n_particles",
+        "wall_s")
 
 
 def run_one(out: Path, backend: str, container: str, media: str, timeout: float, run: bool = True) -> dict:
@@ -56,18 +58,19 @@ def run_one(out: Path, backend: str, container: str, media: str, timeout: float,
 
 
 def summary(rows: list[dict]) -> str:
-    lines = ["| backend | container | media | scooped | overflow | remaining | n | sum ok | collision | unreached "
-             "| loss | wall s | note |", "|" + "---|" * 13]
+    lines = ["| backend | container | media | scooped | overflow | remaining | through sheet | n | sum ok | collision "
+             "| unreached | loss | verdict | wall s | note |", "|" + "---|" * 15]
     for r in rows:
         if r.get("error"):
-            lines.append(f"| {r['backend']} | {r['container']} | {r['media']} | - | - | - | - | - | - | - | - | "
+            lines.append(f"| {r['backend']} | {r['container']} | {r['media']} | - | - | - | - | - | - | - | - | - | - | "
                          f"{r['wall_s']:.0f} | {r['error']} |")
             continue
-        ok = r["scooped"] + r["overflow"] + r["remaining"] == r["n_particles"]
+        through = r.get("through_sheet") or 0
+        ok = r["scooped"] + r["overflow"] + r["remaining"] + through == r["n_particles"]
         note = r.get("failure") or ""
         lines.append(f"| {r['backend']} | {r['container']} | {r['media']} | {r['scooped']} | {r['overflow']} | "
-                     f"{r['remaining']} | {r['n_particles']} | {'yes' if ok else 'NO'} | {r['collision']} | "
-                     f"{r['unreached']} | {r['loss']:+.3f} | {r['wall_s']:.0f} | {note} |")
+                     f"{r['remaining']} | {through} | {r['n_particles']} | {'yes' if ok else 'NO'} | {r['collision']} | "
+                     f"{r['unreached']} | {r['loss']:+.3f} | {r.get('verdict') or '-'} | {r['wall_s']:.0f} | {note} |")
     return "\n".join(lines) + "\n"
 
 

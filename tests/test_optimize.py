@@ -240,7 +240,7 @@ def test_real_mujoco_rollouts_drive_a_tiny_optimisation(tmp_path):
     p = Problem("mujoco", "bowl-medium", "10-balls", fixed=("dangle_deg",))
     r = optimize(p, Budget(popsize=2, generations=1, seed=0), SerialEvaluator(), out=tmp_path)
     for e in [r.seed_evaluation, *r.history[0]["evaluations"]]:
-        assert e["scooped"] + e["overflow"] + e["remaining"] == e["n_particles"] == 10
+        assert e["scooped"] + e["overflow"] + e["remaining"] + e["through_sheet"] == e["n_particles"] == 10
         assert e["wall_s"] > 0
     assert r.evaluations == 3 and (tmp_path / "result.json").exists()
 

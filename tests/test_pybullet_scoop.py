@@ -84,6 +84,6 @@ def test_a_scoop_counts_every_ball_and_repeats():
     a = run_scoop("pybullet", scene)
     b = run_scoop("pybullet", scene)
     for r in (a, b):
-        assert r.scooped + r.overflow + r.remaining == r.n_particles
+        assert r.scooped + r.overflow + r.remaining + r.through_sheet == r.n_particles
         assert not r.roll_cached
     assert (a.scooped, a.overflow, a.remaining) == (b.scooped, b.overflow, b.remaining)

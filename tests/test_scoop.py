@@ -51,7 +51,7 @@ def test_plan_moves_at_the_trajectory_speed_and_lifts_above_the_rim():
     assert np.allclose(heading(np.array(spec.waypoints)), SOUTH)
 
 
-def test_every_particle_is_exactly_one_of_scooped_remaining_overflow():
+def test_every_particle_is_exactly_one_of_scooped_remaining_overflow_through_sheet():
     from xsim.scoop.media import scoop_scene
 
     scene = scoop_scene("bowl-medium", "20-balls", {"waypoints": [(0, 0.05, 0.05), (0, -0.05, 0.05)],
@@ -67,9 +67,14 @@ def test_every_particle_is_exactly_one_of_scooped_remaining_overflow():
     sim = SimpleNamespace(scene=scene, hand=SimpleNamespace(cone=cone), particles=lambda: pts,
                           world_to_hand=lambda x: (np.asarray(x) - p) @ R)
     m = classify_particles(sim)
-    total = m["scooped"].astype(int) + m["remaining"] + m["overflow"]
-    assert np.all(total == 1)
+    total = m["scooped"].astype(int) + m["remaining"] + m["overflow"] + m["through_sheet"]
+    assert np.all(total == 1) and not m["through_sheet"].any()
     assert m["scooped"][0] and m["remaining"][1] and m["overflow"][2] and m["overflow"][3]
+    through = np.zeros(20, bool)
+    through[[0, 1, 2]] = True  # through the sheet wins over scooped, remaining and overflow
+    m = classify_particles(sim, through=through)
+    total = m["scooped"].astype(int) + m["remaining"] + m["overflow"] + m["through_sheet"]
+    assert np.all(total == 1) and m["through_sheet"][:3].all() and m["through_sheet"].sum() == 3
 
 
 # --- rollouts on MuJoCo -------------------------------------------------------------------------
@@ -94,8 +99,11 @@ def test_seed_rollout_conserves_counts_and_carries_the_json_keys(coarse_run):
     r = coarse_run
     d = r.as_dict()
     assert set(RESULT_KEYS) <= set(d)
-    assert r.scooped + r.overflow + r.remaining == r.n_particles == 10
+    assert r.scooped + r.overflow + r.remaining + r.through_sheet == r.n_particles == 10
     assert r.stable, r.failure
+    # a sound scoop on MuJoCo: no ball through the sheet, checked at every control step
+    assert r.through_sheet == 0 and r.verdict == "ok", (r.through_sheet, r.verdict)
+    assert abs(r.detail["sheet_crossing_samples"] - r.detail["motion_s"] / r.detail["control_dt"]) <= 1
     assert not r.roll_cached
     json.dumps(d)  # plain JSON
 
@@ -110,8 +118,8 @@ def seed_runs():
 @pytest.mark.slow
 def test_same_seed_gives_the_same_counts_on_mujoco(seed_runs):
     a, b = seed_runs
-    assert (a.scooped, a.overflow, a.remaining, a.collision, a.unreached) == \
-        (b.scooped, b.overflow, b.remaining, b.collision, b.unreached)
+    assert (a.scooped, a.overflow, a.remaining, a.through_sheet, a.collision, a.unreached) == \
+        (b.scooped, b.overflow, b.remaining, b.through_sheet, b.collision, b.unreached)
     assert np.allclose(a.detail["particles_world"], b.detail["particles_world"], atol=1e-9)
 
 
@@ -132,7 +140,7 @@ def test_hand_set_fixture_scoops_at_least_5_of_10_balls_from_bowl_medium():
     doc = json.loads(FIXTURE.read_text())
     spec = TrajectorySpec.model_validate(doc["trajectory"])
     r = scoop("mujoco", doc["container"], doc["media"], spec, roll_deg=doc["roll_deg"], seed=doc["seed"])
-    assert r.scooped + r.overflow + r.remaining == 10
+    assert r.scooped + r.overflow + r.remaining + r.through_sheet == 10
     assert r.scooped >= 5, (r.scooped, r.overflow, r.remaining)
     assert r.collision == 0 and r.unreached == 0
 
@@ -208,7 +216,7 @@ def test_sweep_every_backend_container_and_media(backend, container, media):
         pytest.skip(str(err))
     r = scoop(backend, container, media)
     print(json.dumps({k: r.as_dict()[k] for k in RESULT_KEYS if k != "settings"}))
-    assert r.scooped + r.overflow + r.remaining == r.n_particles
+    assert r.scooped + r.overflow + r.remaining + r.through_sheet == r.n_particles
 
 
 # Determinism of the other CPU backends (MuJoCo's is above). Measured: Warp
@@ -224,6 +232,6 @@ def test_same_seed_gives_the_same_counts_on_every_cpu_backend(backend, container
     except BackendUnavailable as err:
         pytest.skip(str(err))
     a, b = (scoop(backend, container, "10-balls", seed=0, use_cache=False) for _ in range(2))
-    assert (a.scooped, a.overflow, a.remaining, a.collision, a.unreached) == \
-        (b.scooped, b.overflow, b.remaining, b.collision, b.unreached)
+    assert (a.scooped, a.overflow, a.remaining, a.through_sheet, a.collision, a.unreached) == \
+        (b.scooped, b.overflow, b.remaining, b.through_sheet, b.collision, b.unreached)
     assert np.allclose(a.detail["particles_world"], b.detail["particles_world"], atol=1e-9)

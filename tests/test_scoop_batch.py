@@ -56,7 +56,8 @@ def pair():
 def test_batched_worlds_count_and_move_exactly_as_separate_runs(pair):
     singles, batched, _ = pair
     for s, b in zip(singles, batched):
-        for key in ("scooped", "overflow", "remaining", "collision", "unreached", "loss", "stable"):
+        for key in ("scooped", "overflow", "remaining", "through_sheet", "collision", "unreached", "loss", "verdict",
+                    "stable"):
             assert getattr(b, key) == getattr(s, key), key
         gap = np.abs(np.asarray(b.detail["particles_world"]) - np.asarray(s.detail["particles_world"])).max()
         assert gap <= TOL_M, gap

@@ -18,7 +18,7 @@ from scipy.spatial import cKDTree
 
 from .hand_models import Hand
 
-__all__ = ["ConeFit", "fit_cone", "RimFit", "fit_rim", "fit_sheet_cone", "cone_aligned", "chamfer", "unique_rim", "ShapeMetrics", "shape_metrics",
+__all__ = ["ConeFit", "fit_cone", "RimFit", "fit_rim", "fit_sheet_cone", "cone_aligned", "chamfer", "unique_rim", "ShapeMetrics", "shape_metrics", "SheetCrossings",
            "vertex_strain"]
 
 
@@ -194,3 +194,141 @@ def vertex_strain(hand: Hand, x: np.ndarray) -> np.ndarray:
         np.add.at(total, p.edges[:, side], e)
         np.add.at(count, p.edges[:, side], 1)
     return total / np.maximum(count, 1)
+
+
+# --- particles through the sheet ------------------------------------------------------------------
+def _segment_hits(p0: np.ndarray, p1: np.ndarray, tri: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Where the segments p0 -> p1 (K, 3) cross the triangles ``tri`` (F, 3, 3), either face
+    (Moller-Trumbore): the (K, F) hit mask and the (K, F) fraction t along each segment."""
+    e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]  # (F, 3)
+    d = (p1 - p0)[:, None, :]  # (K, 1, 3)
+    pvec = np.cross(d, e2[None])  # (K, F, 3)
+    det = np.einsum("fi,kfi->kf", e1, pvec)
+    ok = np.abs(det) > 1e-18
+    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+    s = p0[:, None, :] - tri[None, :, 0]
+    u = np.einsum("kfi,kfi->kf", s, pvec) * inv
+    q = np.cross(s, e1[None])
+    v = np.einsum("kfi,kfi->kf", np.broadcast_to(d, q.shape), q) * inv
+    t = np.einsum("fi,kfi->kf", e2, q) * inv
+    return ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t >= 0) & (t <= 1), t
+
+
+def _distance_to_segments(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(P,) distance of each point to the nearest of the segments a -> b (E, 3)."""
+    ab = b - a
+    w = points[:, None, :] - a[None]
+    s = np.clip(np.einsum("pei,ei->pe", w, ab) / np.maximum(np.einsum("ei,ei->e", ab, ab), 1e-300), 0.0, 1.0)
+    return np.linalg.norm(w - s[..., None] * ab[None], axis=2).min(axis=1)
+
+
+class SheetCrossings:
+    """Which particles passed through the sheet rather than over its rim, sampled over a run.
+
+    Call ``update(sheet, points)`` at every sample (hand frame: the sheet's vertices in mesh
+    order, the particle centres); ``through`` is the (P,) mask of particles that crossed the
+    sheet at some sample so far (once through, always through: a particle that tunnels and
+    comes back is an engine failure all the same).
+
+    The rule, per sample, in the hand frame (so the hand's own motion cancels), r the particle
+    radius:
+
+    * the **side** of a particle is read at its nearest sheet vertex v: the signed distance
+      s = (p - x_v) . n_v, with n_v the area-weighted vertex normal oriented into the cone
+      (the flat sheet's +z, which rolling keeps on the side the opening faces). The two
+      layers of the rolled overlap are separate vertices of one consistently oriented surface,
+      so both layers tell the same side;
+    * the **rim zone**: the particle is nearer the sheet's free edge (the rim polyline and a
+      notch's edges; the slit edges of the overlap do not count) than |s| + r, i.e. its nearest
+      sheet point is on or near that edge (within ~1.7 r of it along the sheet when touching
+      it), or it is above the rim plane (the higher of the ideal cone's depth and the median
+      height of the rim vertices: a ball that hits the sheet hard drags the rim down with it
+      for a moment). A particle in the rim zone may be going over the rim: its side is
+      forgotten there. This does not depend on the mesh's resolution;
+    * a side is **decisive** out of the rim zone when |s| > r / 2 (a particle pressed into the
+      sheet by less than 1.5 r keeps its side); otherwise the particle is undecided and keeps
+      the last decisive side it had;
+    * a particle **crosses** when its decisive side flips (inside <-> outside) without a
+      sample in the rim zone in between, or when, its last sample that was not undecided being
+      in the rim zone, the straight segment from there to this decisive sample crosses the sheet
+      farther than 2 r from the free edge: a particle fast enough to pass from above the opening
+      through the sheet between two samples (the swept test). Any crossing counts, not an odd
+      number: where the overlap's two layers lie on each other a chord crosses both. The cone's
+      inside is convex, so a chord between two places in it does not cross the sheet; a chord
+      from near the rim to outside that cuts the sheet within 2 r of the edge may be a particle
+      going over the rim between two samples, and is not counted.
+
+    Robust to the moving hand (hand frame), to the double-layered overlap (one oriented
+    surface), to a sheet dented by contact (the actual vertices, not a fitted cone) and to a
+    particle resting on or pressed into the sheet (the margin). Missed: a particle that passes
+    through the sheet within ~2 r of the rim, and one that ends inside the sheet (|s| < r / 2).
+    """
+
+    def __init__(self, hand: Hand, particle_radius: float):
+        mesh = hand.mesh
+        self.faces = np.asarray(mesh.faces)
+        self.radius = float(particle_radius)
+        self.margin = 0.5 * self.radius
+        edges = np.sort(np.concatenate([self.faces[:, [0, 1]], self.faces[:, [1, 2]], self.faces[:, [2, 0]]]), axis=1)
+        uniq, count = np.unique(edges, axis=0, return_counts=True)
+        free = uniq[count == 1]
+        slit = (np.isclose(mesh.psi, 0.0) | np.isclose(mesh.psi, 2 * np.pi)) & (mesh.ring < mesh.n_rings)
+        self.edge = free[~(slit[free[:, 0]] | slit[free[:, 1]])]  # (E, 2): the rim and a notch's edges
+        self.rim = np.flatnonzero(mesh.ring == mesh.n_rings)
+        self.depth = hand.cone.depth
+        self.side: np.ndarray | None = None  # +1 inside, -1 outside, 0 none (rim zone or not yet)
+        self.anchor: np.ndarray | None = None  # position at the last sample that was not undecided
+        self.through: np.ndarray | None = None
+        self.samples = 0
+
+    def vertex_normals(self, x: np.ndarray) -> np.ndarray:
+        """(N, 3) unit vertex normals of the sheet at ``x``, pointing into the cone."""
+        f = self.faces
+        fn = np.cross(x[f[:, 1]] - x[f[:, 0]], x[f[:, 2]] - x[f[:, 0]])  # twice the area, along the normal
+        n = np.zeros_like(x)
+        for k in range(3):
+            np.add.at(n, f[:, k], fn)
+        return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+
+    def edge_distance(self, sheet: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """(P,) distance of ``points`` to the sheet's free edge (rim, notch)."""
+        return _distance_to_segments(points, sheet[self.edge[:, 0]], sheet[self.edge[:, 1]])
+
+    def sides(self, sheet: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(signed distance s (P,), in the rim zone (P,)) of ``points`` against ``sheet``."""
+        _, v = cKDTree(sheet).query(points)
+        s = np.einsum("ij,ij->i", points - sheet[v], self.vertex_normals(sheet)[v])
+        above = points[:, 2] > max(self.depth, float(np.median(sheet[self.rim, 2])))
+        return s, above | (self.edge_distance(sheet, points) < np.abs(s) + self.radius)
+
+    def update(self, sheet: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """Take one sample (hand frame); returns ``through``. Non-finite particles (or a
+        non-finite sheet) are skipped: their state stays as it was."""
+        sheet, points = np.asarray(sheet, float), np.asarray(points, float)
+        n = len(points)
+        if self.through is None:
+            self.side, self.through = np.zeros(n, np.int8), np.zeros(n, bool)
+            self.anchor = np.full((n, 3), np.nan)
+        if n == 0 or not np.isfinite(sheet).all():
+            return self.through
+        ok = np.isfinite(points).all(axis=1)
+        p = np.where(ok[:, None], points, 0.0)
+        s, rim_zone = self.sides(sheet, p)
+        decisive = ok & ~rim_zone & (np.abs(s) > self.margin)
+        now = np.where(decisive, np.sign(s), 0).astype(np.int8)
+        known = decisive | (ok & rim_zone)
+        flipped = decisive & (self.side != 0) & (now != self.side)
+        swept = decisive & (self.side == 0) & np.isfinite(self.anchor).all(axis=1)
+        if swept.any():
+            idx = np.flatnonzero(swept)
+            a = self.anchor[idx]
+            hit, t = _segment_hits(a, p[idx], sheet[self.faces])
+            k, _ = np.nonzero(hit)
+            where = a[k] + t[hit][:, None] * (p[idx][k] - a[k])
+            far = self.edge_distance(sheet, where) > 2 * self.radius if len(k) else np.zeros(0, bool)
+            swept[idx] = np.bincount(k[far], minlength=len(idx)) > 0
+        self.through |= flipped | swept
+        self.side = np.where(decisive, now, np.where(known, 0, self.side)).astype(np.int8)
+        self.anchor = np.where(known[:, None], p, self.anchor)
+        self.samples += 1
+        return self.through

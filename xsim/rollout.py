@@ -15,7 +15,7 @@ from dataclasses import asdict, dataclass, field, fields
 import numpy as np
 
 from .backends.base import Batch, SerialBatch, Simulation
-from .metrics import ShapeMetrics, fit_sheet_cone, shape_metrics
+from .metrics import SheetCrossings, ShapeMetrics, fit_sheet_cone, shape_metrics
 
 __all__ = ["RollResult", "RollProgress", "roll_to_rest", "CupResult", "run_cup", "DRIFT_WINDOW_S", "SETTLED_DEG_PER_S",
            "BLOWUP_M"]
@@ -41,7 +41,7 @@ class RollResult:
     stable: bool
     settled: bool
     half_angle_drift_deg_per_s: float
-    axis_tilt_deg: float  # fitted cone axis against the hand axis (the sheet hangs from its apex)
+    axis_tilt_deg: float  # fitted cone axis against the hand axis (how the sheet hangs from its mount)
     axis_turn_deg_per_s: float  # how fast the fitted axis still turns over the drift window
     max_link_gap_mm: float
     diagnostics: dict
@@ -199,7 +199,7 @@ class CupResult:
     backend: str
     n_balls: int
     kept: int
-    passed_through: int
+    through_sheet: int
     spilled: int
     max_penetration_mm: float
     half_angle_deg: float
@@ -240,24 +240,27 @@ def classify_balls(sim: Simulation, state=None) -> np.ndarray:
 def run_cup(sim: Simulation, check_s: float = 0.01) -> CupResult:
     """Roll, drop the balls, hold ``scene.hold_s``; count the balls kept in the cone.
 
-    Every ``check_s`` each ball is located against the fitted cone; a ball that goes from inside
-    the sheet to more than one radius outside it, below the rim, has passed through the sheet;
-    any other lost ball spilled over the rim.
+    Every ``check_s`` each ball is located against the sheet (``xsim.metrics.SheetCrossings``,
+    the rule the scoop counts ``through_sheet`` by): a ball whose side of the sheet flipped
+    away from the rim, or whose path between two checks crossed the sheet, passed through it
+    (``through_sheet``, whatever it did afterwards); of the rest, those in the cone at the end
+    are kept (``classify_balls``) and the others spilled over the rim:
+    kept + through_sheet + spilled == n_balls.
     """
     start = time.perf_counter()
     roll = roll_to_rest(sim)
     stable = roll.stable
     max_pen = 0.0
-    r_ball = sim.scene.balls.diameter / 2
+    crossings = SheetCrossings(sim.hand, sim.scene.balls.diameter / 2)
     through = np.zeros(sim.scene.balls.count, bool)
     if stable:
         if sim.scene.hand.grip:
             sim.engage_grip()
         sim.release_particles()
+        crossings.update(sim.sheet_in_hand_frame(), sim.world_to_hand(sim.particles()))
         chunk = _steps_for(sim, check_s)
         total = _steps_for(sim, sim.scene.hold_s)
         done = 0
-        was_inside = np.zeros_like(through)
         while done < total:
             n = min(chunk, total - done)
             sim.step(n)
@@ -267,18 +270,15 @@ def run_cup(sim: Simulation, check_s: float = 0.01) -> CupResult:
             if _is_stable(diag)[1] is not None:
                 stable = False
                 break
-            h, inside, rho, depth, rim_r = ball_state(sim)
-            now_out = (inside < -r_ball) & (h < depth) & (rho < rim_r)
-            through |= was_inside & now_out
-            was_inside = (inside > 0) & (h < depth)
-    kept = classify_balls(sim) if stable else np.zeros_like(through)
+            through = crossings.update(sim.sheet_in_hand_frame(), sim.world_to_hand(sim.particles())).copy()
+    kept = classify_balls(sim) & ~through if stable else np.zeros_like(through)
     x = sim.sheet_in_hand_frame()
     m = shape_metrics(sim.hand, x) if stable else None
     return CupResult(
         backend=sim.backend,
         n_balls=sim.scene.balls.count,
         kept=int(kept.sum()),
-        passed_through=int((through & ~kept).sum()),
+        through_sheet=int(through.sum()),
         spilled=int((~kept & ~through).sum()),
         max_penetration_mm=1e3 * max_pen,
         half_angle_deg=m.half_angle_deg if m else float("nan"),

@@ -98,35 +98,44 @@ def scoop(
         r = run(backend, container, media, spec, roll_deg=roll, seed=seed)
     doc = r.as_dict()
     t = Table(title=f"{container}, {media}, {backend}, roll {r.roll_bucket_deg:g} deg")
-    for col in ("scooped", "overflow", "remaining", "collision", "unreached", "loss", "n", "wall s", "sim s"):
-        t.add_column(col, justify="right")
-    t.add_row(str(r.scooped), str(r.overflow), str(r.remaining), str(r.collision), str(r.unreached),
-              f"{r.loss:+.3f}", str(r.n_particles), f"{r.wall_s:.1f}", f"{r.sim_s:.2f}")
+    for col in ("scooped", "overflow", "remaining", "through sheet", "collision", "unreached", "loss", "n", "verdict",
+                "wall s", "sim s"):
+        t.add_column(col, justify="left" if col == "verdict" else "right")
+    t.add_row(str(r.scooped), str(r.overflow), str(r.remaining), str(r.through_sheet), str(r.collision),
+              str(r.unreached), f"{r.loss:+.3f}", str(r.n_particles), r.verdict, f"{r.wall_s:.1f}", f"{r.sim_s:.2f}")
     console.print(t)
     for line in loss_explained(r):
         console.print(line, highlight=False, markup=False, soft_wrap=True)
     if r.failure:
         console.print(f"[red]failed:[/] {r.failure}")
+    elif r.through_sheet:
+        console.print(f"[red]flagged:[/] {r.through_sheet} of {r.n_particles} particle(s) passed through the sheet "
+                      "(an engine failure: the counts are not to be trusted)")
     if json_path is not None:
         write_json(json_path, doc)
         console.print(f"wrote {json_path}")
 
 
 def loss_explained(r) -> list[str]:
-    """What the scoop table's columns mean, and the loss as its four weighted terms."""
+    """What the scoop table's columns mean, and the loss as its weighted terms (four, and a fifth
+    where particles passed through the sheet)."""
     from ..scoop.rollout import ScoopConfig, loss_terms
 
     c = ScoopConfig()
     w = c.weights
-    terms = loss_terms(r.scooped, r.overflow, r.collision, r.unreached, r.n_particles, r.n_waypoints, w)
+    through = getattr(r, "through_sheet", 0)
+    terms = loss_terms(r.scooped, r.overflow, r.collision, r.unreached, r.n_particles, r.n_waypoints, w, through)
+    extra = (f" + {w.w2:g} x {through}/{r.n_particles} through the sheet ({terms['through_sheet']:+.3f})"
+             if through else "")
     return [
         f"scooped: held in the cone above the rim; overflow: outside the container; remaining: still in it; "
+        f"through sheet: passed through the sheet, not over the rim (an engine failure; flagged); "
         f"collision: the mount came within {1e3 * c.collision_dist_m:g} mm of the container or table; "
         f"unreached: waypoints the apex missed by more than {1e3 * c.unreached_tol_m:g} mm",
         f"loss {r.loss:+.3f} = -{w.w1:g} x {r.scooped}/{r.n_particles} scooped ({terms['scooped']:+.3f}) "
         f"+ {w.w2:g} x {r.overflow}/{r.n_particles} overflow ({terms['overflow']:+.3f}) "
         f"+ {w.w3:g} x {r.collision} collision ({terms['collision']:+.3f}) "
-        f"+ {w.lam:g} x {r.unreached}/{r.n_waypoints} unreached ({terms['unreached']:+.3f}); "
+        f"+ {w.lam:g} x {r.unreached}/{r.n_waypoints} unreached ({terms['unreached']:+.3f}){extra}; "
         f"the best is {-w.w1:+g}: every particle scooped, nothing spilled, no collision, every waypoint reached",
     ]
 

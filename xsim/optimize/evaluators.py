@@ -87,6 +87,7 @@ class Evaluation:
     scooped: int = 0
     overflow: int = 0
     remaining: int = 0
+    through_sheet: int = 0  # particles that passed through the sheet (an engine failure, flagged)
     collision: int = 0
     unreached: int = 0
     n_particles: int = 0
@@ -203,7 +204,8 @@ class ScoopObjective:
     def _evaluation(self, theta, r) -> Evaluation:
         return Evaluation(
             theta=[float(t) for t in theta], loss=float(r.loss), raw_loss=float(r.loss), scooped=r.scooped,
-            overflow=r.overflow, remaining=r.remaining, collision=r.collision, unreached=r.unreached,
+            overflow=r.overflow, remaining=r.remaining, through_sheet=r.through_sheet, collision=r.collision,
+            unreached=r.unreached,
             n_particles=r.n_particles, n_waypoints=r.n_waypoints, roll_bucket_deg=r.roll_bucket_deg,
             failure=r.failure, wall_s=r.wall_s,
             detail={"cpu_s": r.cpu_s, "sim_s": r.sim_s, "roll_cached": r.roll_cached, "phase_wall_s": r.phase_wall_s,

@@ -49,8 +49,15 @@ Metrics at the end (positions only, from the protocol):
   of the axis) whose centre is above the container's rim height plus ``scooped_margin_m``;
 * ``remaining``: not scooped, inside the container: centre below rim height plus two radii and
   horizontally within the container's inner outline at the rim (plus one radius);
-* ``overflow``: every other particle (on the table, on the rim, lost, non-finite):
-  scooped + remaining + overflow == n_particles by construction;
+* ``overflow``: every other particle (on the table, on the rim, lost, non-finite);
+* ``through_sheet``: particles that passed through the hand's sheet rather than over its rim,
+  at some control step of phases 2-4 (``xsim.metrics.SheetCrossings``, sampled every control
+  step in the hand frame: a particle's side of the sheet, read at its nearest sheet vertex,
+  flips from inside to outside or back while it stays away from the rim, or its path between
+  two samples crosses the sheet). An engine failure, not a scooping outcome: it takes
+  precedence over the other three (a particle that tunnelled into the cone is not scooped), so
+  scooped + remaining + overflow + through_sheet == n_particles by construction, and a scoop
+  with any is flagged (``verdict``);
 * ``collision`` (0/1): at some control step a vertex of the hand's rigid parts (the mount:
   apex and grip vertices, ``hand.mount.vertices``, measured positions) came within
   ``collision_dist_m`` (3 mm) of the container surface (distance to a dense even sampling of its
@@ -62,7 +69,11 @@ Metrics at the end (positions only, from the protocol):
   paper's eq. of the loss, with scooped and overflow as fractions of the particles and unreached
   as a fraction of the waypoints, so that one set of weights serves 10 balls and 300 grains).
   Defaults w1 = 1, w2 = 0.5, w3 = 0.5, lam = 1: a perfect scoop is -1, spilling everything
-  costs +0.5, a collision as much as losing half of the particles.
+  costs +0.5, a collision as much as losing half of the particles. xsim adds
+  + w2 through_sheet/n (zero in a sound run): a particle lost through the sheet costs what a
+  spilled one does, so an optimiser never gains by an engine's tunnelling;
+* ``verdict``: ``ok``; ``failed`` (the run stopped: non-finite, blow-up, an unstable roll);
+  or ``through the sheet`` (any ``through_sheet``: the counts are not to be trusted).
 """
 
 from __future__ import annotations
@@ -76,6 +87,7 @@ from typing import Any
 import numpy as np
 
 from ..backends.base import Simulation, get_backend
+from ..metrics import SheetCrossings
 from ..scene import Scene, SceneError, TrajectorySpec
 
 __all__ = [
@@ -92,12 +104,15 @@ __all__ = [
     "seed_trajectory",
     "loss_terms",
     "classify_particles",
+    "scoop_verdict",
     "clear_roll_cache",
+    "VERDICTS",
     "RESULT_KEYS",
 ]
 
-RESULT_KEYS = ("scooped", "overflow", "remaining", "collision", "unreached", "loss", "n_particles", "wall_s",
-               "settings")
+RESULT_KEYS = ("scooped", "overflow", "remaining", "through_sheet", "collision", "unreached", "loss", "verdict",
+               "n_particles", "wall_s", "settings")
+VERDICTS = ("ok", "failed", "through the sheet")
 UP = np.array([0.0, 0.0, 1.0])
 BLOWUP_M = 1.0  # a sheet vertex farther than this from the container: the run blew up
 # A particle may leave the container and roll on across the table (no rolling resistance in the
@@ -108,7 +123,8 @@ PARTICLE_LOST_M = 10.0
 
 @dataclass(frozen=True)
 class ScoopWeights:
-    """Loss weights: loss = -w1 scooped/n + w2 overflow/n + w3 collision + lam unreached/n_wp."""
+    """Loss weights: loss = -w1 scooped/n + w2 (overflow + through_sheet)/n + w3 collision
+    + lam unreached/n_wp."""
 
     w1: float = 1.0
     w2: float = 0.5
@@ -139,9 +155,11 @@ class ScoopResult:
     scooped: int
     overflow: int
     remaining: int
+    through_sheet: int
     collision: int
     unreached: int
     loss: float
+    verdict: str  # one of VERDICTS
     n_particles: int
     n_waypoints: int
     wall_s: float
@@ -261,36 +279,50 @@ def mount_clearance(sim: Simulation) -> float:
     return float(min(d_container.min(), x[:, 2].min()))
 
 
-def classify_particles(sim: Simulation, config: ScoopConfig = ScoopConfig()) -> dict[str, np.ndarray]:
-    """Boolean masks (P,) scooped / remaining / overflow; exactly one is true per particle."""
+def classify_particles(sim: Simulation, config: ScoopConfig = ScoopConfig(),
+                       through: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """Boolean masks (P,) scooped / remaining / overflow / through_sheet; exactly one is true per
+    particle. ``through``: the particles that passed through the sheet during the run
+    (``xsim.metrics.SheetCrossings``; none if not given); they are only that."""
     b = sim.scene.balls
     r = b.diameter / 2
     c = sim.scene.container_model()
     x = sim.particles()
+    through = np.zeros(len(x), bool) if through is None else np.asarray(through, bool)
     finite = np.isfinite(x).all(axis=1)
     xs = np.where(finite[:, None], x, 0.0)
     cone = sim.hand.cone
     xh = sim.world_to_hand(xs)
     rho_h = np.linalg.norm(xh[:, :2], axis=1)
     in_hand = (xh[:, 2] > -r) & (xh[:, 2] < cone.depth + 2 * r) & (rho_h < cone.rim_diameter / 2 + r)
-    scooped = finite & in_hand & (xs[:, 2] > c.height + config.scooped_margin_m)
+    scooped = finite & ~through & in_hand & (xs[:, 2] > c.height + config.scooped_margin_m)
     phi = np.arctan2(xs[:, 1], xs[:, 0])
     rho = np.hypot(xs[:, 0], xs[:, 1])
     inside = (rho < c.inner_radius(1.0, phi) + r) & (xs[:, 2] < c.height + 2 * r) & (xs[:, 2] > -r)
-    remaining = finite & ~scooped & inside
-    return {"scooped": scooped, "remaining": remaining, "overflow": ~scooped & ~remaining}
+    remaining = finite & ~through & ~scooped & inside
+    return {"scooped": scooped, "remaining": remaining, "overflow": ~through & ~scooped & ~remaining,
+            "through_sheet": through.copy()}
+
+
+def scoop_verdict(failure: str | None, through_sheet: int) -> str:
+    """``failed`` if the run stopped, else ``through the sheet`` if any particle passed through
+    the sheet, else ``ok`` (see the module doc)."""
+    if failure is not None:
+        return "failed"
+    return "through the sheet" if through_sheet > 0 else "ok"
 
 
 def loss_terms(scooped: int, overflow: int, collision: int, unreached: int, n: int, n_wp: int,
-               w: ScoopWeights = ScoopWeights()) -> dict[str, float]:
-    """The loss's four terms (they sum to the loss): -w1 scooped/n, w2 overflow/n, w3 collision,
-    lam unreached/n_waypoints."""
+               w: ScoopWeights = ScoopWeights(), through_sheet: int = 0) -> dict[str, float]:
+    """The loss's terms (they sum to the loss): -w1 scooped/n, w2 overflow/n, w3 collision,
+    lam unreached/n_waypoints, and xsim's w2 through_sheet/n."""
     return {"scooped": -w.w1 * scooped / n, "overflow": w.w2 * overflow / n, "collision": w.w3 * collision,
-            "unreached": w.lam * unreached / n_wp}
+            "unreached": w.lam * unreached / n_wp, "through_sheet": w.w2 * through_sheet / n}
 
 
-def _loss(scooped: int, overflow: int, collision: int, unreached: int, n: int, n_wp: int, w: ScoopWeights) -> float:
-    return float(sum(loss_terms(scooped, overflow, collision, unreached, n, n_wp, w).values()))
+def _loss(scooped: int, overflow: int, collision: int, unreached: int, n: int, n_wp: int, w: ScoopWeights,
+          through_sheet: int = 0) -> float:
+    return float(sum(loss_terms(scooped, overflow, collision, unreached, n, n_wp, w, through_sheet).values()))
 
 
 # --- the rolled-hand cache --------------------------------------------------------------------
@@ -306,8 +338,10 @@ def _cache_key(backend: str, scene: Scene) -> str:
     return backend + "|" + scene.model_copy(update={"trajectory": None}).model_dump_json()
 
 
-def _rolled(backend: str, scene: Scene, use_cache: bool) -> tuple[Simulation, dict, bool, float]:
-    """A simulation whose hand is rolled and whose particles have settled (phase 1)."""
+def _rolled(backend: str, scene: Scene, use_cache: bool, sim: Simulation | None = None
+            ) -> tuple[Simulation, dict, bool, float]:
+    """A simulation whose hand is rolled and whose particles have settled (phase 1); ``sim``:
+    a fresh simulation of ``scene`` to do it in (else one is built)."""
     from ..rollout import roll_to_rest
 
     key = _cache_key(backend, scene)
@@ -318,7 +352,8 @@ def _rolled(backend: str, scene: Scene, use_cache: bool) -> tuple[Simulation, di
         sim.set_state(state)
         return sim, roll, True, time.perf_counter() - start
     start = time.perf_counter()
-    sim = get_backend(backend).build(scene)
+    if sim is None:
+        sim = get_backend(backend).build(scene)
     sim.release_particles()
     r = roll_to_rest(sim)
     roll = {k: getattr(r, k) for k in ("half_angle_deg", "rim_diameter_mm", "out_of_round_mm", "stable", "failure",
@@ -364,6 +399,7 @@ class _Motion:
         self.failure = roll["failure"] if not roll["stable"] else None
         self.centre = np.array([0.0, 0.0, scene.container_model().height])
         self.steps_observed = 0
+        self.crossings = SheetCrossings(scene.hand_model(), scene.balls.diameter / 2)
         self.final: dict | None = None  # masks, particle positions, diagnostics at the end
 
     @property
@@ -386,6 +422,7 @@ class _Motion:
             elif lost > PARTICLE_LOST_M:
                 self.failure = f"blow-up at t = {k * self.control_dt:.3f} s: a particle {lost:.1f} m from the container"
         if self.failure is None:
+            self.crossings.update(sim.sheet_in_hand_frame(), sim.world_to_hand(parts))
             clear = mount_clearance(sim)
             self.min_clear = min(self.min_clear, clear)
             if self.first_hit is None and clear < self.config.collision_dist_m:
@@ -399,7 +436,7 @@ class _Motion:
 
     def finish(self, sim: Simulation) -> None:
         parts = sim.particles()
-        self.final = {"masks": classify_particles(sim, self.config), "diag": sim.diagnostics(),
+        self.final = {"masks": classify_particles(sim, self.config, self.crossings.through), "diag": sim.diagnostics(),
                       "particles_world": np.where(np.isfinite(parts), parts, np.nan).tolist()}
 
     def result(self, backend: str, media: str | None, sim: Simulation, *, wall_s: float, cpu_s: float,
@@ -414,7 +451,9 @@ class _Motion:
         return ScoopResult(
             backend=backend, container=scene.container, media=media, **counts, collision=collision,
             unreached=unreached,
-            loss=_loss(counts["scooped"], counts["overflow"], collision, unreached, n, self.n_wp, config.weights),
+            loss=_loss(counts["scooped"], counts["overflow"], collision, unreached, n, self.n_wp, config.weights,
+                       counts["through_sheet"]),
+            verdict=scoop_verdict(self.failure, counts["through_sheet"]),
             n_particles=n, n_waypoints=self.n_wp, wall_s=wall_s, cpu_s=cpu_s,
             sim_s=float(self.roll["sim_s"]) + self.steps_observed * self.control_dt,
             settings=dict(sim.settings), roll_bucket_deg=scene.hand.roll_deg, seed=scene.balls.seed,
@@ -428,6 +467,7 @@ class _Motion:
                 "apex_error_mm": [None if np.isnan(e) else 1e3 * e for e in self.apex_error],
                 "particles_world": self.final["particles_world"],
                 "max_penetration_mm": 1e3 * diag.max_penetration,
+                "sheet_crossing_samples": self.crossings.samples,
                 "warnings": diag.warnings,
                 "config": asdict(config),
                 "definitions": "see xsim/scoop.py module docstring",
@@ -437,11 +477,14 @@ class _Motion:
 
 
 def run_scoop(backend: str, scene: Scene, config: ScoopConfig = ScoopConfig(), use_cache: bool = True,
-              media: str | None = None) -> ScoopResult:
-    """Roll, settle, follow the scene's trajectory, lift; count and score (see module doc)."""
+              media: str | None = None, sim: Simulation | None = None) -> ScoopResult:
+    """Roll, settle, follow the scene's trajectory, lift; count and score (see module doc).
+
+    ``sim``: a simulation of ``scene`` on ``backend``, built and not yet stepped, to run in
+    (the caller reads its diagnostics afterwards); the roll cache is then not used."""
     _check_scoop_scene(scene)
     t_start, cpu_start = time.perf_counter(), time.process_time()
-    sim, roll, cached, roll_wall = _rolled(backend, scene, use_cache)
+    sim, roll, cached, roll_wall = _rolled(backend, scene, use_cache and sim is None, sim)
     t_motion = time.perf_counter()
     motion = _Motion(scene, config, sim.dt, roll)
     if motion.failure is not None:
