@@ -20,7 +20,8 @@ BACKENDS = installed_backends()
 def test_the_suite_has_at_least_twelve_hard_cases_covering_the_issue():
     assert len(CASES) >= 12
     for name in ("roll_20", "roll_120", "soft_0.5GPa", "stiff_5GPa", "dt_4ms", "fast_roll", "heavy_balls",
-                 "balls_20", "rice", "deep_container", "table_press", "zero_damping"):
+                 "balls_20", "rice", "deep_container", "table_press", "zero_damping", "fast_rice_sweep",
+                 "small_balls_drop"):
         assert name in CASES
     assert all(CASES[c].default_settings for c in QUICK_CASES)
 
@@ -42,7 +43,9 @@ def test_verdicts_follow_the_numbers():
     assert status_of({**ok, "max_link_gap_mm": LINK_GAP_TOL_MM + 0.1}) == "constraint violation"
     assert status_of({**ok, "max_penetration_mm": PENETRATION_TOL_MM + 0.1}) == "penetration"
     assert status_of({**ok, "sheet_penetration_mm": PENETRATION_TOL_MM + 0.1}) == "penetration"
-    assert status_of({**ok, "passed_through": 1}) == "penetration"
+    assert status_of({**ok, "through_sheet": 1}) == "penetration"
+    assert status_of({**ok, "through_sheet": 0}) == "ok"
+    assert status_of({**ok, "passed_through": 1}) == "penetration"  # a document from before the name
 
 
 def test_an_effect_the_backend_cannot_do_is_refused_with_its_reason():

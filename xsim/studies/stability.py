@@ -3,13 +3,13 @@
 Each cell (case x backend) is one of
 
 * ``ok``: stable, every active link gap within ``LINK_GAP_TOL_MM``, no penetration beyond
-  ``PENETRATION_TOL_MM`` and no ball through the sheet;
+  ``PENETRATION_TOL_MM`` and no particle through the sheet;
 * ``NaN``: non-finite positions;
 * ``blow-up``: a vertex farther than ``xsim.rollout.BLOWUP_M`` from its start, or an engine
   instability warning;
 * ``constraint violation``: a roll link gap above ``LINK_GAP_TOL_MM`` at the end;
-* ``penetration``: a ball through the sheet, or balls / sheet deeper than ``PENETRATION_TOL_MM``
-  into the sheet, the table or the container;
+* ``penetration``: a particle through the sheet (``through_sheet`` > 0), or balls / sheet deeper
+  than ``PENETRATION_TOL_MM`` into the sheet, the table or the container;
 * ``refused``: the backend cannot do an effect the case needs (its own one-line reason);
 * ``crash``: the backend raised an exception (a bug, recorded with its message);
 * ``timeout``: the cell ran past ``timeout_s`` of wall time (checked between engine calls),
@@ -20,6 +20,12 @@ Penetration is measured by the backend's diagnostics (particles into sheet, cont
 and, for the sheet itself, at the end of the roll: vertices below the table plane (z = 0) or
 inside a container's wall or floor. The tolerances are the roll validation's: link gaps under 1 mm, ball
 penetration at most 2 mm.
+
+``through_sheet`` is one count everywhere: particles that passed through the sheet rather than
+over its rim, by ``xsim.metrics.SheetCrossings`` (the cup cases check it every 10 ms of the hold,
+``xsim.rollout.run_cup``; the scoop case every control step, ``xsim.scoop.rollout``). Cases of
+kind ``scoop`` run the whole scoop (roll, settle, sweep, lift, hold); their penetration is the
+backend's at the end of the hold, and ``kept`` is the scooped count.
 """
 
 from __future__ import annotations
@@ -38,9 +44,10 @@ from .bench import provenance
 from ..io import write_json
 from ..rollout import BLOWUP_M, roll_to_rest, run_cup
 from ..scene import Scene, SceneError, cup_scene, roll_scene
+from ..scoop.rollout import DEFAULT_SPEED
 
 __all__ = ["Case", "CASES", "QUICK_CASES", "STATUSES", "LINK_GAP_TOL_MM", "PENETRATION_TOL_MM",
-           "run_case", "run_stability", "status_of"]
+           "run_case", "run_stability", "status_of", "through_sheet"]
 
 LINK_GAP_TOL_MM = 1.0
 PENETRATION_TOL_MM = 2.0
@@ -62,7 +69,7 @@ class Case:
 
     name: str
     what: str
-    kind: str  # "roll": roll_to_rest; "cup": run_cup
+    kind: str  # "roll": roll_to_rest; "cup": run_cup; "scoop": xsim.scoop.rollout.run_scoop
     build: Callable[[float, object, str], Scene]
     default_settings: bool = True  # False: the case changes the backend's numerical settings
 
@@ -83,6 +90,30 @@ def _rice_balls() -> dict:
     except ImportError:  # xsim.scoop.media not there yet: many small balls of the same total mass
         return {"count": 300, "diameter": 0.006, "mass": 0.050 / 300, "friction": 0.4}
     return media_spec("rice").model_dump()
+
+
+def _small_balls_drop(roll: float, rings, backend: str) -> Scene:
+    # 6 mm balls of the 15 mm balls' density (1.02 g/cm^3: 0.115 g), dropped from 10 cm above the
+    # opening: they reach the sheet at ~1.5 m/s, a radius of travel every 2 ms.
+    mass = 1.8e-3 * (SMALL_BALL_M / 0.015) ** 3
+    return _cup(roll, rings, **{"balls.count": 20, "balls.diameter": SMALL_BALL_M, "balls.mass": mass,
+                                "balls.drop_height": 0.10})
+
+
+SMALL_BALL_M = 0.006
+SWEEP_CONTAINER = "bowl-medium"
+SWEEP_SPEED_FACTOR = 3.0
+
+
+def _fast_rice_sweep(roll: float, rings, backend: str) -> Scene:
+    # The seed scoop of bowl-medium through rice, at 3x the default trajectory speed; its own
+    # roll bucket (the trajectory's), not the suite's base roll.
+    from ..scoop.media import scoop_scene
+    from ..scoop.rollout import seed_trajectory
+
+    traj, spec = seed_trajectory(SWEEP_CONTAINER, speed=SWEEP_SPEED_FACTOR * DEFAULT_SPEED)
+    scene = scoop_scene(SWEEP_CONTAINER, "rice", spec, roll_deg=traj.roll_bucket_deg)
+    return scene.with_updates(**{"hand.sheet.rings": rings})
 
 
 DEEP_CONTAINER = "square-small"  # 70 mm opening, 38 mm deep: the deepest narrow one
@@ -134,6 +165,9 @@ CASES: dict[str, Case] = {c.name: c for c in [
     Case("heavy_balls", "cup: 10 balls of 15 mm, 18 g (10x)", "cup",
          lambda r, g, b: _cup(r, g, **{"balls.mass": 0.018})),
     Case("rice", "cup: rice (300 grains of 6 mm, 50 g)", "cup", lambda r, g, b: _cup(r, g, balls=_rice_balls())),
+    Case("small_balls_drop", "cup: 20 balls of 6 mm, 0.115 g, dropped from 10 cm", "cup", _small_balls_drop),
+    Case("fast_rice_sweep", f"scoop: the seed sweep through rice in {SWEEP_CONTAINER} at {SWEEP_SPEED_FACTOR:g}x the "
+         f"speed ({SWEEP_SPEED_FACTOR * DEFAULT_SPEED:.2f} m/s)", "scoop", _fast_rice_sweep),
 ]}
 
 # The subset the test suite runs on every backend: default numerical settings, cheap.
@@ -173,9 +207,15 @@ def status_of(cell: dict) -> str:
     if cell.get("max_link_gap_mm", 0.0) > LINK_GAP_TOL_MM:
         return "constraint violation"
     pen = max(cell.get("max_penetration_mm", 0.0), cell.get("sheet_penetration_mm", 0.0))
-    if pen > PENETRATION_TOL_MM or cell.get("passed_through", 0) > 0:
+    if pen > PENETRATION_TOL_MM or through_sheet(cell) > 0:
         return "penetration"
     return "ok"
+
+
+def through_sheet(cell: dict) -> int:
+    """The cell's particles through the sheet (a document from before the count was named
+    ``through_sheet`` called it ``passed_through``)."""
+    return int(cell.get("through_sheet", cell.get("passed_through", 0)) or 0)
 
 
 def _nan_safe(v):
@@ -229,8 +269,20 @@ def _run_case(case: Case, backend: str, roll_deg: float = 60.0, rings="default",
             c = run_cup(sim)
             diag = sim.diagnostics()
             out.update(half_angle_deg=c.half_angle_deg, out_of_round_mm=c.out_of_round_mm, wall_s=c.wall_s,
-                       sim_s=c.sim_s, kept=c.kept, n_balls=c.n_balls, passed_through=c.passed_through,
+                       sim_s=c.sim_s, kept=c.kept, n_balls=c.n_balls, through_sheet=c.through_sheet,
                        spilled=c.spilled, max_penetration_mm=c.max_penetration_mm, stable=c.stable,
+                       settled=None, drift_deg_per_s=None)
+        elif case.kind == "scoop":
+            from ..scoop.rollout import run_scoop
+
+            s = run_scoop(backend, scene, sim=sim)
+            diag = sim.diagnostics()
+            roll = s.detail["roll"]
+            out.update(half_angle_deg=roll["half_angle_deg"], out_of_round_mm=roll["out_of_round_mm"],
+                       wall_s=s.wall_s, cpu_s=s.cpu_s, sim_s=s.sim_s, kept=s.scooped, n_balls=s.n_particles,
+                       through_sheet=s.through_sheet, spilled=s.overflow, remaining=s.remaining,
+                       collision=s.collision, unreached=s.unreached, loss=s.loss,
+                       max_penetration_mm=s.detail["max_penetration_mm"], stable=s.stable, failure=s.failure,
                        settled=None, drift_deg_per_s=None)
         else:
             r = roll_to_rest(sim)
@@ -275,7 +327,7 @@ def _reason(cell: dict) -> str | None:
         return f"link gap {cell['max_link_gap_mm']:.2f} mm > {LINK_GAP_TOL_MM} mm"
     if s == "penetration":
         return (f"penetration {max(cell.get('max_penetration_mm', 0), cell.get('sheet_penetration_mm', 0)):.2f} mm"
-                f" (limit {PENETRATION_TOL_MM} mm), {cell.get('passed_through', 0)} ball(s) through the sheet")
+                f" (limit {PENETRATION_TOL_MM} mm), {through_sheet(cell)} particle(s) through the sheet")
     return None
 
 
@@ -344,6 +396,8 @@ def cell_text(cell: dict) -> str:
         bits.append(f"pen {pen:.1f} mm")
     if cell.get("n_balls"):
         bits.append(f"kept {cell['kept']}/{cell['n_balls']}")
+    if through_sheet(cell):
+        bits.append(f"through {through_sheet(cell)}")
     if cell.get("settled") is False:
         bits.append("unsettled")
     if cell.get("wall_s") is not None:
