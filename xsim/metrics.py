@@ -246,8 +246,10 @@ class SheetCrossings:
       for a moment). A particle in the rim zone may be going over the rim: its side is
       forgotten there. This does not depend on the mesh's resolution;
     * a side is **decisive** out of the rim zone when |s| > r / 2 (a particle pressed into the
-      sheet by less than 1.5 r keeps its side); otherwise the particle is undecided and keeps
-      the last decisive side it had;
+      sheet by less than 1.5 r keeps its side) and the particle lies over the sheet near v (its
+      offset from v along the tangent plane at most the longest edge at v: off a fold or an
+      edge of a badly deformed sheet the tangent plane tells nothing); otherwise the particle is
+      undecided and keeps the last decisive side it had;
     * a particle **crosses** when its decisive side flips (inside <-> outside) without a
       sample in the rim zone in between, or when, its last sample that was not undecided being
       in the rim zone, the straight segment from there to this decisive sample crosses the sheet
@@ -274,6 +276,7 @@ class SheetCrossings:
         free = uniq[count == 1]
         slit = (np.isclose(mesh.psi, 0.0) | np.isclose(mesh.psi, 2 * np.pi)) & (mesh.ring < mesh.n_rings)
         self.edge = free[~(slit[free[:, 0]] | slit[free[:, 1]])]  # (E, 2): the rim and a notch's edges
+        self.edges = uniq
         self.rim = np.flatnonzero(mesh.ring == mesh.n_rings)
         self.depth = hand.cone.depth
         self.side: np.ndarray | None = None  # +1 inside, -1 outside, 0 none (rim zone or not yet)
@@ -294,12 +297,19 @@ class SheetCrossings:
         """(P,) distance of ``points`` to the sheet's free edge (rim, notch)."""
         return _distance_to_segments(points, sheet[self.edge[:, 0]], sheet[self.edge[:, 1]])
 
-    def sides(self, sheet: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(signed distance s (P,), in the rim zone (P,)) of ``points`` against ``sheet``."""
+    def sides(self, sheet: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(signed distance s, in the rim zone, over the sheet), each (P,), of ``points``."""
         _, v = cKDTree(sheet).query(points)
-        s = np.einsum("ij,ij->i", points - sheet[v], self.vertex_normals(sheet)[v])
+        d = points - sheet[v]
+        n = self.vertex_normals(sheet)[v]
+        s = np.einsum("ij,ij->i", d, n)
+        length = np.linalg.norm(sheet[self.edges[:, 1]] - sheet[self.edges[:, 0]], axis=1)
+        longest = np.zeros(len(sheet))
+        for k in range(2):
+            np.maximum.at(longest, self.edges[:, k], length)
+        over = np.linalg.norm(d - s[:, None] * n, axis=1) <= longest[v]
         above = points[:, 2] > max(self.depth, float(np.median(sheet[self.rim, 2])))
-        return s, above | (self.edge_distance(sheet, points) < np.abs(s) + self.radius)
+        return s, above | (self.edge_distance(sheet, points) < np.abs(s) + self.radius), over
 
     def update(self, sheet: np.ndarray, points: np.ndarray) -> np.ndarray:
         """Take one sample (hand frame); returns ``through``. Non-finite particles (or a
@@ -313,8 +323,8 @@ class SheetCrossings:
             return self.through
         ok = np.isfinite(points).all(axis=1)
         p = np.where(ok[:, None], points, 0.0)
-        s, rim_zone = self.sides(sheet, p)
-        decisive = ok & ~rim_zone & (np.abs(s) > self.margin)
+        s, rim_zone, over = self.sides(sheet, p)
+        decisive = ok & ~rim_zone & over & (np.abs(s) > self.margin)
         now = np.where(decisive, np.sign(s), 0).astype(np.int8)
         known = decisive | (ok & rim_zone)
         flipped = decisive & (self.side != 0) & (now != self.side)
