@@ -439,6 +439,7 @@ REGISTRY: dict[str, str] = {
     "warp": "xsim.backends.warp:WarpBackend",
     "pybullet": "xsim.backends.pybullet:PybulletBackend",
     "static": "xsim.backends.static:StaticBackend",
+    "newton": "xsim.backends.newton:NewtonBackend",
 }
 
 

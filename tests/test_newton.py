@@ -1,0 +1,91 @@
+"""The Newton backend beyond the contract: its material mapping and its own settings."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("newton")
+
+from dataclasses import replace  # noqa: E402
+
+from xsim.backends.base import get_backend  # noqa: E402
+from xsim.hand_models import reference_energy  # noqa: E402
+from xsim.scene import SceneError, roll_scene  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def backend():
+    return get_backend("newton")
+
+
+@pytest.mark.parametrize("solver", ["vbd", "xpbd"])
+def test_newtons_energy_on_a_loaded_cone_is_the_shared_reference_energy(backend, solver):
+    """Newton's arrays (springs, bending edges, rest angles, stiffnesses) scored with Newton's own
+    element formulas on the ideal cone, stretched and shaken so that every element carries load:
+    the shared eq. (2) energy, term by term (float32 arrays: 1e-5 relative)."""
+    sim = backend.build(roll_scene(60), solver=solver, membrane="springs")
+    hand = sim.hand
+    rng = np.random.default_rng(3)
+    x = hand.cone.positions(hand.mesh) * 1.01 + rng.normal(0, 3e-4, (hand.mesh.n_vertices, 3))
+    mine = sim.newton_elastic_energy(x)
+    prm = hand.params
+    bend = reference_energy(x, replace(prm, k_stretch=0 * prm.k_stretch))
+    stretch = reference_energy(x, replace(prm, k_bend=0 * prm.k_bend))
+    assert bend > 1e-4 and stretch > 1e-2  # both terms loaded
+    assert mine["bending"] == pytest.approx(bend, rel=1e-5)
+    assert mine["stretch"] == pytest.approx(stretch, rel=1e-5)
+
+
+def test_the_ideal_cone_bends_as_much_in_newton_as_in_the_shared_model(backend):
+    """The ideal cone at roll 60 (default build: VBD, triangle membrane): Newton's bending energy
+    is the reference's bending term."""
+    sim = backend.build(roll_scene(60))
+    x = sim.hand.cone.positions(sim.hand.mesh)
+    prm = sim.hand.params
+    ref = reference_energy(x, replace(prm, k_stretch=0 * prm.k_stretch))
+    assert ref > 1e-3
+    assert sim.newton_elastic_energy(x)["bending"] == pytest.approx(ref, rel=1e-5)
+
+
+def test_the_triangle_membrane_matches_the_shared_springs_in_equibiaxial_stretch(backend):
+    """Both are built to give E t eps^2 A / (1 - nu) for a uniform equibiaxial stretch: Newton's
+    neo-Hookean membrane from (mu, lambda) of plane stress against the shared k_s springs."""
+    sim = backend.build(roll_scene(60))
+    prm = sim.hand.params
+    x = sim.hand.mesh.vertices * 1.001
+    ref = reference_energy(x, replace(prm, k_bend=0 * prm.k_bend))
+    assert sim.newton_elastic_energy(x)["membrane"] == pytest.approx(ref, rel=3e-3)
+
+
+def test_the_apex_stays_at_the_hand_origin(backend):
+    sim = backend.build(roll_scene(60).with_updates(stage_s=0.02))
+    sim.set_roll_stage(1)
+    sim.step(40)
+    apex = sim.sheet_vertices()[sim.hand.mesh.apex]
+    assert np.abs(apex - np.asarray(sim.scene.hand.position)).max() < 1e-7
+    assert np.linalg.norm(sim.sheet_vertices() - sim._start, axis=1).max() > 1e-4  # the rest moved
+
+
+@pytest.mark.parametrize("key, value, allowed", [
+    ("solver", "rk4", "allowed vbd, xpbd"),
+    ("membrane", "cloth", "allowed auto, triangles, springs"),
+    ("device", "tpu", "allowed 'cpu', 'cuda' or 'cuda:N'"),
+])
+def test_a_bad_newton_setting_names_the_value_and_what_is_allowed(backend, key, value, allowed):
+    with pytest.raises(SceneError) as err:
+        backend.build(roll_scene(60).with_updates(settings={"newton": {key: value}}))
+    text = str(err.value)
+    assert f"'{key}'={value!r}" in text and allowed in text and "\n" not in text
+
+
+def test_triangle_membrane_is_refused_with_xpbd(backend):
+    with pytest.raises(SceneError, match="triangles.*vbd"):
+        backend.build(roll_scene(60), solver="xpbd", membrane="triangles")
+
+
+def test_the_triangle_membrane_is_named_as_a_deviation(backend):
+    sim = backend.build(roll_scene(60), membrane="triangles")
+    assert any(d.what == "membrane stiffness" for d in sim.deviations)
+    energy = sim.newton_elastic_energy(sim.hand.mesh.vertices * 1.001)
+    assert energy["stretch"] == 0.0 and energy["membrane"] > 0  # no stretch springs: the triangles carry it

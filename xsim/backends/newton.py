@@ -1,0 +1,479 @@
+"""Newton backend: the sheet as a Newton cloth mesh, stepped by Newton's VBD or XPBD solver.
+
+    sim = NewtonBackend.build(roll_scene(60))                        # VBD on the CPU
+    sim = NewtonBackend.build(scene, solver="xpbd", device="cuda")   # or scene.settings["newton"]
+
+Newton (``newton`` on PyPI, on top of warp-lang) is imported only when a scene is built.
+
+Mapping of the abstract sheet (``xsim.hand_models``) onto Newton:
+
+* Sheet: ``ModelBuilder.add_cloth_mesh`` from the shared mesh (same vertex order), built on the
+  flat disc so that every rest length, rest pose and rest angle is the flat sheet's, then the
+  particles are moved to the shared pre-cone start. Masses are the shared area-lumped masses.
+* Stretch (setting ``membrane``; ``auto`` picks by solver): ``"triangles"`` (VBD's default):
+  Newton's own stable neo-Hookean membrane per face from the same E, nu, t (Lame parameters of
+  plane stress times t: mu = E t / (2 (1 + nu)), lambda = E t nu / (1 - nu^2)). Under a uniform
+  equibiaxial stretch of 0.1 % its energy is the shared springs' within 0.1 % (both give
+  E t eps^2 A / (1 - nu)); under a uniaxial 0.1 % stretch it is 0.95 of theirs (the springs'
+  own Poisson error): a stated deviation. ``"springs"`` (XPBD's, which has no triangle
+  elements): one Newton spring per mesh edge with the shared k_s and rest length, the shared
+  model term by term. VBD with springs is unstable here: a compressed spring's Hessian
+  k (1 - l0 / l) is indefinite across it and Newton does not clamp it, and at k_s ~ 4e6 N/m on
+  ~1e-6 kg vertices that outweighs the inertia (m / h^2 ~ 80 N/m).
+* Bending: one Newton bending edge per shared hinge, rest angle 0 (the flat disc). VBD's energy
+  is 1/2 ke L (theta - theta0)^2 (L the rest length of the hinge edge), XPBD's 1/2 ke (theta -
+  theta0)^2, so ke = k_b / L (VBD) or k_b (XPBD): the shared hinge energy exactly
+  (tests/test_newton.py scores Newton's arrays with its formulas against ``reference_energy``).
+* Damping: the shared stiffness-proportional Rayleigh damping on the hinges as Newton's bending
+  damping (kd = damping_s ke: the Gauss-Newton part of K, as the Warp backend does). Not on the
+  membrane by default (setting ``membrane_damping``): VBD treats element damping implicitly, its
+  Hessian kd / h adds damping_s / h = 20 times the membrane stiffness at h = 0.1 ms, and the
+  per-vertex sweeps then stop converging: 2.5 % edge strain before the first roll stage at roll
+  60 with 2 iterations, 0.34 % without (measured). The membrane's in-plane modes are damped by
+  the implicit step itself. The paper's mass damping -c m v is an external particle force set
+  before every substep (explicit; c h = 4e-4).
+* Roll links: Newton springs of rest length 0 between each linked pair, all stages prebuilt with
+  stiffness 0, switched per stage by writing the spring stiffness (``link_stiffness``). A
+  zero-length spring's Hessian is k I (always positive), so VBD takes it implicitly and a link
+  closes within a few substeps; VBD's colouring includes the links (a linked pair never shares
+  a colour). Measured, roll 60: largest link gap 0.0016 mm at rest. Shrinking each link's rest
+  length from its gap at a closing speed (as the Warp backend does) was tried and dropped: a
+  link shorter than its rest length has the indefinite Hessian above and blew up in stage 1,
+  and the slit opened to 68 mm in stage 0, so a 0.2 m/s ramp needed 0.34 s per stage. A
+  kinematic target (holding linked vertices at prescribed places) would close the links
+  exactly but prescribe the shape this validation is meant to measure.
+* Mount: the apex (and the grip, ``engage_grip``) are particles of zero mass whose positions
+  are written with the hand pose before every substep; the grip moves onto each stage's places
+  over ``grip_ramp_s``.
+* Precision: Newton is float32. Its coordinates are the world's shifted by the hand position at
+  build (apex at the origin), so the sheet lies within 0.05 m of zero: ulp ~4e-9 m, 8 times
+  finer than at the world's z = 0.3 m; positions are returned in float64 world coordinates.
+
+Effects: gravity, stretch, bending, damping, roll links, and the grip. Refused by name: contacts
+of any kind (self-collision, container, table, balls), particles, friction and hand motion: Newton
+can collide cloth particles with shapes and with each other, but not in a form that this backend
+has built and checked against the contract (left out for time).
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+from typing import Any
+
+import numpy as np
+
+from ..scene import Scene, SceneError
+from .base import Backend, BackendUnavailable, Deviation, Simulation
+
+__all__ = ["NewtonBackend", "NewtonSimulation"]
+
+SOLVERS = ("vbd", "xpbd")
+MEMBRANES = ("auto", "triangles", "springs")
+
+_mods: dict[str, Any] = {}
+
+
+def _newton():
+    """(newton, warp, kernels), imported on first use."""
+    if not _mods:
+        try:
+            import newton
+            import warp as wp
+        except ImportError as err:
+            raise BackendUnavailable(
+                f"backend 'newton' needs the package newton (pip install 'xsim[newton]'): {err}") from None
+        from .native_output import captured
+
+        with captured("newton"):
+            wp.config.log_level = wp.LOG_WARNING
+            wp.init()
+
+        @wp.kernel
+        def mass_damping(qd: wp.array(dtype=wp.vec3), mass: wp.array(dtype=float), c: float,
+                         f: wp.array(dtype=wp.vec3)):
+            i = wp.tid()
+            f[i] = -c * mass[i] * qd[i]
+
+        @wp.kernel
+        def place(index: wp.array(dtype=int), target: wp.array(dtype=wp.vec3), q: wp.array(dtype=wp.vec3),
+                  qd: wp.array(dtype=wp.vec3)):
+            k = wp.tid()
+            q[index[k]] = target[k]
+            qd[index[k]] = wp.vec3(0.0, 0.0, 0.0)
+
+        _mods.update(newton=newton, wp=wp, mass_damping=mass_damping, place=place)
+    return _mods
+
+
+def _vertex_colouring(n: int, pairs: np.ndarray) -> list[np.ndarray]:
+    """Greedy colouring of n vertices so that no pair (row of ``pairs``) shares a colour."""
+    neighbours: list[set[int]] = [set() for _ in range(n)]
+    for i, j in np.asarray(pairs, int):
+        if i != j:
+            neighbours[i].add(j)
+            neighbours[j].add(i)
+    colour = np.full(n, -1)
+    for v in sorted(range(n), key=lambda v: -len(neighbours[v])):
+        taken = {colour[u] for u in neighbours[v]}
+        c = 0
+        while c in taken:
+            c += 1
+        colour[v] = c
+    return [np.flatnonzero(colour == c) for c in range(colour.max() + 1)]
+
+
+class NewtonBackend(Backend):
+    name = "newton"
+    CAPABILITIES = frozenset({
+        "snapshot", "cuda",
+        "gravity", "sheet_stretch", "sheet_bending", "sheet_damping", "roll_links",
+    })
+    KNOWN_LIMITS: dict[str, str] = {}
+    SLOW_CLAIMS: frozenset[str] = frozenset()
+
+    @classmethod
+    def version(cls) -> str:
+        try:
+            return f"newton {importlib.metadata.version('newton')}"
+        except importlib.metadata.PackageNotFoundError:
+            raise BackendUnavailable("backend 'newton' needs the package newton (pip install 'xsim[newton]')") from None
+
+    @classmethod
+    def default_settings(cls) -> dict[str, Any]:
+        return {
+            "solver": "vbd",  # "vbd" (vertex block descent) or "xpbd"
+            "dt": 1e-3,  # s, one protocol step
+            "substeps": 10,  # solver steps per protocol step
+            "iterations": 5,  # solver iterations per substep
+            "device": "cpu",  # "cpu", "cuda" or "cuda:N"
+            "membrane": "auto",  # "triangles" (Newton's neo-Hookean, VBD only), "springs" (the shared k_s); auto: by solver
+            "membrane_damping": False,  # stiffness-proportional damping on the membrane too (off: see docstring)
+            "membrane_scale": 1.0,  # factor on the membrane stiffness (a stated deviation when not 1)
+            "link_stiffness": 1e5,  # N/m, a roll link (zero-length spring)
+            "grip_ramp_s": 0.02,  # s: the grip moves onto a stage's places over this time
+        }
+
+    @classmethod
+    def _validated(cls, settings: dict) -> dict:
+        out = dict(settings)
+        if out["solver"] not in SOLVERS:
+            raise SceneError(f"newton setting 'solver'={out['solver']!r}: allowed {', '.join(SOLVERS)}")
+        if out["membrane"] not in MEMBRANES:
+            raise SceneError(f"newton setting 'membrane'={out['membrane']!r}: allowed {', '.join(MEMBRANES)}")
+        if out["membrane"] == "auto":
+            out["membrane"] = "triangles" if out["solver"] == "vbd" else "springs"
+        if out["membrane"] == "triangles" and out["solver"] != "vbd":
+            raise SceneError("newton setting 'membrane'='triangles' needs solver 'vbd' "
+                             "(Newton's XPBD has no triangle elements); use membrane 'springs'")
+        for key in ("dt", "link_stiffness", "grip_ramp_s", "membrane_scale"):
+            if not float(out[key]) > 0:
+                raise SceneError(f"newton setting '{key}'={out[key]!r}: must be > 0")
+        for key in ("substeps", "iterations"):
+            if int(out[key]) < 1:
+                raise SceneError(f"newton setting '{key}'={out[key]!r}: must be >= 1")
+        device = str(out["device"])
+        if device != "cpu" and not (device == "cuda" or (device.startswith("cuda:") and device[5:].isdigit())):
+            raise SceneError(f"newton setting 'device'={device!r}: allowed 'cpu', 'cuda' or 'cuda:N'")
+        return out
+
+    @classmethod
+    def _build(cls, scene: Scene, settings: dict) -> "NewtonSimulation":
+        settings = cls._validated(settings)
+        mods = _newton()
+        if settings["device"] != "cpu" and mods["wp"].get_cuda_device_count() == 0:
+            raise BackendUnavailable(f"newton device '{settings['device']}' asked for, but this machine has no CUDA device")
+        return NewtonSimulation(scene, settings)
+
+
+class NewtonSimulation(Simulation):
+    backend = "newton"
+
+    def __init__(self, scene: Scene, settings: dict):
+        super().__init__(scene, settings)
+        m = _newton()
+        self._nt, self._wp = m["newton"], m["wp"]
+        self._origin = np.asarray(scene.hand.position, float).copy()  # Newton frame = world - origin
+        self.deviations = self._deviations()
+        self._build_model()
+        self._held: dict[int, np.ndarray] = {}  # particle -> hand-frame place
+        self._ramp: tuple[np.ndarray, np.ndarray, np.ndarray, int, int] | None = None
+        self._hold(np.array([self.hand.mount.apex]), np.zeros((1, 3)))
+        self._grip_engaged = False
+
+    # ---- model ------------------------------------------------------------------------------
+    def _build_model(self) -> None:
+        nt, wp, s, e = self._nt, self._wp, self.settings, self.scene.effects
+        hand, mesh, prm = self.hand, self.hand.mesh, self.hand.params
+        vbd = s["solver"] == "vbd"
+        damping_s = prm.damping_s if e.sheet_damping else 0.0
+        mat, t = hand.material, mesh.thickness
+        scale = float(s["membrane_scale"])
+        mu = scale * mat.youngs_modulus * t / (2 * (1 + mat.poisson))
+        lam = scale * mat.youngs_modulus * t * mat.poisson / (1 - mat.poisson**2)
+        triangles = s["membrane"] == "triangles" and e.sheet_stretch
+        b = nt.ModelBuilder(up_axis=nt.Axis.Z, gravity=tuple(float(g) for g in self.scene.gravity()))
+        flat = self.hand_to_world(mesh.vertices) - self._origin
+        b.add_cloth_mesh(
+            pos=wp.vec3(0.0, 0.0, 0.0), rot=wp.quat_identity(), scale=1.0, vel=wp.vec3(0.0, 0.0, 0.0),
+            vertices=[wp.vec3(*v) for v in flat], indices=mesh.faces.ravel().tolist(),
+            density=mat.surface_density(t),
+            tri_ke=mu if triangles else 0.0, tri_ka=lam if triangles else 0.0,
+            tri_kd=damping_s * mu / 2 if triangles and s["membrane_damping"] else 0.0, tri_drag=0.0, tri_lift=0.0,
+            edge_ke=0.0, edge_kd=0.0, particle_radius=t / 2,
+        )
+        # Bending: Newton's edge (o0, o1, v0, v1) <- the shared hinge on the same edge.
+        k_of = {}
+        if e.sheet_bending:
+            for (p, q, _, _), k in zip(prm.hinges, prm.k_bend):
+                k_of[(min(p, q), max(p, q))] = float(k)
+        self._edge_key = []
+        for n, (o0, o1, v0, v1) in enumerate(b.edge_indices):
+            key = (min(v0, v1), max(v0, v1))
+            k = k_of.get(key, 0.0) if o0 >= 0 and o1 >= 0 else 0.0
+            ke = k / b.edge_rest_length[n] if vbd else k
+            b.edge_bending_properties[n] = (ke, damping_s * ke)
+            b.edge_rest_angle[n] = 0.0
+            self._edge_key.append(key)
+        start = self._start - self._origin
+        for i in range(mesh.n_vertices):
+            b.particle_q[i] = wp.vec3(*start[i])
+            b.particle_mass[i] = float(prm.mass[i])
+        b.particle_mass[mesh.apex] = 0.0
+        self._mass = np.asarray(prm.mass, float)
+        # Springs: the shared stretch (membrane "springs"), then every stage's links.
+        if e.sheet_stretch and not triangles:
+            for (i, j), k in zip(prm.edges, prm.k_stretch):
+                b.add_spring(int(i), int(j), float(scale * k), float(damping_s * scale * k * s["membrane_damping"]),
+                             control=0.0)
+            for n in range(len(prm.edges)):
+                b.spring_rest_length[n] = float(prm.rest_length[n])
+        self._n_stretch = len(b.spring_rest_length)
+        links, stage_of = [], []
+        if e.roll_links:
+            for k, pairs in enumerate(hand.schedule.stages, start=1):
+                for i, j in pairs:
+                    b.add_spring(int(i), int(j), 0.0, 0.0, control=0.0)
+                    links.append((int(i), int(j)))
+                    stage_of.append(k)
+        self._links = np.asarray(links, int).reshape(-1, 2)
+        self._link_stage = np.asarray(stage_of, int)
+        self._n_links = len(links)
+        for n in range(self._n_stretch, self._n_stretch + self._n_links):
+            b.spring_rest_length[n] = 0.0
+        if vbd:
+            graph = np.concatenate([prm.edges, prm.hinges[:, 2:], self._links]) if len(prm.hinges) else prm.edges
+            b.set_coloring(_vertex_colouring(mesh.n_vertices, graph))
+        device = s["device"]
+        self.model = b.finalize(device=device)
+        if vbd:
+            self.solver = nt.solvers.SolverVBD(self.model, iterations=int(s["iterations"]))
+        else:
+            self.solver = nt.solvers.SolverXPBD(self.model, iterations=int(s["iterations"]))
+        self.state_0, self.state_1 = self.model.state(), self.model.state()
+        self.control = self.model.control()
+        self._spring_k = self.model.spring_stiffness.numpy().astype(np.float64)
+        self._spring_kd = self.model.spring_damping.numpy().astype(np.float64)
+        self._spring_rest = self.model.spring_rest_length.numpy().astype(np.float64)
+        self._inv_mass = self.model.particle_inv_mass.numpy().copy()
+        self._pmass = self.model.particle_mass.numpy().copy()
+
+    def _deviations(self) -> list[Deviation]:
+        out, e, s = [], self.scene.effects, self.settings
+        if e.sheet_stretch and s["membrane"] == "triangles":
+            out.append(Deviation(
+                what="membrane stiffness", asked="the shared k_s per edge (youngs_modulus, poisson, thickness)",
+                used="Newton's neo-Hookean triangle membrane, mu = E t / (2 (1 + nu)), lambda = E t nu / (1 - nu^2)",
+                why="membrane 'triangles' asks for Newton's own membrane element"))
+        if e.sheet_damping and self.hand.params.damping_s > 0:
+            out.append(Deviation(
+                what="damping matrix", asked="-damping_s K v with K the full elastic Hessian",
+                used="Newton's element damping: kd = damping_s k along each spring and hinge (Gauss-Newton part of K)"
+                     + ("; membrane: C-rate damping kd = damping_s mu t / 2 (shear part only)"
+                        if s["membrane"] == "triangles" else ""),
+                why="Newton damps each element along its own constraint gradient"))
+            out.append(Deviation(
+                what="mass damping (mass_damping_per_s)", asked="-c m v in the implicit step",
+                used="-c m v as an external force set before every substep (explicit; c h ~ 4e-4)",
+                why="Newton's cloth particles have no linear drag of their own"))
+        out.append(Deviation(
+            what="precision", asked="float64", used="float32 (Newton's), coordinates relative to the hand position at build",
+            why="Newton stores particle state in float32"))
+        return out
+
+    # ---- mount -------------------------------------------------------------------------------
+    def _hold(self, index: np.ndarray, local: np.ndarray) -> None:
+        """Make particles ``index`` kinematic at hand-frame places ``local`` (placed now)."""
+        for i, x in zip(np.asarray(index, int), np.asarray(local, float)):
+            self._held[int(i)] = x.copy()
+        self._set_mass(index, 0.0)
+        self._place(np.asarray(index, int), self._to_newton(np.asarray(local, float)))
+
+    def _set_mass(self, index, mass: float) -> None:
+        index = np.asarray(index, int)
+        self._pmass[index] = mass
+        self._inv_mass[index] = 0.0 if mass == 0 else 1.0 / mass
+        self.model.particle_mass.assign(self._pmass)
+        self.model.particle_inv_mass.assign(self._inv_mass)
+
+    def _to_newton(self, local: np.ndarray) -> np.ndarray:
+        return self.hand_to_world(local) - self._origin
+
+    def _place(self, index: np.ndarray, target: np.ndarray) -> None:
+        wp, dev = self._wp, self.model.device
+        wp.launch(_mods["place"], dim=len(index),
+                  inputs=[wp.array(index.astype(np.int32), dtype=int, device=dev),
+                          wp.array(target.astype(np.float32), dtype=wp.vec3, device=dev),
+                          self.state_0.particle_q, self.state_0.particle_qd], device=dev)
+
+    def _move_hand(self, R: np.ndarray, p: np.ndarray) -> None:
+        index = np.array(sorted(self._held))
+        self._ramp = None
+        self._place(index, self._to_newton(np.array([self._held[i] for i in index])))
+
+    def _set_grip_targets(self, targets: np.ndarray) -> None:
+        grip = np.asarray(self.hand.mount.grip, int)
+        if not self._grip_engaged:
+            self._grip_engaged = True
+            here = self.world_to_hand(self.sheet_vertices()[grip])
+            self._hold(grip, here)
+        start = np.array([self._held[int(i)] for i in grip])
+        total = max(1, int(round(float(self.settings["grip_ramp_s"]) / self.dt)))
+        self._ramp = (grip, start, np.asarray(targets, float), total, 0)
+
+    # ---- links -------------------------------------------------------------------------------
+    def _activate_links(self, stage: int) -> None:
+        if not self._n_links:
+            return
+        on = self._link_stage == stage
+        k = self._spring_k.copy()
+        kd = self._spring_kd.copy()
+        sl = slice(self._n_stretch, self._n_stretch + self._n_links)
+        k[sl] = np.where(on, float(self.settings["link_stiffness"]), 0.0)
+        kd[sl] = 0.0
+        self._spring_k, self._spring_kd = k, kd
+        self.model.spring_stiffness.assign(k.astype(np.float32))
+        self.model.spring_damping.assign(kd.astype(np.float32))
+
+    # ---- stepping ----------------------------------------------------------------------------
+    def _step(self, n: int) -> None:
+        wp = self._wp
+        sub = int(self.settings["substeps"])
+        h = self.dt / sub
+        c = self.hand.params.mass_damping_per_s if self.scene.effects.sheet_damping else 0.0
+        for _ in range(n):
+            if self._ramp is not None:
+                index, start, goal, total, done = self._ramp
+                done += 1
+                f = min(done / total, 1.0)
+                local = (1 - f) * start + f * goal
+                for i, x in zip(index, local):
+                    self._held[int(i)] = x
+                self._place(index, self._to_newton(local))
+                self._ramp = None if done >= total else (index, start, goal, total, done)
+            for _ in range(sub):
+                self.state_0.clear_forces()
+                if c > 0:
+                    wp.launch(_mods["mass_damping"], dim=self.model.particle_count,
+                              inputs=[self.state_0.particle_qd, self.model.particle_mass, float(c)],
+                              outputs=[self.state_0.particle_f], device=self.model.device)
+                self.solver.step(self.state_0, self.state_1, self.control, None, h)
+                self.state_0, self.state_1 = self.state_1, self.state_0
+
+    # ---- state -------------------------------------------------------------------------------
+    def sheet_vertices(self) -> np.ndarray:
+        return self.state_0.particle_q.numpy().astype(np.float64) + self._origin
+
+    def get_state(self) -> dict:
+        return {
+            "backend": "newton",
+            "q": self.state_0.particle_q.numpy().copy(), "qd": self.state_0.particle_qd.numpy().copy(),
+            "stage": self.stage, "steps_taken": self.steps_taken,
+            "hand_R": self._hand_R.copy(), "hand_p": self._hand_p.copy(),
+            "held": {int(i): x.copy() for i, x in self._held.items()},
+            "ramp": None if self._ramp is None else tuple(np.copy(v) if isinstance(v, np.ndarray) else v
+                                                         for v in self._ramp),
+            "grip_engaged": self._grip_engaged,
+            "spring_k": self._spring_k.copy(), "spring_kd": self._spring_kd.copy(),
+            "mass": self._pmass.copy(), "inv_mass": self._inv_mass.copy(),
+        }
+
+    def set_state(self, state: dict) -> None:
+        if state.get("backend") != "newton" or "q" not in state:
+            raise ValueError("not a newton state: pass what get_state() of a newton simulation returned")
+        if np.shape(state["q"]) != (self.model.particle_count, 3) or len(state["spring_k"]) != len(self._spring_k):
+            raise ValueError(f"newton state does not fit this simulation ({self.model.particle_count} particles, "
+                             f"{self._n_links} links): snapshots resume only the scene they came from")
+        self.state_0.particle_q.assign(state["q"])
+        self.state_0.particle_qd.assign(state["qd"])
+        self.stage, self.steps_taken = int(state["stage"]), int(state["steps_taken"])
+        self._hand_R, self._hand_p = state["hand_R"].copy(), state["hand_p"].copy()
+        self._held = {int(i): np.asarray(x, float).copy() for i, x in state["held"].items()}
+        self._ramp = None if state["ramp"] is None else tuple(
+            np.copy(v) if isinstance(v, np.ndarray) else v for v in state["ramp"])
+        self._grip_engaged = bool(state["grip_engaged"])
+        self._spring_k, self._spring_kd = state["spring_k"].copy(), state["spring_kd"].copy()
+        self._pmass, self._inv_mass = state["mass"].copy(), state["inv_mass"].copy()
+        self.model.spring_stiffness.assign(self._spring_k.astype(np.float32))
+        self.model.spring_damping.assign(self._spring_kd.astype(np.float32))
+        self.model.particle_mass.assign(self._pmass)
+        self.model.particle_inv_mass.assign(self._inv_mass)
+
+    def contact_objects(self) -> dict[str, int]:
+        return {"balls": 0, "table": 0, "container": 0, "self_collision": 0}
+
+    def max_edge_strain(self) -> float:
+        prm = self.hand.params
+        x = self.sheet_vertices()
+        length = np.linalg.norm(x[prm.edges[:, 1]] - x[prm.edges[:, 0]], axis=1)
+        return float(np.abs(length / prm.rest_length - 1).max())
+
+    def _engine_warnings(self) -> list[str]:
+        x = self.sheet_vertices()
+        if not np.isfinite(x).all():
+            return ["instability: non-finite positions in the newton solver"]
+        strain = self.max_edge_strain()
+        return [f"stretch: an edge is strained {100 * strain:.1f}% (solver not converged)"] if strain > 0.05 else []
+
+    def newton_elastic_energy(self, x_hand: np.ndarray | None = None) -> dict[str, float]:
+        """Newton's own elastic energy (J) of a sheet (hand frame; default: the current one),
+        from the model's arrays and its element formulas: springs 1/2 k (l - l0)^2 (the links
+        excluded), bending 1/2 ke [L] (theta - theta0)^2 with theta Newton's dihedral angle."""
+        x = self._to_newton(self.sheet_in_hand_frame() if x_hand is None else np.asarray(x_hand, float))
+        m = self.model
+        out = {"stretch": 0.0, "membrane": 0.0, "bending": 0.0}
+        if m.tri_count:
+            tri = m.tri_indices.numpy()
+            mat = m.tri_materials.numpy().astype(float)
+            pose = m.tri_poses.numpy().astype(float)
+            area = m.tri_areas.numpy().astype(float)
+            x0 = x[tri[:, 0]]
+            D = np.stack([x[tri[:, 1]] - x0, x[tri[:, 2]] - x0], axis=2)  # (T, 3, 2)
+            F = D @ pose
+            mu, lam = mat[:, 0], mat[:, 1] + mat[:, 0]
+            alpha = 1 + mu / lam
+            Ic = np.einsum("tij,tij->t", F, F)
+            Js = np.linalg.norm(np.cross(F[:, :, 0], F[:, :, 1]), axis=1)
+            psi = mu / 2 * (Ic - 2) + lam / 2 * ((Js - alpha) ** 2 - (1 - alpha) ** 2)  # 0 at rest
+            out["membrane"] = float(np.sum(area * psi))
+        if self._n_stretch:
+            ij = m.spring_indices.numpy().reshape(-1, 2)[: self._n_stretch]
+            k = m.spring_stiffness.numpy()[: self._n_stretch].astype(float)
+            l0 = m.spring_rest_length.numpy()[: self._n_stretch].astype(float)
+            length = np.linalg.norm(x[ij[:, 0]] - x[ij[:, 1]], axis=1)
+            out["stretch"] = float(0.5 * np.sum(k * (length - l0) ** 2))
+        ed = m.edge_indices.numpy()
+        props = m.edge_bending_properties.numpy().astype(float)
+        ok = (ed[:, 0] >= 0) & (ed[:, 1] >= 0)
+        ed, props = ed[ok], props[ok]
+        rest = m.edge_rest_angle.numpy()[ok].astype(float)
+        L = m.edge_rest_length.numpy()[ok].astype(float)
+        x0, x1, x2, x3 = (x[ed[:, c]] for c in range(4))
+        n1 = np.cross(x2 - x0, x3 - x0)
+        n2 = np.cross(x3 - x1, x2 - x1)
+        n1 /= np.linalg.norm(n1, axis=1, keepdims=True)
+        n2 /= np.linalg.norm(n2, axis=1, keepdims=True)
+        e = (x3 - x2) / np.linalg.norm(x3 - x2, axis=1, keepdims=True)
+        theta = np.arctan2(np.einsum("ij,ij->i", np.cross(n1, n2), e), np.einsum("ij,ij->i", n1, n2))
+        scale = L if self.settings["solver"] == "vbd" else 1.0
+        out["bending"] = float(0.5 * np.sum(props[:, 0] * scale * (theta - rest) ** 2))
+        return out
