@@ -77,6 +77,21 @@ def test_every_particle_is_exactly_one_of_scooped_remaining_overflow_through_she
     assert np.all(total == 1) and m["through_sheet"][:3].all() and m["through_sheet"].sum() == 3
 
 
+def test_grams_are_the_particle_mass_times_each_count_and_conserve_the_rice_mass():
+    from xsim.scoop.media import MEDIA
+    from xsim.scoop.rollout import COUNT_KEYS, counts_in_grams
+
+    rice = MEDIA["rice"]
+    grain_g = 1e3 * rice["mass"]
+    counts = {"scooped": 117, "overflow": 4, "remaining": 178, "through_sheet": 1}
+    g = counts_in_grams(counts, rice["mass"])
+    assert set(g) == {f"{k}_g" for k in COUNT_KEYS} <= set(RESULT_KEYS)
+    assert g["scooped_g"] == pytest.approx(117 * grain_g) and g["through_sheet_g"] == pytest.approx(grain_g)
+    # 300 grains of 1/6 g: the four masses add up to the 50 g of rice (within one grain)
+    assert abs(sum(g.values()) - 50.0) < grain_g
+    assert sum(g.values()) == pytest.approx(rice["count"] * grain_g, rel=1e-12)
+
+
 # --- rollouts on MuJoCo -------------------------------------------------------------------------
 mujoco = pytest.importorskip("mujoco")
 
@@ -106,6 +121,14 @@ def test_seed_rollout_conserves_counts_and_carries_the_json_keys(coarse_run):
     assert abs(r.detail["sheet_crossing_samples"] - r.detail["motion_s"] / r.detail["control_dt"]) <= 1
     assert not r.roll_cached
     json.dumps(d)  # plain JSON
+
+
+def test_seed_rollout_reports_each_count_in_grams_and_they_sum_to_the_media_mass(coarse_run):
+    r = coarse_run
+    mass_g = 1.8  # 10-balls: 1.8 g a ball
+    for k in ("scooped", "overflow", "remaining", "through_sheet"):
+        assert getattr(r, f"{k}_g") == pytest.approx(mass_g * getattr(r, k))
+    assert r.scooped_g + r.overflow_g + r.remaining_g + r.through_sheet_g == pytest.approx(10 * mass_g)
 
 
 @pytest.fixture(scope="module")

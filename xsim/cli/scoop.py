@@ -101,8 +101,9 @@ def scoop(
     for col in ("scooped", "overflow", "remaining", "through sheet", "collision", "unreached", "loss", "n", "verdict",
                 "wall s", "sim s"):
         t.add_column(col, justify="left" if col == "verdict" else "right")
-    t.add_row(str(r.scooped), str(r.overflow), str(r.remaining), str(r.through_sheet), str(r.collision),
+    t.add_row(*count_cells(r), str(r.collision),
               str(r.unreached), f"{r.loss:+.3f}", str(r.n_particles), r.verdict, f"{r.wall_s:.1f}", f"{r.sim_s:.2f}")
+    t.caption = grams_caption(r)
     console.print(t)
     for line in loss_explained(r):
         console.print(line, highlight=False, markup=False, soft_wrap=True)
@@ -114,6 +115,23 @@ def scoop(
     if json_path is not None:
         write_json(json_path, doc)
         console.print(f"wrote {json_path}")
+
+
+def count_cells(r) -> list[str]:
+    """The scooped, overflow, remaining and through-sheet cells: each count and its mass in
+    grams (``scooped_g`` etc. of the result), e.g. ``120 (20.0 g)``."""
+    from ..scoop.rollout import COUNT_KEYS
+
+    return [f"{getattr(r, k)} ({getattr(r, f'{k}_g'):.1f} g)" for k in COUNT_KEYS]
+
+
+def grams_caption(r) -> str:
+    """One line under the table: the particle mass and the total the four masses sum to."""
+    from ..scoop.rollout import COUNT_KEYS
+
+    total = sum(getattr(r, f"{k}_g") for k in COUNT_KEYS)
+    each = total / r.n_particles if r.n_particles else 0.0
+    return f"grams: count x {each:.4g} g per particle; the four sum to {total:.2f} g ({r.n_particles} particles)"
 
 
 def loss_explained(r) -> list[str]:

@@ -74,6 +74,10 @@ Metrics at the end (positions only, from the protocol):
   spilled one does, so an optimiser never gains by an engine's tunnelling;
 * ``verdict``: ``ok``; ``failed`` (the run stopped: non-finite, blow-up, an unstable roll);
   or ``through the sheet`` (any ``through_sheet``: the counts are not to be trusted).
+* ``scooped_g``, ``overflow_g``, ``remaining_g``, ``through_sheet_g``: the four counts as masses,
+  in grams (the particle mass, ``balls.mass`` in kg, times the count, converted at this edge);
+  they sum to the media's total mass (``n_particles`` x the particle mass) as the counts sum to
+  ``n_particles``. For ``rice`` (300 grains of 1/6 g) these are the numbers to read.
 """
 
 from __future__ import annotations
@@ -108,10 +112,13 @@ __all__ = [
     "clear_roll_cache",
     "VERDICTS",
     "RESULT_KEYS",
+    "COUNT_KEYS",
+    "counts_in_grams",
 ]
 
-RESULT_KEYS = ("scooped", "overflow", "remaining", "through_sheet", "collision", "unreached", "loss", "verdict",
-               "n_particles", "wall_s", "settings")
+COUNT_KEYS = ("scooped", "overflow", "remaining", "through_sheet")
+RESULT_KEYS = ("scooped", "overflow", "remaining", "through_sheet", "scooped_g", "overflow_g", "remaining_g",
+               "through_sheet_g", "collision", "unreached", "loss", "verdict", "n_particles", "wall_s", "settings")
 VERDICTS = ("ok", "failed", "through the sheet")
 UP = np.array([0.0, 0.0, 1.0])
 BLOWUP_M = 1.0  # a sheet vertex farther than this from the container: the run blew up
@@ -156,6 +163,10 @@ class ScoopResult:
     overflow: int
     remaining: int
     through_sheet: int
+    scooped_g: float  # the counts as masses, grams (counts_in_grams)
+    overflow_g: float
+    remaining_g: float
+    through_sheet_g: float
     collision: int
     unreached: int
     loss: float
@@ -304,6 +315,12 @@ def classify_particles(sim: Simulation, config: ScoopConfig = ScoopConfig(),
             "through_sheet": through.copy()}
 
 
+def counts_in_grams(counts: dict[str, int], particle_mass_kg: float) -> dict[str, float]:
+    """``{"scooped_g": ..., ...}``: each of ``COUNT_KEYS`` in ``counts`` times the particle mass,
+    in grams (the mass is in kg, SI; grams only at this edge, as the names say)."""
+    return {f"{k}_g": 1e3 * float(particle_mass_kg) * int(counts[k]) for k in COUNT_KEYS}
+
+
 def scoop_verdict(failure: str | None, through_sheet: int) -> str:
     """``failed`` if the run stopped, else ``through the sheet`` if any particle passed through
     the sheet, else ``ok`` (see the module doc)."""
@@ -449,7 +466,8 @@ class _Motion:
         unreached = int(self.n_wp - self.reached.sum())
         diag = self.final["diag"]
         return ScoopResult(
-            backend=backend, container=scene.container, media=media, **counts, collision=collision,
+            backend=backend, container=scene.container, media=media, **counts,
+            **counts_in_grams(counts, scene.balls.mass), collision=collision,
             unreached=unreached,
             loss=_loss(counts["scooped"], counts["overflow"], collision, unreached, n, self.n_wp, config.weights,
                        counts["through_sheet"]),
