@@ -124,8 +124,10 @@ def _vertex_colouring(n: int, pairs: np.ndarray) -> list[np.ndarray]:
 
 class NewtonBackend(Backend):
     name = "newton"
+    # "cuda" is not declared: the device setting accepts "cuda" / "cuda:N" (Newton runs there), but
+    # this backend has not been run on a CUDA machine.
     CAPABILITIES = frozenset({
-        "snapshot", "cuda",
+        "snapshot",
         "gravity", "sheet_stretch", "sheet_bending", "sheet_damping", "roll_links",
     })
     KNOWN_LIMITS: dict[str, str] = {}
@@ -285,12 +287,17 @@ class NewtonSimulation(Simulation):
                 used="Newton's neo-Hookean triangle membrane, mu = E t / (2 (1 + nu)), lambda = E t nu / (1 - nu^2)",
                 why="membrane 'triangles' asks for Newton's own membrane element"))
         if e.sheet_damping and self.hand.params.damping_s > 0:
+            membrane = s["membrane"] == "triangles"
             out.append(Deviation(
                 what="damping matrix", asked="-damping_s K v with K the full elastic Hessian",
-                used="Newton's element damping: kd = damping_s k along each spring and hinge (Gauss-Newton part of K)"
+                used="Newton's element damping kd = damping_s k along each hinge"
+                     + (" and spring" if not membrane and s["membrane_damping"] else "")
+                     + ("" if s["membrane_damping"] else "; none on the membrane")
                      + ("; membrane: C-rate damping kd = damping_s mu t / 2 (shear part only)"
-                        if s["membrane"] == "triangles" else ""),
-                why="Newton damps each element along its own constraint gradient"))
+                        if membrane and s["membrane_damping"] else ""),
+                why="VBD's implicit element damping adds damping_s / h = 20 times the membrane stiffness to its "
+                    "Hessian and its sweeps stop converging (2.5 % strain before stage 1 at roll 60, measured)"
+                    if not s["membrane_damping"] else "Newton damps each element along its own constraint gradient"))
             out.append(Deviation(
                 what="mass damping (mass_damping_per_s)", asked="-c m v in the implicit step",
                 used="-c m v as an external force set before every substep (explicit; c h ~ 4e-4)",
