@@ -130,7 +130,11 @@ class NewtonBackend(Backend):
         "snapshot",
         "gravity", "sheet_stretch", "sheet_bending", "sheet_damping", "roll_links",
     })
-    KNOWN_LIMITS: dict[str, str] = {}
+    KNOWN_LIMITS: dict[str, str] = {
+        "hang": "held by the apex alone the roll-60 cone collapses to 27.9 deg half-angle against the model's 56.2 "
+                "(rim 45.4 mm against 83.3; measured, VBD 10 x 5 iterations); with the grip it is 56.42 deg, "
+                "cause not yet known",
+    }
     SLOW_CLAIMS: frozenset[str] = frozenset()
 
     @classmethod
