@@ -18,7 +18,8 @@ What is minimised (hand frame, SI units):
   ``scipy.sparse.csgraph.connected_components``) shares one position.
 * Held vertices are those the backend makes kinematic in this scene: the apex always
   (inverse mass 0, at the hand-frame origin), the grip vertices only in scenes with
-  ``hand.grip`` (not the roll scene); they keep their hand-frame places.
+  ``hand.grip`` (the roll scene's default; ``--grip``); they keep their hand-frame places.
+  Without ``--grip`` this script holds the apex alone (the roll scene's ``--hang`` diagnosis).
 * Gravity: scene.effects.gravity, ``xsim.hand_models.GRAVITY`` (9.81 m/s^2) along
   world -z; R, p from ``scene.hand_rotation()`` and ``scene.hand.position`` (the roll scene
   hangs the hand apex up, cone axis pointing down).
@@ -93,16 +94,17 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--rings", default=None, help="sheet rings: an integer, coarse, default or fine")
     ap.add_argument("--rim-steps", type=int, default=None, help="vertices around the rim (default 72)")
+    ap.add_argument("--grip", action="store_true", help="hold ring 1 and the seam as the mount does (default: apex alone)")
     ap.add_argument("--maxiter", type=int, default=0, help="L-BFGS-B iterations before Newton (default none)")
     args = ap.parse_args()
     gravity = not args.no_gravity
 
     print(f"static equilibrium of the reference energy, gravity {'on' if gravity else 'off'}; "
-          "links eliminated (hard), apex held at the hand origin")
+          "links eliminated (hard), " + ("ring 1 and the seam held on the ideal cone" if args.grip else "apex held at the hand origin"))
     head = (f"{'roll / start':<28} {'half deg':>9} {'rim mm':>9} {'oor mm':>8} {'max|F| N':>10} "
             f"{'E J':>12} {'lam_min':>10} {'null'}")
     for roll in args.rolls:
-        scene = roll_scene(roll, gravity=gravity)
+        scene = roll_scene(roll, gravity=gravity, grip=args.grip)
         if args.rings is not None:
             scene = scene.with_updates(**{"hand.sheet.rings": int(args.rings) if args.rings.isdigit() else args.rings})
         if args.rim_steps is not None:

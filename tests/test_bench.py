@@ -49,8 +49,10 @@ def test_time_to_error_is_the_cheapest_settled_cell_within_the_target():
 
 def test_bench_checkpoints_every_cell_and_resumes_without_rerunning(tmp_path):
     out = tmp_path / "bench.json"
+    # held by the apex: on 2 rings Warp's gripped roll 20 sits 1.1 deg from the model (71.91 deg
+    # against 70.82; 0.24 deg on the default 4 rings: XPBD softer on a coarse mesh, README)
     cfg = BenchConfig(backends=["warp"], rolls_deg=[20.0], rings=[2], base_rings=2, dt_factors=[1, 2],
-                      substeps_factors=[1], iterations_factors=[1], effects=False)
+                      substeps_factors=[1], iterations_factors=[1], effects=False, grip=False)
     lacking = [e for e in ("sheet_self_collision", "container_contact") if e not in get_backend("warp").CAPABILITIES]
     if lacking:  # a refused effect cell costs nothing and must be resumed too
         cfg.effects = True

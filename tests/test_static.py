@@ -33,8 +33,9 @@ CHEAP = {"lbfgs_maxiter": 20, "newton_polish": False}  # stops far from the mini
 
 
 def tiny(roll: float):
-    """The roll scene on a 2-ring, 24-step sheet (51 vertices): a cheaper minimum (~0.3 s)."""
-    return roll_scene(roll).with_updates(**{"hand.sheet.rings": 2, "hand.sheet.rim_steps": 24})
+    """The roll scene held by the apex on a 2-ring, 24-step sheet (51 vertices): a cheaper minimum
+    (~0.3 s)."""
+    return roll_scene(roll, grip=False).with_updates(**{"hand.sheet.rings": 2, "hand.sheet.rim_steps": 24})
 
 
 def _cache_env(mp: pytest.MonkeyPatch, root: Path) -> None:
@@ -149,11 +150,11 @@ def test_hand_motion_is_refused():
 
 
 def test_without_gravity_the_rim_is_the_developable_cones(tmp_path, monkeypatch):
-    """Roll 80 without gravity: rim 77.658 mm against the ideal cone's 77.778 mm (benchmark
+    """Roll 80 without gravity, held by the apex: rim 77.658 mm against the ideal cone's 77.778 mm (benchmark
     ``--rolls 80 --no-gravity``; ~1 s): within 0.5 mm, so the out-of-round is the sheet's own.
     Three null modes (rotations about the apex): the gauge fixes three coordinates."""
     _cache_env(monkeypatch, tmp_path)
-    scene = roll_scene(80, gravity=False)
+    scene = roll_scene(80, gravity=False, grip=False)
     r = roll_to_rest(StaticBackend.build(scene))
     assert r.stable and r.settled
     assert r.rim_diameter_mm == pytest.approx(1e3 * scene.hand_model().cone.rim_diameter, abs=0.5)
@@ -162,10 +163,11 @@ def test_without_gravity_the_rim_is_the_developable_cones(tmp_path, monkeypatch)
 
 @pytest.mark.slow
 def test_roll_80_with_gravity_matches_the_benchmark(tmp_path, monkeypatch):
-    """The README's figures at roll 80 with gravity: 50.80 deg, 77.66 mm, 2.27 mm out of round
-    (benchmark ``--rolls 80``; ~95 s on one core with the earlier solver, hence slow; ~1 s now)."""
+    """The README's figures at roll 80 with gravity, held by the apex (``--hang``): 50.80 deg,
+    77.66 mm, 2.27 mm out of round (benchmark ``--rolls 80``; ~95 s on one core with the earlier
+    solver, hence slow; ~1 s now)."""
     _cache_env(monkeypatch, tmp_path)
-    r = roll_to_rest(StaticBackend.build(roll_scene(80)))
+    r = roll_to_rest(StaticBackend.build(roll_scene(80, grip=False)))
     assert r.half_angle_deg == pytest.approx(50.80, abs=0.05)
     assert r.rim_diameter_mm == pytest.approx(77.66, abs=0.05)
     assert r.out_of_round_mm == pytest.approx(2.27, abs=0.05)
@@ -174,7 +176,7 @@ def test_roll_80_with_gravity_matches_the_benchmark(tmp_path, monkeypatch):
 
 # ---- the solver: exact sparse Hessian, Newton, the strict-minimum check ------------------------
 # Figures of the earlier solver (L-BFGS-B 5000 iterations + trust-exact/Newton with a
-# finite-difference Hessian, 80-160 s a roll), default sheet, gravity on.
+# finite-difference Hessian, 80-160 s a roll), default sheet, gravity on, held by the apex alone.
 REFERENCE = {20: (70.782, 94.443, 0.226), 60: (56.202, 83.253, 1.698), 80: (50.800, 77.656, 2.273),
              100: (46.097, 72.125, 2.222), 120: (41.782, 66.638, 1.418)}
 
@@ -184,7 +186,7 @@ def test_default_sheet_rolls_match_the_reference_table(roll, monkeypatch):
     """The earlier solver's minima to 0.005 deg / 0.005 mm (the figures are rounded to 1e-3; the
     shapes agree to ~1e-14 m up to a spin about the vertical, a null mode), cold, in seconds."""
     monkeypatch.setenv("XSIM_NO_CACHE", "1")
-    r = roll_to_rest(StaticBackend.build(roll_scene(roll)))
+    r = roll_to_rest(StaticBackend.build(roll_scene(roll, grip=False)))
     half, rim, oor = REFERENCE[roll]
     assert r.half_angle_deg == pytest.approx(half, abs=0.005)
     assert r.rim_diameter_mm == pytest.approx(rim, abs=0.005)
@@ -199,7 +201,7 @@ def test_default_sheet_rolls_match_the_reference_table(roll, monkeypatch):
 def _problem(roll: float, gravity: bool = True, noise: float = 1e-4):
     from xsim.backends.static import reduced_sheet, start_positions
 
-    scene = roll_scene(roll, gravity=gravity)
+    scene = roll_scene(roll, gravity=gravity, grip=False)
     hand = scene.hand_model()
     red = reduced_sheet(scene, hand)
     x0 = start_positions(hand, hand.schedule.steps)

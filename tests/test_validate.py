@@ -69,19 +69,20 @@ def test_validate_from_the_shell_writes_the_document_with_every_key(tmp_path):
 
 
 def test_gripped_the_models_cone_is_the_developable_cone_and_hangs_straight(tmp_path):
-    """--grip holds ring 1 and the roller-pinched seam as the mount does when scooping: the model's
-    equilibrium is then the developable cone (measured: 56.45 deg against 56.44, 0.09 mm out of
-    round, tilt 0.02 deg at roll 60), where held by the apex alone it hangs 13 deg tilted."""
+    """The roll scene holds ring 1 and the roller-pinched seam as the real hand's mount does (the
+    default, also ``--grip``): the model's equilibrium is then the developable cone (measured:
+    56.45 deg against 56.44, 0.09 mm out of round, tilt 0.02 deg at roll 60), where held by the
+    apex alone (``--hang``) it hangs 13 deg tilted."""
     docs = {}
-    for flag in ([], ["--grip"]):
+    for flag in (["--hang"], []):
         out = tmp_path / f"out{len(flag)}.json"
         proc = subprocess.run([sys.executable, "-m", "xsim", "validate", "--roll", "60", "--backend", "static",
                                *flag, "--json", str(out)], capture_output=True, text=True, timeout=300,
                               env={**os.environ, "XDG_CACHE_HOME": str(tmp_path / "cache")})
         assert proc.returncode == 0, proc.stderr
         docs[bool(flag)] = json.loads(out.read_text())
-    hung, gripped = docs[False]["backends"]["static"], docs[True]["backends"]["static"]
-    ideal = docs[True]["ideal"]
+    hung, gripped = docs[True]["backends"]["static"], docs[False]["backends"]["static"]
+    ideal = docs[False]["ideal"]
     assert abs(gripped["half_angle_deg"] - ideal["half_angle_deg"]) <= 0.1
     assert abs(gripped["rim_diameter_mm"] - ideal["rim_diameter_mm"]) <= 0.2
     assert gripped["out_of_round_mm"] <= 0.2 and gripped["axis_tilt_deg"] <= 0.5

@@ -41,7 +41,7 @@ class RollResult:
     stable: bool
     settled: bool
     half_angle_drift_deg_per_s: float
-    axis_tilt_deg: float  # fitted cone axis against the hand axis (the sheet hangs from its apex)
+    axis_tilt_deg: float  # fitted cone axis against the hand axis (how the sheet hangs from its mount)
     axis_turn_deg_per_s: float  # how fast the fitted axis still turns over the drift window
     max_link_gap_mm: float
     diagnostics: dict

@@ -278,13 +278,19 @@ def load_scene(path: str | Path) -> Scene:
     return parse_scene(data)
 
 
-def roll_scene(roll_deg: float = 60.0, gravity: bool = True) -> Scene:
+def roll_scene(roll_deg: float = 60.0, gravity: bool = True, grip: bool = True) -> Scene:
     """The roll validation: only what a roll needs (sheet, links, gravity), no contacts.
 
-    The hand hangs with its apex up (cone axis pointing down): held by the apex alone, that is the
-    stable way for it to hang under gravity.
+    The hand hangs with its apex up (cone axis pointing down). ``grip`` (the default) holds it as
+    the real hand holds it: the supporting frame (ring 1) and the roller pair pinching the overlap
+    seam keep those vertices on their ideal-cone places, so the cone's orientation is the
+    mount's and the free sheet between seam and rim takes its own shape. ``grip=False`` holds
+    the apex alone (diagnosis): the cone then hangs like a pendulum at the tilt its overlap's
+    extra mass gives it, and its whole shape is the sheet's own, which is what tells the engines'
+    elasticity apart most sharply.
     """
-    return parse_scene({"name": "roll", "hand": {"roll_deg": roll_deg}, "effects": {"gravity": gravity}})
+    hand = {"roll_deg": roll_deg, "grip": bool(grip)}
+    return parse_scene({"name": "roll", "hand": hand, "effects": {"gravity": gravity}})
 
 
 def cup_scene(roll_deg: float = 60.0, count: int = 10) -> Scene:

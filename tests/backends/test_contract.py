@@ -76,19 +76,20 @@ def claim(b, name: str, ok: bool, measured: str, key: str | None = None) -> None
 
 # ---- the roll ---------------------------------------------------------------------------------
 @functools.cache
-def rolled(backend: str, roll: float):
-    """(result, ideal cone) of the roll scene at ``roll``: rolled once per test session."""
-    sim = get_backend(backend).build(roll_scene(roll))
+def rolled(backend: str, roll: float, grip: bool = True):
+    """(result, ideal cone) of the roll scene at ``roll`` (held by the mount, or with ``grip=False``
+    by the apex alone): rolled once per test session."""
+    sim = get_backend(backend).build(roll_scene(roll, grip=grip))
     return roll_to_rest(sim), sim.hand.cone.summary()
 
 
 @functools.cache
-def model(roll: float):
+def model(roll: float, grip: bool = True):
     """The shared model's own answer at ``roll`` (the backend with the ``exact`` capability)."""
     for name in BACKENDS:
         try:
             if get_backend(name).can("exact"):
-                return rolled(name, roll)[0]
+                return rolled(name, roll, grip)[0]
         except BackendUnavailable:
             continue
     pytest.skip("no backend with the exact capability is installed")
@@ -117,24 +118,42 @@ MODEL_TOL = {"warp": (0.3, 0.3, 0.3, 2.0)}
 MODEL_TOL_DEFAULT = (0.5, 0.5, 0.5, 2.0)
 
 
+def _model_gaps(backend: str, roll: float, grip: bool):
+    m = model(roll, grip)
+    r, _ = rolled(backend, roll, grip)
+    assert r.stable, r.failure
+    gaps = (r.half_angle_deg - m.half_angle_deg, r.rim_diameter_mm - m.rim_diameter_mm,
+            r.out_of_round_mm - m.out_of_round_mm, r.axis_tilt_deg - m.axis_tilt_deg)
+    text = (f"roll {roll:g}{'' if grip else ' held by the apex'}: half-angle {gaps[0]:+.2f} deg, rim "
+            f"{gaps[1]:+.2f} mm, out-of-round {gaps[2]:+.2f} mm, tilt {gaps[3]:+.1f} deg from the model "
+            f"({m.half_angle_deg:.2f} deg, {m.rim_diameter_mm:.2f} mm, {m.out_of_round_mm:.2f} mm, tilt "
+            f"{m.axis_tilt_deg:.1f} deg)")
+    d_angle, d_rim, d_round, d_tilt = MODEL_TOL.get(backend, MODEL_TOL_DEFAULT)
+    within = abs(gaps[0]) <= d_angle and abs(gaps[1]) <= d_rim and abs(gaps[2]) <= d_round
+    return r, gaps, text, within, d_tilt
+
+
 @pytest.mark.parametrize("backend, roll", rows("model_gap", BUCKETS_DEG, DEFAULT_BUCKETS))
 def test_the_roll_matches_the_models_static_minimum(backend, roll):
     b = engine(backend)
     if b.can("exact"):
         pytest.skip(f"{backend} is the model")
-    m = model(roll)
-    r, _ = rolled(backend, roll)
-    assert r.stable, r.failure
-    d_angle, d_rim, d_round, d_tilt = MODEL_TOL.get(backend, MODEL_TOL_DEFAULT)
-    gaps = (r.half_angle_deg - m.half_angle_deg, r.rim_diameter_mm - m.rim_diameter_mm,
-            r.out_of_round_mm - m.out_of_round_mm, r.axis_tilt_deg - m.axis_tilt_deg)
-    text = (f"roll {roll:g}: half-angle {gaps[0]:+.2f} deg, rim {gaps[1]:+.2f} mm, out-of-round {gaps[2]:+.2f} mm, "
-            f"tilt {gaps[3]:+.1f} deg from the model ({m.half_angle_deg:.2f} deg, {m.rim_diameter_mm:.2f} mm, "
-            f"{m.out_of_round_mm:.2f} mm, tilt {m.axis_tilt_deg:.1f} deg)")
-    claim(b, "model_gap", abs(gaps[0]) <= d_angle and abs(gaps[1]) <= d_rim and abs(gaps[2]) <= d_round,
-          text, f"model_gap[{roll:g}]")
-    # a cone that hangs at another tilt than the model's must not call itself settled
+    r, gaps, text, within, d_tilt = _model_gaps(backend, roll, grip=True)
+    claim(b, "model_gap", within, text, f"model_gap[{roll:g}]")
+    assert abs(gaps[3]) <= d_tilt, text  # the mount sets the axis
+
+
+@pytest.mark.parametrize("backend, roll", rows("hang", BUCKETS_DEG, DEFAULT_BUCKETS))
+def test_held_by_the_apex_alone_the_sheet_matches_the_model_and_hangs_at_its_tilt(backend, roll):
+    """The diagnosis scene (``--hang``): the whole shape, and the tilt at which the overlap's extra
+    mass hangs the cone, are the sheet's own; a cone at another tilt than the model's must not call
+    itself settled."""
+    b = engine(backend)
+    if b.can("exact"):
+        pytest.skip(f"{backend} is the model")
+    r, gaps, text, within, d_tilt = _model_gaps(backend, roll, grip=False)
     assert abs(gaps[3]) <= d_tilt or not r.settled, text
+    claim(b, "hang", within, text, f"hang[{roll:g}]")
 
 
 # ---- hard cases (the cases of xsim.studies.stability: one list) --------------------------------

@@ -17,7 +17,7 @@ PACKAGE = Path(__file__).resolve().parents[2] / "xsim"
 ENGINES = ("mujoco", "pybullet", "warp")
 # The claims of tests/backends/test_contract.py that a backend may name in KNOWN_LIMITS or
 # SLOW_CLAIMS (a limit may name one parameter: "roll_bucket[120]").
-CLAIMS = {"roll_bucket", "settled", "model_gap", "hard_case", "cup", "built_objects", "balls_wait", "refuses_effects",
+CLAIMS = {"roll_bucket", "settled", "model_gap", "hang", "hard_case", "cup", "built_objects", "balls_wait", "refuses_effects",
           "bad_settings", "same_seed", "snapshot", "batch", "export", "material_fields"}
 
 

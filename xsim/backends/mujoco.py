@@ -27,6 +27,10 @@ Mapping of the abstract sheet (``xsim.hand_models``) onto MuJoCo 4.x:
   at up to 254 deg/s (the model: 9-13 deg, at rest), at the same cost per step (measured, MuJoCo
   4.0.1, rolls 20-120). Equality solref/solimp far stiffer than the defaults: a 1.4 g sheet has
   vertex masses of ~5 mg.
+* Held by the mount (the roll scene's default) the cone settles at every bucket 20-120 (tilt
+  below 0.1 deg); held by the apex alone (``--hang``) it hangs within 1.0 deg of the model's tilt
+  but its axis still turns 1.2 / 2.1 / 4.6 deg/s at rolls 60 / 80 / 120 at the end of the 0.5 s
+  settle (0.2-0.3 deg/s at 20 and 40; measured), so those results say ``settled = false``.
 """
 
 from __future__ import annotations
@@ -59,12 +63,7 @@ def _vec(values) -> str:
 class MujocoBackend(Backend):
     name = "mujoco"
     CAPABILITIES = frozenset(EFFECTS) | {"snapshot", "export"}  # every effect a scene can name
-    SLOW_CLAIMS = frozenset({"cup"})  # 6 min of CPU per cup (dt 0.125 ms where balls touch the sheet)
-    KNOWN_LIMITS = {
-        "settled": "its apex-held cone hangs within 1.0 deg of the model's tilt but its axis still turns "
-                   "1.2 / 2.1 / 4.6 deg/s at rolls 60 / 80 / 120 at the end of the 0.5 s settle (0.2-0.3 "
-                   "deg/s at 20 and 40; measured, Newton solver)",
-    }
+    SLOW_CLAIMS = frozenset({"cup", "hang"})  # 6 min of CPU per cup (dt 0.125 ms where balls touch the sheet); a roll ~100 s
 
     @classmethod
     def version(cls) -> str:
@@ -117,7 +116,12 @@ class MujocoSimulation(Simulation):
                 why="MuJoCo builds its flex elasticity itself; measured at roll 120 (Newton solver) its rest "
                     "state carries 1.42x the shared model's minimum elastic energy (12.0 mJ against 8.48 mJ, "
                     "3.9 mJ of it stretch: edges strained up to 0.13 %, the model's 0.01 %) and is 1.84 mm "
-                    "out of round against the model's 1.42"))
+                    "out of round against the model's 1.42 when held by the apex alone (0.42 mm against 0.17 "
+                    "held by the mount). MuJoCo 4.0.1 has no per-edge stiffness for a 2-D flex (flex/edge "
+                    "stiffness is for 1-D flexes only and unsupported by the discrete integrator), and a custom "
+                    "passive force (mjcb_passive) is explicit: the shared edges' k dt^2 / m is 550-2.9e5 (median "
+                    "1.1e3) at dt 0.25 ms, where an explicit step needs below 4 (computed from the shared k_s "
+                    "and masses; not run)"))
         for key in ("eq_solref", "contact_solref"):
             timeconst = self.settings[key][0]
             if 0 < timeconst < 2 * self.dt:

@@ -135,7 +135,8 @@ class NewtonBackend(Backend):
                 "(rim 45.4 mm against 83.3; measured, VBD 10 x 5 iterations); with the grip it is 56.42 deg, "
                 "cause not yet known",
     }
-    SLOW_CLAIMS: frozenset[str] = frozenset()
+    # A roll 60 costs ~166 s of CPU here (VBD, 10 substeps x 5 iterations, on the CPU): the rolls are -m slow.
+    SLOW_CLAIMS: frozenset[str] = frozenset({"roll_bucket", "model_gap", "hang", "hard_case"})
 
     @classmethod
     def version(cls) -> str:

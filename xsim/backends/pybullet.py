@@ -33,7 +33,9 @@ was measured for this module; the numbers are stated where they are used):
   it from rolling within a stage, none made it crumple. Deformable steps cost more with more
   damping (PyBullet's implicit damping solve iterates longer).
 * Gravity: with the capped springs and second-neighbour bending the sheet cannot carry its own
-  weight: a hanging cone collapses (measured: about 15 degrees at roll 60, still moving). A
+  weight: held by the apex alone a cone collapses (measured: about 15-18 degrees at roll 60, still
+  moving); held by the mount (ring 1 and the seam) it sags to 49.2 deg at roll 60 (the model's
+  56.5), 61.3 at 20 (70.8) and 37.4 at 120 (41.8), still moving (measured). A
   gravity scene carries a ``Deviation`` naming this; the result's ``settled`` and drift say it.
 * Roll links: "pull then merge". Entering stage n, each node of the stage's pairs is anchored to
   its own static body (no collision shape), the bodies move to their pair's midpoint over
@@ -173,14 +175,18 @@ class PybulletBackend(Backend):
     name = "pybullet"
     CAPABILITIES = frozenset(EFFECTS)  # every effect a scene can name
     KNOWN_LIMITS = {
-        "roll_bucket": "under gravity the capped sheet collapses (roll 60: 18.3 deg against 56.4, "
-                       "rim 30.3 mm against 83.3, measured); without gravity it reaches the cone",
-        "settled": "under gravity the capped sheet is still collapsing at the end of the settle (roll 60: 18.3 deg "
-                   "against the model's 56.2, measured)",
+        "roll_bucket": "under gravity the capped sheet sags between the held seam and the rim (roll 60, held by "
+                       "the mount: 49.2 deg against 56.4, rim 77.8 mm against 83.3, measured); without gravity "
+                       "it reaches the cone",
+        "settled": "under gravity the capped sheet is still sagging at the end of the settle (roll 60, held by "
+                   "the mount: half-angle drifting -0.54 deg/s, 49.2 deg against the model's 56.5, measured)",
         "cup": "kept 7 of 10 at roll 60 (3 spilled over the rim, measured): the soft sheet sags",
-        "model_gap": "under gravity the capped sheet collapses (roll 60: 18.3 deg against the model's 56.2)",
+        "model_gap": "under gravity the capped sheet sags (roll 60, held by the mount: -7.2 deg, -5.6 mm, "
+                     "+7.0 mm out of round from the model, measured)",
+        "hang": "held by the apex alone the capped sheet collapses under gravity (roll 60: 18.3 deg against the "
+                "model's 56.2, measured)",
     }
-    SLOW_CLAIMS = frozenset({"roll_bucket", "model_gap", "cup"})  # 14 s per roll, minutes per cup on 2 cores
+    SLOW_CLAIMS = frozenset({"roll_bucket", "model_gap", "hang", "cup"})  # 14 s per roll, minutes per cup on 2 cores
 
     @classmethod
     def version(cls) -> str:

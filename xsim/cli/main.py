@@ -199,9 +199,10 @@ def validate(
     roll: Annotated[str, typer.Option(help=ROLL_HELP)] = "60",
     backend: Annotated[Optional[list[str]], typer.Option(help="backend (repeatable); default: all installed")] = None,
     no_gravity: Annotated[bool, typer.Option("--no-gravity", help="switch gravity off (diagnosis)")] = False,
-    grip: Annotated[bool, typer.Option("--grip", help="hold ring 1 and the roller-pinched seam on their ideal-cone "
-                                                      "places, as the mount does when scooping (default: the apex "
-                                                      "alone, the sheet's own shape)")] = False,
+    grip: Annotated[Optional[bool], typer.Option("--grip/--hang", help="--grip: ring 1 and the roller-pinched seam "
+                                                 "held on their ideal-cone places, as the real hand's mount holds "
+                                                 "them (the roll scene's default); --hang: the apex alone, the "
+                                                 "sheet's own shape and hang (diagnosis); default: the scene's own")] = None,
     scene: Annotated[Optional[Path], typer.Option(help="scene file (TOML or JSON) instead of the roll scene")] = None,
     reference: Annotated[Optional[Path], typer.Option(help="reference values (TOML) instead of the shipped ones")] = None,
     json_path: Annotated[Optional[Path], typer.Option("--json", help="write the full result as JSON")] = None,
@@ -226,8 +227,8 @@ def validate(
             spec = spec.with_updates(**{"effects.gravity": False})
     else:
         spec = roll_scene(_roll(roll), gravity=not no_gravity)
-    if grip:
-        spec = spec.with_updates(**{"hand.grip": True})
+    if grip is not None:
+        spec = spec.with_updates(**{"hand.grip": grip})
     if device is not None:
         spec = _with_device(spec, names, device)
 

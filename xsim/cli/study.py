@@ -70,6 +70,8 @@ def bench(
     effects: Annotated[bool, typer.Option("--effects/--no-effects", help="also time optional effects on and off")] = True,
     effect_rings: Annotated[int, typer.Option(help="mesh rings of the effect-cost runs")] = 3,
     no_gravity: Annotated[bool, typer.Option("--no-gravity", help="roll without gravity")] = False,
+    grip: Annotated[bool, typer.Option("--grip/--hang", help="the roll held by the mount (default) or by the apex "
+                                                             "alone (diagnosis)")] = True,
     grid: Annotated[Optional[str], typer.Option(help="settings axes swept as a full grid, comma-separated "
                                                      "(e.g. substeps,iterations); the others one at a time")] = None,
     model: Annotated[bool, typer.Option("--model/--no-model", help="compare every cell with the shared model's "
@@ -96,7 +98,7 @@ def bench(
                          dt_factors=_floats(dt_factors, "--dt-factors"),
                          substeps_factors=_floats(substeps_factors, "--substeps-factors"),
                          iterations_factors=_floats(iterations_factors, "--iterations-factors"),
-                         gravity=not no_gravity, effects=effects, effect_rings=effect_rings, grid=grid_axes,
+                         gravity=not no_gravity, grip=grip, effects=effects, effect_rings=effect_rings, grid=grid_axes,
                          model=model)
     with console.status("benchmarking") as status:
         doc = run_bench(config, out, resume=not fresh, rerun_backends=tuple(rerun or ()),

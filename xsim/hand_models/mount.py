@@ -9,8 +9,9 @@ Attachments, moved as one body with the hand frame:
 * ``grip``: the vertices of the innermost ring (the supporting frame near the apex) and the
   overlap seam where the roller pair pinches it (the slit edge psi = 0, from ring 2 to the ring
   below the rim), held at each roll stage's ideal-cone places (``Simulation.grip_targets``).
-  Only scenes with ``hand.grip`` (the cup test, scooping) use it; a roll validation holds only
-  the apex, so the cone's shape there is the sheet's own.
+  Scenes with ``hand.grip`` use it: the roll validation by default, the cup test, scooping. The
+  roll validation's diagnosis mode (``xsim validate --hang``) holds only the apex, so the cone's
+  whole shape and its hang there are the sheet's own.
 """
 
 from __future__ import annotations

@@ -8,8 +8,8 @@ at a set of numerical settings and mesh resolutions and measures:
   cone (half-angle error and Chamfer to the ideal cone's vertex positions);
 * the error against the shared model's own answer: the rolled sheet of the backend with the
   ``exact`` capability (the ``static`` backend: the static minimum of the reference energy) for
-  the same roll, mesh rings and gravity, solved once per (roll, rings, gravity) and kept in
-  ``models``. Half-angle, rim, out-of-round and axis-tilt differences and the Chamfer distance
+  the same roll, mesh rings, gravity and hold (the mount's grip, the default, or the apex alone:
+  ``--hang``), solved once per (roll, rings, gravity, grip) and kept in ``models``. Half-angle, rim, out-of-round and axis-tilt differences and the Chamfer distance
   in the cone frame are ``xsim validate``'s ``error_vs_model``; the bench adds the Chamfer in the
   hand frame and the elastic energy ratio: ``reference_energy`` (stretch + bending, eq. (2); no
   gravity potential) of the cell's final sheet over that of the model's minimum. The minimum is
@@ -106,6 +106,7 @@ class BenchConfig:
     iterations_factors: list[float] = field(default_factory=lambda: [0.25, 0.5, 1.0, 2.0])
     base_rings: int | None = None  # rings of the default cell and the settings sweeps (None: the scene's)
     gravity: bool = True
+    grip: bool = True  # held by the mount (the roll scene's default); False: by the apex alone (--hang)
     effects: bool = True  # also measure the cost of optional effects
     effect_rings: int = 3
     effect_hold_s: float = 0.5  # s of ball contact timed in the particle effects
@@ -172,7 +173,8 @@ def plan_cells(config: BenchConfig) -> list[dict]:
                     return
                 seen.add(key)
                 cells.append({"id": f"{name}|roll{roll:g}|{label}", "backend": name, "roll_deg": roll,
-                              "label": label, "axis": axis, "rings": rings, "settings": settings})
+                              "label": label, "axis": axis, "rings": rings, "settings": settings,
+                              "gravity": config.gravity, "grip": config.grip})
 
             # only what differs from the defaults, so that a finest cell equal to the default
             # cell is run once
@@ -197,8 +199,8 @@ def plan_cells(config: BenchConfig) -> list[dict]:
     return cells
 
 
-def _cell_scene(cell: dict, gravity: bool) -> Scene:
-    scene = roll_scene(cell["roll_deg"], gravity=gravity)
+def _cell_scene(cell: dict, gravity: bool, grip: bool = True) -> Scene:
+    scene = roll_scene(cell["roll_deg"], gravity=gravity, grip=grip)
     updates: dict[str, Any] = {"hand.sheet.rings": int(cell["rings"])}
     if cell["settings"]:
         updates["settings"] = {cell["backend"]: dict(cell["settings"])}
@@ -210,7 +212,7 @@ def _round_sheet(x: np.ndarray) -> list:
 
 
 # ---- the shared model's answer ----------------------------------------------------------------
-_MODELS: dict[tuple, dict] = {}  # (roll, rings, gravity) -> model_result, for this process
+_MODELS: dict[tuple, dict] = {}  # (roll, rings, gravity, grip) -> model_result, for this process
 
 
 def model_backend() -> str | None:
@@ -224,11 +226,11 @@ def model_backend() -> str | None:
     return None
 
 
-def model_result(roll_deg: float, rings: int, gravity: bool = True) -> dict:
-    """The shared model's rolled sheet for (roll, rings, gravity), solved once per process (the
+def model_result(roll_deg: float, rings: int, gravity: bool = True, grip: bool = True) -> dict:
+    """The shared model's rolled sheet for (roll, rings, gravity, grip), solved once per process (the
     static backend also keeps its minima in its own disk cache): validate's result keys, the
     sheet at full precision, ``elastic_energy_J`` and ``cpu_s``; ``status`` is "ok" or why not."""
-    key = (float(roll_deg), int(rings), bool(gravity))
+    key = (float(roll_deg), int(rings), bool(gravity), bool(grip))
     if key in _MODELS:
         return _MODELS[key]
     name = model_backend()
@@ -236,7 +238,8 @@ def model_result(roll_deg: float, rings: int, gravity: bool = True) -> dict:
         out = {"status": "unavailable", "reason": "no installed backend has the 'exact' capability"}
     else:
         backend = get_backend(name)
-        sim = backend.build(roll_scene(roll_deg, gravity=gravity).with_updates(**{"hand.sheet.rings": int(rings)}))
+        sim = backend.build(roll_scene(roll_deg, gravity=gravity, grip=grip).with_updates(
+            **{"hand.sheet.rings": int(rings)}))
         cpu = time.process_time()
         r = roll_to_rest(sim)
         cpu = time.process_time() - cpu
@@ -271,16 +274,17 @@ def _vs_model(r, x: np.ndarray, hand, params, model: dict) -> dict:
 
 
 # ---- running ----------------------------------------------------------------------------------
-def run_cell(cell: dict, gravity: bool = True, model: bool = True) -> dict:
+def run_cell(cell: dict, gravity: bool = True, model: bool = True, grip: bool = True) -> dict:
     """Roll one cell to rest and compare it with the shared model (``model``); a failure is
     recorded with its reason."""
     out = {k: cell[k] for k in ("id", "backend", "roll_deg", "label", "axis", "rings", "settings")}
+    out.update({k: cell.get(k) for k in ("gravity", "grip")})
     out["cell_version"] = CELL_VERSION
     if "unavailable" in cell:
         return {**out, "status": "refused", "reason": cell["unavailable"], "stable": False}
     try:
         backend = get_backend(cell["backend"])
-        scene = _cell_scene(cell, gravity)
+        scene = _cell_scene(cell, gravity, grip)
         sim = backend.build(scene)
     except (SceneError, BackendUnavailable) as err:
         return {**out, "status": "refused", "reason": str(err), "stable": False}
@@ -300,7 +304,7 @@ def run_cell(cell: dict, gravity: bool = True, model: bool = True) -> dict:
     ok = bool(r.stable)
     vs_model = {}
     if model:
-        m = model_result(cell["roll_deg"], cell["rings"], gravity)
+        m = model_result(cell["roll_deg"], cell["rings"], gravity, grip)
         vs_model = {"model": _model_summary(m)}
         if ok:
             vs_model.update(_vs_model(r, x, hand, hand.params, m))
@@ -333,8 +337,8 @@ def run_cell(cell: dict, gravity: bool = True, model: bool = True) -> dict:
 
 
 # ---- the cost of optional effects -------------------------------------------------------------
-def _roll_base(roll: float, rings: int, gravity: bool) -> Scene:
-    return roll_scene(roll, gravity=gravity).with_updates(**{"hand.sheet.rings": rings})
+def _roll_base(roll: float, rings: int, c: BenchConfig) -> Scene:
+    return roll_scene(roll, gravity=c.gravity, grip=c.grip).with_updates(**{"hand.sheet.rings": rings})
 
 
 def _cup_base(roll: float, rings: int, hold_s: float, **effects: bool) -> Scene:
@@ -344,11 +348,11 @@ def _cup_base(roll: float, rings: int, hold_s: float, **effects: bool) -> Scene:
 
 # effect -> (phase timed, builder(roll, rings, config, on) -> Scene)
 EFFECT_CASES: dict[str, tuple[str, Callable[[float, int, BenchConfig, bool], Scene]]] = {
-    "sheet_self_collision": ("roll", lambda roll, rings, c, on: _roll_base(roll, rings, c.gravity).with_updates(
+    "sheet_self_collision": ("roll", lambda roll, rings, c, on: _roll_base(roll, rings, c).with_updates(
         **{"effects.sheet_self_collision": on})),
     # the bowl stands under the hanging hand without touching it: the cost of having it in the
     # scene (broad phase, contact pairs), not of pressing into it
-    "container_contact": ("roll", lambda roll, rings, c, on: _roll_base(roll, rings, c.gravity).with_updates(
+    "container_contact": ("roll", lambda roll, rings, c, on: _roll_base(roll, rings, c).with_updates(
         **({"effects.container_contact": True, "container": "bowl-big"} if on else {}))),
     "particle_contact": ("hold", lambda roll, rings, c, on: _cup_base(roll, rings, c.effect_hold_s,
                                                                      particle_contact=on)),
@@ -391,7 +395,8 @@ def _timed_run(backend: str, scene: Scene, phase: str) -> dict:
 def run_effect_cell(backend: str, effect: str, roll: float, config: BenchConfig) -> dict:
     phase, builder = EFFECT_CASES[effect]
     out = {"id": f"{backend}|roll{roll:g}|effect:{effect}", "backend": backend, "roll_deg": roll,
-           "effect": effect, "phase": phase, "rings": config.effect_rings}
+           "effect": effect, "phase": phase, "rings": config.effect_rings, "gravity": config.gravity,
+           "grip": config.grip}
     try:
         scene_on = builder(roll, config.effect_rings, config, True)
         scene_off = builder(roll, config.effect_rings, config, False)
@@ -423,7 +428,8 @@ def _load_previous(path: Path) -> dict:
 
 
 def _same_spec(old: dict, cell: dict) -> bool:
-    return all(old.get(k) == cell.get(k) for k in ("backend", "roll_deg", "rings", "settings", "effect"))
+    return all(old.get(k) == cell.get(k) for k in ("backend", "roll_deg", "rings", "settings", "effect", "gravity",
+                                                  "grip"))
 
 
 def provenance() -> dict:
@@ -466,7 +472,8 @@ def run_bench(config: BenchConfig, out: str | Path, resume: bool = True, progres
             for effect in EFFECT_CASES:
                 jobs.append(("effect", {"id": f"{name}|roll{config.rolls_deg[0]:g}|effect:{effect}",
                                         "backend": name, "roll_deg": config.rolls_deg[0], "effect": effect,
-                                        "rings": config.effect_rings, "settings": {}}))
+                                        "rings": config.effect_rings, "settings": {},
+                                        "gravity": config.gravity, "grip": config.grip}))
     for i, (kind, cell) in enumerate(jobs):
         key = "cells" if kind == "cell" else "effects"
         old = previous.get(cell["id"])
@@ -481,7 +488,7 @@ def run_bench(config: BenchConfig, out: str | Path, resume: bool = True, progres
         if progress:
             progress(i + 1, len(jobs), cell["id"])
         if kind == "cell":
-            result = run_cell(cell, config.gravity, model=config.model)
+            result = run_cell(cell, config.gravity, model=config.model, grip=config.grip)
         else:
             result = run_effect_cell(cell["backend"], cell["effect"], cell["roll_deg"], config)
             result["settings"] = {}

@@ -262,9 +262,9 @@ def _validate_section(doc: dict, src: Path, renderer: tuple[bool, str], images_o
                         _grade(r["out_of_round_mm"], TOL.out_of_round_mm), "", "", "", "", "",
                         "good" if r["stable"] else "bad", "good" if r["settled"] else "bad", ""])
     sec.items.append(Table("results", header, rows, classes,
-                           note="axis tilt: angle between the fitted cone axis and the hand axis (the sheet hangs from "
-                                "its apex; a tilted cone has the right shape in the wrong pose, which the Chamfer gap "
-                                "below shows)"))
+                           note="axis tilt: angle between the fitted cone axis and the hand axis (held by the mount it "
+                                "is near 0; held by the apex alone the sheet hangs tilted, the right shape in the wrong "
+                                "pose, which the Chamfer gap below shows)"))
     if doc.get("pairwise"):
         rows, classes = [], []
         for g in doc["pairwise"]:

@@ -47,6 +47,11 @@ sheet within one step, the ball scenes' former "float64 contact bug", and turned
 vertices against the springs, which blew up Warp scoops of bowl-big: measured, 0 -> 9 of 10
 scooped and stable after the fix.)
 
+Held by the mount (the roll scene's default) the cone settles at every bucket 20-120; held by
+the apex alone (``--hang``) at rolls 20 / 40 / 60 its axis still turns 10.5 / 4.8 / 1.9 deg/s
+about the vertical at the end of the settle, at the model's tilt within 0.7 deg (measured), so
+those results say ``settled = false``.
+
 Roll links are zero-length hard constraints switched per stage; a newly switched link may close
 its gap at ``link_close_speed`` (so a 4 mm grid step closes in ~20 ms, not in one substep).
 Mount vertices (apex; the grip after ``engage_grip``) are kinematic and follow the hand frame.

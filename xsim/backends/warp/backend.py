@@ -42,12 +42,6 @@ class WarpBackend(Backend):
     })
 
     SLOW_CLAIMS = frozenset({"cup"})  # float64 ball contacts on the CPU: minutes per cup
-    KNOWN_LIMITS = {
-        "settled[20]": "the cone spins about the vertical: its axis turns 10.5 deg/s at the end of the settle "
-                       "(tilt 9.7 deg, the model's 9.0; measured): XPBD's residual spin decays only by the mass damping",
-        "settled[40]": "axis turning 4.8 deg/s at the end of the settle (tilt 12.2 deg, the model's 11.9; measured)",
-        "settled[60]": "axis turning 1.9 deg/s at the end of the settle (tilt 13.3 deg, the model's 13.2; measured)",
-    }
 
     @classmethod
     def version(cls) -> str:
