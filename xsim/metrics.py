@@ -19,7 +19,7 @@ from scipy.spatial import cKDTree
 from .hand_models import Hand
 
 __all__ = ["ConeFit", "fit_cone", "RimFit", "fit_rim", "fit_sheet_cone", "cone_aligned", "chamfer", "unique_rim", "ShapeMetrics", "shape_metrics", "SheetCrossings",
-           "vertex_strain"]
+           "SpoonCrossings", "vertex_strain"]
 
 
 @dataclass(frozen=True)
@@ -337,6 +337,90 @@ class SheetCrossings:
             where = a[k] + t[hit][:, None] * (p[idx][k] - a[k])
             far = self.edge_distance(sheet, where) > 2 * self.radius if len(k) else np.zeros(0, bool)
             swept[idx] = np.bincount(k[far], minlength=len(idx)) > 0
+        self.through |= flipped | swept
+        self.side = np.where(decisive, now, np.where(known, 0, self.side)).astype(np.int8)
+        self.anchor = np.where(known[:, None], p, self.anchor)
+        self.samples += 1
+        return self.through
+
+
+class SpoonCrossings:
+    """``SheetCrossings`` for the rigid spoon (``xsim.hand_models.spoon``): which particles passed
+    through the spoon's shell rather than over its rim; the same interface (``update(surface,
+    points)`` in the hand frame, ``through``, ``samples``) and the same rule, read off the
+    spoon's exact surface instead of a deformed mesh (the spoon does not deform, so ``surface``
+    is not used).
+
+    In the hand frame, with z = f(rho) the mid-surface and r the particle radius:
+
+    * the **side** is the sign of s = (z - f(rho)) / sqrt(1 + f'(rho)^2), the distance to the
+      surface to first order along its normal (positive in the bowl);
+    * the **rim zone**: above the rim plane (z > depth), beside the spoon (rho > a, no surface
+      below or above), or nearer the rim circle than |s| + r. The side is forgotten there;
+    * **decisive** out of the rim zone when |s| > r / 2; otherwise the last decisive side holds;
+    * a particle **crosses** when its decisive side flips without a rim-zone sample in between,
+      or when the chord from its last rim-zone sample (within the opening, rho < a) to a
+      decisive sample crosses the surface farther than 2 r from the rim (the swept test; the
+      crossing is found by bisection along the chord, which stays over the disc rho < a).
+
+    Missed, as for the sheet: a particle through the shell within ~2 r of the rim, one that
+    ends inside the shell (|s| < r / 2), and one whose chord from beside the spoon (rho > a)
+    passes under the rim.
+    """
+
+    def __init__(self, spoon, particle_radius: float):
+        self.spoon = spoon
+        self.radius = float(particle_radius)
+        self.margin = 0.5 * self.radius
+        self.side: np.ndarray | None = None
+        self.anchor: np.ndarray | None = None
+        self.through: np.ndarray | None = None
+        self.samples = 0
+
+    def _gap(self, p: np.ndarray) -> np.ndarray:
+        """z - f(rho) of points ``p`` (P, 3)."""
+        return p[:, 2] - self.spoon.height(np.hypot(p[:, 0], p[:, 1]))
+
+    def sides(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(signed distance s, in the rim zone), each (P,), of ``points`` (hand frame)."""
+        sp = self.spoon
+        rho = np.hypot(points[:, 0], points[:, 1])
+        s = self._gap(points) / np.sqrt(1.0 + sp.slope(np.minimum(rho, sp.radius)) ** 2)
+        to_rim = np.hypot(rho - sp.radius, points[:, 2] - sp.depth)
+        return s, (points[:, 2] > sp.depth) | (rho > sp.radius) | (to_rim < np.abs(s) + self.radius)
+
+    def update(self, surface, points: np.ndarray) -> np.ndarray:
+        """Take one sample (hand frame); returns ``through``. Non-finite particles are skipped."""
+        points = np.asarray(points, float)
+        n = len(points)
+        if self.through is None:
+            self.side, self.through = np.zeros(n, np.int8), np.zeros(n, bool)
+            self.anchor = np.full((n, 3), np.nan)
+        if n == 0:
+            return self.through
+        ok = np.isfinite(points).all(axis=1)
+        p = np.where(ok[:, None], points, 0.0)
+        s, rim_zone = self.sides(p)
+        decisive = ok & ~rim_zone & (np.abs(s) > self.margin)
+        now = np.where(decisive, np.sign(s), 0).astype(np.int8)
+        known = decisive | (ok & rim_zone)
+        flipped = decisive & (self.side != 0) & (now != self.side)
+        swept = decisive & (self.side == 0) & np.isfinite(self.anchor).all(axis=1)
+        if swept.any():
+            idx = np.flatnonzero(swept)
+            a, b = self.anchor[idx], p[idx]
+            inside_disc = (np.hypot(a[:, 0], a[:, 1]) < self.spoon.radius) & (np.hypot(b[:, 0], b[:, 1]) < self.spoon.radius)
+            ga, gb = self._gap(a), self._gap(b)
+            cross = inside_disc & (np.sign(ga) != np.sign(gb))
+            lo, hi = np.zeros(len(idx)), np.ones(len(idx))
+            for _ in range(30):
+                mid = 0.5 * (lo + hi)
+                gm = self._gap(a + mid[:, None] * (b - a))
+                same = np.sign(gm) == np.sign(ga)
+                lo, hi = np.where(same, mid, lo), np.where(same, hi, mid)
+            hit = a + (0.5 * (lo + hi))[:, None] * (b - a)
+            far = np.hypot(np.hypot(hit[:, 0], hit[:, 1]) - self.spoon.radius, hit[:, 2] - self.spoon.depth) > 2 * self.radius
+            swept[idx] = cross & far
         self.through |= flipped | swept
         self.side = np.where(decisive, now, np.where(known, 0, self.side)).astype(np.int8)
         self.anchor = np.where(known[:, None], p, self.anchor)

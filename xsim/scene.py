@@ -22,7 +22,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from .hand_models import (GRAVITY, PRECONE_SLOPE, RIM_STEPS, ROLL_MAX_DEG, ROLL_MIN_DEG, SHEET_RADIUS, SHEET_THICKNESS,
-                          Hand, Material, build_sheet)
+                          HAND_MODELS, Hand, Material, Spoon, build_sheet, ideal_cone, spoon_for)
 
 _MATERIAL = Material()  # the defaults, defined once in xsim.hand_models.material
 
@@ -56,6 +56,9 @@ EFFECTS = (
     "friction",
     "table",
 )
+
+# Effects of the soft sheet alone: a rigid hand model (``hand.model = "spoon"``) has none of them.
+SHEET_EFFECTS = ("sheet_stretch", "sheet_bending", "sheet_damping", "roll_links", "sheet_self_collision")
 
 CONTACT_EFFECTS = (
     "sheet_self_collision",
@@ -124,6 +127,10 @@ class HandSpec(_Spec):
     position: tuple[float, float, float] = (0.0, 0.0, 0.30)
     axis: tuple[float, float, float] = (0.0, 0.0, -1.0)
     grip: bool = Field(False, description="hold ring 1 at its ideal-cone place once rolled")
+    # The hand model: the soft rolled sheet, or a rigid spoon with the opening and depth of the
+    # sheet's cone at roll_deg, on the same mount (xsim.hand_models.spoon). For the spoon,
+    # particle_sheet_contact means the particles against the spoon.
+    model: Literal["sheet", "spoon"] = Field("sheet", description=", ".join(HAND_MODELS))
 
 
 class BallsSpec(_Spec):
@@ -183,6 +190,13 @@ class Scene(_Spec):
 
             if self.container not in CONTAINERS:
                 raise ValueError(f"unknown container {self.container!r}; allowed: {', '.join(CONTAINERS)}")
+        if self.hand.model != "sheet":
+            sheet_only = [name for name in SHEET_EFFECTS if getattr(e, name)]
+            if sheet_only:
+                raise ValueError(f"hand.model = {self.hand.model!r} is rigid: it has no sheet effects; turn off "
+                                 f"effects.{', effects.'.join(sheet_only)}")
+            if self.hand.grip:
+                raise ValueError(f"hand.model = {self.hand.model!r} is rigid: hand.grip applies only to the sheet")
         return self
 
     def container_model(self):
@@ -198,6 +212,17 @@ class Scene(_Spec):
         mesh = build_sheet(s.rings, s.radius, s.thickness, s.rim_steps, s.notch_deg)
         material = Material(m.youngs_modulus, m.poisson, m.density, m.damping_s, m.mass_damping_per_s)
         return Hand(mesh, material, float(np.deg2rad(self.hand.roll_deg)))
+
+    def spoon_model(self) -> Spoon:
+        """The rigid spoon of this scene's roll: the opening and depth of the sheet's ideal cone."""
+        return spoon_for(ideal_cone(float(np.deg2rad(self.hand.roll_deg)), self.hand.sheet.radius))
+
+    def hand_opening(self):
+        """The hand's opening (``rim_diameter``, ``depth``, m, hand frame): the sheet's ideal cone
+        at the roll, or the spoon (of the same size by construction); what "in the hand" reads."""
+        if self.hand.model == "spoon":
+            return self.spoon_model()
+        return ideal_cone(float(np.deg2rad(self.hand.roll_deg)), self.hand.sheet.radius)
 
     def friction_coefficient(self) -> float:
         """Coulomb coefficient of the scene's contacts: the balls' where there are balls, else the

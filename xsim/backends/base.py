@@ -18,6 +18,9 @@ never for a backend's name:
 * ``cuda``: the ``device`` setting accepts ``cuda`` / ``cuda:N``.
 * ``exact``: the backend gives the shared model's own answer (its static equilibrium, no
   dynamics): the yardstick the others are measured against (``error_vs_model`` in validate).
+* ``spoon``: it builds the rigid spoon hand model (``hand.model = "spoon"``,
+  ``xsim.hand_models.spoon``) through ``Backend._build_spoon``; a backend without it refuses
+  such a scene in one line.
 
 A backend translates the scene into its engine and back. Physics decisions shared by all
 backends (the stage schedule, the metrics, what "stable" means) live outside the backends
@@ -57,7 +60,7 @@ __all__ = [
 ]
 
 
-FEATURES = ("batch", "snapshot", "export", "cuda", "exact")
+FEATURES = ("batch", "snapshot", "export", "cuda", "exact", "spoon")
 
 
 class BackendUnavailable(RuntimeError):
@@ -189,7 +192,8 @@ class Simulation(_Clock, ABC):
     @abstractmethod
     def contact_objects(self) -> dict[str, int]:
         """What the engine built for contact, counted: ``balls``, ``table`` (0/1), ``container``
-        (collision shapes of the container), ``self_collision`` (0/1, sheet against itself). A scene gets only what its effects name."""
+        (collision shapes of the container), ``self_collision`` (0/1, sheet against itself); a
+        spoon scene also ``spoon`` (collision shapes of the rigid spoon). A scene gets only what its effects name."""
 
     def export_model(self) -> tuple[str, str]:
         """The engine's own model file as (text, file suffix) (capability ``export``)."""
@@ -197,6 +201,17 @@ class Simulation(_Clock, ABC):
 
     def _max_penetration(self) -> float:
         return 0.0
+
+    # ---- the hand's rigid parts (every hand model) -------------------------------------------
+    def mount_points(self) -> np.ndarray:
+        """(M, 3) world positions of the hand's rigid parts, measured: the mount's sheet vertices
+        (apex and grip, ``hand.mount.vertices``); a rigid hand model's whole surface."""
+        return self.sheet_vertices()[self.hand.mount.vertices]
+
+    def apex_position(self) -> np.ndarray:
+        """(3,) measured world position of the hand frame's origin on the hand: the apex vertex;
+        a rigid hand model's lowest point."""
+        return self.sheet_vertices()[self.hand.mount.apex]
 
     def _engine_warnings(self) -> list[str]:
         return []
@@ -418,7 +433,18 @@ class Backend(ABC):
         if not isinstance(scene, Scene):
             return cls.build_batch(scene, **overrides)
         cls.check_effects(scene)
+        if scene.hand.model == "spoon":
+            if not cls.can("spoon"):
+                can = [n for n in REGISTRY if n != cls.name and _declares(n, "spoon")]
+                raise SceneError(f"backend '{cls.name}' cannot build hand.model = 'spoon' (the rigid spoon); "
+                                 f"backends that can: {', '.join(can) or 'none'}")
+            return cls._build_spoon(scene, cls.settings_for(scene, **overrides))
         return cls._build(scene, cls.settings_for(scene, **overrides))
+
+    @classmethod
+    def _build_spoon(cls, scene: Scene, settings: dict) -> Simulation:
+        """A ``Simulation`` of a scene with ``hand.model = "spoon"`` (backends with ``spoon``)."""
+        raise SceneError(f"backend '{cls.name}' cannot build hand.model = 'spoon' (the rigid spoon)")
 
     @classmethod
     def build_batch(cls, scenes: Sequence[Scene], **overrides: Any) -> Batch:
@@ -441,6 +467,14 @@ REGISTRY: dict[str, str] = {
     "static": "xsim.backends.static:StaticBackend",
     "newton": "xsim.backends.newton:NewtonBackend",
 }
+
+
+def _declares(name: str, capability: str) -> bool:
+    """Whether registered backend ``name`` has ``capability``, False where it is not installed."""
+    try:
+        return get_backend(name).can(capability)
+    except BackendUnavailable:
+        return False
 
 
 def registered_backends() -> list[str]:

@@ -62,7 +62,7 @@ def _vec(values) -> str:
 
 class MujocoBackend(Backend):
     name = "mujoco"
-    CAPABILITIES = frozenset(EFFECTS) | {"snapshot", "export"}  # every effect a scene can name
+    CAPABILITIES = frozenset(EFFECTS) | {"snapshot", "export", "spoon"}  # every effect a scene can name
     SLOW_CLAIMS = frozenset({"cup", "hang"})  # 6 min of CPU per cup (dt 0.125 ms where balls touch the sheet); a roll ~100 s
 
     @classmethod
@@ -96,6 +96,12 @@ class MujocoBackend(Backend):
         if settings["elastic2d"] not in ("both", "bend", "stretch", "none"):
             raise SceneError(f"mujoco setting elastic2d={settings['elastic2d']!r}: allowed both, bend, stretch, none")
         return MujocoSimulation(scene, settings)
+
+    @classmethod
+    def _build_spoon(cls, scene: Scene, settings: dict) -> "MujocoSimulation":
+        from .mujoco_spoon import MujocoSpoonSimulation  # the rigid spoon (hand.model = "spoon")
+
+        return MujocoSpoonSimulation(scene, settings)
 
 
 class MujocoSimulation(Simulation):

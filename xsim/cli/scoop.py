@@ -56,6 +56,15 @@ def _check(backend: str, container: str, media: str | None) -> None:
         raise _user_error(f"--media {media}: unknown; allowed: {', '.join(MEDIA)}")
 
 
+def check_hand(hand: str) -> str:
+    """``hand`` if it names a hand model (xsim.hand_models.HAND_MODELS), else a one-line user error."""
+    from ..hand_models import HAND_MODELS
+
+    if hand not in HAND_MODELS:
+        raise _user_error(f"--hand {hand}: unknown hand model; allowed: {', '.join(HAND_MODELS)}")
+    return hand
+
+
 def _trajectory(container: str, params, direction: str, n_waypoints: int, speed: float | None):
     from ..scoop.rollout import seed_trajectory
 
@@ -75,6 +84,8 @@ def scoop(
     direction: Annotated[str, typer.Option(help="compass direction d* of the seed path")] = "N",
     json_path: Annotated[Optional[Path], typer.Option("--json", help="write the result as JSON")] = None,
     seed: Annotated[int, typer.Option(help="seed of the particles' pour")] = 0,
+    hand: Annotated[str, typer.Option(help="hand model: sheet (the soft SCU-Hand) or spoon (a rigid spoon of "
+                                           "the rolled cone's opening and depth)")] = "sheet",
 ) -> None:
     """Roll the hand, let the media settle, follow the scoop trajectory, lift; count and score."""
     from ..io import write_json
@@ -83,6 +94,7 @@ def scoop(
     from .common import check_output_file
 
     _check(backend, container, media)
+    check_hand(hand)
     if json_path is not None:
         check_output_file(json_path, "--json")
     theta = parse_params(params)
@@ -94,15 +106,17 @@ def scoop(
     else:
         traj, spec = _trajectory(container, theta, direction, 21, None)
         roll = traj.roll_bucket_deg
-    with console.status(f"scooping {container} with {media} on {backend}"):
-        r = run(backend, container, media, spec, roll_deg=roll, seed=seed)
+    with console.status(f"scooping {container} with {media} on {backend}" + (" (rigid spoon)" if hand == "spoon" else "")):
+        r = run(backend, container, media, spec, roll_deg=roll, seed=seed, hand_model=hand)
     doc = r.as_dict()
-    t = Table(title=f"{container}, {media}, {backend}, roll {r.roll_bucket_deg:g} deg")
+    what = "rigid spoon of the cone at" if hand == "spoon" else "roll"
+    t = Table(title=f"{container}, {media}, {backend}, {what} {r.roll_bucket_deg:g} deg")
     for col in ("scooped", "overflow", "remaining", "through sheet", "collision", "unreached", "loss", "n", "verdict",
                 "wall s", "sim s"):
         t.add_column(col, justify="left" if col == "verdict" else "right")
-    t.add_row(*count_cells(r), str(r.collision),
+    t.add_row(str(r.scooped), str(r.overflow), str(r.remaining), str(r.through_sheet), str(r.collision),
               str(r.unreached), f"{r.loss:+.3f}", str(r.n_particles), r.verdict, f"{r.wall_s:.1f}", f"{r.sim_s:.2f}")
+    t.add_row(*gram_cells(r), *[""] * 7)
     t.caption = grams_caption(r)
     console.print(t)
     for line in loss_explained(r):
@@ -117,12 +131,12 @@ def scoop(
         console.print(f"wrote {json_path}")
 
 
-def count_cells(r) -> list[str]:
-    """The scooped, overflow, remaining and through-sheet cells: each count and its mass in
-    grams (``scooped_g`` etc. of the result), e.g. ``120 (20.0 g)``."""
+def gram_cells(r) -> list[str]:
+    """The table's second row under scooped, overflow, remaining and through sheet: each count's
+    mass in grams (``scooped_g`` etc. of the result), e.g. ``20.0``."""
     from ..scoop.rollout import COUNT_KEYS
 
-    return [f"{getattr(r, k)} ({getattr(r, f'{k}_g'):.1f} g)" for k in COUNT_KEYS]
+    return [f"{getattr(r, f'{k}_g'):.1f}" for k in COUNT_KEYS]
 
 
 def grams_caption(r) -> str:
@@ -131,7 +145,8 @@ def grams_caption(r) -> str:
 
     total = sum(getattr(r, f"{k}_g") for k in COUNT_KEYS)
     each = total / r.n_particles if r.n_particles else 0.0
-    return f"grams: count x {each:.4g} g per particle; the four sum to {total:.2f} g ({r.n_particles} particles)"
+    return (f"second row: grams (count x {each:.4g} g per particle); the four sum to {total:.2f} g "
+            f"({r.n_particles} particles)")
 
 
 def loss_explained(r) -> list[str]:

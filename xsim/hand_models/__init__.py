@@ -1,8 +1,9 @@
-"""The SCU-Hand, defined once and free of any simulator.
+"""The SCU-Hand, defined once and free of any simulator, and a rigid spoon of its size.
 
 Geometry (``build_sheet``), material (``Material`` -> ``discretise``), the reference energy of the
 paper's eq. (2), roll actuation (links in stages, buckets), the ideal developable cone and the
-mount. Backends build their engines from these objects only.
+mount. Backends build their engines from these objects only. The second hand model, a rigid
+spoon with the rolled cone's opening and depth on the same mount, is ``spoon.Spoon``.
 """
 
 from dataclasses import dataclass
@@ -26,6 +27,7 @@ from .energy import reference_energy, reference_energy_and_gradient
 from .geometry import RESOLUTIONS, RIM_STEPS, SHEET_RADIUS, SHEET_THICKNESS, SheetMesh, build_sheet, dihedral_angles
 from .material import Material, SheetParameters, discretise
 from .mount import HandMount, flange_to_hand, hand_mount
+from .spoon import SPOON_THICKNESS, HandOpening, Spoon, spoon_for
 
 __all__ = [
     "BUCKETS_DEG", "GRAVITY", "PRECONE_SLOPE", "RIM_STEPS", "ROLL_MAX_DEG", "ROLL_MIN_DEG", "RESOLUTIONS",
@@ -33,8 +35,10 @@ __all__ = [
     "Hand", "HandMount", "IdealCone", "Material", "RollSchedule", "SheetMesh", "SheetParameters",
     "build_sheet", "dihedral_angles", "discretise", "flange_to_hand", "hand_mount", "ideal_cone",
     "link_pairs", "precone_positions", "reference_energy", "reference_energy_and_gradient",
-    "roll_bucket", "roll_schedule",
+    "roll_bucket", "roll_schedule", "HAND_MODELS", "HandOpening", "Spoon", "SPOON_THICKNESS", "spoon_for",
 ]
+
+HAND_MODELS = ("sheet", "spoon")  # the soft rolled sheet (the SCU-Hand) and a rigid spoon of its size
 
 GRAVITY = 9.81  # m/s^2 along world -z: the one value every backend and the static model use
 

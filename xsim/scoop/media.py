@@ -24,9 +24,11 @@ from __future__ import annotations
 
 from typing import Any
 
-from ..scene import BallsSpec, Scene, SceneError, TrajectorySpec, parse_scene
+from ..hand_models import HAND_MODELS
+from ..scene import SHEET_EFFECTS, BallsSpec, Scene, SceneError, TrajectorySpec, parse_scene
 
-__all__ = ["MEDIA", "media_spec", "scoop_scene", "SCOOP_EFFECTS", "SCOOP_SETTINGS", "ROLL_CLEARANCE_M"]
+__all__ = ["MEDIA", "media_spec", "scoop_scene", "SCOOP_EFFECTS", "SPOON_SCOOP_EFFECTS", "SCOOP_SETTINGS",
+           "ROLL_CLEARANCE_M"]
 
 MEDIA: dict[str, dict[str, Any]] = {
     "10-balls": {"count": 10, "diameter": 0.015, "mass": 1.8e-3, "friction": 0.5},
@@ -38,6 +40,9 @@ SCOOP_EFFECTS = (
     "gravity", "sheet_stretch", "sheet_bending", "sheet_damping", "roll_links", "hand_motion",
     "container_contact", "particles", "particle_contact", "particle_sheet_contact", "friction", "table",
 )
+# The rigid spoon's scoop: the same without the sheet's own effects (no stretch, bending, damping
+# of the sheet, no roll links); particle_sheet_contact is the particles against the spoon.
+SPOON_SCOOP_EFFECTS = tuple(name for name in SCOOP_EFFECTS if name not in SHEET_EFFECTS)
 
 # Numerical settings a scoop runs with unless the caller overrides them, per backend. MuJoCo at
 # dt = 1 ms (4x its roll-validation step): measured with the grip on, the rolled cone is as
@@ -65,17 +70,23 @@ def scoop_scene(
     seed: int = 0,
     roll_deg: float = 60.0,
     settings: dict[str, dict[str, Any]] | None = None,
+    hand_model: str = "sheet",
 ) -> Scene:
     """The full scooping scene: hand (gripped, rolled to ``roll_deg``) over ``container`` holding
     ``media`` poured with ``seed``, and the ``trajectory`` it will follow.
 
     The hand starts at its roll pose: apex ``ROLL_CLEARANCE_M`` above the rim over the container
     centre, opening up. ``settings`` overrides ``SCOOP_SETTINGS`` per backend (key by key).
+    ``hand_model``: ``sheet`` (the SCU-Hand) or ``spoon`` (the rigid spoon of the cone's size at
+    ``roll_deg``, with ``SPOON_SCOOP_EFFECTS`` and no grip: nothing to grip).
     """
     from ..containers import CONTAINERS
 
     if container not in CONTAINERS:
         raise SceneError(f"unknown container {container!r}; allowed: {', '.join(CONTAINERS)}")
+    if hand_model not in HAND_MODELS:
+        raise SceneError(f"unknown hand model {hand_model!r}; allowed: {', '.join(HAND_MODELS)}")
+    spoon = hand_model == "spoon"
     c = CONTAINERS[container]
     merged = {k: dict(v) for k, v in SCOOP_SETTINGS.items()}
     for backend, values in (settings or {}).items():
@@ -86,8 +97,9 @@ def scoop_scene(
         {
             "name": f"scoop-{container}-{media}",
             "hand": {"roll_deg": float(roll_deg), "axis": (0.0, 0.0, 1.0),
-                     "position": (0.0, 0.0, c.height + ROLL_CLEARANCE_M), "grip": True},
-            "effects": {name: True for name in SCOOP_EFFECTS},
+                     "position": (0.0, 0.0, c.height + ROLL_CLEARANCE_M), "grip": not spoon,
+                     "model": hand_model},
+            "effects": {name: name in (SPOON_SCOOP_EFFECTS if spoon else SCOOP_EFFECTS) for name in SCOOP_EFFECTS},
             "balls": media_spec(media, seed).model_dump(),
             "container": container,
             "trajectory": trajectory,

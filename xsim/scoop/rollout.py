@@ -74,6 +74,13 @@ Metrics at the end (positions only, from the protocol):
   spilled one does, so an optimiser never gains by an engine's tunnelling;
 * ``verdict``: ``ok``; ``failed`` (the run stopped: non-finite, blow-up, an unstable roll);
   or ``through the sheet`` (any ``through_sheet``: the counts are not to be trusted).
+* the **rigid spoon** (``hand.model = "spoon"``, ``xsim.hand_models.spoon``): the same phases,
+  poses and metrics with these readings: nothing rolls in phase 1 (the particles settle for as
+  long as the sheet's roll and settle at that roll take, ``settle_rigid``); "in the hand" reads
+  the same opening (``Scene.hand_opening``: the spoon has the cone's rim diameter and depth);
+  its rigid parts are the whole spoon (``collision``: any of it within ``collision_dist_m`` of
+  container or table); ``through_sheet`` counts particles through its shell
+  (``xsim.metrics.SpoonCrossings``, the sheet's rule on the spoon's exact surface);
 * ``scooped_g``, ``overflow_g``, ``remaining_g``, ``through_sheet_g``: the four counts as masses,
   in grams (the particle mass, ``balls.mass`` in kg, times the count, converted at this edge);
   they sum to the media's total mass (``n_particles`` x the particle mass) as the counts sum to
@@ -91,7 +98,7 @@ from typing import Any
 import numpy as np
 
 from ..backends.base import Simulation, get_backend
-from ..metrics import SheetCrossings
+from ..metrics import SheetCrossings, SpoonCrossings
 from ..scene import Scene, SceneError, TrajectorySpec
 
 __all__ = [
@@ -185,6 +192,7 @@ class ScoopResult:
     phase_wall_s: dict
     detail: dict = field(default_factory=dict)
     deviations: list = field(default_factory=list)
+    hand_model: str = "sheet"  # the scene's hand.model: the soft sheet or the rigid spoon
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -282,8 +290,9 @@ def _container_surface(name: str):
 
 
 def mount_clearance(sim: Simulation) -> float:
-    """Smallest distance (m) of the hand's rigid parts (mount vertices) to container or table."""
-    x = sim.sheet_vertices()[sim.hand.mount.vertices]
+    """Smallest distance (m) of the hand's rigid parts (``Simulation.mount_points``: the mount's
+    vertices on the sheet, the whole of a rigid spoon) to container or table."""
+    x = sim.mount_points()
     if not np.isfinite(x).all():
         return float("nan")
     d_container, _ = _container_surface(sim.scene.container).query(x)
@@ -302,10 +311,10 @@ def classify_particles(sim: Simulation, config: ScoopConfig = ScoopConfig(),
     through = np.zeros(len(x), bool) if through is None else np.asarray(through, bool)
     finite = np.isfinite(x).all(axis=1)
     xs = np.where(finite[:, None], x, 0.0)
-    cone = sim.hand.cone
+    opening = sim.scene.hand_opening()  # the sheet's ideal cone or the spoon: rim diameter and depth
     xh = sim.world_to_hand(xs)
     rho_h = np.linalg.norm(xh[:, :2], axis=1)
-    in_hand = (xh[:, 2] > -r) & (xh[:, 2] < cone.depth + 2 * r) & (rho_h < cone.rim_diameter / 2 + r)
+    in_hand = (xh[:, 2] > -r) & (xh[:, 2] < opening.depth + 2 * r) & (rho_h < opening.rim_diameter / 2 + r)
     scooped = finite & ~through & in_hand & (xs[:, 2] > c.height + config.scooped_margin_m)
     phi = np.arctan2(xs[:, 1], xs[:, 0])
     rho = np.hypot(xs[:, 0], xs[:, 1])
@@ -372,10 +381,13 @@ def _rolled(backend: str, scene: Scene, use_cache: bool, sim: Simulation | None 
     if sim is None:
         sim = get_backend(backend).build(scene)
     sim.release_particles()
-    r = roll_to_rest(sim)
-    roll = {k: getattr(r, k) for k in ("half_angle_deg", "rim_diameter_mm", "out_of_round_mm", "stable", "failure",
-                                       "sim_s")}
-    roll["ideal"] = sim.hand.cone.summary()
+    if scene.hand.model == "spoon":
+        roll = settle_rigid(sim)
+    else:
+        r = roll_to_rest(sim)
+        roll = {k: getattr(r, k) for k in ("half_angle_deg", "rim_diameter_mm", "out_of_round_mm", "stable", "failure",
+                                           "sim_s")}
+        roll["ideal"] = sim.hand.cone.summary()
     if use_cache and get_backend(backend).can("snapshot"):
         _ROLL_CACHE[key] = (sim, sim.get_state(), roll)
         while len(_ROLL_CACHE) > _ROLL_CACHE_SIZE:
@@ -383,11 +395,27 @@ def _rolled(backend: str, scene: Scene, use_cache: bool, sim: Simulation | None 
     return sim, roll, False, time.perf_counter() - start
 
 
+def settle_rigid(sim: Simulation) -> dict:
+    """Phase 1 for a rigid hand (the spoon): nothing rolls; the particles settle for as long as
+    the sheet's staged roll at this roll angle and its settle take (``stage_s`` per stage, then
+    ``settle_s``), with the hand at its roll pose. Returns the roll record's keys: the spoon's
+    rim diameter, no half-angle (None) and no out-of-round (0), ``ideal`` the spoon's summary."""
+    from ..rollout import _is_stable
+
+    scene = sim.scene
+    n = max(1, int(round((sim.hand.schedule.steps * scene.stage_s + scene.settle_s) / sim.dt)))
+    sim.step(n)
+    stable, why = _is_stable(sim.diagnostics())
+    spoon = scene.spoon_model()
+    return {"half_angle_deg": None, "rim_diameter_mm": 1e3 * spoon.rim_diameter, "out_of_round_mm": 0.0,
+            "stable": stable, "failure": why, "sim_s": sim.time, "ideal": spoon.summary()}
+
+
 # --- the rollout ------------------------------------------------------------------------------
 def _check_scoop_scene(scene: Scene) -> None:
     if scene.trajectory is None or scene.container is None or scene.balls is None:
         raise SceneError("a scoop needs a scene with a container, particles and a trajectory")
-    if not scene.hand.grip:
+    if scene.hand.model == "sheet" and not scene.hand.grip:
         raise SceneError("a scoop needs hand.grip = true (the mount holds the moving cone)")
 
 
@@ -416,7 +444,9 @@ class _Motion:
         self.failure = roll["failure"] if not roll["stable"] else None
         self.centre = np.array([0.0, 0.0, scene.container_model().height])
         self.steps_observed = 0
-        self.crossings = SheetCrossings(scene.hand_model(), scene.balls.diameter / 2)
+        r = scene.balls.diameter / 2
+        self.crossings = (SpoonCrossings(scene.spoon_model(), r) if scene.hand.model == "spoon"
+                          else SheetCrossings(scene.hand_model(), r))
         self.final: dict | None = None  # masks, particle positions, diagnostics at the end
 
     @property
@@ -446,7 +476,7 @@ class _Motion:
                 self.first_hit = k * self.control_dt
             i = self.arrival_steps.get(k)
             if i is not None:
-                self.apex_error[i] = float(np.linalg.norm(x[sim.hand.mount.apex] - self.arrivals[i].p))
+                self.apex_error[i] = float(np.linalg.norm(sim.apex_position() - self.arrivals[i].p))
                 self.reached[i] = self.apex_error[i] <= self.config.unreached_tol_m
         if self.failure is not None or k >= self.n_control:
             self.finish(sim)
@@ -491,6 +521,7 @@ class _Motion:
                 "definitions": "see xsim/scoop.py module docstring",
             },
             deviations=[asdict(d) for d in sim.deviations],
+            hand_model=scene.hand.model,
         )
 
 
@@ -606,9 +637,10 @@ DEFAULT_SPEED = 0.10
 
 def scoop(backend: str, container: str, media: str, trajectory: TrajectorySpec | None = None,
           roll_deg: float | None = None, seed: int = 0, config: ScoopConfig = ScoopConfig(),
-          settings: dict | None = None, use_cache: bool = True) -> ScoopResult:
+          settings: dict | None = None, use_cache: bool = True, hand_model: str = "sheet") -> ScoopResult:
     """One scoop: the seed trajectory (perception -> trajectory) unless ``trajectory`` is given;
-    ``roll_deg`` defaults to the trajectory's bucket (the container's angle_initial)."""
+    ``roll_deg`` defaults to the trajectory's bucket (the container's angle_initial).
+    ``hand_model``: ``sheet`` (the SCU-Hand) or ``spoon`` (the rigid spoon of the cone's size)."""
     from ..containers import angle_initial_deg, get_container
     from ..hand_models import roll_bucket
     from ..containers import CONTAINERS
@@ -622,7 +654,8 @@ def scoop(backend: str, container: str, media: str, trajectory: TrajectorySpec |
     else:
         dangle = trajectory.params[4] if trajectory.params and len(trajectory.params) == 5 else 0.0
         roll = roll_bucket(angle_initial_deg(get_container(container)), dangle) if roll_deg is None else roll_deg
-    scene = scoop_scene(container, media, trajectory, seed=seed, roll_deg=roll, settings=settings)
+    scene = scoop_scene(container, media, trajectory, seed=seed, roll_deg=roll, settings=settings,
+                        hand_model=hand_model)
     return run_scoop(backend, scene, config, use_cache=use_cache, media=media)
 
 
