@@ -181,3 +181,19 @@ def test_a_bad_hand_is_one_line_exit_2_naming_the_allowed_models():
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 2 and "Traceback" not in proc.stderr and len(lines) == 1, proc.stderr
     assert f"--hand fork: unknown hand model; allowed: {', '.join(HAND_MODELS)}" in lines[0]
+
+
+def test_optimize_takes_the_spoon_into_its_objective_and_refuses_a_bad_hand():
+    from xsim.optimize.cmaes import OptimizeError, Problem
+
+    problem = Problem("mujoco", "bowl-medium", "10-balls", hand="spoon")
+    scene, _ = problem.make_objective().scene(problem.seed_theta())
+    assert scene.hand.model == "spoon" and "roll_links" not in scene.effects.enabled()
+    assert problem.to_dict()["hand"] == "spoon"
+    assert "hand" not in Problem("mujoco", "bowl-medium", "10-balls").to_dict()  # a sheet run's fingerprint as before
+    with pytest.raises(OptimizeError, match="hand 'fork'"):
+        Problem("mujoco", "bowl-medium", "10-balls", hand="fork")
+    proc = subprocess.run([sys.executable, "-c", "from xsim.cli import main; main()", "optimize", "--hand", "fork"],
+                          capture_output=True, text=True, timeout=120)
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1 and "--hand fork: unknown hand model; allowed: sheet, spoon" in lines[0]

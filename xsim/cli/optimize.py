@@ -150,19 +150,26 @@ def optimize_cmd(
     device: Annotated[Optional[str], typer.Option(help="warp's compute device: cpu, cuda or cuda:N")] = None,
     objective: ObjectiveOpt = "scoop",
     analytic_delay: DelayOpt = 0.0,
+    hand: Annotated[str, typer.Option(help="hand model: sheet (the soft SCU-Hand) or spoon (a rigid spoon of the "
+                                           "rolled cone's opening and depth)")] = "sheet",
 ) -> None:
     """CMA-ES over (k1, k2, a1, b1, dangle) in the paper's bounds; checkpointed, resumable."""
     from ..optimize.evaluators import make_evaluator
     from ..optimize.cmaes import Problem, optimize
 
+    from .scoop import check_hand
+
     _check_common([backend], container, media, executor, objective)
+    check_hand(hand)
     budget = _budget(popsize, generations, seed, sigma0)
     bounds = tuple(parse_bound(b) for b in bound or [])
-    out = out or _default_out("optimize", backend, container, media, f"seed{seed}")
+    out = out or _default_out("optimize", backend, container, media, *(["spoon"] if hand == "spoon" else []),
+                              f"seed{seed}")
     _check_out(out)
     with _translated():
         problem = Problem(backend, container, media, media_seed, fixed=tuple(fix or ()), bounds_override=bounds,
-                          objective=objective, analytic_delay_s=analytic_delay, settings=_device(backend, device))
+                          objective=objective, analytic_delay_s=analytic_delay, settings=_device(backend, device),
+                          hand=hand)
         problem.bounds()
         with make_evaluator(executor, address, workers) as ev, _progress(generations) as bar:
             task = bar.add_task(f"{container} {media} {backend}", total=generations, info="")

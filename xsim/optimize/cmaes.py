@@ -140,8 +140,13 @@ class Problem:
     objective: str = "scoop"
     analytic_delay_s: float = 0.0
     settings: tuple = ()  # ((backend, ((key, value), ...)), ...): scene settings, e.g. warp's device
+    hand: str = "sheet"  # the hand model: the soft sheet or the rigid spoon (xsim.hand_models.HAND_MODELS)
 
     def __post_init__(self):
+        from ..hand_models import HAND_MODELS
+
+        if self.hand not in HAND_MODELS:
+            raise OptimizeError(f"hand {self.hand!r}: allowed {', '.join(HAND_MODELS)}")
         for name in self.fixed:
             if name not in THETA_NAMES:
                 raise OptimizeError(f"fixed parameter {name!r}: allowed {', '.join(THETA_NAMES)}")
@@ -203,7 +208,7 @@ class Problem:
             return AnalyticObjective(self.backend, tuple(map(float, b.lower)), tuple(map(float, b.upper)), n,
                                      self.analytic_delay_s)
         return ScoopObjective(self.backend, self.container, self.media, self.media_seed, self.direction,
-                              self.n_waypoints, settings=self.settings)
+                              self.n_waypoints, settings=self.settings, hand=self.hand)
 
     def trajectory(self, theta):
         return trajectory_of(self.container, theta, self.direction, self.n_waypoints)
@@ -213,6 +218,8 @@ class Problem:
         d["fixed"] = list(self.fixed)
         d["bounds_override"] = [list(e) for e in self.bounds_override]
         d["settings"] = {b: dict(kv) for b, kv in self.settings}
+        if self.hand == "sheet":  # the default: a sheet run's fingerprint is what it was before the spoon
+            del d["hand"]
         return d
 
 

@@ -169,6 +169,7 @@ class ScoopObjective:
     settings: tuple = ()  # ((backend, ((key, value), ...)), ...): hashable scene settings overrides
     weights: tuple = ()  # ((name, value), ...) overriding ScoopWeights
     sheet: tuple = ()  # ((field, value), ...) overriding the hand's SheetSpec, e.g. (("rings", 2),): a coarser fidelity
+    hand: str = "sheet"  # the hand model: sheet or spoon (xsim.scoop.media.scoop_scene)
 
     @property
     def penalty(self) -> float:
@@ -196,7 +197,7 @@ class ScoopObjective:
                               params=[float(v) for v in traj.theta])
         settings = {b: dict(kv) for b, kv in self.settings} or None
         scene = scoop_scene(self.container, self.media, spec, seed=self.media_seed, roll_deg=traj.roll_bucket_deg,
-                            settings=settings)
+                            settings=settings, hand_model=self.hand)
         if self.sheet:
             scene = scene.with_updates(**{f"hand.sheet.{k}": v for k, v in self.sheet})
         return scene, traj
