@@ -169,6 +169,7 @@ class ScoopObjective:
     settings: tuple = ()  # ((backend, ((key, value), ...)), ...): hashable scene settings overrides
     weights: tuple = ()  # ((name, value), ...) overriding ScoopWeights
     sheet: tuple = ()  # ((field, value), ...) overriding the hand's SheetSpec, e.g. (("rings", 2),): a coarser fidelity
+    updates: tuple = ()  # ((dotted scene key, value), ...): a fidelity level's updates (xsim.optimize.fidelity)
     hand: str = "sheet"  # the hand model: sheet or spoon (xsim.scoop.media.scoop_scene)
 
     @property
@@ -200,6 +201,10 @@ class ScoopObjective:
                             settings=settings, hand_model=self.hand)
         if self.sheet:
             scene = scene.with_updates(**{f"hand.sheet.{k}": v for k, v in self.sheet})
+        if self.updates:
+            from .fidelity import apply_updates
+
+            scene = apply_updates(scene, dict(self.updates))
         return scene, traj
 
     def _evaluation(self, theta, r) -> Evaluation:
@@ -241,7 +246,8 @@ class AnalyticObjective:
     round(0.3 (n - scooped)), the rest remain; collision when x[4] > 0.95; loss =
     -s + 0.15 (1 - s) + 0.5 collision. Where x[0] > ``blowup_above`` (an "unstable" sharp curve)
     it reports a blow-up, which the evaluators penalise. ``delay_s`` sleeps per call to stand in
-    for a rollout's cost. No engine is imported.
+    for a rollout's cost. ``shift`` (unit-box widths) moves the optimum along every coordinate:
+    a cheap fidelity level's biased stand-in (``xsim.optimize.fidelity``). No engine is imported.
     """
 
     backend: str
@@ -250,6 +256,7 @@ class AnalyticObjective:
     n_particles: int = 10
     delay_s: float = 0.0
     blowup_above: float = 0.97
+    shift: float = 0.0
 
     @property
     def penalty(self) -> float:
@@ -261,7 +268,7 @@ class AnalyticObjective:
 
     def optimum(self) -> np.ndarray:
         h = zlib.crc32(self.backend.encode())
-        return np.array([0.25 + 0.5 * (((h >> (5 * i)) & 31) / 31.0) for i in range(5)])
+        return np.array([0.25 + 0.5 * (((h >> (5 * i)) & 31) / 31.0) for i in range(5)]) + self.shift
 
     def __call__(self, theta) -> Evaluation:
         if self.delay_s:

@@ -1,0 +1,195 @@
+"""Fidelity levels of the scoop rollout, per backend, as data; and how an optimisation uses them.
+
+A **level** is a named set of scene updates (dotted keys of ``xsim.scene.Scene``, values in SI
+units) applied to every candidate's scoop scene. ``faithful`` is every backend's own defaults
+(no update: today's rollout). The cheaper levels coarsen what each backend's
+``default_settings()`` and the shared sheet offer:
+
+* the sheet mesh (``hand.sheet.rings`` / ``hand.sheet.rim_steps``; the default sheet has 4 rings
+  of 72 rim steps, a vertex every 5 degrees). ``coarse`` (2 rings x 24 rim steps, a vertex every
+  15 degrees) is the sheet the test suite scoops on; ``medium`` is 3 x 36 (10 degrees). Roll links
+  snap to the coarser mesh's angular grid (the scoop result says by how much);
+* the time step (MuJoCo: ``dt``, 1 ms in a scoop, ``xsim.scoop.media.SCOOP_SETTINGS``) or the
+  substeps per protocol step (PyBullet, Warp, Newton).
+
+A key ``settings.<backend>.<name>`` sets that backend's numerical setting (merged into the
+scene's ``settings``); any other key is a ``Scene.with_updates`` key.
+
+A level a backend does not define is refused in one line naming the ones it does
+(``FidelityError``). ``DEFAULT_CHEAP`` is the level ``xsim optimize --fidelity cheap|multi``
+searches on when ``--cheap-level`` is not given: ``coarse`` on every backend that scoops (the
+cheapest mesh the suite already trusts for bookkeeping; ``xsim fidelity`` measures whether its
+losses rank candidates as the faithful ones do, and names the cheapest level that does).
+
+**Modes** of an optimisation (``Fidelity``): ``faithful`` (search and report on the faithful
+level: the default, unchanged), ``cheap`` (search and report on a cheap level), ``multi``
+(search on the cheap level; each generation's best and the run's final top 3 by the cheap loss
+are re-evaluated on the faithful level, and the result, its plot and the stop at the loss's floor
+use those faithful evaluations; see ``xsim.optimize.cmaes``).
+
+The analytic stand-in (``--objective analytic``, tests) has the same levels: at any level other
+than ``faithful`` its optimum moves by ``ANALYTIC_SHIFT`` box widths (a biased approximation)
+and it sleeps ``ANALYTIC_COST`` of its delay (a cheaper one).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+__all__ = [
+    "FidelityError",
+    "FAITHFUL",
+    "LEVELS",
+    "DEFAULT_CHEAP",
+    "MODES",
+    "Fidelity",
+    "levels_of",
+    "level_updates",
+    "cheap_levels",
+    "apply_updates",
+    "objective_at",
+    "ANALYTIC_SHIFT",
+    "ANALYTIC_COST",
+]
+
+FAITHFUL = "faithful"
+MODES = ("faithful", "cheap", "multi")
+
+_COARSE = {"hand.sheet.rings": 2, "hand.sheet.rim_steps": 24}
+_MEDIUM = {"hand.sheet.rings": 3, "hand.sheet.rim_steps": 36}
+
+# backend -> level -> {dotted scene key: value}; "faithful" is {} everywhere.
+LEVELS: dict[str, dict[str, dict[str, Any]]] = {
+    "mujoco": {
+        FAITHFUL: {},
+        "medium": dict(_MEDIUM),
+        "coarse": dict(_COARSE),
+        # coarse sheet and twice the scoop's step (xsim.scoop.media.SCOOP_SETTINGS: dt 1 ms)
+        "coarse-dt2": {**_COARSE, "settings.mujoco.dt": 0.002},
+    },
+    "pybullet": {
+        FAITHFUL: {},
+        "medium": dict(_MEDIUM),
+        "coarse": dict(_COARSE),
+        "coarse-substeps4": {**_COARSE, "settings.pybullet.substeps": 4},  # h = 0.25 ms instead of 0.125 ms
+    },
+    "warp": {
+        FAITHFUL: {},
+        "medium": dict(_MEDIUM),
+        "coarse": dict(_COARSE),
+        "coarse-substeps5": {**_COARSE, "settings.warp.substeps": 5},  # h = 0.2 ms instead of 0.1 ms
+    },
+    "newton": {
+        FAITHFUL: {},
+        "medium": dict(_MEDIUM),
+        "coarse": dict(_COARSE),
+        "coarse-substeps5": {**_COARSE, "settings.newton.substeps": 5},  # h = 0.2 ms instead of 0.1 ms
+    },
+    "static": {FAITHFUL: {}},  # a static minimum does not scoop; nothing to coarsen for it
+}
+DEFAULT_CHEAP: dict[str, str] = {"mujoco": "coarse", "pybullet": "coarse", "warp": "coarse", "newton": "coarse"}
+
+ANALYTIC_SHIFT = 0.08  # unit-box widths the stand-in's optimum moves at a cheap level (every coordinate)
+ANALYTIC_COST = 0.25  # fraction of the stand-in's delay a cheap level sleeps
+
+
+class FidelityError(ValueError):
+    """An unknown level or mode (one line for the user)."""
+
+
+def levels_of(backend: str) -> dict[str, dict[str, Any]]:
+    """The levels ``backend`` defines (``faithful`` first), or a one-line FidelityError."""
+    if backend not in LEVELS:
+        raise FidelityError(f"backend {backend}: no fidelity levels defined; backends with levels: "
+                            f"{', '.join(LEVELS)}")
+    return LEVELS[backend]
+
+
+def level_updates(backend: str, level: str) -> dict[str, Any]:
+    """The scene updates of ``level`` on ``backend`` (a copy); an undefined level is refused."""
+    levels = levels_of(backend)
+    if level not in levels:
+        raise FidelityError(f"fidelity level {level!r} is not defined for {backend}; allowed: {', '.join(levels)}")
+    return dict(levels[level])
+
+
+def cheap_levels(backend: str) -> list[str]:
+    """Every level of ``backend`` but ``faithful``, in definition order."""
+    return [n for n in levels_of(backend) if n != FAITHFUL]
+
+
+def apply_updates(scene, updates: dict[str, Any]):
+    """``scene`` with a level's updates: ``settings.<backend>.<key>`` merged into its settings,
+    the rest through ``Scene.with_updates`` (validated: a bad value is a one-line SceneError)."""
+    if not updates:
+        return scene
+    settings = {b: dict(kv) for b, kv in scene.settings.items()}
+    plain: dict[str, Any] = {}
+    for key, value in updates.items():
+        head, _, rest = key.partition(".")
+        if head == "settings":
+            backend, _, name = rest.partition(".")
+            if not backend or not name or "." in name:
+                raise FidelityError(f"fidelity update {key!r}: expected settings.<backend>.<name>")
+            settings.setdefault(backend, {})[name] = value
+        else:
+            plain[key] = value
+    if settings != scene.settings:
+        plain["settings"] = settings
+    return scene.with_updates(**plain)
+
+
+@dataclass(frozen=True)
+class Fidelity:
+    """How an optimisation uses the levels: ``mode`` (one of MODES) and, for ``cheap`` and
+    ``multi``, the cheap level (None: ``DEFAULT_CHEAP`` of the backend)."""
+
+    mode: str = "faithful"
+    cheap_level: str | None = None
+
+    def resolved(self, backend: str) -> "Fidelity":
+        """This plan checked against ``backend``, with the cheap level named (faithful: None)."""
+        if self.mode not in MODES:
+            raise FidelityError(f"--fidelity {self.mode}: allowed {', '.join(MODES)}")
+        if self.mode == FAITHFUL:
+            if self.cheap_level is not None:
+                raise FidelityError(f"--cheap-level {self.cheap_level}: only with --fidelity cheap or multi")
+            return self
+        level = self.cheap_level
+        if level is None:
+            level = DEFAULT_CHEAP.get(backend)
+            if level is None:
+                raise FidelityError(f"--fidelity {self.mode}: backend {backend} has no cheap level; its levels: "
+                                    f"{', '.join(levels_of(backend))}")
+        level_updates(backend, level)  # refuses an undefined one
+        if level == FAITHFUL:
+            raise FidelityError(f"--cheap-level faithful: the cheap level must be a cheaper one; allowed: "
+                                f"{', '.join(cheap_levels(backend))}")
+        return Fidelity(self.mode, level)
+
+    @property
+    def search_level(self) -> str:
+        return FAITHFUL if self.mode == FAITHFUL else str(self.cheap_level)
+
+    def manifest(self, backend: str) -> dict:
+        """What a run folder records of the plan (the level's updates too, so a resume notices a
+        changed definition)."""
+        return {"mode": self.mode, "cheap_level": self.cheap_level,
+                "cheap_updates": level_updates(backend, self.cheap_level) if self.cheap_level else {}}
+
+
+def objective_at(problem, level: str):
+    """``problem``'s objective at fidelity ``level`` (``faithful``: ``problem.make_objective()``)."""
+    from .evaluators import AnalyticObjective, ScoopObjective
+
+    updates = level_updates(problem.backend, level)
+    objective = problem.make_objective()
+    if level == FAITHFUL:
+        return objective
+    if isinstance(objective, AnalyticObjective):
+        return dataclasses.replace(objective, shift=ANALYTIC_SHIFT, delay_s=objective.delay_s * ANALYTIC_COST)
+    if isinstance(objective, ScoopObjective):
+        return dataclasses.replace(objective, updates=tuple(sorted(updates.items())))
+    raise FidelityError(f"objective {type(objective).__name__} has no fidelity levels")
