@@ -1,4 +1,5 @@
-"""The study commands: ``xsim bench``, ``xsim stability``, ``xsim report``, ``xsim select``.
+"""The study commands: ``xsim bench``, ``xsim stability``, ``xsim report``, ``xsim select``,
+``xsim fidelity``.
 
 Added to the main app by ``register(app)``; heavy work is imported inside each command.
 """
@@ -278,9 +279,66 @@ def select(
         console.print(f"wrote {json_path}")
 
 
+def fidelity(
+    backend: Annotated[str, typer.Option(help="backend name")] = "mujoco",
+    container: Annotated[str, typer.Option(help="container name (xsim containers)")] = "bowl-medium",
+    media: Annotated[str, typer.Option(help="10-balls, 20-balls or rice")] = "10-balls",
+    n: Annotated[int, typer.Option("--n", help="candidates (Latin hypercube over the paper's bounds)")] = 30,
+    levels: Annotated[Optional[str], typer.Option(help="cheaper levels, comma-separated; default: every one the "
+                                                       "backend defines (faithful is always measured)")] = None,
+    seed: Annotated[int, typer.Option(help="seed of the candidates' Latin hypercube")] = 0,
+    media_seed: Annotated[int, typer.Option(help="seed of the particles' pour (the same for every candidate)")] = 0,
+    executor: Annotated[str, typer.Option(help="local (process pool), serial, ray or batch")] = "local",
+    workers: Annotated[Optional[int], typer.Option(help="processes (local); default: all cores")] = None,
+    out: Annotated[Path, typer.Option(help="output folder (JSON state + Markdown)")] = Path("reports/fidelity"),
+    resume: Annotated[bool, typer.Option("--resume", help="continue the study in --out after a kill, or add levels")] = False,
+    objective: Annotated[str, typer.Option(hidden=True, help="scoop (the rollout) or analytic (a stand-in)")] = "scoop",
+    analytic_delay: Annotated[float, typer.Option(hidden=True, help="seconds each analytic evaluation sleeps")] = 0.0,
+) -> None:
+    """Cheap fidelity levels against faithful: rank correlation of the losses, top-3 agreement,
+    CPU per rollout; picks the cheapest level with Spearman rho >= 0.8."""
+    from .common import UserError, check_output_dir
+    from .optimize import _check_common
+    from ..optimize.evaluators import EvaluatorError, make_evaluator
+    from ..optimize.fidelity import FidelityError
+    from ..studies.fidelity import FidelityStudyError, run_fidelity_study
+
+    _check_common([backend], container, media, executor, objective)
+    check_output_dir(out, "--out")
+    names = [x.strip() for x in (levels or "").split(",") if x.strip()] or None
+    try:
+        with make_evaluator(executor, None, workers) as ev, console.status("fidelity study") as status:
+            chunk = int(ev.describe().get("workers") or 1)
+            doc = run_fidelity_study(backend, container, media, n, names, seed, media_seed, ev, out, resume,
+                                     objective=objective, analytic_delay_s=analytic_delay, chunk=chunk,
+                                     progress=lambda i, k, what: status.update(f"[{i}/{k}] {what}"))
+    except (FidelityError, FidelityStudyError, EvaluatorError) as err:
+        raise UserError(str(err)) from None
+    s = doc["summary"]
+    t = Table(title=f"fidelity levels against faithful: {container}, {media}, {backend}, "
+                    f"{doc['manifest']['n_candidates']} candidates")
+    for col in ("level", "Spearman rho", "p", "top-3 overlap", "faithful best in top 3", "CPU s / rollout",
+                "speed-up", "penalised"):
+        t.add_column(col, justify="right")
+    for name, r in s["levels"].items():
+        t.add_row(name, _fmt(r.get("spearman_rho"), "+.2f"), _fmt(r.get("spearman_p"), ".2g"),
+                  "-" if name == "faithful" else f"{r['top3_overlap']}/3",
+                  "-" if name == "faithful" else _fmt(r["faithful_best_in_top3"]),
+                  _fmt(r["cpu_s_per_rollout"], ".3g"), _fmt(r["speedup"]), str(r["penalised"]))
+    console.print(t)
+    console.print(f"pick: {s['pick_note']}", highlight=False)
+    if objective == "analytic":
+        console.print("[yellow]objective: the analytic stand-in, not a rollout[/]")
+    from ..studies.fidelity import study_path
+
+    path = study_path(out, backend, container, media)
+    console.print(f"wrote {path} and {path.with_suffix('.md').name} ({doc['wall_s']:.1f} s)", highlight=False)
+
+
 def register(app: typer.Typer) -> None:
     """Add the study commands to the main ``xsim`` app."""
     app.command()(bench)
     app.command()(stability)
     app.command()(report)
     app.command()(select)
+    app.command()(fidelity)
