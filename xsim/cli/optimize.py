@@ -2,8 +2,8 @@
 
 Registered on the main CLI by ``register(app)``. Every command writes a run folder (``--out``)
 that ``--resume`` continues after a kill; see ``xsim.optimize.cmaes`` for bounds, penalties and
-checkpoints. Units at this edge: --bound takes theta's own units (k1, k2 in 1/m; a1, b1 in m;
-dangle_deg in degrees).
+checkpoints, and ``xsim.optimize.fidelity`` for ``--fidelity faithful|cheap|multi``. Units at
+this edge: --bound takes theta's own units (k1, k2 in 1/m; a1, b1 in m; dangle_deg in degrees).
 """
 
 from __future__ import annotations
@@ -35,6 +35,10 @@ MediaSeed = Annotated[int, typer.Option(help="seed of the particles' pour (the s
 # A cheap analytic stand-in for the rollout: for tests and for trying the tooling out.
 ObjectiveOpt = Annotated[str, typer.Option(hidden=True, help="scoop (the rollout) or analytic (a stand-in)")]
 DelayOpt = Annotated[float, typer.Option(hidden=True, help="seconds each analytic evaluation sleeps")]
+FidelityOpt = Annotated[str, typer.Option(help="faithful (the default scene), cheap (search and score on a cheap "
+                                               "level) or multi (search cheap, report faithful re-evaluations)")]
+CheapLevelOpt = Annotated[Optional[str], typer.Option(help="the cheap level of --fidelity cheap|multi "
+                                                           "(xsim.optimize.fidelity); default: coarse")]
 
 
 def _user_error(msg: str) -> Exception:
@@ -131,6 +135,34 @@ def _default_out(kind: str, *parts) -> Path:
     return Path("runs") / "-".join([kind, *map(str, parts)])
 
 
+def _fidelity_plan(mode: str, cheap_level: str | None, backends: list[str]):
+    """The --fidelity / --cheap-level plan, checked against every backend (one-line errors)."""
+    from ..optimize.fidelity import Fidelity, FidelityError
+
+    try:
+        plans = [Fidelity(mode, cheap_level).resolved(b) for b in backends]
+    except FidelityError as err:
+        raise _user_error(str(err)) from None
+    return plans[0] if len({p.cheap_level for p in plans}) == 1 else Fidelity(mode, cheap_level)
+
+
+def _with_fidelity(out: Path, plan, seed: int) -> Path:
+    """A default run folder named for a cheap or multi plan (a faithful one's name unchanged)."""
+    if plan.mode == "faithful":
+        return out
+    level = f"-{plan.cheap_level}" if plan.cheap_level else ""
+    return out.with_name(out.name.replace(f"-seed{seed}", f"-{plan.mode}{level}-seed{seed}"))
+
+
+def _note_fidelity(f: dict) -> None:
+    if f.get("mode") == "cheap":
+        console.print(f"fidelity cheap: searched and scored on level {f['cheap_level']}", highlight=False)
+    elif f.get("mode") == "multi":
+        n = f["evaluations"]
+        console.print(f"fidelity multi: searched on level {f['cheap_level']}; the best and the plot are faithful "
+                      f"evaluations ({n['cheap']} cheap and {n['faithful']} faithful rollouts)", highlight=False)
+
+
 def optimize_cmd(
     backend: Annotated[str, typer.Option(help="backend name")] = "mujoco",
     container: Annotated[str, typer.Option(help="container name (xsim containers)")] = "bowl-medium",
@@ -148,6 +180,8 @@ def optimize_cmd(
     fix: Annotated[Optional[list[str]], typer.Option(help="hold a parameter at its seed value (repeatable)")] = None,
     media_seed: MediaSeed = 0,
     device: Annotated[Optional[str], typer.Option(help="warp's compute device: cpu, cuda or cuda:N")] = None,
+    fidelity: FidelityOpt = "faithful",
+    cheap_level: CheapLevelOpt = None,
     objective: ObjectiveOpt = "scoop",
     analytic_delay: DelayOpt = 0.0,
     hand: Annotated[str, typer.Option(help="hand model: sheet (the soft SCU-Hand) or spoon (a rigid spoon of the "
@@ -160,11 +194,15 @@ def optimize_cmd(
     from .scoop import check_hand
 
     _check_common([backend], container, media, executor, objective)
+    plan = _fidelity_plan(fidelity, cheap_level, [backend])
     check_hand(hand)
     budget = _budget(popsize, generations, seed, sigma0)
     bounds = tuple(parse_bound(b) for b in bound or [])
+    out_default = out is None
     out = out or _default_out("optimize", backend, container, media, *(["spoon"] if hand == "spoon" else []),
                               f"seed{seed}")
+    if out_default:
+        out = _with_fidelity(out, plan, seed)
     _check_out(out)
     with _translated():
         problem = Problem(backend, container, media, media_seed, fixed=tuple(fix or ()), bounds_override=bounds,
@@ -178,7 +216,7 @@ def optimize_cmd(
                 bar.update(task, completed=rec["generation"],
                            info=f"best {rec['best_so_far_loss']:+.3f}, penalised {rec['penalised']}")
 
-            r = optimize(problem, budget, ev, out, resume, evaluate_seed=True, progress=step)
+            r = optimize(problem, budget, ev, out, resume, evaluate_seed=True, progress=step, fidelity=plan)
             bar.update(task, completed=r.generations_done, info=f"best {r.best_loss:+.3f}")
     t = Table(title=f"{container}, {media}, {backend}: {r.evaluations} rollouts ({r.penalised} penalised), "
                     f"wall {r.wall_s:.1f} s")
@@ -197,6 +235,7 @@ def optimize_cmd(
     for e in r.budget_extensions:
         console.print(f"extended on resume: generations {e['generations_from']} -> {e['generations_to']} "
                       f"(continued after generation {e['at_generation']}; none rerun)", highlight=False)
+    _note_fidelity(r.fidelity)
     _note_objective(objective)
     console.print(f"wrote {out}/result.json, result.md, convergence.png (checkpoint: {out}/checkpoint.json)")
 
@@ -214,6 +253,8 @@ def ablate_cmd(
     out: Annotated[Optional[Path], typer.Option(help="run folder; default runs/ablate-B-M-seedN")] = None,
     resume: Resume = False,
     media_seed: MediaSeed = 0,
+    fidelity: FidelityOpt = "faithful",
+    cheap_level: CheapLevelOpt = None,
     objective: ObjectiveOpt = "scoop",
     analytic_delay: DelayOpt = 0.0,
 ) -> None:
@@ -223,8 +264,9 @@ def ablate_cmd(
     from ..optimize.cmaes import ABLATION_CONTAINERS, ABLATION_ROWS, ablate
 
     _check_common([backend], None, media, executor, objective)
+    plan = _fidelity_plan(fidelity, cheap_level, [backend])
     budget = _budget(popsize, generations, seed, sigma0)
-    out = out or _default_out("ablate", backend, media, f"seed{seed}")
+    out = out or _with_fidelity(_default_out("ablate", backend, media, f"seed{seed}"), plan, seed)
     _check_out(out)
     n_runs = len(ABLATION_CONTAINERS) * (len(ABLATION_ROWS) - 1)
     with _translated(), make_evaluator(executor, address, workers) as ev, _progress(n_runs * generations) as bar:
@@ -236,7 +278,7 @@ def ablate_cmd(
             bar.update(task, completed=sum(seen.values()), info=f"{label}: best {rec['best_so_far_loss']:+.3f}")
 
         doc = ablate(backend, media, budget, ev, out, resume, objective=objective, media_seed=media_seed,
-                     progress=step)
+                     progress=step, fidelity=plan)
     t = Table(title=f"ablation (paper Table I layout), {media} on {backend}: balls scooped, xsim (paper)")
     t.add_column("")
     for c in doc["columns"]:
@@ -263,6 +305,8 @@ def transfer_cmd(
     out: Annotated[Optional[Path], typer.Option(help="run folder; default runs/transfer-C-M-seedN")] = None,
     resume: Resume = False,
     media_seed: MediaSeed = 0,
+    fidelity: FidelityOpt = "faithful",
+    cheap_level: CheapLevelOpt = None,
     objective: ObjectiveOpt = "scoop",
     analytic_delay: DelayOpt = 0.0,
 ) -> None:
@@ -276,8 +320,9 @@ def transfer_cmd(
     if not names:
         raise _user_error("no backend is installed")
     _check_common(names, container, media, executor, objective)
+    plan = _fidelity_plan(fidelity, cheap_level, names)
     budget = _budget(popsize, generations, seed, sigma0)
-    out = out or _default_out("transfer", container, media, f"seed{seed}")
+    out = out or _with_fidelity(_default_out("transfer", container, media, f"seed{seed}"), plan, seed)
     _check_out(out)
     total = len(names) * generations
     with _translated(), make_evaluator(executor, address, workers) as ev, _progress(total) as bar:
@@ -289,7 +334,7 @@ def transfer_cmd(
             bar.update(task, completed=sum(seen.values()), info=f"{label}: best {rec['best_so_far_loss']:+.3f}")
 
         doc = transfer(names, container, media, budget, ev, out, resume, objective=objective, media_seed=media_seed,
-                       progress=step)
+                       progress=step, fidelity=plan)
     n = doc["cells"][names[0]][names[0]]["n_particles"]
     t = Table(title=f"transfer, {container}, {media}: particles scooped (of {n}); row: optimised on, column: run on")
     t.add_column("optimised on")

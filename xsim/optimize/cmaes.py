@@ -30,6 +30,20 @@ the result, and never ends the run.
 reaches it the run stops (pycma's ``ftarget``; the result's ``stop`` says ``ftarget``): no later
 generation could find a better one. The budget's generations are an upper limit.
 
+**Fidelity** (``fidelity=Fidelity(mode, cheap_level)``, ``xsim.optimize.fidelity``). ``faithful``
+(the default) is the above, unchanged. ``cheap`` is the same loop on a cheap level's objective:
+everything it reports is that level's. ``multi`` searches on the cheap level (CMA-ES is told the
+cheap losses) and evaluates each generation's best candidate (by the cheap loss) on the faithful
+level; at the end the run's 3 best distinct candidates by the cheap loss are evaluated there too
+(a generation best's evaluation is reused). The seed is evaluated at both levels. The result's
+best is the least faithful loss among these (first in (generation, index) order), its history's
+``best_loss`` / ``best_so_far_loss`` are faithful (``median_loss`` is None; the cheap level's
+generation best and median are under ``cheap``, the faithful evaluation under ``faithful``),
+and the stop at the loss's floor is on the faithful evaluations (pycma's ``ftarget`` is off; the
+final top 3 is not re-evaluated once the floor is reached). The manifest records the plan and
+the cheap level's updates (a resume with another plan is refused); the result's ``fidelity``
+counts the cheap and faithful rollouts and holds the seed's cheap evaluation and the final top 3.
+
 **Checkpoints and resume.** The run folder holds ``manifest.json`` (what is optimised: problem,
 budget, bounds; written first) and, after the seed evaluation and after every generation,
 ``checkpoint.json`` (history, best so far, the seed trajectory's score) plus the
@@ -74,6 +88,7 @@ from typing import Any, Callable
 import numpy as np
 
 from .evaluators import AnalyticObjective, Evaluator, ScoopObjective, trajectory_of
+from .fidelity import FAITHFUL, Fidelity, FidelityError, objective_at
 from ..studies.reference import VALIDATION_DIR
 from ..io import atomic_write_bytes, atomic_write_text, write_json
 from ..scoop.trajectory import THETA_NAMES, ParameterBounds, parameter_bounds
@@ -244,6 +259,8 @@ class OptimizeResult:
     executor: dict = field(default_factory=dict)
     # each resume that raised the budget: {"generations_from", "generations_to", "at_generation"}
     budget_extensions: list[dict] = field(default_factory=list)
+    # the fidelity plan and, for multi, the cheap and faithful evaluations' bookkeeping (module doc)
+    fidelity: dict = field(default_factory=dict)
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -265,10 +282,13 @@ def _first_difference(a, b, path="") -> str | None:
     return None if a == b else f"{path}: that run has {a!r}, this one {b!r}"
 
 
-def manifest_of(problem: Problem, budget: Budget, evaluate_seed: bool) -> dict:
+def manifest_of(problem: Problem, budget: Budget, evaluate_seed: bool, fidelity: Fidelity | None = None) -> dict:
     b = problem.bounds()
-    return _canon({"format": RUN_FORMAT, "problem": problem.to_dict(), "budget": asdict(budget),
-                   "bounds": b.to_dict(), "evaluate_seed": evaluate_seed, "open_end_eps": OPEN_END_EPS})
+    doc = {"format": RUN_FORMAT, "problem": problem.to_dict(), "budget": asdict(budget),
+           "bounds": b.to_dict(), "evaluate_seed": evaluate_seed, "open_end_eps": OPEN_END_EPS}
+    if fidelity is not None and fidelity.mode != FAITHFUL:  # a faithful run's manifest is what it always was
+        doc["fidelity"] = fidelity.manifest(problem.backend)
+    return _canon(doc)
 
 
 def _read_json(path: Path) -> dict:
@@ -290,6 +310,8 @@ class _Run:
         self.wall_before = 0.0
         self.es = None
         self.extensions: list[dict] = []
+        # --fidelity multi: {"seed_evaluation_cheap": ..., "final_top3": [...] once re-evaluated}
+        self.multi: dict = {}
 
     def new_strategy(self, floor: float) -> None:
         import cma
@@ -326,6 +348,7 @@ class _Run:
             "strategy_sha256": hashlib.sha256(blob).hexdigest(),
             "seed_evaluation": self.seed_evaluation, "best": self.best, "best_generation": self.best_generation,
             "history": self.history, "wall_s": wall_s, "budget_extensions": self.extensions,
+            **({"multi": self.multi} if self.multi else {}),
         })
         for old in self.out.glob("strategy-*.pkl"):
             if old.name != name:
@@ -349,6 +372,7 @@ class _Run:
         self.best, self.best_generation = ck["best"], ck["best_generation"]
         self.wall_before = float(ck.get("wall_s", 0.0))
         self.extensions = list(ck.get("budget_extensions", []))
+        self.multi = dict(ck.get("multi", {}))
         return True
 
     def extend(self, generations_from: int) -> None:
@@ -407,29 +431,45 @@ def optimize(
     evaluate_seed: bool = True,
     objective=None,
     progress: Callable[[dict], None] | None = None,
+    fidelity: Fidelity | None = None,
+    cheap_objective=None,
 ) -> OptimizeResult:
     """CMA-ES (ask/tell) over the free parameters of ``problem``; see the module doc.
 
-    ``objective`` overrides ``problem.make_objective()`` (any picklable theta -> Evaluation).
-    ``progress`` is called with each finished generation's record.
+    ``objective`` overrides ``problem.make_objective()`` (any picklable theta -> Evaluation: the
+    faithful level's). ``fidelity`` (default: faithful) searches on a cheap level instead
+    (``cheap``) or on the cheap level with faithful re-evaluations (``multi``);
+    ``cheap_objective`` overrides the cheap level's objective
+    (``xsim.optimize.fidelity.objective_at``). ``progress`` is called with each finished
+    generation's record.
     """
     from .evaluators import SerialEvaluator
 
     budget.check()
+    try:
+        plan = (fidelity or Fidelity()).resolved(problem.backend)
+        cheap = None if plan.mode == FAITHFUL else (cheap_objective or objective_at(problem, plan.cheap_level))
+    except FidelityError as err:
+        raise OptimizeError(str(err)) from None
+    multi = plan.mode == "multi"
     evaluator = evaluator or SerialEvaluator()
-    objective = objective or problem.make_objective()
+    faithful = None if plan.mode == "cheap" else (objective or problem.make_objective())
+    search = cheap if cheap is not None else faithful  # what CMA-ES is told
     bounds = problem.bounds()
-    manifest = manifest_of(problem, budget, evaluate_seed)
+    manifest = manifest_of(problem, budget, evaluate_seed, plan)
     out = Path(out) if out is not None else None
     run = _Run(problem, budget, manifest, out)
     resumed, extended_from = _prepare_folder(out, manifest, resume) if out is not None else (False, None)
-    floor = float(getattr(objective, "floor", -math.inf))
+    # the stop at the loss's floor: on the reported (faithful) numbers in multi, checked here,
+    # not by pycma's ftarget on the cheap losses it is told
+    floor = float(getattr(faithful if multi else search, "floor", -math.inf))
+    es_floor = -math.inf if multi else floor
     if resumed and run.load():
-        run.es.opts["ftarget"] = floor  # also for strategies saved before the floor existed
+        run.es.opts["ftarget"] = es_floor  # also for strategies saved before the floor existed
         if extended_from is not None:
             run.extend(extended_from)
     else:
-        run.new_strategy(floor)
+        run.new_strategy(es_floor)
     if extended_from is not None:
         write_json(out / "manifest.json", manifest)  # the checkpoint is loaded: the folder now holds this run
     session_start = time.perf_counter()
@@ -437,42 +477,73 @@ def optimize(
     def wall() -> float:
         return run.wall_before + time.perf_counter() - session_start
 
+    def floor_reached() -> bool:
+        return multi and run.best is not None and run.best["loss"] <= floor
+
     if evaluate_seed and run.seed_evaluation is None:
-        run.seed_evaluation = evaluator.evaluate(objective, [problem.seed_theta()])[0].as_dict()
+        run.seed_evaluation = evaluator.evaluate(faithful or search, [problem.seed_theta()])[0].as_dict()
+        if multi:
+            run.multi["seed_evaluation_cheap"] = evaluator.evaluate(search, [problem.seed_theta()])[0].as_dict()
         run.save(wall())
-    while len(run.history) < budget.generations and not run.es.stop():
+    while len(run.history) < budget.generations and not run.es.stop() and not floor_reached():
         g = len(run.history) + 1
         t0 = time.perf_counter()
         X = run.es.ask()
         thetas = [problem.theta_of(x, bounds) for x in X]
-        evals = [e.as_dict() for e in evaluator.evaluate(objective, thetas)]
+        evals = [e.as_dict() for e in evaluator.evaluate(search, thetas)]
         losses = [e["loss"] for e in evals]
         run.es.tell(X, losses)
-        for e in evals:
-            run.consider(e, g)
         i_best = int(np.argmin(losses))
+        if multi:  # the generation's best (by the cheap loss) on the faithful level
+            judged = evaluator.evaluate(faithful, [thetas[i_best]])[0].as_dict()
+            run.consider(judged, g)
+            extra = {"cheap": {"level": plan.cheap_level, "best_loss": float(losses[i_best]),
+                               "median_loss": float(np.median(losses)), "best_index": i_best},
+                     "faithful": {"index": i_best, "evaluation": judged}}
+            best_loss, median_loss, penalised = float(judged["loss"]), None, int(judged["penalised"])
+        else:
+            for e in evals:
+                run.consider(e, g)
+            extra, best_loss, median_loss, penalised = {}, float(losses[i_best]), float(np.median(losses)), 0
         record = {
             "generation": g,
             "x": [list(map(float, x)) for x in X],
             "evaluations": evals,
-            "best_loss": float(losses[i_best]),
-            "median_loss": float(np.median(losses)),
+            "best_loss": best_loss,
+            "median_loss": median_loss,
             "best_theta": evals[i_best]["theta"],
             "best_so_far_loss": float(run.best["loss"]),
             "sigma": float(run.es.sigma),
-            "penalised": int(sum(e["penalised"] for e in evals)),
+            "penalised": int(sum(e["penalised"] for e in evals)) + penalised,
             "wall_s": time.perf_counter() - t0,
+            **extra,
         }
         run.history.append(record)
         run.save(wall())
         if progress:
             progress(record)
+    if multi and run.history and "final_top3" not in run.multi:
+        _final_top3(run, faithful, evaluator, floor_reached())
+        run.save(wall())
+    if multi and run.history:
+        _multi_best(run)
     if run.best is None:  # zero generations run (stopped at once): the seed stands in
         run.best, run.best_generation = run.seed_evaluation, 0
     best_theta = np.asarray(run.best["theta"], float)
     stop = {k: (v if isinstance(v, (int, float, str)) else str(v)) for k, v in dict(run.es.stop()).items()}
+    if floor_reached():
+        stop["ftarget"] = floor
     if len(run.history) >= budget.generations:
         stop.setdefault("generations", budget.generations)
+    n_cheap = n_faithful = 0
+    pen = sum(h["penalised"] for h in run.history) + int(bool(run.seed_evaluation and
+                                                              run.seed_evaluation["penalised"]))
+    if multi:
+        seed_cheap = run.multi.get("seed_evaluation_cheap")
+        fresh = [e["faithful"] for e in run.multi.get("final_top3", []) if not e["reused"]]
+        n_cheap = sum(len(h["evaluations"]) for h in run.history) + (1 if seed_cheap else 0)
+        n_faithful = len(run.history) + (1 if run.seed_evaluation else 0) + len(fresh)
+        pen += int(bool(seed_cheap and seed_cheap["penalised"])) + sum(bool(e["penalised"]) for e in fresh)
     result = OptimizeResult(
         best_theta=dict(zip(THETA_NAMES, map(float, best_theta))),
         best_loss=float(run.best["loss"]),
@@ -481,9 +552,9 @@ def optimize(
         trajectory=problem.trajectory(best_theta).to_dict(),
         seed_evaluation=run.seed_evaluation,
         history=run.history,
-        evaluations=sum(len(h["evaluations"]) for h in run.history) + (1 if run.seed_evaluation else 0),
-        penalised=sum(h["penalised"] for h in run.history) + int(bool(run.seed_evaluation and
-                                                                        run.seed_evaluation["penalised"])),
+        evaluations=(n_cheap + n_faithful if multi else
+                     sum(len(h["evaluations"]) for h in run.history) + (1 if run.seed_evaluation else 0)),
+        penalised=pen,
         generations_done=len(run.history),
         stop=stop,
         wall_s=wall(),
@@ -491,10 +562,55 @@ def optimize(
         run_dir=str(out) if out is not None else None,
         executor=evaluator.describe(),
         budget_extensions=list(run.extensions),
+        fidelity={**plan.manifest(problem.backend), "search_level": plan.search_level,
+                  "reported_level": FAITHFUL if plan.mode != "cheap" else plan.cheap_level,
+                  **({"evaluations": {"cheap": n_cheap, "faithful": n_faithful},
+                      "seed_evaluation_cheap": run.multi.get("seed_evaluation_cheap"),
+                      "final_top3": run.multi.get("final_top3", []),
+                      "final_top3_note": run.multi.get("final_top3_note")} if multi else {})},
     )
     if out is not None:
         write_result_files(result, out)
     return result
+
+
+def _final_top3(run: _Run, faithful, evaluator: Evaluator, floor_reached: bool) -> None:
+    """--fidelity multi: the run's 3 best distinct candidates by the cheap loss, each with its
+    faithful evaluation (a generation best's is reused: the objective depends on theta alone)."""
+    if floor_reached:
+        run.multi["final_top3"] = []
+        run.multi["final_top3_note"] = "not re-evaluated: a faithful evaluation reached the loss's floor"
+        return
+    ranked = sorted(((e["loss"], h["generation"], i, e) for h in run.history for i, e in enumerate(h["evaluations"])),
+                    key=lambda t: t[:3])
+    known = {tuple(h["faithful"]["evaluation"]["theta"]): h["faithful"]["evaluation"] for h in run.history}
+    top, seen = [], set()
+    for loss, g, i, e in ranked:
+        key = tuple(e["theta"])
+        if key not in seen:
+            seen.add(key)
+            top.append({"generation": g, "index": i, "cheap_loss": float(loss), "theta": e["theta"]})
+        if len(top) == 3:
+            break
+    todo = [t for t in top if tuple(t["theta"]) not in known]
+    fresh = evaluator.evaluate(faithful, [t["theta"] for t in todo]) if todo else []
+    for t, ev in zip(todo, fresh):
+        known[tuple(t["theta"])] = ev.as_dict()
+    fresh_keys = {tuple(t["theta"]) for t in todo}
+    for t in top:
+        t["reused"] = tuple(t["theta"]) not in fresh_keys
+        t["faithful"] = known[tuple(t["theta"])]
+    run.multi["final_top3"] = top
+    run.multi["final_top3_note"] = "the 3 best distinct candidates by the cheap loss, on the faithful level"
+
+
+def _multi_best(run: _Run) -> None:
+    """--fidelity multi: the best of every faithful evaluation (generation bests, the final top
+    3), the first minimum in (generation, index) order."""
+    judged = [(h["generation"], h["faithful"]["index"], h["faithful"]["evaluation"]) for h in run.history]
+    judged += [(t["generation"], t["index"], t["faithful"]) for t in run.multi.get("final_top3", [])]
+    g, _, ev = min(sorted(judged, key=lambda t: t[:2]), key=lambda t: t[2]["loss"])
+    run.best, run.best_generation = ev, g
 
 
 # --- what a run folder shows ------------------------------------------------------------------
@@ -513,6 +629,7 @@ def result_markdown(r: OptimizeResult) -> str:
              *[f"extended on resume: generations {e['generations_from']} -> {e['generations_to']} "
                f"(after generation {e['at_generation']})" for e in r.budget_extensions],
              *([""] if r.budget_extensions else []),
+             *_fidelity_lines(r.fidelity),
              "| | " + " | ".join(THETA_NAMES) + " | scooped | overflow | collision | unreached | loss |",
              "|---" * (len(THETA_NAMES) + 6) + "|"]
 
@@ -521,14 +638,41 @@ def result_markdown(r: OptimizeResult) -> str:
         return (f"| {label} | {th} | {ev['scooped']}/{ev['n_particles']} | {ev['overflow']} | {ev['collision']} | "
                 f"{ev['unreached']} | {ev['loss']:+.4f} |")
 
+    multi = r.fidelity.get("mode") == "multi"
+    tag = " (faithful)" if multi else (f" ({r.fidelity['cheap_level']})" if r.fidelity.get("mode") == "cheap" else "")
     if r.seed_evaluation:
-        lines.append(row("seed", r.seed_evaluation))
-    lines.append(row(f"best (generation {r.best_generation})", b))
+        lines.append(row("seed" + tag, r.seed_evaluation))
+    if multi and r.fidelity.get("seed_evaluation_cheap"):
+        lines.append(row(f"seed ({r.fidelity['cheap_level']})", r.fidelity["seed_evaluation_cheap"]))
+    lines.append(row(f"best (generation {r.best_generation}){tag}", b))
+    if multi:
+        for t in r.fidelity.get("final_top3", []):
+            lines.append(row(f"final top 3: generation {t['generation']} #{t['index']}, {r.fidelity['cheap_level']} "
+                             f"loss {t['cheap_loss']:+.4f}; faithful", t["faithful"]))
     return "\n".join(lines) + "\n"
 
 
-def convergence_plot(history: list[dict], path: Path, seed_loss: float | None = None, title: str = "") -> Path:
-    """Best-so-far and per-generation best/median loss against generation (PNG)."""
+def _fidelity_lines(f: dict) -> list[str]:
+    if not f or f.get("mode", FAITHFUL) == FAITHFUL:
+        return []
+    if f["mode"] == "cheap":
+        return [f"fidelity cheap: searched and scored on level {f['cheap_level']} ({_updates_text(f)}); every loss "
+                "here is that level's", ""]
+    n = f.get("evaluations", {})
+    return [f"fidelity multi: searched on level {f['cheap_level']} ({_updates_text(f)}); each generation's best and "
+            f"the final top 3 re-evaluated on faithful; the best, the plot and the stop at the floor use the faithful "
+            f"numbers; rollouts: {n.get('cheap', 0)} cheap, {n.get('faithful', 0)} faithful", ""]
+
+
+def _updates_text(f: dict) -> str:
+    return ", ".join(f"{k}={v}" for k, v in f.get("cheap_updates", {}).items())
+
+
+def convergence_plot(history: list[dict], path: Path, seed_loss: float | None = None, title: str = "",
+                     final_best: float | None = None) -> Path:
+    """Best-so-far and per-generation best/median loss against generation (PNG). A multi-fidelity
+    run (records with "cheap"): the faithful best so far and generation bests, the cheap level's
+    generation best and median beside them, and ``final_best`` (after the final top 3)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -536,9 +680,18 @@ def convergence_plot(history: list[dict], path: Path, seed_loss: float | None = 
 
     g = [h["generation"] for h in history]
     fig, ax = plt.subplots(figsize=(6, 4), dpi=110)
-    ax.plot(g, [h["best_so_far_loss"] for h in history], "-", lw=2, label="best so far")
-    ax.plot(g, [h["best_loss"] for h in history], ".", label="generation best")
-    ax.plot(g, [h["median_loss"] for h in history], "x", ms=4, label="generation median")
+    multi = bool(history) and "cheap" in history[0]
+    word = " (faithful)" if multi else ""
+    ax.plot(g, [h["best_so_far_loss"] for h in history], "-", lw=2, label="best so far" + word)
+    ax.plot(g, [h["best_loss"] for h in history], ".", label="generation best" + word)
+    if multi:
+        level = history[0]["cheap"]["level"]
+        ax.plot(g, [h["cheap"]["best_loss"] for h in history], "+", ms=5, label=f"generation best ({level})")
+        ax.plot(g, [h["cheap"]["median_loss"] for h in history], "x", ms=4, label=f"generation median ({level})")
+        if final_best is not None:
+            ax.plot([g[-1]], [final_best], "k*", ms=9, label="best after the final top 3 (faithful)")
+    else:
+        ax.plot(g, [h["median_loss"] for h in history], "x", ms=4, label="generation median")
     pen = [(h["generation"], h["penalised"]) for h in history if h["penalised"]]
     if pen:
         ax.plot([p[0] for p in pen], [h["best_so_far_loss"] for h in history if h["penalised"]], "rv",
@@ -563,8 +716,11 @@ def write_result_files(r: OptimizeResult, out: Path) -> None:
     if r.history:
         p = r.manifest["problem"]
         seed_loss = r.seed_evaluation["loss"] if r.seed_evaluation else None
+        mode = r.fidelity.get("mode", FAITHFUL)
+        level = "" if mode == FAITHFUL else f", fidelity {mode} ({r.fidelity['cheap_level']})"
         convergence_plot(r.history, out / "convergence.png", seed_loss,
-                         f"{p['container']} {p['media']} {p['backend']} (fixed: {', '.join(p['fixed']) or 'none'})")
+                         f"{p['container']} {p['media']} {p['backend']} (fixed: {', '.join(p['fixed']) or 'none'}"
+                         f"{level})", final_best=r.best_loss if mode == "multi" else None)
 
 
 # --- the paper's numbers ----------------------------------------------------------------------
@@ -596,12 +752,14 @@ def ablate(
     objective: str = "scoop",
     media_seed: int = 0,
     progress: Callable[[str, dict], None] | None = None,
+    fidelity: Fidelity | None = None,
 ) -> dict:
     """The paper's Table I: per container, the seed (Initialization) and one optimisation per
     row with the excluded parameter held at its seed value ("Full": none held).
 
     Returns {"rows", "columns", "cells": {row: {column: {scooped, n_particles, loss, ...}}},
     "paper": Table I, ...}; each optimisation keeps its own resumable run folder under ``out``.
+    ``fidelity``: every optimisation's plan (``optimize``); the cells are what it reports.
     """
     paper = paper_reference()["table1_simulation"]
     out = Path(out) if out is not None else None
@@ -612,7 +770,8 @@ def ablate(
             problem = Problem(backend, container, media, media_seed, fixed=ABLATION_FIXED[row], objective=objective)
             folder = out / container / _slug(row) if out is not None else None
             r = optimize(problem, budget, evaluator, folder, resume, evaluate_seed=(row == "Full"),
-                         progress=(lambda rec, _l=f"{column} {row}": progress(_l, rec)) if progress else None)
+                         progress=(lambda rec, _l=f"{column} {row}": progress(_l, rec)) if progress else None,
+                         fidelity=fidelity)
             cells[row][column] = _cell(r.best, r)
             if row == "Full":
                 cells["Initialization"][column] = _cell(r.seed_evaluation, None)
@@ -624,6 +783,8 @@ def ablate(
                                                                 "b1 = b, dangle = 0)",
         "wall_s": time.perf_counter() - start,
     }
+    if fidelity is not None and fidelity.mode != FAITHFUL:
+        doc["fidelity"] = {k: r.fidelity[k] for k in ("mode", "cheap_level", "reported_level")}
     if out is not None:
         write_json(out / "ablation.json", doc)
         atomic_write_text(out / "ablation.md", ablation_markdown(doc))
@@ -645,6 +806,8 @@ def ablation_markdown(doc: dict) -> str:
                        f"{doc['budget']['popsize']}, generations {doc['budget']['generations']}, seed "
                        f"{doc['budget']['seed']}; objective {doc['objective']}. An excluded parameter is "
                        f"{doc['excluded_parameter']}. Paper: {doc['paper_source']}.", "",
+             *([f"Fidelity {doc['fidelity']['mode']}: searched on level {doc['fidelity']['cheap_level']}; the counts "
+                f"are {doc['fidelity']['reported_level']} evaluations.", ""] if doc.get("fidelity") else []),
              "| | " + " | ".join(f"{c} ({doc['containers'][c]})" for c in cols) + " |", "|---" * (len(cols) + 1) + "|"]
     for row in doc["rows"]:
         vals = []
@@ -668,12 +831,15 @@ def transfer(
     objective: str = "scoop",
     media_seed: int = 0,
     progress: Callable[[str, dict], None] | None = None,
+    fidelity: Fidelity | None = None,
 ) -> dict:
     """Optimise on each backend, then evaluate every optimum on every backend.
 
     ``matrix[i][j]``: particles scooped when the optimum found on ``backends[i]`` runs on
     ``backends[j]`` (the diagonal re-runs each optimum on its own engine). The paper's
     real-robot row (Table II, a MuJoCo-optimised trajectory) is reported beside it.
+    ``fidelity``: the plan of every optimisation (each backend's own cheap level); the matrix's
+    cross-evaluations are always on the faithful level.
     """
     from .evaluators import SerialEvaluator
 
@@ -687,7 +853,7 @@ def transfer(
         problem = Problem(b, container, media, media_seed, objective=objective)
         r = optimize(problem, budget, evaluator, out / f"optimise-{b}" if out is not None else None, resume,
                      evaluate_seed=False, progress=(lambda rec, _b=b: progress(f"optimise on {_b}", rec))
-                     if progress else None)
+                     if progress else None, fidelity=fidelity)
         optima[b], runs[b] = r.best["theta"], r
     cells: dict[str, dict[str, dict]] = {b: {} for b in backends}
     cache = out / "cross-evaluations.json" if out is not None else None
@@ -714,6 +880,9 @@ def transfer(
                              "wall_s": runs[b].wall_s, "run_dir": runs[b].run_dir} for b in backends},
         "wall_s": time.perf_counter() - start,
     }
+    if fidelity is not None and fidelity.mode != FAITHFUL:
+        doc["fidelity"] = {"mode": fidelity.mode, "cheap_level": {b: runs[b].fidelity["cheap_level"] for b in backends},
+                           "matrix_level": FAITHFUL}
     if out is not None:
         write_json(out / "transfer.json", doc)
         atomic_write_text(out / "transfer.md", transfer_markdown(doc))
@@ -737,6 +906,9 @@ def transfer_markdown(doc: dict) -> str:
              f"Particles scooped (of {n}) by the optimum found on the row's backend, run on the column's. Budget: "
              f"popsize {doc['budget']['popsize']}, generations {doc['budget']['generations']}, seed "
              f"{doc['budget']['seed']}; objective {doc['objective']}.", "",
+             *([f"Fidelity {doc['fidelity']['mode']}: each optimisation searched on its backend's cheap level "
+                f"({', '.join(f'{b}: {v}' for b, v in doc['fidelity']['cheap_level'].items())}); the matrix is "
+                "evaluated on the faithful level.", ""] if doc.get("fidelity") else []),
              "| optimised on \\ run on | " + " | ".join(bs) + " | real robot (paper) |",
              "|---" * (len(bs) + 2) + "|"]
     real = doc["real_robot"]
