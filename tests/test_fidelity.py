@@ -110,6 +110,7 @@ def test_multis_reported_best_is_a_faithful_evaluation_not_a_cheap_one(multi_run
         assert h["cheap"]["best_loss"] == min(e["loss"] for e in h["evaluations"]) == h["evaluations"][i]["loss"]
         assert h["faithful"]["evaluation"]["theta"] == h["evaluations"][i]["theta"]
         assert h["best_loss"] == faithful(h["evaluations"][i]["theta"]).loss and h["median_loss"] is None
+        assert h["evaluations_level"] == "coarse"
         judged.append(h["best_loss"])
         assert h["best_so_far_loss"] == min(judged)
     finals = [t["faithful"]["loss"] for t in r.fidelity["final_top3"]]

@@ -40,7 +40,8 @@ best is the least faithful loss among these (first in (generation, index) order)
 ``best_loss`` / ``best_so_far_loss`` are faithful (``median_loss`` is None; the cheap level's
 generation best and median are under ``cheap``, the faithful evaluation under ``faithful``),
 and the stop at the loss's floor is on the faithful evaluations (pycma's ``ftarget`` is off; the
-final top 3 is not re-evaluated once the floor is reached). The manifest records the plan and
+final top 3 is not re-evaluated once the floor is reached). A record's ``evaluations`` are the
+cheap level's (``evaluations_level`` names it, in ``cheap`` runs too). The manifest records the plan and
 the cheap level's updates (a resume with another plan is refused); the result's ``fidelity``
 counts the cheap and faithful rollouts and holds the seed's cheap evaluation and the final top 3.
 
@@ -516,6 +517,7 @@ def optimize(
             "sigma": float(run.es.sigma),
             "penalised": int(sum(e["penalised"] for e in evals)) + penalised,
             "wall_s": time.perf_counter() - t0,
+            **({"evaluations_level": plan.search_level} if plan.mode != FAITHFUL else {}),
             **extra,
         }
         run.history.append(record)
