@@ -171,6 +171,16 @@ def test_a_resume_with_another_fidelity_plan_is_refused(tmp_path):
         optimize(PROBLEM, Budget(popsize=4, generations=1, seed=0), out=tmp_path, resume=True)
 
 
+def test_a_multi_run_extended_on_resume_ends_as_the_longer_uninterrupted_run(tmp_path):
+    short, longer = Budget(popsize=4, generations=2, seed=5), Budget(popsize=4, generations=5, seed=5)
+    first = optimize(PROBLEM, short, SerialEvaluator(), out=tmp_path, fidelity=MULTI)
+    extended = optimize(PROBLEM, longer, SerialEvaluator(), out=tmp_path, resume=True, fidelity=MULTI)
+    whole = optimize(PROBLEM, longer, SerialEvaluator(), fidelity=MULTI)
+    assert first.generations_done == 2 and extended.generations_done == 5
+    assert extended.best_theta == whole.best_theta and extended.best_loss == whole.best_loss
+    assert extended.fidelity["final_top3"] == whole.fidelity["final_top3"] != first.fidelity["final_top3"]
+
+
 def _generation(folder: Path) -> int:
     try:
         return json.loads((folder / "checkpoint.json").read_text())["generation"]

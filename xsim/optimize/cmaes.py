@@ -524,7 +524,7 @@ def optimize(
         run.save(wall())
         if progress:
             progress(record)
-    if multi and run.history and "final_top3" not in run.multi:
+    if multi and run.history and run.multi.get("final_top3_at") != len(run.history):  # (again after an extension)
         _final_top3(run, faithful, evaluator, floor_reached())
         run.save(wall())
     if multi and run.history:
@@ -579,6 +579,7 @@ def optimize(
 def _final_top3(run: _Run, faithful, evaluator: Evaluator, floor_reached: bool) -> None:
     """--fidelity multi: the run's 3 best distinct candidates by the cheap loss, each with its
     faithful evaluation (a generation best's is reused: the objective depends on theta alone)."""
+    run.multi["final_top3_at"] = len(run.history)
     if floor_reached:
         run.multi["final_top3"] = []
         run.multi["final_top3_note"] = "not re-evaluated: a faithful evaluation reached the loss's floor"
