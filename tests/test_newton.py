@@ -89,3 +89,44 @@ def test_the_triangle_membrane_is_named_as_a_deviation(backend):
     assert any(d.what == "membrane stiffness" for d in sim.deviations)
     energy = sim.newton_elastic_energy(sim.hand.mesh.vertices * 1.001)
     assert energy["stretch"] == 0.0 and energy["membrane"] > 0  # no stretch springs: the triangles carry it
+
+
+def test_the_distance_to_triangles_is_the_nearest_closest_point():
+    """The penetration diagnostics' point-triangle distance against trimesh's closest points."""
+    import trimesh
+
+    from xsim.backends.newton import _distance_to_triangles
+
+    rng = np.random.default_rng(0)
+    tri = rng.normal(0, 1e-2, (40, 3, 3))
+    p = rng.normal(0, 2e-2, (25, 3))
+    mine = _distance_to_triangles(p, tri[:, 0], tri[:, 1], tri[:, 2])
+    pairs = trimesh.triangles.closest_point(np.repeat(tri, len(p), axis=0), np.tile(p, (len(tri), 1)))
+    ref = np.linalg.norm(pairs - np.tile(p, (len(tri), 1)), axis=1).reshape(len(tri), len(p)).min(axis=0)
+    assert np.allclose(mine, ref, atol=1e-12)
+
+
+def test_a_scoop_scene_builds_its_container_table_and_balls_with_deviations_named(backend):
+    from xsim.scoop.media import scoop_scene
+
+    scene = scoop_scene("bowl-medium", "10-balls", None, roll_deg=60.0)
+    sim = backend.build(scene)
+    assert sim.contact_objects() == {"balls": 10, "table": 1, "container": 1, "self_collision": 0}
+    named = {d.what for d in sim.deviations}
+    assert {"balls", "container mesh", "contact law"} <= named
+    assert np.allclose(sim.particles(), sim.ball_start_positions())  # held at the start
+    assert sim.diagnostics().max_penetration == 0.0
+
+
+@pytest.mark.parametrize("key, value, allowed", [
+    ("ball_sheet_contact", "faces", "allowed vertices, surface"),
+    ("container_azimuths", 4, "must be >= 8"),
+    ("ball_subdivisions", 7, "allowed 0 to 4"),
+])
+def test_a_bad_contact_setting_names_the_value(backend, key, value, allowed):
+    from xsim.scene import cup_scene
+
+    with pytest.raises(SceneError) as err:
+        backend.build(cup_scene().with_updates(settings={"newton": {key: value}}))
+    text = str(err.value)
+    assert f"'{key}'={value!r}" in text and allowed in text and "\n" not in text

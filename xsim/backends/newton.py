@@ -49,10 +49,37 @@ Mapping of the abstract sheet (``xsim.hand_models``) onto Newton:
   build (apex at the origin), so the sheet lies within 0.05 m of zero: ulp ~4e-9 m, 8 times
   finer than at the world's z = 0.3 m; positions are returned in float64 world coordinates.
 
-Effects: gravity, stretch, bending, damping, roll links, and the grip. Refused by name: contacts
-of any kind (self-collision, container, table, balls), particles, friction and hand motion: Newton
-can collide cloth particles with shapes and with each other, but not in a form that this backend
-has built and checked against the contract (left out for time).
+* Balls (``particles``): Newton rigid bodies (mass and the solid sphere's inertia 2/5 m r^2),
+  stepped by VBD's rigid-body half (AVBD) with the cloth. Each carries two shapes: a sphere for
+  the other balls (``particle_contact``), the container and the table, and an icosphere mesh of
+  80 facets (``ball_subdivisions`` 1) against the sheet (``particle_sheet_contact``), because
+  Newton collides a primitive sphere with cloth *vertices* only: the sheet's edges are ~9 mm
+  (13 mm at most), so a 15 mm ball sinks between them (3.4 mm into the sheet, measured in the
+  cup) where a mesh shape gets Newton's full-surface contacts (vertex-face, face-vertex and
+  edge-edge against the cloth triangles; 0.4 mm, the facets). The facets lie between the
+  circumscribed and the inscribed radius, +-0.26 mm about the ball's radius. Until
+  ``release_particles`` a ball is written back to its start after every substep (held still,
+  it still pushes the sheet away).
+* Container (``container_contact``): one static triangle mesh of the shared closed container
+  (concave, no convex pieces), coarser than the shared 256 x 32 (``container_azimuths`` 64,
+  ``container_levels`` 12 on a bowl's wall: its chords lie within 0.1 mm of the shared
+  surface): the sheet collides with its triangles (full-surface contacts), the balls' spheres
+  with its mesh. Table (``table``): a ground plane at ``table_height``.
+* Contact law: Newton's penalty contacts, stiffness ``contact_ke`` (1e4 N/m: a resting 1.8 g
+  ball sinks 2 um on one contact), damping ``contact_kd``, Coulomb friction with the scene's
+  coefficient (Newton mixes a particle's and a shape's as sqrt(mu mu) = mu; VBD regularises
+  it below a slip of ``friction_epsilon``). Contacts are detected once per step (``dt``) and
+  kept for its substeps, with ``contact_gap`` (1 mm) of slack: a contact closing faster than
+  ~1 m/s may be found one step late.
+* Hand motion (``hand_motion``): ``set_hand_pose`` moves the kinematic apex and grip particles
+  from where they are to their places in the new hand frame, linearly over the next step's
+  substeps; the mount has no other rigid part in this backend.
+* Penetration (diagnostics): a ball's centre against the sheet's triangles (thickened by t / 2),
+  the container mesh and the table; a sheet vertex against the container and the table.
+
+Effects: gravity, stretch, bending, damping, roll links, the grip, hand motion, balls, their
+contacts with each other, the sheet, the container and the table, and friction. Refused by name:
+sheet self-collision (Newton's VBD can do it; not built and checked here).
 """
 
 from __future__ import annotations
@@ -69,6 +96,7 @@ __all__ = ["NewtonBackend", "NewtonSimulation"]
 
 SOLVERS = ("vbd", "xpbd")
 MEMBRANES = ("auto", "triangles", "springs")
+BALL_SHEET = ("vertices", "surface")
 
 _mods: dict[str, Any] = {}
 
@@ -101,8 +129,47 @@ def _newton():
             q[index[k]] = target[k]
             qd[index[k]] = wp.vec3(0.0, 0.0, 0.0)
 
-        _mods.update(newton=newton, wp=wp, mass_damping=mass_damping, place=place)
+        @wp.kernel
+        def mesh_overlap(mesh: wp.uint64, x: wp.array(dtype=wp.vec3), radius: float, max_dist: float,
+                         out: wp.array(dtype=float)):
+            i = wp.tid()
+            out[i] = 0.0
+            q = wp.mesh_query_point_sign_normal(mesh, x[i], max_dist)
+            if q.result:
+                d = q.sign * wp.length(x[i] - wp.mesh_eval_position(mesh, q.face, q.u, q.v))
+                out[i] = wp.max(radius - d, 0.0)
+
+        _mods.update(newton=newton, wp=wp, mass_damping=mass_damping, place=place, mesh_overlap=mesh_overlap)
     return _mods
+
+
+def _distance_to_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """(P,) distance from each point p (P, 3) to the nearest of the triangles (a, b, c) (T, 3)."""
+    p = p[:, None, :]
+    ab, ac, ap = b - a, c - a, p - a
+    d1, d2 = (ab * ap).sum(-1), (ac * ap).sum(-1)
+    bp = p - b
+    d3, d4 = (ab * bp).sum(-1), (ac * bp).sum(-1)
+    cp = p - c
+    d5, d6 = (ab * cp).sum(-1), (ac * cp).sum(-1)
+    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        denom = va + vb + vc
+        v, w = vb / denom, vc / denom
+        q = a + ab * v[..., None] + ac * w[..., None]  # interior
+        t_ab = np.clip(d1 / (d1 - d3), 0, 1)
+        t_ac = np.clip(d2 / (d2 - d6), 0, 1)
+        t_bc = np.clip((d4 - d3) / ((d4 - d3) + (d5 - d6)), 0, 1)
+    on_ab = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
+    on_ac = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
+    on_bc = (va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0)
+    q = np.where(on_bc[..., None], b + (c - b) * np.nan_to_num(t_bc)[..., None], q)
+    q = np.where(on_ac[..., None], a + ac * np.nan_to_num(t_ac)[..., None], q)
+    q = np.where(on_ab[..., None], a + ab * np.nan_to_num(t_ab)[..., None], q)
+    q = np.where(((d6 >= 0) & (d5 <= d6))[..., None], c, q)
+    q = np.where(((d3 >= 0) & (d4 <= d3))[..., None], b, q)
+    q = np.where(((d1 <= 0) & (d2 <= 0))[..., None], a, q)
+    return np.linalg.norm(p - q, axis=-1).min(axis=1)
 
 
 def _vertex_colouring(n: int, pairs: np.ndarray) -> list[np.ndarray]:
@@ -128,7 +195,8 @@ class NewtonBackend(Backend):
     # this backend has not been run on a CUDA machine.
     CAPABILITIES = frozenset({
         "snapshot",
-        "gravity", "sheet_stretch", "sheet_bending", "sheet_damping", "roll_links",
+        "gravity", "sheet_stretch", "sheet_bending", "sheet_damping", "roll_links", "hand_motion",
+        "particles", "particle_contact", "particle_sheet_contact", "friction", "table", "container_contact",
     })
     KNOWN_LIMITS: dict[str, str] = {
         "hang": "held by the apex alone the roll-60 cone collapses to 27.9 deg half-angle against the model's 56.2 "
@@ -136,7 +204,11 @@ class NewtonBackend(Backend):
                 "cause not yet known",
     }
     # A roll 60 costs ~166 s of CPU here (VBD, 10 substeps x 5 iterations, on the CPU): the rolls are -m slow.
-    SLOW_CLAIMS: frozenset[str] = frozenset({"roll_bucket", "model_gap", "hang", "hard_case"})
+    # With balls every step also detects contacts: ~0.2 s of CPU per simulated ms in the cup, so the
+    # cup is slow, and so are the short cup-scene claims (same_seed ~35 s, balls_wait ~20 s of CPU;
+    # snapshot, ~35 s, stays in the default run: it exercises the contacts there).
+    SLOW_CLAIMS: frozenset[str] = frozenset({"roll_bucket", "model_gap", "hang", "hard_case", "cup", "same_seed",
+                                             "balls_wait"})
 
     @classmethod
     def version(cls) -> str:
@@ -158,6 +230,14 @@ class NewtonBackend(Backend):
             "membrane_scale": 1.0,  # factor on the membrane stiffness (a stated deviation when not 1)
             "link_stiffness": 1e5,  # N/m, a roll link (zero-length spring)
             "grip_ramp_s": 0.02,  # s: the grip moves onto a stage's places over this time
+            "table_height": 0.0,  # m, world z of the table plane (effect "table")
+            "contact_ke": 1e4,  # N/m, normal stiffness of every contact (sheet, balls, container, table)
+            "contact_kd": 1e-3,  # N s/m, normal damping of every contact
+            "contact_gap": 0.001,  # m, detection slack beyond touching (collisions are detected once a step)
+            "container_azimuths": 64,  # facets around the container mesh (the shared geometry: 256)
+            "container_levels": 12,  # facets from floor to rim of a curved (bowl) wall (shared: 32)
+            "ball_sheet_contact": "surface",  # a ball as an icosphere against every sheet feature, or "vertices" (a sphere, vertices only)
+            "ball_subdivisions": 1,  # icosphere subdivisions of a ball (ball_sheet_contact "surface")
         }
 
     @classmethod
@@ -172,12 +252,22 @@ class NewtonBackend(Backend):
         if out["membrane"] == "triangles" and out["solver"] != "vbd":
             raise SceneError("newton setting 'membrane'='triangles' needs solver 'vbd' "
                              "(Newton's XPBD has no triangle elements); use membrane 'springs'")
-        for key in ("dt", "link_stiffness", "grip_ramp_s", "membrane_scale"):
+        for key in ("dt", "link_stiffness", "grip_ramp_s", "membrane_scale", "contact_ke", "contact_gap"):
             if not float(out[key]) > 0:
                 raise SceneError(f"newton setting '{key}'={out[key]!r}: must be > 0")
         for key in ("substeps", "iterations"):
             if int(out[key]) < 1:
                 raise SceneError(f"newton setting '{key}'={out[key]!r}: must be >= 1")
+        if not float(out["contact_kd"]) >= 0:
+            raise SceneError(f"newton setting 'contact_kd'={out['contact_kd']!r}: must be >= 0")
+        for key in ("container_azimuths", "container_levels"):
+            if int(out[key]) < 8:
+                raise SceneError(f"newton setting '{key}'={out[key]!r}: must be >= 8")
+        if out["ball_sheet_contact"] not in BALL_SHEET:
+            raise SceneError(f"newton setting 'ball_sheet_contact'={out['ball_sheet_contact']!r}: "
+                             f"allowed {', '.join(BALL_SHEET)}")
+        if not 0 <= int(out["ball_subdivisions"]) <= 4:
+            raise SceneError(f"newton setting 'ball_subdivisions'={out['ball_subdivisions']!r}: allowed 0 to 4")
         device = str(out["device"])
         if device != "cpu" and not (device == "cuda" or (device.startswith("cuda:") and device[5:].isdigit())):
             raise SceneError(f"newton setting 'device'={device!r}: allowed 'cpu', 'cuda' or 'cuda:N'")
@@ -204,6 +294,7 @@ class NewtonSimulation(Simulation):
         self._build_model()
         self._held: dict[int, np.ndarray] = {}  # particle -> hand-frame place
         self._ramp: tuple[np.ndarray, np.ndarray, np.ndarray, int, int] | None = None
+        self._hand_move: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._hold(np.array([self.hand.mount.apex]), np.zeros((1, 3)))
         self._grip_engaged = False
 
@@ -267,22 +358,113 @@ class NewtonSimulation(Simulation):
         self._n_links = len(links)
         for n in range(self._n_stretch, self._n_stretch + self._n_links):
             b.spring_rest_length[n] = 0.0
+        self._build_contact_shapes(b)
         if vbd:
             graph = np.concatenate([prm.edges, prm.hinges[:, 2:], self._links]) if len(prm.hinges) else prm.edges
             b.set_coloring(_vertex_colouring(mesh.n_vertices, graph))
+            # Free balls share no joint: one colour (their contacts are solved within each sweep).
+            b.body_color_groups = [np.arange(self._n_balls, dtype=int)] if self._n_balls else []
         device = s["device"]
         self.model = b.finalize(device=device)
+        contact = b.shape_count > 0
+        if contact:
+            self.model.soft_contact_ke = float(s["contact_ke"])
+            self.model.soft_contact_kd = float(s["contact_kd"])
+            self.model.soft_contact_mu = float(self.scene.friction_coefficient())
         if vbd:
-            self.solver = nt.solvers.SolverVBD(self.model, iterations=int(s["iterations"]))
+            self.solver = nt.solvers.SolverVBD(self.model, iterations=int(s["iterations"]),
+                                               rigid_body_particle_contact_buffer_size=1024)
         else:
             self.solver = nt.solvers.SolverXPBD(self.model, iterations=int(s["iterations"]))
         self.state_0, self.state_1 = self.model.state(), self.model.state()
         self.control = self.model.control()
+        self.pipeline = self.contacts = None
+        if contact:
+            full = bool(self._container_shapes or self._ball_mesh_shapes)
+            self.pipeline = nt.CollisionPipeline(self.model, broad_phase="nxn",
+                                                 soft_contact_gap=float(s["contact_gap"]),
+                                                 enable_rigid_soft_full_surface_contact=full)
+            self.contacts = self.pipeline.contacts()
+        self._released = False
+        self._ball_q0 = self.state_0.body_q.numpy().copy() if self._n_balls else None
+        self._container_mesh = None
+        if self._container_shapes:
+            cm = self._container_trimesh()
+            self._container_mesh = wp.Mesh(points=wp.array(np.asarray(cm.vertices - self._origin, np.float32),
+                                                            dtype=wp.vec3, device=device),
+                                           indices=wp.array(np.asarray(cm.faces, np.int32).ravel(), dtype=int,
+                                                            device=device))
         self._spring_k = self.model.spring_stiffness.numpy().astype(np.float64)
         self._spring_kd = self.model.spring_damping.numpy().astype(np.float64)
         self._spring_rest = self.model.spring_rest_length.numpy().astype(np.float64)
         self._inv_mass = self.model.particle_inv_mass.numpy().copy()
         self._pmass = self.model.particle_mass.numpy().copy()
+
+    def _container_trimesh(self):
+        """The scene's container as one closed triangle mesh, ``container_azimuths`` around."""
+        c = self.scene.container_model()
+        levels = None if c.profile != "spherical" else int(self.settings["container_levels"])
+        return c.mesh(n_azimuth=int(self.settings["container_azimuths"]), n_levels=levels)
+
+    def _build_contact_shapes(self, b) -> None:
+        """The contact shapes the scene's effects name: the table plane, the container (one
+        static triangle mesh, concave), the balls (rigid bodies: a sphere against each other, the
+        container and the table; an icosphere mesh of the same radius against the sheet)."""
+        nt, wp, s, e, sc = self._nt, self._wp, self.settings, self.scene.effects, self.scene
+        mu = sc.friction_coefficient()
+        gap = float(s["contact_gap"])
+        b.rigid_gap = gap
+
+        def cfg(particles: bool, shapes: bool):
+            return nt.ModelBuilder.ShapeConfig(
+                density=0.0, ke=float(s["contact_ke"]), kd=float(s["contact_kd"]), mu=mu, mu_torsional=0.0,
+                mu_rolling=0.0, margin=0.0, gap=gap, has_particle_collision=particles, has_shape_collision=shapes)
+
+        self._table_shape = None
+        self._container_shapes: list[int] = []
+        self._ball_mesh_shapes: list[int] = []
+        self._ball_bodies: list[int] = []
+        self._n_balls = 0
+        if e.table:
+            self._table_shape = b.add_ground_plane(height=float(s["table_height"]) - float(self._origin[2]),
+                                                   cfg=cfg(True, True))
+        if e.container_contact:
+            cm = self._container_trimesh()
+            mesh = nt.Mesh(np.asarray(cm.vertices - self._origin, np.float32), np.asarray(cm.faces, np.int32).ravel(),
+                           compute_inertia=False)
+            self._container_shapes.append(b.add_shape_mesh(-1, mesh=mesh, cfg=cfg(True, True)))
+        if not e.particles:
+            return
+        import trimesh
+
+        balls = sc.balls
+        r = balls.diameter / 2
+        inertia = 0.4 * balls.mass * r * r
+        ico = None
+        surface = s["ball_sheet_contact"] == "surface"
+        if e.particle_sheet_contact and surface:
+            sphere = trimesh.creation.icosphere(subdivisions=int(s["ball_subdivisions"]), radius=1.0)
+            # Facets between the circumscribed and the inscribed radius: vertices and face centres
+            # lie on either side of the ball's radius by the same distance.
+            inner = float(np.linalg.norm(sphere.triangles_center, axis=1).min())
+            sphere.vertices *= 2 * r / (1 + inner)
+            ico = nt.Mesh(np.asarray(sphere.vertices, np.float32), np.asarray(sphere.faces, np.int32).ravel(),
+                          compute_inertia=False)
+        spheres = []
+        for x in self.ball_start_positions() - self._origin:
+            body = b.add_body(xform=wp.transform(wp.vec3(*x), wp.quat_identity()), mass=float(balls.mass),
+                              inertia=wp.mat33(inertia, 0.0, 0.0, 0.0, inertia, 0.0, 0.0, 0.0, inertia),
+                              lock_inertia=True)
+            self._ball_bodies.append(body)
+            spheres.append(b.add_shape_sphere(body, radius=r,
+                                              cfg=cfg(e.particle_sheet_contact and not surface, True)))
+            if ico is not None:
+                self._ball_mesh_shapes.append(b.add_shape_mesh(body, mesh=ico, cfg=cfg(True, False)))
+        self._n_balls = len(spheres)
+        if not e.particle_contact:
+            for i in range(len(spheres)):
+                for j in range(i + 1, len(spheres)):
+                    b.add_shape_collision_filter_pair(spheres[i], spheres[j])
 
     def _deviations(self) -> list[Deviation]:
         out, e, s = [], self.scene.effects, self.settings
@@ -307,6 +489,26 @@ class NewtonSimulation(Simulation):
                 what="mass damping (mass_damping_per_s)", asked="-c m v in the implicit step",
                 used="-c m v as an external force set before every substep (explicit; c h ~ 4e-4)",
                 why="Newton's cloth particles have no linear drag of their own"))
+        if e.particles:
+            out.append(Deviation(
+                what="balls", asked="rigid spheres",
+                used=("rigid bodies; against the sheet an icosphere of 80 facets within 0.26 mm of the radius"
+                      if e.particle_sheet_contact and s["ball_sheet_contact"] == "surface" else
+                      "rigid bodies; against the sheet a sphere touching its vertices only"
+                      if e.particle_sheet_contact else "rigid bodies"),
+                why="Newton collides cloth with a primitive sphere at the cloth's vertices only; a mesh shape "
+                    "gets its full-surface (vertex-face, edge-edge) contacts"))
+        if e.container_contact:
+            out.append(Deviation(
+                what="container mesh", asked="the shared container mesh (256 around, 32 levels on a bowl)",
+                used=f"{s['container_azimuths']} around, {s['container_levels']} levels on a bowl",
+                why="Newton's full-surface sheet-container contacts scale with the facets (CPU time)"))
+        if e.any_contact or e.particles:
+            out.append(Deviation(
+                what="contact law", asked="rigid, non-penetrating contacts",
+                used=f"Newton's penalty contacts: ke {s['contact_ke']:g} N/m, kd {s['contact_kd']:g} N s/m, "
+                     f"detected once per step with {1e3 * s['contact_gap']:g} mm slack",
+                why="VBD's contact model"))
         out.append(Deviation(
             what="precision", asked="float64", used="float32 (Newton's), coordinates relative to the hand position at build",
             why="Newton stores particle state in float32"))
@@ -338,9 +540,25 @@ class NewtonSimulation(Simulation):
                           self.state_0.particle_q, self.state_0.particle_qd], device=dev)
 
     def _move_hand(self, R: np.ndarray, p: np.ndarray) -> None:
+        """The held particles go from where they are to their places in the new hand frame over
+        the substeps of the next step (a jump of a kinematic vertex would be a shock to its
+        neighbours)."""
         index = np.array(sorted(self._held))
         self._ramp = None
-        self._place(index, self._to_newton(np.array([self._held[i] for i in index])))
+        here = self.state_0.particle_q.numpy()[index].astype(np.float64)
+        self._hand_move = (index, here, self._to_newton(np.array([self._held[i] for i in index])))
+
+    def release_particles(self) -> None:
+        if not self.scene.effects.particles:
+            raise NotImplementedError("newton: this scene has no particles")
+        self._released = True
+
+    def particles(self) -> np.ndarray:
+        if not self._n_balls:
+            return np.zeros((0, 3))
+        if not self._released:  # held at their start until released
+            return self.ball_start_positions()
+        return self.state_0.body_q.numpy()[:, :3].astype(np.float64) + self._origin
 
     def _set_grip_targets(self, targets: np.ndarray) -> None:
         grip = np.asarray(self.hand.mount.grip, int)
@@ -382,14 +600,24 @@ class NewtonSimulation(Simulation):
                     self._held[int(i)] = x
                 self._place(index, self._to_newton(local))
                 self._ramp = None if done >= total else (index, start, goal, total, done)
-            for _ in range(sub):
+            move, self._hand_move = self._hand_move, None
+            if self.pipeline is not None:
+                self.pipeline.collide(self.state_0, self.contacts)
+            for j in range(sub):
+                if move is not None:
+                    index, here, there = move
+                    f = (j + 1) / sub
+                    self._place(index, (1 - f) * here + f * there)
                 self.state_0.clear_forces()
                 if c > 0:
                     wp.launch(_mods["mass_damping"], dim=self.model.particle_count,
                               inputs=[self.state_0.particle_qd, self.model.particle_mass, float(c)],
                               outputs=[self.state_0.particle_f], device=self.model.device)
-                self.solver.step(self.state_0, self.state_1, self.control, None, h)
+                self.solver.step(self.state_0, self.state_1, self.control, self.contacts, h)
                 self.state_0, self.state_1 = self.state_1, self.state_0
+                if self._n_balls and not self._released:
+                    self.state_0.body_q.assign(self._ball_q0)
+                    self.state_0.body_qd.zero_()
 
     # ---- state -------------------------------------------------------------------------------
     def sheet_vertices(self) -> np.ndarray:
@@ -407,7 +635,23 @@ class NewtonSimulation(Simulation):
             "grip_engaged": self._grip_engaged,
             "spring_k": self._spring_k.copy(), "spring_kd": self._spring_kd.copy(),
             "mass": self._pmass.copy(), "inv_mass": self._inv_mass.copy(),
+            "hand_move": None if self._hand_move is None else tuple(v.copy() for v in self._hand_move),
+            "released": self._released,
+            "body_q": self.state_0.body_q.numpy().copy() if self._n_balls else None,
+            "body_qd": self.state_0.body_qd.numpy().copy() if self._n_balls else None,
+            "solver": self._solver_state(),
         }
+
+    # Arrays of SolverVBD that carry from one step into the next (rigid-body history).
+    _SOLVER_ARRAYS = ("body_q_prev", "body_inertia_q")
+
+    def _solver_state(self) -> dict:
+        out = {}
+        for name in self._SOLVER_ARRAYS:
+            a = getattr(self.solver, name, None)
+            if a is not None and hasattr(a, "numpy"):
+                out[name] = a.numpy().copy()
+        return out
 
     def set_state(self, state: dict) -> None:
         if state.get("backend") != "newton" or "q" not in state:
@@ -429,9 +673,49 @@ class NewtonSimulation(Simulation):
         self.model.spring_damping.assign(self._spring_kd.astype(np.float32))
         self.model.particle_mass.assign(self._pmass)
         self.model.particle_inv_mass.assign(self._inv_mass)
+        move = state.get("hand_move")
+        self._hand_move = None if move is None else tuple(np.copy(v) for v in move)
+        self._released = bool(state.get("released", False))
+        if self._n_balls:
+            self.state_0.body_q.assign(state["body_q"])
+            self.state_0.body_qd.assign(state["body_qd"])
+        for name, value in state.get("solver", {}).items():
+            getattr(self.solver, name).assign(value)
 
     def contact_objects(self) -> dict[str, int]:
-        return {"balls": 0, "table": 0, "container": 0, "self_collision": 0}
+        return {"balls": self._n_balls, "table": int(self._table_shape is not None),
+                "container": len(self._container_shapes), "self_collision": 0}
+
+    def _max_penetration(self) -> float:
+        """Deepest overlap (m) of a ball with the sheet (its mid-surface thickened by t / 2), the
+        container or the table, and of a sheet vertex (radius t / 2) with the container or table."""
+        e, half = self.scene.effects, self.hand.mesh.thickness / 2
+        x = self.sheet_vertices()
+        balls = self.particles() if self._released else np.zeros((0, 3))
+        r = self.scene.balls.diameter / 2 if self._n_balls else 0.0
+        pen = 0.0
+        if len(balls) and e.particle_sheet_contact:
+            f = self.hand.mesh.faces
+            d = _distance_to_triangles(balls, x[f[:, 0]], x[f[:, 1]], x[f[:, 2]])
+            pen = max(pen, float((r + half - d).max()))
+        if self._table_shape is not None:
+            z0 = float(self.settings["table_height"])
+            pen = max(pen, float((z0 - (x[:, 2] - half)).max()))
+            if len(balls):
+                pen = max(pen, float((z0 - (balls[:, 2] - r)).max()))
+        if self._container_mesh is not None:
+            pen = max(pen, self._container_overlap(x, half))
+            if len(balls):
+                pen = max(pen, self._container_overlap(balls, r))
+        return max(pen, 0.0)
+
+    def _container_overlap(self, x: np.ndarray, radius: float) -> float:
+        wp, dev = self._wp, self.model.device
+        out = wp.zeros(len(x), dtype=float, device=dev)
+        wp.launch(_mods["mesh_overlap"], dim=len(x),
+                  inputs=[self._container_mesh.id, wp.array((x - self._origin).astype(np.float32), dtype=wp.vec3, device=dev),
+                          float(radius), 0.05, out], device=dev)
+        return float(out.numpy().max())
 
     def max_edge_strain(self) -> float:
         prm = self.hand.params
