@@ -319,6 +319,24 @@ def test_a_study_killed_mid_way_resumes_to_the_uninterrupted_document(tmp_path):
     assert r.returncode == 2 and "n_candidates" in r.stderr
 
 
+def test_a_resume_may_add_a_level_without_rerunning_faithful_and_reports_both(tmp_path):
+    calls = []
+
+    class Counting(SerialEvaluator):
+        def evaluate(self, objective, thetas):
+            calls.append((objective.shift, len(thetas)))
+            return super().evaluate(objective, thetas)
+
+    kw = dict(n=5, objective="analytic", out=tmp_path, evaluator=Counting())
+    first = run_fidelity_study("mujoco", levels=["coarse"], **kw)
+    calls.clear()
+    both = run_fidelity_study("mujoco", levels=["medium"], resume=True, **kw)
+    assert sum(k for _, k in calls) == 5 and all(shift > 0 for shift, _ in calls)  # medium only
+    assert list(both["summary"]["levels"]) == ["faithful", "coarse", "medium"]
+    assert both["summary"]["levels"]["coarse"] == first["summary"]["levels"]["coarse"]
+    assert both["evaluations"]["faithful"] == first["evaluations"]["faithful"]
+
+
 def test_the_study_refuses_an_undefined_level_in_one_line(tmp_path):
     r = xsim("fidelity", "--objective", "analytic", "--levels", "coarse,tiny", "--out", str(tmp_path))
     assert r.returncode == 2 and "fidelity level 'tiny' is not defined for mujoco" in r.stderr

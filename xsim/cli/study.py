@@ -305,10 +305,15 @@ def fidelity(
 
     _check_common([backend], container, media, executor, objective)
     check_output_dir(out, "--out")
+    if objective == "scoop":
+        from ..backends.base import get_backend
+
+        get_backend(backend)  # not installed: one line (BackendUnavailable), before any rollout
     names = [x.strip() for x in (levels or "").split(",") if x.strip()] or None
     try:
         with make_evaluator(executor, None, workers) as ev, console.status("fidelity study") as status:
-            chunk = int(ev.describe().get("workers") or 1)
+            # a checkpoint per batch of rollouts: one per worker, a whole level at once for batch / ray
+            chunk = int(ev.describe().get("workers") or (n if executor in ("batch", "ray") else 1))
             doc = run_fidelity_study(backend, container, media, n, names, seed, media_seed, ev, out, resume,
                                      objective=objective, analytic_delay_s=analytic_delay, chunk=chunk,
                                      progress=lambda i, k, what: status.update(f"[{i}/{k}] {what}"))

@@ -30,7 +30,8 @@ container, media and pour seed.
 **State.** The output folder holds ``fidelity-<backend>-<container>-<media>.json``: the manifest
 (what is measured), the candidates and every evaluation, written atomically after every batch
 of rollouts (``xsim.io.write_json``); ``--resume`` continues it after a kill (nothing finished
-is rerun) and may add levels; another manifest is refused in one line. The Markdown table is
+is rerun) and may add levels (the summary covers every level the file holds); another manifest,
+or a level defined otherwise than in the file, is refused in one line. The Markdown table is
 written beside it at the end.
 """
 
@@ -176,7 +177,7 @@ def run_fidelity_study(
             save()
             if progress:
                 progress(done, total, f"candidates {todo[0] + 1}-{todo[-1] + 1} at {name}")
-    doc["summary"] = summarise(doc, names)
+    doc["summary"] = summarise(doc, [k for k in doc["evaluations"] if k != FAITHFUL])  # earlier sessions' too
     doc["executor"] = evaluator.describe()
     save()
     atomic_write_text(path.with_suffix(".md"), study_markdown(doc))
