@@ -269,7 +269,9 @@ def test_the_study_correlates_losses_and_picks_the_cheapest_level_above_the_thre
 
 
 def _doc(faithful, levels, cpu):
-    ev = lambda ls: [{"loss": v, "scooped": 0, "n_particles": 10, "penalised": False, "detail": {}} for v in ls]  # noqa: E731
+    def ev(losses):
+        return [{"loss": v, "scooped": 0, "n_particles": 10, "penalised": False, "detail": {}} for v in losses]
+
     names = list(levels)
     return {"evaluations": {"faithful": ev(faithful), **{n: ev(v) for n, v in levels.items()}},
             "timing": {n: [cpu[n]] * len(faithful) for n in ["faithful", *names]}}, names

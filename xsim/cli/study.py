@@ -291,7 +291,8 @@ def fidelity(
     executor: Annotated[str, typer.Option(help="local (process pool), serial, ray or batch")] = "local",
     workers: Annotated[Optional[int], typer.Option(help="processes (local); default: all cores")] = None,
     out: Annotated[Path, typer.Option(help="output folder (JSON state + Markdown)")] = Path("reports/fidelity"),
-    resume: Annotated[bool, typer.Option("--resume", help="continue the study in --out after a kill, or add levels")] = False,
+    resume: Annotated[bool, typer.Option("--resume", help="continue the study in --out after a kill, or add "
+                                                          "levels")] = False,
     objective: Annotated[str, typer.Option(hidden=True, help="scoop (the rollout) or analytic (a stand-in)")] = "scoop",
     analytic_delay: Annotated[float, typer.Option(hidden=True, help="seconds each analytic evaluation sleeps")] = 0.0,
 ) -> None:

@@ -230,7 +230,8 @@ def summarise(doc: dict, names: list[str]) -> dict:
             "top3_faithful": top_f,
             "top3_level": top_l,
             "top3_overlap": len(set(top_f) & set(top_l)),
-            "top3_overlap_with_ties": sum(ev[FAITHFUL][i]["loss"] <= third for i in top_l) if third is not None else None,
+            "top3_overlap_with_ties": (sum(ev[FAITHFUL][i]["loss"] <= third for i in top_l)
+                                       if third is not None else None),
             "faithful_best_in_top3": bool(top_f) and top_f[0] in top_l,
             "cpu_s_per_rollout": c,
             "speedup": (f_cpu / c) if (f_cpu and c) else None,
