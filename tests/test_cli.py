@@ -50,7 +50,10 @@ def test_export_as_built_writes_a_model_that_mujoco_loads(tmp_path):
     assert proc.returncode == 0, proc.stderr
     model = mujoco.MjModel.from_xml_path(str(tmp_path / "hand.xml"))
     assert model.nflex == 1 and model.flex_vertnum[0] == 293
-    assert model.eq_active0.sum() == 1  # the mount alone: no roll link before the roll
+    from xsim.scene import roll_scene
+
+    mount = roll_scene(60).hand_model().mount  # apex and grip (ring 1 and the seam), held as built
+    assert model.eq_active0.sum() == 1 + len(mount.grip)  # the mount alone: no roll link before the roll
     assert (tmp_path / "hand.obj").read_text().count("\nv ") == 293
 
 

@@ -31,7 +31,7 @@ def _check_cone(result, scene):
 
 @pytest.fixture(scope="module")
 def roll60_no_gravity():
-    scene = roll_scene(60, gravity=False)
+    scene = roll_scene(60, gravity=False, grip=False)  # the apex-held column of the README's --hang table
     sim = PybulletBackend.build(scene)
     return scene, sim, roll_to_rest(sim)
 
@@ -80,7 +80,7 @@ def test_gravity_result_says_the_cone_did_not_hold():
 @pytest.mark.slow
 @pytest.mark.parametrize("roll_deg", BUCKETS_DEG)
 def test_every_bucket_without_gravity_is_the_developable_cone(roll_deg):
-    scene = roll_scene(roll_deg, gravity=False)
+    scene = roll_scene(roll_deg, gravity=False, grip=False)
     _check_cone(roll_to_rest(PybulletBackend.build(scene)), scene)
 
 

@@ -62,7 +62,7 @@ def test_the_hanging_cone_does_not_spin_about_its_axis():
     # Held by its apex alone, the cone's spin about the vertical is a free mode: no torque acts
     # on it, so it must stay at rest. XPBD's position updates add angular momentum at second
     # order (about 0.2 rad/s at the end of a roll-60 settle before the correction).
-    sim = WarpBackend.build(roll_scene(60))
+    sim = WarpBackend.build(roll_scene(60, grip=False))
     for k in range(1, sim.hand.schedule.steps + 1):
         sim.set_roll_stage(k)
         sim.step(100)

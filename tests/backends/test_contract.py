@@ -162,8 +162,13 @@ def _case_rows():
     rest = [(c, False) for c in CASES if c not in QUICK_CASES]
     out = []
     for name in BACKENDS:
+        try:
+            slow = "hard_case" in get_backend(name).SLOW_CLAIMS
+        except BackendUnavailable:
+            slow = False
         for case, is_quick in quick + rest:
-            out.append(pytest.param(name, case, marks=[] if is_quick else [pytest.mark.slow], id=f"{name}-{case}"))
+            marks = [] if is_quick and not slow else [pytest.mark.slow]
+            out.append(pytest.param(name, case, marks=marks, id=f"{name}-{case}"))
     return out
 
 
