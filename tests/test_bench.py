@@ -85,7 +85,13 @@ def test_bench_checkpoints_every_cell_and_resumes_without_rerunning(tmp_path):
     assert (tmp_path / "p.png").stat().st_size > 10_000
 
 
-@pytest.mark.parametrize("backend", installed_backends())
+def _bench_rows():
+    """Every installed backend; -m slow for one whose rolls are slow claims (a roll cell steps it)."""
+    return [pytest.param(b, marks=[pytest.mark.slow] if "roll_bucket" in get_backend(b).SLOW_CLAIMS else [], id=b)
+            for b in installed_backends()]
+
+
+@pytest.mark.parametrize("backend", _bench_rows())
 def test_a_bench_cell_runs_and_is_classified_on_every_backend(backend):
     dt = 4 * get_backend(backend).default_settings()["dt"]
     cell = {"id": "x", "backend": backend, "roll_deg": 20.0, "label": "dt", "axis": "dt", "rings": 2,

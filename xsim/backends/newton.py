@@ -205,10 +205,14 @@ class NewtonBackend(Backend):
     }
     # A roll 60 costs ~166 s of CPU here (VBD, 10 substeps x 5 iterations, on the CPU): the rolls are -m slow.
     # With balls every step also detects contacts: ~0.2 s of CPU per simulated ms in the cup, so the
-    # cup is slow, and so are the short cup-scene claims (same_seed ~35 s, balls_wait ~20 s of CPU;
-    # snapshot, ~35 s, stays in the default run: it exercises the contacts there).
+    # cup is slow, and so are the short cup-scene claims (same_seed ~35 s, balls_wait ~20 s of CPU).
+    # So are the claims that step Newton's solver at all (snapshot ~35 s, built_objects, batch,
+    # material_fields ~40 s together, warm): on a fresh machine the first of them also compiles
+    # Newton's kernels (the default-run Newton rows took 4 min of CPU cold, snapshot alone 130 s),
+    # which a two-core CI run cannot afford; the material mapping is checked without stepping in
+    # tests/test_newton.py.
     SLOW_CLAIMS: frozenset[str] = frozenset({"roll_bucket", "model_gap", "hang", "hard_case", "cup", "same_seed",
-                                             "balls_wait"})
+                                             "balls_wait", "snapshot", "built_objects", "batch", "material_fields"})
 
     @classmethod
     def version(cls) -> str:
