@@ -200,8 +200,15 @@ class NewtonBackend(Backend):
     })
     KNOWN_LIMITS: dict[str, str] = {
         "hang": "held by the apex alone the roll-60 cone collapses to 27.9 deg half-angle against the model's 56.2 "
-                "(rim 45.4 mm against 83.3; measured, VBD 10 x 5 iterations); with the grip it is 56.42 deg, "
-                "cause not yet known",
+                "(rim 45.4 mm against 83.3; measured, VBD 10 x 5 iterations); with the grip it is 56.42 deg. Cause: "
+                "VBD not converged at 5 iterations (its per-vertex sweeps barely reach the sheet's global bending "
+                "mode that only the apex holds): at 20 iterations the same roll gives 54.38 deg, rim 81.77 mm, "
+                "out-of-round 7.40 mm, tilt 11.8 deg, not settled (drift -0.96 deg/s) for 686 s of CPU (measured), "
+                "still outside 0.5 deg: not fixed",
+        "cup": "kept 1 of 10 balls, 9 spilled over the rim, none through the sheet, deepest penetration 0.27 mm "
+               "(measured, 743 s of CPU); in a roll of 20 ms stages the ten come to rest in the cone (kept 10, "
+               "0.2 mm into the sheet) and still are 0.8 s after release, creeping at 1-2 mm/s: where they leave "
+               "in the contract's 2 s hold is not yet found",
     }
     # A roll 60 costs ~166 s of CPU here (VBD, 10 substeps x 5 iterations, on the CPU): the rolls are -m slow.
     # With balls every step also detects contacts: ~0.2 s of CPU per simulated ms in the cup, so the
