@@ -206,9 +206,10 @@ class NewtonBackend(Backend):
                 "out-of-round 7.40 mm, tilt 11.8 deg, not settled (drift -0.96 deg/s) for 686 s of CPU (measured), "
                 "still outside 0.5 deg: not fixed",
         "cup": "kept 1 of 10 balls, 9 spilled over the rim, none through the sheet, deepest penetration 0.27 mm "
-               "(measured, 743 s of CPU); in a roll of 20 ms stages the ten come to rest in the cone (kept 10, "
-               "0.2 mm into the sheet) and still are 0.8 s after release, creeping at 1-2 mm/s: where they leave "
-               "in the contract's 2 s hold is not yet found",
+               "(measured, 743 s of CPU); after a roll of 20 ms stages instead (0.29 s before release, the rest "
+               "alike) all ten are kept and at rest (below 0.5 mm/s, 0.22 mm into the sheet) 2.9 s after release "
+               "(measured): the loss comes with the contract's full roll (balls held 1.7 s before release), "
+               "cause not yet found",
     }
     # A roll 60 costs ~166 s of CPU here (VBD, 10 substeps x 5 iterations, on the CPU): the rolls are -m slow.
     # With balls every step also detects contacts: ~0.2 s of CPU per simulated ms in the cup, so the
