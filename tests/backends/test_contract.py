@@ -75,15 +75,18 @@ def claim(b, name: str, ok: bool, measured: str, key: str | None = None) -> None
 
 
 # ---- the roll ---------------------------------------------------------------------------------
-@functools.cache
 def rolled(backend: str, roll: float, grip: bool = True):
     """(result, ideal cone) of the roll scene at ``roll`` (held by the mount, or with ``grip=False``
-    by the apex alone): rolled once per test session."""
+    by the apex alone): rolled once per test session, however the arguments are spelled."""
+    return _rolled(backend, float(roll), bool(grip))
+
+
+@functools.cache
+def _rolled(backend: str, roll: float, grip: bool):
     sim = get_backend(backend).build(roll_scene(roll, grip=grip))
     return roll_to_rest(sim), sim.hand.cone.summary()
 
 
-@functools.cache
 def model(roll: float, grip: bool = True):
     """The shared model's own answer at ``roll`` (the backend with the ``exact`` capability)."""
     for name in BACKENDS:
