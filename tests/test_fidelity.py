@@ -26,7 +26,7 @@ from xsim.optimize.cmaes import Budget, OptimizeError, Problem, manifest_of, opt
 from xsim.optimize.evaluators import Evaluation, ScoopObjective, SerialEvaluator
 from xsim.optimize.fidelity import (DEFAULT_CHEAP, LEVELS, Fidelity, FidelityError, apply_updates, level_updates,
                                     objective_at)
-from xsim.studies.fidelity import RHO_MIN, run_fidelity_study, summarise
+from xsim.studies.fidelity import NOISE, RHO_MIN, run_fidelity_study, summarise
 
 PROBLEM = Problem("mujoco", "bowl-medium", "10-balls", objective="analytic")
 SMALL = Budget(popsize=5, generations=6, seed=11)
@@ -47,7 +47,7 @@ def test_every_backend_has_a_faithful_level_without_updates_and_a_defined_defaul
 
 
 def test_an_undefined_level_is_refused_naming_the_allowed_ones():
-    with pytest.raises(FidelityError, match="allowed: faithful, medium, coarse, coarse-dt2"):
+    with pytest.raises(FidelityError, match="allowed: faithful, medium, coarse, coarse-dt2, dt2"):
         level_updates("mujoco", "coarse-substeps5")  # a warp level, not a mujoco one
     with pytest.raises(FidelityError, match="has no cheap level; its levels: faithful"):
         Fidelity("multi").resolved("static")
@@ -220,7 +220,7 @@ def test_kill_9_mid_multi_fidelity_run_then_resume_ends_with_the_uninterrupted_r
 @pytest.mark.parametrize("args, message", [
     (["--fidelity", "medium"], "--fidelity medium: allowed faithful, cheap, multi"),
     (["--fidelity", "cheap", "--cheap-level", "fine"],
-     "fidelity level 'fine' is not defined for mujoco; allowed: faithful, medium, coarse, coarse-dt2"),
+     "fidelity level 'fine' is not defined for mujoco; allowed: faithful, medium, coarse, coarse-dt2, dt2"),
     (["--fidelity", "multi", "--cheap-level", "faithful"], "the cheap level must be a cheaper one"),
     (["--cheap-level", "coarse"], "--cheap-level coarse: only with --fidelity cheap or multi"),
 ])
@@ -287,6 +287,18 @@ def test_the_pick_is_the_cheapest_level_with_rho_at_least_0_8_or_none():
     doc, names = _doc(f, {"bad": f[::-1], "flat": [0.0] * 6}, {"faithful": 10.0, "bad": 1.0, "flat": 1.0})
     s = summarise(doc, names)
     assert s["pick"] is None and s["levels"]["flat"]["spearman_rho"] is None and s["pick_note"].startswith("none")
+
+
+def test_the_noise_floor_is_never_picked_and_a_low_floor_is_said_to_cap_the_threshold():
+    f = [0.1, 0.2, 0.3, 0.4, 0.5, 0.6]
+    noisy = [0.3, 0.1, 0.2, 0.6, 0.4, 0.5]  # rho 0.66: another pour reorders neighbours
+    doc, names = _doc(f, {NOISE: f, "coarse": f[::-1]}, {"faithful": 10.0, NOISE: 1.0, "coarse": 2.0})
+    s = summarise(doc, names)
+    assert s["pick"] is None and s["noise_floor_rho"] == 1.0 and "asks more" not in s["pick_note"]
+    doc, names = _doc(f, {NOISE: noisy, "coarse": noisy}, {"faithful": 10.0, NOISE: 10.0, "coarse": 2.0})
+    s = summarise(doc, names)
+    assert s["noise_floor_rho"] < RHO_MIN and s["pick"] is None
+    assert "asks more than the faithful level repeats between two pours" in s["pick_note"]
 
 
 def test_a_study_killed_mid_way_resumes_to_the_uninterrupted_document(tmp_path):

@@ -295,6 +295,9 @@ def fidelity(
                                                           "levels")] = False,
     objective: Annotated[str, typer.Option(hidden=True, help="scoop (the rollout) or analytic (a stand-in)")] = "scoop",
     analytic_delay: Annotated[float, typer.Option(hidden=True, help="seconds each analytic evaluation sleeps")] = 0.0,
+    noise_floor: Annotated[bool, typer.Option("--noise-floor/--no-noise-floor", help="also score every candidate "
+                                              "at faithful with the next pour seed: what the pour's randomness "
+                                              "leaves of the ranking")] = True,
 ) -> None:
     """Cheap fidelity levels against faithful: rank correlation of the losses, top-3 agreement,
     CPU per rollout; picks the cheapest level with Spearman rho >= 0.8."""
@@ -317,6 +320,7 @@ def fidelity(
             chunk = int(ev.describe().get("workers") or (n if executor in ("batch", "ray") else 1))
             doc = run_fidelity_study(backend, container, media, n, names, seed, media_seed, ev, out, resume,
                                      objective=objective, analytic_delay_s=analytic_delay, chunk=chunk,
+                                     noise_floor=noise_floor,
                                      progress=lambda i, k, what: status.update(f"[{i}/{k}] {what}"))
     except (FidelityError, FidelityStudyError, EvaluatorError) as err:
         raise UserError(str(err)) from None

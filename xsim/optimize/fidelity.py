@@ -10,7 +10,8 @@ units) applied to every candidate's scoop scene. ``faithful`` is every backend's
   15 degrees) is the sheet the test suite scoops on; ``medium`` is 3 x 36 (10 degrees). Roll links
   snap to the coarser mesh's angular grid (the scoop result says by how much);
 * the time step (MuJoCo: ``dt``, 1 ms in a scoop, ``xsim.scoop.media.SCOOP_SETTINGS``) or the
-  substeps per protocol step (PyBullet, Warp, Newton).
+  substeps per protocol step (PyBullet, Warp, Newton): on the faithful sheet (``dt2``,
+  ``substepsN``) or on the coarse one (``coarse-dt2``, ``coarse-substepsN``).
 
 A key ``settings.<backend>.<name>`` sets that backend's numerical setting (merged into the
 scene's ``settings``); any other key is a ``Scene.with_updates`` key.
@@ -68,24 +69,28 @@ LEVELS: dict[str, dict[str, dict[str, Any]]] = {
         "coarse": dict(_COARSE),
         # coarse sheet and twice the scoop's step (xsim.scoop.media.SCOOP_SETTINGS: dt 1 ms)
         "coarse-dt2": {**_COARSE, "settings.mujoco.dt": 0.002},
+        "dt2": {"settings.mujoco.dt": 0.002},  # the faithful sheet at twice the scoop's step
     },
     "pybullet": {
         FAITHFUL: {},
         "medium": dict(_MEDIUM),
         "coarse": dict(_COARSE),
         "coarse-substeps4": {**_COARSE, "settings.pybullet.substeps": 4},  # h = 0.25 ms instead of 0.125 ms
+        "substeps4": {"settings.pybullet.substeps": 4},
     },
     "warp": {
         FAITHFUL: {},
         "medium": dict(_MEDIUM),
         "coarse": dict(_COARSE),
         "coarse-substeps5": {**_COARSE, "settings.warp.substeps": 5},  # h = 0.2 ms instead of 0.1 ms
+        "substeps5": {"settings.warp.substeps": 5},
     },
     "newton": {
         FAITHFUL: {},
         "medium": dict(_MEDIUM),
         "coarse": dict(_COARSE),
         "coarse-substeps5": {**_COARSE, "settings.newton.substeps": 5},  # h = 0.2 ms instead of 0.1 ms
+        "substeps5": {"settings.newton.substeps": 5},
     },
     "static": {FAITHFUL: {}},  # a static minimum does not scoop; nothing to coarsen for it
 }

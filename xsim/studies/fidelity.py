@@ -27,6 +27,13 @@ container, media and pour seed.
 * ``pick``: the level with the least CPU time per rollout whose ``spearman_rho`` is at least
   ``RHO_MIN`` = 0.8, or None (said so) when no level reaches it.
 
+**The noise floor** (``NOISE``, on by default for a rollout objective): every candidate scored
+once more at ``faithful`` with the next pour seed (``media_seed + 1``), summarised like a level
+but never picked. Its rank correlation with faithful is what the pour's own randomness leaves of
+the ranking: no cheap level can be expected to rank candidates better than another pour of the
+same balls does, and where the floor's rho is below ``RHO_MIN`` the summary says that the
+threshold asks more than the faithful level itself repeats.
+
 **State.** The output folder holds ``fidelity-<backend>-<container>-<media>.json``: the manifest
 (what is measured), the candidates and every evaluation, written atomically after every batch
 of rollouts (``xsim.io.write_json``); ``--resume`` continues it after a kill (nothing finished
@@ -37,6 +44,7 @@ written beside it at the end.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 import warnings
@@ -48,11 +56,12 @@ import numpy as np
 from ..io import atomic_write_text, write_json
 from ..optimize.fidelity import FAITHFUL, cheap_levels, level_updates, objective_at
 
-__all__ = ["FidelityStudyError", "FORMAT", "RHO_MIN", "sample_candidates", "run_fidelity_study", "summarise",
+__all__ = ["FidelityStudyError", "FORMAT", "RHO_MIN", "NOISE", "sample_candidates", "run_fidelity_study", "summarise",
            "study_markdown", "study_path"]
 
 FORMAT = "xsim-fidelity-study/1"
 RHO_MIN = 0.8
+NOISE = "faithful-next-pour"  # faithful at media_seed + 1: the noise floor's row
 
 
 class FidelityStudyError(ValueError):
@@ -107,6 +116,7 @@ def run_fidelity_study(
     analytic_delay_s: float = 0.0,
     chunk: int = 1,
     progress: Callable[[int, int, str], None] | None = None,
+    noise_floor: bool = True,
 ) -> dict:
     """Score ``n`` sampled candidates at faithful and at each of ``levels`` (default: every
     cheaper level of ``backend``); the study document (also written to the output folder)."""
@@ -126,6 +136,10 @@ def run_fidelity_study(
         raise FidelityStudyError("--levels faithful: faithful is always measured; name the cheaper levels")
     definitions = {name: level_updates(backend, name) for name in [FAITHFUL, *names]}  # refuses unknown ones
     problem = Problem(backend, container, media, media_seed, objective=objective, analytic_delay_s=analytic_delay_s)
+    objectives = {name: objective_at(problem, name) for name in definitions}
+    if noise_floor and hasattr(objectives[FAITHFUL], "media_seed"):  # a rollout has a pour; a stand-in none
+        definitions[NOISE] = {"media_seed": media_seed + 1}
+        objectives[NOISE] = dataclasses.replace(objectives[FAITHFUL], media_seed=media_seed + 1)
     manifest = _manifest(problem, n, seed)
     path = study_path(Path(out), backend, container, media)
     if path.exists():
@@ -153,7 +167,6 @@ def run_fidelity_study(
         doc["cpu_s"] = cpu_before + time.process_time() - cpu_start  # this process only; workers' is per rollout
         write_json(path, doc)
 
-    objectives = {name: objective_at(problem, name) for name in [FAITHFUL, *names]}
     for name in objectives:
         doc["evaluations"].setdefault(name, [None] * n)
         doc["timing"].setdefault(name, [None] * n)
@@ -241,12 +254,18 @@ def summarise(doc: dict, names: list[str]) -> dict:
             "scooped_faithful": [ev[FAITHFUL][i]["scooped"] for i in idx],
             "scooped_level": [ev[name][i]["scooped"] for i in idx],
         }
-    ok = [nm for nm in names if per[nm]["spearman_rho"] is not None and per[nm]["spearman_rho"] >= RHO_MIN
-          and per[nm]["cpu_s_per_rollout"] is not None]
+    ok = [nm for nm in names if nm != NOISE and per[nm]["spearman_rho"] is not None
+          and per[nm]["spearman_rho"] >= RHO_MIN and per[nm]["cpu_s_per_rollout"] is not None]
     pick = min(ok, key=lambda nm: per[nm]["cpu_s_per_rollout"]) if ok else None
-    return {"levels": per, "rho_min": RHO_MIN, "pick": pick,
-            "pick_note": (f"{pick}: the cheapest level with Spearman rho >= {RHO_MIN:g}" if pick else
-                          f"none: no level reached Spearman rho >= {RHO_MIN:g} against faithful")}
+    note = (f"{pick}: the cheapest level with Spearman rho >= {RHO_MIN:g}" if pick else
+            f"none: no level reached Spearman rho >= {RHO_MIN:g} against faithful")
+    floor = per.get(NOISE, {}).get("spearman_rho") if NOISE in names else None
+    if NOISE in names:
+        note += (f"; the noise floor (faithful against faithful at the next pour seed) has rho "
+                 f"{'undefined' if floor is None else format(floor, '+.2f')}")
+        if floor is None or floor < RHO_MIN:
+            note += f", so rho >= {RHO_MIN:g} asks more than the faithful level repeats between two pours"
+    return {"levels": per, "rho_min": RHO_MIN, "pick": pick, "noise_floor_rho": floor, "pick_note": note}
 
 
 def _f(v, spec):
@@ -264,6 +283,8 @@ def study_markdown(doc: dict) -> str:
              "|---" * 11 + "|"]
     for name, r in s["levels"].items():
         upd = ", ".join(f"{k}={v}" for k, v in doc["levels"][name].items()) or "(defaults)"
+        if name == NOISE:
+            upd = f"faithful, pour seed {doc['levels'][name]['media_seed']} (noise floor, never picked)"
         if name == FAITHFUL:
             lines.append(f"| {name} | {upd} | {r['n']} | - | - | - | - | {_f(r['cpu_s_per_rollout'], '.1f')} | 1 | "
                          f"{r['penalised']} | {r['roll_cached']} |")
