@@ -177,15 +177,18 @@ def test_kill_9_mid_run_then_resume_ends_with_the_uninterrupted_best(tmp_path):
     assert a["best_theta"] == b["best_theta"] and a["best_loss"] == b["best_loss"]
     assert a["generations_done"] == b["generations_done"] == 8
     assert [h["x"] for h in a["history"]] == [h["x"] for h in b["history"]]
-    assert (killed / "convergence.png").stat().st_size > 0 and len(list(killed.glob("strategy-*.pkl"))) == 1
+    assert (killed / "convergence.png").stat().st_size > 0
+    assert sorted(p.suffix for p in killed.iterdir()) == [".json", ".json", ".json", ".md", ".png"]  # no pickle
 
 
-def test_resume_refuses_a_strategy_file_that_is_not_the_one_it_wrote(tmp_path):
+def test_resume_refuses_a_checkpoint_whose_candidates_do_not_replay(tmp_path):
     optimize(PROBLEM, Budget(popsize=4, generations=2, seed=0), out=tmp_path)
-    pkl = next(tmp_path.glob("strategy-*.pkl"))
-    pkl.write_bytes(pkl.read_bytes() + b"x")
-    with pytest.raises(OptimizeError, match="SHA-256"):
-        optimize(PROBLEM, Budget(popsize=4, generations=2, seed=0), out=tmp_path, resume=True)
+    path = tmp_path / "checkpoint.json"
+    ck = json.loads(path.read_text())
+    ck["history"][1]["x"][0][0] += 1e-9  # one coordinate of one candidate, edited
+    path.write_text(json.dumps(ck))
+    with pytest.raises(OptimizeError, match="generation 2 does not replay"):
+        optimize(PROBLEM, Budget(popsize=4, generations=3, seed=0), out=tmp_path, resume=True)
 
 
 def test_ablate_writes_table_i_with_the_papers_numbers_beside_ours(tmp_path):

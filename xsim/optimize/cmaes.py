@@ -47,25 +47,21 @@ counts the cheap and faithful rollouts and holds the seed's cheap evaluation and
 
 **Checkpoints and resume.** The run folder holds ``manifest.json`` (what is optimised: problem,
 budget, bounds; written first) and, after the seed evaluation and after every generation,
-``checkpoint.json`` (history, best so far, the seed trajectory's score) plus the
-strategy ``strategy-NNNN.pkl`` written with pycma's own serialisation (``es.pickle_dumps()``).
-Both are written atomically (temporary file + rename), the strategy first; ``checkpoint.json``
-names the strategy file and its SHA-256 and is the commit point, so a kill at any moment leaves
-the previous generation's pair intact: at most one generation is lost. The strategy file is a
-pickle: it is read back (``pickle.loads``) **only** from the run folder this tool wrote, only
-after the folder's manifest has been checked against the run asked for, and only when its
-SHA-256 matches the one recorded in ``checkpoint.json``; never point ``--resume`` at a folder
-from someone else. A resume may raise the budget's generations (nothing else: the same problem,
-popsize, sigma0 and seed): the strategy continues from its checkpoint with the stop criteria a
-fresh run of the larger budget has, so it ends where that run ends; the manifest then names the
-larger budget and the result lists the extension (``budget_extensions``).
+``checkpoint.json`` (history, best so far, the seed trajectory's score), written atomically
+(temporary file + rename): a kill at any moment leaves the previous generation's checkpoint
+intact, so at most one generation is lost. The strategy is not stored: a resume builds the
+strategy a fresh run builds and replays the history into it (each generation's ``ask`` must
+return exactly the candidates the checkpoint holds, which are then told their recorded losses),
+so nothing but JSON is ever read back from a run folder; a checkpoint that does not replay (an
+edited file, another pycma) is refused in one line. A resume may raise the budget's generations
+(nothing else: the same problem, popsize, sigma0 and seed): the replayed strategy has the stop
+criteria a fresh run of the larger budget has, so it ends where that run ends; the manifest then
+names the larger budget and the result lists the extension (``budget_extensions``).
 
 **Determinism.** CMA-ES draws its samples from a private ``numpy.random.RandomState(seed)``
-(pycma's ``randn`` option; pycma's own ``seed`` option is unused), which travels inside the
-pickled strategy, so nothing else in the process (an engine, a serial rollout) perturbs the
-sampling and a resumed strategy continues the very same stream. (Handing pycma the global
-``np.random.randn`` instead would not survive a resume: pickling a bound method of the global
-RandomState pickles a *copy* of it, frozen at whatever state the process was in.) Every rollout
+(pycma's ``randn`` option; pycma's own ``seed`` option is unused), so nothing else in the process
+(an engine, a serial rollout) perturbs the sampling, and a replayed strategy continues the very
+same stream. Every rollout
 uses the same pour seed (``Problem.media_seed``) and depends on theta alone, results are taken
 in candidate order, and the best is the first minimum in (generation, index) order. Hence a run
 resumed after a kill ends with the same best parameters as an uninterrupted run, and every
@@ -75,10 +71,8 @@ deterministic for one scene).
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
-import pickle
 import re
 import time
 import tomllib
@@ -340,49 +334,38 @@ class _Run:
     def save(self, wall_s: float) -> None:
         if self.out is None:
             return
-        g = len(self.history)
-        blob = self.es.pickle_dumps()
-        name = f"strategy-{g:04d}.pkl"
-        atomic_write_bytes(self.out / name, blob)
         write_json(self.out / "checkpoint.json", {
-            "format": RUN_FORMAT, "generation": g, "strategy_file": name,
-            "strategy_sha256": hashlib.sha256(blob).hexdigest(),
+            "format": RUN_FORMAT, "generation": len(self.history),
             "seed_evaluation": self.seed_evaluation, "best": self.best, "best_generation": self.best_generation,
             "history": self.history, "wall_s": wall_s, "budget_extensions": self.extensions,
             **({"multi": self.multi} if self.multi else {}),
         })
-        for old in self.out.glob("strategy-*.pkl"):
-            if old.name != name:
-                old.unlink(missing_ok=True)
 
     def load(self) -> bool:
-        """Read the checkpoint back (manifest already checked); False when there is none."""
+        """Read the checkpoint back (manifest already checked) and replay its history into the new
+        strategy; False when there is none."""
         path = self.out / "checkpoint.json"
         if not path.exists():
             return False
         ck = _read_json(path)
-        name = str(ck.get("strategy_file", ""))
-        if not re.fullmatch(r"strategy-\d{4}\.pkl", name):
-            raise OptimizeError(f"{path}: names no strategy file of this tool ({name!r})")
-        blob = (self.out / name).read_bytes()
-        if hashlib.sha256(blob).hexdigest() != ck.get("strategy_sha256"):
-            raise OptimizeError(f"{self.out / name}: SHA-256 differs from the one in checkpoint.json; not loading it")
-        self.es = pickle.loads(blob)  # trusted: written by this tool into this checked run folder
-        self.history = ck["history"]
+        try:
+            history = list(ck["history"])
+            for h in history:
+                X = self.es.ask()
+                if np.asarray(h["x"], float).shape != np.shape(X) or not np.array_equal(np.asarray(h["x"], float), X):
+                    raise OptimizeError(f"{path}: generation {h['generation']} does not replay (the strategy asks "
+                                        "other candidates than the checkpoint holds: an edited file or another "
+                                        "pycma); start another --out")
+                self.es.tell(X, [float(e["loss"]) for e in h["evaluations"]])
+        except (KeyError, TypeError, ValueError) as err:
+            raise OptimizeError(f"{path}: not a checkpoint of this tool ({type(err).__name__}: {err})") from None
+        self.history = history
         self.seed_evaluation = ck["seed_evaluation"]
         self.best, self.best_generation = ck["best"], ck["best_generation"]
         self.wall_before = float(ck.get("wall_s", 0.0))
         self.extensions = list(ck.get("budget_extensions", []))
         self.multi = dict(ck.get("multi", {}))
         return True
-
-    def extend(self, generations_from: int) -> None:
-        """Continue the loaded strategy to this budget's (larger) generation count: the stop
-        criteria that hold the count are raised as a fresh run of this budget would set them."""
-        self.es.opts["maxiter"] = self.budget.generations
-        self.es.opts["tolflatfitness"] = self.budget.generations + 1
-        self.extensions.append({"generations_from": generations_from, "generations_to": self.budget.generations,
-                                "at_generation": len(self.history)})
 
 
 def _resume_check(out: Path, theirs: dict, manifest: dict) -> int | None:
@@ -465,12 +448,10 @@ def optimize(
     # not by pycma's ftarget on the cheap losses it is told
     floor = float(getattr(faithful if multi else search, "floor", -math.inf))
     es_floor = -math.inf if multi else floor
-    if resumed and run.load():
-        run.es.opts["ftarget"] = es_floor  # also for strategies saved before the floor existed
-        if extended_from is not None:
-            run.extend(extended_from)
-    else:
-        run.new_strategy(es_floor)
+    run.new_strategy(es_floor)  # this budget's stop criteria, also for a run extended on resume
+    if resumed and run.load() and extended_from is not None:
+        run.extensions.append({"generations_from": extended_from, "generations_to": budget.generations,
+                               "at_generation": len(run.history)})
     if extended_from is not None:
         write_json(out / "manifest.json", manifest)  # the checkpoint is loaded: the folder now holds this run
     session_start = time.perf_counter()
