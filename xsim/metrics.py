@@ -222,7 +222,63 @@ def _distance_to_segments(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> n
     return np.linalg.norm(w - s[..., None] * ab[None], axis=2).min(axis=1)
 
 
-class SheetCrossings:
+class _Crossings:
+    """The state machine ``SheetCrossings`` and ``SpoonCrossings`` share: per particle the last
+    decisive side (+1 inside, -1 outside, 0 none: rim zone or not yet), the position at its last
+    sample that was not undecided (the anchor of the swept test) and ``through``, the particles
+    that crossed at some sample so far. A subclass reads the surface: ``_sample`` gives each
+    particle's signed distance, whether it is in the rim zone and whether it lies over the
+    surface; ``_swept`` tells which chords from an anchor to a decisive sample cross the surface
+    away from its rim; ``_usable`` whether a sample's surface can be read at all."""
+
+    def __init__(self, particle_radius: float):
+        self.radius = float(particle_radius)
+        self.margin = 0.5 * self.radius
+        self.side: np.ndarray | None = None  # +1 inside, -1 outside, 0 none (rim zone or not yet)
+        self.anchor: np.ndarray | None = None  # position at the last sample that was not undecided
+        self.through: np.ndarray | None = None
+        self.samples = 0
+
+    def _usable(self, surface) -> bool:
+        return True
+
+    def _sample(self, surface, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(signed distance s, in the rim zone, over the surface), each (P,), of ``points``."""
+        raise NotImplementedError
+
+    def _swept(self, surface, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """(K,) whether each chord a -> b (K, 3) crosses the surface farther than 2 r from the rim."""
+        raise NotImplementedError
+
+    def update(self, surface, points: np.ndarray) -> np.ndarray:
+        """Take one sample (hand frame); returns ``through``. Non-finite particles (and the whole
+        sample where the surface cannot be read) are skipped: their state stays as it was."""
+        points = np.asarray(points, float)
+        n = len(points)
+        if self.through is None:
+            self.side, self.through = np.zeros(n, np.int8), np.zeros(n, bool)
+            self.anchor = np.full((n, 3), np.nan)
+        if n == 0 or not self._usable(surface):
+            return self.through
+        ok = np.isfinite(points).all(axis=1)
+        p = np.where(ok[:, None], points, 0.0)
+        s, rim_zone, over = self._sample(surface, p)
+        decisive = ok & ~rim_zone & over & (np.abs(s) > self.margin)
+        now = np.where(decisive, np.sign(s), 0).astype(np.int8)
+        known = decisive | (ok & rim_zone)
+        flipped = decisive & (self.side != 0) & (now != self.side)
+        swept = decisive & (self.side == 0) & np.isfinite(self.anchor).all(axis=1)
+        if swept.any():
+            idx = np.flatnonzero(swept)
+            swept[idx] = self._swept(surface, self.anchor[idx], p[idx])
+        self.through |= flipped | swept
+        self.side = np.where(decisive, now, np.where(known, 0, self.side)).astype(np.int8)
+        self.anchor = np.where(known[:, None], p, self.anchor)
+        self.samples += 1
+        return self.through
+
+
+class SheetCrossings(_Crossings):
     """Which particles passed through the sheet rather than over its rim, sampled over a run.
 
     Call ``update(sheet, points)`` at every sample (hand frame: the sheet's vertices in mesh
@@ -267,10 +323,9 @@ class SheetCrossings:
     """
 
     def __init__(self, hand: Hand, particle_radius: float):
+        super().__init__(particle_radius)
         mesh = hand.mesh
         self.faces = np.asarray(mesh.faces)
-        self.radius = float(particle_radius)
-        self.margin = 0.5 * self.radius
         edges = np.sort(np.concatenate([self.faces[:, [0, 1]], self.faces[:, [1, 2]], self.faces[:, [2, 0]]]), axis=1)
         uniq, count = np.unique(edges, axis=0, return_counts=True)
         free = uniq[count == 1]
@@ -279,10 +334,6 @@ class SheetCrossings:
         self.edges = uniq
         self.rim = np.flatnonzero(mesh.ring == mesh.n_rings)
         self.depth = hand.cone.depth
-        self.side: np.ndarray | None = None  # +1 inside, -1 outside, 0 none (rim zone or not yet)
-        self.anchor: np.ndarray | None = None  # position at the last sample that was not undecided
-        self.through: np.ndarray | None = None
-        self.samples = 0
 
     def vertex_normals(self, x: np.ndarray) -> np.ndarray:
         """(N, 3) unit vertex normals of the sheet at ``x``, pointing into the cone."""
@@ -314,37 +365,22 @@ class SheetCrossings:
     def update(self, sheet: np.ndarray, points: np.ndarray) -> np.ndarray:
         """Take one sample (hand frame); returns ``through``. Non-finite particles (or a
         non-finite sheet) are skipped: their state stays as it was."""
-        sheet, points = np.asarray(sheet, float), np.asarray(points, float)
-        n = len(points)
-        if self.through is None:
-            self.side, self.through = np.zeros(n, np.int8), np.zeros(n, bool)
-            self.anchor = np.full((n, 3), np.nan)
-        if n == 0 or not np.isfinite(sheet).all():
-            return self.through
-        ok = np.isfinite(points).all(axis=1)
-        p = np.where(ok[:, None], points, 0.0)
-        s, rim_zone, over = self.sides(sheet, p)
-        decisive = ok & ~rim_zone & over & (np.abs(s) > self.margin)
-        now = np.where(decisive, np.sign(s), 0).astype(np.int8)
-        known = decisive | (ok & rim_zone)
-        flipped = decisive & (self.side != 0) & (now != self.side)
-        swept = decisive & (self.side == 0) & np.isfinite(self.anchor).all(axis=1)
-        if swept.any():
-            idx = np.flatnonzero(swept)
-            a = self.anchor[idx]
-            hit, t = _segment_hits(a, p[idx], sheet[self.faces])
-            k, _ = np.nonzero(hit)
-            where = a[k] + t[hit][:, None] * (p[idx][k] - a[k])
-            far = self.edge_distance(sheet, where) > 2 * self.radius if len(k) else np.zeros(0, bool)
-            swept[idx] = np.bincount(k[far], minlength=len(idx)) > 0
-        self.through |= flipped | swept
-        self.side = np.where(decisive, now, np.where(known, 0, self.side)).astype(np.int8)
-        self.anchor = np.where(known[:, None], p, self.anchor)
-        self.samples += 1
-        return self.through
+        return super().update(np.asarray(sheet, float), points)
+
+    def _usable(self, sheet: np.ndarray) -> bool:
+        return bool(np.isfinite(sheet).all())
+
+    _sample = sides
+
+    def _swept(self, sheet: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        hit, t = _segment_hits(a, b, sheet[self.faces])
+        k, _ = np.nonzero(hit)
+        where = a[k] + t[hit][:, None] * (b[k] - a[k])
+        far = self.edge_distance(sheet, where) > 2 * self.radius if len(k) else np.zeros(0, bool)
+        return np.bincount(k[far], minlength=len(a)) > 0
 
 
-class SpoonCrossings:
+class SpoonCrossings(_Crossings):
     """``SheetCrossings`` for the rigid spoon (``xsim.hand_models.spoon``): which particles passed
     through the spoon's shell rather than over its rim; the same interface (``update(surface,
     points)`` in the hand frame, ``through``, ``samples``) and the same rule, read off the
@@ -369,13 +405,8 @@ class SpoonCrossings:
     """
 
     def __init__(self, spoon, particle_radius: float):
+        super().__init__(particle_radius)
         self.spoon = spoon
-        self.radius = float(particle_radius)
-        self.margin = 0.5 * self.radius
-        self.side: np.ndarray | None = None
-        self.anchor: np.ndarray | None = None
-        self.through: np.ndarray | None = None
-        self.samples = 0
 
     def _gap(self, p: np.ndarray) -> np.ndarray:
         """z - f(rho) of points ``p`` (P, 3)."""
@@ -389,40 +420,20 @@ class SpoonCrossings:
         to_rim = np.hypot(rho - sp.radius, points[:, 2] - sp.depth)
         return s, (points[:, 2] > sp.depth) | (rho > sp.radius) | (to_rim < np.abs(s) + self.radius)
 
-    def update(self, surface, points: np.ndarray) -> np.ndarray:
-        """Take one sample (hand frame); returns ``through``. Non-finite particles are skipped."""
-        points = np.asarray(points, float)
-        n = len(points)
-        if self.through is None:
-            self.side, self.through = np.zeros(n, np.int8), np.zeros(n, bool)
-            self.anchor = np.full((n, 3), np.nan)
-        if n == 0:
-            return self.through
-        ok = np.isfinite(points).all(axis=1)
-        p = np.where(ok[:, None], points, 0.0)
-        s, rim_zone = self.sides(p)
-        decisive = ok & ~rim_zone & (np.abs(s) > self.margin)
-        now = np.where(decisive, np.sign(s), 0).astype(np.int8)
-        known = decisive | (ok & rim_zone)
-        flipped = decisive & (self.side != 0) & (now != self.side)
-        swept = decisive & (self.side == 0) & np.isfinite(self.anchor).all(axis=1)
-        if swept.any():
-            idx = np.flatnonzero(swept)
-            a, b = self.anchor[idx], p[idx]
-            inside_disc = (np.hypot(a[:, 0], a[:, 1]) < self.spoon.radius) & (np.hypot(b[:, 0], b[:, 1]) < self.spoon.radius)
-            ga, gb = self._gap(a), self._gap(b)
-            cross = inside_disc & (np.sign(ga) != np.sign(gb))
-            lo, hi = np.zeros(len(idx)), np.ones(len(idx))
-            for _ in range(30):
-                mid = 0.5 * (lo + hi)
-                gm = self._gap(a + mid[:, None] * (b - a))
-                same = np.sign(gm) == np.sign(ga)
-                lo, hi = np.where(same, mid, lo), np.where(same, hi, mid)
-            hit = a + (0.5 * (lo + hi))[:, None] * (b - a)
-            far = np.hypot(np.hypot(hit[:, 0], hit[:, 1]) - self.spoon.radius, hit[:, 2] - self.spoon.depth) > 2 * self.radius
-            swept[idx] = cross & far
-        self.through |= flipped | swept
-        self.side = np.where(decisive, now, np.where(known, 0, self.side)).astype(np.int8)
-        self.anchor = np.where(known[:, None], p, self.anchor)
-        self.samples += 1
-        return self.through
+    def _sample(self, surface, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        s, rim_zone = self.sides(points)
+        return s, rim_zone, np.ones(len(points), bool)  # no 'over' test: beside the disc is the rim zone
+
+    def _swept(self, surface, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        inside_disc = (np.hypot(a[:, 0], a[:, 1]) < self.spoon.radius) & (np.hypot(b[:, 0], b[:, 1]) < self.spoon.radius)
+        ga, gb = self._gap(a), self._gap(b)
+        cross = inside_disc & (np.sign(ga) != np.sign(gb))
+        lo, hi = np.zeros(len(a)), np.ones(len(a))
+        for _ in range(30):
+            mid = 0.5 * (lo + hi)
+            gm = self._gap(a + mid[:, None] * (b - a))
+            same = np.sign(gm) == np.sign(ga)
+            lo, hi = np.where(same, mid, lo), np.where(same, hi, mid)
+        hit = a + (0.5 * (lo + hi))[:, None] * (b - a)
+        far = np.hypot(np.hypot(hit[:, 0], hit[:, 1]) - self.spoon.radius, hit[:, 2] - self.spoon.depth) > 2 * self.radius
+        return cross & far
