@@ -257,6 +257,13 @@ class Simulation(_Clock, ABC):
         pairs = self.hand.schedule.stages[self.stage - 1]
         return np.linalg.norm(x[pairs[:, 0]] - x[pairs[:, 1]], axis=1)
 
+    def max_edge_strain(self) -> float:
+        """Largest |length / rest length - 1| over the sheet's edges."""
+        prm = self.hand.params
+        x = self.sheet_vertices()
+        length = np.linalg.norm(x[prm.edges[:, 1]] - x[prm.edges[:, 0]], axis=1)
+        return float(np.abs(length / prm.rest_length - 1).max())
+
     def diagnostics(self) -> Diagnostics:
         x = self.sheet_vertices()
         finite = bool(np.isfinite(x).all() and np.isfinite(self.particles()).all())

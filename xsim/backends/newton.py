@@ -729,12 +729,6 @@ class NewtonSimulation(Simulation):
                           float(radius), 0.05, out], device=dev)
         return float(out.numpy().max())
 
-    def max_edge_strain(self) -> float:
-        prm = self.hand.params
-        x = self.sheet_vertices()
-        length = np.linalg.norm(x[prm.edges[:, 1]] - x[prm.edges[:, 0]], axis=1)
-        return float(np.abs(length / prm.rest_length - 1).max())
-
     def _engine_warnings(self) -> list[str]:
         x = self.sheet_vertices()
         if not np.isfinite(x).all():

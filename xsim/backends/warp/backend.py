@@ -429,12 +429,6 @@ class WarpSimulation(Simulation):
                 "container": int(m.containers[w] is not None),
                 "self_collision": 0}
 
-    def max_edge_strain(self) -> float:
-        prm = self.hand.params
-        x = self.sheet_vertices()
-        length = np.linalg.norm(x[prm.edges[:, 1]] - x[prm.edges[:, 0]], axis=1)
-        return float(np.abs(length / prm.rest_length - 1).max())
-
     def _engine_warnings(self) -> list[str]:
         x = self.engine.positions()
         if not np.isfinite(x).all():
