@@ -11,12 +11,6 @@ updates of the real levels are checked on the scene they build, without an engin
 
 import dataclasses
 import json
-import os
-import signal
-import subprocess
-import sys
-import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -27,15 +21,11 @@ from xsim.optimize.evaluators import Evaluation, ScoopObjective, SerialEvaluator
 from xsim.optimize.fidelity import (DEFAULT_CHEAP, LEVELS, Fidelity, FidelityError, apply_updates, level_updates,
                                     objective_at)
 from xsim.studies.fidelity import NOISE, RHO_MIN, run_fidelity_study, summarise
+from _harness import kill_9_mid_optimize, kill_9_when, xsim
 
 PROBLEM = Problem("mujoco", "bowl-medium", "10-balls", objective="analytic")
 SMALL = Budget(popsize=5, generations=6, seed=11)
 MULTI = Fidelity("multi", "coarse")
-XSIM = [sys.executable, "-c", "from xsim.cli import main; main()"]
-
-
-def xsim(*args, **kw):
-    return subprocess.run([*XSIM, *args], capture_output=True, text=True, timeout=240, **kw)
 
 
 # --- levels as data ---------------------------------------------------------------------------
@@ -181,26 +171,11 @@ def test_a_multi_run_extended_on_resume_ends_as_the_longer_uninterrupted_run(tmp
     assert extended.fidelity["final_top3"] == whole.fidelity["final_top3"] != first.fidelity["final_top3"]
 
 
-def _generation(folder: Path) -> int:
-    try:
-        return json.loads((folder / "checkpoint.json").read_text())["generation"]
-    except (OSError, ValueError, KeyError):
-        return -1
-
-
 def test_kill_9_mid_multi_fidelity_run_then_resume_ends_with_the_uninterrupted_result(tmp_path):
     args = ["optimize", "--objective", "analytic", "--analytic-delay", "0.05", "--popsize", "5", "--generations", "8",
             "--seed", "11", "--executor", "serial", "--fidelity", "multi", "--cheap-level", "coarse"]
     whole, killed = tmp_path / "whole", tmp_path / "killed"
-    proc = subprocess.Popen([*XSIM, *args, "--out", str(killed)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 120
-    while _generation(killed) < 2 and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.02)
-    seen = _generation(killed)
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
-    assert seen >= 2 and not (killed / "result.json").exists(), "the run must be killed mid-way"
-    assert _generation(killed) >= seen
+    kill_9_mid_optimize(args, killed)
     r = xsim(*args, "--out", str(killed), "--resume")
     assert r.returncode == 0, r.stderr
     assert "fidelity multi: searched on level coarse" in r.stdout
@@ -306,7 +281,6 @@ def test_a_study_killed_mid_way_resumes_to_the_uninterrupted_document(tmp_path):
             "--levels", "coarse"]
     killed, whole = tmp_path / "killed", tmp_path / "whole"
     path = killed / "fidelity-mujoco-bowl-medium-10-balls.json"
-    proc = subprocess.Popen([*XSIM, *args, "--out", str(killed)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
     def done():
         try:
@@ -314,11 +288,7 @@ def test_a_study_killed_mid_way_resumes_to_the_uninterrupted_document(tmp_path):
         except (OSError, ValueError, KeyError):
             return -1
 
-    deadline = time.time() + 120
-    while done() < 3 and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.02)
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
+    kill_9_when(args, killed, done, 3)
     assert 3 <= done() < 8 and "summary" not in json.loads(path.read_text()), "the study must be killed mid-way"
     r = xsim(*args, "--out", str(killed))
     assert r.returncode == 2 and "pass --resume" in r.stderr and len(r.stderr.strip().splitlines()) == 1

@@ -8,13 +8,7 @@ analytic``); one slow test runs real MuJoCo rollouts.
 """
 
 import json
-import os
 import re
-import signal
-import subprocess
-import sys
-import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -23,17 +17,10 @@ from xsim.optimize.evaluators import (AnalyticObjective, BatchEvaluator, Evaluat
                              penalty_loss)
 from xsim.optimize.cmaes import Budget, OptimizeError, Problem, optimize
 from xsim.scoop.trajectory import THETA_NAMES
+from _harness import kill_9_mid_optimize, xsim
 
 PROBLEM = Problem("mujoco", "bowl-medium", "10-balls", objective="analytic")
 SMALL = Budget(popsize=6, generations=6, seed=3)
-
-
-# The console script's way in (``xsim.cli:main``); ``python -m xsim.cli`` would load xsim.cli twice.
-XSIM = [sys.executable, "-c", "from xsim.cli import main; main()"]
-
-
-def xsim(*args, **kw):
-    return subprocess.run([*XSIM, *args], capture_output=True, text=True, timeout=240, **kw)
 
 
 @pytest.fixture(scope="module")
@@ -150,27 +137,11 @@ def test_ray_executor_and_process_pool_give_the_same_result_for_the_same_seed(se
     assert r.executor["executor"] == "ray"
 
 
-def _generation(folder: Path) -> int:
-    try:
-        return json.loads((folder / "checkpoint.json").read_text())["generation"]
-    except (OSError, ValueError, KeyError):
-        return -1
-
-
 def test_kill_9_mid_run_then_resume_ends_with_the_uninterrupted_best(tmp_path):
     args = ["optimize", "--objective", "analytic", "--analytic-delay", "0.05", "--popsize", "5", "--generations", "8",
             "--seed", "11", "--executor", "serial"]
     whole, killed = tmp_path / "whole", tmp_path / "killed"
-    proc = subprocess.Popen([*XSIM, *args, "--out", str(killed)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 120
-    while _generation(killed) < 2 and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.02)
-    seen = _generation(killed)
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
-    assert seen >= 2 and not (killed / "result.json").exists(), "the run must be killed mid-way"
-    assert _generation(killed) >= seen  # nothing committed is lost; at most the generation in flight
+    kill_9_mid_optimize(args, killed)
     assert xsim(*args, "--out", str(killed), "--resume").returncode == 0
     assert xsim(*args, "--out", str(whole)).returncode == 0
     a, b = (json.loads((d / "result.json").read_text()) for d in (killed, whole))
