@@ -163,6 +163,23 @@ def _note_fidelity(f: dict) -> None:
                       f"evaluations ({n['cheap']} cheap and {n['faithful']} faithful rollouts)", highlight=False)
 
 
+def _run_labelled(description: str, total: int, executor: str, address: str | None, workers: int | None, run):
+    """``run(evaluator, progress)`` for a command of several labelled optimisations (ablate,
+    transfer) under one evaluator and one bar: ``progress(label, record)`` sets that label's
+    generation, the bar shows their sum. Returns what ``run`` returns."""
+    from ..optimize.evaluators import make_evaluator
+
+    with _translated(), make_evaluator(executor, address, workers) as ev, _progress(total) as bar:
+        task = bar.add_task(description, total=total, info="")
+        seen: dict[str, int] = {}
+
+        def step(label, rec):
+            seen[label] = rec["generation"]
+            bar.update(task, completed=sum(seen.values()), info=f"{label}: best {rec['best_so_far_loss']:+.3f}")
+
+        return run(ev, step)
+
+
 def optimize_cmd(
     backend: Annotated[str, typer.Option(help="backend name")] = "mujoco",
     container: Annotated[str, typer.Option(help="container name (xsim containers)")] = "bowl-medium",
@@ -260,7 +277,6 @@ def ablate_cmd(
 ) -> None:
     """The paper's Table I: one optimisation per row (a parameter held at its seed value) and
     bowl size, beside the paper's numbers."""
-    from ..optimize.evaluators import make_evaluator
     from ..optimize.cmaes import ABLATION_CONTAINERS, ABLATION_ROWS, ablate
 
     _check_common([backend], None, media, executor, objective)
@@ -269,16 +285,9 @@ def ablate_cmd(
     out = out or _with_fidelity(_default_out("ablate", backend, media, f"seed{seed}"), plan, seed)
     _check_out(out)
     n_runs = len(ABLATION_CONTAINERS) * (len(ABLATION_ROWS) - 1)
-    with _translated(), make_evaluator(executor, address, workers) as ev, _progress(n_runs * generations) as bar:
-        task = bar.add_task(f"ablation, {n_runs} optimisations", total=n_runs * generations, info="")
-        seen: dict[str, int] = {}
-
-        def step(label, rec):
-            seen[label] = rec["generation"]
-            bar.update(task, completed=sum(seen.values()), info=f"{label}: best {rec['best_so_far_loss']:+.3f}")
-
-        doc = ablate(backend, media, budget, ev, out, resume, objective=objective, media_seed=media_seed,
-                     progress=step, fidelity=plan)
+    doc = _run_labelled(f"ablation, {n_runs} optimisations", n_runs * generations, executor, address, workers,
+                        lambda ev, step: ablate(backend, media, budget, ev, out, resume, objective=objective,
+                                                media_seed=media_seed, progress=step, fidelity=plan))
     t = Table(title=f"ablation (paper Table I layout), {media} on {backend}: balls scooped, xsim (paper)")
     t.add_column("")
     for c in doc["columns"]:
@@ -312,7 +321,6 @@ def transfer_cmd(
 ) -> None:
     """Optimise on each backend, run every optimum on every backend: a matrix of scoop counts."""
     from ..backends.base import installed_backends
-    from ..optimize.evaluators import make_evaluator
     from ..optimize.cmaes import transfer
 
     names = [n.strip() for entry in (backends or []) for n in entry.split(",") if n.strip()]
@@ -324,17 +332,9 @@ def transfer_cmd(
     budget = _budget(popsize, generations, seed, sigma0)
     out = out or _with_fidelity(_default_out("transfer", container, media, f"seed{seed}"), plan, seed)
     _check_out(out)
-    total = len(names) * generations
-    with _translated(), make_evaluator(executor, address, workers) as ev, _progress(total) as bar:
-        task = bar.add_task(f"transfer over {', '.join(names)}", total=total, info="")
-        seen: dict[str, int] = {}
-
-        def step(label, rec):
-            seen[label] = rec["generation"]
-            bar.update(task, completed=sum(seen.values()), info=f"{label}: best {rec['best_so_far_loss']:+.3f}")
-
-        doc = transfer(names, container, media, budget, ev, out, resume, objective=objective, media_seed=media_seed,
-                       progress=step, fidelity=plan)
+    doc = _run_labelled(f"transfer over {', '.join(names)}", len(names) * generations, executor, address, workers,
+                        lambda ev, step: transfer(names, container, media, budget, ev, out, resume, objective=objective,
+                                                  media_seed=media_seed, progress=step, fidelity=plan))
     n = doc["cells"][names[0]][names[0]]["n_particles"]
     t = Table(title=f"transfer, {container}, {media}: particles scooped (of {n}); row: optimised on, column: run on")
     t.add_column("optimised on")
