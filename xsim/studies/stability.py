@@ -18,7 +18,8 @@ always with its numbers. Failures are results in the table, not omissions.
 
 Penetration is measured by the backend's diagnostics (particles into sheet, container, table)
 and, for the sheet itself, at the end of the roll: vertices below the table plane (z = 0) or
-inside a container's wall or floor. The tolerances are the roll validation's: link gaps under 1 mm, ball
+inside the material of a container's wall or floor (signed distance to its closed mesh; a
+vertex that hangs over the rim, outside the outer wall, is outside it). The tolerances are the roll validation's: link gaps under 1 mm, ball
 penetration at most 2 mm.
 
 ``through_sheet`` is one count everywhere: particles that passed through the sheet rather than
@@ -131,9 +132,13 @@ def _deep_container(roll: float, rings, backend: str) -> Scene:
 
 def _table_press(roll: float, rings, backend: str) -> Scene:
     # Apex up, 10 mm lower than the cone's depth above the table: the rolling rim is pressed
-    # 10 mm into the table (it must stay on it, not pass through).
+    # 10 mm into the table (it must stay on it, not pass through). Held by the apex alone: the
+    # mount's grip holds the seam down to the ring above the rim on its ideal-cone places, and
+    # at roll 60 that ring's seam vertex would be driven 3.1 mm below the table by the hold
+    # itself (measured on Warp), a scene no engine can satisfy.
     depth = roll_scene(roll).hand_model().cone.depth
-    return _roll(roll, rings, **{"effects.table": True, "hand.position": (0.0, 0.0, depth - 0.010)})
+    return _roll(roll, rings, **{"effects.table": True, "hand.grip": False,
+                                 "hand.position": (0.0, 0.0, depth - 0.010)})
 
 
 def _dt(value: float) -> Callable[[float, object, str], Scene]:
@@ -176,7 +181,11 @@ QUICK_CASES = ("roll_20", "zero_damping", "stiff_5GPa")
 
 # ---- measuring --------------------------------------------------------------------------------
 def _sheet_penetration(sim, scene: Scene) -> float:
-    """m: deepest sheet vertex below the table plane or inside the container's wall or floor."""
+    """m: deepest sheet vertex below the table plane or inside the container's material (its
+    wall or floor: the signed distance into the container's closed mesh). A vertex beyond the
+    outer wall, where the sheet hangs over the rim outside, is not inside it."""
+    import trimesh
+
     x = sim.sheet_vertices()
     if not np.isfinite(x).all():
         return float("nan")
@@ -185,16 +194,8 @@ def _sheet_penetration(sim, scene: Scene) -> float:
         deepest = max(deepest, float(-x[:, 2].min()))
     c = scene.container_model()
     if c is not None:
-        z = x[:, 2]
-        phi = np.arctan2(x[:, 1], x[:, 0])
-        rho = np.hypot(x[:, 0], x[:, 1])
-        inside_height = (z > c.base_thickness) & (z < c.height)
-        s = np.clip(c.level_frac(np.clip(z, c.base_thickness, c.height)), 0, 1)
-        wall = c.inner_radius(s, phi)
-        into_wall = np.where(inside_height, rho - wall, 0.0)
-        deepest = max(deepest, float(np.max(into_wall, initial=0.0)))
-        floor = (z < c.base_thickness) & (z > 0) & (rho < c.inner_radius(0.0, phi))
-        deepest = max(deepest, float(np.max(np.where(floor, c.base_thickness - z, 0.0), initial=0.0)))
+        inside = trimesh.proximity.signed_distance(c.mesh(), x)  # > 0 inside the material
+        deepest = max(deepest, float(np.max(inside, initial=0.0)))
     return deepest
 
 
