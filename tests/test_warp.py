@@ -111,3 +111,41 @@ def test_a_ball_dropped_beside_the_bowl_lands_on_the_table():
     ball = _drop(sim)[0]
     assert abs(ball[2] - scene.balls.diameter / 2) < 0.5e-3, ball
     assert np.hypot(ball[0], ball[1]) > 0.0585
+
+
+def _fold_and_drop(self_collision: bool, steps: int) -> tuple[float, int]:
+    """A flat sheet folded in half 1 mm above itself, the folded half thrown at the other at 1 m/s:
+    the least separation (m) of a folded vertex from the one beneath it after ``steps`` ms, and
+    how many of them ended beneath it (through the sheet)."""
+    scene = roll_scene(60.0, gravity=False, grip=False).with_updates(**{
+        "effects.sheet_self_collision": self_collision, "hand.sheet.rings": 2, "hand.sheet.rim_steps": 24})
+    sim = WarpBackend.build(scene)
+    eng, sl = sim.engine, sim._batch.model.sheet_slice(sim._world)
+    state = eng.get_state()
+    x, v = np.asarray(state["x"], float), np.asarray(state["v"], float)
+    flat = x[sl] - x[sl][sim.hand.mesh.apex]
+    _, _, axes = np.linalg.svd(flat)
+    u, n = axes[0], axes[2]  # an in-plane axis through the apex; the sheet's normal
+    a = flat @ u
+    top = a > 1e-9
+    folded = x[sl].copy()
+    folded[top] -= 2 * a[top, None] * u - 1e-3 * n
+    vs = v[sl]
+    vs[top] = -1.0 * n
+    x[sl], v[sl] = folded, vs
+    eng.set_state({**state, "x": x, "v": v, "target": x.copy(), "target_prev": x.copy()})
+    below = np.flatnonzero(~top)
+    far = np.flatnonzero(top & (np.abs(a) > 0.4 * np.abs(a).max()))
+    under = [below[np.argmin(np.linalg.norm(folded[below] - (folded[i] - 1e-3 * n), axis=1))] for i in far]
+    sim.step(steps)
+    y = sim.sheet_vertices()
+    sep = np.array([(y[i] - y[j]) @ n for i, j in zip(far, under)])
+    return float(sep.min()), int((sep < 0).sum())
+
+
+def test_sheet_self_collision_keeps_a_folded_sheet_a_thickness_above_itself():
+    gap, through = _fold_and_drop(False, 3)
+    assert through > 0 and gap < -1e-3  # without the effect the folded half passes through the other
+    for steps in (1, 3):
+        gap, through = _fold_and_drop(True, steps)
+        assert through == 0 and gap >= 0.95 * 0.2e-3  # the sheet's 0.2 mm thickness

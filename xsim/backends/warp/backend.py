@@ -39,6 +39,7 @@ class WarpBackend(Backend):
         "batch", "snapshot", "cuda",
         "gravity", "sheet_stretch", "sheet_bending", "sheet_damping", "roll_links", "hand_motion",
         "particles", "particle_contact", "particle_sheet_contact", "friction", "table", "container_contact",
+        "sheet_self_collision",
     })
 
     SLOW_CLAIMS = frozenset({"cup"})  # float64 ball contacts on the CPU: minutes per cup
@@ -427,7 +428,7 @@ class WarpSimulation(Simulation):
         m, w = self._batch.model, self._world
         return {"balls": int(m.n_balls[w]), "table": int(m.effects[w].table),
                 "container": int(m.containers[w] is not None),
-                "self_collision": 0}
+                "self_collision": int(m.self_face_count[w] > 0)}
 
     def _engine_warnings(self) -> list[str]:
         x = self.engine.positions()

@@ -585,6 +585,108 @@ def ball_sheet_contacts(
             wp.atomic_add(count, tri[2], one)
 
 
+@wp.func
+def is_partner(i: int, v: int, partner_start: wp.array(dtype=int), partners: wp.array(dtype=int)):
+    for k in range(partner_start[i], partner_start[i + 1]):
+        if partners[k] == v:
+            return True
+    return False
+
+
+@wp.kernel
+def sheet_self_contacts(
+    x: wp.array(dtype=Any),
+    x_prev: wp.array(dtype=Any),
+    inv_mass: wp.array(dtype=Any),
+    self_particles: wp.array(dtype=int),
+    particle_world: wp.array(dtype=int),
+    particle_friction: wp.array(dtype=Any),
+    faces: wp.array(dtype=wp.vec3i),
+    face_start: wp.array(dtype=int),
+    self_face_count: wp.array(dtype=int),
+    face_reach: wp.array(dtype=Any),
+    sheet_half_thickness: wp.array(dtype=Any),
+    partner_start: wp.array(dtype=int),
+    partners: wp.array(dtype=int),
+    use_friction: int,
+    delta: wp.array(dtype=Any),
+    count: wp.array(dtype=Any),
+):
+    """A sheet vertex against every face of its own sheet but the faces around it and around its
+    roll-link partners: the mid-surfaces are kept a thickness apart (vertex-face, Jacobi).
+
+    The side is the one the vertex was on at the substep's start (measured against the same
+    face point then), so a vertex that crossed a face within one substep is put back, not pushed
+    on through. Corrections are split by generalised inverse masses as for balls, with Coulomb
+    friction in position form where the scene has friction.
+    """
+    t = wp.tid()
+    i = self_particles[t]
+    wi = inv_mass[i]
+    w = particle_world[i]
+    xi = x[i]
+    reach = type(xi[0])(2.0) * sheet_half_thickness[w]
+    mu = particle_friction[i]
+    zero = type(reach)(0.0)
+    one = type(reach)(1.0)
+    for f in range(face_start[w], face_start[w] + self_face_count[w]):
+        tri = faces[f]
+        if tri[0] == i or tri[1] == i or tri[2] == i:
+            continue
+        x0 = x[tri[0]]
+        if wp.length(xi - x0) > reach + face_reach[f]:
+            continue
+        if is_partner(i, tri[0], partner_start, partners) or is_partner(i, tri[1], partner_start, partners) \
+                or is_partner(i, tri[2], partner_start, partners):
+            continue
+        x1 = x[tri[1]]
+        x2 = x[tri[2]]
+        bc = closest_point_barycentric(xi, x0, x1, x2)
+        p = bc[0] * x0 + bc[1] * x1 + bc[2] * x2
+        nf = wp.cross(x1 - x0, x2 - x0)
+        if wp.length(nf) == zero:
+            continue
+        nf = wp.normalize(nf)
+        p_prev = bc[0] * x_prev[tri[0]] + bc[1] * x_prev[tri[1]] + bc[2] * x_prev[tri[2]]
+        side = wp.dot(nf, x_prev[i] - p_prev)
+        n = nf
+        if side < zero:
+            n = -nf
+        sd = wp.dot(n, xi - p)  # signed distance on the vertex's own side
+        dist = wp.length(xi - p)
+        # on its side and a thickness away (beside the face or above it); or too far to have
+        # crossed within a substep
+        if sd >= reach or (sd > zero and dist >= reach) or dist >= type(reach)(4.0) * reach:
+            continue
+        w0 = inv_mass[tri[0]]
+        w1 = inv_mass[tri[1]]
+        w2 = inv_mass[tri[2]]
+        wsum = wi + bc[0] * bc[0] * w0 + bc[1] * bc[1] * w1 + bc[2] * bc[2] * w2
+        if wsum == zero:
+            continue
+        pen = reach - sd
+        corr = (pen / wsum) * n
+        if use_friction != 0:
+            rel = (xi - x_prev[i]) - (bc[0] * (x0 - x_prev[tri[0]]) + bc[1] * (x1 - x_prev[tri[1]])
+                                     + bc[2] * (x2 - x_prev[tri[2]]))
+            rel_t = rel - wp.dot(rel, n) * n
+            lt = wp.length(rel_t)
+            if lt > zero:
+                corr = corr - (wp.min(mu * pen / lt, one) / wsum) * rel_t
+        if wi > zero:
+            wp.atomic_add(delta, i, wi * corr)
+            wp.atomic_add(count, i, one)
+        if w0 > zero:
+            wp.atomic_sub(delta, tri[0], (bc[0] * w0) * corr)
+            wp.atomic_add(count, tri[0], one)
+        if w1 > zero:
+            wp.atomic_sub(delta, tri[1], (bc[1] * w1) * corr)
+            wp.atomic_add(count, tri[1], one)
+        if w2 > zero:
+            wp.atomic_sub(delta, tri[2], (bc[2] * w2) * corr)
+            wp.atomic_add(count, tri[2], one)
+
+
 @wp.kernel
 def ball_grid_points(x: wp.array(dtype=Any), ball_particle: wp.array(dtype=int),
                      ball_world: wp.array(dtype=int), world_offset: wp.array(dtype=wp.vec3),

@@ -86,6 +86,10 @@ class WorldsModel:
     face_start: np.ndarray  # (W,)
     face_count: np.ndarray  # (W,)
     face_reach: np.ndarray  # (F,) longest distance from a face's first vertex to its others
+    self_face_count: np.ndarray  # (W,) faces of the world's sheet its own vertices meet (0: no self-collision)
+    self_particles: np.ndarray  # (S,) sheet vertices of the worlds with sheet self-collision
+    partner_start: np.ndarray  # (P + 1,) CSR into ``partners``: a vertex's roll-link partners
+    partners: np.ndarray  # (2 L,) their faces are not pushed off (a link joins the two)
     sheet_half_thickness: np.ndarray  # (W,)
     ball_particle: np.ndarray  # (B,)
     ball_world: np.ndarray  # (B,)
@@ -150,7 +154,7 @@ def assemble(scenes: list[Scene]) -> WorldsModel:
     e_idx, e_rest, e_k, e_damp, e_col, e_world = [], [], [], [], [], []
     h_idx, h_rest, h_k, h_damp, h_col, h_world = [], [], [], [], [], []
     links, link_stage, link_world = [], [], []
-    faces, face_start, face_count = [], [], []
+    faces, face_start, face_count, self_face_count, self_particles = [], [], [], [], []
     b_part, b_world, b_radius, b_fric = [], [], [], []
     gravity, mass_damp, half_t, Rs, pos = [], [], [], [], []
     n_faces = 0
@@ -191,12 +195,13 @@ def assemble(scenes: list[Scene]) -> WorldsModel:
                 link_stage.append(np.full(len(pairs), k))
                 link_world.append(np.full(len(pairs), w))
         face_start.append(n_faces)
-        if eff.particle_sheet_contact:
+        face_count.append(len(mesh.faces) if eff.particle_sheet_contact else 0)
+        self_face_count.append(len(mesh.faces) if eff.sheet_self_collision else 0)
+        if eff.particle_sheet_contact or eff.sheet_self_collision:
             faces.append(mesh.faces + off)
-            face_count.append(len(mesh.faces))
             n_faces += len(mesh.faces)
-        else:
-            face_count.append(0)
+        if eff.sheet_self_collision:
+            self_particles.append(np.arange(off, off + mesh.n_vertices))
         for b in range(len(balls)):
             b_part.append(off + n + b)
             b_world.append(w)
@@ -227,6 +232,13 @@ def assemble(scenes: list[Scene]) -> WorldsModel:
         reach = 1.1 * reach + 1e-3
     else:
         reach = np.zeros(0)
+    link_arr = stack(links, (2,), np.int32)
+    n_particles = len(x0_arr)
+    # Roll-link partners, both ways, as CSR (a vertex may be linked at several stages).
+    ends = np.concatenate([link_arr[:, 0], link_arr[:, 1]]) if len(link_arr) else np.zeros(0, np.int64)
+    others = np.concatenate([link_arr[:, 1], link_arr[:, 0]]) if len(link_arr) else np.zeros(0, np.int64)
+    by_end = np.argsort(ends, kind="stable")
+    partner_start = np.searchsorted(ends[by_end], np.arange(n_particles + 1)).astype(np.int32)
     side = int(np.ceil(W ** (1 / 3)))
     lattice = np.stack(np.unravel_index(np.arange(W), (side, side, side)), axis=1)
     return WorldsModel(
@@ -253,13 +265,17 @@ def assemble(scenes: list[Scene]) -> WorldsModel:
         hinge_k=stack(h_k, (), float)[h_order],
         hinge_damping_s=stack(h_damp, (), float)[h_order],
         hinge_colour_start=h_starts,
-        links=stack(links, (2,), np.int32),
+        links=link_arr,
         link_stage=stack(link_stage, (), np.int32),
         link_world=stack(link_world, (), np.int32),
         faces=face_arr,
         face_start=np.asarray(face_start, np.int32),
         face_count=np.asarray(face_count, np.int32),
         face_reach=reach,
+        self_face_count=np.asarray(self_face_count, np.int32),
+        self_particles=stack(self_particles, (), np.int32),
+        partner_start=partner_start,
+        partners=others[by_end].astype(np.int32),
         sheet_half_thickness=np.asarray(half_t),
         ball_particle=np.asarray(b_part, np.int32),
         ball_world=np.asarray(b_world, np.int32),

@@ -6,12 +6,20 @@ steps in physics simulation": substeps beat iterations for stiff constraints). E
 1. predict (symplectic Euler; kinematic mount vertices follow the hand frame, interpolated
    across the step);
 2. ``iterations`` sweeps of: bending colours, stretch colours (XPBD, Gauss-Seidel by colour),
-   contacts (Jacobi average), table plane, roll links (hard, shrinking allowed gap);
+   contacts (Jacobi average: balls against the sheet and each other, and, where the scene
+   asks for ``sheet_self_collision``, each sheet vertex against every face of its own sheet
+   but its own and its link partners', kept a thickness apart on the side it came from),
+   container and table, roll links (hard, shrinking allowed gap);
 3. velocities from positions;
 4. Rayleigh damping as a split, implicit velocity step per spring and hinge (same colours).
    XPBD's built-in damping (gamma = damping_s / h in the constraint update) was tried first:
    at h = 0.1 ms gamma = 20 divides every constraint correction by 21, the stiff network no
    longer converged and the rolled cone collapsed under gravity (half-angle 26 deg at roll 60).
+
+Self-collision tests every vertex against every face of its sheet (no broad phase): on the
+default mesh (4 rings x 72) a roll 120 cost 140 s of CPU against 10.9 s without it, and there
+the held cone's result was unchanged to 0.001 deg / 0.001 mm (no vertex within 1.08 mm of a face
+other than its own and its partners': the overlap's layers meet only at the links; measured).
 
 On CUDA the whole step (all substeps) is captured once as a graph and replayed; Warp 1.20 can
 capture on CPU too, which removes per-launch Python overhead there. Everything the host changes
@@ -101,7 +109,19 @@ class Engine:
         self.use_ball_sheet = len(m.faces) > 0 and self.n_balls > 0
         self.use_ball_ball = self.n_balls > 0 and any(e.particle_contact for e in m.effects)
         self.table_height = float(settings.get("table_height", 0.0))
-        if self.use_ball_sheet or self.use_ball_ball:
+        self.use_self = len(m.self_particles) > 0  # sheet self-collision in some world
+        if self.n_balls or self.use_self:
+            self.half_thickness = _vec(m.sheet_half_thickness.astype(f), R, d)
+            self.faces = _vec(m.faces.reshape(-1, 3), wp.vec3i, d)
+            self.face_start = _vec(m.face_start, int, d)
+            self.face_count = _vec(m.face_count, int, d)
+            self.face_reach = _vec(m.face_reach.astype(f), R, d)
+        if self.use_self:
+            self.self_particles = _vec(m.self_particles, int, d)
+            self.self_face_count = _vec(m.self_face_count, int, d)
+            self.partner_start = _vec(m.partner_start, int, d)
+            self.partners = _vec(m.partners if len(m.partners) else np.zeros(1, np.int32), int, d)
+        if self.use_ball_sheet or self.use_ball_ball or self.use_self:
             self.delta = wp.zeros_like(self.x)
             self.count = wp.zeros(len(m.x0), dtype=R, device=d)
         if self.n_balls:
@@ -109,11 +129,6 @@ class Engine:
             self.ball_world = _vec(m.ball_world, int, d)
             self.ball_radius = _vec(m.ball_radius.astype(f), R, d)
             self.ball_friction = _vec(m.ball_friction.astype(f), R, d)
-            self.half_thickness = _vec(m.sheet_half_thickness.astype(f), R, d)
-            self.faces = _vec(m.faces.reshape(-1, 3), wp.vec3i, d)
-            self.face_start = _vec(m.face_start, int, d)
-            self.face_count = _vec(m.face_count, int, d)
-            self.face_reach = _vec(m.face_reach.astype(f), R, d)
             self.penetration = wp.zeros(self.n_balls, dtype=R, device=d)
         # Worlds of at most DIRECT_BALLS balls test every pair (in index order: a batch sums as a
         # separate run does); more balls use the hash grid.
@@ -214,7 +229,13 @@ class Engine:
                       [wp.uint64(self.grid.id), self.grid_points, self.x, self.x_prev, self.inv_mass, self.ball_particle,
                        self.ball_radius, self.ball_world, self.ball_friction, self.grid_query_radius,
                        self.use_friction, self.delta, self.count], device=d)
-        if self.use_ball_sheet or self.use_ball_ball:
+        if self.use_self:
+            wp.launch(K.sheet_self_contacts, len(self.model.self_particles),
+                      [self.x, self.x_prev, self.inv_mass, self.self_particles, self.particle_world,
+                       self.particle_friction, self.faces, self.face_start, self.self_face_count,
+                       self.face_reach, self.half_thickness, self.partner_start, self.partners,
+                       self.use_friction, self.delta, self.count], device=d)
+        if self.use_ball_sheet or self.use_ball_ball or self.use_self:
             wp.launch(K.apply_contact_deltas, len(self.model.x0), [self.x, self.delta, self.count], device=d)
         if self.use_container:
             wp.launch(K.container_contacts, len(self.model.x0),
