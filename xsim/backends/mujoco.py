@@ -20,6 +20,13 @@ Mapping of the abstract sheet (``xsim.hand_models``) onto MuJoCo 4.x:
   ``particle_sheet_contact``; balls are free bodies with sphere geoms only with ``particles``;
   the table plane only with ``table``; 72 rim proxy spheres (the paper's contact proxies) only
   with ``container_contact`` or ``table``; friction is zero (condim 1) without ``friction``.
+  Every contact is near-hard: ``contact_solimp`` (0.99, 0.999) instead of MuJoCo's default
+  impedance (0.9, 0.95), with ``contact_solref`` 2 ms. With the default impedance the rim of a
+  cone held by the mount and pressed 10 mm into the table went 9.9 mm through it (the soft
+  contact gave way to the stiffer mount and link equalities; 1.5 mm near-hard, at the same cost:
+  30.0 s of CPU against 29.4 s, measured one after the other), and balls sank 3.3-3.8 mm into
+  the sheet with a rice grain through it (``xsim stability`` balls_20, heavy_balls, rice);
+  near-hard they stay within 0.6 mm, none through (README, stability table).
 * Integrator ``discrete`` (4.x; implicit integrators refuse flex elasticity), Newton solver: it
   converges in one iteration per step on this sheet. CG stopped at its 100-iteration cap on every
   step (MuJoCo warns that the flex stiffness is too ill-conditioned for its preconditioner), and
@@ -82,6 +89,7 @@ class MujocoBackend(Backend):
             "eq_solref": [0.0005, 1.0],
             "eq_solimp": [0.99, 0.999, 0.001, 0.5, 2.0],
             "contact_solref": [0.002, 1.0],
+            "contact_solimp": [0.99, 0.999, 0.001, 0.5, 2.0],  # near-hard contact (module docstring)
             "flex_radius": 0.0005,  # m, collision radius of the sheet
             "proxy_radius": 0.001,  # m, rim proxy spheres
             "elastic2d": "both",
@@ -178,7 +186,8 @@ class MujocoSimulation(Simulation):
       <elasticity young="{mat.youngs_modulus}" poisson="{mat.poisson}"
                   thickness="{mesh.thickness}" damping="{damping}" elastic2d="{elastic2d}"/>
       <contact contype="{sheet_contype}" conaffinity="{sheet_affinity}" condim="{condim}" friction="{_vec(friction)}"
-               selfcollide="{selfcollide}" solref="{_vec(s['contact_solref'])}"/>
+               selfcollide="{selfcollide}" solref="{_vec(s['contact_solref'])}"
+               solimp="{_vec(s['contact_solimp'])}"/>
     </flexcomp>
   </worldbody>
 </mujoco>"""
@@ -221,12 +230,13 @@ class MujocoSimulation(Simulation):
                 spec.body(f"sheet_{i}").add_geom(
                     name=f"proxy{i}", type=mj.mjtGeom.mjGEOM_SPHERE, size=[s["proxy_radius"], 0, 0],
                     contype=16, conaffinity=0, condim=condim, mass=0, density=0, friction=friction,
+                    solref=list(s["contact_solref"]), solimp=list(s["contact_solimp"]),
                 )
         static_affinity = 1 | 16 | (2 if e.particles else 0)
         if e.table:
             world.add_geom(name="table", type=mj.mjtGeom.mjGEOM_PLANE, size=[1, 1, 0.01],
                            contype=4, conaffinity=static_affinity, condim=condim, friction=friction,
-                           solref=list(s["contact_solref"]))
+                           solref=list(s["contact_solref"]), solimp=list(s["contact_solimp"]))
         container = self.scene.container_model() if e.container_contact else None
         if container is not None:
             # Mesh geoms collide as their convex hull: the concave container is built from
@@ -236,7 +246,7 @@ class MujocoSimulation(Simulation):
                               userface=np.asarray(piece.faces).ravel().tolist())
                 world.add_geom(name=f"container{k}", type=mj.mjtGeom.mjGEOM_MESH, meshname=f"container{k}",
                                contype=8, conaffinity=static_affinity, condim=condim, group=1, friction=friction,
-                               solref=list(s["contact_solref"]))
+                               solref=list(s["contact_solref"]), solimp=list(s["contact_solimp"]))
         if e.particles:
             b = self.scene.balls
             affinity = (1 if e.particle_sheet_contact else 0) | (2 if e.particle_contact else 0) | \
@@ -247,7 +257,7 @@ class MujocoSimulation(Simulation):
                 body.add_geom(
                     name=f"ball{n}", type=mj.mjtGeom.mjGEOM_SPHERE, size=[b.diameter / 2, 0, 0],
                     mass=b.mass, contype=2, conaffinity=affinity, condim=condim,
-                    friction=friction, solref=list(s["contact_solref"]),
+                    friction=friction, solref=list(s["contact_solref"]), solimp=list(s["contact_solimp"]),
                 )
                 body.gravcomp = 1.0  # held still (gravity compensated) until release_particles
         return spec

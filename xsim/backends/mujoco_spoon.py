@@ -58,18 +58,20 @@ class MujocoSpoonSimulation(RigidSpoonMixin, MujocoSimulation):
 </mujoco>"""
         spec = mj.MjSpec.from_string(xml)
         hand_body, world = spec.body("hand"), spec.worldbody
-        solref = list(s["contact_solref"])
+        solref, solimp = list(s["contact_solref"]), list(s["contact_solimp"])
         spoon_type = SPOON_BIT if e.particle_sheet_contact else 0
         for k, points in enumerate(self.spoon.convex_pieces()):
             hull = trimesh.convex.convex_hull(points)
             spec.add_mesh(name=f"spoon{k}", uservert=np.asarray(hull.vertices, float).ravel().tolist(),
                           userface=np.asarray(hull.faces).ravel().tolist())
             hand_body.add_geom(name=f"spoon{k}", type=mj.mjtGeom.mjGEOM_MESH, meshname=f"spoon{k}",
-                               contype=spoon_type, conaffinity=0, condim=condim, friction=friction, solref=solref)
+                               contype=spoon_type, conaffinity=0, condim=condim, friction=friction, solref=solref,
+                               solimp=solimp)
         static_affinity = 2 if e.particles else 0
         if e.table:
             world.add_geom(name="table", type=mj.mjtGeom.mjGEOM_PLANE, size=[1, 1, 0.01], contype=4,
-                           conaffinity=static_affinity, condim=condim, friction=friction, solref=solref)
+                           conaffinity=static_affinity, condim=condim, friction=friction, solref=solref,
+                           solimp=solimp)
         container = self.scene.container_model() if e.container_contact else None
         if container is not None:
             for k, piece in enumerate(container.convex_pieces()):
@@ -77,7 +79,7 @@ class MujocoSpoonSimulation(RigidSpoonMixin, MujocoSimulation):
                               userface=np.asarray(piece.faces).ravel().tolist())
                 world.add_geom(name=f"container{k}", type=mj.mjtGeom.mjGEOM_MESH, meshname=f"container{k}",
                                contype=8, conaffinity=static_affinity, condim=condim, group=1, friction=friction,
-                               solref=solref)
+                               solref=solref, solimp=solimp)
         if e.particles:
             b = self.scene.balls
             affinity = (SPOON_BIT if e.particle_sheet_contact else 0) | (2 if e.particle_contact else 0) | \
@@ -87,7 +89,7 @@ class MujocoSpoonSimulation(RigidSpoonMixin, MujocoSimulation):
                 body.add_freejoint(name=f"ball{n}")
                 body.add_geom(name=f"ball{n}", type=mj.mjtGeom.mjGEOM_SPHERE, size=[b.diameter / 2, 0, 0],
                               mass=b.mass, contype=2, conaffinity=affinity, condim=condim, friction=friction,
-                              solref=solref)
+                              solref=solref, solimp=solimp)
                 body.gravcomp = 1.0  # held still (gravity compensated) until release_particles
         return spec
 
