@@ -67,6 +67,18 @@ def _vec(values) -> str:
     return " ".join(f"{float(v):.9g}" for v in np.ravel(values))
 
 
+def _mjcf(model: str, s: dict, gravity: str, bodies: str = "") -> str:
+    """A model's MJCF: the options of settings ``s``, the mocap hand body, then ``bodies``."""
+    return f"""
+<mujoco model="{model}">
+  <option timestep="{s['dt']}" integrator="discrete" solver="{s['solver']}"
+          tolerance="{s['tolerance']}" iterations="{s['iterations']}" gravity="{gravity}"/>
+  <worldbody>
+    <body name="hand" mocap="true"/>{bodies}
+  </worldbody>
+</mujoco>"""
+
+
 class MujocoBackend(Backend):
     name = "mujoco"
     CAPABILITIES = frozenset(EFFECTS) | {"snapshot", "export", "spoon"}  # every effect a scene can name
@@ -174,12 +186,7 @@ class MujocoSimulation(Simulation):
         condim = 3 if e.friction else 1
         # MuJoCo takes the larger coefficient of a pair: every geom gets the scene's one.
         friction = [self.scene.friction_coefficient(), 0.005, 0.0001]
-        xml = f"""
-<mujoco model="xsim-{self.scene.name}">
-  <option timestep="{s['dt']}" integrator="discrete" solver="{s['solver']}"
-          tolerance="{s['tolerance']}" iterations="{s['iterations']}" gravity="{gravity}"/>
-  <worldbody>
-    <body name="hand" mocap="true"/>
+        xml = _mjcf(f"xsim-{self.scene.name}", s, gravity, f"""
     <flexcomp name="sheet" type="direct" dim="2" point="{_vec(x0)}"
               element="{' '.join(map(str, mesh.faces.ravel()))}"
               radius="{s['flex_radius']}" mass="{params.total_mass}">
@@ -188,9 +195,7 @@ class MujocoSimulation(Simulation):
       <contact contype="{sheet_contype}" conaffinity="{sheet_affinity}" condim="{condim}" friction="{_vec(friction)}"
                selfcollide="{selfcollide}" solref="{_vec(s['contact_solref'])}"
                solimp="{_vec(s['contact_solimp'])}"/>
-    </flexcomp>
-  </worldbody>
-</mujoco>"""
+    </flexcomp>""")
         spec = mj.MjSpec.from_string(xml)
         for i, m in enumerate(params.mass):
             body = spec.body(f"sheet_{i}")
@@ -223,7 +228,6 @@ class MujocoSimulation(Simulation):
                 for k, (i, j) in enumerate(pairs):
                     connect(f"roll{stage}_{k}", vertex_site(int(i)), vertex_site(int(j)), False)
 
-        world = spec.worldbody
         if e.container_contact or e.table:
             # The paper's contact proxies: small spheres on the 72 rim vertices.
             for i in mesh.rim[: mesh.rim_steps]:
@@ -232,11 +236,22 @@ class MujocoSimulation(Simulation):
                     contype=16, conaffinity=0, condim=condim, mass=0, density=0, friction=friction,
                     solref=list(s["contact_solref"]), solimp=list(s["contact_solimp"]),
                 )
-        static_affinity = 1 | 16 | (2 if e.particles else 0)
+        self._add_world(spec, static_affinity=1 | 16 | (2 if e.particles else 0), hand_bit=1)
+        return spec
+
+    def _add_world(self, spec, static_affinity: int, hand_bit: int) -> None:
+        """The table, the container (convex pieces) and the balls, where the scene's effects ask
+        for them; ``static_affinity`` is what the static geoms collide with, ``hand_bit`` the
+        collision bit of the hand (the sheet or the spoon) that balls meet."""
+        mj, s, e = _mj(), self.settings, self.scene.effects
+        condim = 3 if e.friction else 1
+        # MuJoCo takes the larger coefficient of a pair: every geom gets the scene's one.
+        contact = dict(condim=condim, friction=[self.scene.friction_coefficient(), 0.005, 0.0001],
+                       solref=list(s["contact_solref"]), solimp=list(s["contact_solimp"]))
+        world = spec.worldbody
         if e.table:
             world.add_geom(name="table", type=mj.mjtGeom.mjGEOM_PLANE, size=[1, 1, 0.01],
-                           contype=4, conaffinity=static_affinity, condim=condim, friction=friction,
-                           solref=list(s["contact_solref"]), solimp=list(s["contact_solimp"]))
+                           contype=4, conaffinity=static_affinity, **contact)
         container = self.scene.container_model() if e.container_contact else None
         if container is not None:
             # Mesh geoms collide as their convex hull: the concave container is built from
@@ -245,22 +260,17 @@ class MujocoSimulation(Simulation):
                 spec.add_mesh(name=f"container{k}", uservert=np.asarray(piece.vertices, float).ravel().tolist(),
                               userface=np.asarray(piece.faces).ravel().tolist())
                 world.add_geom(name=f"container{k}", type=mj.mjtGeom.mjGEOM_MESH, meshname=f"container{k}",
-                               contype=8, conaffinity=static_affinity, condim=condim, group=1, friction=friction,
-                               solref=list(s["contact_solref"]), solimp=list(s["contact_solimp"]))
+                               contype=8, conaffinity=static_affinity, group=1, **contact)
         if e.particles:
             b = self.scene.balls
-            affinity = (1 if e.particle_sheet_contact else 0) | (2 if e.particle_contact else 0) | \
+            affinity = (hand_bit if e.particle_sheet_contact else 0) | (2 if e.particle_contact else 0) | \
                 (4 if e.table else 0) | (8 if e.container_contact else 0)
             for n, pos in enumerate(self.ball_start_positions()):
                 body = world.add_body(name=f"ball{n}", pos=pos.tolist())
                 body.add_freejoint(name=f"ball{n}")
-                body.add_geom(
-                    name=f"ball{n}", type=mj.mjtGeom.mjGEOM_SPHERE, size=[b.diameter / 2, 0, 0],
-                    mass=b.mass, contype=2, conaffinity=affinity, condim=condim,
-                    friction=friction, solref=list(s["contact_solref"]), solimp=list(s["contact_solimp"]),
-                )
+                body.add_geom(name=f"ball{n}", type=mj.mjtGeom.mjGEOM_SPHERE, size=[b.diameter / 2, 0, 0],
+                              mass=b.mass, contype=2, conaffinity=affinity, **contact)
                 body.gravcomp = 1.0  # held still (gravity compensated) until release_particles
-        return spec
 
     def _index_equalities(self) -> None:
         mj, m = _mj(), self.model

@@ -22,7 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..scene import Scene, SceneError
-from .mujoco import MujocoSimulation, _mj, _vec
+from .mujoco import MujocoSimulation, _mj, _mjcf, _vec
 from .spoon import RigidSpoonMixin
 
 __all__ = ["MujocoSpoonSimulation", "SPOON_BIT"]
@@ -48,49 +48,17 @@ class MujocoSpoonSimulation(RigidSpoonMixin, MujocoSimulation):
         s, e = self.settings, self.scene.effects
         condim = 3 if e.friction else 1
         friction = [self.scene.friction_coefficient(), 0.005, 0.0001]
-        xml = f"""
-<mujoco model="xsim-{self.scene.name}-spoon">
-  <option timestep="{s['dt']}" integrator="discrete" solver="{s['solver']}"
-          tolerance="{s['tolerance']}" iterations="{s['iterations']}" gravity="{_vec(self.scene.gravity())}"/>
-  <worldbody>
-    <body name="hand" mocap="true"/>
-  </worldbody>
-</mujoco>"""
-        spec = mj.MjSpec.from_string(xml)
-        hand_body, world = spec.body("hand"), spec.worldbody
-        solref, solimp = list(s["contact_solref"]), list(s["contact_solimp"])
+        spec = mj.MjSpec.from_string(_mjcf(f"xsim-{self.scene.name}-spoon", s, _vec(self.scene.gravity())))
+        hand_body = spec.body("hand")
         spoon_type = SPOON_BIT if e.particle_sheet_contact else 0
         for k, points in enumerate(self.spoon.convex_pieces()):
             hull = trimesh.convex.convex_hull(points)
             spec.add_mesh(name=f"spoon{k}", uservert=np.asarray(hull.vertices, float).ravel().tolist(),
                           userface=np.asarray(hull.faces).ravel().tolist())
             hand_body.add_geom(name=f"spoon{k}", type=mj.mjtGeom.mjGEOM_MESH, meshname=f"spoon{k}",
-                               contype=spoon_type, conaffinity=0, condim=condim, friction=friction, solref=solref,
-                               solimp=solimp)
-        static_affinity = 2 if e.particles else 0
-        if e.table:
-            world.add_geom(name="table", type=mj.mjtGeom.mjGEOM_PLANE, size=[1, 1, 0.01], contype=4,
-                           conaffinity=static_affinity, condim=condim, friction=friction, solref=solref,
-                           solimp=solimp)
-        container = self.scene.container_model() if e.container_contact else None
-        if container is not None:
-            for k, piece in enumerate(container.convex_pieces()):
-                spec.add_mesh(name=f"container{k}", uservert=np.asarray(piece.vertices, float).ravel().tolist(),
-                              userface=np.asarray(piece.faces).ravel().tolist())
-                world.add_geom(name=f"container{k}", type=mj.mjtGeom.mjGEOM_MESH, meshname=f"container{k}",
-                               contype=8, conaffinity=static_affinity, condim=condim, group=1, friction=friction,
-                               solref=solref, solimp=solimp)
-        if e.particles:
-            b = self.scene.balls
-            affinity = (SPOON_BIT if e.particle_sheet_contact else 0) | (2 if e.particle_contact else 0) | \
-                (4 if e.table else 0) | (8 if e.container_contact else 0)
-            for n, pos in enumerate(self.ball_start_positions()):
-                body = world.add_body(name=f"ball{n}", pos=pos.tolist())
-                body.add_freejoint(name=f"ball{n}")
-                body.add_geom(name=f"ball{n}", type=mj.mjtGeom.mjGEOM_SPHERE, size=[b.diameter / 2, 0, 0],
-                              mass=b.mass, contype=2, conaffinity=affinity, condim=condim, friction=friction,
-                              solref=solref, solimp=solimp)
-                body.gravcomp = 1.0  # held still (gravity compensated) until release_particles
+                               contype=spoon_type, conaffinity=0, condim=condim, friction=friction,
+                               solref=list(s["contact_solref"]), solimp=list(s["contact_solimp"]))
+        self._add_world(spec, static_affinity=2 if e.particles else 0, hand_bit=SPOON_BIT)
         return spec
 
     def _index_equalities(self) -> None:
