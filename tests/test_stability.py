@@ -87,3 +87,27 @@ def test_a_cell_that_runs_too_long_is_a_timeout_result():
     b = "mujoco" if "mujoco" in BACKENDS else BACKENDS[0]
     cell = run_case(CASES["roll_120"], b, rings=2, timeout_s=0.5)
     assert cell["status"] == "timeout" and "0.5 s" in cell["reason"]
+
+
+def test_sheet_penetration_counts_the_container_material_not_the_outside_of_its_wall():
+    import numpy as np
+
+    from xsim.scene import roll_scene
+    from xsim.studies.stability import _sheet_penetration
+
+    scene = roll_scene(60.0).with_updates(**{"container": "square-small", "effects.container_contact": True})
+    c = scene.container_model()
+    z = 0.5 * c.height
+    inner = float(c.inner_radius(c.level_frac(z), 0.0))
+
+    class Placed:  # a "simulation" whose sheet is three given points on the +x side of the wall
+        def __init__(self, *rho):
+            self.points = np.array([[r, 0.0, z] for r in rho])
+
+        def sheet_vertices(self):
+            return self.points
+
+    inside = _sheet_penetration(Placed(inner - 0.005, inner + 0.5 * c.wall_thickness), scene)
+    assert inside == pytest.approx(0.5 * c.wall_thickness, abs=2e-4)  # halfway into the 2 mm wall
+    outside = _sheet_penetration(Placed(inner - 0.005, inner + c.wall_thickness + 0.001), scene)
+    assert outside == 0.0  # beyond the outer wall: hanging outside the box, not in its wall
