@@ -111,3 +111,11 @@ def test_sheet_penetration_counts_the_container_material_not_the_outside_of_its_
     assert inside == pytest.approx(0.5 * c.wall_thickness, abs=2e-4)  # halfway into the 2 mm wall
     outside = _sheet_penetration(Placed(inner - 0.005, inner + c.wall_thickness + 0.001), scene)
     assert outside == 0.0  # beyond the outer wall: hanging outside the box, not in its wall
+
+
+@pytest.mark.parametrize("backend", [b for b in BACKENDS if b in ("mujoco", "warp")])
+def test_a_rim_pressed_10_mm_into_the_table_stays_within_2_mm_of_it(backend):
+    # MuJoCo went 2.5 mm into the table here with a 2 ms contact time constant (2 dt now: 0.14 mm)
+    cell = run_case(CASES["table_press"], backend, rings=2)
+    assert cell["status"] == "ok", cell.get("reason")
+    assert cell["sheet_penetration_mm"] <= PENETRATION_TOL_MM
