@@ -502,6 +502,57 @@ def closest_point_barycentric(p: Any, a: Any, b: Any, c: Any):
     return type(p)(one - v - w, v, w)
 
 
+@wp.func
+def push_point_from_face(
+    ip: int,
+    tri: wp.vec3i,
+    bc: Any,
+    n: Any,
+    pen: Any,
+    mu: Any,
+    use_friction: int,
+    x: wp.array(dtype=Any),
+    x_prev: wp.array(dtype=Any),
+    inv_mass: wp.array(dtype=Any),
+    delta: wp.array(dtype=Any),
+    count: wp.array(dtype=Any),
+):
+    """Point ip pushed ``pen`` along n off the point of face ``tri`` at barycentric bc (Jacobi
+    accumulation into delta / count): the correction split by generalised inverse masses (the
+    point vs. the face's vertices weighted by bc), with Coulomb friction in position form (Macklin
+    et al. 2014, eq. 24-26): the tangential relative displacement of this substep is removed up
+    to mu times the normal correction."""
+    zero = type(pen)(0.0)
+    one = type(pen)(1.0)
+    wb = inv_mass[ip]
+    w0 = inv_mass[tri[0]]
+    w1 = inv_mass[tri[1]]
+    w2 = inv_mass[tri[2]]
+    wsum = wb + bc[0] * bc[0] * w0 + bc[1] * bc[1] * w1 + bc[2] * bc[2] * w2
+    if wsum == zero:
+        return
+    corr = (pen / wsum) * n
+    if use_friction != 0:
+        rel = (x[ip] - x_prev[ip]) - (bc[0] * (x[tri[0]] - x_prev[tri[0]]) + bc[1] * (x[tri[1]] - x_prev[tri[1]])
+                                      + bc[2] * (x[tri[2]] - x_prev[tri[2]]))
+        rel_t = rel - wp.dot(rel, n) * n
+        lt = wp.length(rel_t)
+        if lt > zero:
+            corr = corr - (wp.min(mu * pen / lt, one) / wsum) * rel_t
+    if wb > zero:
+        wp.atomic_add(delta, ip, wb * corr)
+        wp.atomic_add(count, ip, one)
+    if w0 > zero:
+        wp.atomic_sub(delta, tri[0], (bc[0] * w0) * corr)
+        wp.atomic_add(count, tri[0], one)
+    if w1 > zero:
+        wp.atomic_sub(delta, tri[1], (bc[1] * w1) * corr)
+        wp.atomic_add(count, tri[1], one)
+    if w2 > zero:
+        wp.atomic_sub(delta, tri[2], (bc[2] * w2) * corr)
+        wp.atomic_add(count, tri[2], one)
+
+
 @wp.kernel
 def ball_sheet_contacts(
     x: wp.array(dtype=Any),
@@ -529,13 +580,11 @@ def ball_sheet_contacts(
     """
     b = wp.tid()
     ip = ball_particle[b]
-    wb = inv_mass[ip]
     w = ball_world[b]
     cb = x[ip]
     reach = ball_radius[b] + sheet_half_thickness[w]
     mu = ball_friction[b]
     zero = type(reach)(0.0)
-    one = type(reach)(1.0)
     for f in range(face_start[w], face_start[w] + face_count[w]):
         tri = faces[f]
         x0 = x[tri[0]]
@@ -556,33 +605,7 @@ def ball_sheet_contacts(
             n = wp.normalize(wp.cross(x1 - x0, x2 - x0))
             if wp.dot(n, x_prev[ip] - p) < zero:
                 n = -n
-        w0 = inv_mass[tri[0]]
-        w1 = inv_mass[tri[1]]
-        w2 = inv_mass[tri[2]]
-        wsum = wb + bc[0] * bc[0] * w0 + bc[1] * bc[1] * w1 + bc[2] * bc[2] * w2
-        if wsum == zero:
-            continue
-        pen = reach - dist
-        corr = (pen / wsum) * n
-        if use_friction != 0:
-            rel = (cb - x_prev[ip]) - (bc[0] * (x0 - x_prev[tri[0]]) + bc[1] * (x1 - x_prev[tri[1]])
-                                      + bc[2] * (x2 - x_prev[tri[2]]))
-            rel_t = rel - wp.dot(rel, n) * n
-            lt = wp.length(rel_t)
-            if lt > zero:
-                corr = corr - (wp.min(mu * pen / lt, one) / wsum) * rel_t
-        if wb > zero:
-            wp.atomic_add(delta, ip, wb * corr)
-            wp.atomic_add(count, ip, one)
-        if w0 > zero:
-            wp.atomic_sub(delta, tri[0], (bc[0] * w0) * corr)
-            wp.atomic_add(count, tri[0], one)
-        if w1 > zero:
-            wp.atomic_sub(delta, tri[1], (bc[1] * w1) * corr)
-            wp.atomic_add(count, tri[1], one)
-        if w2 > zero:
-            wp.atomic_sub(delta, tri[2], (bc[2] * w2) * corr)
-            wp.atomic_add(count, tri[2], one)
+        push_point_from_face(ip, tri, bc, n, reach - dist, mu, use_friction, x, x_prev, inv_mass, delta, count)
 
 
 @wp.func
@@ -622,13 +645,11 @@ def sheet_self_contacts(
     """
     t = wp.tid()
     i = self_particles[t]
-    wi = inv_mass[i]
     w = particle_world[i]
     xi = x[i]
     reach = type(xi[0])(2.0) * sheet_half_thickness[w]
     mu = particle_friction[i]
     zero = type(reach)(0.0)
-    one = type(reach)(1.0)
     for f in range(face_start[w], face_start[w] + self_face_count[w]):
         tri = faces[f]
         if tri[0] == i or tri[1] == i or tri[2] == i:
@@ -658,33 +679,7 @@ def sheet_self_contacts(
         # crossed within a substep
         if sd >= reach or (sd > zero and dist >= reach) or dist >= type(reach)(4.0) * reach:
             continue
-        w0 = inv_mass[tri[0]]
-        w1 = inv_mass[tri[1]]
-        w2 = inv_mass[tri[2]]
-        wsum = wi + bc[0] * bc[0] * w0 + bc[1] * bc[1] * w1 + bc[2] * bc[2] * w2
-        if wsum == zero:
-            continue
-        pen = reach - sd
-        corr = (pen / wsum) * n
-        if use_friction != 0:
-            rel = (xi - x_prev[i]) - (bc[0] * (x0 - x_prev[tri[0]]) + bc[1] * (x1 - x_prev[tri[1]])
-                                     + bc[2] * (x2 - x_prev[tri[2]]))
-            rel_t = rel - wp.dot(rel, n) * n
-            lt = wp.length(rel_t)
-            if lt > zero:
-                corr = corr - (wp.min(mu * pen / lt, one) / wsum) * rel_t
-        if wi > zero:
-            wp.atomic_add(delta, i, wi * corr)
-            wp.atomic_add(count, i, one)
-        if w0 > zero:
-            wp.atomic_sub(delta, tri[0], (bc[0] * w0) * corr)
-            wp.atomic_add(count, tri[0], one)
-        if w1 > zero:
-            wp.atomic_sub(delta, tri[1], (bc[1] * w1) * corr)
-            wp.atomic_add(count, tri[1], one)
-        if w2 > zero:
-            wp.atomic_sub(delta, tri[2], (bc[2] * w2) * corr)
-            wp.atomic_add(count, tri[2], one)
+        push_point_from_face(i, tri, bc, n, reach - sd, mu, use_friction, x, x_prev, inv_mass, delta, count)
 
 
 @wp.kernel
