@@ -115,7 +115,12 @@ def test_sheet_penetration_counts_the_container_material_not_the_outside_of_its_
 
 @pytest.mark.parametrize("backend", [b for b in BACKENDS if b in ("mujoco", "warp")])
 def test_a_rim_pressed_10_mm_into_the_table_stays_within_2_mm_of_it(backend):
-    # MuJoCo went 2.5 mm into the table here with a 2 ms contact time constant (2 dt now: 0.14 mm)
-    cell = run_case(CASES["table_press"], backend, rings=2)
+    case = CASES["table_press"]
+    if backend == "mujoco":  # at its default 2 ms contact time constant MuJoCo goes 2.5 mm in here
+        from xsim.studies.stability import Case
+
+        case = Case(case.name, case.what, case.kind, lambda r, g, b: CASES["table_press"].build(r, g, b).with_updates(
+            settings={"mujoco": {"contact_solref": [0.0005, 1.0]}}), default_settings=False)  # 2 dt
+    cell = run_case(case, backend, rings=2)
     assert cell["status"] == "ok", cell.get("reason")
     assert cell["sheet_penetration_mm"] <= PENETRATION_TOL_MM

@@ -21,13 +21,17 @@ Mapping of the abstract sheet (``xsim.hand_models``) onto MuJoCo 4.x:
   the table plane only with ``table``; 72 rim proxy spheres (the paper's contact proxies) only
   with ``container_contact`` or ``table``; friction is zero (condim 1) without ``friction``.
   Every contact is near-hard: ``contact_solimp`` (0.99, 0.999) instead of MuJoCo's default
-  impedance (0.9, 0.95), and ``contact_solref`` a time constant of 2 dt, the stiffest MuJoCo
-  accepts at the step in use. Held by its apex and pressed 10 mm into the table (``xsim
-  stability`` table_press), the rim went 2.20 mm into it at a 2 ms time constant and 0.12 mm at
-  2 dt = 0.5 ms (33.7 s of CPU against 39.6 s, measured one after the other); with the default
-  impedance, the cone held by the mount went 9.9 mm through the table (1.5 mm near-hard at 2 ms),
-  and balls sank 3.3-3.8 mm into the sheet with a rice grain through it (balls_20, heavy_balls,
-  rice; near-hard at 2 ms: within 0.6 mm, none through).
+  impedance (0.9, 0.95). With the default impedance the rim of a cone held by the mount and
+  pressed 10 mm into the table went 9.9 mm through it (the soft contact gave way to the stiffer
+  mount and link equalities; 1.5 mm near-hard, at the same cost: 30.0 s of CPU against 29.4 s),
+  and balls sank 3.3-3.8 mm into the sheet with a rice grain through it (``xsim stability``
+  balls_20, heavy_balls, rice; near-hard: within 0.6 mm, none through). ``contact_solref`` stays
+  at a 2 ms time constant: held by its apex and pressed 10 mm into the table (table_press) the
+  rim goes 2.20 mm into it there, 0.12 mm at 2 dt = 0.5 ms (the stiffest MuJoCo accepts at
+  the roll's 0.25 ms step; 33.7 s of CPU against 39.6 s), but at 2 dt the cup of 300 rice
+  grains (dt 0.125 ms) kept 82 of them against 257 at 2 ms (Warp: 193; the cone holds about
+  50 cm3, the grains' bulk about 55): stiffer contacts throw the poured grains out. Measured
+  with this tree, one after the other (``reports/stability/``).
 * Integrator ``discrete`` (4.x; implicit integrators refuse flex elasticity), Newton solver: it
   converges in one iteration per step on this sheet. CG stopped at its 100-iteration cap on every
   step (MuJoCo warns that the flex stiffness is too ill-conditioned for its preconditioner), and
@@ -101,9 +105,8 @@ class MujocoBackend(Backend):
             "iterations": 100,
             "eq_solref": [0.0005, 1.0],
             "eq_solimp": [0.99, 0.999, 0.001, 0.5, 2.0],
-            # None: a time constant of 2 dt, the stiffest MuJoCo accepts at the step in use
-            # (1 ms in a scoop: 2 ms; 0.125 ms with balls on the sheet; 0.25 ms in a roll)
-            "contact_solref": None,
+            # 2 ms; 2 dt is stiffer at the table but spills rice from the cup (module docstring)
+            "contact_solref": [0.002, 1.0],
             "contact_solimp": [0.99, 0.999, 0.001, 0.5, 2.0],  # near-hard contact (module docstring)
             "flex_radius": 0.0005,  # m, collision radius of the sheet
             "proxy_radius": 0.001,  # m, rim proxy spheres
@@ -131,8 +134,6 @@ class MujocoSimulation(Simulation):
     backend = "mujoco"
 
     def __init__(self, scene: Scene, settings: dict):
-        if settings["contact_solref"] is None:  # 2 dt: the stiffest time constant at this step
-            settings = {**settings, "contact_solref": [2.0 * float(settings["dt"]), 1.0]}
         super().__init__(scene, settings)
         mj = _mj()
         self.spec = self._make_spec()
