@@ -113,7 +113,8 @@ def test_sheet_penetration_counts_the_container_material_not_the_outside_of_its_
     assert outside == 0.0  # beyond the outer wall: hanging outside the box, not in its wall
 
 
-@pytest.mark.parametrize("backend", [b for b in BACKENDS if b in ("mujoco", "warp")])
+@pytest.mark.parametrize("backend", [pytest.param(b, marks=pytest.mark.slow) if b == "mujoco" else b
+                                     for b in BACKENDS if b in ("mujoco", "warp")])  # MuJoCo's: 22 s
 def test_a_rim_pressed_10_mm_into_the_table_stays_within_2_mm_of_it(backend):
     case = CASES["table_press"]
     if backend == "mujoco":  # at its default 2 ms contact time constant MuJoCo goes 2.5 mm in here
