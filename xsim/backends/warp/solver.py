@@ -106,7 +106,7 @@ class Engine:
         self.n_balls = len(m.ball_particle)
         self.use_friction = int(any(e.friction for e in m.effects))
         self.use_table = any(e.table for e in m.effects)
-        self.use_ball_sheet = len(m.faces) > 0 and self.n_balls > 0
+        self.use_ball_sheet = self.n_balls > 0 and int(np.sum(m.face_count)) > 0  # faces balls meet
         self.use_ball_ball = self.n_balls > 0 and any(e.particle_contact for e in m.effects)
         self.table_height = float(settings.get("table_height", 0.0))
         self.use_self = len(m.self_particles) > 0  # sheet self-collision in some world
