@@ -84,6 +84,28 @@ def test_a_ball_through_the_sheet_between_two_samples_is_counted_by_the_swept_te
     assert not _run(hand, x, [above + [hand.cone.rim_diameter, 0, 0], beside])
 
 
+def test_a_grain_falling_past_a_rim_dragged_down_has_not_passed_through():
+    """A fast sweep through rice drags the rim of a shallow cone down (measured on Warp: rim
+    vertices 2-5 mm above the apex plane at roll 20, against the cone's 16.4 mm depth) and grains
+    fall past it outside, 10-13 mm beyond the edge. They cross the rim vertex's tangent plane
+    there, far from the sheet: not a crossing."""
+    hand = cup_scene(20).hand_model()
+    x = hand.cone.positions(hand.mesh)
+    rim = hand.mesh.ring == hand.mesh.n_rings
+    x[rim, 2] -= 0.012
+    r, azimuth = 0.003, 4.0  # a rice grain
+    out = np.hypot(*x[rim][0, :2]) + 0.010  # 10 mm beyond the rim
+    z_rim = float(x[rim, 2].mean())
+    c = SheetCrossings(hand, r)
+    sides = []
+    for z in np.linspace(z_rim + 0.004, z_rim - 0.012, 30):
+        p = np.array([[out * np.cos(azimuth), out * np.sin(azimuth), z]])
+        sides.append(float(np.sign(c.sides(x, p)[0][0])))
+        c.update(x, p)
+    assert sides[0] > 0 > sides[-1]  # the tangent plane's sign flips on the way down
+    assert not c.through[0]
+
+
 def test_a_ball_riding_a_dent_it_pushes_into_the_sheet_stays_inside(cone):
     hand, x = cone
     p = _wall_point(hand, 0.03, 1.0, R_BALL)

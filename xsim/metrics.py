@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial import cKDTree
+import trimesh
 
 from .hand_models import Hand
 
@@ -295,9 +296,12 @@ class SheetCrossings(_Crossings):
       layers of the rolled overlap are separate vertices of one consistently oriented surface,
       so both layers tell the same side;
     * the **rim zone**: the particle is nearer the sheet's free edge (the rim polyline and a
-      notch's edges; the slit edges of the overlap do not count) than |s| + r, i.e. its nearest
-      sheet point is on or near that edge (within ~1.7 r of it along the sheet when touching
-      it), or it is above the rim plane (the higher of the ideal cone's depth and the median
+      notch's edges; the slit edges of the overlap do not count) than its distance to the sheet
+      plus r, i.e. its nearest sheet point is on or near that edge (within ~1.7 r of it along
+      the sheet when touching it; the distance is |s| over the sheet, the exact distance to the
+      mesh, ``trimesh.proximity.closest_point``, wherever the particle may be beyond the edge:
+      a particle falling past a rim that the media dragged down crosses that rim vertex's
+      tangent plane without coming near the sheet), or it is above the rim plane (the higher of the ideal cone's depth and the median
       height of the rim vertices: a ball that hits the sheet hard drags the rim down with it
       for a moment). A particle in the rim zone may be going over the rim: its side is
       forgotten there. This does not depend on the mesh's resolution;
@@ -360,7 +364,17 @@ class SheetCrossings(_Crossings):
             np.maximum.at(longest, self.edges[:, k], length)
         over = np.linalg.norm(d - s[:, None] * n, axis=1) <= longest[v]
         above = points[:, 2] > max(self.depth, float(np.median(sheet[self.rim, 2])))
-        return s, above | (self.edge_distance(sheet, points) < np.abs(s) + self.radius), over
+        edge = self.edge_distance(sheet, points)
+        rim = above | (edge < np.abs(s) + self.radius)
+        # |s| is the distance to the sheet over its interior; beyond the free edge the sheet is
+        # farther than that (its nearest point is on the edge) and the tangent plane's sign says
+        # nothing. The exact distance decides wherever it can: it is at most |p - x_v|.
+        check = ~rim & (edge < np.sqrt(s * s + longest[v] ** 2) + self.radius)
+        if check.any():
+            sheet_mesh = trimesh.Trimesh(vertices=sheet, faces=self.faces, process=False)
+            _, dist, _ = trimesh.proximity.closest_point(sheet_mesh, points[check])
+            rim[check] = edge[check] < dist + self.radius
+        return s, rim, over
 
     def update(self, sheet: np.ndarray, points: np.ndarray) -> np.ndarray:
         """Take one sample (hand frame); returns ``through``. Non-finite particles (or a
