@@ -31,8 +31,8 @@ def test_the_suite_has_at_least_twelve_hard_cases_covering_the_issue():
 def test_every_case_is_a_valid_scene_for_every_backend(case, backend):
     scene = CASES[case].build(60.0, 2, backend)
     assert scene.hand.sheet.rings == 2
-    if not CASES[case].default_settings:
-        assert scene.settings[backend]
+    if not CASES[case].default_settings:  # a case marked * changes some backend's settings
+        assert any(scene.settings.values())
 
 
 def test_verdicts_follow_the_numbers():
@@ -70,6 +70,11 @@ def test_stability_cli_writes_the_table_and_json(tmp_path, capsys):
     doc = json.loads(out.read_text())
     assert doc["kind"] == "stability" and set(doc["cells"]) == {f"roll_20|{b}", f"self_collision|{b}"}
     assert "roll_20" in capsys.readouterr().out
+    main(["stability", "--backend", b, "--case", "zero_damping", "--rings", "2", "--json", str(out)])
+    again = json.loads(out.read_text())  # one more case adds to the file: the two cells stay as they were
+    assert set(again["cells"]) == {f"roll_20|{b}", f"self_collision|{b}", f"zero_damping|{b}"}
+    assert again["cells"][f"roll_20|{b}"] == doc["cells"][f"roll_20|{b}"]
+    assert set(again["cases"]) == {"roll_20", "self_collision", "zero_damping"}
     with pytest.raises(SystemExit) as e:
         main(["stability", "--case", "nosuch", "--json", str(out)])
     assert e.value.code == 2
@@ -116,12 +121,6 @@ def test_sheet_penetration_counts_the_container_material_not_the_outside_of_its_
 @pytest.mark.parametrize("backend", [pytest.param(b, marks=pytest.mark.slow) if b == "mujoco" else b
                                      for b in BACKENDS if b in ("mujoco", "warp")])  # MuJoCo's: 22 s
 def test_a_rim_pressed_10_mm_into_the_table_stays_within_2_mm_of_it(backend):
-    case = CASES["table_press"]
-    if backend == "mujoco":  # at its default 2 ms contact time constant MuJoCo goes 2.5 mm in here
-        from xsim.studies.stability import Case
-
-        case = Case(case.name, case.what, case.kind, lambda r, g, b: CASES["table_press"].build(r, g, b).with_updates(
-            settings={"mujoco": {"contact_solref": [0.0005, 1.0]}}), default_settings=False)  # 2 dt
-    cell = run_case(case, backend, rings=2)
+    cell = run_case(CASES["table_press"], backend, rings=2)
     assert cell["status"] == "ok", cell.get("reason")
     assert cell["sheet_penetration_mm"] <= PENETRATION_TOL_MM

@@ -136,9 +136,17 @@ def _table_press(roll: float, rings, backend: str) -> Scene:
     # mount's grip holds the seam down to the ring above the rim on its ideal-cone places, and
     # at roll 60 that ring's seam vertex would be driven 3.1 mm below the table by the hold
     # itself (measured on Warp), a scene no engine can satisfy.
+    # MuJoCo at a contact time constant of 2 dt (0.5 ms at its 0.25 ms roll step): at its
+    # default 2 ms the soft contact lets the rim 2.2 mm into the table (measured). The default
+    # stays 2 ms because the stiffer contact throws grains out of a rice cup (82 of 300 kept
+    # against 257): the setting is this case's, not the backend's.
     depth = roll_scene(roll).hand_model().cone.depth
     return _roll(roll, rings, **{"effects.table": True, "hand.grip": False,
-                                 "hand.position": (0.0, 0.0, depth - 0.010)})
+                                 "hand.position": (0.0, 0.0, depth - 0.010)},
+                 settings={"mujoco": {"contact_solref": [TABLE_PRESS_MUJOCO_TIMECONST_S, 1.0]}})
+
+
+TABLE_PRESS_MUJOCO_TIMECONST_S = 0.0005
 
 
 def _dt(value: float) -> Callable[[float, object, str], Scene]:
@@ -163,7 +171,8 @@ CASES: dict[str, Case] = {c.name: c for c in [
          lambda r, g, b: _roll(r, g, **{"hand.material.damping_s": 0.05})),
     Case("self_collision", "roll 120 with sheet self-collision", "roll",
          lambda r, g, b: _roll(120.0, g, **{"effects.sheet_self_collision": True})),
-    Case("table_press", "the rolling rim pressed 10 mm into the table", "roll", _table_press),
+    Case("table_press", "the rolling rim pressed 10 mm into the table (MuJoCo: contact time constant 0.5 ms)",
+         "roll", _table_press, default_settings=False),
     Case("deep_container", f"rolled to 120 deg into the deep narrow {DEEP_CONTAINER} box", "roll", _deep_container),
     Case("balls_10", "cup: 10 balls of 15 mm, 1.8 g", "cup", lambda r, g, b: _cup(r, g)),
     Case("balls_20", "cup: 20 balls of 15 mm, 1.8 g", "cup", lambda r, g, b: _cup(r, g, **{"balls.count": 20})),
@@ -335,30 +344,39 @@ def _reason(cell: dict) -> str | None:
 def run_stability(backends: list[str], cases: list[str] | None = None, roll_deg: float = 60.0, rings="default",
                   out: str | Path | None = None, resume: bool = True, progress=None,
                   rerun_backends: tuple[str, ...] = (), timeout_s: float | None = None) -> dict:
-    """Every case on every backend; written to ``out`` after each cell, resumed from it."""
+    """Every case on every backend; written to ``out`` after each cell, resumed from it.
+
+    A file that already holds cells keeps those this run does not touch (another backend or
+    case, measured earlier): a run of one case adds to the suite's file, it does not replace it.
+    ``cases`` and ``versions`` cover every cell the file holds, with this run's definitions."""
     names = list(cases or CASES)
     for n in names:
         if n not in CASES:
             raise SceneError(f"unknown stability case '{n}'; allowed: {', '.join(CASES)}")
-    previous = {}
+    old: dict = {}
     if out is not None and resume and Path(out).is_file():
         try:
             old = json.loads(Path(out).read_text(encoding="utf-8"))
-            if old.get("kind") == "stability":
-                previous = old.get("cells", {})
         except (OSError, json.JSONDecodeError):
-            previous = {}
+            old = {}
+        if old.get("kind") != "stability":
+            old = {}
+    previous = old.get("cells", {})
+    touched = {f"{n}|{b}" for n in names for b in backends}
+    kept = {k: v for k, v in previous.items() if k not in touched}
+    every_case = list(dict.fromkeys([*(c["case"] for c in kept.values() if c.get("case") in CASES), *names]))
     doc = {
         "kind": "stability",
-        "config": {"backends": backends, "cases": names, "roll_deg": roll_deg, "rings": rings,
+        "config": {"backends": list(dict.fromkeys([*old.get("config", {}).get("backends", []), *backends])),
+                   "cases": [n for n in CASES if n in every_case], "roll_deg": roll_deg, "rings": rings,
                    "cell_timeout_s": timeout_s},
         "tolerances": {"link_gap_mm": LINK_GAP_TOL_MM, "penetration_mm": PENETRATION_TOL_MM,
                        "blowup_m": BLOWUP_M, "cup_hold_s": CUP_HOLD_S},
         "cases": {n: {"what": CASES[n].what, "kind": CASES[n].kind,
-                      "default_settings": CASES[n].default_settings} for n in names},
-        "versions": backend_versions(backends),
+                      "default_settings": CASES[n].default_settings} for n in CASES if n in every_case},
+        "versions": {**old.get("versions", {}), **backend_versions(backends)},
         "host": provenance(),
-        "cells": {},
+        "cells": kept,
     }
     total = len(names) * len(backends)
     i = 0
