@@ -106,6 +106,26 @@ def test_a_grain_falling_past_a_rim_dragged_down_has_not_passed_through():
     assert not c.through[0]
 
 
+def test_a_ball_resting_near_the_apex_of_a_dented_sheet_is_not_read_through_it():
+    """Two successive samples of a real Warp scoop: the ball lies 12.4 mm from the dented sheet
+    near the apex, inside, in both. The nearest vertex's tangent plane reads it +6.3 mm then
+    -4.5 mm (a flip); the exact side (closest point of the mesh, its face's normal) does not."""
+    import json
+    from pathlib import Path
+
+    doc = json.loads((Path(__file__).parent / "data" / "warp_sheet_near_apex.json").read_text())
+    hand = cup_scene(20).hand_model()
+    c = SheetCrossings(hand, doc["ball_radius_m"])
+    readings = []
+    for sample in doc["samples"]:
+        sheet, ball = np.asarray(sample["sheet"]), np.asarray([sample["ball"]])
+        assert sheet.shape == hand.mesh.vertices.shape
+        readings.append(float(c.sides(sheet, ball)[0][0]))
+        c.update(sheet, ball)
+    assert readings[0] > c.margin and readings[1] < -c.margin  # the tangent plane's reading flips
+    assert not c.through[0]
+
+
 def test_a_ball_riding_a_dent_it_pushes_into_the_sheet_stays_inside(cone):
     hand, x = cone
     p = _wall_point(hand, 0.03, 1.0, R_BALL)

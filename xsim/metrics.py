@@ -251,6 +251,11 @@ class _Crossings:
         """(K,) whether each chord a -> b (K, 3) crosses the surface farther than 2 r from the rim."""
         raise NotImplementedError
 
+    def _confirm(self, surface, points: np.ndarray, side: np.ndarray) -> np.ndarray:
+        """(K,) the side (+1, -1; 0: on the surface) of ``points`` whose reading flipped, read
+        exactly; ``side`` is the reading. A surface read exactly already returns it."""
+        return side
+
     def update(self, surface, points: np.ndarray) -> np.ndarray:
         """Take one sample (hand frame); returns ``through``. Non-finite particles (and the whole
         sample where the surface cannot be read) are skipped: their state stays as it was."""
@@ -268,6 +273,11 @@ class _Crossings:
         now = np.where(decisive, np.sign(s), 0).astype(np.int8)
         known = decisive | (ok & rim_zone)
         flipped = decisive & (self.side != 0) & (now != self.side)
+        if flipped.any():  # a flip is confirmed by the exact reading, which then stands
+            idx = np.flatnonzero(flipped)
+            exact = self._confirm(surface, p[idx], now[idx]).astype(np.int8)
+            now[idx] = np.where(exact == 0, self.side[idx], exact)
+            flipped[idx] = now[idx] != self.side[idx]
         swept = decisive & (self.side == 0) & np.isfinite(self.anchor).all(axis=1)
         if swept.any():
             idx = np.flatnonzero(swept)
@@ -311,7 +321,10 @@ class SheetCrossings(_Crossings):
       edge of a badly deformed sheet the tangent plane tells nothing); otherwise the particle is
       undecided and keeps the last decisive side it had;
     * a particle **crosses** when its decisive side flips (inside <-> outside) without a
-      sample in the rim zone in between, or when, its last sample that was not undecided being
+      sample in the rim zone in between, the flip confirmed by the exact side (the sign of
+      (p - c) . n_f, c the mesh's closest point, ``trimesh.proximity.closest_point``, n_f its
+      face's normal), which then stands: near the apex, where the vertex normals turn fast, the
+      nearest vertex's tangent plane misreads a ball resting on the sheet a radius away; or when, its last sample that was not undecided being
       in the rim zone, the straight segment from there to this decisive sample crosses the sheet
       farther than 2 r from the free edge: a particle fast enough to pass from above the opening
       through the sheet between two samples (the swept test). Any crossing counts, not an odd
@@ -385,6 +398,13 @@ class SheetCrossings(_Crossings):
         return bool(np.isfinite(sheet).all())
 
     _sample = sides
+
+    def _confirm(self, sheet: np.ndarray, points: np.ndarray, side: np.ndarray) -> np.ndarray:
+        # the sign of (p - c) . n_f, c the closest point of the mesh and n_f its face's normal
+        # (the faces are oriented as the vertex normals, into the cone)
+        sheet_mesh = trimesh.Trimesh(vertices=sheet, faces=self.faces, process=False)
+        closest, _, face = trimesh.proximity.closest_point(sheet_mesh, points)
+        return np.sign(np.einsum("ij,ij->i", points - closest, sheet_mesh.face_normals[face]))
 
     def _swept(self, sheet: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         hit, t = _segment_hits(a, b, sheet[self.faces])
