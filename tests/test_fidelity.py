@@ -211,14 +211,14 @@ def test_ablate_and_transfer_take_the_same_fidelity_switch(tmp_path):
     r = xsim("ablate", *common, "--out", str(tmp_path / "a"))
     assert r.returncode == 0, r.stderr
     doc = json.loads((tmp_path / "a" / "ablation.json").read_text())
-    assert doc["fidelity"] == {"mode": "multi", "cheap_level": "coarse", "reported_level": "faithful"}
+    assert doc["fidelity"] == {"mode": "multi", "cheap_level": DEFAULT_CHEAP["mujoco"], "reported_level": "faithful"}
     run = json.loads((tmp_path / "a" / "bowl-big" / "full" / "result.json").read_text())
     assert doc["cells"]["Full"]["big"]["loss"] == run["best_loss"] == min(
         [h["best_loss"] for h in run["history"]] + [t["faithful"]["loss"] for t in run["fidelity"]["final_top3"]])
     r = xsim("transfer", "--backends", "mujoco,warp", *common, "--out", str(tmp_path / "t"))
     assert r.returncode == 0, r.stderr
     doc = json.loads((tmp_path / "t" / "transfer.json").read_text())
-    assert doc["fidelity"]["cheap_level"] == {"mujoco": "coarse", "warp": "coarse"}
+    assert doc["fidelity"]["cheap_level"] == {"mujoco": DEFAULT_CHEAP["mujoco"], "warp": DEFAULT_CHEAP["warp"]}
     assert "evaluated on the faithful level" in (tmp_path / "t" / "transfer.md").read_text()
 
 

@@ -38,7 +38,8 @@ DelayOpt = Annotated[float, typer.Option(hidden=True, help="seconds each analyti
 FidelityOpt = Annotated[str, typer.Option(help="faithful (the default scene), cheap (search and score on a cheap "
                                                "level) or multi (search cheap, report faithful re-evaluations)")]
 CheapLevelOpt = Annotated[Optional[str], typer.Option(help="the cheap level of --fidelity cheap|multi "
-                                                           "(xsim.optimize.fidelity); default: coarse")]
+                                                           "(xsim.optimize.fidelity); default: the backend's "
+                                                           "DEFAULT_CHEAP (MuJoCo coarse-dt2, others coarse)")]
 
 
 def _user_error(msg: str) -> Exception:

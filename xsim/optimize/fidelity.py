@@ -18,9 +18,12 @@ scene's ``settings``); any other key is a ``Scene.with_updates`` key.
 
 A level a backend does not define is refused in one line naming the ones it does
 (``FidelityError``). ``DEFAULT_CHEAP`` is the level ``xsim optimize --fidelity cheap|multi``
-searches on when ``--cheap-level`` is not given: ``coarse`` on every backend that scoops (the
-cheapest mesh the suite already trusts for bookkeeping; ``xsim fidelity`` measures whether its
-losses rank candidates as the faithful ones do, and names the cheapest level that does).
+searches on when ``--cheap-level`` is not given. MuJoCo: ``coarse-dt2``, the pick of the
+30-candidate study on bowl-medium / 10 balls (``xsim fidelity --backend mujoco --n 30``,
+``reports/fidelity/mujoco-n30/``): Spearman rho +0.98 against faithful (the noise floor, faithful
+at the next pour seed, +0.96), the faithful best among its 3 best, 10.0 s of CPU per rollout
+against 64.5 s (6.4x). The other backends: ``coarse`` (the cheapest mesh the suite already
+trusts for bookkeeping), until ``xsim fidelity`` has measured them.
 
 **Modes** of an optimisation (``Fidelity``): ``faithful`` (search and report on the faithful
 level: the default, unchanged), ``cheap`` (search and report on a cheap level), ``multi``
@@ -94,7 +97,7 @@ LEVELS: dict[str, dict[str, dict[str, Any]]] = {
     },
     "static": {FAITHFUL: {}},  # a static minimum does not scoop; nothing to coarsen for it
 }
-DEFAULT_CHEAP: dict[str, str] = {"mujoco": "coarse", "pybullet": "coarse", "warp": "coarse", "newton": "coarse"}
+DEFAULT_CHEAP: dict[str, str] = {"mujoco": "coarse-dt2", "pybullet": "coarse", "warp": "coarse", "newton": "coarse"}
 
 ANALYTIC_SHIFT = 0.08  # unit-box widths the stand-in's optimum moves at a cheap level (every coordinate)
 ANALYTIC_COST = 0.25  # fraction of the stand-in's delay a cheap level sleeps
