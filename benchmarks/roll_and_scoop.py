@@ -1,7 +1,7 @@
 """What one roll and one scoop cost on each backend, measured in one run on one machine.
 
-    python benchmarks/roll_and_scoop.py --backend mujoco --backend warp --backend newton \\
-        --out reports/roll-and-scoop
+    python benchmarks/roll_and_scoop.py --out reports/roll-and-scoop    # every installed backend that scoops
+    python benchmarks/roll_and_scoop.py --backend mujoco --backend warp
 
 Per backend, one after the other in this process: the staged roll of ``xsim validate --roll 60``
 (built from the shared roll scene, ``xsim.rollout.roll_to_rest``), then the seed scoop of
@@ -31,7 +31,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from xsim.backends.base import BackendUnavailable, backend_versions, get_backend  # noqa: E402
+from xsim.backends.base import BackendUnavailable, backend_versions, get_backend, installed_backends  # noqa: E402
 from xsim.io import atomic_write_text, write_json  # noqa: E402
 
 ROLL_DEG = 60.0
@@ -95,11 +95,11 @@ def summary(doc: dict) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--backend", action="append", help="backend (repeatable); default mujoco, warp, newton")
+    ap.add_argument("--backend", action="append", help="backend (repeatable); default: every installed one that scoops")
     ap.add_argument("--out", type=Path, default=Path("reports/roll-and-scoop"))
     ap.add_argument("--fresh", action="store_true", help="measure every backend again")
     a = ap.parse_args(argv)
-    backends = a.backend or ["mujoco", "warp", "newton"]
+    backends = a.backend or [b for b in installed_backends() if get_backend(b).can("particles")]
     path = a.out / "roll-and-scoop.json"
     doc = json.loads(path.read_text()) if path.exists() and not a.fresh else {"rows": {}}
     doc.update(host=f"{platform.node()}, {platform.processor() or platform.machine()}, python {platform.python_version()}",

@@ -18,7 +18,8 @@ from scipy.stats import spearmanr
 
 from xsim.optimize.cmaes import Budget, OptimizeError, Problem, manifest_of, optimize
 from xsim.optimize.evaluators import Evaluation, ScoopObjective, SerialEvaluator
-from xsim.optimize.fidelity import (DEFAULT_CHEAP, LEVELS, Fidelity, FidelityError, apply_updates, level_updates,
+from xsim.backends.base import get_backend, installed_backends
+from xsim.optimize.fidelity import (Fidelity, FidelityError, apply_updates, default_cheap, level_updates, levels_of,
                                     objective_at)
 from xsim.studies.fidelity import NOISE, RHO_MIN, run_fidelity_study, summarise
 from _harness import kill_9_mid_optimize, kill_9_when, xsim
@@ -30,10 +31,14 @@ MULTI = Fidelity("multi", "coarse")
 
 # --- levels as data ---------------------------------------------------------------------------
 def test_every_backend_has_a_faithful_level_without_updates_and_a_defined_default_cheap_level():
-    for backend, levels in LEVELS.items():
+    for backend in installed_backends():
+        levels = levels_of(backend)
         assert levels["faithful"] == {}
-        if backend in DEFAULT_CHEAP:
-            assert DEFAULT_CHEAP[backend] in levels and DEFAULT_CHEAP[backend] != "faithful"
+        cheap = default_cheap(backend)
+        assert cheap is None or (cheap in levels and cheap != "faithful")
+        if get_backend(backend).can("particles"):  # every scooping backend offers a cheaper level
+            assert cheap is not None
+    assert default_cheap("mujoco") == "coarse-dt2"  # the fidelity study's pick
 
 
 def test_an_undefined_level_is_refused_naming_the_allowed_ones():
@@ -211,14 +216,14 @@ def test_ablate_and_transfer_take_the_same_fidelity_switch(tmp_path):
     r = xsim("ablate", *common, "--out", str(tmp_path / "a"))
     assert r.returncode == 0, r.stderr
     doc = json.loads((tmp_path / "a" / "ablation.json").read_text())
-    assert doc["fidelity"] == {"mode": "multi", "cheap_level": DEFAULT_CHEAP["mujoco"], "reported_level": "faithful"}
+    assert doc["fidelity"] == {"mode": "multi", "cheap_level": default_cheap("mujoco"), "reported_level": "faithful"}
     run = json.loads((tmp_path / "a" / "bowl-big" / "full" / "result.json").read_text())
     assert doc["cells"]["Full"]["big"]["loss"] == run["best_loss"] == min(
         [h["best_loss"] for h in run["history"]] + [t["faithful"]["loss"] for t in run["fidelity"]["final_top3"]])
     r = xsim("transfer", "--backends", "mujoco,warp", *common, "--out", str(tmp_path / "t"))
     assert r.returncode == 0, r.stderr
     doc = json.loads((tmp_path / "t" / "transfer.json").read_text())
-    assert doc["fidelity"]["cheap_level"] == {"mujoco": DEFAULT_CHEAP["mujoco"], "warp": DEFAULT_CHEAP["warp"]}
+    assert doc["fidelity"]["cheap_level"] == {"mujoco": default_cheap("mujoco"), "warp": default_cheap("warp")}
     assert "evaluated on the faithful level" in (tmp_path / "t" / "transfer.md").read_text()
 
 

@@ -384,6 +384,13 @@ class SerialBatch(Batch):
             self.sims[w].set_state(state)
 
 
+# The coarser sheets every scooping backend offers as fidelity levels (rings x vertices per ring).
+MESH_LEVELS: dict[str, dict[str, Any]] = {
+    "medium": {"hand.sheet.rings": 3, "hand.sheet.rim_steps": 36},
+    "coarse": {"hand.sheet.rings": 2, "hand.sheet.rim_steps": 24},
+}
+
+
 class Backend(ABC):
     """An engine: its name, version, capabilities and default numerical settings."""
 
@@ -394,6 +401,11 @@ class Backend(ABC):
     KNOWN_LIMITS: ClassVar[dict[str, str]] = {}
     # Contract claims too slow for the default test run on two CPU cores (measured): -m slow.
     SLOW_CLAIMS: ClassVar[frozenset[str]] = frozenset()
+    # Cheaper fidelity levels of a scoop rollout, as data (xsim.optimize.fidelity): level ->
+    # {dotted scene key: value}, "faithful" (no updates) implied; and the level
+    # ``--fidelity cheap|multi`` searches on by default (None: the backend has none).
+    FIDELITY_LEVELS: ClassVar[dict[str, dict[str, Any]]] = {}
+    DEFAULT_CHEAP_LEVEL: ClassVar[str | None] = None
 
     @classmethod
     @abstractmethod

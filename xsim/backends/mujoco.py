@@ -52,7 +52,7 @@ from typing import Any
 import numpy as np
 
 from ..scene import EFFECTS, Scene, SceneError
-from .base import Backend, Deviation, Simulation
+from .base import MESH_LEVELS, Backend, Deviation, Simulation
 
 __all__ = ["MujocoBackend", "MujocoSimulation"]
 
@@ -88,6 +88,12 @@ class MujocoBackend(Backend):
     name = "mujoco"
     CAPABILITIES = frozenset(EFFECTS) | {"snapshot", "export", "spoon"}  # every effect a scene can name
     SLOW_CLAIMS = frozenset({"cup", "hang"})  # 6 min of CPU per cup (dt 0.125 ms where balls touch the sheet); a roll ~100 s
+    # coarse sheet at twice the scoop's step (xsim.scoop.media.SCOOP_SETTINGS: dt 1 ms); the
+    # faithful sheet at that step. coarse-dt2 is the pick of the 30-candidate fidelity study on
+    # bowl-medium / 10 balls (Spearman rho +0.98 against faithful, 6.4x cheaper per rollout).
+    FIDELITY_LEVELS = {**MESH_LEVELS, "coarse-dt2": {**MESH_LEVELS["coarse"], "settings.mujoco.dt": 0.002},
+                       "dt2": {"settings.mujoco.dt": 0.002}}
+    DEFAULT_CHEAP_LEVEL = "coarse-dt2"
 
     @classmethod
     def version(cls) -> str:

@@ -90,7 +90,7 @@ from typing import Any
 import numpy as np
 
 from ..scene import Scene, SceneError
-from .base import Backend, BackendUnavailable, Deviation, Simulation
+from .base import MESH_LEVELS, Backend, BackendUnavailable, Deviation, Simulation
 
 __all__ = ["NewtonBackend", "NewtonSimulation"]
 
@@ -221,6 +221,10 @@ class NewtonBackend(Backend):
     # tests/test_newton.py.
     SLOW_CLAIMS: frozenset[str] = frozenset({"roll_bucket", "model_gap", "hang", "hard_case", "cup", "same_seed",
                                              "balls_wait", "snapshot", "built_objects", "batch", "material_fields"})
+    # substeps 5: h = 0.2 ms instead of 0.1 ms
+    FIDELITY_LEVELS = {**MESH_LEVELS, "coarse-substeps5": {**MESH_LEVELS["coarse"], "settings.newton.substeps": 5},
+                       "substeps5": {"settings.newton.substeps": 5}}
+    DEFAULT_CHEAP_LEVEL = "coarse"
 
     @classmethod
     def version(cls) -> str:

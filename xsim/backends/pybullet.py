@@ -78,7 +78,7 @@ import numpy as np
 from ..hand_models import dihedral_angles
 from ..io import atomic_write_text
 from ..scene import EFFECTS, Scene, SceneError
-from .base import Backend, Deviation, Simulation
+from .base import MESH_LEVELS, Backend, Deviation, Simulation
 
 __all__ = ["PybulletBackend", "PybulletSimulation", "split_apex_mesh", "bending_pairs"]
 
@@ -187,6 +187,10 @@ class PybulletBackend(Backend):
                 "model's 56.2, measured)",
     }
     SLOW_CLAIMS = frozenset({"roll_bucket", "model_gap", "hang", "cup"})  # 14 s per roll, minutes per cup on 2 cores
+    # substeps 4: h = 0.25 ms instead of 0.125 ms
+    FIDELITY_LEVELS = {**MESH_LEVELS, "coarse-substeps4": {**MESH_LEVELS["coarse"], "settings.pybullet.substeps": 4},
+                       "substeps4": {"settings.pybullet.substeps": 4}}
+    DEFAULT_CHEAP_LEVEL = "coarse"
 
     @classmethod
     def version(cls) -> str:

@@ -39,7 +39,7 @@ FidelityOpt = Annotated[str, typer.Option(help="faithful (the default scene), ch
                                                "level) or multi (search cheap, report faithful re-evaluations)")]
 CheapLevelOpt = Annotated[Optional[str], typer.Option(help="the cheap level of --fidelity cheap|multi "
                                                            "(xsim.optimize.fidelity); default: the backend's "
-                                                           "DEFAULT_CHEAP (MuJoCo coarse-dt2, others coarse)")]
+                                                           "DEFAULT_CHEAP_LEVEL (MuJoCo coarse-dt2, others coarse)")]
 
 
 def _user_error(msg: str) -> Exception:

@@ -1,5 +1,9 @@
 """Fidelity levels of the scoop rollout, per backend, as data; and how an optimisation uses them.
 
+Each backend declares its levels (``Backend.FIDELITY_LEVELS``, the shared coarser sheets
+``xsim.backends.base.MESH_LEVELS`` and its own step levels) and its default cheap level
+(``Backend.DEFAULT_CHEAP_LEVEL``); this module reads them through the registry.
+
 A **level** is a named set of scene updates (dotted keys of ``xsim.scene.Scene``, values in SI
 units) applied to every candidate's scoop scene. ``faithful`` is every backend's own defaults
 (no update: today's rollout). The cheaper levels coarsen what each backend's
@@ -17,7 +21,7 @@ A key ``settings.<backend>.<name>`` sets that backend's numerical setting (merge
 scene's ``settings``); any other key is a ``Scene.with_updates`` key.
 
 A level a backend does not define is refused in one line naming the ones it does
-(``FidelityError``). ``DEFAULT_CHEAP`` is the level ``xsim optimize --fidelity cheap|multi``
+(``FidelityError``). ``default_cheap(backend)`` is the level ``xsim optimize --fidelity cheap|multi``
 searches on when ``--cheap-level`` is not given. MuJoCo: ``coarse-dt2``, the pick of the
 30-candidate study on bowl-medium / 10 balls (``xsim fidelity --backend mujoco --n 30``,
 ``reports/fidelity/mujoco-n30/``): Spearman rho +0.98 against faithful (the noise floor, faithful
@@ -45,8 +49,7 @@ from typing import Any
 __all__ = [
     "FidelityError",
     "FAITHFUL",
-    "LEVELS",
-    "DEFAULT_CHEAP",
+    "default_cheap",
     "MODES",
     "Fidelity",
     "levels_of",
@@ -61,44 +64,6 @@ __all__ = [
 FAITHFUL = "faithful"
 MODES = ("faithful", "cheap", "multi")
 
-_COARSE = {"hand.sheet.rings": 2, "hand.sheet.rim_steps": 24}
-_MEDIUM = {"hand.sheet.rings": 3, "hand.sheet.rim_steps": 36}
-
-# backend -> level -> {dotted scene key: value}; "faithful" is {} everywhere.
-LEVELS: dict[str, dict[str, dict[str, Any]]] = {
-    "mujoco": {
-        FAITHFUL: {},
-        "medium": dict(_MEDIUM),
-        "coarse": dict(_COARSE),
-        # coarse sheet and twice the scoop's step (xsim.scoop.media.SCOOP_SETTINGS: dt 1 ms)
-        "coarse-dt2": {**_COARSE, "settings.mujoco.dt": 0.002},
-        "dt2": {"settings.mujoco.dt": 0.002},  # the faithful sheet at twice the scoop's step
-    },
-    "pybullet": {
-        FAITHFUL: {},
-        "medium": dict(_MEDIUM),
-        "coarse": dict(_COARSE),
-        "coarse-substeps4": {**_COARSE, "settings.pybullet.substeps": 4},  # h = 0.25 ms instead of 0.125 ms
-        "substeps4": {"settings.pybullet.substeps": 4},
-    },
-    "warp": {
-        FAITHFUL: {},
-        "medium": dict(_MEDIUM),
-        "coarse": dict(_COARSE),
-        "coarse-substeps5": {**_COARSE, "settings.warp.substeps": 5},  # h = 0.2 ms instead of 0.1 ms
-        "substeps5": {"settings.warp.substeps": 5},
-    },
-    "newton": {
-        FAITHFUL: {},
-        "medium": dict(_MEDIUM),
-        "coarse": dict(_COARSE),
-        "coarse-substeps5": {**_COARSE, "settings.newton.substeps": 5},  # h = 0.2 ms instead of 0.1 ms
-        "substeps5": {"settings.newton.substeps": 5},
-    },
-    "static": {FAITHFUL: {}},  # a static minimum does not scoop; nothing to coarsen for it
-}
-DEFAULT_CHEAP: dict[str, str] = {"mujoco": "coarse-dt2", "pybullet": "coarse", "warp": "coarse", "newton": "coarse"}
-
 ANALYTIC_SHIFT = 0.08  # unit-box widths the stand-in's optimum moves at a cheap level (every coordinate)
 ANALYTIC_COST = 0.25  # fraction of the stand-in's delay a cheap level sleeps
 
@@ -107,12 +72,25 @@ class FidelityError(ValueError):
     """An unknown level or mode (one line for the user)."""
 
 
+def _backend(backend: str):
+    from ..backends.base import BackendUnavailable, get_backend
+    from ..scene import SceneError
+
+    try:
+        return get_backend(backend)
+    except (SceneError, BackendUnavailable) as err:
+        raise FidelityError(f"backend {backend}: no fidelity levels here ({err})") from None
+
+
 def levels_of(backend: str) -> dict[str, dict[str, Any]]:
-    """The levels ``backend`` defines (``faithful`` first), or a one-line FidelityError."""
-    if backend not in LEVELS:
-        raise FidelityError(f"backend {backend}: no fidelity levels defined; backends with levels: "
-                            f"{', '.join(LEVELS)}")
-    return LEVELS[backend]
+    """The levels ``backend`` defines (``faithful`` first: its ``Backend.FIDELITY_LEVELS``), or a
+    one-line FidelityError."""
+    return {FAITHFUL: {}, **_backend(backend).FIDELITY_LEVELS}
+
+
+def default_cheap(backend: str) -> str | None:
+    """The level ``--fidelity cheap|multi`` searches on when none is named (``Backend.DEFAULT_CHEAP_LEVEL``)."""
+    return _backend(backend).DEFAULT_CHEAP_LEVEL
 
 
 def level_updates(backend: str, level: str) -> dict[str, Any]:
@@ -152,7 +130,7 @@ def apply_updates(scene, updates: dict[str, Any]):
 @dataclass(frozen=True)
 class Fidelity:
     """How an optimisation uses the levels: ``mode`` (one of MODES) and, for ``cheap`` and
-    ``multi``, the cheap level (None: ``DEFAULT_CHEAP`` of the backend)."""
+    ``multi``, the cheap level (None: the backend's default, ``default_cheap``)."""
 
     mode: str = "faithful"
     cheap_level: str | None = None
@@ -167,7 +145,7 @@ class Fidelity:
             return self
         level = self.cheap_level
         if level is None:
-            level = DEFAULT_CHEAP.get(backend)
+            level = default_cheap(backend)
             if level is None:
                 raise FidelityError(f"--fidelity {self.mode}: backend {backend} has no cheap level; its levels: "
                                     f"{', '.join(levels_of(backend))}")

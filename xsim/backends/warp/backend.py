@@ -19,7 +19,7 @@ import numpy as np
 
 from ...placement import grip_targets
 from ...scene import Scene, SceneError
-from ..base import Backend, BackendUnavailable, Batch, Deviation, Simulation
+from ..base import MESH_LEVELS, Backend, BackendUnavailable, Batch, Deviation, Simulation
 
 try:
     import warp as wp
@@ -43,6 +43,10 @@ class WarpBackend(Backend):
     })
 
     SLOW_CLAIMS = frozenset({"cup"})  # float64 ball contacts on the CPU: minutes per cup
+    # substeps 5: h = 0.2 ms instead of 0.1 ms
+    FIDELITY_LEVELS = {**MESH_LEVELS, "coarse-substeps5": {**MESH_LEVELS["coarse"], "settings.warp.substeps": 5},
+                       "substeps5": {"settings.warp.substeps": 5}}
+    DEFAULT_CHEAP_LEVEL = "coarse"
 
     @classmethod
     def version(cls) -> str:
