@@ -1,4 +1,5 @@
-"""``xsim optimize``, ``xsim ablate``, ``xsim transfer``: CMA-ES over the scoop trajectory.
+"""``xsim optimize``, ``xsim ablate``, ``xsim transfer``, ``xsim realgap``: CMA-ES over the scoop
+trajectory, and its optima against the paper's tables.
 
 Registered on the main CLI by ``register(app)``. Every command writes a run folder (``--out``)
 that ``--resume`` continues after a kill; see ``xsim.optimize.cmaes`` for bounds, penalties and
@@ -18,7 +19,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-__all__ = ["register", "optimize_cmd", "ablate_cmd", "transfer_cmd", "parse_bound"]
+__all__ = ["register", "optimize_cmd", "ablate_cmd", "transfer_cmd", "realgap_cmd", "parse_bound"]
 
 console = Console()
 
@@ -352,7 +353,87 @@ def transfer_cmd(
     console.print(f"wrote {out}/transfer.json and transfer.md ({doc['wall_s']:.1f} s)")
 
 
+def _optimum_of(entry: str) -> tuple[str, list[float]]:
+    """``B=PATH``: backend B's optimum from a run folder (its ``result.json``) or that file."""
+    import json
+
+    from ..optimize.cmaes import THETA_NAMES
+
+    name, sep, where = entry.partition("=")
+    if not sep or not name.strip() or not where.strip():
+        raise _user_error(f"--optimum {entry!r}: expected BACKEND=RUN_FOLDER (or BACKEND=path/result.json)")
+    path = Path(where.strip())
+    path = path / "result.json" if path.is_dir() else path
+    try:
+        theta = json.loads(path.read_text(encoding="utf-8"))["best_theta"]
+        return name.strip(), [float(theta[k]) for k in THETA_NAMES]
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise _user_error(f"--optimum {entry!r}: cannot read a best_theta from {path} ({type(err).__name__}: {err})") from None
+
+
+def realgap_cmd(
+    backends: Annotated[Optional[list[str]], typer.Option(help="backends, comma-separated or repeated; default: all installed that scoop")] = None,
+    container: Annotated[str, typer.Option(help="container of the robot trials (the paper does not name it)")] = "bowl-medium",
+    seeds: Annotated[int, typer.Option(help="trials per task: pour seeds 0 .. N-1 (the paper ran 10)")] = 10,
+    task: Annotated[Optional[list[str]], typer.Option(help="10-balls, 20-balls, rice (repeatable); default: all three")] = None,
+    optimum: Annotated[Optional[list[str]], typer.Option(help="BACKEND=RUN_FOLDER: that backend's 10-ball optimum from an earlier run instead of optimising (repeatable)")] = None,
+    popsize: Popsize = 10,
+    generations: Generations = 30,
+    seed: Seed = 0,
+    sigma0: Sigma0 = 0.3,
+    executor: Executor = "local",
+    address: Address = None,
+    workers: Workers = None,
+    out: Annotated[Optional[Path], typer.Option(help="study folder; default runs/realgap-C")] = None,
+    resume: Resume = False,
+    fidelity: FidelityOpt = "faithful",
+    cheap_level: CheapLevelOpt = None,
+    objective: ObjectiveOpt = "scoop",
+) -> None:
+    """The paper's robot experiments predicted: each backend's 10-ball optimum over N pours of
+    10 balls, 20 balls and rice, mean and std beside Table II (xsim.studies.realgap)."""
+    from ..backends.base import get_backend, installed_backends
+    from ..optimize.evaluators import make_evaluator
+    from ..studies.realgap import TASKS, RealGapError, run_realgap
+
+    names = [n.strip() for entry in (backends or []) for n in entry.split(",") if n.strip()]
+    names = list(dict.fromkeys(names)) or [b for b in installed_backends() if get_backend(b).can("particles")]
+    if not names:
+        raise _user_error("no backend that scoops is installed")
+    tasks = tuple(dict.fromkeys(task or TASKS))
+    for t in tasks:
+        if t not in TASKS:
+            raise _user_error(f"--task {t}: allowed {', '.join(TASKS)}")
+        _check_common(names, container, t, executor, objective)
+    if seeds < 2:
+        raise _user_error(f"--seeds {seeds}: at least 2 (a standard deviation needs two trials)")
+    optima = dict(_optimum_of(e) for e in (optimum or []))
+    unknown = [b for b in optima if b not in names]
+    if unknown:
+        raise _user_error(f"--optimum {unknown[0]}=...: not among the backends ({', '.join(names)})")
+    plan = _fidelity_plan(fidelity, cheap_level, names)
+    budget = _budget(popsize, generations, seed, sigma0)
+    out = out or _default_out("realgap", container)
+    _check_out(out)
+    with _translated(), make_evaluator(executor, address, workers) as ev:
+        try:
+            doc = run_realgap(names, container, seeds, tasks, optima, budget, ev, out, resume, plan, objective,
+                              progress=lambda msg: console.print(msg, highlight=False))
+        except RealGapError as err:
+            raise _user_error(str(err)) from None
+    t = Table(title=f"sim-to-real, {container}: the 10-ball optimum over {seeds} pours, beside the real robot (Table II)")
+    for c in ("optimised on", "run on", "task", "sim mean +- std", "real robot", "gap", "flagged"):
+        t.add_column(c)
+    for r in doc["rows"]:
+        t.add_row(r["optimised_on"], r["run_on"], r["task"], f"{r['mean']:.2f} +- {r['std']:.2f} {r['unit']}",
+                  f"{r['real_mean']:g}", f"{r['gap']:+.2f}", str(len(r["flagged"])))
+    console.print(t)
+    _note_objective(objective)
+    console.print(f"wrote {out}/realgap.json, realgap.md and realgap.png ({doc['wall_s']:.1f} s)")
+
+
 def register(app: typer.Typer) -> None:
     app.command("optimize")(optimize_cmd)
     app.command("ablate")(ablate_cmd)
     app.command("transfer")(transfer_cmd)
+    app.command("realgap")(realgap_cmd)

@@ -330,6 +330,16 @@ class Evaluator:
     def evaluate(self, objective: Objective, thetas: Sequence[Sequence[float]]) -> list[Evaluation]:
         raise NotImplementedError
 
+    def evaluate_pairs(self, pairs: Sequence[tuple[Objective, Sequence[float]]]) -> list[Evaluation]:
+        """Each (objective, theta) pair, results in order; the objectives may differ (one pour
+        seed each, say). By default one after the other; a pool runs them side by side."""
+        return [self.evaluate(objective, [theta])[0] for objective, theta in pairs]
+
+    @property
+    def width(self) -> int:
+        """How many rollouts it runs at once."""
+        return 1
+
     def describe(self) -> dict:
         return {"executor": self.name}
 
@@ -387,10 +397,17 @@ class ProcessPoolEvaluator(Evaluator):
             self._pool.shutdown(wait=False, cancel_futures=True)
         self._pool = None
 
+    @property
+    def width(self) -> int:
+        return self.max_workers
+
     def evaluate(self, objective, thetas):
+        return self.evaluate_pairs([(objective, t) for t in thetas])
+
+    def evaluate_pairs(self, pairs):
         from concurrent.futures.process import BrokenProcessPool
 
-        futures = [self._executor().submit(safe_call, objective, t) for t in thetas]
+        futures = [self._executor().submit(safe_call, objective, t) for objective, t in pairs]
         out: list[Evaluation | None] = []
         broken = []
         for i, f in enumerate(futures):
@@ -401,11 +418,12 @@ class ProcessPoolEvaluator(Evaluator):
                 broken.append(i)
         if broken:  # a worker died: retry each lost candidate alone in a fresh pool, once
             for i in broken:
+                objective, theta = pairs[i]
                 self._restart()
                 try:
-                    out[i] = self._executor().submit(safe_call, objective, thetas[i]).result()
+                    out[i] = self._executor().submit(safe_call, objective, theta).result()
                 except BrokenProcessPool:
-                    ev = Evaluation(theta=[float(t) for t in thetas[i]], loss=math.nan,
+                    ev = Evaluation(theta=[float(t) for t in theta], loss=math.nan,
                                     failure="worker process died twice on this candidate")
                     out[i] = _penalised(ev, getattr(objective, "penalty", penalty_loss()))
             self._restart()
