@@ -118,6 +118,17 @@ def test_sheet_penetration_counts_the_container_material_not_the_outside_of_its_
     assert outside == 0.0  # beyond the outer wall: hanging outside the box, not in its wall
 
 
+@pytest.mark.skipif("mujoco" not in BACKENDS, reason="mujoco is not installed")
+def test_mujoco_rolls_at_16x_its_step_with_the_iterations_the_case_declares():
+    """dt_4ms on the default sheet: at the roll's 100 solver iterations MuJoCo's implicit solve of
+    the flex stiffness runs out and the cone blows up (measured, MuJoCo 4.0.1); at the 200 the
+    case declares it rolls the cone it rolls at 0.25 ms. About 5 s."""
+    cell = run_case(CASES["dt_4ms"], "mujoco")
+    assert cell["settings"]["iterations"] == 200 and cell["settings"]["dt"] == 0.004
+    assert cell["status"] == "ok", cell.get("reason")
+    assert abs(cell["half_angle_err_deg"]) < 0.5 and cell["max_link_gap_mm"] < LINK_GAP_TOL_MM
+
+
 @pytest.mark.parametrize("backend", [pytest.param(b, marks=pytest.mark.slow) if b == "mujoco" else b
                                      for b in BACKENDS if b in ("mujoco", "warp")])  # MuJoCo's: 22 s
 def test_a_rim_pressed_10_mm_into_the_table_stays_within_2_mm_of_it(backend):

@@ -38,7 +38,10 @@ Mapping of the abstract sheet (``xsim.hand_models``) onto MuJoCo 4.x:
   the unconverged forces left the apex-held cone hanging 44-66 deg from the hand axis and turning
   at up to 254 deg/s (the model: 9-13 deg, at rest), at the same cost per step (measured, MuJoCo
   4.0.1, rolls 20-120). Equality solref/solimp far stiffer than the defaults: a 1.4 g sheet has
-  vertex masses of ~5 mg.
+  vertex masses of ~5 mg. The solver's ``iterations`` also cap MuJoCo's iterative solve of
+  M + K (the flex stiffness taken implicitly): the roll's 100 suffice up to dt 2 ms; at 4 ms
+  they ran out (MuJoCo's inertia warning, a blow-up) and 200 were needed (``xsim stability``
+  dt_4ms).
 * Held by the mount (the roll scene's default) the cone settles at every bucket 20-120 (tilt
   below 0.1 deg); held by the apex alone (``--hang``) it hangs within 1.0 deg of the model's tilt
   but its axis still turns 1.2 / 2.1 / 4.6 deg/s at rolls 60 / 80 / 120 at the end of the 0.5 s

@@ -149,10 +149,18 @@ def _table_press(roll: float, rings, backend: str) -> Scene:
 TABLE_PRESS_MUJOCO_TIMECONST_S = 0.0005
 
 
-def _dt(value: float) -> Callable[[float, object, str], Scene]:
+def _dt(value: float, extra: dict | None = None) -> Callable[[float, object, str], Scene]:
+    """The roll at time step ``value`` on the backend, with ``extra`` settings of that backend."""
     def build(roll, rings, backend):
-        return _roll(roll, rings, settings={backend: {"dt": value}})
+        return _roll(roll, rings, settings={backend: {"dt": value, **(extra or {}).get(backend, {})}})
     return build
+
+
+# At 4 ms (16x its roll step) MuJoCo's implicit solve of the flex stiffness (M + K, iterative,
+# capped by the solver's iterations) ran out at the roll's 100 iterations: MuJoCo warned of an
+# ill-conditioned flex stiffness and the cone blew up. At 200 (its scoop setting) it is ok
+# (measured on the default sheet: 56.32 deg, as at 0.25 ms).
+DT_4MS_MUJOCO = {"iterations": 200}
 
 
 CASES: dict[str, Case] = {c.name: c for c in [
@@ -162,7 +170,8 @@ CASES: dict[str, Case] = {c.name: c for c in [
          lambda r, g, b: _roll(r, g, **{"hand.material.youngs_modulus": 0.5e9})),
     Case("stiff_5GPa", "E = 5 GPa", "roll", lambda r, g, b: _roll(r, g, **{"hand.material.youngs_modulus": 5e9})),
     Case("dt_2ms", "time step 2 ms", "roll", _dt(0.002), default_settings=False),
-    Case("dt_4ms", "time step 4 ms", "roll", _dt(0.004), default_settings=False),
+    Case("dt_4ms", "time step 4 ms (MuJoCo: 200 solver iterations)", "roll", _dt(0.004, {"mujoco": DT_4MS_MUJOCO}),
+         default_settings=False),
     Case("fast_roll", "fast roll: 10 ms per stage (10x faster)", "roll",
          lambda r, g, b: _roll(r, g, stage_s=0.01)),
     Case("zero_damping", "no damping (damping_s 0, mass_damping_per_s 0)", "roll",
