@@ -356,7 +356,8 @@ def run_stability(backends: list[str], cases: list[str] | None = None, roll_deg:
     """Every case on every backend; written to ``out`` after each cell, resumed from it.
 
     A file that already holds cells keeps those this run does not touch (another backend or
-    case, measured earlier): a run of one case adds to the suite's file, it does not replace it.
+    case, measured earlier): a run of one case adds to the suite's file, it does not replace it;
+    a cell to be rerun stays until its new measurement replaces it (a killed rerun loses nothing).
     ``cases`` and ``versions`` cover every cell the file holds, with this run's definitions."""
     names = list(cases or CASES)
     for n in names:
@@ -371,8 +372,7 @@ def run_stability(backends: list[str], cases: list[str] | None = None, roll_deg:
         if old.get("kind") != "stability":
             old = {}
     previous = old.get("cells", {})
-    touched = {f"{n}|{b}" for n in names for b in backends}
-    kept = {k: v for k, v in previous.items() if k not in touched}
+    kept = dict(previous)  # a cell to be rerun is replaced when its new one is in, not before
     every_case = list(dict.fromkeys([*(c["case"] for c in kept.values() if c.get("case") in CASES), *names]))
     doc = {
         "kind": "stability",
