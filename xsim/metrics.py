@@ -311,7 +311,8 @@ class SheetCrossings(_Crossings):
       the sheet when touching it; the distance is |s| over the sheet, the exact distance to the
       mesh, ``trimesh.proximity.closest_point``, wherever the particle may be beyond the edge:
       a particle falling past a rim that the media dragged down crosses that rim vertex's
-      tangent plane without coming near the sheet), or it is above the rim plane (the higher of the ideal cone's depth and the median
+      tangent plane without coming near the sheet), or it is above the rim plane (the higher
+      of the ideal cone's depth and the median
       height of the rim vertices: a ball that hits the sheet hard drags the rim down with it
       for a moment). A particle in the rim zone may be going over the rim: its side is
       forgotten there. This does not depend on the mesh's resolution;
@@ -324,7 +325,8 @@ class SheetCrossings(_Crossings):
       sample in the rim zone in between, the flip confirmed by the exact side (the sign of
       (p - c) . n_f, c the mesh's closest point, ``trimesh.proximity.closest_point``, n_f its
       face's normal), which then stands: near the apex, where the vertex normals turn fast, the
-      nearest vertex's tangent plane misreads a ball resting on the sheet a radius away; or when, its last sample that was not undecided being
+      nearest vertex's tangent plane misreads a ball resting on the sheet a radius away; or
+      when, its last sample that was not undecided being
       in the rim zone, the straight segment from there to this decisive sample crosses the sheet
       farther than 2 r from the free edge: a particle fast enough to pass from above the opening
       through the sheet between two samples (the swept test). Any crossing counts, not an odd
@@ -384,10 +386,16 @@ class SheetCrossings(_Crossings):
         # nothing. The exact distance decides wherever it can: it is at most |p - x_v|.
         check = ~rim & (edge < np.sqrt(s * s + longest[v] ** 2) + self.radius)
         if check.any():
-            sheet_mesh = trimesh.Trimesh(vertices=sheet, faces=self.faces, process=False)
-            _, dist, _ = trimesh.proximity.closest_point(sheet_mesh, points[check])
+            _, dist, _ = self.closest(sheet, points[check])
             rim[check] = edge[check] < dist + self.radius
         return s, rim, over
+
+    def closest(self, sheet: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The mesh's closest point to each of ``points``, its distance and its face's unit
+        normal (oriented as the vertex normals, into the cone): ``trimesh.proximity``."""
+        mesh = trimesh.Trimesh(vertices=sheet, faces=self.faces, process=False)
+        closest, dist, face = trimesh.proximity.closest_point(mesh, points)
+        return closest, dist, mesh.face_normals[face]
 
     def update(self, sheet: np.ndarray, points: np.ndarray) -> np.ndarray:
         """Take one sample (hand frame); returns ``through``. Non-finite particles (or a
@@ -400,11 +408,8 @@ class SheetCrossings(_Crossings):
     _sample = sides
 
     def _confirm(self, sheet: np.ndarray, points: np.ndarray, side: np.ndarray) -> np.ndarray:
-        # the sign of (p - c) . n_f, c the closest point of the mesh and n_f its face's normal
-        # (the faces are oriented as the vertex normals, into the cone)
-        sheet_mesh = trimesh.Trimesh(vertices=sheet, faces=self.faces, process=False)
-        closest, _, face = trimesh.proximity.closest_point(sheet_mesh, points)
-        return np.sign(np.einsum("ij,ij->i", points - closest, sheet_mesh.face_normals[face]))
+        closest, _, normal = self.closest(sheet, points)  # the sign of (p - c) . n_f
+        return np.sign(np.einsum("ij,ij->i", points - closest, normal))
 
     def _swept(self, sheet: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         hit, t = _segment_hits(a, b, sheet[self.faces])

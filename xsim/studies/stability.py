@@ -372,8 +372,7 @@ def run_stability(backends: list[str], cases: list[str] | None = None, roll_deg:
         if old.get("kind") != "stability":
             old = {}
     previous = old.get("cells", {})
-    kept = dict(previous)  # a cell to be rerun is replaced when its new one is in, not before
-    every_case = list(dict.fromkeys([*(c["case"] for c in kept.values() if c.get("case") in CASES), *names]))
+    every_case = {c.get("case") for c in previous.values()} | set(names)
     doc = {
         "kind": "stability",
         "config": {"backends": list(dict.fromkeys([*old.get("config", {}).get("backends", []), *backends])),
@@ -385,7 +384,7 @@ def run_stability(backends: list[str], cases: list[str] | None = None, roll_deg:
                       "default_settings": CASES[n].default_settings} for n in CASES if n in every_case},
         "versions": {**old.get("versions", {}), **backend_versions(backends)},
         "host": provenance(),
-        "cells": kept,
+        "cells": dict(previous),  # a cell to be rerun is replaced when its new one is in, not before
     }
     total = len(names) * len(backends)
     i = 0
