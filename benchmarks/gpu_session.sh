@@ -4,6 +4,10 @@
 #   bash benchmarks/gpu_session.sh warp [budget]      # Warp bench f64/f32, CPU-CUDA check, validate
 #   bash benchmarks/gpu_session.sh optimize [budget]  # paper-scale CMA-ES on CUDA (popsize 10, 30 gen)
 #   bash benchmarks/gpu_session.sh mjwarp [budget]    # MJWarp on the MuJoCo backend's roll-60 model
+#   bash benchmarks/gpu_session.sh ablate [budget] CELL...  # Table I shares on the machine's CPU cores:
+#       one `xsim ablate --cell CELL --resume` process per cell (MuJoCo, 10 balls, --fidelity multi)
+#       on a copy of reports/ablate-mujoco-10-balls kept in ~/xsim-ablate while the machine stays warm
+#       (the next call resumes it); the folder comes back as $out/ablate.tar.gz (untar it into that folder)
 # Needs the GPU wheels installed first (README, "GPU"), and PYTHONPATH=~/gpu-site:$PWD.
 step="${1:?usage: gpu_session.sh warp|optimize|mjwarp [budget]}"
 out="${OUT:-gpu-out}"; mkdir -p "$out"
@@ -30,6 +34,15 @@ mjwarp)
   timeout $(( $(left) - 10 )) python3 benchmarks/bench_mjwarp.py --device cuda --worlds 1 64 1024 8192 \
     --json "$out/mjwarp.json" > "$out/mjwarp.log" 2>&1; grep -v "solver iterations limit\|warn_overflow\|^Warp " "$out/mjwarp.log"; echo "iteration-limit warnings: $(grep -c "solver iterations limit" "$out/mjwarp.log")"
   ;;
-*) echo "unknown step $step: allowed warp, optimize, mjwarp" >&2; exit 2 ;;
+ablate)
+  shift 2; runs="$HOME/xsim-ablate"; lim=$(( $(left) - 25 )); echo "${#@} cells, ${lim} s each"
+  [ -d "$runs" ] && echo "resuming the warm machine's $runs" || cp -r reports/ablate-mujoco-10-balls "$runs"
+  for c in "$@"; do
+    timeout "$lim" python3 -m xsim ablate --backend mujoco --media 10-balls --fidelity multi --workers 1 \
+      --out "$runs" --resume --cell "$c" > "$out/ablate-${c//[^a-zA-Z0-9]/-}.log" 2>&1 &
+  done
+  wait; tail -n 3 "$out"/ablate-*.log; tar -czf "$out/ablate.tar.gz" -C "$runs" .
+  ;;
+*) echo "unknown step $step: allowed warp, optimize, mjwarp, ablate" >&2; exit 2 ;;
 esac
 ls -la "$out"

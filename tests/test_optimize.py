@@ -175,6 +175,27 @@ def test_ablate_writes_table_i_with_the_papers_numbers_beside_ours(tmp_path):
     assert "| No k1 |" in md and "(2)" in md  # the paper's "No k1, big" is 2
 
 
+def test_an_ablation_share_runs_only_its_cells_and_the_whole_run_reuses_them(tmp_path):
+    common = ("--objective", "analytic", "--popsize", "3", "--generations", "2", "--executor", "serial",
+              "--out", str(tmp_path))
+    r = xsim("ablate", *common, "--cell", "big:No k1", "--cell", "small:Full")
+    assert r.returncode == 0, r.stderr
+    assert sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.glob("*/*/manifest.json")) == [
+        "bowl-big/no-k1/manifest.json", "bowl-small/full/manifest.json"]
+    assert not (tmp_path / "ablation.json").exists()  # a share never stands for the whole table
+    share = (tmp_path / "bowl-big" / "no-k1" / "checkpoint.json").read_text()
+    r = xsim("ablate", *common, "--resume")
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "bowl-big" / "no-k1" / "checkpoint.json").read_text() == share  # read back, not rerun
+    doc = json.loads((tmp_path / "ablation.json").read_text())
+    assert all(isinstance(doc["cells"][row][c]["scooped"], int) for row in doc["rows"] for c in doc["columns"])
+
+
+def test_an_unknown_ablation_cell_is_one_line_and_exit_code_2(tmp_path):
+    r = xsim("ablate", "--objective", "analytic", "--out", str(tmp_path), "--cell", "huge:No k1")
+    assert r.returncode == 2 and "--cell huge:No k1" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
 def test_transfer_writes_a_backend_by_backend_matrix_and_the_real_robot_row(tmp_path):
     r = xsim("transfer", "--backends", "mujoco,pybullet,warp", "--objective", "analytic", "--popsize", "4",
              "--generations", "3", "--executor", "serial", "--out", str(tmp_path))

@@ -276,30 +276,47 @@ def ablate_cmd(
     cheap_level: CheapLevelOpt = None,
     objective: ObjectiveOpt = "scoop",
     analytic_delay: DelayOpt = 0.0,
+    cell: Annotated[Optional[list[str]], typer.Option(
+        help="COLUMN:ROW, e.g. 'medium:No b1' (repeatable): run only these optimisations, a share of the "
+             "table for one process or machine; a later run without --cell --resume assembles ablation.json")] = None,
 ) -> None:
     """The paper's Table I: one optimisation per row (a parameter held at its seed value) and
     bowl size, beside the paper's numbers."""
     from ..optimize.cmaes import ABLATION_CONTAINERS, ABLATION_ROWS, ablate
 
     _check_common([backend], None, media, executor, objective)
+    only = None if not cell else [_parse_cell(c, ABLATION_CONTAINERS, ABLATION_ROWS[1:]) for c in cell]
     plan = _fidelity_plan(fidelity, cheap_level, [backend])
     budget = _budget(popsize, generations, seed, sigma0)
     out = out or _with_fidelity(_default_out("ablate", backend, media, f"seed{seed}"), plan, seed)
     _check_out(out)
-    n_runs = len(ABLATION_CONTAINERS) * (len(ABLATION_ROWS) - 1)
+    n_runs = len(only) if only else len(ABLATION_CONTAINERS) * (len(ABLATION_ROWS) - 1)
     doc = _run_labelled(f"ablation, {n_runs} optimisations", n_runs * generations, executor, address, workers,
                         lambda ev, step: ablate(backend, media, budget, ev, out, resume, objective=objective,
-                                                media_seed=media_seed, progress=step, fidelity=plan))
+                                                media_seed=media_seed, progress=step, fidelity=plan, only=only))
     t = Table(title=f"ablation (paper Table I layout), {media} on {backend}: balls scooped, xsim (paper)")
     t.add_column("")
     for c in doc["columns"]:
         t.add_column(f"{c} bowl", justify="right")
     for row in doc["rows"]:
-        t.add_row(row, *[f"{doc['cells'][row][c]['scooped']}/{doc['cells'][row][c]['n_particles']} "
-                         f"({doc['paper'][row][c]})" for c in doc["columns"]])
+        t.add_row(row, *["-" if (x := doc["cells"][row].get(c)) is None else
+                         f"{x['scooped']}/{x['n_particles']} ({doc['paper'][row][c]})" for c in doc["columns"]])
     console.print(t)
     _note_objective(objective)
-    console.print(f"wrote {out}/ablation.json and ablation.md ({doc['wall_s']:.1f} s)")
+    if only:
+        console.print(f"ran {len(only)} of the table's optimisations into {out} ({doc['wall_s']:.1f} s); "
+                      f"ablation.json is written by a run without --cell (add --resume)")
+    else:
+        console.print(f"wrote {out}/ablation.json and ablation.md ({doc['wall_s']:.1f} s)")
+
+
+def _parse_cell(text: str, columns, rows) -> tuple[str, str]:
+    """("medium", "No b1") from "medium:No b1", checked against the table's columns and rows."""
+    column, sep, row = text.partition(":")
+    if not sep or column.strip() not in columns or row.strip() not in rows:
+        raise _user_error(f"--cell {text}: expected COLUMN:ROW with COLUMN one of {', '.join(columns)} and ROW one "
+                          f"of {', '.join(rows)}")
+    return column.strip(), row.strip()
 
 
 def transfer_cmd(

@@ -78,7 +78,7 @@ import time
 import tomllib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -737,6 +737,7 @@ def ablate(
     media_seed: int = 0,
     progress: Callable[[str, dict], None] | None = None,
     fidelity: Fidelity | None = None,
+    only: Sequence[tuple[str, str]] | None = None,
 ) -> dict:
     """The paper's Table I: per container, the seed (Initialization) and one optimisation per
     row with the excluded parameter held at its seed value ("Full": none held).
@@ -744,13 +745,24 @@ def ablate(
     Returns {"rows", "columns", "cells": {row: {column: {scooped, n_particles, loss, ...}}},
     "paper": Table I, ...}; each optimisation keeps its own resumable run folder under ``out``.
     ``fidelity``: every optimisation's plan (``optimize``); the cells are what it reports.
+    ``only``: (column, row) pairs: run just those optimisations (a share of the table, e.g. one
+    per process or machine into the same ``out``). The table of a share is returned, not
+    written: ``ablation.json`` is always the whole table, assembled by a run without ``only``
+    (finished optimisations are read back from their folders, not rerun).
     """
     paper = paper_reference()["table1_simulation"]
     out = Path(out) if out is not None else None
+    wanted = None if only is None else set(only)
+    for column, row in wanted or ():
+        if column not in containers or row not in ABLATION_ROWS[1:]:
+            raise OptimizeError(f"ablation cell {column}:{row}: unknown; columns {', '.join(containers)}, rows "
+                                f"{', '.join(ABLATION_ROWS[1:])} (Initialization comes with Full)")
     cells: dict[str, dict[str, dict]] = {row: {} for row in ABLATION_ROWS}
     start = time.perf_counter()
     for column, container in containers.items():
         for row in ABLATION_ROWS[1:]:
+            if wanted is not None and (column, row) not in wanted:
+                continue
             problem = Problem(backend, container, media, media_seed, fixed=ABLATION_FIXED[row], objective=objective)
             folder = out / container / _slug(row) if out is not None else None
             r = optimize(problem, budget, evaluator, folder, resume, evaluate_seed=(row == "Full"),
@@ -769,7 +781,7 @@ def ablate(
     }
     if fidelity is not None and fidelity.mode != FAITHFUL:
         doc["fidelity"] = {k: r.fidelity[k] for k in ("mode", "cheap_level", "reported_level")}
-    if out is not None:
+    if out is not None and wanted is None:
         write_json(out / "ablation.json", doc)
         atomic_write_text(out / "ablation.md", ablation_markdown(doc))
     return doc
