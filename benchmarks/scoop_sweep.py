@@ -2,6 +2,7 @@
 
     python benchmarks/scoop_sweep.py --out reports/scoop-sweep            # everything, resumable
     python benchmarks/scoop_sweep.py --backend warp --media 10-balls --timeout 600
+    python benchmarks/scoop_sweep.py --backend mujoco --media 10-balls --hand sheet spoon --out reports/soft-vs-rigid
 
 Each combination runs as its own ``python -m xsim scoop --json`` process under a wall-time limit,
 so a run that stalls or crashes is recorded as a result ("timeout after N s", "exit 1: ...")
@@ -9,7 +10,9 @@ instead of stopping the sweep. Finished combinations are kept in ``OUT/<backend>
 <media>.json`` (written atomically by ``xsim scoop``) and skipped on the next start, so a killed
 sweep resumes (``--summarise-only`` tabulates what is there, "not run" for the rest). ``OUT/summary.md`` and ``OUT/summary.json`` are rewritten after every run, with
 the check ``scooped + overflow + remaining + through_sheet == n_particles`` per row (a result
-written before ``through_sheet`` existed counts it 0) and each row's verdict.
+written before ``through_sheet`` existed counts it 0) and each row's verdict. ``--hand sheet
+spoon`` runs both hand models (the rigid spoon's files end in ``-spoon``) and adds
+``OUT/soft-vs-rigid.md``: per container, the soft hand's count beside the rigid spoon's.
 """
 
 from __future__ import annotations
@@ -32,17 +35,19 @@ KEYS = ("scooped", "overflow", "remaining", "through_sheet", "verdict", "collisi
         "wall_s")
 
 
-def run_one(out: Path, backend: str, container: str, media: str, timeout: float, run: bool = True) -> dict:
-    path = out / f"{backend}-{container}-{media}.json"
-    failed = out / f"{backend}-{container}-{media}.failed.json"
+def run_one(out: Path, backend: str, container: str, media: str, timeout: float, run: bool = True,
+            hand: str = "sheet") -> dict:
+    stem = f"{backend}-{container}-{media}" + ("" if hand == "sheet" else f"-{hand}")
+    path, failed = out / f"{stem}.json", out / f"{stem}.failed.json"
+    tag = {"backend": backend, "container": container, "media": media, "hand": hand}
     if path.exists():
-        return {"backend": backend, "container": container, "media": media, **json.loads(path.read_text())}
+        return {**tag, **json.loads(path.read_text())}
     if failed.exists():
-        return json.loads(failed.read_text())
+        return {**tag, **json.loads(failed.read_text())}
     if not run:
-        return {"backend": backend, "container": container, "media": media, "error": "not run", "wall_s": 0.0}
+        return {**tag, "error": "not run", "wall_s": 0.0}
     cmd = [sys.executable, "-m", "xsim", "scoop", "--backend", backend, "--container", container, "--media", media,
-           "--json", str(path)]
+           "--hand", hand, "--json", str(path)]
     start = time.perf_counter()
     try:
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
@@ -50,9 +55,8 @@ def run_one(out: Path, backend: str, container: str, media: str, timeout: float,
     except subprocess.TimeoutExpired:
         err = f"timeout after {timeout:.0f} s (killed)"
     if err is None and path.exists():
-        return {"backend": backend, "container": container, "media": media, **json.loads(path.read_text())}
-    row = {"backend": backend, "container": container, "media": media, "error": err,
-           "wall_s": time.perf_counter() - start}
+        return {**tag, **json.loads(path.read_text())}
+    row = {**tag, "error": err, "wall_s": time.perf_counter() - start}
     write_json(failed, row)
     return row
 
@@ -61,16 +65,43 @@ def summary(rows: list[dict]) -> str:
     lines = ["| backend | container | media | scooped | overflow | remaining | through sheet | n | sum ok | collision "
              "| unreached | loss | verdict | wall s | note |", "|" + "---|" * 15]
     for r in rows:
+        where = f"| {r['backend']} | {r['container']}" + ("" if r["hand"] == "sheet" else f" ({r['hand']})")
         if r.get("error"):
-            lines.append(f"| {r['backend']} | {r['container']} | {r['media']} | - | - | - | - | - | - | - | - | - | - | "
+            lines.append(f"{where} | {r['media']} | - | - | - | - | - | - | - | - | - | - | "
                          f"{r['wall_s']:.0f} | {r['error']} |")
             continue
         through = r.get("through_sheet") or 0
         ok = r["scooped"] + r["overflow"] + r["remaining"] + through == r["n_particles"]
         note = r.get("failure") or ""
-        lines.append(f"| {r['backend']} | {r['container']} | {r['media']} | {r['scooped']} | {r['overflow']} | "
+        lines.append(f"{where} | {r['media']} | {r['scooped']} | {r['overflow']} | "
                      f"{r['remaining']} | {through} | {r['n_particles']} | {'yes' if ok else 'NO'} | {r['collision']} | "
                      f"{r['unreached']} | {r['loss']:+.3f} | {r.get('verdict') or '-'} | {r['wall_s']:.0f} | {note} |")
+    return "\n".join(lines) + "\n"
+
+
+def soft_vs_rigid(rows: list[dict]) -> str:
+    """Per backend, container and media: the soft sheet's scoop beside the rigid spoon's."""
+    by = {(r["backend"], r["container"], r["media"], r["hand"]): r for r in rows}
+
+    def cell(r: dict | None) -> str:
+        if r is None or r.get("error"):
+            return "-" if r is None else r["error"]
+        flag = "" if (r.get("verdict") or "ok") == "ok" else f", {r['verdict']}"
+        return f"{r['scooped']}/{r['n_particles']} (spilled {r['overflow']}, collision {r['collision']}{flag})"
+
+    lines = ["| backend | container | media | soft sheet: scooped | rigid spoon: scooped | sheet - spoon |",
+             "|---|---|---|---|---|---|"]
+    totals: dict[tuple, list[int]] = {}
+    for b, c, m in dict.fromkeys((r["backend"], r["container"], r["media"]) for r in rows):
+        sheet, spoon = by.get((b, c, m, "sheet")), by.get((b, c, m, "spoon"))
+        both = all(x is not None and not x.get("error") for x in (sheet, spoon))
+        diff = f"{sheet['scooped'] - spoon['scooped']:+d}" if both else "-"
+        if both:
+            t = totals.setdefault((b, m), [0, 0, 0])
+            t[0], t[1], t[2] = t[0] + sheet["scooped"], t[1] + spoon["scooped"], t[2] + sheet["n_particles"]
+        lines.append(f"| {b} | {c} | {m} | {cell(sheet)} | {cell(spoon)} | {diff} |")
+    for (b, m), (a, s, n) in totals.items():
+        lines.append(f"| {b} | all | {m} | {a}/{n} ({100 * a / n:.0f} %) | {s}/{n} ({100 * s / n:.0f} %) | {a - s:+d} |")
     return "\n".join(lines) + "\n"
 
 
@@ -80,6 +111,7 @@ def main() -> None:
     ap.add_argument("--backend", nargs="*", default=list(BACKENDS))
     ap.add_argument("--container", nargs="*", default=list(CONTAINERS))
     ap.add_argument("--media", nargs="*", default=list(MEDIA))
+    ap.add_argument("--hand", nargs="*", default=["sheet"], choices=("sheet", "spoon"))
     ap.add_argument("--timeout", type=float, default=900.0, help="wall seconds per run before it is killed")
     ap.add_argument("--summarise-only", action="store_true", help="run nothing: tabulate what OUT holds")
     args = ap.parse_args()
@@ -88,11 +120,16 @@ def main() -> None:
     for backend in args.backend:
         for container in args.container:
             for media in args.media:
-                r = run_one(args.out, backend, container, media, args.timeout, run=not args.summarise_only)
-                rows.append({k: r.get(k) for k in ("backend", "container", "media", "error", "failure", *KEYS)})
-                print(json.dumps(rows[-1]), flush=True)
-                atomic_write_text(args.out / "summary.md", summary(rows))
-                write_json(args.out / "summary.json", rows)
+                for hand in args.hand:
+                    r = run_one(args.out, backend, container, media, args.timeout, run=not args.summarise_only,
+                                hand=hand)
+                    rows.append({k: r.get(k) for k in ("backend", "container", "media", "hand", "error", "failure",
+                                                       *KEYS)})
+                    print(json.dumps(rows[-1]), flush=True)
+                    atomic_write_text(args.out / "summary.md", summary(rows))
+                    write_json(args.out / "summary.json", rows)
+                    if len(args.hand) > 1:
+                        atomic_write_text(args.out / "soft-vs-rigid.md", soft_vs_rigid(rows))
 
 
 if __name__ == "__main__":

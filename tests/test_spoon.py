@@ -197,3 +197,51 @@ def test_optimize_takes_the_spoon_into_its_objective_and_refuses_a_bad_hand():
                           capture_output=True, text=True, timeout=120)
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 2 and len(lines) == 1 and "--hand fork: unknown hand model; allowed: sheet, spoon" in lines[0]
+
+
+def _seed_poses(container):
+    from xsim.scoop.rollout import ScoopConfig, UP, hand_rotation, heading, seed_trajectory
+
+    traj, spec = seed_trajectory(container)
+    scene = scoop_scene(container, "10-balls", spec, roll_deg=traj.roll_bucket_deg, hand_model="spoon")
+    w = np.asarray(traj.waypoints)
+    rotations = [hand_rotation(p, heading(w)) for p in traj.pitch_rad[:len(w)]]
+    return scene, w + ScoopConfig().apex_offset_m * UP, rotations
+
+
+def _spoon_margin(scene, p, R):
+    """Signed distance (m) of the spoon's shell to container solid and table: negative inside."""
+    import trimesh
+
+    from xsim.containers import get_container
+
+    spoon = scene.spoon_model()
+    x = spoon.vertices @ R.T + p
+    d = -trimesh.proximity.signed_distance(get_container(scene.container).mesh(), x)  # trimesh: + inside
+    return min(d.min(), x[:, 2].min()) - spoon.thickness / 2
+
+
+def test_the_spoon_on_the_seed_path_is_held_off_the_bowl_it_would_cut_into():
+    from xsim.scoop.rollout import UP, spoon_lifts
+
+    scene, apex, rotations = _seed_poses("bowl-medium")
+    clearance = 0.004
+    lifts = spoon_lifts(scene, apex, rotations, clearance)
+    before = [_spoon_margin(scene, p, R) for p, R in zip(apex, rotations)]
+    after = [_spoon_margin(scene, p + h * UP, R) for p, R, h in zip(apex, rotations, lifts)]
+    assert min(before) < 0  # the sheet's path would put the rigid spoon into the bowl
+    # Held clear (the exact distance; the lift's search reads a 0.85 mm surface sampling), and no
+    # higher than needed: a waypoint that was clear is not moved, a lifted one is within 1 mm of the wall.
+    assert min(after) >= clearance - 1e-3
+    assert all(h == 0 for h, m in zip(lifts, before) if m >= clearance + 1e-3)
+    assert all(m <= clearance + 1e-3 for h, m in zip(lifts, after) if h > 0)
+
+
+def test_a_spoon_scoop_reports_its_lifts_and_reaches_the_lifted_waypoints():
+    from xsim.scoop.rollout import scoop
+
+    r = scoop("mujoco", "bowl-medium", "10-balls", hand_model="spoon")
+    lifts = r.detail["spoon_lift_mm"]
+    assert len(lifts) == r.n_waypoints and max(lifts) > 10 and min(lifts) >= -1e-9
+    assert r.unreached == 0 and r.collision == 0 and r.through_sheet == 0
+    assert r.scooped + r.overflow + r.remaining == r.n_particles

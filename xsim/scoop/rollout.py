@@ -80,7 +80,14 @@ Metrics at the end (positions only, from the protocol):
   the same opening (``Scene.hand_opening``: the spoon has the cone's rim diameter and depth);
   its rigid parts are the whole spoon (``collision``: any of it within ``collision_dist_m`` of
   container or table); ``through_sheet`` counts particles through its shell
-  (``xsim.metrics.SpoonCrossings``, the sheet's rule on the spoon's exact surface);
+  (``xsim.metrics.SpoonCrossings``, the sheet's rule on the spoon's exact surface). Its path
+  is the same curve, **held off the container**: the sheet meets the wall and bends, a rigid
+  spoon at the same pose would cut into it (measured on the seed paths: 1-5 mm into the floor
+  and walls of 9 of the 12 containers, whatever the curve's height b1, since the pitched
+  spoon's rim dips below its origin). So each waypoint's apex is raised by the least height
+  (``spoon_lifts``) at which the spoon, in that waypoint's commanded pose, keeps
+  ``spoon_clearance_m`` from container and table, 0 where it does already; the lifted apex is
+  the commanded one (``unreached`` is read against it) and the lifts are in ``detail``;
 * ``scooped_g``, ``overflow_g``, ``remaining_g``, ``through_sheet_g``: the four counts as masses,
   in grams (the particle mass, ``balls.mass`` in kg, times the count, converted at this edge);
   they sum to the media's total mass (``n_particles`` x the particle mass) as the counts sum to
@@ -157,6 +164,8 @@ class ScoopConfig:
     hold_s: float = 0.3  # s at the lift pose before counting
     scooped_margin_m: float = 0.010  # scooped: centre above rim height + this
     collision_dist_m: float = 0.003
+    spoon_clearance_m: float = 0.004  # rigid spoon held this far off the container (ASSUMPTION: 1 mm beyond
+    # collision_dist_m, so that a spoon on its lifted path does not count as a collision)
     unreached_tol_m: float = 0.005
     weights: ScoopWeights = ScoopWeights()
 
@@ -251,9 +260,12 @@ def plan_motion(scene: Scene, start_R: np.ndarray, start_p: np.ndarray, config: 
     f = heading(w)
     pitch = np.asarray(traj.pitch_rad, float)
     apex = w + config.apex_offset_m * UP
+    rotations = [hand_rotation(pitch[i], f) for i in range(len(w))]
+    if scene.hand.model == "spoon":
+        apex = apex + spoon_lifts(scene, apex, rotations, config.spoon_clearance_m)[:, None] * UP
     poses = [(start_p, start_R, None, 0.0)]
     for i in range(len(w)):
-        poses.append((apex[i], hand_rotation(pitch[i], f), i, pitch[i]))
+        poses.append((apex[i], rotations[i], i, pitch[i]))
     lift = apex[-1].copy()
     lift[2] = max(lift[2], c.height + config.lift_clearance_m)
     poses.append((lift, hand_rotation(0.0, f), None, 0.0))
@@ -264,6 +276,44 @@ def plan_motion(scene: Scene, start_R: np.ndarray, start_p: np.ndarray, config: 
         t += max(np.linalg.norm(pb - pa) / traj.speed, angle / config.max_pitch_rate, config.control_dt)
         frames.append(Keyframe(t, np.asarray(pb, float), Rb, wp))
     return frames
+
+
+def spoon_lifts(scene: Scene, apex: np.ndarray, rotations: list[np.ndarray], clearance: float,
+                resolution: float = 2.5e-4) -> np.ndarray:
+    """Per waypoint, the least upward shift (m) of the apex at which the scene's rigid spoon, in
+    that waypoint's pose (``rotations[i]``, origin ``apex[i]``), keeps ``clearance`` from the
+    container's solid (signed: a point inside the wall counts as negative) and from the table;
+    0 where it does already. Bisection to ``resolution``, every waypoint at once, between 0 and a
+    lift that clears everything (the container's height plus the spoon's size)."""
+    from ..containers import get_container
+
+    spoon = scene.spoon_model()
+    mesh = get_container(scene.container).mesh()
+    tree = _container_surface(scene.container)
+    shell = np.stack([spoon.vertices @ np.asarray(R).T for R in rotations])  # (n, V, 3) about the apex
+    apex = np.asarray(apex, float)
+
+    reach = clearance + spoon.thickness / 2  # only whether a point is nearer than this matters
+
+    def clear(lift: np.ndarray) -> np.ndarray:
+        x = shell + (apex + lift[:, None] * UP)[:, None, :]
+        d, _ = tree.query(x.reshape(-1, 3), distance_upper_bound=2 * reach)
+        inside = mesh.contains(x.reshape(-1, 3))
+        margin = np.minimum(np.where(inside, -d, d), x.reshape(-1, 3)[:, 2]) - spoon.thickness / 2
+        return margin.reshape(len(apex), -1).min(axis=1) >= clearance
+
+    lo = np.zeros(len(apex))
+    hi = np.maximum(float(mesh.bounds[1, 2]) + spoon.rim_diameter + spoon.depth - apex[:, 2], resolution)
+    ok0, okhi = clear(lo), clear(hi)
+    if not okhi.all():
+        i = int(np.argmin(okhi))
+        raise SceneError(f"the rigid spoon cannot clear {scene.container} at waypoint {i} even {1e3 * hi[i]:.0f} mm up")
+    hi[ok0] = 0.0
+    while (hi - lo).max() > resolution:
+        mid = 0.5 * (lo + hi)
+        ok = clear(mid)
+        hi, lo = np.where(ok, mid, hi), np.where(ok, lo, mid)
+    return hi
 
 
 def _pose_at(frames: list[Keyframe], t: float) -> tuple[np.ndarray, np.ndarray]:
@@ -511,6 +561,10 @@ class _Motion:
                 "motion_s": self.t_end,
                 "control_dt": self.control_dt,
                 "min_mount_clearance_mm": 1e3 * self.min_clear if np.isfinite(self.min_clear) else None,
+                **({"spoon_lift_mm": [1e3 * float(fr.p[2] - w[2]) - 1e3 * config.apex_offset_m
+                                      for fr, w in zip((self.arrivals[i] for i in range(self.n_wp)),
+                                                       scene.trajectory.waypoints)]}
+                   if scene.hand.model == "spoon" else {}),
                 "first_collision_s": self.first_hit,
                 "apex_error_mm": [None if np.isnan(e) else 1e3 * e for e in self.apex_error],
                 "particles_world": self.final["particles_world"],
