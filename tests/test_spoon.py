@@ -174,6 +174,45 @@ def test_the_spoon_follows_the_hand_pose_rigidly_and_reports_its_surface():
         sim.set_roll_stage(1)
 
 
+# --- built on Warp ---------------------------------------------------------------------------------
+def _warp():
+    pytest.importorskip("warp")
+    from xsim.backends.base import get_backend
+
+    return get_backend("warp")
+
+
+def test_warps_spoon_is_held_particles_with_faces_and_nothing_of_the_sheet():
+    b = _warp()
+    assert b.can("spoon")
+    scene = scoop_scene("bowl-medium", "10-balls", SPEC, roll_deg=60.0, hand_model="spoon")
+    spoon = scene.spoon_model()
+    sim = b.build(scene)
+    m = sim._batch.model
+    assert int(m.n_sheet[0]) == len(spoon.vertices) and (m.inv_mass[m.sheet_slice(0)] == 0).all()  # all held
+    assert len(m.edges) == len(m.hinges) == len(m.links) == 0  # no springs, hinges or roll links
+    assert sim.contact_objects() == {"balls": 10, "table": 1, "container": 1, "self_collision": 0,
+                                     "spoon": len(spoon.faces)}
+    off = b.build(scene.with_updates(**{"effects.particle_sheet_contact": False})).contact_objects()
+    assert off["spoon"] == 0
+
+
+def test_warps_spoon_follows_the_hand_pose_rigidly():
+    from xsim.scoop.rollout import hand_rotation
+
+    scene = scoop_scene("bowl-medium", "10-balls", SPEC, roll_deg=60.0, hand_model="spoon")
+    sim = _warp().build(scene)
+    R, p = hand_rotation(0.4, np.array([0.0, -1.0, 0.0])), np.array([0.01, 0.02, 0.12])
+    sim.set_hand_pose(R, p)
+    sim.step(2)
+    spoon = scene.spoon_model()
+    measured = sim.engine.positions()[sim._batch.model.sheet_slice(0)]
+    assert np.allclose(measured, spoon.vertices @ R.T + p, atol=1e-9)  # the engine's own particles
+    assert np.allclose(sim.sheet_vertices(), measured, atol=1e-9) and np.allclose(sim.apex_position(), p)
+    with pytest.raises(SceneError, match="roll links"):
+        sim.set_roll_stage(1)
+
+
 # --- the command line ---------------------------------------------------------------------------
 def test_a_bad_hand_is_one_line_exit_2_naming_the_allowed_models():
     proc = subprocess.run([sys.executable, "-c", "from xsim.cli import main; main()", "scoop", "--hand", "fork"],

@@ -26,7 +26,8 @@ try:
 except ImportError as err:  # pragma: no cover - the registry turns this into BackendUnavailable
     raise ImportError(f"warp-lang is not installed: {err}") from None
 
-from .model import assemble
+from ..spoon import RigidSpoonMixin
+from .model import RigidHand, assemble
 from .solver import Engine
 
 __all__ = ["WarpBackend", "WarpSimulation", "WarpBatchSimulation"]
@@ -39,7 +40,7 @@ class WarpBackend(Backend):
         "batch", "snapshot", "cuda",
         "gravity", "sheet_stretch", "sheet_bending", "sheet_damping", "roll_links", "hand_motion",
         "particles", "particle_contact", "particle_sheet_contact", "friction", "table", "container_contact",
-        "sheet_self_collision",
+        "sheet_self_collision", "spoon",
     })
 
     SLOW_CLAIMS = frozenset({"cup"})  # float64 ball contacts on the CPU: minutes per cup
@@ -94,6 +95,10 @@ class WarpBackend(Backend):
     @classmethod
     def _build(cls, scene: Scene, settings: dict) -> "WarpSimulation":
         return WarpSimulation(scene, cls._validated(settings))
+
+    @classmethod
+    def _build_spoon(cls, scene: Scene, settings: dict) -> "WarpSpoonSimulation":
+        return WarpSpoonSimulation(scene, cls._validated(settings))
 
     @classmethod
     def build_batch(cls, scenes: Sequence[Scene], **overrides: Any) -> "WarpBatchSimulation":
@@ -159,6 +164,11 @@ class WarpBatchSimulation(Batch):
         self._hand_p = self.model.hand_p.copy()
         apex = np.array([self._apex(w) for w in range(self.n_worlds)])
         self.engine.set_targets(apex, self._hand_p, jump=True)
+        for w, hand in enumerate(self.model.hands):
+            if isinstance(hand, RigidHand):  # held at its hand-frame places from the start
+                self._grip_local[w] = hand.grip_local
+                self.engine.set_targets(self._grip_index(w), hand.grip_local @ self._hand_R[w].T + self._hand_p[w],
+                                        jump=True)
 
     # ---- bookkeeping -----------------------------------------------------------------------
     def _apex(self, w: int) -> int:
@@ -175,7 +185,8 @@ class WarpBatchSimulation(Batch):
         if not 0 <= k < self.n_worlds:
             raise IndexError(f"world {k} outside 0..{self.n_worlds - 1}")
         if k not in self._views:
-            self._views[k] = WarpSimulation(self.scenes[k], self.settings, batch=self, world=k)
+            view = WarpSpoonSimulation if self.scenes[k].hand.model == "spoon" else WarpSimulation
+            self._views[k] = view(self.scenes[k], self.settings, batch=self, world=k)
         return self._views[k]
 
     # ---- stepping and control --------------------------------------------------------------
@@ -451,3 +462,28 @@ class WarpSimulation(Simulation):
         from .solver import elastic_energy_and_gradient
 
         return elastic_energy_and_gradient(self.sheet_in_hand_frame(), self.hand.params, dtype)
+
+
+class WarpSpoonSimulation(RigidSpoonMixin, WarpSimulation):
+    """The rigid spoon on Warp (``hand.model = "spoon"``): its mid-surface mesh as particles all
+    held by the hand (``RigidHand``), moved with the hand frame at every substep as the sheet's
+    apex and grip are; the balls meet its faces through the sheet's particle-face contact, with
+    half the spoon's thickness as the faces' radius."""
+
+    def __init__(self, scene: Scene, settings: dict, batch: WarpBatchSimulation | None = None, world: int = 0):
+        super().__init__(scene, settings, batch, world)
+        self._init_spoon()
+
+    def _spoon_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        apex = self.engine.positions()[int(self._batch.model.particle_start[self._world])]
+        return self._hand_R.copy(), np.asarray(apex, float)
+
+    def contact_objects(self) -> dict[str, int]:
+        m, w = self._batch.model, self._world
+        return {**super().contact_objects(), "spoon": int(m.face_count[w])}
+
+    def _engine_warnings(self) -> list[str]:
+        if not np.isfinite(self.engine.positions()).all():
+            return ["instability: non-finite positions in the warp solver"]
+        return []
+

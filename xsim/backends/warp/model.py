@@ -12,6 +12,7 @@ Nothing here imports warp: the arrays are plain NumPy so they can be checked in 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -19,7 +20,7 @@ from ...hand_models import Hand
 from ...scene import Scene
 from ...placement import ball_starts
 
-__all__ = ["WorldsModel", "assemble", "greedy_colouring", "hand_key"]
+__all__ = ["WorldsModel", "RigidHand", "assemble", "greedy_colouring", "hand_key"]
 
 WORLD_SPACING_M = 2.0  # worlds laid on a lattice this far apart for the shared ball hash grid
 
@@ -47,9 +48,34 @@ def greedy_colouring(elements: np.ndarray, n_vertices: int, fixed: np.ndarray) -
 
 
 def hand_key(scene: Scene) -> str:
-    """Scenes with equal keys have equal hand models (mesh, material, roll)."""
+    """Scenes with equal keys have equal hand models (model, mesh, material, roll)."""
     h = scene.hand
-    return f"{h.sheet.model_dump_json()}|{h.material.model_dump_json()}|{h.roll_deg!r}"
+    return f"{h.model}|{h.sheet.model_dump_json()}|{h.material.model_dump_json()}|{h.roll_deg!r}"
+
+
+class RigidHand:
+    """A rigid hand (the spoon of ``xsim.hand_models.spoon``) in the shape ``assemble`` reads from
+    a sheet ``Hand``: the mid-surface mesh as particles that the hand holds, every one of them
+    (vertex 0, the bowl's lowest point, is the apex; the rest are the grip, held at their
+    hand-frame places), with no springs, hinges or roll links. The particles meet the balls as
+    the sheet's do (faces, half the thickness as their radius)."""
+
+    def __init__(self, spoon):
+        x = np.asarray(spoon.vertices, float)
+        if not np.allclose(x[0], 0.0):
+            raise ValueError("a rigid hand's vertex 0 must be its origin (the apex)")
+        n = len(x)
+        self.spoon = spoon
+        self.mesh = SimpleNamespace(n_vertices=n, apex=0, faces=np.asarray(spoon.faces, np.int64),
+                                    thickness=float(spoon.thickness))
+        self.params = SimpleNamespace(mass=np.ones(n), edges=np.zeros((0, 2), np.int64),
+                                      hinges=np.zeros((0, 4), np.int64))
+        self.mount = SimpleNamespace(grip=np.arange(1, n))
+        self.schedule = SimpleNamespace(stages=[], steps=0)
+        self.grip_local = x[1:]  # hand frame
+
+    def start_positions(self, precone_slope: float = 0.0) -> np.ndarray:
+        return np.asarray(self.spoon.vertices, float)
 
 
 @dataclass
@@ -128,9 +154,9 @@ def assemble(scenes: list[Scene]) -> WorldsModel:
     for w, scene in enumerate(scenes):
         key = hand_key(scene)
         if key not in hands:
-            hands[key] = scene.hand_model()
+            hands[key] = scene.hand_model() if scene.hand.model == "sheet" else RigidHand(scene.spoon_model())
         hand = hands[key]
-        topo = scene.hand.sheet.model_dump_json()
+        topo = f"{scene.hand.model}|{scene.hand.sheet.model_dump_json()}"
         if topo not in topo_colours:
             fixed = np.array([hand.mesh.apex])
             prm = hand.params
@@ -165,12 +191,13 @@ def assemble(scenes: list[Scene]) -> WorldsModel:
         n = mesh.n_vertices
         damping_s = prm.damping_s if eff.sheet_damping else 0.0
         sheet_x = hand.start_positions(scene.hand.precone_slope) @ R.T + p
-        im = 1.0 / prm.mass
+        rigid = isinstance(hand, RigidHand)
+        im = np.zeros(n) if rigid else 1.0 / prm.mass  # a rigid hand is held everywhere
         im[mesh.apex] = 0.0  # the apex is always held by the hand
         ball_mass = scene.balls.mass if scene.balls is not None else 1.0
         x0 += [sheet_x, balls]
         inv_m += [im, np.zeros(len(balls))]  # balls are held until released
-        free_inv_m += [1.0 / prm.mass, np.full(len(balls), 1.0 / ball_mass)]
+        free_inv_m += [im.copy() if rigid else 1.0 / prm.mass, np.full(len(balls), 1.0 / ball_mass)]
         pw_world.append(np.full(n + len(balls), w))
         radius += [np.full(n, mesh.thickness / 2),
                    np.full(len(balls), scene.balls.diameter / 2 if len(balls) else 0.0)]
