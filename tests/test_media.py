@@ -15,9 +15,10 @@ def test_balls_are_15_mm_and_1_8_g():
         assert (b.count, b.diameter, b.mass) == (count, 0.015, 1.8e-3)
 
 
-def test_rice_is_50_g_of_grains_with_rice_density():
-    b = media_spec("rice")
-    assert b.count * b.mass == pytest.approx(0.050)
+@pytest.mark.parametrize("name, count", [("rice", 300), ("rice-150", 150), ("rice-600", 600)])
+def test_rice_is_50_g_of_grains_with_rice_density(name, count):
+    b = media_spec(name)
+    assert b.count == count and b.count * b.mass == pytest.approx(0.050)
     grain_density = b.mass / (np.pi / 6 * b.diameter**3)
     assert 1400 <= grain_density <= 1500  # kg/m^3, rice kernels
 

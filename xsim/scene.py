@@ -136,7 +136,7 @@ class HandSpec(_Spec):
 class BallsSpec(_Spec):
     """Rigid balls. The paper gives no sizes: 15 mm and 1.8 g are xsim's stated assumptions."""
 
-    count: int = Field(10, ge=1, le=500)
+    count: int = Field(10, ge=1, le=1000)
     diameter: float = Field(0.015, gt=0, le=0.1, description="m")
     mass: float = Field(1.8e-3, gt=0, le=1.0, description="kg")
     friction: float = Field(0.5, ge=0, le=5)

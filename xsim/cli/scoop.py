@@ -78,7 +78,8 @@ def _trajectory(container: str, params, direction: str, n_waypoints: int, speed:
 def scoop(
     backend: Annotated[str, typer.Option(help="backend name")] = "mujoco",
     container: Annotated[str, typer.Option(help="container name (xsim containers)")] = "bowl-medium",
-    media: Annotated[str, typer.Option(help="10-balls, 20-balls or rice")] = "10-balls",
+    media: Annotated[str, typer.Option(help="10-balls, 20-balls or rice (rice-150, rice-600: the same 50 g in "
+                                            "other grain counts)")] = "10-balls",
     params: Annotated[Optional[str], typer.Option(help="k1,k2,a1,b1,dangle (1/m, 1/m, m, m, deg); default: the seed")] = None,
     trajectory: Annotated[Optional[Path], typer.Option(help="trajectory JSON (a TrajectorySpec or a fixture) instead")] = None,
     direction: Annotated[str, typer.Option(help="compass direction d* of the seed path")] = "N",

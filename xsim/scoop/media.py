@@ -14,6 +14,9 @@ stated once here:
   bulk volume match, while the grain count is ~20x smaller than real rice (~2500 grains in 50 g)
   and grains are round: what is lost is the shape (rice flows less freely) and the fine-scale
   spill. Friction 0.4 (rice on plastic, handbook 0.35-0.5). Cheap enough to run: 300 spheres.
+* ``rice-150``, ``rice-600``: the same 50 g at the same grain density and friction in half or
+  twice as many spheres (7.56 mm, 4.76 mm: the diameter scales as count^(-1/3)), for the
+  sensitivity of a rice result to the grain count.
 
 Particles start as a seeded loose pour above the container floor
 (``xsim.placement.container_starts``) and settle under gravity while the hand rolls
@@ -35,6 +38,8 @@ MEDIA: dict[str, dict[str, Any]] = {
     "20-balls": {"count": 20, "diameter": 0.015, "mass": 1.8e-3, "friction": 0.5},
     "rice": {"count": 300, "diameter": 0.006, "mass": 0.050 / 300, "friction": 0.4},
 }
+for _n in (150, 600):  # the same 50 g of rice in other grain counts (same grain density)
+    MEDIA[f"rice-{_n}"] = {**MEDIA["rice"], "count": _n, "diameter": 0.006 * (300 / _n) ** (1 / 3), "mass": 0.050 / _n}
 
 SCOOP_EFFECTS = (
     "gravity", "sheet_stretch", "sheet_bending", "sheet_damping", "roll_links", "hand_motion",
