@@ -3,6 +3,8 @@
     python benchmarks/scoop_sweep.py --out reports/scoop-sweep            # everything, resumable
     python benchmarks/scoop_sweep.py --backend warp --media 10-balls --timeout 600
     python benchmarks/scoop_sweep.py --backend mujoco --media 10-balls --hand sheet spoon --out reports/soft-vs-rigid
+    python benchmarks/scoop_sweep.py --backend mujoco --container bowl-medium --media rice-150 rice rice-600 \
+        --params K1,K2,A1,B1,DANGLE --seeds 3 --out reports/rice-grain-count   # one trajectory, pours 0-2
 
 Each combination runs as its own ``python -m xsim scoop --json`` process under a wall-time limit,
 so a run that stalls or crashes is recorded as a result ("timeout after N s", "exit 1: ...")
@@ -13,6 +15,8 @@ the check ``scooped + overflow + remaining + through_sheet == n_particles`` per 
 written before ``through_sheet`` existed counts it 0) and each row's verdict. ``--hand sheet
 spoon`` runs both hand models (the rigid spoon's files end in ``-spoon``) and adds
 ``OUT/soft-vs-rigid.md``: per container, the soft hand's count beside the rigid spoon's.
+``--params`` replaces the seed trajectory by one theta (``xsim scoop --params``) and ``--seeds N``
+runs pours 0..N-1 of each combination (files end in ``-seedK`` for K > 0).
 """
 
 from __future__ import annotations
@@ -36,10 +40,10 @@ KEYS = ("scooped", "overflow", "remaining", "through_sheet", "verdict", "collisi
 
 
 def run_one(out: Path, backend: str, container: str, media: str, timeout: float, run: bool = True,
-            hand: str = "sheet") -> dict:
-    stem = f"{backend}-{container}-{media}" + ("" if hand == "sheet" else f"-{hand}")
+            hand: str = "sheet", params: str | None = None, seed: int = 0) -> dict:
+    stem = f"{backend}-{container}-{media}" + ("" if hand == "sheet" else f"-{hand}") + (f"-seed{seed}" if seed else "")
     path, failed = out / f"{stem}.json", out / f"{stem}.failed.json"
-    tag = {"backend": backend, "container": container, "media": media, "hand": hand}
+    tag = {"backend": backend, "container": container, "media": media, "hand": hand, "pour": seed}
     if path.exists():
         return {**tag, **json.loads(path.read_text())}
     if failed.exists():
@@ -47,7 +51,7 @@ def run_one(out: Path, backend: str, container: str, media: str, timeout: float,
     if not run:
         return {**tag, "error": "not run", "wall_s": 0.0}
     cmd = [sys.executable, "-m", "xsim", "scoop", "--backend", backend, "--container", container, "--media", media,
-           "--hand", hand, "--json", str(path)]
+           "--hand", hand, "--seed", str(seed), "--json", str(path), *(["--params", params] if params else [])]
     start = time.perf_counter()
     try:
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
@@ -65,7 +69,8 @@ def summary(rows: list[dict]) -> str:
     lines = ["| backend | container | media | scooped | overflow | remaining | through sheet | n | sum ok | collision "
              "| unreached | loss | verdict | wall s | note |", "|" + "---|" * 15]
     for r in rows:
-        where = f"| {r['backend']} | {r['container']}" + ("" if r["hand"] == "sheet" else f" ({r['hand']})")
+        where = (f"| {r['backend']} | {r['container']}" + ("" if r["hand"] == "sheet" else f" ({r['hand']})")
+                 + (f", pour {r['pour']}" if r.get("pour") else ""))
         if r.get("error"):
             lines.append(f"{where} | {r['media']} | - | - | - | - | - | - | - | - | - | - | "
                          f"{r['wall_s']:.0f} | {r['error']} |")
@@ -112,6 +117,8 @@ def main() -> None:
     ap.add_argument("--container", nargs="*", default=list(CONTAINERS))
     ap.add_argument("--media", nargs="*", default=list(MEDIA))
     ap.add_argument("--hand", nargs="*", default=["sheet"], choices=("sheet", "spoon"))
+    ap.add_argument("--params", help="k1,k2,a1,b1,dangle for every run (default: each container's seed)")
+    ap.add_argument("--seeds", type=int, default=1, help="pours 0..N-1 of each combination")
     ap.add_argument("--timeout", type=float, default=900.0, help="wall seconds per run before it is killed")
     ap.add_argument("--summarise-only", action="store_true", help="run nothing: tabulate what OUT holds")
     args = ap.parse_args()
@@ -120,11 +127,11 @@ def main() -> None:
     for backend in args.backend:
         for container in args.container:
             for media in args.media:
-                for hand in args.hand:
+                for hand, pour in ((h, k) for h in args.hand for k in range(args.seeds)):
                     r = run_one(args.out, backend, container, media, args.timeout, run=not args.summarise_only,
-                                hand=hand)
-                    rows.append({k: r.get(k) for k in ("backend", "container", "media", "hand", "error", "failure",
-                                                       *KEYS)})
+                                hand=hand, params=args.params, seed=pour)
+                    rows.append({k: r.get(k) for k in ("backend", "container", "media", "hand", "pour", "error",
+                                                       "failure", "scooped_g", *KEYS)})
                     print(json.dumps(rows[-1]), flush=True)
                     atomic_write_text(args.out / "summary.md", summary(rows))
                     write_json(args.out / "summary.json", rows)
