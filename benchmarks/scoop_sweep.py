@@ -14,7 +14,7 @@ sweep resumes (``--summarise-only`` tabulates what is there, "not run" for the r
 the check ``scooped + overflow + remaining + through_sheet == n_particles`` per row (a result
 written before ``through_sheet`` existed counts it 0) and each row's verdict. ``--hand sheet
 spoon`` runs both hand models (the rigid spoon's files end in ``-spoon``) and adds
-``OUT/soft-vs-rigid.md``: per container, the soft hand's count beside the rigid spoon's.
+``OUT/soft-vs-rigid.md`` and ``.png``: per container, the soft hand's count beside the rigid spoon's.
 ``--params`` replaces the seed trajectory by one theta (``xsim scoop --params``) and ``--seeds N``
 runs pours 0..N-1 of each combination (files end in ``-seedK`` for K > 0).
 """
@@ -31,7 +31,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from xsim.containers import CONTAINERS  # noqa: E402
-from xsim.io import atomic_write_text, write_json  # noqa: E402
+from xsim.io import atomic_write_bytes, atomic_write_text, write_json  # noqa: E402
 
 BACKENDS = ("mujoco", "warp", "pybullet")
 MEDIA = ("10-balls", "20-balls")
@@ -110,6 +110,36 @@ def soft_vs_rigid(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def soft_vs_rigid_png(rows: list[dict]) -> bytes:
+    """Grouped bars: scooped per container, the soft sheet beside the rigid spoon, per backend."""
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ok = [r for r in rows if not r.get("error") and r.get("scooped") is not None and not r.get("pour")]
+    backends = list(dict.fromkeys(r["backend"] for r in ok))
+    containers = list(dict.fromkeys(r["container"] for r in ok))
+    fig, axes = plt.subplots(len(backends), 1, figsize=(11, 3.2 * len(backends)), squeeze=False)
+    for ax, b in zip(axes[:, 0], backends):
+        for k, (hand, colour) in enumerate((("sheet", "tab:blue"), ("spoon", "tab:gray"))):
+            vals = [next((r["scooped"] for r in ok if (r["backend"], r["container"], r["hand"]) == (b, c, hand)), 0)
+                    for c in containers]
+            ax.bar([i + (k - 0.5) * 0.4 for i in range(len(containers))], vals, 0.4, color=colour,
+                   label={"sheet": "soft sheet (SCU-Hand)", "spoon": "rigid spoon"}[hand])
+        ax.set_xticks(range(len(containers)), containers, rotation=30, ha="right")
+        ax.set_ylabel("scooped")
+        ax.set_title(f"{b}: seed trajectory, {', '.join(dict.fromkeys(r['media'] for r in ok))}")
+        ax.legend(loc="upper right")
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    return buf.getvalue()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("reports/scoop-sweep"))
@@ -137,6 +167,7 @@ def main() -> None:
                     write_json(args.out / "summary.json", rows)
                     if len(args.hand) > 1:
                         atomic_write_text(args.out / "soft-vs-rigid.md", soft_vs_rigid(rows))
+                        atomic_write_bytes(args.out / "soft-vs-rigid.png", soft_vs_rigid_png(rows))
 
 
 if __name__ == "__main__":
