@@ -132,12 +132,16 @@ def test_a_ball_in_the_raised_spoon_is_scooped_and_one_beside_it_is_not():
     assert m["scooped"][0] and not m["scooped"][1] and m["overflow"][1]
 
 
-# --- built on MuJoCo ------------------------------------------------------------------------------
-def _mujoco():
-    pytest.importorskip("mujoco")
+# --- built on MuJoCo and Warp ---------------------------------------------------------------------
+def _backend(name: str):
+    pytest.importorskip(name)  # the engine's own package: mujoco, warp
     from xsim.backends.base import get_backend
 
-    return get_backend("mujoco")
+    return get_backend(name)
+
+
+def _mujoco():
+    return _backend("mujoco")
 
 
 def test_a_spoon_scene_gets_only_the_contact_objects_its_effects_name():
@@ -157,12 +161,12 @@ def test_a_spoon_scene_gets_only_the_contact_objects_its_effects_name():
     assert bare == {"balls": 10, "table": 0, "container": 0, "self_collision": 0, "spoon": n_pieces}
 
 
-def test_the_spoon_follows_the_hand_pose_rigidly_and_reports_its_surface():
-    b = _mujoco()
-    scene = scoop_scene("bowl-medium", "10-balls", SPEC, roll_deg=60.0, hand_model="spoon")
-    sim = b.build(scene)
+@pytest.mark.parametrize("backend", ["mujoco", "warp"])
+def test_the_spoon_follows_the_hand_pose_rigidly_and_reports_its_surface(backend):
     from xsim.scoop.rollout import hand_rotation
 
+    scene = scoop_scene("bowl-medium", "10-balls", SPEC, roll_deg=60.0, hand_model="spoon")
+    sim = _backend(backend).build(scene)
     R, p = hand_rotation(0.4, np.array([0.0, -1.0, 0.0])), np.array([0.01, 0.02, 0.12])
     sim.set_hand_pose(R, p)
     sim.step(2)
@@ -174,16 +178,8 @@ def test_the_spoon_follows_the_hand_pose_rigidly_and_reports_its_surface():
         sim.set_roll_stage(1)
 
 
-# --- built on Warp ---------------------------------------------------------------------------------
-def _warp():
-    pytest.importorskip("warp")
-    from xsim.backends.base import get_backend
-
-    return get_backend("warp")
-
-
 def test_warps_spoon_is_held_particles_with_faces_and_nothing_of_the_sheet():
-    b = _warp()
+    b = _backend("warp")
     assert b.can("spoon")
     scene = scoop_scene("bowl-medium", "10-balls", SPEC, roll_deg=60.0, hand_model="spoon")
     spoon = scene.spoon_model()
@@ -193,24 +189,11 @@ def test_warps_spoon_is_held_particles_with_faces_and_nothing_of_the_sheet():
     assert len(m.edges) == len(m.hinges) == len(m.links) == 0  # no springs, hinges or roll links
     assert sim.contact_objects() == {"balls": 10, "table": 1, "container": 1, "self_collision": 0,
                                      "spoon": len(spoon.faces)}
+    sim.set_hand_pose(np.eye(3), np.array([0.0, 0.0, 0.2]))
+    sim.step(1)  # the engine's own particles are where the hand puts them (not a pose-derived reading)
+    assert np.allclose(sim.engine.positions()[m.sheet_slice(0)], spoon.vertices + [0.0, 0.0, 0.2], atol=1e-9)
     off = b.build(scene.with_updates(**{"effects.particle_sheet_contact": False})).contact_objects()
     assert off["spoon"] == 0
-
-
-def test_warps_spoon_follows_the_hand_pose_rigidly():
-    from xsim.scoop.rollout import hand_rotation
-
-    scene = scoop_scene("bowl-medium", "10-balls", SPEC, roll_deg=60.0, hand_model="spoon")
-    sim = _warp().build(scene)
-    R, p = hand_rotation(0.4, np.array([0.0, -1.0, 0.0])), np.array([0.01, 0.02, 0.12])
-    sim.set_hand_pose(R, p)
-    sim.step(2)
-    spoon = scene.spoon_model()
-    measured = sim.engine.positions()[sim._batch.model.sheet_slice(0)]
-    assert np.allclose(measured, spoon.vertices @ R.T + p, atol=1e-9)  # the engine's own particles
-    assert np.allclose(sim.sheet_vertices(), measured, atol=1e-9) and np.allclose(sim.apex_position(), p)
-    with pytest.raises(SceneError, match="roll links"):
-        sim.set_roll_stage(1)
 
 
 # --- the command line ---------------------------------------------------------------------------
