@@ -231,32 +231,44 @@ def _seed_poses(container):
     return scene, w + ScoopConfig().apex_offset_m * UP, rotations
 
 
-def _spoon_margin(scene, p, R):
-    """Signed distance (m) of the spoon's shell to container solid and table: negative inside."""
+def _spoon_margins(scene, poses):
+    """Signed distance (m) of the spoon's shell to container solid and table, per pose (R, p):
+    to a surface sampling 3x finer than the rule's (about 0.3 mm apart), negative inside."""
     import trimesh
+    from scipy.spatial import cKDTree
 
     from xsim.containers import get_container
 
     spoon = scene.spoon_model()
-    x = spoon.vertices @ R.T + p
-    d = -trimesh.proximity.signed_distance(get_container(scene.container).mesh(), x)  # trimesh: + inside
-    return min(d.min(), x[:, 2].min()) - spoon.thickness / 2
+    mesh = get_container(scene.container).mesh()
+    surface, _ = trimesh.sample.sample_surface_even(mesh, int(mesh.area / 0.08e-6), seed=1)
+    x = np.concatenate([spoon.vertices @ R.T + p for R, p in poses])
+    d, _ = cKDTree(surface).query(x, distance_upper_bound=0.02)
+    d = np.where(mesh.contains(x), -np.minimum(d, 0.02), np.minimum(d, 0.02))
+    return np.minimum(d, x[:, 2]).reshape(len(poses), -1).min(axis=1) - spoon.thickness / 2
 
 
-def test_the_spoon_on_the_seed_path_is_held_off_the_bowl_it_would_cut_into():
-    from xsim.scoop.rollout import UP, spoon_lifts
+@pytest.mark.parametrize("container", ["bowl-big", "plate-small"])
+def test_the_spoon_is_held_off_the_container_along_its_whole_path(container):
+    from xsim.scoop.rollout import UP, _slerp, spoon_lifts
 
-    scene, apex, rotations = _seed_poses("bowl-medium")
+    scene, apex, rotations = _seed_poses(container)
     clearance = 0.004
     lifts = spoon_lifts(scene, apex, rotations, clearance)
-    before = [_spoon_margin(scene, p, R) for p, R in zip(apex, rotations)]
-    after = [_spoon_margin(scene, p + h * UP, R) for p, R, h in zip(apex, rotations, lifts)]
-    assert min(before) < 0  # the sheet's path would put the rigid spoon into the bowl
-    # Held clear (the exact distance; the lift's search reads a 0.85 mm surface sampling), and no
-    # higher than needed: a waypoint that was clear is not moved, a lifted one is within 1 mm of the wall.
-    assert min(after) >= clearance - 1e-3
-    assert all(h == 0 for h, m in zip(lifts, before) if m >= clearance + 1e-3)
-    assert all(m <= clearance + 1e-3 for h, m in zip(lifts, after) if h > 0)
+    lifted = apex + lifts[:, None] * UP
+    # Between the waypoints, at fractions the rule does not sample, as the motion interpolates.
+    between = [(_slerp(rotations[i], rotations[i + 1], t), lifted[i] + t * (lifted[i + 1] - lifted[i]))
+               for i in range(len(apex) - 1) for t in (1 / 16, 7 / 16, 13 / 16)]
+    before = _spoon_margins(scene, list(zip(rotations, apex)))
+    after = _spoon_margins(scene, list(zip(rotations, lifted)) + between)
+    # Held clear: the rule reads a 0.85 mm surface sampling at 8 poses a segment. (With poses
+    # sampled at the waypoints only, 2.2 mm were left here, between waypoints 12 and 13 of bowl-big.)
+    assert after.min() >= clearance - 1e-3, after.min()
+    if container == "bowl-big":
+        assert before.min() < 0  # the sheet's path would put the rigid spoon into the bowl
+        assert lifts.max() > 0.02
+    else:  # a path the spoon already clears is not moved
+        assert before.min() >= clearance and (lifts == 0).all()
 
 
 def test_a_spoon_scoop_reports_its_lifts_and_reaches_the_lifted_waypoints():

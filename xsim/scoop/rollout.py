@@ -84,10 +84,11 @@ Metrics at the end (positions only, from the protocol):
   is the same curve, **held off the container**: the sheet meets the wall and bends, a rigid
   spoon at the same pose would cut into it (measured on the seed paths: 1-5 mm into the floor
   and walls of 9 of the 12 containers, whatever the curve's height b1, since the pitched
-  spoon's rim dips below its origin). So each waypoint's apex is raised by the least height
-  (``spoon_lifts``) at which the spoon, in that waypoint's commanded pose, keeps
-  ``spoon_clearance_m`` from container and table, 0 where it does already; the lifted apex is
-  the commanded one (``unreached`` is read against it) and the lifts are in ``detail``;
+  spoon's rim dips below its origin). So each waypoint's apex is raised (``spoon_lifts``) by
+  the most that any pose on its two segments (8 sampled per segment, interpolated as the motion
+  does) needs for the spoon to keep ``spoon_clearance_m`` from container and table, 0 where
+  they are clear already; the lifted apex is the commanded one (``unreached`` is read against
+  it) and the lifts are in ``detail``;
 * ``scooped_g``, ``overflow_g``, ``remaining_g``, ``through_sheet_g``: the four counts as masses,
   in grams (the particle mass, ``balls.mass`` in kg, times the count, converted at this edge);
   they sum to the media's total mass (``n_particles`` x the particle mass) as the counts sum to
@@ -279,41 +280,54 @@ def plan_motion(scene: Scene, start_R: np.ndarray, start_p: np.ndarray, config: 
 
 
 def spoon_lifts(scene: Scene, apex: np.ndarray, rotations: list[np.ndarray], clearance: float,
-                resolution: float = 2.5e-4) -> np.ndarray:
-    """Per waypoint, the least upward shift (m) of the apex at which the scene's rigid spoon, in
-    that waypoint's pose (``rotations[i]``, origin ``apex[i]``), keeps ``clearance`` from the
-    container's solid (signed: a point inside the wall counts as negative) and from the table;
-    0 where it does already. Bisection to ``resolution``, every waypoint at once, between 0 and a
-    lift that clears everything (the container's height plus the spoon's size)."""
+                resolution: float = 2.5e-4, samples: int = 8) -> np.ndarray:
+    """Per waypoint, an upward shift (m) of the apex that keeps the scene's rigid spoon
+    ``clearance`` from the container's solid (signed: a point inside the wall counts as
+    negative) and from the table, in the waypoint's pose and along the straight segments to
+    its neighbours (position linear, rotation slerp, as the motion interpolates them).
+
+    The least lift each pose needs is found by bisection to ``resolution`` (every pose at once,
+    between 0 and a lift that clears everything: the container's height plus the spoon's size)
+    at ``samples`` poses per segment; a waypoint takes the most that any pose on its two
+    segments needs, so the interpolated lift is never below what a sampled pose needs. 0 where
+    every such pose is clear already."""
     from ..containers import get_container
 
     spoon = scene.spoon_model()
     mesh = get_container(scene.container).mesh()
     tree = _container_surface(scene.container)
-    shell = np.stack([spoon.vertices @ np.asarray(R).T for R in rotations])  # (n, V, 3) about the apex
     apex = np.asarray(apex, float)
-
+    n = len(apex)
+    s = np.linspace(0.0, 1.0, max(samples, 1) + 1)
+    seg = [(i, t) for i in range(max(n - 1, 1)) for t in (s if n > 1 else [0.0])]
+    poses_p = np.array([apex[i] + t * (apex[min(i + 1, n - 1)] - apex[i]) for i, t in seg])
+    poses_R = [_slerp(rotations[i], rotations[min(i + 1, n - 1)], t) for i, t in seg]
+    shell = np.stack([spoon.vertices @ np.asarray(R).T for R in poses_R])  # (m, V, 3) about the apex
     reach = clearance + spoon.thickness / 2  # only whether a point is nearer than this matters
 
     def clear(lift: np.ndarray) -> np.ndarray:
-        x = shell + (apex + lift[:, None] * UP)[:, None, :]
-        d, _ = tree.query(x.reshape(-1, 3), distance_upper_bound=2 * reach)
-        inside = mesh.contains(x.reshape(-1, 3))
-        margin = np.minimum(np.where(inside, -d, d), x.reshape(-1, 3)[:, 2]) - spoon.thickness / 2
-        return margin.reshape(len(apex), -1).min(axis=1) >= clearance
+        x = (shell + (poses_p + lift[:, None] * UP)[:, None, :]).reshape(-1, 3)
+        d, _ = tree.query(x, distance_upper_bound=2 * reach)
+        margin = np.minimum(np.where(mesh.contains(x), -d, d), x[:, 2]) - spoon.thickness / 2
+        return margin.reshape(len(poses_p), -1).min(axis=1) >= clearance
 
-    lo = np.zeros(len(apex))
-    hi = np.maximum(float(mesh.bounds[1, 2]) + spoon.rim_diameter + spoon.depth - apex[:, 2], resolution)
+    lo = np.zeros(len(poses_p))
+    hi = np.maximum(float(mesh.bounds[1, 2]) + spoon.rim_diameter + spoon.depth - poses_p[:, 2], resolution)
     ok0, okhi = clear(lo), clear(hi)
     if not okhi.all():
-        i = int(np.argmin(okhi))
-        raise SceneError(f"the rigid spoon cannot clear {scene.container} at waypoint {i} even {1e3 * hi[i]:.0f} mm up")
+        i = seg[int(np.argmin(okhi))][0]
+        raise SceneError(f"the rigid spoon cannot clear {scene.container} near waypoint {i} even "
+                         f"{1e3 * hi.max():.0f} mm up")
     hi[ok0] = 0.0
     while (hi - lo).max() > resolution:
         mid = 0.5 * (lo + hi)
         ok = clear(mid)
         hi, lo = np.where(ok, mid, hi), np.where(ok, lo, mid)
-    return hi
+    lifts = np.zeros(n)
+    for (i, _), need in zip(seg, hi):  # a segment's need goes to both of its waypoints
+        lifts[i] = max(lifts[i], need)
+        lifts[min(i + 1, n - 1)] = max(lifts[min(i + 1, n - 1)], need)
+    return lifts
 
 
 def _pose_at(frames: list[Keyframe], t: float) -> tuple[np.ndarray, np.ndarray]:
