@@ -285,7 +285,7 @@ def ablate_cmd(
     from ..optimize.cmaes import ABLATION_CONTAINERS, ABLATION_ROWS, ablate
 
     _check_common([backend], None, media, executor, objective)
-    only = None if not cell else [_parse_cell(c, ABLATION_CONTAINERS, ABLATION_ROWS[1:]) for c in cell]
+    only = None if not cell else [_parse_cell(c) for c in cell]
     plan = _fidelity_plan(fidelity, cheap_level, [backend])
     budget = _budget(popsize, generations, seed, sigma0)
     out = out or _with_fidelity(_default_out("ablate", backend, media, f"seed{seed}"), plan, seed)
@@ -310,13 +310,16 @@ def ablate_cmd(
         console.print(f"wrote {out}/ablation.json and ablation.md ({doc['wall_s']:.1f} s)")
 
 
-def _parse_cell(text: str, columns, rows) -> tuple[str, str]:
+def _parse_cell(text: str) -> tuple[str, str]:
     """("medium", "No b1") from "medium:No b1", checked against the table's columns and rows."""
-    column, sep, row = text.partition(":")
-    if not sep or column.strip() not in columns or row.strip() not in rows:
-        raise _user_error(f"--cell {text}: expected COLUMN:ROW with COLUMN one of {', '.join(columns)} and ROW one "
-                          f"of {', '.join(rows)}")
-    return column.strip(), row.strip()
+    from ..optimize.cmaes import OptimizeError, check_ablation_cell
+
+    column, _, row = (part.strip() for part in text.partition(":"))
+    try:
+        check_ablation_cell(column, row)
+    except OptimizeError as err:
+        raise _user_error(f"--cell {text}: {err}") from None
+    return column, row
 
 
 def transfer_cmd(

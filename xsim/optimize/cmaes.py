@@ -725,6 +725,13 @@ def _slug(text: str) -> str:
     return re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-")
 
 
+def check_ablation_cell(column: str, row: str, containers: dict[str, str] = ABLATION_CONTAINERS) -> None:
+    """Raise ``OptimizeError`` unless (column, row) is an optimisation of the table."""
+    if column not in containers or row not in ABLATION_ROWS[1:]:
+        raise OptimizeError(f"ablation cell {column}:{row}: unknown; COLUMN one of {', '.join(containers)}, ROW one "
+                            f"of {', '.join(ABLATION_ROWS[1:])} (Initialization comes with Full)")
+
+
 def ablate(
     backend: str,
     media: str = "10-balls",
@@ -754,9 +761,7 @@ def ablate(
     out = Path(out) if out is not None else None
     wanted = None if only is None else set(only)
     for column, row in wanted or ():
-        if column not in containers or row not in ABLATION_ROWS[1:]:
-            raise OptimizeError(f"ablation cell {column}:{row}: unknown; columns {', '.join(containers)}, rows "
-                                f"{', '.join(ABLATION_ROWS[1:])} (Initialization comes with Full)")
+        check_ablation_cell(column, row, containers)
     cells: dict[str, dict[str, dict]] = {row: {} for row in ABLATION_ROWS}
     start = time.perf_counter()
     for column, container in containers.items():

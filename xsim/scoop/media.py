@@ -38,8 +38,8 @@ MEDIA: dict[str, dict[str, Any]] = {
     "20-balls": {"count": 20, "diameter": 0.015, "mass": 1.8e-3, "friction": 0.5},
     "rice": {"count": 300, "diameter": 0.006, "mass": 0.050 / 300, "friction": 0.4},
 }
-for _n in (150, 600):  # the same 50 g of rice in other grain counts (same grain density)
-    MEDIA[f"rice-{_n}"] = {**MEDIA["rice"], "count": _n, "diameter": 0.006 * (300 / _n) ** (1 / 3), "mass": 0.050 / _n}
+MEDIA.update({f"rice-{n}": {**MEDIA["rice"], "count": n, "diameter": 0.006 * (300 / n) ** (1 / 3), "mass": 0.050 / n}
+              for n in (150, 600)})  # the same 50 g of rice in other grain counts (same grain density)
 
 SCOOP_EFFECTS = (
     "gravity", "sheet_stretch", "sheet_bending", "sheet_damping", "roll_links", "hand_motion",

@@ -450,7 +450,8 @@ class WarpSimulation(Simulation):
         if not np.isfinite(x).all():
             return ["instability: non-finite positions in the warp solver"]
         out = []
-        strain = self.max_edge_strain()
+        rigid = isinstance(self._batch.model.hands[self._world], RigidHand)  # no edges to strain
+        strain = 0.0 if rigid else self.max_edge_strain()
         if strain > 0.05:
             out.append(f"stretch: an edge is strained {100 * strain:.1f}% (solver not converged)")
         if self.engine.graph is None and self.settings["graph"] and hasattr(self.engine, "capture_error"):
@@ -481,9 +482,4 @@ class WarpSpoonSimulation(RigidSpoonMixin, WarpSimulation):
     def contact_objects(self) -> dict[str, int]:
         m, w = self._batch.model, self._world
         return {**super().contact_objects(), "spoon": int(m.face_count[w])}
-
-    def _engine_warnings(self) -> list[str]:
-        if not np.isfinite(self.engine.positions()).all():
-            return ["instability: non-finite positions in the warp solver"]
-        return []
 
