@@ -19,6 +19,7 @@ from xsim.studies.realgap import TASKS, RealGapError, real_robot, run_realgap
 from _harness import XSIM, xsim
 
 THETA = [50.0, 10.0, 0.0, -0.015, 0.0]
+OTHER = [60.0, 10.0, 0.0, -0.015, 5.0]
 
 
 class SeededCounts(Evaluator):
@@ -50,7 +51,7 @@ def test_the_real_robot_rows_are_table_ii_with_its_trials():
 
 def test_means_stds_and_gaps_over_the_pours_with_mujocos_optimum_run_everywhere(tmp_path):
     ev = SeededCounts()
-    doc = run_realgap(["mujoco", "warp"], seeds=4, optima={"mujoco": THETA, "warp": THETA}, evaluator=ev,
+    doc = run_realgap(["mujoco", "warp"], seeds=4, optima={"mujoco": THETA, "warp": OTHER}, evaluator=ev,
                       out=tmp_path)
     pairs = {(r["optimised_on"], r["run_on"]) for r in doc["rows"]}
     assert pairs == {("mujoco", "mujoco"), ("warp", "warp"), ("mujoco", "warp")}
@@ -67,7 +68,25 @@ def test_means_stds_and_gaps_over_the_pours_with_mujocos_optimum_run_everywhere(
     assert (tmp_path / "realgap.png").read_bytes()[:4] == b"\x89PNG"
     # resumed: every trial is in replays.json, none runs again
     again = SeededCounts()
-    assert run_realgap(["mujoco", "warp"], seeds=4, optima={"mujoco": THETA, "warp": THETA}, evaluator=again,
+    assert run_realgap(["mujoco", "warp"], seeds=4, optima={"mujoco": THETA, "warp": OTHER}, evaluator=again,
+                       out=tmp_path, resume=True)["rows"] == doc["rows"]
+    assert again.calls == 0
+
+
+def test_two_optima_that_are_one_trajectory_share_each_trial(tmp_path):
+    ev = SeededCounts()
+    doc = run_realgap(["mujoco", "warp"], seeds=3, optima={"mujoco": THETA, "warp": THETA}, evaluator=ev,
+                      out=tmp_path)
+    assert ev.calls == 2 * len(TASKS) * 3  # warp->warp and mujoco->warp are one rollout each
+    rows = {(r["optimised_on"], r["run_on"], r["task"]): r["values"] for r in doc["rows"]}
+    assert rows[("warp", "warp", "20-balls")] == rows[("mujoco", "warp", "20-balls")] == [1, 2, 3]
+    assert doc["optima"]["warp"]["same_trajectory_as"] == ["mujoco"]
+    assert "warp's optimum is the same trajectory as mujoco's" in (tmp_path / "realgap.md").read_text()
+    # a study that ran MuJoCo's optimum everywhere before Warp's optimum was known: Warp's rows come for free
+    replays = json.loads((tmp_path / "replays.json").read_text())
+    (tmp_path / "replays.json").write_text(json.dumps({k: v for k, v in replays.items() if not k.startswith("warp->")}))
+    again = SeededCounts()
+    assert run_realgap(["mujoco", "warp"], seeds=3, optima={"mujoco": THETA, "warp": THETA}, evaluator=again,
                        out=tmp_path, resume=True)["rows"] == doc["rows"]
     assert again.calls == 0
 

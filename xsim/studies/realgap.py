@@ -19,6 +19,10 @@ trials beside it, and the gap = simulated mean - real mean. A trial whose rollou
 non-finite) or had a particle through the sheet counts what it scooped and is listed under
 ``flagged``: the mean includes it, and the table says how many there were.
 
+Two sources whose optima are the same trajectory (CMA-ES runs with one seed share their first
+generation, so a backend's best can be the reference's) share each trial: one rollout per
+(run on, task, seed, trajectory), and the optimum lists ``same_trajectory_as``.
+
 **State.** ``OUT/replays.json`` holds every finished trial (written atomically after each batch);
 ``resume`` skips them, so a killed study continues where it stopped. ``OUT/realgap.json``,
 ``realgap.md`` and ``realgap.png`` are written at the end.
@@ -117,24 +121,44 @@ def run_realgap(
     cache = out / "replays.json" if out is not None else None
     done: dict = json.loads(cache.read_text(encoding="utf-8")) if (cache is not None and resume and cache.exists()) else {}
     pairs = _pairs(backends)
-    todo = [(src, target, task, seed) for target in backends for task in tasks for seed in range(seeds)
-            for src, t in pairs if t == target and f"{src}->{target}|{task}|{seed}" not in done]
+    # one rollout per distinct (run on, task, seed, trajectory): two sources with the same optimum share it
+    trials: dict[tuple, list[str]] = {}
+    for target in backends:
+        for task in tasks:
+            for seed in range(seeds):
+                for src, t in pairs:
+                    if t == target:
+                        trial = (target, task, seed, tuple(sources[src]["theta"]))
+                        trials.setdefault(trial, []).append(f"{src}->{target}|{task}|{seed}")
+    todo = []
+    for trial, keys in trials.items():
+        have = next((k for k in keys if k in done), None)
+        if have is None:
+            todo.append(trial)
+        for k in keys:
+            if have is not None and k not in done:
+                done[k] = done[have]
     objectives: dict = {}
     for k in range(0, len(todo), max(1, evaluator.width)):  # one batch at a time, saved after each
         chunk = todo[k:k + max(1, evaluator.width)]
         if progress:
             progress(f"trials {k + 1}-{k + len(chunk)} of {len(todo)} left: "
-                     + ", ".join(f"{s}->{t} {task} #{seed}" for s, t, task, seed in chunk))
+                     + ", ".join(f"{' & '.join(trials[c])}" for c in chunk))
         batch = []
-        for src, target, task, seed in chunk:
+        for target, task, seed, theta in chunk:
             key = (target, task, seed)
             if key not in objectives:
                 objectives[key] = Problem(target, container, task, seed, objective=objective).make_objective()
-            batch.append((objectives[key], sources[src]["theta"]))
-        for (src, target, task, seed), ev in zip(chunk, evaluator.evaluate_pairs(batch)):
-            done[f"{src}->{target}|{task}|{seed}"] = ev.as_dict()
+            batch.append((objectives[key], list(theta)))
+        for trial, ev in zip(chunk, evaluator.evaluate_pairs(batch)):
+            for key in trials[trial]:
+                done[key] = ev.as_dict()
         if cache is not None:
             write_json(cache, done)
+    shared = {b: [a for a in sources if a != b and sources[a]["theta"] == sources[b]["theta"]] for b in sources}
+    for b, same in shared.items():
+        if same:
+            sources[b]["same_trajectory_as"] = same
     rows = []
     for src, target in pairs:
         for task in tasks:
@@ -174,6 +198,10 @@ def realgap_markdown(doc: dict) -> str:
         lines.append(f"| {r['optimised_on']} | {r['run_on']} | {r['task']} | {_fmt(r['mean'])} +- {_fmt(r['std'])} "
                      f"{r['unit']} | {r['real_mean']:g} | {r['gap']:+.2f} | {vals} | {len(r['flagged'])} | "
                      f"{r['wall_s']:.0f} |")
+    for b, o in doc["optima"].items():
+        if o.get("same_trajectory_as"):
+            lines += ["", f"{b}'s optimum is the same trajectory as {', '.join(o['same_trajectory_as'])}'s: on each "
+                      "backend their trials are one rollout each, shared."]
     lines += ["", f"Real robot: {doc['real_robot_source']}."]
     return "\n".join(lines) + "\n"
 
