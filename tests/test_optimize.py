@@ -64,17 +64,17 @@ class _Raises:
 
 
 class _FloorAt:
-    """Scores -1 (the floor) for candidates whose first box coordinate x exceeds ``x0``, else -x/2."""
+    """Scores -1 (the floor) for candidates whose first box coordinate x exceeds ``x0``, else -slope x."""
 
     penalty = 3.0
     floor = -1.0
 
-    def __init__(self, x0):
-        self.x0, self.lower, self.upper = x0, PROBLEM.bounds().lower, PROBLEM.bounds().upper
+    def __init__(self, x0, slope=0.5):
+        self.x0, self.slope, self.lower, self.upper = x0, slope, PROBLEM.bounds().lower, PROBLEM.bounds().upper
 
     def __call__(self, theta):
         x = (theta[0] - self.lower[0]) / (self.upper[0] - self.lower[0])
-        loss = -1.0 if x > self.x0 else -0.5 * x
+        loss = -1.0 if x > self.x0 else -self.slope * x
         return Evaluation(theta=list(theta), loss=loss, raw_loss=loss)
 
 
@@ -85,6 +85,15 @@ def test_a_run_stops_in_the_generation_that_reaches_the_losss_floor():
     # out of reach (x > 2 never happens in the unit box): the whole budget runs
     r = optimize(PROBLEM, SMALL, SerialEvaluator(), objective=_FloorAt(2.0), evaluate_seed=False)
     assert r.generations_done == SMALL.generations and "ftarget" not in r.stop
+
+
+def test_a_flat_loss_does_not_end_the_search_it_runs_the_budget_and_moves():
+    # nothing scooped anywhere (every loss 0, as in a small bowl at the seed): the paper's budget runs
+    # and the strategy keeps sampling new candidates rather than stopping on the flat generation
+    r = optimize(PROBLEM, SMALL, SerialEvaluator(), objective=_FloorAt(2.0, slope=0.0), evaluate_seed=False)
+    assert r.generations_done == SMALL.generations and not set(r.stop) - {"generations", "maxiter"}
+    xs = [tuple(x) for h in r.history for x in h["x"]]
+    assert len(set(xs)) == len(xs)
 
 
 def test_blow_ups_non_finite_losses_and_errors_are_penalised_and_counted_never_fatal():
@@ -183,12 +192,37 @@ def test_an_ablation_share_runs_only_its_cells_and_the_whole_run_reuses_them(tmp
     assert sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.glob("*/*/manifest.json")) == [
         "bowl-big/no-k1/manifest.json", "bowl-small/full/manifest.json"]
     assert not (tmp_path / "ablation.json").exists()  # a share never stands for the whole table
+    progress = json.loads((tmp_path / "ablation-progress.json").read_text())["cells"]
+    assert progress["No k1"]["big"]["state"] == "done" and progress["No k1"]["big"]["generations"] == 2
+    assert progress["Initialization"]["small"]["state"] == "done"  # the Full run's seed
+    assert progress["No b1"]["medium"] == {"state": "not started"}
+    # a share killed after its first generation reads as checkpointed at generation 1
+    ck = tmp_path / "bowl-small" / "full" / "checkpoint.json"
+    doc = json.loads(ck.read_text())
+    doc.update(history=doc["history"][:1], generation=1)
+    (tmp_path / "bowl-small" / "full" / "result.json").unlink()
+    ck.write_text(json.dumps(doc))
+    from xsim.optimize.cmaes import write_ablation_progress
+
+    assert write_ablation_progress(tmp_path)["cells"]["Full"]["small"]["state"] == "checkpointed"
+    md = (tmp_path / "ablation-progress.md").read_text()
+    assert "at gen 1" in md and "not started (9)" in md and "1 done, 1 checkpointed, 16 not started" in md, md
+    r = xsim("ablate", *common, "--cell", "small:Full", "--resume")  # the share finishes from its checkpoint
+    assert r.returncode == 0, r.stderr
+    assert json.loads((tmp_path / "ablation-progress.json").read_text())["cells"]["Full"]["small"]["state"] == "done"
     share = (tmp_path / "bowl-big" / "no-k1" / "checkpoint.json").read_text()
     r = xsim("ablate", *common, "--resume")
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "bowl-big" / "no-k1" / "checkpoint.json").read_text() == share  # read back, not rerun
     doc = json.loads((tmp_path / "ablation.json").read_text())
     assert all(isinstance(doc["cells"][row][c]["scooped"], int) for row in doc["rows"] for c in doc["columns"])
+
+
+def test_ablate_status_reads_a_study_and_needs_its_folder(tmp_path):
+    r = xsim("ablate", "--status", "--out", str(tmp_path))
+    assert r.returncode == 0 and "0 done, 0 checkpointed, 18 not started" in r.stdout, r.stderr
+    r = xsim("ablate", "--status", "--out", str(tmp_path / "none"))
+    assert r.returncode == 2 and "--status needs --out" in r.stderr and len(r.stderr.strip().splitlines()) == 1
 
 
 def test_an_unknown_ablation_cell_is_one_line_and_exit_code_2(tmp_path):

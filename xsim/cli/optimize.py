@@ -279,11 +279,20 @@ def ablate_cmd(
     cell: Annotated[Optional[list[str]], typer.Option(
         help="COLUMN:ROW, e.g. 'medium:No b1' (repeatable): run only these optimisations, a share of the "
              "table for one process or machine; a later run without --cell --resume assembles ablation.json")] = None,
+    status: Annotated[bool, typer.Option(
+        help="run nothing: read where the study in --out stands (done, checkpointed, not started per cell) and "
+             "write it to OUT/ablation-progress.md (every ablate run also writes it)")] = False,
 ) -> None:
     """The paper's Table I: one optimisation per row (a parameter held at its seed value) and
     bowl size, beside the paper's numbers."""
-    from ..optimize.cmaes import ABLATION_CONTAINERS, ABLATION_ROWS, ablate
+    from ..optimize.cmaes import ABLATION_CONTAINERS, ABLATION_ROWS, ablate, write_ablation_progress
 
+    if status:
+        if out is None or not out.is_dir():
+            raise _user_error(f"--status needs --out, a folder of an ablate study (got {out})")
+        write_ablation_progress(out)
+        console.print((out / "ablation-progress.md").read_text(encoding="utf-8"), highlight=False, markup=False)
+        return
     _check_common([backend], None, media, executor, objective)
     only = None if not cell else [_parse_cell(c) for c in cell]
     plan = _fidelity_plan(fidelity, cheap_level, [backend])

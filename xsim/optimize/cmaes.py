@@ -97,6 +97,7 @@ __all__ = [
     "ABLATION_ROWS",
     "ABLATION_CONTAINERS",
     "ablate",
+    "ablation_progress",
     "transfer",
     "paper_reference",
     "OPEN_END_EPS",
@@ -318,7 +319,11 @@ class _Run:
             "seed": float("nan"),  # NaN: pycma seeds nothing; it samples from randn below
             "randn": np.random.RandomState(self.budget.seed).randn,
             "maxiter": self.budget.generations,
-            "tolflatfitness": self.budget.generations + 1,  # integer counts give flat generations
+            # integer counts give flat generations (nothing scooped anywhere: every loss 0); pycma's
+            # flat-fitness and f-range stops would end such a search at its first generation
+            "tolflatfitness": self.budget.generations + 1,
+            "tolfun": 0.0,
+            "tolfunhist": 0.0,
             "ftarget": floor,  # the loss's floor: stop once a candidate reaches it
             "verbose": -9,
             "verb_log": 0,
@@ -789,6 +794,82 @@ def ablate(
     if out is not None and wanted is None:
         write_json(out / "ablation.json", doc)
         atomic_write_text(out / "ablation.md", ablation_markdown(doc))
+    if out is not None:
+        write_ablation_progress(out, containers)
+    return doc
+
+
+def ablation_progress(out: str | Path, containers: dict[str, str] = ABLATION_CONTAINERS) -> dict:
+    """Where a Table I study in ``out`` stands, read from its run folders without running anything:
+    per cell ``done`` (the result's best, generations, wall), ``checkpointed`` (the best so far and
+    the generations done: what a ``--resume`` continues) or ``not started``; the Initialization
+    cells from the Full runs' seed evaluations. Written to ``OUT/ablation-progress.md`` by
+    ``write_ablation_progress``; a study spread over sessions or machines is read the same way."""
+    out = Path(out)
+    paper = paper_reference()["table1_simulation"]
+    cells: dict[str, dict[str, dict]] = {row: {} for row in ABLATION_ROWS}
+    for column, container in containers.items():
+        for row in ABLATION_ROWS[1:]:
+            folder = out / container / _slug(row)
+            result, ckpt = folder / "result.json", folder / "checkpoint.json"
+            if result.exists():
+                doc = json.loads(result.read_text(encoding="utf-8"))
+                cell = {"state": "done", "generations": doc["generations_done"], "wall_s": doc["wall_s"],
+                        "best": doc["best"], "best_generation": doc["best_generation"],
+                        "stop": ", ".join(doc.get("stop", {}))}
+            elif ckpt.exists():
+                doc = json.loads(ckpt.read_text(encoding="utf-8"))
+                cell = {"state": "checkpointed", "generations": doc["generation"], "wall_s": doc["wall_s"],
+                        "best": doc.get("best"), "best_generation": doc.get("best_generation")}
+            else:
+                cells[row][column] = {"state": "not started"}
+                continue
+            cells[row][column] = cell
+            if row == "Full" and doc.get("seed_evaluation"):
+                cells["Initialization"][column] = {"state": "done", "best": doc["seed_evaluation"]}
+    for column in containers:
+        cells["Initialization"].setdefault(column, {"state": "not started"})
+    return {"out": str(out), "rows": list(ABLATION_ROWS), "columns": list(containers), "containers": dict(containers),
+            "cells": cells, "paper": {row: dict(zip(paper["columns"], paper[row])) for row in ABLATION_ROWS},
+            "paper_source": paper["source"]}
+
+
+def ablation_progress_markdown(doc: dict) -> str:
+    cols = doc["columns"]
+    lines = [f"# Table I progress: {doc['out']}", "",
+             "Per cell: balls scooped by the best so far (faithful), paper's in brackets; done (generations, wall) "
+             "or checkpointed at generation g (a --resume continues it) or not started. Paper: "
+             f"{doc['paper_source']}.", "",
+             "| | " + " | ".join(f"{c} ({doc['containers'][c]})" for c in cols) + " |", "|---" * (len(cols) + 1) + "|"]
+    counts = {"done": 0, "checkpointed": 0, "not started": 0}
+    for row in doc["rows"]:
+        vals = []
+        for c in cols:
+            cell, paper = doc["cells"][row][c], doc["paper"][row].get(c, "-")
+            if row != "Initialization":
+                counts[cell["state"]] += 1
+            best = cell.get("best")
+            got = f"{best['scooped']}/{best['n_particles']}" if best else "-"
+            if cell["state"] == "not started":
+                vals.append(f"not started ({paper})")
+            elif row == "Initialization":
+                vals.append(f"{got} ({paper})")
+            elif cell["state"] == "done":
+                why = ", ".join(_STOP_WORDS.get(k, k) for k in cell["stop"].split(", ") if k)
+                vals.append(f"{got} ({paper}), done: {cell['generations']} gen ({why}), {cell['wall_s']:.0f} s")
+            else:
+                vals.append(f"{got} ({paper}), at gen {cell['generations']}, {cell['wall_s']:.0f} s")
+        lines.append(f"| {row} | " + " | ".join(vals) + " |")
+    lines += ["", f"Optimisations: {counts['done']} done, {counts['checkpointed']} checkpointed, "
+                  f"{counts['not started']} not started."]
+    return "\n".join(lines) + "\n"
+
+
+def write_ablation_progress(out: str | Path, containers: dict[str, str] = ABLATION_CONTAINERS) -> dict:
+    """``ablation_progress`` written to ``OUT/ablation-progress.md`` and ``.json`` (atomically)."""
+    doc = ablation_progress(out, containers)
+    write_json(Path(out) / "ablation-progress.json", doc)
+    atomic_write_text(Path(out) / "ablation-progress.md", ablation_progress_markdown(doc))
     return doc
 
 
