@@ -28,7 +28,11 @@ the result, and never ends the run.
 **Early stop at the floor.** The loss cannot go below ``xsim.optimize.evaluators.loss_floor`` = -w1
 (every particle scooped, nothing spilled, no collision, every waypoint reached). Once a candidate
 reaches it the run stops (pycma's ``ftarget``; the result's ``stop`` says ``ftarget``): no later
-generation could find a better one. The budget's generations are an upper limit.
+generation could find a better one. The budget's generations are an upper limit. A flat
+generation does not stop it: the loss is counts over n, so a generation in which nothing is
+scooped anywhere is all zeros, and pycma's f-value stops (``tolfun``, ``tolfunhist``,
+``tolflatfitness``) would end the search where it starts; they are off, its ``tolx`` and
+stagnation stops stay on.
 
 **Fidelity** (``fidelity=Fidelity(mode, cheap_level)``, ``xsim.optimize.fidelity``). ``faithful``
 (the default) is the above, unchanged. ``cheap`` is the same loop on a cheap level's objective:
