@@ -182,6 +182,13 @@ def test_ablate_writes_table_i_with_the_papers_numbers_beside_ours(tmp_path):
     assert all(isinstance(doc["cells"][row][c]["scooped"], int) for row in doc["rows"] for c in doc["columns"])
     md = (tmp_path / "ablation.md").read_text()
     assert "| No k1 |" in md and "(2)" in md  # the paper's "No k1, big" is 2
+    # the ordering sentence per column, from the counts; the paper's Full is its column's best
+    for c in doc["columns"]:
+        full = doc["cells"]["Full"][c]["scooped"]
+        beat = [r for r in doc["rows"] if r != "Full" and doc["cells"][r][c]["scooped"] > full]
+        line = next(x for x in md.splitlines() if x.startswith(f"- {c}: Full {full} >= "))
+        assert (line.split(": ")[2].startswith("holds") if not beat else f"broken by {beat[0]}" in line), line
+        assert line.endswith("in the paper it holds on these rows"), line
 
 
 def test_an_ablation_share_runs_only_its_cells_and_the_whole_run_reuses_them(tmp_path):

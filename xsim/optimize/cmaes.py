@@ -865,7 +865,8 @@ def ablation_progress_markdown(doc: dict) -> str:
                 vals.append(f"{got} ({paper}), at gen {cell['generations']}, {cell['wall_s']:.0f} s")
         lines.append(f"| {row} | " + " | ".join(vals) + " |")
     lines += ["", f"Optimisations: {counts['done']} done, {counts['checkpointed']} checkpointed, "
-                  f"{counts['not started']} not started."]
+                  f"{counts['not started']} not started.", "",
+              "The paper's ordering, Full >= each ablation (finished cells only):", *ablation_ordering(doc)]
     return "\n".join(lines) + "\n"
 
 
@@ -885,6 +886,31 @@ def _cell(ev: dict, r: OptimizeResult | None) -> dict:
     return cell
 
 
+def ablation_ordering(doc: dict) -> list[str]:
+    """The paper's ordering, Full >= each ablation row (balls scooped), per column: for ours and for
+    the paper's, over the cells that have a count (a progress document's finished ones)."""
+    def count(row, c):
+        cell = doc["cells"][row].get(c) or {}
+        if cell.get("state", "done") != "done":
+            return None
+        return cell["best"]["scooped"] if "best" in cell else cell.get("scooped")
+
+    lines = []
+    for c in doc["columns"]:
+        full, paper_full = count("Full", c), doc["paper"]["Full"].get(c)
+        rows = [r for r in doc["rows"] if r not in ("Full",) and count(r, c) is not None]
+        if full is None or not rows:
+            lines.append(f"- {c}: not yet comparable (Full {'done' if full is not None else 'not done'}, "
+                         f"{len(rows)} other rows done)")
+            continue
+        beat = [f"{r} {count(r, c)}" for r in rows if count(r, c) > full]
+        paper_beat = [r for r in rows if doc["paper"][r].get(c, -1) > paper_full]
+        ours = "holds" if not beat else "broken by " + ", ".join(beat)
+        lines.append(f"- {c}: Full {full} >= {', '.join(f'{r} {count(r, c)}' for r in rows)}: {ours}; in the paper "
+                     + ("it holds on these rows" if not paper_beat else "broken by " + ", ".join(paper_beat)))
+    return lines
+
+
 def ablation_markdown(doc: dict) -> str:
     cols = doc["columns"]
     head = f"# Ablation (paper Table I layout): {doc['media']} on {doc['backend']}"
@@ -902,6 +928,7 @@ def ablation_markdown(doc: dict) -> str:
             ours = "-" if cell is None else f"{cell['scooped']}/{cell['n_particles']}"
             vals.append(f"{ours} ({doc['paper'][row].get(c, '-')})")
         lines.append(f"| {row} | " + " | ".join(vals) + " |")
+    lines += ["", "The paper's ordering, Full >= each ablation:", *ablation_ordering(doc)]
     return "\n".join(lines) + "\n"
 
 
