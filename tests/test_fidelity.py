@@ -36,15 +36,19 @@ def test_every_backend_has_a_faithful_level_without_updates_and_a_defined_defaul
         assert levels["faithful"] == {}
         cheap = default_cheap(backend)
         assert cheap is None or (cheap in levels and cheap != "faithful")
-        if get_backend(backend).can("particles"):  # every scooping backend offers a cheaper level
-            assert cheap is not None
+        if get_backend(backend).can("particles"):  # a scooping backend offers a cheaper level or says why not
+            assert cheap is not None or get_backend(backend).NO_CHEAP_LEVEL
     assert default_cheap("mujoco") == "coarse-dt2"  # the fidelity study's pick
+    assert default_cheap("warp") is None  # its study: no level ranks like faithful
+    with pytest.raises(FidelityError, match="backend warp has no default cheap level: no level ranks"):
+        Fidelity("multi").resolved("warp")
+    assert Fidelity("multi", "coarse").resolved("warp").cheap_level == "coarse"  # named: searched on anyway
 
 
 def test_an_undefined_level_is_refused_naming_the_allowed_ones():
     with pytest.raises(FidelityError, match="allowed: faithful, medium, coarse, coarse-dt2, dt2"):
         level_updates("mujoco", "coarse-substeps5")  # a warp level, not a mujoco one
-    with pytest.raises(FidelityError, match="has no cheap level; its levels: faithful"):
+    with pytest.raises(FidelityError, match="has no default cheap level; its levels: faithful"):
         Fidelity("multi").resolved("static")
 
 
@@ -203,6 +207,8 @@ def test_kill_9_mid_multi_fidelity_run_then_resume_ends_with_the_uninterrupted_r
      "fidelity level 'fine' is not defined for mujoco; allowed: faithful, medium, coarse, coarse-dt2, dt2"),
     (["--fidelity", "multi", "--cheap-level", "faithful"], "the cheap level must be a cheaper one"),
     (["--cheap-level", "coarse"], "--cheap-level coarse: only with --fidelity cheap or multi"),
+    (["--cheap-level", "mujoco=coarse"], "--cheap-level mujoco=coarse: only with --fidelity cheap or multi"),
+    (["--fidelity", "multi", "--cheap-level", "mujoco="], "--cheap-level mujoco=: expected LEVEL or BACKEND=LEVEL"),
 ])
 def test_bad_fidelity_input_is_one_line_and_exit_code_2(tmp_path, args, message):
     r = xsim("optimize", "--objective", "analytic", "--out", str(tmp_path / "run"), *args)
@@ -221,9 +227,15 @@ def test_ablate_and_transfer_take_the_same_fidelity_switch(tmp_path):
     assert doc["cells"]["Full"]["big"]["loss"] == run["best_loss"] == min(
         [h["best_loss"] for h in run["history"]] + [t["faithful"]["loss"] for t in run["fidelity"]["final_top3"]])
     r = xsim("transfer", "--backends", "mujoco,warp", *common, "--out", str(tmp_path / "t"))
+    assert r.returncode == 2 and "backend warp has no default cheap level" in r.stderr, r.stderr
+    r = xsim("transfer", "--backends", "mujoco,warp", *common, "--cheap-level", "pybullet=coarse", "--out",
+             str(tmp_path / "t"))
+    assert r.returncode == 2 and "pybullet is not one of this run's backends (mujoco, warp)" in r.stderr, r.stderr
+    r = xsim("transfer", "--backends", "mujoco,warp", *common, "--cheap-level", "warp=coarse", "--out",
+             str(tmp_path / "t"))
     assert r.returncode == 0, r.stderr
     doc = json.loads((tmp_path / "t" / "transfer.json").read_text())
-    assert doc["fidelity"]["cheap_level"] == {"mujoco": default_cheap("mujoco"), "warp": default_cheap("warp")}
+    assert doc["fidelity"]["cheap_level"] == {"mujoco": default_cheap("mujoco"), "warp": "coarse"}
     assert "evaluated on the faithful level" in (tmp_path / "t" / "transfer.md").read_text()
 
 

@@ -403,9 +403,11 @@ class Backend(ABC):
     SLOW_CLAIMS: ClassVar[frozenset[str]] = frozenset()
     # Cheaper fidelity levels of a scoop rollout, as data (xsim.optimize.fidelity): level ->
     # {dotted scene key: value}, "faithful" (no updates) implied; and the level
-    # ``--fidelity cheap|multi`` searches on by default (None: the backend has none).
+    # ``--fidelity cheap|multi`` searches on by default (None: the backend has none; then
+    # NO_CHEAP_LEVEL says why, e.g. a fidelity study in which no level ranked like faithful).
     FIDELITY_LEVELS: ClassVar[dict[str, dict[str, Any]]] = {}
     DEFAULT_CHEAP_LEVEL: ClassVar[str | None] = None
+    NO_CHEAP_LEVEL: ClassVar[str] = ""
 
     @classmethod
     @abstractmethod

@@ -40,7 +40,8 @@ FidelityOpt = Annotated[str, typer.Option(help="faithful (the default scene), ch
                                                "level) or multi (search cheap, report faithful re-evaluations)")]
 CheapLevelOpt = Annotated[Optional[str], typer.Option(help="the cheap level of --fidelity cheap|multi "
                                                            "(xsim.optimize.fidelity); default: the backend's "
-                                                           "DEFAULT_CHEAP_LEVEL (MuJoCo coarse-dt2, others coarse)")]
+                                                           "DEFAULT_CHEAP_LEVEL (MuJoCo coarse-dt2, Warp none, others coarse); "
+                                                           "BACKEND=LEVEL[,...] names one per backend")]
 
 
 def _user_error(msg: str) -> Exception:
@@ -142,10 +143,15 @@ def _fidelity_plan(mode: str, cheap_level: str | None, backends: list[str]):
     from ..optimize.fidelity import Fidelity, FidelityError
 
     try:
-        plans = [Fidelity(mode, cheap_level).resolved(b) for b in backends]
+        plan = Fidelity.parse(mode, cheap_level)
+        unknown = [b for b, _ in plan.per_backend if b not in backends]
+        if unknown:
+            raise FidelityError(f"--cheap-level {cheap_level}: {unknown[0]} is not one of this run's backends "
+                                f"({', '.join(backends)})")
+        plans = [plan.resolved(b) for b in backends]
     except FidelityError as err:
         raise _user_error(str(err)) from None
-    return plans[0] if len({p.cheap_level for p in plans}) == 1 else Fidelity(mode, cheap_level)
+    return plans[0] if len({p.cheap_level for p in plans}) == 1 else plan
 
 
 def _with_fidelity(out: Path, plan, seed: int) -> Path:

@@ -26,8 +26,12 @@ searches on when ``--cheap-level`` is not given. MuJoCo: ``coarse-dt2``, the pic
 30-candidate study on bowl-medium / 10 balls (``xsim fidelity --backend mujoco --n 30``,
 ``reports/fidelity/mujoco-n30/``): Spearman rho +0.98 against faithful (the noise floor, faithful
 at the next pour seed, +0.96), the faithful best among its 3 best, 10.0 s of CPU per rollout
-against 64.5 s (6.4x). The other backends: ``coarse`` (the cheapest mesh the suite already
-trusts for bookkeeping), until ``xsim fidelity`` has measured them.
+against 64.5 s (6.4x). Warp: none. Its study (``reports/fidelity/warp-n30/``) found no level
+whose losses rank like faithful's: its scoops are so sensitive to the pour that faithful at the
+next pour seed ranks below rho 0.8 too, and ``coarse`` spills where faithful does not.
+``--fidelity multi`` on Warp is refused unless ``--cheap-level`` names a level. PyBullet and
+Newton: ``coarse`` (the cheapest mesh the suite already trusts for bookkeeping), until
+``xsim fidelity`` has measured them.
 
 **Modes** of an optimisation (``Fidelity``): ``faithful`` (search and report on the faithful
 level: the default, unchanged), ``cheap`` (search and report on a cheap level), ``multi``
@@ -134,26 +138,43 @@ class Fidelity:
 
     mode: str = "faithful"
     cheap_level: str | None = None
+    per_backend: tuple[tuple[str, str], ...] = ()  # (backend, level): a study's backends on their own levels
 
     def resolved(self, backend: str) -> "Fidelity":
         """This plan checked against ``backend``, with the cheap level named (faithful: None)."""
         if self.mode not in MODES:
             raise FidelityError(f"--fidelity {self.mode}: allowed {', '.join(MODES)}")
         if self.mode == FAITHFUL:
-            if self.cheap_level is not None:
-                raise FidelityError(f"--cheap-level {self.cheap_level}: only with --fidelity cheap or multi")
+            if self.cheap_level is not None or self.per_backend:
+                named = self.cheap_level or ",".join(f"{b}={lv}" for b, lv in self.per_backend)
+                raise FidelityError(f"--cheap-level {named}: only with --fidelity cheap or multi")
             return self
-        level = self.cheap_level
+        level = dict(self.per_backend).get(backend, self.cheap_level)
         if level is None:
             level = default_cheap(backend)
             if level is None:
-                raise FidelityError(f"--fidelity {self.mode}: backend {backend} has no cheap level; its levels: "
-                                    f"{', '.join(levels_of(backend))}")
+                why = _backend(backend).NO_CHEAP_LEVEL
+                raise FidelityError(f"--fidelity {self.mode}: backend {backend} has no default cheap level"
+                                    + (f": {why}" if why else f"; its levels: {', '.join(levels_of(backend))}"))
         level_updates(backend, level)  # refuses an undefined one
         if level == FAITHFUL:
             raise FidelityError(f"--cheap-level faithful: the cheap level must be a cheaper one; allowed: "
                                 f"{', '.join(cheap_levels(backend))}")
         return Fidelity(self.mode, level)
+
+    @classmethod
+    def parse(cls, mode: str, cheap_level: str | None) -> "Fidelity":
+        """From ``--fidelity`` and ``--cheap-level``: a level for every backend (``coarse``) or one
+        per backend (``mujoco=coarse-dt2,warp=coarse``; the others take their default)."""
+        if not cheap_level or "=" not in cheap_level:
+            return cls(mode, cheap_level or None)
+        pairs = []
+        for item in cheap_level.split(","):
+            backend, eq, level = (x.strip() for x in item.partition("="))
+            if not eq or not backend or not level:
+                raise FidelityError(f"--cheap-level {cheap_level}: expected LEVEL or BACKEND=LEVEL[,BACKEND=LEVEL]")
+            pairs.append((backend, level))
+        return cls(mode, None, tuple(pairs))
 
     @property
     def search_level(self) -> str:

@@ -47,7 +47,14 @@ class WarpBackend(Backend):
     # substeps 5: h = 0.2 ms instead of 0.1 ms
     FIDELITY_LEVELS = {**MESH_LEVELS, "coarse-substeps5": {**MESH_LEVELS["coarse"], "settings.warp.substeps": 5},
                        "substeps5": {"settings.warp.substeps": 5}}
-    DEFAULT_CHEAP_LEVEL = "coarse"
+    # None by measurement: on bowl-medium / 10 balls no cheaper level ranks the scoop losses like
+    # faithful (xsim fidelity --backend warp, reports/fidelity/warp-n30/: Spearman rho well below
+    # 0.8 for coarse and medium, and Warp's own noise floor, faithful at the next pour, is below it
+    # too); a search on one drifts (the transfer study's Warp run). --cheap-level still picks one.
+    DEFAULT_CHEAP_LEVEL = None
+    NO_CHEAP_LEVEL = ("no level ranks the scoop losses like faithful (xsim fidelity --backend warp: Spearman "
+                      "rho < 0.8 for coarse and medium); name one with --cheap-level to search on it anyway, "
+                      "or use --fidelity faithful")
 
     @classmethod
     def version(cls) -> str:
