@@ -306,7 +306,11 @@ def test_a_study_killed_mid_way_resumes_to_the_uninterrupted_document(tmp_path):
             return -1
 
     kill_9_when(args, killed, done, 3)
-    assert 3 <= done() < 8 and "summary" not in json.loads(path.read_text()), "the study must be killed mid-way"
+    k = done()
+    assert 3 <= k < 8, "the study must be killed mid-way"
+    # what a stopped study has is readable: its Markdown says how far it got
+    md = path.with_suffix(".md").read_text()
+    assert f"**Partial:** {min(k, json.loads(path.read_text())['summary']['levels']['coarse']['n'])} of 8" in md, md
     r = xsim(*args, "--out", str(killed))
     assert r.returncode == 2 and "pass --resume" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert xsim(*args, "--out", str(killed), "--resume").returncode == 0

@@ -165,7 +165,9 @@ def run_fidelity_study(
     def save():
         doc["wall_s"] = wall_before + time.perf_counter() - session_start
         doc["cpu_s"] = cpu_before + time.process_time() - cpu_start  # this process only; workers' is per rollout
+        doc["summary"] = summarise(doc, [k for k in doc["evaluations"] if k != FAITHFUL])  # earlier sessions' too
         write_json(path, doc)
+        atomic_write_text(path.with_suffix(".md"), study_markdown(doc))  # a stopped study shows what it has
 
     for name in objectives:
         doc["evaluations"].setdefault(name, [None] * n)
@@ -190,10 +192,8 @@ def run_fidelity_study(
             save()
             if progress:
                 progress(done, total, f"candidates {todo[0] + 1}-{todo[-1] + 1} at {name}")
-    doc["summary"] = summarise(doc, [k for k in doc["evaluations"] if k != FAITHFUL])  # earlier sessions' too
     doc["executor"] = evaluator.describe()
     save()
-    atomic_write_text(path.with_suffix(".md"), study_markdown(doc))
     return doc
 
 
@@ -272,12 +272,22 @@ def _f(v, spec):
     return "-" if v is None else format(v, spec)
 
 
+def _partial_lines(doc: dict) -> list[str]:
+    n = doc["manifest"]["n_candidates"]
+    have = min(sum(e is not None for e in evs) for evs in doc["evaluations"].values())
+    if have >= n:
+        return []
+    return [f"**Partial:** {have} of {n} candidates at every level so far (a --resume continues it); every "
+            "figure below is over the candidates done.", ""]
+
+
 def study_markdown(doc: dict) -> str:
     m, s = doc["manifest"], doc["summary"]
     lines = [f"# Fidelity study: {m['container']}, {m['media']}, {m['backend']}", "",
              f"{m['n_candidates']} candidates ({m['sampling']['method']}, seed {m['sampling']['seed']}, over the "
              f"{m['sampling']['space']}); pour seed {m['media_seed']}; objective {m['objective']}. Study wall "
              f"{doc['wall_s']:.0f} s over {doc['sessions']} session(s).", "",
+             *_partial_lines(doc),
              "| level | updates | n | Spearman rho (p) | top-3 overlap | with ties | faithful best in top 3 | "
              "CPU s / rollout | speed-up | penalised | roll cached |",
              "|---" * 11 + "|"]
