@@ -81,7 +81,9 @@ def test_two_optima_that_are_one_trajectory_share_each_trial(tmp_path):
     rows = {(r["optimised_on"], r["run_on"], r["task"]): r["values"] for r in doc["rows"]}
     assert rows[("warp", "warp", "20-balls")] == rows[("mujoco", "warp", "20-balls")] == [1, 2, 3]
     assert doc["optima"]["warp"]["same_trajectory_as"] == ["mujoco"]
-    assert "warp's optimum is the same trajectory as mujoco's" in (tmp_path / "realgap.md").read_text()
+    md = (tmp_path / "realgap.md").read_text()
+    assert md.count("optima are the same trajectory") == 1 and "mujoco's and warp's optima are the same " \
+        "trajectory: on warp their rows are the same rollouts" in md, md
     # a study that ran MuJoCo's optimum everywhere before Warp's optimum was known: Warp's rows come for free
     replays = json.loads((tmp_path / "replays.json").read_text())
     (tmp_path / "replays.json").write_text(json.dumps({k: v for k, v in replays.items() if not k.startswith("warp->")}))

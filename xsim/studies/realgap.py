@@ -198,10 +198,17 @@ def realgap_markdown(doc: dict) -> str:
         lines.append(f"| {r['optimised_on']} | {r['run_on']} | {r['task']} | {_fmt(r['mean'])} +- {_fmt(r['std'])} "
                      f"{r['unit']} | {r['real_mean']:g} | {r['gap']:+.2f} | {vals} | {len(r['flagged'])} | "
                      f"{r['wall_s']:.0f} |")
+    said = set()
     for b, o in doc["optima"].items():
-        if o.get("same_trajectory_as"):
-            lines += ["", f"{b}'s optimum is the same trajectory as {', '.join(o['same_trajectory_as'])}'s: on each "
-                      "backend their trials are one rollout each, shared."]
+        for a in o.get("same_trajectory_as", []):
+            if frozenset((a, b)) in said:
+                continue
+            said.add(frozenset((a, b)))
+            x, y = sorted((a, b), key=lambda n: doc["backends"].index(n) if n in doc["backends"] else len(doc["backends"]))
+            on = sorted({r["run_on"] for r in doc["rows"] if r["optimised_on"] == a}
+                        & {r["run_on"] for r in doc["rows"] if r["optimised_on"] == b})
+            lines += ["", f"{x}'s and {y}'s optima are the same trajectory: on {', '.join(on)} their rows are the "
+                      "same rollouts, run once (the wall time is shown in both)."]
     lines += ["", f"Real robot: {doc['real_robot_source']}."]
     return "\n".join(lines) + "\n"
 
