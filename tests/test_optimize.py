@@ -204,13 +204,21 @@ def test_an_ablation_share_runs_only_its_cells_and_the_whole_run_reuses_them(tmp
     assert progress["Initialization"]["small"]["state"] == "done"  # the Full run's seed
     assert progress["No b1"]["medium"] == {"state": "not started"}
     # a share killed after its first generation reads as checkpointed at generation 1
+    from xsim.optimize.cmaes import write_ablation_progress
+
     ck = tmp_path / "bowl-small" / "full" / "checkpoint.json"
     doc = json.loads(ck.read_text())
     doc.update(history=doc["history"][:1], generation=1)
-    (tmp_path / "bowl-small" / "full" / "result.json").unlink()
     ck.write_text(json.dumps(doc))
-    from xsim.optimize.cmaes import write_ablation_progress
-
+    result = json.loads((tmp_path / "bowl-small" / "full" / "result.json").read_text())
+    assert write_ablation_progress(tmp_path)["cells"]["Full"]["small"]["state"] == "done"  # its result stands
+    (tmp_path / "bowl-big" / "no-k1" / "result.json").write_text(json.dumps({**json.loads(
+        (tmp_path / "bowl-big" / "no-k1" / "result.json").read_text()), "generations_done": 1}))
+    assert write_ablation_progress(tmp_path)["cells"]["No k1"]["big"]["state"] == "checkpointed"  # resumed past it
+    (tmp_path / "bowl-big" / "no-k1" / "result.json").write_text(json.dumps({**json.loads(
+        (tmp_path / "bowl-big" / "no-k1" / "result.json").read_text()), "generations_done": 2}))
+    assert result["generations_done"] == 2
+    (tmp_path / "bowl-small" / "full" / "result.json").unlink()
     assert write_ablation_progress(tmp_path)["cells"]["Full"]["small"]["state"] == "checkpointed"
     md = (tmp_path / "ablation-progress.md").read_text()
     assert "at gen 1" in md and "not started (9)" in md and "1 done, 1 checkpointed, 16 not started" in md, md

@@ -816,13 +816,16 @@ def ablation_progress(out: str | Path, containers: dict[str, str] = ABLATION_CON
         for row in ABLATION_ROWS[1:]:
             folder = out / container / _slug(row)
             result, ckpt = folder / "result.json", folder / "checkpoint.json"
-            if result.exists():
-                doc = json.loads(result.read_text(encoding="utf-8"))
+            ck = json.loads(ckpt.read_text(encoding="utf-8")) if ckpt.exists() else None
+            doc = json.loads(result.read_text(encoding="utf-8")) if result.exists() else None
+            if doc is not None and ck is not None and ck["generation"] > doc["generations_done"]:
+                doc = None  # resumed past its result (e.g. extended): the checkpoint is where it stands
+            if doc is not None:
                 cell = {"state": "done", "generations": doc["generations_done"], "wall_s": doc["wall_s"],
                         "best": doc["best"], "best_generation": doc["best_generation"],
                         "stop": ", ".join(doc.get("stop", {}))}
-            elif ckpt.exists():
-                doc = json.loads(ckpt.read_text(encoding="utf-8"))
+            elif ck is not None:
+                doc = ck
                 cell = {"state": "checkpointed", "generations": doc["generation"], "wall_s": doc["wall_s"],
                         "best": doc.get("best"), "best_generation": doc.get("best_generation")}
             else:
