@@ -734,6 +734,11 @@ def _slug(text: str) -> str:
     return re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-")
 
 
+def _paper_by_row(paper: dict) -> dict[str, dict[str, int]]:
+    """The paper's Table I as {row: {column: balls scooped}}."""
+    return {row: dict(zip(paper["columns"], paper[row])) for row in ABLATION_ROWS}
+
+
 def check_ablation_cell(column: str, row: str, containers: dict[str, str] = ABLATION_CONTAINERS) -> None:
     """Raise ``OptimizeError`` unless (column, row) is an optimisation of the table."""
     if column not in containers or row not in ABLATION_ROWS[1:]:
@@ -788,7 +793,7 @@ def ablate(
     doc = {
         "backend": backend, "media": media, "budget": asdict(budget), "objective": objective,
         "rows": list(ABLATION_ROWS), "columns": list(containers), "containers": dict(containers),
-        "cells": cells, "paper": {row: dict(zip(paper["columns"], paper[row])) for row in ABLATION_ROWS},
+        "cells": cells, "paper": _paper_by_row(paper),
         "paper_source": paper["source"], "excluded_parameter": "held at its seed value (k1 = k2 = k, a1 = a, "
                                                                 "b1 = b, dangle = 0)",
         "wall_s": time.perf_counter() - start,
@@ -837,7 +842,7 @@ def ablation_progress(out: str | Path, containers: dict[str, str] = ABLATION_CON
     for column in containers:
         cells["Initialization"].setdefault(column, {"state": "not started"})
     return {"out": str(out), "rows": list(ABLATION_ROWS), "columns": list(containers), "containers": dict(containers),
-            "cells": cells, "paper": {row: dict(zip(paper["columns"], paper[row])) for row in ABLATION_ROWS},
+            "cells": cells, "paper": _paper_by_row(paper),
             "paper_source": paper["source"]}
 
 
