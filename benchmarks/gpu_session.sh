@@ -8,8 +8,11 @@
 #       one `xsim ablate --cell CELL --resume` process per cell (MuJoCo, 10 balls, --fidelity multi)
 #       on a copy of reports/ablate-mujoco-10-balls kept in ~/xsim-ablate while the machine stays warm
 #       (the next call resumes it); the folder comes back as $out/ablate.tar.gz (untar it into that folder)
+#   bash benchmarks/gpu_session.sh softrigid [budget] CELL...  # soft vs rigid shares the same way, into
+#       reports/soft-vs-rigid-optimised (~/xsim-softrigid, $out/softrigid.tar.gz): MuJoCo cells on CPU
+#       cores (--fidelity multi), Warp cells as one CUDA batch per generation (faithful)
 # Needs the GPU wheels installed first (README, "GPU"), and PYTHONPATH=~/gpu-site:$PWD.
-step="${1:?usage: gpu_session.sh warp|optimize|mjwarp [budget]}"
+step="${1:?usage: gpu_session.sh warp|optimize|mjwarp|ablate|softrigid [budget] [CELL...]}"
 out="${OUT:-gpu-out}"; mkdir -p "$out"
 export PYTHONUNBUFFERED=1
 budget="${2:-540}"; t0=$SECONDS
@@ -34,15 +37,24 @@ mjwarp)
   timeout $(( $(left) - 10 )) python3 benchmarks/bench_mjwarp.py --device cuda --worlds 1 64 1024 8192 \
     --json "$out/mjwarp.json" > "$out/mjwarp.log" 2>&1; grep -v "solver iterations limit\|warn_overflow\|^Warp " "$out/mjwarp.log"; echo "iteration-limit warnings: $(grep -c "solver iterations limit" "$out/mjwarp.log")"
   ;;
-ablate)
-  shift 2; runs="$HOME/xsim-ablate"; lim=$(( $(left) - 25 )); echo "${#@} cells, ${lim} s each"
-  [ -d "$runs" ] && echo "resuming the warm machine's $runs" || cp -r reports/ablate-mujoco-10-balls "$runs"
+ablate|softrigid)
+  # one resumable `xsim STUDY --cell C` process per cell on a warm copy of the study's folder
+  shift 2; runs="$HOME/xsim-$step"; lim=$(( $(left) - 25 )); echo "${#@} cells, ${lim} s each"
+  src=reports/ablate-mujoco-10-balls; [ "$step" = softrigid ] && src=reports/soft-vs-rigid-optimised
+  [ -d "$runs" ] && echo "resuming the warm machine's $runs" || { mkdir -p "$src"; cp -r "$src" "$runs"; }
   for c in "$@"; do
-    timeout "$lim" python3 -m xsim ablate --backend mujoco --media 10-balls --fidelity multi --workers 1 \
-      --out "$runs" --resume --cell "$c" > "$out/ablate-${c//[^a-zA-Z0-9]/-}.log" 2>&1 &
+    if [ "$step" = ablate ]; then
+      args=(ablate --backend mujoco --media 10-balls --fidelity multi --workers 1)
+    elif [ "${c%%:*}" = warp ]; then
+      args=(softrigid --executor batch --device cuda)
+    else
+      args=(softrigid --fidelity multi --workers 1)
+    fi
+    timeout "$lim" python3 -m xsim "${args[@]}" --out "$runs" --resume --cell "$c" \
+      > "$out/$step-${c//[^a-zA-Z0-9]/-}.log" 2>&1 &
   done
-  wait; tail -n 3 "$out"/ablate-*.log; tar -czf "$out/ablate.tar.gz" -C "$runs" .
+  wait; tail -n 3 "$out"/$step-*.log; tar -czf "$out/$step.tar.gz" -C "$runs" .
   ;;
-*) echo "unknown step $step: allowed warp, optimize, mjwarp, ablate" >&2; exit 2 ;;
+*) echo "unknown step $step: allowed warp, optimize, mjwarp, ablate, softrigid" >&2; exit 2 ;;
 esac
 ls -la "$out"

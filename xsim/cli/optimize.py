@@ -1,5 +1,5 @@
-"""``xsim optimize``, ``xsim ablate``, ``xsim transfer``, ``xsim realgap``: CMA-ES over the scoop
-trajectory, and its optima against the paper's tables.
+"""``xsim optimize``, ``xsim ablate``, ``xsim transfer``, ``xsim realgap``, ``xsim softrigid``: CMA-ES
+over the scoop trajectory, and its optima against the paper's tables and a rigid spoon.
 
 Registered on the main CLI by ``register(app)``. Every command writes a run folder (``--out``)
 that ``--resume`` continues after a kill; see ``xsim.optimize.cmaes`` for bounds, penalties and
@@ -19,7 +19,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-__all__ = ["register", "optimize_cmd", "ablate_cmd", "transfer_cmd", "realgap_cmd", "parse_bound"]
+__all__ = ["register", "optimize_cmd", "ablate_cmd", "transfer_cmd", "realgap_cmd", "softrigid_cmd", "parse_bound"]
 
 console = Console()
 
@@ -388,6 +388,83 @@ def transfer_cmd(
     console.print(f"wrote {out}/transfer.json and transfer.md ({doc['wall_s']:.1f} s)")
 
 
+def softrigid_cmd(
+    backends: Annotated[Optional[list[str]], typer.Option(help="backends, comma-separated or repeated")] = None,
+    media: Annotated[str, typer.Option(help="10-balls, 20-balls or rice")] = "10-balls",
+    container: Annotated[Optional[list[str]], typer.Option(help="container (repeatable); default: all twelve")] = None,
+    cell: Annotated[Optional[list[str]], typer.Option(
+        help="BACKEND:CONTAINER:HAND, e.g. mujoco:bowl-small:spoon (repeatable): run only these optimisations, a "
+             "share of the study for one process or machine")] = None,
+    status: Annotated[bool, typer.Option(
+        help="run nothing: rewrite and print the table of the study in --out from its run folders")] = False,
+    popsize: Popsize = 10,
+    generations: Generations = 30,
+    seed: Seed = 0,
+    sigma0: Sigma0 = 0.3,
+    executor: Executor = "local",
+    address: Address = None,
+    workers: Workers = None,
+    out: Annotated[Optional[Path], typer.Option(help="study folder; default runs/softrigid-M-seedN")] = None,
+    resume: Resume = False,
+    media_seed: MediaSeed = 0,
+    device: Annotated[Optional[str], typer.Option(help="compute device of the backends that have one (warp): cpu, "
+                                                       "cuda or cuda:N")] = None,
+    fidelity: FidelityOpt = "faithful",
+    cheap_level: CheapLevelOpt = None,
+    objective: ObjectiveOpt = "scoop",
+    analytic_delay: DelayOpt = 0.0,
+) -> None:
+    """The soft hand against a rigid spoon: each optimised on every container, seed and optimised
+    counts side by side, beside the project page's claim (xsim.studies.softrigid)."""
+    from ..backends.base import get_backend
+    from ..containers import CONTAINERS
+    from ..studies.softrigid import SoftRigidError, parse_cell, run_soft_vs_rigid, write_soft_vs_rigid
+
+    if status:
+        if out is None or not out.is_dir():
+            raise _user_error(f"--status needs --out, a folder of a softrigid study (got {out})")
+        try:
+            write_soft_vs_rigid(out)
+        except SoftRigidError as err:
+            raise _user_error(str(err)) from None
+        console.print((out / "soft-vs-rigid.md").read_text(encoding="utf-8"), highlight=False, markup=False,
+                      soft_wrap=True)
+        return
+    try:
+        only = [parse_cell(c) for c in cell or []]
+    except SoftRigidError as err:
+        raise _user_error(f"--cell: {err}") from None
+    names = [n.strip() for entry in (backends or []) for n in entry.split(",") if n.strip()]
+    names = list(dict.fromkeys(names or [b for b, _, _ in only]))
+    if not names:
+        raise _user_error("--backends: name at least one backend (or give --cell)")
+    containers = list(dict.fromkeys(container or [])) or None
+    for c in containers or ["bowl-medium"]:
+        _check_common(names, c, media, executor, objective)
+    plan = _fidelity_plan(fidelity, cheap_level, names)
+    budget = _budget(popsize, generations, seed, sigma0)
+    if device is not None:
+        with_device = [b for b in names if get_backend(b).can("cuda")]
+        if not with_device:
+            raise _user_error(f"--device {device}: none of {', '.join(names)} has a compute device setting (no cuda)")
+    settings = {b: _device(b, device) if device is not None and get_backend(b).can("cuda") else () for b in names}
+    out = out or _with_fidelity(_default_out("softrigid", media, f"seed{seed}"), plan, seed)
+    _check_out(out)
+    n_runs = len(only) or len(names) * len(containers or CONTAINERS) * 2
+    try:
+        doc = _run_labelled(f"soft vs rigid, {n_runs} optimisations", n_runs * generations, executor, address, workers,
+                            lambda ev, step: run_soft_vs_rigid(
+                                names, out, media, containers, only or None, budget, ev, resume, plan,
+                                settings=settings.__getitem__, media_seed=media_seed, objective=objective,
+                                progress=step))
+    except SoftRigidError as err:
+        raise _user_error(str(err)) from None
+    console.print((out / "soft-vs-rigid.md").read_text(encoding="utf-8"), highlight=False, markup=False,
+                      soft_wrap=True)
+    _note_objective(objective)
+    console.print(f"wrote {out}/soft-vs-rigid.md, .json and .png ({doc['cells']['done']} cells done)")
+
+
 def _optimum_of(entry: str) -> tuple[str, list[float]]:
     """``B=PATH``: backend B's optimum from a run folder (its ``result.json``) or that file."""
     import json
@@ -472,3 +549,4 @@ def register(app: typer.Typer) -> None:
     app.command("ablate")(ablate_cmd)
     app.command("transfer")(transfer_cmd)
     app.command("realgap")(realgap_cmd)
+    app.command("softrigid")(softrigid_cmd)

@@ -808,37 +808,47 @@ def ablate(
     return doc
 
 
+def run_state(folder: str | Path) -> dict:
+    """Where one optimisation's run folder stands, read without running anything: ``state`` is
+    ``done`` (its result: best, generations, stop reason, wall), ``checkpointed`` (the best so far
+    and the generations done: what a ``--resume`` continues) or ``not started``; ``seed`` is the
+    seed trajectory's evaluation where the run made one. A run resumed past its result (e.g.
+    extended) reads as checkpointed."""
+    folder = Path(folder)
+    result, ckpt = folder / "result.json", folder / "checkpoint.json"
+    ck = json.loads(ckpt.read_text(encoding="utf-8")) if ckpt.exists() else None
+    doc = json.loads(result.read_text(encoding="utf-8")) if result.exists() else None
+    if doc is not None and ck is not None and ck["generation"] > doc["generations_done"]:
+        doc = None
+    if doc is not None:
+        cell = {"state": "done", "generations": doc["generations_done"], "wall_s": doc["wall_s"],
+                "best": doc["best"], "best_generation": doc["best_generation"], "stop": ", ".join(doc.get("stop", {}))}
+    elif ck is not None:
+        doc = ck
+        cell = {"state": "checkpointed", "generations": doc["generation"], "wall_s": doc["wall_s"],
+                "best": doc.get("best"), "best_generation": doc.get("best_generation")}
+    else:
+        return {"state": "not started"}
+    if doc.get("seed_evaluation"):
+        cell["seed"] = doc["seed_evaluation"]
+    return cell
+
+
 def ablation_progress(out: str | Path, containers: dict[str, str] = ABLATION_CONTAINERS) -> dict:
-    """Where a Table I study in ``out`` stands, read from its run folders without running anything:
-    per cell ``done`` (the result's best, generations, wall), ``checkpointed`` (the best so far and
-    the generations done: what a ``--resume`` continues) or ``not started``; the Initialization
-    cells from the Full runs' seed evaluations. Written to ``OUT/ablation-progress.md`` by
+    """Where a Table I study in ``out`` stands, read from its run folders (``run_state``) without
+    running anything: per cell done, checkpointed or not started; the Initialization cells from
+    the Full runs' seed evaluations. Written to ``OUT/ablation-progress.md`` by
     ``write_ablation_progress``; a study spread over sessions or machines is read the same way."""
     out = Path(out)
     paper = paper_reference()["table1_simulation"]
     cells: dict[str, dict[str, dict]] = {row: {} for row in ABLATION_ROWS}
     for column, container in containers.items():
         for row in ABLATION_ROWS[1:]:
-            folder = out / container / _slug(row)
-            result, ckpt = folder / "result.json", folder / "checkpoint.json"
-            ck = json.loads(ckpt.read_text(encoding="utf-8")) if ckpt.exists() else None
-            doc = json.loads(result.read_text(encoding="utf-8")) if result.exists() else None
-            if doc is not None and ck is not None and ck["generation"] > doc["generations_done"]:
-                doc = None  # resumed past its result (e.g. extended): the checkpoint is where it stands
-            if doc is not None:
-                cell = {"state": "done", "generations": doc["generations_done"], "wall_s": doc["wall_s"],
-                        "best": doc["best"], "best_generation": doc["best_generation"],
-                        "stop": ", ".join(doc.get("stop", {}))}
-            elif ck is not None:
-                doc = ck
-                cell = {"state": "checkpointed", "generations": doc["generation"], "wall_s": doc["wall_s"],
-                        "best": doc.get("best"), "best_generation": doc.get("best_generation")}
-            else:
-                cells[row][column] = {"state": "not started"}
-                continue
+            cell = run_state(out / container / _slug(row))
+            seed = cell.pop("seed", None)
             cells[row][column] = cell
-            if row == "Full" and doc.get("seed_evaluation"):
-                cells["Initialization"][column] = {"state": "done", "best": doc["seed_evaluation"]}
+            if row == "Full" and seed:
+                cells["Initialization"][column] = {"state": "done", "best": seed}
     for column in containers:
         cells["Initialization"].setdefault(column, {"state": "not started"})
     return {"out": str(out), "rows": list(ABLATION_ROWS), "columns": list(containers), "containers": dict(containers),

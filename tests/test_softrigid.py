@@ -1,0 +1,94 @@
+"""``xsim softrigid``: the soft hand against a rigid spoon, each optimised per container.
+
+The machinery (cells, shares, resume, the table read from run folders, the claim's range) runs on
+the analytic stand-in objective, which is cheap; the rollouts themselves are the optimiser's and
+the spoon's own tests (test_optimize.py, test_spoon.py).
+"""
+
+from __future__ import annotations
+
+import json
+
+from _harness import xsim
+
+COMMON = ("--objective", "analytic", "--popsize", "3", "--generations", "2", "--executor", "serial")
+
+
+def _table(folder):
+    return json.loads((folder / "soft-vs-rigid.json").read_text())
+
+
+def test_every_cell_is_an_optimisation_of_its_own_hand_and_the_table_adds_them_up(tmp_path):
+    r = xsim("softrigid", *COMMON, "--backends", "mujoco", "--container", "bowl-medium", "--container", "bowl-small",
+             "--out", str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    for c in ("bowl-medium", "bowl-small"):
+        for hand in ("sheet", "spoon"):
+            manifest = json.loads((tmp_path / "mujoco" / c / hand / "manifest.json").read_text())
+            assert manifest["problem"]["container"] == c
+            assert manifest["problem"].get("hand", "sheet") == hand
+    doc = _table(tmp_path)
+    assert doc["cells"] == {"done": 4, "checkpointed": 0, "not started": 0}
+    rows = {r["container"]: r for r in doc["rows"]}
+    # the project page's range is 67-110 mm of opening: the small bowl (72 mm) is in it, the medium (112 mm) is not
+    assert rows["bowl-small"]["in_claim_range"] and not rows["bowl-medium"]["in_claim_range"]
+    for row in rows.values():
+        best = {h: json.loads((tmp_path / "mujoco" / row["container"] / h / "result.json").read_text())["best"]
+                for h in ("sheet", "spoon")}
+        assert row["difference"] == best["sheet"]["scooped"] - best["spoon"]["scooped"]
+    total = doc["totals"]["mujoco"]
+    assert total["all"]["containers"] == 2 and total["all"]["n"] == 20
+    assert total["all"]["sheet"] == sum(r["sheet"]["best"]["scooped"] for r in rows.values())
+    assert total["claim range"]["containers"] == 1
+    md = (tmp_path / "soft-vs-rigid.md").read_text()
+    assert "4 done, 0 checkpointed, 0 not started" in md and "bowl-small (72) *" in md
+    assert (tmp_path / "soft-vs-rigid.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_shares_fill_one_table_and_resume_reruns_nothing(tmp_path):
+    r = xsim("softrigid", *COMMON, "--backends", "mujoco", "--container", "bowl-small", "--container", "plate-small",
+             "--cell", "mujoco:bowl-small:spoon", "--out", str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    doc = _table(tmp_path)
+    assert doc["containers"] == ["bowl-small"]  # the study holds what its runs asked for
+    assert doc["cells"] == {"done": 1, "checkpointed": 0, "not started": 1}
+    assert "difference" not in doc["rows"][0] and doc["totals"] == {}
+    r = xsim("softrigid", *COMMON, "--cell", "mujoco:plate-small:sheet", "--out", str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    doc = _table(tmp_path)
+    assert doc["containers"] == ["bowl-small", "plate-small"]
+    assert doc["cells"] == {"done": 2, "checkpointed": 0, "not started": 2}
+    # two shares side by side can each write study.json from what they saw: the run folders complete it
+    study = json.loads((tmp_path / "study.json").read_text())
+    (tmp_path / "study.json").write_text(json.dumps({**study, "containers": ["bowl-small"]}))
+    r = xsim("softrigid", "--status", "--out", str(tmp_path))
+    assert r.returncode == 0 and _table(tmp_path)["containers"] == ["bowl-small", "plate-small"], r.stderr
+    before = (tmp_path / "mujoco" / "bowl-small" / "spoon" / "checkpoint.json").read_text()
+    r = xsim("softrigid", *COMMON, "--backends", "mujoco", "--container", "bowl-small", "--container", "plate-small",
+             "--resume", "--out", str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "mujoco" / "bowl-small" / "spoon" / "checkpoint.json").read_text() == before
+    assert _table(tmp_path)["cells"]["done"] == 4
+    r = xsim("softrigid", "--status", "--out", str(tmp_path))
+    assert r.returncode == 0 and "4 done, 0 checkpointed, 0 not started" in r.stdout, r.stderr
+
+
+def test_bad_requests_are_one_line_and_exit_code_2(tmp_path):
+    cases = [
+        (("--cell", "mujoco:bowl-huge:spoon"), "bowl-huge"),
+        (("--cell", "mujoco:bowl-small:fork"), "'fork'"),
+        (("--cell", "mujoco:bowl-small"), "BACKEND:CONTAINER:HAND"),
+        (("--cell", "nosuch:bowl-small:sheet"), "'nosuch'"),
+        (("--backends", "mujoco", "--container", "vase"), "vase"),
+        ((), "--backends"),
+    ]
+    for args, needle in cases:
+        r = xsim("softrigid", *COMMON, *args, "--out", str(tmp_path / "s"))
+        assert r.returncode == 2 and needle in r.stderr and len(r.stderr.strip().splitlines()) == 1, (args, r.stderr)
+    r = xsim("softrigid", "--status", "--out", str(tmp_path))
+    assert r.returncode == 2 and "study.json" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    r = xsim("softrigid", *COMMON, "--cell", "mujoco:bowl-small:sheet", "--out", str(tmp_path / "m"))
+    assert r.returncode == 0, r.stderr
+    r = xsim("softrigid", *COMMON, "--media", "20-balls", "--cell", "mujoco:bowl-small:sheet", "--out",
+             str(tmp_path / "m"))
+    assert r.returncode == 2 and "10-balls" in r.stderr and "20-balls" in r.stderr, r.stderr

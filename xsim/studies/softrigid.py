@@ -1,0 +1,294 @@
+"""``xsim softrigid``: the soft hand against a rigid spoon, both optimised, on every container.
+
+**The question** a user asks before building a soft hand: how much better than a rigid spoon
+of the same size? The SCU-Hand project page answers it for the real hand with a claim
+(scooping success above 95 % for containers of 67-110 mm; ``validation/reference/
+scu_hand_project.toml``). Here each engine answers it on the same scenes.
+
+**A cell** is one (backend, container, hand): one CMA-ES optimisation of the paper's trajectory
+parameters (``xsim.optimize.cmaes.optimize``, the paper's bounds for both hands, the seed
+trajectory evaluated first) in its own resumable run folder ``OUT/BACKEND/CONTAINER/HAND``.
+The hands are ``sheet`` (the soft SCU-Hand) and ``spoon`` (the rigid spoon of the rolled
+cone's opening and depth, ``xsim.hand_models.Spoon``). ``only`` runs a share of the cells (one
+process or machine per share into the same ``OUT``).
+
+**The table** is always assembled from the run folders (``xsim.optimize.cmaes.run_state``), so
+it is current after every cell and reads the same whether the cells ran here, elsewhere or over
+several sessions: per backend and container the seed's count and the best optimised count of
+each hand (with the cell's state: done, checkpointed at generation g, not started), the
+difference, and per backend the totals over the cells both hands have finished, beside the
+project page's claim for the containers inside its opening range. ``OUT/soft-vs-rigid.md``,
+``.json`` and ``.png``, written atomically; ``OUT/study.json`` keeps the study's definition
+(media, the backends and containers asked for), and a second media in one folder is refused.
+
+Every count is the cell's own fidelity's report: faithful evaluations (``--fidelity multi``
+re-evaluates each generation's best on the faithful level). The cheap levels were measured on
+the soft sheet (``reports/fidelity``); on the spoon only their time step applies, unmeasured.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Callable, Sequence
+
+from ..io import atomic_write_bytes, atomic_write_text, write_json
+
+__all__ = ["HANDS", "SoftRigidError", "parse_cell", "run_soft_vs_rigid", "soft_vs_rigid_table",
+           "soft_vs_rigid_markdown", "write_soft_vs_rigid"]
+
+HANDS = ("sheet", "spoon")
+_LABEL = {"sheet": "soft sheet", "spoon": "rigid spoon"}
+
+
+class SoftRigidError(ValueError):
+    """A bad request or an unusable study folder (one line for the user)."""
+
+
+def _containers() -> dict:
+    from ..containers import CONTAINERS
+
+    return CONTAINERS
+
+
+def parse_cell(text: str) -> tuple[str, str, str]:
+    """(backend, container, hand) from "BACKEND:CONTAINER:HAND", checked against the registry."""
+    from ..backends.base import registered_backends
+
+    parts = text.split(":")
+    if len(parts) != 3:
+        raise SoftRigidError(f"cell {text!r}: expected BACKEND:CONTAINER:HAND, e.g. mujoco:bowl-medium:spoon")
+    backend, container, hand = (p.strip() for p in parts)
+    if backend not in registered_backends():
+        raise SoftRigidError(f"cell {text!r}: unknown backend {backend!r}; allowed {', '.join(registered_backends())}")
+    if container not in _containers():
+        raise SoftRigidError(f"cell {text!r}: unknown container {container!r}; allowed {', '.join(_containers())}")
+    if hand not in HANDS:
+        raise SoftRigidError(f"cell {text!r}: unknown hand {hand!r}; allowed {', '.join(HANDS)}")
+    return backend, container, hand
+
+
+def _cell_folder(out: Path, backend: str, container: str, hand: str) -> Path:
+    return out / backend / container / hand
+
+
+def _claim() -> dict:
+    import tomllib
+
+    from ..optimize.cmaes import REFERENCE_FILE
+
+    path = REFERENCE_FILE.with_name("scu_hand_project.toml")
+    with open(path, "rb") as fh:
+        s = tomllib.load(fh)["scooping"]
+    return {"success_rate_min": s["success_rate_min"], "container_opening_mm": list(s["container_opening_mm"]),
+            "source": s["source"], "kind": s["kind"]}
+
+
+def _definition(out: Path, media: str, backends: Sequence[str], containers: Sequence[str]) -> dict:
+    """``OUT/study.json``: the media and the union of the backends and containers asked for."""
+    path = out / "study.json"
+    old = json.loads(path.read_text(encoding="utf-8")) if path.exists() else None
+    if old is not None and old["media"] != media:
+        raise SoftRigidError(f"--out {out}: a study of {old['media']}; this run asks for {media} (use another folder)")
+    known = old or {"format": "xsim-softrigid/1", "media": media, "backends": [], "containers": []}
+    known["backends"] = list(dict.fromkeys([*known["backends"], *backends]))
+    known["containers"] = [c for c in _containers() if c in {*known["containers"], *containers}]
+    write_json(path, known)
+    return known
+
+
+def run_soft_vs_rigid(
+    backends: Sequence[str],
+    out: str | Path,
+    media: str = "10-balls",
+    containers: Sequence[str] | None = None,
+    only: Sequence[tuple[str, str, str]] | None = None,
+    budget=None,
+    evaluator=None,
+    resume: bool = False,
+    fidelity=None,
+    settings: Callable[[str], tuple] = lambda backend: (),
+    media_seed: int = 0,
+    objective: str = "scoop",
+    progress: Callable[[str, dict], None] | None = None,
+) -> dict:
+    """Optimise every wanted cell (``only``, else every backend x container x hand) into its run
+    folder, one after another, rewriting the table after each; return the table
+    (``soft_vs_rigid_table``). ``settings(backend)``: the cell's ``Problem.settings`` (e.g. Warp's
+    device); ``fidelity``: every cell's plan (each backend's own cheap level)."""
+    from ..optimize.cmaes import Budget, Problem, optimize
+
+    out = Path(out)
+    containers = list(containers or _containers())
+    for c in containers:
+        if c not in _containers():
+            raise SoftRigidError(f"container {c!r}: unknown; allowed {', '.join(_containers())}")
+    cells = list(only) if only else [(b, c, h) for b in backends for c in containers for h in HANDS]
+    for b, c, _h in cells:
+        if b not in backends:
+            raise SoftRigidError(f"cell {b}:{c}: backend {b} is not one of this run's ({', '.join(backends)})")
+    out.mkdir(parents=True, exist_ok=True)
+    _definition(out, media, backends, sorted({c for _, c, _ in cells}, key=list(_containers()).index))
+    budget = budget or Budget()
+    for b, c, h in cells:
+        problem = Problem(b, c, media, media_seed, objective=objective, settings=settings(b), hand=h)
+        label = f"{b} {c} {h}"
+        optimize(problem, budget, evaluator, _cell_folder(out, b, c, h), resume, evaluate_seed=True,
+                 progress=(lambda rec, _l=label: progress(_l, rec)) if progress else None,
+                 fidelity=fidelity)
+        write_soft_vs_rigid(out)
+    return write_soft_vs_rigid(out)
+
+
+def _fidelity_of(folder: Path) -> str:
+    manifest = folder / "manifest.json"
+    if not manifest.exists():
+        return "-"
+    f = json.loads(manifest.read_text(encoding="utf-8")).get("fidelity")
+    return "faithful" if not f else f"{f['mode']} ({f['cheap_level']})"
+
+
+def soft_vs_rigid_table(out: str | Path) -> dict:
+    """The table of the study in ``out``, read from its run folders without running anything."""
+    from ..optimize.cmaes import run_state
+
+    out = Path(out)
+    path = out / "study.json"
+    if not path.exists():
+        raise SoftRigidError(f"--out {out}: no study.json, not a softrigid study folder")
+    study = json.loads(path.read_text(encoding="utf-8"))
+    # shares run side by side may each have written study.json: the run folders complete it
+    found = [f.relative_to(out).parts for f in out.glob("*/*/*/manifest.json")]
+    study["backends"] = list(dict.fromkeys([*study["backends"], *sorted(p[0] for p in found)]))
+    study["containers"] = [c for c in _containers() if c in {*study["containers"], *(p[1] for p in found)}]
+    claim = _claim()
+    lo, hi = claim["container_opening_mm"]
+    rows, totals = [], {}
+    counts = {"done": 0, "checkpointed": 0, "not started": 0}
+    for b in study["backends"]:
+        for c in study["containers"]:
+            opening_mm = _containers()[c].min_opening * 1e3
+            row = {"backend": b, "container": c, "min_opening_mm": round(opening_mm, 1),
+                   "in_claim_range": lo <= opening_mm <= hi}
+            for h in HANDS:
+                folder = _cell_folder(out, b, c, h)
+                st = run_state(folder)
+                counts[st["state"]] += 1
+                row[h] = {"state": st["state"], "fidelity": _fidelity_of(folder),
+                          **{k: st[k] for k in ("generations", "wall_s", "best_generation", "stop") if k in st}}
+                for key, ev in (("seed", st.get("seed")), ("best", st.get("best"))):
+                    if ev:
+                        row[h][key] = {k: ev[k] for k in ("scooped", "overflow", "collision", "n_particles", "loss",
+                                                          "penalised", "theta")}
+            if all(row[h]["state"] == "done" for h in HANDS):
+                row["difference"] = row["sheet"]["best"]["scooped"] - row["spoon"]["best"]["scooped"]
+                for scope in ("all", "claim range") if row["in_claim_range"] else ("all",):
+                    t = totals.setdefault(b, {}).setdefault(scope, {"containers": 0, "n": 0, "sheet": 0, "spoon": 0,
+                                                                    "sheet_seed": 0, "spoon_seed": 0})
+                    t["containers"] += 1
+                    t["n"] += row["sheet"]["best"]["n_particles"]
+                    for h in HANDS:
+                        t[h] += row[h]["best"]["scooped"]
+                        t[f"{h}_seed"] += row[h]["seed"]["scooped"] if "seed" in row[h] else 0
+            rows.append(row)
+    return {"out": str(out), "media": study["media"], "backends": study["backends"],
+            "containers": study["containers"], "rows": rows, "totals": totals, "cells": counts, "claim": claim}
+
+
+def _cell_text(cell: dict, key: str) -> str:
+    ev = cell.get(key)
+    if ev is None:
+        return "-"
+    text = f"{ev['scooped']}/{ev['n_particles']} (spilled {ev['overflow']})"
+    return text + (" (penalised)" if ev["penalised"] else "")
+
+
+def _state_text(cell: dict) -> str:
+    if cell["state"] == "not started":
+        return "not started"
+    wall = f"{cell['wall_s']:.{0 if cell['wall_s'] >= 10 else 1}f}"
+    where = f"gen {cell['best_generation']} of {cell['generations']}, {wall} s"
+    return where if cell["state"] == "done" else f"checkpointed, {where}"
+
+
+def soft_vs_rigid_markdown(doc: dict) -> str:
+    claim = doc["claim"]
+    lo, hi = claim["container_opening_mm"]
+    n = doc["cells"]
+    lines = [f"# Soft hand against a rigid spoon, optimised: {doc['media']}", "",
+             "Per container and hand: balls scooped by the seed trajectory and by the best trajectory CMA-ES found "
+             "(each hand optimised on its own, the paper's bounds for both; faithful evaluations), the cell's state "
+             "(best's generation of generations run, wall), and sheet - spoon on the optimised counts. "
+             f"Cells: {n['done']} done, {n['checkpointed']} checkpointed, {n['not started']} not started.", "",
+             "| backend | container (min opening mm) | sheet seed | sheet optimised | spoon seed | spoon optimised "
+             "| sheet - spoon | fidelity |", "|---|---|---|---|---|---|---|---|"]
+    for r in doc["rows"]:
+        fid = sorted({r[h]["fidelity"] for h in HANDS if r[h]["fidelity"] != "-"})
+        mark = " *" if r["in_claim_range"] else ""
+        diff = f"{r['difference']:+d}" if "difference" in r else "-"
+        hands = " | ".join(f"{_cell_text(r[h], 'seed')} | {_cell_text(r[h], 'best')}, {_state_text(r[h])}"
+                           for h in HANDS)
+        lines.append(f"| {r['backend']} | {r['container']} ({r['min_opening_mm']:g}){mark} | {hands} | {diff} "
+                     f"| {', '.join(fid) or '-'} |")
+    lines += ["", f"\\* inside the project page's range ({lo:g}-{hi:g} mm, smallest opening).", "",
+              "Totals over the containers where both hands' optimisations are done (scooped / balls offered):", ""]
+    if not doc["totals"]:
+        lines.append("- none yet")
+    for b, scopes in doc["totals"].items():
+        for scope, t in scopes.items():
+            rate = {h: t[h] / t["n"] for h in HANDS}
+            lines.append(f"- {b}, {scope} (containers: {t['containers']}): sheet {t['sheet']}/{t['n']} "
+                         f"({100 * rate['sheet']:.0f} %), spoon {t['spoon']}/{t['n']} ({100 * rate['spoon']:.0f} %); "
+                         f"seed trajectory: sheet {t['sheet_seed']}, spoon {t['spoon_seed']}"
+                         + (f". Claim for the real hand: above {100 * claim['success_rate_min']:.0f} %; "
+                            f"this engine's sheet {'meets' if rate['sheet'] > claim['success_rate_min'] else 'misses'}"
+                            " it" if scope == "claim range" else ""))
+    lines += ["", f"Claim: {claim['source']} ({claim['kind']}). The spoon has no measured counterpart."]
+    return "\n".join(lines) + "\n"
+
+
+def soft_vs_rigid_png(doc: dict) -> bytes:
+    """Per backend, grouped bars per container: each hand's optimised count, its seed's as a tick."""
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    backends, containers = doc["backends"], doc["containers"]
+    fig, axes = plt.subplots(len(backends), 1, figsize=(11, 3.4 * len(backends)), squeeze=False)
+    by = {(r["backend"], r["container"]): r for r in doc["rows"]}
+    for ax, b in zip(axes[:, 0], backends):
+        for k, (h, colour) in enumerate((("sheet", "tab:blue"), ("spoon", "tab:gray"))):
+            xs = [i + (k - 0.5) * 0.4 for i in range(len(containers))]
+            best = [by[(b, c)][h].get("best", {}).get("scooped", 0) for c in containers]
+            seed = [by[(b, c)][h].get("seed", {}).get("scooped") for c in containers]
+            done = [by[(b, c)][h]["state"] == "done" for c in containers]
+            ax.bar(xs, best, 0.4, color=colour, label=f"{_LABEL[h]}, optimised (hatched: not finished)")
+            for x, v, d in zip(xs, best, done):
+                if not d:
+                    ax.bar([x], [max(v, 0.15)], 0.4, color="none", edgecolor=colour, hatch="//")
+            ax.scatter([x for x, s in zip(xs, seed) if s is not None], [s for s in seed if s is not None],
+                       marker="_", s=200, color="black", zorder=3, label="seed trajectory" if k == 0 else None)
+        ax.set_xticks(range(len(containers)), containers, rotation=30, ha="right")
+        ax.set_ylabel("scooped")
+        ax.set_title(f"{b}: {doc['media']}, each hand optimised")
+        ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def write_soft_vs_rigid(out: str | Path) -> dict:
+    """The table written to ``OUT/soft-vs-rigid.json``, ``.md`` and ``.png`` (atomically)."""
+    out = Path(out)
+    doc = soft_vs_rigid_table(out)
+    doc["written_at_unix_s"] = time.time()
+    write_json(out / "soft-vs-rigid.json", doc)
+    atomic_write_text(out / "soft-vs-rigid.md", soft_vs_rigid_markdown(doc))
+    atomic_write_bytes(out / "soft-vs-rigid.png", soft_vs_rigid_png(doc))
+    return doc
