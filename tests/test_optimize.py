@@ -323,6 +323,15 @@ def test_a_resume_still_refuses_another_budget_than_more_generations(tmp_path, c
         optimize(PROBLEM, Budget(**{"popsize": 4, "generations": 2, "seed": 0, **change}), out=tmp_path, resume=True)
 
 
+def test_a_resume_of_a_finished_run_without_its_checkpoint_refuses_instead_of_starting_over(tmp_path):
+    optimize(PROBLEM, Budget(popsize=4, generations=2, seed=0), out=tmp_path)
+    result = (tmp_path / "result.json").read_text()
+    (tmp_path / "checkpoint.json").unlink()  # a report folder kept with its result only
+    with pytest.raises(OptimizeError, match="a finished run without its checkpoint.json"):
+        optimize(PROBLEM, Budget(popsize=4, generations=2, seed=0), out=tmp_path, resume=True)
+    assert (tmp_path / "result.json").read_text() == result
+
+
 def test_cli_resume_with_more_generations_says_the_run_was_extended(tmp_path):
     args = ["optimize", "--objective", "analytic", "--popsize", "3", "--executor", "serial", "--out", str(tmp_path)]
     assert xsim(*args, "--generations", "2").returncode == 0

@@ -407,6 +407,9 @@ def _prepare_folder(out: Path, manifest: dict, resume: bool) -> tuple[bool, int 
             write_json(mpath, manifest)  # killed before it wrote anything: start afresh
             return False, None
         extended_from = _resume_check(out, _canon(_read_json(mpath)), manifest)
+        if (out / "result.json").exists() and not (out / "checkpoint.json").exists():
+            raise OptimizeError(f"--resume {out}: a finished run without its checkpoint.json (not kept with the "
+                                "result): nothing to continue from; rerun it into another --out")
         return (out / "checkpoint.json").exists(), extended_from
     if (out / "checkpoint.json").exists() or mpath.exists():
         raise OptimizeError(f"--out {out} already holds a run; pass --resume to continue it or choose another --out")
