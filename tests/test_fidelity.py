@@ -349,6 +349,21 @@ def test_the_study_refuses_an_undefined_level_in_one_line(tmp_path):
     assert not list(tmp_path.iterdir())
 
 
+def test_the_study_scores_the_hand_it_is_given_in_a_file_of_its_own(tmp_path):
+    r = xsim("fidelity", "--objective", "analytic", "--n", "4", "--executor", "serial", "--levels", "coarse-dt2",
+             "--hand", "spoon", "--out", str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    doc = json.loads((tmp_path / "fidelity-mujoco-bowl-medium-10-balls-spoon.json").read_text())
+    assert doc["manifest"]["hand"] == "spoon" and "hand spoon" in (tmp_path / "fidelity-mujoco-bowl-medium-"
+                                                                   "10-balls-spoon.md").read_text()
+    # the rollout it stands for: the spoon's scene at the level's time step, the sheet's mesh updates inert
+    spoon = objective_at(Problem("mujoco", "bowl-medium", "10-balls", hand="spoon"), "coarse-dt2")
+    scene = spoon.scene(Problem("mujoco", "bowl-medium", "10-balls").seed_theta())[0]
+    assert spoon.hand == "spoon" and scene.hand.model == "spoon" and scene.settings["mujoco"]["dt"] == 0.002
+    r = xsim("fidelity", "--objective", "analytic", "--hand", "fork", "--out", str(tmp_path))
+    assert r.returncode == 2 and "--hand fork" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
 def test_study_rejects_too_few_candidates():
     with pytest.raises(ValueError, match="at least 4"):
         run_fidelity_study("mujoco", n=3, objective="analytic", out="/nonexistent-never-written")

@@ -298,6 +298,7 @@ def fidelity(
     noise_floor: Annotated[bool, typer.Option("--noise-floor/--no-noise-floor", help="also score every candidate "
                                               "at faithful with the next pour seed: what the pour's randomness "
                                               "leaves of the ranking")] = True,
+    hand: Annotated[str, typer.Option(help="hand model: sheet (the soft SCU-Hand) or spoon (the rigid spoon)")] = "sheet",
 ) -> None:
     """Cheap fidelity levels against faithful: rank correlation of the losses, top-3 agreement,
     CPU per rollout; picks the cheapest level with Spearman rho >= 0.8."""
@@ -307,7 +308,10 @@ def fidelity(
     from ..optimize.fidelity import FidelityError
     from ..studies.fidelity import FidelityStudyError, run_fidelity_study
 
+    from .scoop import check_hand
+
     _check_common([backend], container, media, executor, objective)
+    check_hand(hand)
     check_output_dir(out, "--out")
     if objective == "scoop":
         from ..backends.base import get_backend
@@ -320,12 +324,12 @@ def fidelity(
             chunk = int(ev.describe().get("workers") or (n if executor in ("batch", "ray") else 1))
             doc = run_fidelity_study(backend, container, media, n, names, seed, media_seed, ev, out, resume,
                                      objective=objective, analytic_delay_s=analytic_delay, chunk=chunk,
-                                     noise_floor=noise_floor,
+                                     noise_floor=noise_floor, hand=hand,
                                      progress=lambda i, k, what: status.update(f"[{i}/{k}] {what}"))
     except (FidelityError, FidelityStudyError, EvaluatorError) as err:
         raise UserError(str(err)) from None
     s = doc["summary"]
-    t = Table(title=f"fidelity levels against faithful: {container}, {media}, {backend}, "
+    t = Table(title=f"fidelity levels against faithful: {container}, {media}, {backend}, {hand}, "
                     f"{doc['manifest']['n_candidates']} candidates")
     for col in ("level", "Spearman rho", "p", "top-3 overlap", "faithful best in top 3", "CPU s / rollout",
                 "speed-up", "penalised"):
@@ -341,7 +345,7 @@ def fidelity(
         console.print("[yellow]objective: the analytic stand-in, not a rollout[/]")
     from ..studies.fidelity import study_path
 
-    path = study_path(out, backend, container, media)
+    path = study_path(out, backend, container, media, hand)
     console.print(f"wrote {path} and {path.with_suffix('.md').name} ({doc['wall_s']:.1f} s)", highlight=False)
 
 

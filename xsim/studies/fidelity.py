@@ -68,8 +68,8 @@ class FidelityStudyError(ValueError):
     """Bad study input or an unusable study file (one line for the user)."""
 
 
-def study_path(out: Path, backend: str, container: str, media: str) -> Path:
-    return Path(out) / f"fidelity-{backend}-{container}-{media}.json"
+def study_path(out: Path, backend: str, container: str, media: str, hand: str = "sheet") -> Path:
+    return Path(out) / f"fidelity-{backend}-{container}-{media}{'' if hand == 'sheet' else '-' + hand}.json"
 
 
 def sample_candidates(problem, n: int, seed: int) -> list[list[float]]:
@@ -86,7 +86,7 @@ def _manifest(problem, n: int, seed: int) -> dict:
             "media_seed": problem.media_seed, "n_waypoints": problem.n_waypoints, "objective": problem.objective,
             "n_candidates": n, "sampling": {"method": "latin hypercube (scipy.stats.qmc.LatinHypercube)",
                                             "seed": seed, "space": "unit box of the paper's bounds"},
-            "bounds": problem.bounds().to_dict()}
+            "bounds": problem.bounds().to_dict(), **({} if problem.hand == "sheet" else {"hand": problem.hand})}
 
 
 def _check_resume(path: Path, doc: dict, manifest: dict, levels: dict) -> None:
@@ -117,9 +117,12 @@ def run_fidelity_study(
     chunk: int = 1,
     progress: Callable[[int, int, str], None] | None = None,
     noise_floor: bool = True,
+    hand: str = "sheet",
 ) -> dict:
     """Score ``n`` sampled candidates at faithful and at each of ``levels`` (default: every
-    cheaper level of ``backend``); the study document (also written to the output folder)."""
+    cheaper level of ``backend``); the study document (also written to the output folder).
+    ``hand``: the hand model scored (the levels were chosen on the sheet; a level's sheet-mesh
+    updates leave the rigid spoon as it is, its time step does not)."""
     import json
 
     from ..optimize.cmaes import Problem
@@ -135,13 +138,14 @@ def run_fidelity_study(
     if FAITHFUL in names:
         raise FidelityStudyError("--levels faithful: faithful is always measured; name the cheaper levels")
     definitions = {name: level_updates(backend, name) for name in [FAITHFUL, *names]}  # refuses unknown ones
-    problem = Problem(backend, container, media, media_seed, objective=objective, analytic_delay_s=analytic_delay_s)
+    problem = Problem(backend, container, media, media_seed, objective=objective, analytic_delay_s=analytic_delay_s,
+                      hand=hand)
     objectives = {name: objective_at(problem, name) for name in definitions}
     if noise_floor and hasattr(objectives[FAITHFUL], "media_seed"):  # a rollout has a pour; a stand-in none
         definitions[NOISE] = {"media_seed": media_seed + 1}
         objectives[NOISE] = dataclasses.replace(objectives[FAITHFUL], media_seed=media_seed + 1)
     manifest = _manifest(problem, n, seed)
-    path = study_path(Path(out), backend, container, media)
+    path = study_path(Path(out), backend, container, media, hand)
     if path.exists():
         if not resume:
             raise FidelityStudyError(f"--out {out}: {path.name} there already holds a study; pass --resume to "
@@ -283,7 +287,7 @@ def _partial_lines(doc: dict) -> list[str]:
 
 def study_markdown(doc: dict) -> str:
     m, s = doc["manifest"], doc["summary"]
-    lines = [f"# Fidelity study: {m['container']}, {m['media']}, {m['backend']}", "",
+    lines = [f"# Fidelity study: {m['container']}, {m['media']}, {m['backend']}, hand {m.get('hand', 'sheet')}", "",
              f"{m['n_candidates']} candidates ({m['sampling']['method']}, seed {m['sampling']['seed']}, over the "
              f"{m['sampling']['space']}); pour seed {m['media_seed']}; objective {m['objective']}. Study wall "
              f"{doc['wall_s']:.0f} s over {doc['sessions']} session(s).", "",
