@@ -272,9 +272,13 @@ def soft_vs_rigid_png(doc: dict) -> bytes:
                     ax.bar([x], [max(v, 0.15)], 0.4, color="none", edgecolor=colour, hatch="//")
             ax.scatter([x for x, s in zip(xs, seed) if s is not None], [s for s in seed if s is not None],
                        marker="_", s=200, color="black", zorder=3, label="seed trajectory" if k == 0 else None)
-        ax.set_xticks(range(len(containers)), containers, rotation=30, ha="right")
-        ax.set_ylabel("scooped")
-        ax.set_title(f"{b}: {doc['media']}, each hand optimised")
+        ax.set_xticks(range(len(containers)), [c + (" *" if by[(b, c)]["in_claim_range"] else "") for c in containers],
+                      rotation=30, ha="right")
+        n = max((by[(b, c)][h][k]["n_particles"] for c in containers for h in HANDS for k in ("seed", "best")
+                 if k in by[(b, c)][h]), default=10)
+        ax.set_ylim(0, n * 1.05)
+        ax.set_ylabel(f"scooped (of {n})")
+        ax.set_title(f"{b}: {doc['media']}, each hand optimised (* inside the project page's opening range)")
         ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()
     buf = io.BytesIO()
