@@ -279,3 +279,20 @@ def test_a_spoon_scoop_reports_its_lifts_and_reaches_the_lifted_waypoints():
     assert len(lifts) == r.n_waypoints and max(lifts) > 10 and min(lifts) >= -1e-9
     assert r.unreached == 0 and r.collision == 0 and r.through_sheet == 0
     assert r.scooped + r.overflow + r.remaining == r.n_particles
+
+
+def test_the_clearance_bounded_by_a_running_minimum_is_exact_below_it():
+    from xsim.containers import get_container
+    from xsim.scoop.rollout import mount_clearance
+
+    c = get_container("bowl-medium")
+    rng = np.random.default_rng(3)
+    phi = rng.uniform(0, 2 * np.pi, 2000)  # a spoon's worth of points around the rim, 2-30 mm above it
+    rho = c.rim_scale * rng.uniform(0.7, 1.1, phi.size)
+    pts = np.column_stack([rho * np.cos(phi), rho * np.sin(phi), c.height + rng.uniform(0.002, 0.03, phi.size)])
+    sim = SimpleNamespace(scene=SimpleNamespace(container="bowl-medium"), mount_points=lambda: pts)
+    full = mount_clearance(sim)
+    assert 0 < full < 0.03
+    assert mount_clearance(sim, below=full * 1.01) == full  # a closer pose is found exactly
+    assert mount_clearance(sim, below=full * 0.99) >= full * 0.99  # one no closer is not searched for
+    assert mount_clearance(sim, below=np.inf) == full

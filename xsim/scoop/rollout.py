@@ -353,13 +353,16 @@ def _container_surface(name: str):
     return cKDTree(np.concatenate([points, mesh.vertices]))
 
 
-def mount_clearance(sim: Simulation) -> float:
+def mount_clearance(sim: Simulation, below: float = np.inf) -> float:
     """Smallest distance (m) of the hand's rigid parts (``Simulation.mount_points``: the mount's
-    vertices on the sheet, the whole of a rigid spoon) to container or table."""
+    vertices on the sheet, the whole of a rigid spoon) to container or table. ``below``: only a
+    distance under it is wanted (a running minimum): where every part is at least that far from
+    the container the result is the table's distance or inf, found without searching the
+    container surface beyond it (a rigid spoon's thousands of points cost a full search each)."""
     x = sim.mount_points()
     if not np.isfinite(x).all():
         return float("nan")
-    d_container, _ = _container_surface(sim.scene.container).query(x)
+    d_container, _ = _container_surface(sim.scene.container).query(x, distance_upper_bound=below)
     return float(min(d_container.min(), x[:, 2].min()))
 
 
@@ -534,7 +537,9 @@ class _Motion:
                 self.failure = f"blow-up at t = {k * self.control_dt:.3f} s: a particle {lost:.1f} m from the container"
         if self.failure is None:
             self.crossings.update(sim.sheet_in_hand_frame(), sim.world_to_hand(parts))
-            clear = mount_clearance(sim)
+            # the running minimum bounds the search: a closer pose is found exactly, and so is a first
+            # hit (before one, min_clear >= collision_dist_m)
+            clear = mount_clearance(sim, below=self.min_clear)
             self.min_clear = min(self.min_clear, clear)
             if self.first_hit is None and clear < self.config.collision_dist_m:
                 self.first_hit = k * self.control_dt
