@@ -339,3 +339,60 @@ def test_cli_resume_with_more_generations_says_the_run_was_extended(tmp_path):
     assert r.returncode == 0, r.stderr
     assert "extended on resume: generations 2 -> 3" in r.stdout
     assert json.loads((tmp_path / "result.json").read_text())["generations_done"] == 3
+
+
+def _descendants(pid: int) -> list[int]:
+    """Every live process under ``pid`` (read from /proc; zombies count as gone)."""
+    from pathlib import Path
+
+    children: dict[int, list[int]] = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                state, ppid = (d / "stat").read_text().rsplit(")", 1)[1].split()[:2]
+            except OSError:
+                continue
+            if state != "Z":
+                children.setdefault(int(ppid), []).append(int(d.name))
+    out, todo = [], [pid]
+    while todo:
+        for c in children.get(todo.pop(), []):
+            out.append(c)
+            todo.append(c)
+    return out
+
+
+def _alive(pid: int) -> bool:
+    from pathlib import Path
+
+    try:
+        return (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def test_sigterm_ends_a_pooled_run_with_its_workers_and_leaves_a_resumable_checkpoint(tmp_path):
+    import signal
+    import subprocess
+    import time
+
+    from _harness import XSIM, checkpoint_generation
+
+    args = ["optimize", "--objective", "analytic", "--analytic-delay", "2", "--executor", "local", "--workers", "2",
+            "--popsize", "4", "--generations", "3", "--out", str(tmp_path)]
+    proc = subprocess.Popen([*XSIM, *args], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while checkpoint_generation(tmp_path) < 1 and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+    assert checkpoint_generation(tmp_path) >= 1, proc.stderr.read() if proc.poll() is not None else "no checkpoint"
+    workers = _descendants(proc.pid)
+    assert len(workers) >= 2  # the forkserver and its workers
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=30) == 143
+    deadline = time.monotonic() + 15
+    while any(_alive(w) for w in workers) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not [w for w in workers if _alive(w)]  # none left computing what nobody collects
+    r = xsim(*args, "--resume")  # the finished generations were kept
+    assert r.returncode == 0, r.stderr
+    assert json.loads((tmp_path / "result.json").read_text())["generations_done"] == 3

@@ -333,8 +333,17 @@ def export(
                   highlight=False, soft_wrap=True)
 
 
+def _terminated(signum, frame) -> None:
+    raise SystemExit(128 + signum)  # unwinds like an interrupt: pools stop their workers, files stay whole
+
+
 def main(argv: list[str] | None = None) -> None:
-    """Entry point: typer's usage errors and xsim's own errors become one line, exit code 2."""
+    """Entry point: typer's usage errors and xsim's own errors become one line, exit code 2;
+    SIGTERM (``kill``, ``timeout``) ends the run as an interrupt does, with exit code 143."""
+    import signal
+
+    if argv is None:  # the process's own entry point, not a call from inside Python
+        signal.signal(signal.SIGTERM, _terminated)
     try:
         code = app(args=argv, standalone_mode=False)  # a command's typer.Exit(n) comes back as n here
         if isinstance(code, int) and code:

@@ -437,6 +437,17 @@ class ProcessPoolEvaluator(Evaluator):
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
 
+    def __exit__(self, exc_type, *exc):
+        if exc_type is not None and self._pool is not None:
+            # interrupted or terminated (the CLI turns SIGTERM into SystemExit): stop the running
+            # rollouts too, or the workers would outlive the run computing what nobody collects
+            # (the finished generations are in the checkpoint)
+            for proc in list(getattr(self._pool, "_processes", {}).values()):
+                proc.terminate()
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = None
+        self.close()
+
 
 class RayEvaluator(Evaluator):
     """Ray tasks, one per candidate: a running cluster at ``address`` or, with no address, a
