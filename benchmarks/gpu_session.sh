@@ -10,7 +10,8 @@
 #       (the next call resumes it); the folder comes back as $out/ablate.tar.gz (untar it into that folder)
 #   bash benchmarks/gpu_session.sh softrigid [budget] CELL...  # soft vs rigid shares the same way, into
 #       reports/soft-vs-rigid-optimised (~/xsim-softrigid, $out/softrigid.tar.gz): MuJoCo cells on CPU
-#       cores (--fidelity multi), Warp cells as one CUDA batch per generation (faithful)
+#       cores (the sheet's --fidelity multi, the spoon's faithful), Warp cells as one CUDA batch per
+#       generation (faithful)
 # Needs the GPU wheels installed first (README, "GPU"), and PYTHONPATH=~/gpu-site:$PWD.
 step="${1:?usage: gpu_session.sh warp|optimize|mjwarp|ablate|softrigid [budget] [CELL...]}"
 out="${OUT:-gpu-out}"; mkdir -p "$out"
@@ -47,6 +48,8 @@ ablate|softrigid)
       args=(ablate --backend mujoco --media 10-balls --fidelity multi --workers 1)
     elif [ "${c%%:*}" = warp ]; then
       args=(softrigid --executor batch --device cuda)
+    elif [ "${c##*:}" = spoon ]; then  # MuJoCo's cheap level is no cheaper for the spoon (reports/fidelity)
+      args=(softrigid --workers 1)
     else
       args=(softrigid --fidelity multi --workers 1)
     fi
