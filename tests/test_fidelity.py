@@ -367,3 +367,14 @@ def test_the_study_scores_the_hand_it_is_given_in_a_file_of_its_own(tmp_path):
 def test_study_rejects_too_few_candidates():
     with pytest.raises(ValueError, match="at least 4"):
         run_fidelity_study("mujoco", n=3, objective="analytic", out="/nonexistent-never-written")
+
+
+def test_the_spoon_has_no_default_cheap_level_on_mujoco_and_multi_says_why(tmp_path):
+    assert default_cheap("mujoco", "spoon") is None and default_cheap("mujoco", "sheet") == "coarse-dt2"
+    args = ("optimize", "--objective", "analytic", "--hand", "spoon", "--popsize", "3", "--generations", "1",
+            "--executor", "serial", "--fidelity", "multi")
+    r = xsim(*args, "--out", str(tmp_path / "a"))
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "mujoco with the spoon has no default cheap level: on the rigid spoon coarse-dt2" in r.stderr
+    r = xsim(*args, "--cheap-level", "coarse-dt2", "--out", str(tmp_path / "b"))  # named: searched on anyway
+    assert r.returncode == 0, r.stderr

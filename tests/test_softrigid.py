@@ -92,3 +92,16 @@ def test_bad_requests_are_one_line_and_exit_code_2(tmp_path):
     r = xsim("softrigid", *COMMON, "--media", "20-balls", "--cell", "mujoco:bowl-small:sheet", "--out",
              str(tmp_path / "m"))
     assert r.returncode == 2 and "10-balls" in r.stderr and "20-balls" in r.stderr, r.stderr
+
+
+def test_multi_runs_the_spoon_faithful_on_mujoco_and_says_so(tmp_path):
+    r = xsim("softrigid", *COMMON, "--backends", "mujoco", "--container", "bowl-small", "--fidelity", "multi",
+             "--out", str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    fid = {h: json.loads((tmp_path / "mujoco" / "bowl-small" / h / "manifest.json").read_text()).get("fidelity")
+           for h in ("sheet", "spoon")}
+    assert fid["sheet"]["mode"] == "multi" and fid["sheet"]["cheap_level"] == "coarse-dt2"
+    assert fid["spoon"] is None  # faithful: the spoon's own fidelity study found no cheap level
+    assert "mujoco spoon cells: faithful, not multi" in r.stdout and "rho +0.40" in r.stdout
+    row = _table(tmp_path)["rows"][0]
+    assert (row["sheet"]["fidelity"], row["spoon"]["fidelity"]) == ("multi (coarse-dt2)", "faithful")

@@ -408,6 +408,9 @@ class Backend(ABC):
     FIDELITY_LEVELS: ClassVar[dict[str, dict[str, Any]]] = {}
     DEFAULT_CHEAP_LEVEL: ClassVar[str | None] = None
     NO_CHEAP_LEVEL: ClassVar[str] = ""
+    # A hand model other than the sheet measured otherwise: hand -> (its default level or None,
+    # why). A hand not listed takes DEFAULT_CHEAP_LEVEL.
+    CHEAP_LEVEL_BY_HAND: ClassVar[dict[str, tuple[str | None, str]]] = {}
 
     @classmethod
     @abstractmethod

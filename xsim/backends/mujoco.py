@@ -97,6 +97,10 @@ class MujocoBackend(Backend):
     FIDELITY_LEVELS = {**MESH_LEVELS, "coarse-dt2": {**MESH_LEVELS["coarse"], "settings.mujoco.dt": 0.002},
                        "dt2": {"settings.mujoco.dt": 0.002}}
     DEFAULT_CHEAP_LEVEL = "coarse-dt2"
+    CHEAP_LEVEL_BY_HAND = {"spoon": (None, "on the rigid spoon coarse-dt2 ranks the losses at Spearman rho +0.40 "
+                                           "and is no cheaper (0.91x CPU per rollout; xsim fidelity --hand spoon, 30 "
+                                           "candidates); name a level with --cheap-level to search on it anyway, or "
+                                           "use --fidelity faithful")}
 
     @classmethod
     def version(cls) -> str:

@@ -138,8 +138,8 @@ def _default_out(kind: str, *parts) -> Path:
     return Path("runs") / "-".join([kind, *map(str, parts)])
 
 
-def _fidelity_plan(mode: str, cheap_level: str | None, backends: list[str]):
-    """The --fidelity / --cheap-level plan, checked against every backend (one-line errors)."""
+def _fidelity_plan(mode: str, cheap_level: str | None, backends: list[str], hand: str = "sheet"):
+    """The --fidelity / --cheap-level plan, checked against every backend with ``hand`` (one-line errors)."""
     from ..optimize.fidelity import Fidelity, FidelityError
 
     try:
@@ -148,7 +148,7 @@ def _fidelity_plan(mode: str, cheap_level: str | None, backends: list[str]):
         if unknown:
             raise FidelityError(f"--cheap-level {cheap_level}: {unknown[0]} is not one of this run's backends "
                                 f"({', '.join(backends)})")
-        plans = [plan.resolved(b) for b in backends]
+        plans = [plan.resolved(b, hand) for b in backends]
     except FidelityError as err:
         raise _user_error(str(err)) from None
     return plans[0] if len({p.cheap_level for p in plans}) == 1 else plan
@@ -219,8 +219,8 @@ def optimize_cmd(
     from .scoop import check_hand
 
     _check_common([backend], container, media, executor, objective)
-    plan = _fidelity_plan(fidelity, cheap_level, [backend])
     check_hand(hand)
+    plan = _fidelity_plan(fidelity, cheap_level, [backend], hand)
     budget = _budget(popsize, generations, seed, sigma0)
     bounds = tuple(parse_bound(b) for b in bound or [])
     out_default = out is None
@@ -418,6 +418,7 @@ def softrigid_cmd(
     counts side by side, beside the project page's claim (xsim.studies.softrigid)."""
     from ..backends.base import get_backend
     from ..containers import CONTAINERS
+    from ..optimize.fidelity import Fidelity
     from ..studies.softrigid import SoftRigidError, parse_cell, run_soft_vs_rigid, write_soft_vs_rigid
 
     if status:
@@ -441,14 +442,15 @@ def softrigid_cmd(
     containers = list(dict.fromkeys(container or [])) or None
     for c in containers or ["bowl-medium"]:
         _check_common(names, c, media, executor, objective)
-    plan = _fidelity_plan(fidelity, cheap_level, names)
+    checked = _fidelity_plan(fidelity, cheap_level, names)  # as the sheet's cells run it
+    plan = Fidelity.parse(fidelity, cheap_level)  # unresolved: each hand takes its own default level
     budget = _budget(popsize, generations, seed, sigma0)
     if device is not None:
         with_device = [b for b in names if get_backend(b).can("cuda")]
         if not with_device:
             raise _user_error(f"--device {device}: none of {', '.join(names)} has a compute device setting (no cuda)")
     settings = {b: _device(b, device) if device is not None and get_backend(b).can("cuda") else () for b in names}
-    out = out or _with_fidelity(_default_out("softrigid", media, f"seed{seed}"), plan, seed)
+    out = out or _with_fidelity(_default_out("softrigid", media, f"seed{seed}"), checked, seed)
     _check_out(out)
     n_runs = len(only) or len(names) * len(containers or CONTAINERS) * 2
     try:
@@ -461,6 +463,8 @@ def softrigid_cmd(
         raise _user_error(str(err)) from None
     console.print((out / "soft-vs-rigid.md").read_text(encoding="utf-8"), highlight=False, markup=False,
                       soft_wrap=True)
+    for note in doc.get("notes", []):
+        console.print(note, highlight=False, markup=False, soft_wrap=True)
     _note_objective(objective)
     console.print(f"wrote {out}/soft-vs-rigid.md, .json and .png ({doc['cells']['done']} cells done)")
 

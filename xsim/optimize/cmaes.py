@@ -443,7 +443,7 @@ def optimize(
 
     budget.check()
     try:
-        plan = (fidelity or Fidelity()).resolved(problem.backend)
+        plan = (fidelity or Fidelity()).resolved(problem.backend, problem.hand)
         cheap = None if plan.mode == FAITHFUL else (cheap_objective or objective_at(problem, plan.cheap_level))
     except FidelityError as err:
         raise OptimizeError(str(err)) from None

@@ -21,8 +21,9 @@ A key ``settings.<backend>.<name>`` sets that backend's numerical setting (merge
 scene's ``settings``); any other key is a ``Scene.with_updates`` key.
 
 A level a backend does not define is refused in one line naming the ones it does
-(``FidelityError``). ``default_cheap(backend)`` is the level ``xsim optimize --fidelity cheap|multi``
-searches on when ``--cheap-level`` is not given. MuJoCo: ``coarse-dt2``, the pick of the
+(``FidelityError``). ``default_cheap(backend, hand)`` is the level ``xsim optimize --fidelity
+cheap|multi`` searches on when ``--cheap-level`` is not given (a hand model measured otherwise
+than the sheet has its own, ``Backend.CHEAP_LEVEL_BY_HAND``: MuJoCo's spoon none). MuJoCo: ``coarse-dt2``, the pick of the
 30-candidate study on bowl-medium / 10 balls (``xsim fidelity --backend mujoco --n 30``,
 ``reports/fidelity/mujoco-n30/``): Spearman rho +0.98 against faithful (the noise floor, faithful
 at the next pour seed, +0.96), the faithful best among its 3 best, 10.0 s of CPU per rollout
@@ -92,9 +93,16 @@ def levels_of(backend: str) -> dict[str, dict[str, Any]]:
     return {FAITHFUL: {}, **_backend(backend).FIDELITY_LEVELS}
 
 
-def default_cheap(backend: str) -> str | None:
-    """The level ``--fidelity cheap|multi`` searches on when none is named (``Backend.DEFAULT_CHEAP_LEVEL``)."""
-    return _backend(backend).DEFAULT_CHEAP_LEVEL
+def default_cheap(backend: str, hand: str = "sheet") -> str | None:
+    """The level ``--fidelity cheap|multi`` searches on when none is named
+    (``Backend.DEFAULT_CHEAP_LEVEL``, or the hand's own in ``Backend.CHEAP_LEVEL_BY_HAND``)."""
+    cls = _backend(backend)
+    return cls.CHEAP_LEVEL_BY_HAND[hand][0] if hand in cls.CHEAP_LEVEL_BY_HAND else cls.DEFAULT_CHEAP_LEVEL
+
+
+def _no_cheap_reason(backend: str, hand: str) -> str:
+    cls = _backend(backend)
+    return cls.CHEAP_LEVEL_BY_HAND[hand][1] if hand in cls.CHEAP_LEVEL_BY_HAND else cls.NO_CHEAP_LEVEL
 
 
 def level_updates(backend: str, level: str) -> dict[str, Any]:
@@ -140,8 +148,9 @@ class Fidelity:
     cheap_level: str | None = None
     per_backend: tuple[tuple[str, str], ...] = ()  # (backend, level): a study's backends on their own levels
 
-    def resolved(self, backend: str) -> "Fidelity":
-        """This plan checked against ``backend``, with the cheap level named (faithful: None)."""
+    def resolved(self, backend: str, hand: str = "sheet") -> "Fidelity":
+        """This plan checked against ``backend`` (and the hand model), with the cheap level named
+        (faithful: None)."""
         if self.mode not in MODES:
             raise FidelityError(f"--fidelity {self.mode}: allowed {', '.join(MODES)}")
         if self.mode == FAITHFUL:
@@ -151,10 +160,11 @@ class Fidelity:
             return self
         level = dict(self.per_backend).get(backend, self.cheap_level)
         if level is None:
-            level = default_cheap(backend)
+            level = default_cheap(backend, hand)
             if level is None:
-                why = _backend(backend).NO_CHEAP_LEVEL
-                raise FidelityError(f"--fidelity {self.mode}: backend {backend} has no default cheap level"
+                why = _no_cheap_reason(backend, hand)
+                whose = backend if hand == "sheet" else f"{backend} with the {hand}"
+                raise FidelityError(f"--fidelity {self.mode}: backend {whose} has no default cheap level"
                                     + (f": {why}" if why else f"; its levels: {', '.join(levels_of(backend))}"))
         level_updates(backend, level)  # refuses an undefined one
         if level == FAITHFUL:

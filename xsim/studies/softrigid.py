@@ -21,9 +21,10 @@ project page's claim for the containers inside its opening range. ``OUT/soft-vs-
 ``.json`` and ``.png``, written atomically; ``OUT/study.json`` keeps the study's definition
 (media, the backends and containers asked for), and a second media in one folder is refused.
 
-Every count is the cell's own fidelity's report: faithful evaluations (``--fidelity multi``
-re-evaluates each generation's best on the faithful level). The cheap levels were measured on
-the soft sheet (``reports/fidelity``); on the spoon only their time step applies, unmeasured.
+Every count is a faithful evaluation (``--fidelity multi`` re-evaluates each generation's best on
+the faithful level). A hand with no cheap level on a backend (MuJoCo's spoon: its study found
+none, ``reports/fidelity/mujoco-spoon-n30``) runs faithful under ``multi`` unless ``--cheap-level``
+names one for that backend; the run says so, and the table names every cell's fidelity.
 """
 
 from __future__ import annotations
@@ -131,14 +132,35 @@ def run_soft_vs_rigid(
     out.mkdir(parents=True, exist_ok=True)
     _definition(out, media, backends, sorted({c for _, c, _ in cells}, key=list(_containers()).index))
     budget = budget or Budget()
+    plans, notes = {}, []
+    for b, h in dict.fromkeys((b, h) for b, _, h in cells):
+        plans[(b, h)], note = _cell_plan(fidelity, b, h)
+        notes += [note] if note else []
     for b, c, h in cells:
         problem = Problem(b, c, media, media_seed, objective=objective, settings=settings(b), hand=h)
         label = f"{b} {c} {h}"
         optimize(problem, budget, evaluator, _cell_folder(out, b, c, h), resume, evaluate_seed=True,
                  progress=(lambda rec, _l=label: progress(_l, rec)) if progress else None,
-                 fidelity=fidelity)
+                 fidelity=plans[(b, h)])
         write_soft_vs_rigid(out)
-    return write_soft_vs_rigid(out)
+    return {**write_soft_vs_rigid(out), "notes": notes}
+
+
+def _cell_plan(fidelity, backend: str, hand: str):
+    """(the plan a cell runs, a note or None): the study's plan, except that a hand with no cheap
+    level of its own on that backend (``Backend.CHEAP_LEVEL_BY_HAND``) runs faithful where no
+    level was named for the backend; said so in the note (and in the table's fidelity column)."""
+    from ..optimize.fidelity import FAITHFUL, Fidelity, FidelityError, default_cheap
+
+    if fidelity is None or fidelity.mode == FAITHFUL:
+        return fidelity, None
+    named = dict(fidelity.per_backend).get(backend, fidelity.cheap_level)
+    if named is None and default_cheap(backend, hand) is None:
+        try:
+            fidelity.resolved(backend, hand)
+        except FidelityError as err:
+            return Fidelity(), f"{backend} {hand} cells: faithful, not {fidelity.mode} ({err})"
+    return fidelity, None
 
 
 def _fidelity_of(folder: Path) -> str:
