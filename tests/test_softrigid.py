@@ -46,14 +46,15 @@ def test_every_cell_is_an_optimisation_of_its_own_hand_and_the_table_adds_them_u
 
 
 def test_shares_fill_one_table_and_resume_reruns_nothing(tmp_path):
-    r = xsim("softrigid", *COMMON, "--backends", "mujoco", "--container", "bowl-small", "--container", "plate-small",
-             "--cell", "mujoco:bowl-small:spoon", "--out", str(tmp_path))
+    r = xsim("softrigid", *COMMON, "--backends", "mujoco", "--container", "bowl-small", "--cell",
+             "mujoco:bowl-small:spoon", "--out", str(tmp_path))
     assert r.returncode == 0, r.stderr
     doc = _table(tmp_path)
     assert doc["containers"] == ["bowl-small"]  # the study holds what its runs asked for
     assert doc["cells"] == {"done": 1, "checkpointed": 0, "not started": 1}
     assert "difference" not in doc["rows"][0] and doc["totals"] == {}
-    r = xsim("softrigid", *COMMON, "--cell", "mujoco:plate-small:sheet", "--out", str(tmp_path))
+    r = xsim("softrigid", *COMMON, "--container", "plate-small", "--cell", "mujoco:plate-small:sheet", "--out",
+             str(tmp_path))
     assert r.returncode == 0, r.stderr
     doc = _table(tmp_path)
     assert doc["containers"] == ["bowl-small", "plate-small"]
@@ -105,3 +106,10 @@ def test_multi_runs_the_spoon_faithful_on_mujoco_and_says_so(tmp_path):
     assert "mujoco spoon cells: faithful, not multi" in r.stdout and "rho +0.40" in r.stdout
     row = _table(tmp_path)["rows"][0]
     assert (row["sheet"]["fidelity"], row["spoon"]["fidelity"]) == ("multi (coarse-dt2)", "faithful")
+
+
+def test_a_share_without_containers_belongs_to_the_whole_study(tmp_path):
+    r = xsim("softrigid", *COMMON, "--cell", "mujoco:bowl-small:spoon", "--out", str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    doc = _table(tmp_path)
+    assert len(doc["containers"]) == 12 and doc["cells"] == {"done": 1, "checkpointed": 0, "not started": 23}

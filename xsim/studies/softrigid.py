@@ -19,7 +19,8 @@ each hand (with the cell's state: done, checkpointed at generation g, not starte
 difference, and per backend the totals over the cells both hands have finished, beside the
 project page's claim for the containers inside its opening range. ``OUT/soft-vs-rigid.md``,
 ``.json`` and ``.png``, written atomically; ``OUT/study.json`` keeps the study's definition
-(media, the backends and containers asked for), and a second media in one folder is refused.
+(media, the backends and containers asked for: every container unless ``containers`` names
+some, also for a share), and a second media in one folder is refused.
 
 Every count is a faithful evaluation (``--fidelity multi`` re-evaluates each generation's best on
 the faithful level). A hand with no cheap level on a backend (MuJoCo's spoon: its study found
@@ -130,7 +131,7 @@ def run_soft_vs_rigid(
         if b not in backends:
             raise SoftRigidError(f"cell {b}:{c}: backend {b} is not one of this run's ({', '.join(backends)})")
     out.mkdir(parents=True, exist_ok=True)
-    _definition(out, media, backends, sorted({c for _, c, _ in cells}, key=list(_containers()).index))
+    _definition(out, media, backends, [*containers, *(c for _, c, _ in cells)])  # a share belongs to the whole
     budget = budget or Budget()
     plans, notes = {}, []
     for b, h in dict.fromkeys((b, h) for b, _, h in cells):
