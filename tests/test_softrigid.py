@@ -113,3 +113,25 @@ def test_a_share_without_containers_belongs_to_the_whole_study(tmp_path):
     assert r.returncode == 0, r.stderr
     doc = _table(tmp_path)
     assert len(doc["containers"]) == 12 and doc["cells"] == {"done": 1, "checkpointed": 0, "not started": 23}
+
+
+def test_pours_replay_each_finished_optimum_and_a_resume_keeps_them(tmp_path):
+    args = (*COMMON, "--backends", "mujoco", "--container", "bowl-small", "--pours", "3", "--out", str(tmp_path))
+    r = xsim("softrigid", *args)
+    assert r.returncode == 0, r.stderr
+    for hand in ("sheet", "spoon"):
+        folder = tmp_path / "mujoco" / "bowl-small" / hand
+        best = json.loads((folder / "result.json").read_text())["best"]
+        pours = json.loads((folder / "pours.json").read_text())
+        assert sorted(pours["pours"], key=int) == ["0", "1", "2"] and pours["theta"] == best["theta"]
+        assert pours["pours"]["0"]["scooped"] == best["scooped"]  # the optimisation's own pour
+    row = _table(tmp_path)["rows"][0]
+    # the analytic stand-in has no pour: every replay scoops what the optimum did
+    assert row["sheet"]["pours"]["n"] == 3 and row["sheet"]["pours"]["std"] == 0.0
+    assert row["difference_over_pours"] == row["difference"]
+    assert "over 3 pours" in (tmp_path / "soft-vs-rigid.md").read_text()
+    before = (tmp_path / "mujoco" / "bowl-small" / "spoon" / "pours.json").read_text()
+    assert xsim("softrigid", *args, "--resume").returncode == 0
+    assert (tmp_path / "mujoco" / "bowl-small" / "spoon" / "pours.json").read_text() == before
+    r = xsim("softrigid", *COMMON, "--pours", "0", "--cell", "mujoco:bowl-small:sheet", "--out", str(tmp_path / "x"))
+    assert r.returncode == 2 and "--pours 0" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr

@@ -412,7 +412,8 @@ def softrigid_cmd(
     fidelity: FidelityOpt = "faithful",
     cheap_level: CheapLevelOpt = None,
     objective: ObjectiveOpt = "scoop",
-    analytic_delay: DelayOpt = 0.0,
+    pours: Annotated[int, typer.Option(help="replay each finished cell's optimum on this many pours (the "
+                                            "optimisation's own and the next ones), faithful: mean and std")] = 1,
 ) -> None:
     """The soft hand against a rigid spoon: each optimised on every container, seed and optimised
     counts side by side, beside the project page's claim (xsim.studies.softrigid)."""
@@ -458,7 +459,7 @@ def softrigid_cmd(
                             lambda ev, step: run_soft_vs_rigid(
                                 names, out, media, containers, only or None, budget, ev, resume, plan,
                                 settings=settings.__getitem__, media_seed=media_seed, objective=objective,
-                                progress=step))
+                                progress=step, pours=pours))
     except SoftRigidError as err:
         raise _user_error(str(err)) from None
     console.print((out / "soft-vs-rigid.md").read_text(encoding="utf-8"), highlight=False, markup=False,

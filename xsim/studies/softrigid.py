@@ -12,6 +12,11 @@ The hands are ``sheet`` (the soft SCU-Hand) and ``spoon`` (the rigid spoon of th
 cone's opening and depth, ``xsim.hand_models.Spoon``). ``only`` runs a share of the cells (one
 process or machine per share into the same ``OUT``).
 
+**Pours** (``pours`` > 1): a finished cell's optimum is also replayed on the next pours of the
+particles (faithful, ``OUT/BACKEND/CONTAINER/HAND/pours.json``), and the table gives its mean and
+standard deviation beside the optimised count: one pour's optimum says little where the count
+depends on the pour (MuJoCo's spoon ranks candidates at rho +0.22 between two pours).
+
 **The table** is always assembled from the run folders (``xsim.optimize.cmaes.run_state``), so
 it is current after every cell and reads the same whether the cells ran here, elsewhere or over
 several sessions: per backend and container the seed's count and the best optimised count of
@@ -114,13 +119,18 @@ def run_soft_vs_rigid(
     media_seed: int = 0,
     objective: str = "scoop",
     progress: Callable[[str, dict], None] | None = None,
+    pours: int = 1,
 ) -> dict:
     """Optimise every wanted cell (``only``, else every backend x container x hand) into its run
     folder, one after another, rewriting the table after each; return the table
     (``soft_vs_rigid_table``). ``settings(backend)``: the cell's ``Problem.settings`` (e.g. Warp's
-    device); ``fidelity``: every cell's plan (each backend's own cheap level)."""
+    device); ``fidelity``: every cell's plan (each backend's own cheap level); ``pours`` > 1: each
+    finished cell's optimum replayed on the next pours too (``replay_pours``)."""
     from ..optimize.cmaes import Budget, Problem, optimize
+    from ..optimize.evaluators import SerialEvaluator
 
+    if not isinstance(pours, int) or pours < 1:
+        raise SoftRigidError(f"--pours {pours}: need an integer >= 1 (1: the optimisation's own pour only)")
     out = Path(out)
     containers = list(containers or _containers())
     for c in containers:
@@ -140,11 +150,52 @@ def run_soft_vs_rigid(
     for b, c, h in cells:
         problem = Problem(b, c, media, media_seed, objective=objective, settings=settings(b), hand=h)
         label = f"{b} {c} {h}"
-        optimize(problem, budget, evaluator, _cell_folder(out, b, c, h), resume, evaluate_seed=True,
-                 progress=(lambda rec, _l=label: progress(_l, rec)) if progress else None,
-                 fidelity=plans[(b, h)])
+        r = optimize(problem, budget, evaluator, _cell_folder(out, b, c, h), resume, evaluate_seed=True,
+                     progress=(lambda rec, _l=label: progress(_l, rec)) if progress else None,
+                     fidelity=plans[(b, h)])
+        if pours > 1:
+            replay_pours(problem, r.best, pours, evaluator or SerialEvaluator(), _cell_folder(out, b, c, h))
         write_soft_vs_rigid(out)
     return {**write_soft_vs_rigid(out), "notes": notes}
+
+
+def replay_pours(problem, best: dict, pours: int, evaluator, folder: Path) -> dict:
+    """The optimum ``best`` (an evaluation on the problem's pour) replayed, faithful, on the next
+    ``pours - 1`` pours (media seeds after the problem's): ``FOLDER/pours.json``, written after the
+    batch; pours already there for the same theta are not rerun (another theta starts it over)."""
+    import dataclasses
+
+    path = folder / "pours.json"
+    theta = [float(t) for t in best["theta"]]
+    doc = json.loads(path.read_text(encoding="utf-8")) if path.exists() else None
+    if doc is None or doc["theta"] != theta:
+        doc = {"theta": theta, "media_seed": problem.media_seed, "pours": {}}
+    doc["pours"][str(problem.media_seed)] = {k: best[k] for k in _POUR_KEYS}
+    seeds = [problem.media_seed + k for k in range(1, pours) if str(problem.media_seed + k) not in doc["pours"]]
+    if seeds:
+        pairs = [(dataclasses.replace(problem, media_seed=k).make_objective(), theta) for k in seeds]
+        for k, ev in zip(seeds, evaluator.evaluate_pairs(pairs)):
+            doc["pours"][str(k)] = {key: ev.as_dict()[key] for key in _POUR_KEYS}
+    write_json(path, doc)
+    return doc
+
+
+_POUR_KEYS = ("scooped", "overflow", "collision", "n_particles", "loss", "penalised", "failure")
+
+
+def _pours_of(folder: Path, best: dict | None) -> dict | None:
+    """The replays of ``best`` over pours (count, each scooped, mean, sample std), or None."""
+    import statistics
+
+    path = folder / "pours.json"
+    if best is None or not path.exists():
+        return None
+    doc = json.loads(path.read_text(encoding="utf-8"))
+    if doc["theta"] != [float(t) for t in best["theta"]]:
+        return None  # replays of an earlier best
+    scooped = [doc["pours"][k]["scooped"] for k in sorted(doc["pours"], key=int)]
+    return {"n": len(scooped), "scooped": scooped, "mean": statistics.fmean(scooped),
+            "std": statistics.stdev(scooped) if len(scooped) > 1 else 0.0}
 
 
 def _cell_plan(fidelity, backend: str, hand: str):
@@ -204,8 +255,13 @@ def soft_vs_rigid_table(out: str | Path) -> dict:
                     if ev:
                         row[h][key] = {k: ev[k] for k in ("scooped", "overflow", "collision", "n_particles", "loss",
                                                           "penalised", "theta")}
+                replays = _pours_of(folder, st.get("best")) if st["state"] == "done" else None
+                if replays:
+                    row[h]["pours"] = replays
             if all(row[h]["state"] == "done" for h in HANDS):
                 row["difference"] = row["sheet"]["best"]["scooped"] - row["spoon"]["best"]["scooped"]
+                if all("pours" in row[h] for h in HANDS) and row["sheet"]["pours"]["n"] == row["spoon"]["pours"]["n"]:
+                    row["difference_over_pours"] = row["sheet"]["pours"]["mean"] - row["spoon"]["pours"]["mean"]
                 for scope in ("all", "claim range") if row["in_claim_range"] else ("all",):
                     t = totals.setdefault(b, {}).setdefault(scope, {"containers": 0, "n": 0, "sheet": 0, "spoon": 0,
                                                                     "sheet_seed": 0, "spoon_seed": 0})
@@ -224,7 +280,11 @@ def _cell_text(cell: dict, key: str) -> str:
     if ev is None:
         return "-"
     text = f"{ev['scooped']}/{ev['n_particles']} (spilled {ev['overflow']})"
-    return text + (" (penalised)" if ev["penalised"] else "")
+    text += " (penalised)" if ev["penalised"] else ""
+    if key == "best" and "pours" in cell:
+        p = cell["pours"]
+        text += f"; over {p['n']} pours {p['mean']:.1f} +- {p['std']:.1f}"
+    return text
 
 
 def _state_text(cell: dict) -> str:
@@ -250,6 +310,8 @@ def soft_vs_rigid_markdown(doc: dict) -> str:
         fid = sorted({r[h]["fidelity"] for h in HANDS if r[h]["fidelity"] != "-"})
         mark = " *" if r["in_claim_range"] else ""
         diff = f"{r['difference']:+d}" if "difference" in r else "-"
+        if "difference_over_pours" in r:
+            diff += f" ({r['difference_over_pours']:+.1f} over {r['sheet']['pours']['n']} pours)"
         hands = " | ".join(f"{_cell_text(r[h], 'seed')} | {_cell_text(r[h], 'best')}, {_state_text(r[h])}"
                            for h in HANDS)
         lines.append(f"| {r['backend']} | {r['container']} ({r['min_opening_mm']:g}){mark} | {hands} | {diff} "
