@@ -83,10 +83,9 @@ def _cell_folder(out: Path, backend: str, container: str, hand: str) -> Path:
 def _claim() -> dict:
     import tomllib
 
-    from ..optimize.cmaes import REFERENCE_FILE
+    from .reference import VALIDATION_DIR
 
-    path = REFERENCE_FILE.with_name("scu_hand_project.toml")
-    with open(path, "rb") as fh:
+    with open(VALIDATION_DIR / "reference" / "scu_hand_project.toml", "rb") as fh:
         s = tomllib.load(fh)["scooping"]
     return {"success_rate_min": s["success_rate_min"], "container_opening_mm": list(s["container_opening_mm"]),
             "source": s["source"], "kind": s["kind"]}
