@@ -169,3 +169,21 @@ def test_a_fast_small_ball_tunnels_through_a_warp_sheet_and_is_counted(warp):
     # the engine's side: the ball ends far under the apex, within the cone's footprint
     assert r.stable and p[2] < -0.1 and rho < 0.8 * sim.hand.cone.rim_diameter / 2, p
     assert (r.through_sheet, r.kept, r.spilled) == (1, 0, 0)
+
+
+def test_distance_to_the_sheet_is_the_nearest_face_s_among_all_faces(cone):
+    """The rim zone's exact distance, read from the faces a point's nearest vertex bounds, equals
+    the minimum over every face of the mesh (points around a dented cone, inside and out)."""
+    import trimesh
+    from scipy.spatial import cKDTree
+
+    hand, x = cone
+    rng = np.random.default_rng(3)
+    x = x + rng.normal(0.0, 5e-4, x.shape)
+    c = SheetCrossings(hand, R_BALL)
+    pts = rng.uniform(x.min(axis=0) - 0.02, x.max(axis=0) + 0.02, (200, 3))
+    got = c.distance(x, pts, cKDTree(x).query(pts)[0])
+    tri = x[c.faces]
+    every = np.array([np.linalg.norm(p - trimesh.triangles.closest_point(tri, np.repeat(p[None], len(tri), 0)),
+                                     axis=1).min() for p in pts])
+    np.testing.assert_allclose(got, every, rtol=0, atol=1e-12)

@@ -309,7 +309,7 @@ class SheetCrossings(_Crossings):
       notch's edges; the slit edges of the overlap do not count) than its distance to the sheet
       plus r, i.e. its nearest sheet point is on or near that edge (within ~1.7 r of it along
       the sheet when touching it; the distance is |s| over the sheet, the exact distance to the
-      mesh, ``trimesh.proximity.closest_point``, wherever the particle may be beyond the edge:
+      mesh (``distance``) wherever the particle may be beyond the edge:
       a particle falling past a rim that the media dragged down crosses that rim vertex's
       tangent plane without coming near the sheet), or it is above the rim plane (the higher
       of the ideal cone's depth and the median
@@ -386,9 +386,25 @@ class SheetCrossings(_Crossings):
         # nothing. The exact distance decides wherever it can: it is at most |p - x_v|.
         check = ~rim & (edge < np.sqrt(s * s + longest[v] ** 2) + self.radius)
         if check.any():
-            _, dist, _ = self.closest(sheet, points[check])
-            rim[check] = edge[check] < dist + self.radius
+            rim[check] = edge[check] < self.distance(sheet, points[check], bound=np.linalg.norm(d[check], axis=1)) + self.radius
         return s, rim, over
+
+    def distance(self, sheet: np.ndarray, points: np.ndarray, bound: np.ndarray) -> np.ndarray:
+        """(P,) the exact distance of ``points`` to the sheet mesh, given ``bound`` (P,), an upper
+        bound of it (the distance to a vertex). Only faces whose bounding box reaches within
+        ``bound`` of a point can hold its closest point; each such pair goes through
+        ``trimesh.triangles.closest_point`` and the nearest counts. (``trimesh.proximity.closest_point``
+        builds an R-tree of the moving mesh at every call, and takes two candidates whose squared
+        distances differ by less than 1e-8 m^2 as one point: at the sheet's millimetres it returned
+        distances up to 5 um off the nearest face's, measured against every face.)"""
+        tri = sheet[self.faces]
+        lo, hi = tri.min(axis=1), tri.max(axis=1)
+        r = bound[:, None, None] + 1e-9  # 1 nm of slack for rounding at a box face
+        pi, fi = np.nonzero(((lo[None] <= points[:, None] + r) & (hi[None] >= points[:, None] - r)).all(axis=2))
+        v = points[pi] - trimesh.triangles.closest_point(tri[fi], points[pi])
+        d2 = np.full(len(points), np.inf)
+        np.minimum.at(d2, pi, np.einsum("ij,ij->i", v, v))
+        return np.sqrt(d2)
 
     def closest(self, sheet: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The mesh's closest point to each of ``points``, its distance and its face's unit

@@ -239,9 +239,14 @@ def flange_pose(R: np.ndarray, p: np.ndarray) -> np.ndarray:
 
 
 def _slerp(Ra: np.ndarray, Rb: np.ndarray, s: float) -> np.ndarray:
+    return _slerp_many(Ra, Rb, np.array([s], float))[0]
+
+
+def _slerp_many(Ra: np.ndarray, Rb: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """(K, 3, 3): the rotations a fraction ``s`` (K,) of the way from Ra to Rb."""
     from scipy.spatial.transform import Rotation, Slerp
 
-    return Slerp([0.0, 1.0], Rotation.from_matrix([Ra, Rb]))([s]).as_matrix()[0]
+    return Slerp([0.0, 1.0], Rotation.from_matrix([Ra, Rb]))(s).as_matrix()
 
 
 # --- the plan ---------------------------------------------------------------------------------
@@ -331,12 +336,25 @@ def spoon_lifts(scene: Scene, apex: np.ndarray, rotations: list[np.ndarray], cle
 
 
 def _pose_at(frames: list[Keyframe], t: float) -> tuple[np.ndarray, np.ndarray]:
-    k = int(np.searchsorted([fr.t for fr in frames], t, side="right"))
-    if k >= len(frames):
-        return frames[-1].R, frames[-1].p
-    a, b = frames[k - 1], frames[k]
-    s = (t - a.t) / (b.t - a.t)
-    return _slerp(a.R, b.R, s), a.p + s * (b.p - a.p)
+    R, p = _poses_at(frames, np.array([t], float))
+    return R[0], p[0]
+
+
+def _poses_at(frames: list[Keyframe], ts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The commanded poses at times ``ts``: (K, 3, 3) rotations and (K, 3) apex positions,
+    slerp and linear between the keyframes around each time, the last keyframe after it. One
+    two-keyframe slerp per segment, evaluated at all its times at once."""
+    times = np.array([fr.t for fr in frames])
+    k = np.searchsorted(times, ts, side="right")
+    R = np.repeat(frames[-1].R[None], len(ts), axis=0)
+    p = np.repeat(np.asarray(frames[-1].p, float)[None], len(ts), axis=0)
+    for seg in np.unique(k[k < len(frames)]):
+        a, b = frames[seg - 1], frames[seg]
+        at = k == seg
+        s = (ts[at] - a.t) / (b.t - a.t)
+        R[at] = _slerp_many(a.R, b.R, s)
+        p[at] = a.p + s[:, None] * (b.p - a.p)
+    return R, p
 
 
 # --- metrics ----------------------------------------------------------------------------------
@@ -505,6 +523,8 @@ class _Motion:
         self.arrivals = {fr.waypoint: fr for fr in self.frames if fr.waypoint is not None}
         self.arrival_steps = {int(round(fr.t / self.control_dt)): i for i, fr in self.arrivals.items()}
         self.n_control = int(np.ceil(self.t_end / self.control_dt))
+        # every control step's commanded pose, planned once (k = 1 .. n_control)
+        self._R, self._p = _poses_at(self.frames, np.arange(1, self.n_control + 1) * self.control_dt)
         self.reached = np.zeros(self.n_wp, bool)
         self.apex_error = np.full(self.n_wp, np.nan)
         self.min_clear, self.first_hit = np.inf, None
@@ -521,6 +541,8 @@ class _Motion:
         return self.final is not None
 
     def pose(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        if 1 <= k <= self.n_control:
+            return self._R[k - 1], self._p[k - 1]
         return _pose_at(self.frames, k * self.control_dt)
 
     def observe(self, k: int, sim: Simulation) -> None:
