@@ -101,13 +101,51 @@ COARSE = {"hand.sheet.rings": 2, "hand.sheet.rim_steps": 24}
 
 
 @pytest.fixture(scope="module")
-def coarse_run():
+def coarse_recorded():
+    """The coarse seed scoop with its side views recorded (every 0.5 s)."""
+    from xsim.scoop.frames import FrameRecorder
     from xsim.scoop.media import scoop_scene
     from xsim.scoop.rollout import run_scoop, seed_trajectory
 
     traj, spec = seed_trajectory("bowl-medium")
     scene = scoop_scene("bowl-medium", "10-balls", spec, roll_deg=traj.roll_bucket_deg).with_updates(**COARSE)
-    return run_scoop("mujoco", scene, media="10-balls", use_cache=False)
+    recorder = FrameRecorder(0.5)
+    return run_scoop("mujoco", scene, media="10-balls", use_cache=False, observer=recorder), recorder
+
+
+@pytest.fixture(scope="module")
+def coarse_run(coarse_recorded):
+    return coarse_recorded[0]
+
+
+def test_side_views_start_at_the_roll_pose_and_end_on_the_state_that_was_counted(coarse_recorded):
+    from xsim.scoop.frames import frames_png
+
+    r, rec = coarse_recorded
+    t = [f.t for f in rec.frames]
+    assert t[0] == 0.0 and np.all(np.diff(t)[:-1] >= 0.5 - 1e-9) and len(t) >= 5
+    end = r.detail["sheet_crossing_samples"] * r.detail["control_dt"]
+    assert t[-1] == pytest.approx(end)
+    rim = rec.scene.container_model().height
+    assert rec.frames[0].hand[:, 2].min() > rim  # the hand starts above the container
+    np.testing.assert_array_equal(rec.frames[-1].particles, np.array(r.detail["particles_world"]))
+    assert all(f.hand.shape == rec.frames[0].hand.shape and len(f.particles) == 10 for f in rec.frames)
+    assert frames_png(rec, "coarse seed").startswith(b"\x89PNG")
+
+
+@pytest.mark.parametrize("container", ["bowl-small", "square-medium", "irregular-big"])
+def test_the_side_view_section_spans_the_container_from_rim_to_rim_through_its_floor(container):
+    from xsim.containers import get_container
+    from xsim.scoop.frames import inner_profile
+
+    c = get_container(container)
+    for e in (np.array([1.0, 0.0, 0.0]), np.array([0.0, -1.0, 0.0]), np.array([0.6, 0.8, 0.0])):
+        prof = inner_profile(c, e)
+        assert prof[:, 1].min() == pytest.approx(c.base_thickness) and prof[:, 1].max() == pytest.approx(c.height)
+        phi = np.arctan2(e[1], e[0])
+        width = float(c.inner_radius(1.0, phi) + c.inner_radius(1.0, phi + np.pi))
+        assert prof[-1, 0] - prof[0, 0] == pytest.approx(width)
+        assert width >= c.min_opening - 1e-9
 
 
 def test_seed_rollout_conserves_counts_and_carries_the_json_keys(coarse_run):
@@ -183,6 +221,7 @@ def run_cli(*args):
     (["scoop", "--params", "1,2,x,4,5"], "--params 1,2,x,4,5: not numbers"),
     (["scoop", "--params", "1,2,3,4,nan"], "values must be finite"),
     (["trajectory-export", "t.txt"], "suffix must be .json or .csv"),
+    (["scoop", "--frames", "f.png", "--frames-every", "0"], "--frames-every 0: expected a positive number of seconds"),
 ])
 def test_bad_scoop_input_is_one_line_exit_2(args, message):
     proc = run_cli(*args)

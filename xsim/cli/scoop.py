@@ -87,6 +87,9 @@ def scoop(
     seed: Annotated[int, typer.Option(help="seed of the particles' pour")] = 0,
     hand: Annotated[str, typer.Option(help="hand model: sheet (the soft SCU-Hand) or spoon (a rigid spoon of "
                                            "the rolled cone's opening and depth)")] = "sheet",
+    frames: Annotated[Optional[Path], typer.Option(help="write side views of the motion (container section, hand, "
+                                                        "particles) to this PNG")] = None,
+    frames_every: Annotated[float, typer.Option(help="seconds of motion between two side views")] = 0.4,
 ) -> None:
     """Roll the hand, let the media settle, follow the scoop trajectory, lift; count and score."""
     from ..io import write_json
@@ -98,6 +101,14 @@ def scoop(
     check_hand(hand)
     if json_path is not None:
         check_output_file(json_path, "--json")
+    recorder = None
+    if frames is not None:
+        from ..scoop.frames import FrameRecorder
+
+        check_output_file(frames, "--frames")
+        if not frames_every > 0:
+            raise _user_error(f"--frames-every {frames_every:g}: expected a positive number of seconds")
+        recorder = FrameRecorder(frames_every)
     theta = parse_params(params)
     roll = None
     if trajectory is not None:
@@ -108,7 +119,7 @@ def scoop(
         traj, spec = _trajectory(container, theta, direction, 21, None)
         roll = traj.roll_bucket_deg
     with console.status(f"scooping {container} with {media} on {backend}" + (" (rigid spoon)" if hand == "spoon" else "")):
-        r = run(backend, container, media, spec, roll_deg=roll, seed=seed, hand_model=hand)
+        r = run(backend, container, media, spec, roll_deg=roll, seed=seed, hand_model=hand, observer=recorder)
     doc = r.as_dict()
     what = "rigid spoon of the cone at" if hand == "spoon" else "roll"
     t = Table(title=f"{container}, {media}, {backend}, {what} {r.roll_bucket_deg:g} deg")
@@ -130,6 +141,14 @@ def scoop(
     if json_path is not None:
         write_json(json_path, doc)
         console.print(f"wrote {json_path}")
+    if recorder is not None:
+        from ..io import atomic_write_bytes
+        from ..scoop.frames import frames_png
+
+        title = (f"{container}, {media}, {backend}, {hand} at roll {r.roll_bucket_deg:g} deg, pour {seed}: "
+                 f"scooped {r.scooped}, spilled {r.overflow}, remaining {r.remaining} of {r.n_particles}")
+        atomic_write_bytes(frames, frames_png(recorder, title))
+        console.print(f"wrote {frames} ({len(recorder.frames)} side views)")
 
 
 def gram_cells(r) -> list[str]:

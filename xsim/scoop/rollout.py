@@ -621,11 +621,13 @@ class _Motion:
 
 
 def run_scoop(backend: str, scene: Scene, config: ScoopConfig = ScoopConfig(), use_cache: bool = True,
-              media: str | None = None, sim: Simulation | None = None) -> ScoopResult:
+              media: str | None = None, sim: Simulation | None = None, observer=None) -> ScoopResult:
     """Roll, settle, follow the scene's trajectory, lift; count and score (see module doc).
 
     ``sim``: a simulation of ``scene`` on ``backend``, built and not yet stepped, to run in
-    (the caller reads its diagnostics afterwards); the roll cache is then not used."""
+    (the caller reads its diagnostics afterwards); the roll cache is then not used.
+    ``observer(t, sim, last=False)``: called at the motion's start (t = 0) and after each control
+    step (t in s of the motion; ``last`` at the final one), e.g. ``xsim.scoop.frames.FrameRecorder``."""
     _check_scoop_scene(scene)
     t_start, cpu_start = time.perf_counter(), time.process_time()
     sim, roll, cached, roll_wall = _rolled(backend, scene, use_cache and sim is None, sim)
@@ -634,11 +636,15 @@ def run_scoop(backend: str, scene: Scene, config: ScoopConfig = ScoopConfig(), u
     if motion.failure is not None:
         motion.finish(sim)
     k = 0
+    if observer is not None:
+        observer(0.0, sim, last=motion.done)
     while not motion.done:
         k += 1
         sim.set_hand_pose(*motion.pose(k))
         sim.step(motion.chunk)
         motion.observe(k, sim)
+        if observer is not None:
+            observer(k * motion.control_dt, sim, last=motion.done)
     return motion.result(backend, media, sim, wall_s=time.perf_counter() - t_start,
                          cpu_s=time.process_time() - cpu_start, cached=cached,
                          phase_wall_s={"roll_and_settle": roll_wall, "motion": time.perf_counter() - t_motion})
@@ -732,7 +738,8 @@ DEFAULT_SPEED = 0.10
 
 def scoop(backend: str, container: str, media: str, trajectory: TrajectorySpec | None = None,
           roll_deg: float | None = None, seed: int = 0, config: ScoopConfig = ScoopConfig(),
-          settings: dict | None = None, use_cache: bool = True, hand_model: str = "sheet") -> ScoopResult:
+          settings: dict | None = None, use_cache: bool = True, hand_model: str = "sheet",
+          observer=None) -> ScoopResult:
     """One scoop: the seed trajectory (perception -> trajectory) unless ``trajectory`` is given;
     ``roll_deg`` defaults to the trajectory's bucket (the container's angle_initial).
     ``hand_model``: ``sheet`` (the SCU-Hand) or ``spoon`` (the rigid spoon of the cone's size)."""
@@ -751,7 +758,7 @@ def scoop(backend: str, container: str, media: str, trajectory: TrajectorySpec |
         roll = roll_bucket(angle_initial_deg(get_container(container)), dangle) if roll_deg is None else roll_deg
     scene = scoop_scene(container, media, trajectory, seed=seed, roll_deg=roll, settings=settings,
                         hand_model=hand_model)
-    return run_scoop(backend, scene, config, use_cache=use_cache, media=media)
+    return run_scoop(backend, scene, config, use_cache=use_cache, media=media, observer=observer)
 
 
 def with_weights(config: ScoopConfig, **weights: float) -> ScoopConfig:
