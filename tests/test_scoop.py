@@ -222,6 +222,7 @@ def run_cli(*args):
     (["scoop", "--params", "1,2,3,4,nan"], "values must be finite"),
     (["trajectory-export", "t.txt"], "suffix must be .json or .csv"),
     (["scoop", "--frames", "f.png", "--frames-every", "0"], "--frames-every 0: expected a positive number of seconds"),
+    (["scoop", "--apex-offset-mm", "-5"], "--apex-offset-mm -5: expected 0 to 100 mm"),
 ])
 def test_bad_scoop_input_is_one_line_exit_2(args, message):
     proc = run_cli(*args)

@@ -6,6 +6,7 @@ theta = (k1 [1/m], k2 [1/m], a1 [m], b1 [m], dangle [deg]); tables print millime
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -90,10 +91,12 @@ def scoop(
     frames: Annotated[Optional[Path], typer.Option(help="write side views of the motion (container section, hand, "
                                                         "particles) to this PNG")] = None,
     frames_every: Annotated[float, typer.Option(help="seconds of motion between two side views")] = 0.4,
+    apex_offset_mm: Annotated[Optional[float], typer.Option(help="height of the hand's apex (the mount) above each "
+                                                                 "waypoint, mm; default: the rollout's 20 mm")] = None,
 ) -> None:
     """Roll the hand, let the media settle, follow the scoop trajectory, lift; count and score."""
     from ..io import write_json
-    from ..scoop.rollout import scoop as run
+    from ..scoop.rollout import ScoopConfig, scoop as run
 
     from .common import check_output_file
 
@@ -110,6 +113,11 @@ def scoop(
             raise _user_error(f"--frames-every {frames_every:g}: expected a positive number of seconds")
         recorder = FrameRecorder(frames_every)
     theta = parse_params(params)
+    config = ScoopConfig()
+    if apex_offset_mm is not None:
+        if not (math.isfinite(apex_offset_mm) and 0.0 <= apex_offset_mm <= 100.0):
+            raise _user_error(f"--apex-offset-mm {apex_offset_mm:g}: expected 0 to 100 mm")
+        config = dataclasses.replace(config, apex_offset_m=apex_offset_mm / 1e3)
     roll = None
     if trajectory is not None:
         if theta is not None:
@@ -119,7 +127,8 @@ def scoop(
         traj, spec = _trajectory(container, theta, direction, 21, None)
         roll = traj.roll_bucket_deg
     with console.status(f"scooping {container} with {media} on {backend}" + (" (rigid spoon)" if hand == "spoon" else "")):
-        r = run(backend, container, media, spec, roll_deg=roll, seed=seed, hand_model=hand, observer=recorder)
+        r = run(backend, container, media, spec, roll_deg=roll, seed=seed, hand_model=hand, observer=recorder,
+                config=config)
     doc = r.as_dict()
     what = "rigid spoon of the cone at" if hand == "spoon" else "roll"
     t = Table(title=f"{container}, {media}, {backend}, {what} {r.roll_bucket_deg:g} deg")
