@@ -323,6 +323,27 @@ def test_a_resume_still_refuses_another_budget_than_more_generations(tmp_path, c
         optimize(PROBLEM, Budget(**{"popsize": 4, "generations": 2, "seed": 0, **change}), out=tmp_path, resume=True)
 
 
+@pytest.mark.parametrize("nudge, resumes", [(1e-6, True), (1e-2, False)])
+def test_a_resume_accepts_bounds_from_another_platform_s_perception_and_refuses_other_bounds(tmp_path, nudge, resumes):
+    """Bounds derived on another machine, a fraction ``nudge`` of a1's width apart: noise (1e-6)
+    resumes and ends as the uninterrupted run; 1e-2 of the width is another run."""
+    optimize(PROBLEM, Budget(popsize=4, generations=2, seed=3), out=tmp_path)
+    path = tmp_path / "manifest.json"
+    doc = json.loads(path.read_text())
+    a1 = doc["bounds"]["a1"]
+    a1["lower"] += nudge * (a1["upper"] - a1["lower"])
+    path.write_text(json.dumps(doc))
+    longer = Budget(popsize=4, generations=4, seed=3)
+    if resumes:
+        resumed = optimize(PROBLEM, longer, out=tmp_path, resume=True)
+        whole = optimize(PROBLEM, longer, SerialEvaluator())
+        assert [h["x"] for h in resumed.history] == [h["x"] for h in whole.history]
+        assert resumed.best_loss == pytest.approx(whole.best_loss, rel=1e-4)
+    else:
+        with pytest.raises(OptimizeError, match=re.escape("bounds.a1.lower: that run has")):
+            optimize(PROBLEM, longer, out=tmp_path, resume=True)
+
+
 def test_a_resume_of_a_finished_run_without_its_checkpoint_refuses_instead_of_starting_over(tmp_path):
     optimize(PROBLEM, Budget(popsize=4, generations=2, seed=0), out=tmp_path)
     result = (tmp_path / "result.json").read_text()

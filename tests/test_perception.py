@@ -117,3 +117,31 @@ def test_depth_image_of_wrong_size_is_rejected():
     cam = camera_over(get_container("bowl-small"), pixel_size_m=2e-3)
     with pytest.raises(ValueError, match="does not match"):
         perceive(np.ones((3, 4)), cam)
+
+
+@pytest.mark.parametrize("reading", ["table", "none"])
+def test_pixels_dropped_along_a_ring_are_filled_and_the_skeleton_stays_within_2_mm(reading):
+    """A depth image whose container diagonal reads the table (a ray slipping through a mesh edge)
+    or nothing (a camera's dropout), one pixel in every three: every ring still closes, and the
+    compass points stay within 2 mm; a gap larger than the fill limit stays a gap."""
+    from xsim.scoop.perception import HOLE_MAX_PX, height_field, table_plane
+
+    c = get_container("square-medium")
+    cam = camera_over(c, pixel_size_m=0.5e-3)
+    depth = render_depth([c.mesh(), table_mesh()], cam)
+    mask = container_mask(depth, cam.intrinsics)
+    table = float(np.nanmax(depth))
+    holed = depth.copy()
+    ys, xs = np.nonzero(mask)
+    diagonal = [(y, y) for y in range(ys.min() + 10, ys.max() - 10, 3) if mask[y, y]]
+    for y, x in diagonal:
+        holed[y, x] = table if reading == "table" else np.nan
+    sk = perceive(holed, cam, mask=mask)
+    assert _compass_error(c, sk) < 2e-3
+    plane = table_plane(depth, cam.intrinsics, exclude=mask)
+    hf = height_field(holed, cam, mask, plane)
+    assert all(hf.valid[y, x] for y, x in diagonal)
+    big = depth.copy()
+    cy, cx = int(np.median(ys)), int(np.median(xs))
+    big[cy - 3:cy + 3, cx - 3:cx + 3] = table  # 36 pixels > HOLE_MAX_PX
+    assert 36 > HOLE_MAX_PX and not height_field(big, cam, mask, plane).valid[cy, cx]

@@ -377,9 +377,34 @@ class _Run:
         return True
 
 
+# The bounds are derived from the seed, which perception derives from a rendered depth image: on
+# another platform (numpy, scipy) they come out a few ulp to ~1e-5 of their width apart. Bounds
+# that agree to this fraction of each parameter's width are the same run's; the resumed run then
+# maps its candidates through this machine's bounds.
+BOUNDS_RESUME_RTOL = 1e-4
+
+
+def _bounds_agree(a, b) -> bool:
+    try:
+        if set(a) != set(b):
+            return False
+        for name in a:
+            width = abs(float(b[name]["upper"]) - float(b[name]["lower"]))
+            if any(a[name][k] != b[name][k] for k in ("lower_open", "upper_open")):
+                return False
+            if any(abs(float(a[name][k]) - float(b[name][k])) > BOUNDS_RESUME_RTOL * width for k in ("lower", "upper")):
+                return False
+        return True
+    except (KeyError, TypeError, ValueError):
+        return False
+
+
 def _resume_check(out: Path, theirs: dict, manifest: dict) -> int | None:
     """None when ``manifest`` is the folder's run; the folder's generation count when it is that
-    run with more generations; else a one-line OptimizeError naming the first other difference."""
+    run with more generations; else a one-line OptimizeError naming the first other difference.
+    Bounds are the same when they agree to ``BOUNDS_RESUME_RTOL`` of each width."""
+    if "bounds" in theirs and "bounds" in manifest and _bounds_agree(theirs["bounds"], manifest["bounds"]):
+        theirs = {**theirs, "bounds": manifest["bounds"]}
     diff = _first_difference(theirs, manifest)
     if diff is None:
         return None

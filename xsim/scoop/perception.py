@@ -282,10 +282,19 @@ class HeightField:
         return self.points[..., 2]
 
 
+# A depth camera drops pixels, and a ray cast exactly through a mesh edge can slip through to the
+# table (it did, along the square container's diagonal, with numpy 2.5): a pixel that reads
+# nothing or the table, inside the container's mask and enclosed by readings of the container, in
+# a gap of at most this many pixels, takes the reading of its nearest container pixel. One such
+# pixel on an iso-height line would leave the ring open.
+HOLE_MAX_PX = 16
+
+
 def height_field(
     depth: np.ndarray, camera: Camera, mask: np.ndarray, plane: TablePlane | None = None, min_height_m: float = 0.5e-3
 ) -> HeightField:
-    """World coordinates of the masked pixels; pixels that see the table (holes) are invalid."""
+    """World coordinates of the masked pixels; pixels that see the table are invalid, except the
+    small enclosed gaps (``HOLE_MAX_PX``), which take their nearest valid pixel's point."""
     intr = camera.intrinsics
     depth = np.asarray(depth, dtype=float)
     mask = np.asarray(mask, dtype=bool)
@@ -299,6 +308,15 @@ def height_field(
     if valid.sum() < 50:
         raise ValueError(f"no container in the depth image: the mask holds {int(valid.sum())} pixels above the table")
     pts = pts_cam @ camera.rotation.T + camera.origin
+    gaps = mask & ndimage.binary_fill_holes(valid) & ~valid
+    if gaps.any():
+        labels, n = ndimage.label(gaps)
+        small = np.flatnonzero(np.bincount(labels.ravel(), minlength=n + 1)[1:] <= HOLE_MAX_PX) + 1
+        fill = np.isin(labels, small)
+        if fill.any():
+            _, (iy, ix) = ndimage.distance_transform_edt(~valid, return_indices=True)
+            pts[fill] = pts[iy[fill], ix[fill]]
+            valid = valid | fill
     pts[~valid] = np.nan
     return HeightField(pts, valid, camera)
 
