@@ -7,7 +7,8 @@
 #   bash benchmarks/gpu_session.sh ablate [budget] CELL...  # Table I shares on the machine's CPU cores:
 #       one `xsim ablate --cell CELL --resume` process per cell (MuJoCo, 10 balls, --fidelity multi)
 #       on a copy of reports/ablate-mujoco-10-balls kept in ~/xsim-ablate while the machine stays warm
-#       (the next call resumes it); the folder comes back as $out/ablate.tar.gz (untar it into that folder)
+#       (the next call resumes it); the folder comes back as $out/ablate.tar.gz (untar it into that folder),
+#       the cells' log tails as $out/ablate-logs.txt (the device returns only a few files)
 #   bash benchmarks/gpu_session.sh softrigid [budget] CELL...  # soft vs rigid shares the same way, into
 #       reports/soft-vs-rigid-optimised (~/xsim-softrigid, $out/softrigid.tar.gz): MuJoCo cells on CPU
 #       cores (the sheet's --fidelity multi, the spoon's faithful), Warp cells as one CUDA batch per
@@ -41,6 +42,7 @@ mjwarp)
 ablate|softrigid)
   # one resumable `xsim STUDY --cell C` process per cell on a warm copy of the study's folder
   shift 2; runs="$HOME/xsim-$step"; lim=$(( $(left) - 25 )); echo "${#@} cells, ${lim} s each"
+  logs=$(mktemp -d)
   src=reports/ablate-mujoco-10-balls; [ "$step" = softrigid ] && src=reports/soft-vs-rigid-optimised
   [ -d "$runs" ] && echo "resuming the warm machine's $runs" || { mkdir -p "$src"; cp -r "$src" "$runs"; }
   for c in "$@"; do
@@ -54,9 +56,11 @@ ablate|softrigid)
       args=(softrigid --fidelity multi --workers 1)
     fi
     timeout "$lim" python3 -m xsim "${args[@]}" --out "$runs" --resume --cell "$c" \
-      > "$out/$step-${c//[^a-zA-Z0-9]/-}.log" 2>&1 &
+      > "$logs/${c//[^a-zA-Z0-9]/-}.log" 2>&1 &
   done
-  wait; tail -n 3 "$out"/$step-*.log; tar -czf "$out/$step.tar.gz" -C "$runs" .
+  # the device returns only a handful of files: one log for all cells, one tarball
+  wait; for f in "$logs"/*.log; do echo "== $(basename "$f" .log)"; tail -c 400 "$f"; echo; done > "$out/$step-logs.txt"
+  tail -c 4000 "$out/$step-logs.txt"; tar -czf "$out/$step.tar.gz" -C "$runs" .
   ;;
 *) echo "unknown step $step: allowed warp, optimize, mjwarp, ablate, softrigid" >&2; exit 2 ;;
 esac
