@@ -161,12 +161,19 @@ def test_kill_9_mid_run_then_resume_ends_with_the_uninterrupted_best(tmp_path):
     assert sorted(p.suffix for p in killed.iterdir()) == [".json", ".json", ".json", ".md", ".png"]  # no pickle
 
 
-def test_resume_refuses_a_checkpoint_whose_candidates_do_not_replay(tmp_path):
+@pytest.mark.parametrize("edit, replays", [(1e-6, False), (1e-13, True)])
+def test_resume_refuses_a_checkpoint_whose_candidates_do_not_replay(tmp_path, edit, replays):
+    """One coordinate of one candidate moved by 1e-6 of the unit box (an edited file) does not
+    replay; by 1e-13 (another platform's linear algebra, ~1e-14 measured) it does."""
     optimize(PROBLEM, Budget(popsize=4, generations=2, seed=0), out=tmp_path)
     path = tmp_path / "checkpoint.json"
     ck = json.loads(path.read_text())
-    ck["history"][1]["x"][0][0] += 1e-9  # one coordinate of one candidate, edited
+    ck["history"][1]["x"][0][0] += edit
     path.write_text(json.dumps(ck))
+    if replays:
+        r = optimize(PROBLEM, Budget(popsize=4, generations=3, seed=0), out=tmp_path, resume=True)
+        assert r.generations_done == 3
+        return
     with pytest.raises(OptimizeError, match="generation 2 does not replay"):
         optimize(PROBLEM, Budget(popsize=4, generations=3, seed=0), out=tmp_path, resume=True)
 

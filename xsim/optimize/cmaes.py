@@ -361,7 +361,8 @@ class _Run:
             history = list(ck["history"])
             for h in history:
                 X = self.es.ask()
-                if np.asarray(h["x"], float).shape != np.shape(X) or not np.array_equal(np.asarray(h["x"], float), X):
+                stored = np.asarray(h["x"], float)
+                if stored.shape != np.shape(X) or not np.all(np.abs(stored - np.asarray(X)) <= REPLAY_ATOL):
                     raise OptimizeError(f"{path}: generation {h['generation']} does not replay (the strategy asks "
                                         "other candidates than the checkpoint holds: an edited file or another "
                                         "pycma); start another --out")
@@ -376,6 +377,11 @@ class _Run:
         self.multi = dict(ck.get("multi", {}))
         return True
 
+
+# A checkpoint is resumed by replaying its history into a new strategy, which must ask the same
+# candidates. On another platform (numpy's linear algebra) they come out ~1e-14 apart in the unit
+# box, and stay so (measured over 25 generations): within this they are the same candidates.
+REPLAY_ATOL = 1e-9
 
 # The bounds are derived from the seed, which perception derives from a rendered depth image: on
 # another platform (numpy, scipy) they come out a few ulp to ~1e-5 of their width apart. Bounds
