@@ -386,7 +386,8 @@ class SheetCrossings(_Crossings):
         # nothing. The exact distance decides wherever it can: it is at most |p - x_v|.
         check = ~rim & (edge < np.sqrt(s * s + longest[v] ** 2) + self.radius)
         if check.any():
-            rim[check] = edge[check] < self.distance(sheet, points[check], bound=np.linalg.norm(d[check], axis=1)) + self.radius
+            dist = self.distance(sheet, points[check], bound=np.linalg.norm(d[check], axis=1))
+            rim[check] = edge[check] < dist + self.radius
         return s, rim, over
 
     def distance(self, sheet: np.ndarray, points: np.ndarray, bound: np.ndarray) -> np.ndarray:

@@ -6,8 +6,9 @@ few moments of the motion, projected on the vertical plane of travel.
 the state every ``every_s`` seconds of the motion and at its last control step.
 ``frames_png`` draws a recorder's frames as a grid of panels (matplotlib, PNG bytes); ``xsim scoop
 --frames FILE.png`` writes them. The plane of travel is the vertical plane through the
-container's axis along the trajectory's first-to-last waypoint; the view looks along its normal,
-so what is drawn is the component in that plane (a particle beside the path appears over it).
+container's axis along the travel direction (``xsim.scoop.rollout.heading``); the view looks
+along its normal, so what is drawn is the component in that plane (a particle beside the path
+appears over it).
 Millimetres on the axes.
 """
 
@@ -18,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Frame", "FrameRecorder", "travel_axis", "inner_profile", "frames_png"]
+__all__ = ["Frame", "FrameRecorder", "inner_profile", "frames_png"]
 
 
 @dataclass(frozen=True)
@@ -50,14 +51,6 @@ class FrameRecorder:
                                      np.array(sim.mount_points(), float), np.array(sim.particles(), float)))
 
 
-def travel_axis(waypoints) -> np.ndarray:
-    """The horizontal unit vector from the first waypoint to the last (x if they coincide)."""
-    w = np.asarray(waypoints, float)
-    d = w[-1, :2] - w[0, :2]
-    n = np.linalg.norm(d)
-    return np.array([1.0, 0.0, 0.0]) if n < 1e-9 else np.array([d[0] / n, d[1] / n, 0.0])
-
-
 def inner_profile(container, e: np.ndarray, n: int = 64) -> np.ndarray:
     """(2n, 2) the container's inner wall and floor in the vertical plane through its axis along
     ``e``: (distance along e, z), rim to rim, m."""
@@ -77,10 +70,12 @@ def frames_png(recorder: FrameRecorder, title: str, columns: int = 4) -> bytes:
     import matplotlib.pyplot as plt
     from matplotlib.patches import Circle
 
+    from .rollout import heading
+
     frames, scene = recorder.frames, recorder.scene
     if not frames:
         raise ValueError("no frames to draw")
-    e = travel_axis(scene.trajectory.waypoints)
+    e = heading(scene.trajectory.waypoints)  # the plane of travel, as the motion defines it
     lines = [inner_profile(scene.container_model(), e) * 1e3]
     radius_mm = 1e3 * scene.balls.diameter / 2 if scene.balls.count else 0.0
     way = np.asarray(scene.trajectory.waypoints, float)

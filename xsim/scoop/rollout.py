@@ -335,11 +335,6 @@ def spoon_lifts(scene: Scene, apex: np.ndarray, rotations: list[np.ndarray], cle
     return lifts
 
 
-def _pose_at(frames: list[Keyframe], t: float) -> tuple[np.ndarray, np.ndarray]:
-    R, p = _poses_at(frames, np.array([t], float))
-    return R[0], p[0]
-
-
 def _poses_at(frames: list[Keyframe], ts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The commanded poses at times ``ts``: (K, 3, 3) rotations and (K, 3) apex positions,
     slerp and linear between the keyframes around each time, the last keyframe after it. One
@@ -541,9 +536,8 @@ class _Motion:
         return self.final is not None
 
     def pose(self, k: int) -> tuple[np.ndarray, np.ndarray]:
-        if 1 <= k <= self.n_control:
-            return self._R[k - 1], self._p[k - 1]
-        return _pose_at(self.frames, k * self.control_dt)
+        """The pose commanded at control step k (1 .. n_control: a world is done at its last)."""
+        return self._R[k - 1], self._p[k - 1]
 
     def observe(self, k: int, sim: Simulation) -> None:
         self.steps_observed = k
