@@ -13,14 +13,22 @@
 #       reports/soft-vs-rigid-optimised (~/xsim-softrigid, $out/softrigid.tar.gz): MuJoCo cells on CPU
 #       cores (the sheet's --fidelity multi, the spoon's faithful), Warp cells as one CUDA batch per
 #       generation (faithful)
+#   bash benchmarks/gpu_session.sh install            # unpack benchmarks/gpu_pack.sh's chunks from ~/gpuw
 # Needs the GPU wheels installed first (README, "GPU"), and PYTHONPATH=~/gpu-site:$PWD.
-step="${1:?usage: gpu_session.sh warp|optimize|mjwarp|ablate|softrigid [budget] [CELL...]}"
+step="${1:?usage: gpu_session.sh install|warp|optimize|mjwarp|ablate|softrigid [budget] [CELL...]}"
 out="${OUT:-gpu-out}"; mkdir -p "$out"
 export PYTHONUNBUFFERED=1
 budget="${2:-540}"; t0=$SECONDS
 left() { echo $(( budget - (SECONDS - t0) )); }
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv | tee "$out/card.txt"
 case "$step" in
+install)
+  # the chunks of benchmarks/gpu_pack.sh, gathered in ~/gpuw by the calls before, into ~/gpu-site
+  ( set -e; cd ~/gpuw; cat chunk.* | tar -x; mkdir -p ~/gpu-site
+    tar -xJf warp-rest.tar.xz -C ~/gpu-site; cat warpso.* | xz -d > ~/gpu-site/warp/bin/warp.so
+    xz -dc site.tar.xz | tar -x -C ~/gpu-site )
+  PYTHONPATH=~/gpu-site:$PWD python3 -c "import warp, trimesh, cma, pydantic, typer, matplotlib.pyplot; warp.init(); print('warp', warp.__version__, 'cuda devices', warp.get_cuda_device_count())"
+  ;;
 warp)
   timeout $(( budget * 30 / 100 )) python3 benchmarks/bench_warp.py --device cuda --worlds 1 64 1024 8192 2>&1 | tee "$out/bench_float64.txt"
   timeout $(( budget * 25 / 100 )) python3 benchmarks/bench_warp.py --device cuda --precision float32 --worlds 1 64 1024 8192 2>&1 | tee "$out/bench_float32.txt"
@@ -62,6 +70,6 @@ ablate|softrigid)
   wait; for f in "$logs"/*.log; do echo "== $(basename "$f" .log)"; tail -c 400 "$f"; echo; done > "$out/$step-logs.txt"
   tail -c 4000 "$out/$step-logs.txt"; tar -czf "$out/$step.tar.gz" -C "$runs" .
   ;;
-*) echo "unknown step $step: allowed warp, optimize, mjwarp, ablate, softrigid" >&2; exit 2 ;;
+*) echo "unknown step $step: allowed install, warp, optimize, mjwarp, ablate, softrigid" >&2; exit 2 ;;
 esac
 ls -la "$out"
