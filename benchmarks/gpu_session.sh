@@ -27,7 +27,7 @@ install)
   ( set -e; cd ~/gpuw; cat chunk.* | tar -x; mkdir -p ~/gpu-site
     tar -xJf warp-rest.tar.xz -C ~/gpu-site; cat warpso.* | xz -d > ~/gpu-site/warp/bin/warp.so
     xz -dc site.tar.xz | tar -x -C ~/gpu-site )
-  PYTHONPATH=~/gpu-site:$PWD python3 -c "import warp, trimesh, cma, pydantic, typer, matplotlib.pyplot; warp.init(); print('warp', warp.__version__, 'cuda devices', warp.get_cuda_device_count())"
+  PYTHONPATH=~/gpu-site:$PWD python3 -c "import warp, trimesh, cma, pydantic, typer, matplotlib.pyplot; warp.init(); print('warp', warp.__version__, 'cuda devices', warp.get_cuda_device_count())" || exit 1
   ;;
 warp)
   timeout $(( budget * 30 / 100 )) python3 benchmarks/bench_warp.py --device cuda --worlds 1 64 1024 8192 2>&1 | tee "$out/bench_float64.txt"
