@@ -24,7 +24,9 @@ while [ $# -gt 0 ]; do
   esac
 done
 [[ "$limit_mib" =~ ^[1-9][0-9]*$ ]] || { echo "--limit-mib $limit_mib: need a whole number of MiB >= 1" >&2; exit 2; }
-margin=$(( limit_mib * 1048576 / 32 ))  # the tree grows while jobs write into it
+# The tree grows while studies write checkpoints into it (2.7 MB in 50 min with two MuJoCo cells
+# running): pack right before the calls, and repack when a call answers that the tree is too large.
+margin=$(( limit_mib * 1048576 / 32 ))
 [ ${#parts[@]} -gt 0 ] || { echo "usage: gpu_pack.sh PARTS_DIR... [--wheels DIR] [--exclude REGEX] [--out DIR]" >&2; exit 2; }
 tmp=$(mktemp -d); trap 'rm -rf "$tmp"' EXIT
 mkdir -p "$tmp/payload" "$tmp/site"
