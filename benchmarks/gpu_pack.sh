@@ -27,7 +27,7 @@ done
 # The tree grows while studies write checkpoints into it (2.7 MB in 50 min with two MuJoCo cells
 # running): pack right before the calls, and repack when a call answers that the tree is too large.
 margin=$(( limit_mib * 1048576 / 32 ))
-[ ${#parts[@]} -gt 0 ] || { echo "usage: gpu_pack.sh PARTS_DIR... [--wheels DIR] [--exclude REGEX] [--out DIR]" >&2; exit 2; }
+[ ${#parts[@]} -gt 0 ] || { echo "usage: gpu_pack.sh PARTS_DIR... [--wheels DIR] [--exclude REGEX] [--out DIR] [--limit-mib N]" >&2; exit 2; }
 tmp=$(mktemp -d); trap 'rm -rf "$tmp"' EXIT
 mkdir -p "$tmp/payload" "$tmp/site"
 for d in "${parts[@]}"; do
@@ -38,7 +38,7 @@ for d in "${parts[@]}" "$wheels"; do
   for w in "$d"/*.whl; do
     [ -e "$w" ] || continue
     if [ -n "$exclude" ] && basename "$w" | grep -Eq "$exclude"; then continue; fi
-    unzip -q -o "$w" -d "$tmp/site"
+    python3 -m zipfile -e "$w" "$tmp/site"
   done
 done
 tar -C "$tmp/site" -cf - . | xz -6 -T0 > "$tmp/payload/site.tar.xz"

@@ -18,8 +18,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 MIB = 1 << 20
 
-pytestmark = pytest.mark.skipif(shutil.which("git") is None or shutil.which("xz") is None
-                                or shutil.which("unzip") is None, reason="needs git, xz and unzip")
+pytestmark = pytest.mark.skipif(shutil.which("git") is None or shutil.which("xz") is None,
+                                reason="needs git and xz")
 
 
 def _repo(tmp_path: Path, tree_bytes: int) -> Path:
