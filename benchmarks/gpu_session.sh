@@ -12,7 +12,8 @@
 #   bash benchmarks/gpu_session.sh softrigid [budget] CELL...  # soft vs rigid shares the same way, into
 #       reports/soft-vs-rigid-optimised (~/xsim-softrigid, $out/softrigid.tar.gz): MuJoCo cells on CPU
 #       cores (the sheet's --fidelity multi, the spoon's faithful), Warp cells as one CUDA batch per
-#       generation (faithful)
+#       generation (faithful); every cell replays its optimum on 10 pours once it finishes; the
+#       tarball holds only the backends' folders of the cells named
 #   bash benchmarks/gpu_session.sh install            # unpack benchmarks/gpu_pack.sh's chunks from ~/gpuw
 # Needs the GPU wheels installed first (README, "GPU"), and PYTHONPATH=~/gpu-site:$PWD.
 step="${1:?usage: gpu_session.sh install|warp|optimize|mjwarp|ablate|softrigid [budget] [CELL...]}"
@@ -57,18 +58,20 @@ ablate|softrigid)
     if [ "$step" = ablate ]; then
       args=(ablate --backend mujoco --media 10-balls --fidelity multi --workers 1)
     elif [ "${c%%:*}" = warp ]; then
-      args=(softrigid --executor batch --device cuda)
+      args=(softrigid --executor batch --device cuda --pours 10)
     elif [ "${c##*:}" = spoon ]; then  # MuJoCo's cheap level is no cheaper for the spoon (reports/fidelity)
-      args=(softrigid --workers 1)
+      args=(softrigid --workers 1 --pours 10)
     else
-      args=(softrigid --fidelity multi --workers 1)
+      args=(softrigid --fidelity multi --workers 1 --pours 10)
     fi
     timeout "$lim" python3 -m xsim "${args[@]}" --out "$runs" --resume --cell "$c" \
       > "$logs/${c//[^a-zA-Z0-9]/-}.log" 2>&1 &
   done
   # the device returns only a handful of files: one log for all cells, one tarball
   wait; for f in "$logs"/*.log; do echo "== $(basename "$f" .log)"; tail -c 400 "$f"; echo; done > "$out/$step-logs.txt"
-  tail -c 4000 "$out/$step-logs.txt"; tar -czf "$out/$step.tar.gz" -C "$runs" .
+  # only the backends this call ran come back (softrigid: the folder BACKEND/ of each cell)
+  keep=.; [ "$step" = softrigid ] && keep=$(for c in "$@"; do echo "${c%%:*}"; done | sort -u)
+  tail -c 4000 "$out/$step-logs.txt"; tar -czf "$out/$step.tar.gz" -C "$runs" $keep
   ;;
 *) echo "unknown step $step: allowed install, warp, optimize, mjwarp, ablate, softrigid" >&2; exit 2 ;;
 esac
