@@ -1,11 +1,15 @@
-"""Claims about xsim's file writer: atomic, and files get the mode a plain write would give."""
+"""Claims about xsim's file writer: atomic, files get the mode a plain write would give, and the
+JSON it writes reads back as the same object."""
 
+import json
 import os
 import stat
 
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
-from xsim.io import atomic_write_text, write_json
+from xsim.io import atomic_write_text, dumps_json, write_json
 
 
 def _mode(path) -> int:
@@ -40,3 +44,23 @@ def test_an_existing_file_keeps_its_own_mode_when_rewritten(tmp_path, umask):
 def test_no_temporary_file_is_left_beside_the_output(tmp_path):
     atomic_write_text(tmp_path / "a.txt", "x")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.txt"]
+
+
+json_values = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False) | st.text(max_size=5),
+    lambda children: st.lists(children, max_size=4) | st.dictionaries(st.text(max_size=4), children, max_size=4),
+    max_leaves=20)
+
+
+@given(json_values)
+def test_the_written_json_reads_back_as_the_same_object(obj):
+    assert json.loads(dumps_json(obj)) == obj
+
+
+def test_two_levels_are_indented_and_each_entry_of_a_list_below_the_top_is_one_line(tmp_path):
+    history = [{"generation": g, "evaluations": [{"loss": -0.1 * g, "detail": {"cpu_s": 1.0}}]} for g in range(3)]
+    text = write_json(tmp_path / "r.json", {"best": {"loss": -0.2}, "history": history}).read_text()
+    lines = text.splitlines()
+    assert lines[0] == "{" and lines[1] == '  "best": {' and lines[2] == '    "loss": -0.2'
+    entries = [line for line in lines if line.lstrip().startswith('{"generation"')]
+    assert len(entries) == 3 and all(json.loads(line.strip().rstrip(",")) in history for line in entries)

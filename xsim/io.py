@@ -9,7 +9,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-__all__ = ["atomic_write_text", "atomic_write_bytes", "write_json"]
+__all__ = ["atomic_write_text", "atomic_write_bytes", "dumps_json", "write_json"]
 
 
 def _file_mode(path: Path) -> int:
@@ -49,5 +49,24 @@ def atomic_write_text(path: str | Path, text: str) -> Path:
     return atomic_write_bytes(path, text.encode("utf-8"))
 
 
+def dumps_json(obj: Any, depth: int = 2) -> str:
+    """JSON with the first ``depth`` levels of objects and arrays indented (two spaces) and every
+    value below them on one line: a result's keys and each entry of a long list (an optimisation's
+    generations, a sweep's rows) stay one per line to read and to diff, at about 60 % of the size
+    of indenting everything. ``json.loads`` gives back the same object."""
+    if depth <= 0 or not isinstance(obj, (dict, list)) or not obj:
+        return json.dumps(obj, separators=(", ", ": "), allow_nan=True)
+    pad = "  "
+    if isinstance(obj, dict):
+        items = [f"{json.dumps(str(k))}: {dumps_json(v, depth - 1)}" for k, v in obj.items()]
+        open_, close = "{", "}"
+    else:
+        items = [dumps_json(v, depth - 1) for v in obj]
+        open_, close = "[", "]"
+    body = ",\n".join(pad + item.replace("\n", "\n" + pad) for item in items)
+    return f"{open_}\n{body}\n{close}"
+
+
 def write_json(path: str | Path, obj: Any) -> Path:
-    return atomic_write_text(path, json.dumps(obj, indent=2, allow_nan=True) + "\n")
+    """Write ``obj`` atomically as ``dumps_json`` text (two levels indented)."""
+    return atomic_write_text(path, dumps_json(obj) + "\n")
