@@ -296,6 +296,24 @@ def test_real_mujoco_rollouts_drive_a_tiny_optimisation(tmp_path):
     assert r.evaluations == 3 and (tmp_path / "result.json").exists()
 
 
+def test_a_resume_of_a_finished_run_evaluates_nothing_and_leaves_its_files_as_they_are(tmp_path):
+    calls = []
+
+    class Counting(SerialEvaluator):
+        def evaluate(self, objective, thetas):
+            calls.append(len(thetas))
+            return super().evaluate(objective, thetas)
+
+    budget = Budget(popsize=4, generations=2, seed=5)
+    first = optimize(PROBLEM, budget, Counting(), out=tmp_path)
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    calls.clear()
+    again = optimize(PROBLEM, budget, Counting(), out=tmp_path, resume=True)
+    assert calls == [] and again.best_theta == first.best_theta and again.best_loss == first.best_loss
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
+    assert again.wall_s <= first.wall_s
+
+
 def test_a_resume_with_more_generations_continues_to_the_uninterrupted_runs_best(tmp_path):
     """2 generations, then resumed with 5: no generation is rerun, and the run ends as one of 5."""
     calls = []

@@ -60,7 +60,9 @@ so nothing but JSON is ever read back from a run folder; a checkpoint that does 
 edited file, another pycma) is refused in one line. A resume may raise the budget's generations
 (nothing else: the same problem, popsize, sigma0 and seed): the replayed strategy has the stop
 criteria a fresh run of the larger budget has, so it ends where that run ends; the manifest then
-names the larger budget and the result lists the extension (``budget_extensions``).
+names the larger budget and the result lists the extension (``budget_extensions``). A resume of
+a finished run that evaluates nothing (the same budget) returns its result and leaves the folder's
+files as they are: its ``wall_s`` is the sessions' that ran.
 
 **Determinism.** CMA-ES draws its samples from a private ``numpy.random.RandomState(seed)``
 (pycma's ``randn`` option; pycma's own ``seed`` option is unused), so nothing else in the process
@@ -498,20 +500,22 @@ def optimize(
     if extended_from is not None:
         write_json(out / "manifest.json", manifest)  # the checkpoint is loaded: the folder now holds this run
     session_start = time.perf_counter()
+    ran = False  # whether this session evaluated anything (a resume of a finished run does not)
 
     def wall() -> float:
-        return run.wall_before + time.perf_counter() - session_start
+        return run.wall_before + (time.perf_counter() - session_start if ran else 0.0)
 
     def floor_reached() -> bool:
         return multi and run.best is not None and run.best["loss"] <= floor
 
     if evaluate_seed and run.seed_evaluation is None:
+        ran = True
         run.seed_evaluation = evaluator.evaluate(faithful or search, [problem.seed_theta()])[0].as_dict()
         if multi:
             run.multi["seed_evaluation_cheap"] = evaluator.evaluate(search, [problem.seed_theta()])[0].as_dict()
         run.save(wall())
     while len(run.history) < budget.generations and not run.es.stop() and not floor_reached():
-        g = len(run.history) + 1
+        g, ran = len(run.history) + 1, True
         t0 = time.perf_counter()
         X = run.es.ask()
         thetas = [problem.theta_of(x, bounds) for x in X]
@@ -549,6 +553,7 @@ def optimize(
         if progress:
             progress(record)
     if multi and run.history and run.multi.get("final_top3_at") != len(run.history):  # (again after an extension)
+        ran = True
         _final_top3(run, faithful, evaluator, floor_reached())
         run.save(wall())
     if multi and run.history:
@@ -595,8 +600,8 @@ def optimize(
                       "final_top3": run.multi.get("final_top3", []),
                       "final_top3_note": run.multi.get("final_top3_note")} if multi else {})},
     )
-    if out is not None:
-        write_result_files(result, out)
+    if out is not None and (ran or not (out / "result.json").exists()):
+        write_result_files(result, out)  # a resume that ran nothing leaves the finished run's files as they are
     return result
 
 
