@@ -50,11 +50,17 @@ json_values = st.recursive(
     st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False) | st.text(max_size=5),
     lambda children: st.lists(children, max_size=4) | st.dictionaries(st.text(max_size=4), children, max_size=4),
     max_leaves=20)
+keys = st.text(max_size=4) | st.integers() | st.booleans() | st.none()
 
 
 @given(json_values)
 def test_the_written_json_reads_back_as_the_same_object(obj):
     assert json.loads(dumps_json(obj)) == obj
+
+
+@given(st.dictionaries(keys, json_values, max_size=4))
+def test_non_string_keys_are_written_as_json_dumps_writes_them(obj):
+    assert json.loads(dumps_json(obj)) == json.loads(json.dumps(obj))
 
 
 def test_two_levels_are_indented_and_each_entry_of_a_list_below_the_top_is_one_line(tmp_path):

@@ -296,40 +296,37 @@ def test_real_mujoco_rollouts_drive_a_tiny_optimisation(tmp_path):
     assert r.evaluations == 3 and (tmp_path / "result.json").exists()
 
 
+class _Counting(SerialEvaluator):
+    """A serial evaluator that records how many candidates each of its calls evaluated."""
+
+    def __init__(self):
+        self.calls = []
+
+    def evaluate(self, objective, thetas):
+        self.calls.append(len(thetas))
+        return super().evaluate(objective, thetas)
+
+
 def test_a_resume_of_a_finished_run_evaluates_nothing_and_leaves_its_files_as_they_are(tmp_path):
-    calls = []
-
-    class Counting(SerialEvaluator):
-        def evaluate(self, objective, thetas):
-            calls.append(len(thetas))
-            return super().evaluate(objective, thetas)
-
     budget = Budget(popsize=4, generations=2, seed=5)
-    first = optimize(PROBLEM, budget, Counting(), out=tmp_path)
+    first = optimize(PROBLEM, budget, _Counting(), out=tmp_path)
     before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
-    calls.clear()
-    again = optimize(PROBLEM, budget, Counting(), out=tmp_path, resume=True)
-    assert calls == [] and again.best_theta == first.best_theta and again.best_loss == first.best_loss
+    counting = _Counting()
+    again = optimize(PROBLEM, budget, counting, out=tmp_path, resume=True)
+    assert counting.calls == [] and again.best_theta == first.best_theta and again.best_loss == first.best_loss
     assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
     assert again.wall_s <= first.wall_s
 
 
 def test_a_resume_with_more_generations_continues_to_the_uninterrupted_runs_best(tmp_path):
     """2 generations, then resumed with 5: no generation is rerun, and the run ends as one of 5."""
-    calls = []
-
-    class Counting(SerialEvaluator):
-        def evaluate(self, objective, thetas):
-            calls.append(len(thetas))
-            return super().evaluate(objective, thetas)
-
     short, longer = Budget(popsize=4, generations=2, seed=5), Budget(popsize=4, generations=5, seed=5)
-    first = optimize(PROBLEM, short, Counting(), out=tmp_path)
+    first = optimize(PROBLEM, short, _Counting(), out=tmp_path)
     assert first.generations_done == 2 and first.budget_extensions == []
-    calls.clear()
-    extended = optimize(PROBLEM, longer, Counting(), out=tmp_path, resume=True)
+    counting = _Counting()
+    extended = optimize(PROBLEM, longer, counting, out=tmp_path, resume=True)
     whole = optimize(PROBLEM, longer, SerialEvaluator())
-    assert calls == [4, 4, 4]  # generations 3 to 5 only; the seed is not evaluated again
+    assert counting.calls == [4, 4, 4]  # generations 3 to 5 only; the seed is not evaluated again
     assert extended.best_theta == whole.best_theta and extended.best_loss == whole.best_loss
     assert [h["x"] for h in extended.history] == [h["x"] for h in whole.history]
     assert extended.budget_extensions == [{"generations_from": 2, "generations_to": 5, "at_generation": 2}]

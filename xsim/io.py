@@ -58,7 +58,9 @@ def dumps_json(obj: Any, depth: int = 2) -> str:
         return json.dumps(obj, separators=(", ", ": "), allow_nan=True)
     pad = "  "
     if isinstance(obj, dict):
-        items = [f"{json.dumps(str(k))}: {dumps_json(v, depth - 1)}" for k, v in obj.items()]
+        # keys as json.dumps writes them: a non-string key (1, 1.5, True, None) as its JSON text
+        items = [f"{json.dumps(k if isinstance(k, str) else json.dumps(k))}: {dumps_json(v, depth - 1)}"
+                 for k, v in obj.items()]
         open_, close = "{", "}"
     else:
         items = [dumps_json(v, depth - 1) for v in obj]
