@@ -1,4 +1,4 @@
-"""Claims about the shape metrics: they recover known shapes."""
+"""Claims about the shape metrics (they recover known shapes) and the container-distance metric."""
 
 import numpy as np
 import pytest
@@ -50,3 +50,39 @@ def test_chamfer_is_zero_for_identical_sheets_and_the_shift_for_shifted_ones():
     g = np.stack(np.meshgrid(np.linspace(0, 0.1, 21), np.linspace(0, 0.1, 21)), -1).reshape(-1, 2)
     a = np.c_[g, np.zeros(len(g))]
     assert chamfer(a, a + [0, 0, 0.002]) == pytest.approx(0.002, rel=1e-9)
+
+
+# --- the container's sampled surface: branch and bound gives what a full fine query gives ------
+from hypothesis import given, settings as hyp_settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+
+@hyp_settings(max_examples=60, deadline=None)
+@given(container=st.sampled_from(["bowl-medium", "square-big", "plate-small", "irregular-medium"]),
+       centre=st.tuples(st.floats(-0.09, 0.09), st.floats(-0.09, 0.09), st.floats(-0.01, 0.16)),
+       spread=st.floats(0.0005, 0.03), seed=st.integers(0, 2**16),
+       below=st.sampled_from([np.inf, 0.08, 0.03, 0.01, 0.003]))
+def test_the_container_distance_is_the_fine_querys_exact_one_below_exact_within_and_never_under_it(
+        container, centre, spread, seed, below):
+    from xsim.scoop.rollout import _container_surface
+
+    surface = _container_surface(container)
+    x = np.asarray(centre) + np.random.default_rng(seed).normal(scale=spread, size=(76, 3))
+    d, _ = surface.fine.query(x, distance_upper_bound=below)
+    truth = d.min()  # inf where nothing is nearer than below
+    assert surface.nearest(x, below) == truth
+    near = surface.nearest(x, below, exact_within=0.02)
+    if near < 0.02 or truth < 0.02:
+        assert near == truth
+    elif np.isfinite(near):
+        assert truth <= near <= truth + surface.cover and near < below
+    else:  # nothing nearer than below, or only the coarse distance beyond it says so
+        assert truth == np.inf or truth + surface.cover >= below
+
+
+def test_every_sample_lies_within_the_stated_cover_of_a_coarse_point_and_the_cover_is_a_few_mm():
+    from xsim.scoop.rollout import _container_surface
+
+    surface = _container_surface("bowl-medium")
+    assert surface.coarse.query(surface.points)[0].max() <= surface.cover
+    assert 0.001 < surface.cover < 0.006 and surface.coarse.n < surface.fine.n / 10

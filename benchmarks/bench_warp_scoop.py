@@ -1,0 +1,115 @@
+"""What a batched scoop costs per control step on the Warp backend, for 1, 10, 40 and 120 worlds.
+
+    python benchmarks/bench_warp_scoop.py --device cuda --worlds 1 10 40 120 --control-steps 100
+    python benchmarks/bench_warp_scoop.py --worlds 1 2 --control-steps 5      # CPU, a quick look
+
+Each world is a scoop scene on the seed trajectory (10 balls, pour seed 0: one roll per container, as an optimiser population shares its roll), the
+containers taken in turn from ``--containers`` (default all twelve), so a batch of 120 is what
+twelve CMA-ES populations of 10 would be. Phase 1 (the roll, one world per roll bucket, cached) is
+timed once and kept out of the per-step numbers. Then ``--control-steps`` control steps of the
+motion run in lock-step exactly as ``xsim.scoop.rollout.run_scoop_batch`` runs them, and the wall
+time is split into the engine's step (set pose + step, synchronised) and the per-world
+observation on the host (state read, sheet-crossing count, mount clearance). The question it
+answers: does a batch of N worlds cost about what one world costs (then several populations
+belong in one batch) or N times as much (then batching does not pay).
+
+Prints one JSON line per world count and, at the end, the full rollout's estimated wall time
+(``n_control`` control steps of the bowl-medium seed motion) for each count.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+import warp as wp
+
+from xsim.backends.base import get_backend
+from xsim.containers import CONTAINERS
+from xsim.scoop.media import scoop_scene
+from xsim.scoop.rollout import ScoopConfig, _Motion, _rolled, seed_trajectory
+
+
+def scenes_for(n: int, containers: list[str]) -> list:
+    specs = {c: seed_trajectory(c) for c in dict.fromkeys(containers[:n])}
+    out = []
+    for w in range(n):
+        c = containers[w % len(containers)]
+        traj, spec = specs[c]
+        out.append(scoop_scene(c, "10-balls", spec, seed=0, roll_deg=traj.roll_bucket_deg))
+    return out
+
+
+def measure(n: int, containers: list[str], device: str, control_steps: int) -> dict:
+    config = ScoopConfig()
+    scenes = scenes_for(n, containers)
+    t0 = time.perf_counter()
+    rolled = [_rolled("warp", sc, True) for sc in scenes]
+    roll_s = time.perf_counter() - t0
+    settings = {**rolled[0][0].settings, "device": device}
+    t0 = time.perf_counter()
+    batch = get_backend("warp").build(scenes, **settings)
+    snaps = {}
+    for sim, *_ in rolled:
+        snaps.setdefault(id(sim), sim.get_state())
+    batch.load_worlds({w: snaps[id(r[0])] for w, r in enumerate(rolled)})
+    views = [batch.world(w) for w in range(n)]
+    motions = [_Motion(sc, config, batch.dt, r[1]) for sc, r in zip(scenes, rolled)]
+    build_s = time.perf_counter() - t0
+    chunk = motions[0].chunk
+    step_s = observe_s = 0.0
+    steps = min(control_steps, min(m.n_control for m in motions) - 1)
+    for k in range(1, steps + 1):
+        t0 = time.perf_counter()
+        poses = [m.pose(k) for m in motions]
+        batch.set_hand_pose(np.array([R for R, _ in poses]), np.array([p for _, p in poses]), worlds=list(range(n)))
+        batch.step(chunk)
+        wp.synchronize_device(device)
+        t1 = time.perf_counter()
+        for m, v in zip(motions, views):
+            m.observe(k, v)
+        step_s += t1 - t0
+        observe_s += time.perf_counter() - t1
+    failed = sum(m.failure is not None for m in motions)
+    per = (step_s + observe_s) / steps
+    return {"worlds": n, "containers": len(set(sc.container for sc in scenes)), "control_steps": steps,
+            "substeps_per_control_step": chunk * int(batch.settings.get("substeps", 1)),
+            "roll_s": roll_s, "build_and_load_s": build_s,
+            "engine_step_s_per_control_step": step_s / steps, "observe_s_per_control_step": observe_s / steps,
+            "wall_s_per_control_step": per, "world_control_steps_per_s": n / per,
+            "n_control_bowl_medium": next((m.n_control for m, sc in zip(motions, scenes)
+                                           if sc.container == "bowl-medium"), motions[0].n_control),
+            "failed_worlds": failed, "graph": bool(getattr(batch.engine, "graph_used", False)),
+            "settings": {k: v for k, v in batch.settings.items() if isinstance(v, (int, float, str, bool))}}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--worlds", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--control-steps", type=int, default=20)
+    ap.add_argument("--containers", nargs="+", default=list(CONTAINERS))
+    args = ap.parse_args()
+    unknown = [c for c in args.containers if c not in CONTAINERS]
+    if unknown:
+        raise SystemExit(f"unknown container {unknown[0]!r}; allowed: {', '.join(CONTAINERS)}")
+    wp.init()
+    print(json.dumps({"device": args.device, "name": wp.get_device(args.device).name, "warp": wp.__version__}))
+    rows = []
+    for n in args.worlds:
+        row = measure(n, args.containers, args.device, args.control_steps)
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    base = rows[0]
+    for r in rows:
+        full = r["wall_s_per_control_step"] * r["n_control_bowl_medium"]
+        print(f"{r['worlds']:5d} worlds: {1e3 * r['wall_s_per_control_step']:8.2f} ms per control step "
+              f"(engine {1e3 * r['engine_step_s_per_control_step']:.2f}, observe "
+              f"{1e3 * r['observe_s_per_control_step']:.2f}); x{r['wall_s_per_control_step'] / base['wall_s_per_control_step']:.2f} "
+              f"the {base['worlds']}-world step; full motion ~{full:.0f} s for all {r['worlds']} worlds")
+
+
+if __name__ == "__main__":
+    main()
