@@ -6,7 +6,8 @@
 Each world is a scoop scene on the seed trajectory (10 balls, pour seed 0: one roll per container, as an optimiser population shares its roll), the
 containers taken in turn from ``--containers`` (default all twelve), so a batch of 120 is what
 twelve CMA-ES populations of 10 would be. Phase 1 (the roll, one world per roll bucket, cached) is
-timed once and kept out of the per-step numbers. Then ``--control-steps`` control steps of the
+timed once (on ``--roll-device``) and kept out of the per-step numbers; ``--roll-only`` times one
+roll on that device, compiled first. Then ``--control-steps`` control steps of the
 motion run in lock-step exactly as ``xsim.scoop.rollout.run_scoop_batch`` runs them, and the wall
 time is split into the engine's step (set pose + step, synchronised) and the per-world
 observation on the host (state read, sheet-crossing count, mount clearance). The question it
@@ -32,19 +33,20 @@ from xsim.scoop.media import scoop_scene
 from xsim.scoop.rollout import ScoopConfig, _Motion, _rolled, seed_trajectory
 
 
-def scenes_for(n: int, containers: list[str]) -> list:
+def scenes_for(n: int, containers: list[str], roll_device: str) -> list:
     specs = {c: seed_trajectory(c) for c in dict.fromkeys(containers[:n])}
     out = []
     for w in range(n):
         c = containers[w % len(containers)]
         traj, spec = specs[c]
-        out.append(scoop_scene(c, "10-balls", spec, seed=0, roll_deg=traj.roll_bucket_deg))
+        out.append(scoop_scene(c, "10-balls", spec, seed=0, roll_deg=traj.roll_bucket_deg,
+                               settings={"warp": {"device": roll_device}}))
     return out
 
 
-def measure(n: int, containers: list[str], device: str, control_steps: int) -> dict:
+def measure(n: int, containers: list[str], device: str, control_steps: int, roll_device: str) -> dict:
     config = ScoopConfig()
-    scenes = scenes_for(n, containers)
+    scenes = scenes_for(n, containers, roll_device)
     t0 = time.perf_counter()
     rolled = [_rolled("warp", sc, True) for sc in scenes]
     roll_s = time.perf_counter() - t0
@@ -75,6 +77,7 @@ def measure(n: int, containers: list[str], device: str, control_steps: int) -> d
     failed = sum(m.failure is not None for m in motions)
     per = (step_s + observe_s) / steps
     return {"worlds": n, "containers": len(set(sc.container for sc in scenes)), "control_steps": steps,
+            "roll_device": roll_device,
             "substeps_per_control_step": chunk * int(batch.settings.get("substeps", 1)),
             "roll_s": roll_s, "build_and_load_s": build_s,
             "engine_step_s_per_control_step": step_s / steps, "observe_s_per_control_step": observe_s / steps,
@@ -91,15 +94,29 @@ def main() -> None:
     ap.add_argument("--worlds", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--control-steps", type=int, default=20)
     ap.add_argument("--containers", nargs="+", default=list(CONTAINERS))
+    ap.add_argument("--roll-device", default="cpu", help="where phase 1 (each roll bucket's one world) runs")
+    ap.add_argument("--roll-only", action="store_true",
+                    help="time only the first container's roll (uncached, after a warm-up roll that compiles)")
     args = ap.parse_args()
     unknown = [c for c in args.containers if c not in CONTAINERS]
     if unknown:
         raise SystemExit(f"unknown container {unknown[0]!r}; allowed: {', '.join(CONTAINERS)}")
     wp.init()
     print(json.dumps({"device": args.device, "name": wp.get_device(args.device).name, "warp": wp.__version__}))
+    if args.roll_only:
+        from xsim.scoop.rollout import clear_roll_cache
+
+        scene = scenes_for(1, args.containers, args.roll_device)[0]
+        _rolled("warp", scene, False)  # compile
+        t0 = time.perf_counter()
+        _rolled("warp", scene, False)
+        print(json.dumps({"roll_device": args.roll_device, "container": scene.container,
+                          "roll_deg": scene.hand.roll_deg, "roll_s": time.perf_counter() - t0}))
+        clear_roll_cache()
+        return
     rows = []
     for n in args.worlds:
-        row = measure(n, args.containers, args.device, args.control_steps)
+        row = measure(n, args.containers, args.device, args.control_steps, args.roll_device)
         rows.append(row)
         print(json.dumps(row), flush=True)
     base = rows[0]

@@ -11,8 +11,9 @@
 #       the cells' log tails as $out/ablate-logs.txt (the device returns only a few files)
 #   bash benchmarks/gpu_session.sh softrigid [budget] CELL...  # soft vs rigid shares the same way, into
 #       reports/soft-vs-rigid-optimised (~/xsim-softrigid, $out/softrigid.tar.gz): MuJoCo cells on CPU
-#       cores (the sheet's --fidelity multi, the spoon's faithful), Warp cells as one CUDA batch per
-#       generation (faithful); every cell replays its optimum on 10 pours once it finishes; the
+#       cores (the sheet's --fidelity multi, the spoon's faithful), all Warp cells in one process, their
+#       populations one CUDA batch per round (--executor lockstep, faithful); every cell replays its
+#       optimum on 10 pours once it finishes; the
 #       tarball holds only the backends' folders of the cells named
 #   bash benchmarks/gpu_session.sh install            # unpack benchmarks/gpu_pack.sh's chunks from ~/gpuw
 # Needs the GPU wheels installed first (README, "GPU"), and PYTHONPATH=~/gpu-site:$PWD.
@@ -54,11 +55,12 @@ ablate|softrigid)
   logs=$(mktemp -d)
   src=reports/ablate-mujoco-10-balls; [ "$step" = softrigid ] && src=reports/soft-vs-rigid-optimised
   [ -d "$runs" ] && echo "resuming the warm machine's $runs" || { mkdir -p "$src"; cp -r "$src" "$runs"; }
+  warp=()
   for c in "$@"; do
     if [ "$step" = ablate ]; then
       args=(ablate --backend mujoco --media 10-balls --fidelity multi --workers 1)
     elif [ "${c%%:*}" = warp ]; then
-      args=(softrigid --executor batch --device cuda --pours 10)
+      warp+=(--cell "$c"); continue
     elif [ "${c##*:}" = spoon ]; then  # MuJoCo's cheap level is no cheaper for the spoon (reports/fidelity)
       args=(softrigid --workers 1 --pours 10)
     else
@@ -67,6 +69,10 @@ ablate|softrigid)
     timeout "$lim" python3 -m xsim "${args[@]}" --out "$runs" --resume --cell "$c" \
       > "$logs/${c//[^a-zA-Z0-9]/-}.log" 2>&1 &
   done
+  # every Warp cell in one process: their populations in one CUDA batch of worlds per round (the
+  # step is launch-bound: reports/gpu-h200-scoop-batch)
+  [ ${#warp[@]} -gt 0 ] && timeout "$lim" python3 -m xsim softrigid --executor lockstep --device cuda --pours 10 \
+    --out "$runs" --resume "${warp[@]}" > "$logs/warp-lockstep.log" 2>&1 &
   # the device returns only a handful of files: one log for all cells, one tarball
   wait; for f in "$logs"/*.log; do echo "== $(basename "$f" .log)"; tail -c 400 "$f"; echo; done > "$out/$step-logs.txt"
   # only the backends this call ran come back (softrigid: the folder BACKEND/ of each cell)

@@ -76,3 +76,33 @@ def test_batch_evaluator_scores_a_population_through_one_warp_batch(pair):
     singles, batched, evs = pair
     assert [e.loss for e in evs] == [b.loss for b in batched]
     assert evs[0].loss == singles[0].loss and evs[0].scooped == singles[0].scooped
+
+
+def test_worlds_of_two_containers_in_one_batch_each_count_as_they_do_alone():
+    """The lock-step evaluator's claim: a batch of several cells' worlds, each with its own
+    container mesh, pour and roll, measures every world as its separate run."""
+    other = ScoopObjective("warp", "square-medium", "10-balls", media_seed=2, n_waypoints=7, speed=0.4,
+                           sheet=(("rings", 2), ("rim_steps", 24)))
+    t_other = trajectory_of("square-medium", None).theta.tolist()
+    single = run_scoop("warp", other.scene(t_other)[0], media="10-balls")
+    seen, real = [], xsim.scoop.rollout.run_scoop_batch
+
+    def spy(*args, **kw):
+        seen.append(real(*args, **kw))
+        return seen[-1]
+
+    mp = pytest.MonkeyPatch()
+    mp.setattr(xsim.scoop.rollout, "run_scoop_batch", spy)
+    try:
+        from xsim.optimize.evaluators import scoop_pairs
+
+        evs = scoop_pairs([(OBJ, _thetas()[0]), (other, t_other)])
+    finally:
+        mp.undo()
+    assert len(seen) == 1 and [r.container for r in seen[0]] == ["bowl-medium", "square-medium"]
+    b = seen[0][1]
+    for key in ("scooped", "overflow", "remaining", "through_sheet", "collision", "unreached", "loss", "verdict"):
+        assert getattr(b, key) == getattr(single, key), key
+    gap = np.abs(np.asarray(b.detail["particles_world"]) - np.asarray(single.detail["particles_world"])).max()
+    assert gap <= TOL_M, gap
+    assert evs[1].loss == single.loss

@@ -149,3 +149,13 @@ def test_sheet_self_collision_keeps_a_folded_sheet_a_thickness_above_itself():
     for steps in (1, 3):
         gap, through = _fold_and_drop(True, steps)
         assert through == 0 and gap >= 0.95 * 0.2e-3  # the sheet's 0.2 mm thickness
+
+
+def test_a_batch_on_a_card_rolls_on_roll_device_and_a_bad_roll_device_is_refused():
+    scene = roll_scene(60).with_updates(**{"settings.warp": {"device": "cuda", "roll_device": "cpu"}})
+    assert WarpBackend.phase1_overrides(scene) == {"device": "cpu"}  # phase 1 on the CPU, the batch on the card
+    same = roll_scene(60).with_updates(**{"settings.warp": {"roll_device": "cpu"}})
+    assert WarpBackend.phase1_overrides(same) == {}  # already there
+    assert WarpBackend.phase1_overrides(roll_scene(60)) == {}  # default: same as device
+    with pytest.raises(SceneError, match="roll_device.*'gpu'"):
+        WarpBackend.build(roll_scene(60), roll_device="gpu")

@@ -452,6 +452,13 @@ class Backend(ABC):
         return settings
 
     @classmethod
+    def phase1_overrides(cls, scene: Scene) -> dict:
+        """Settings that a batched scoop's phase 1 (each roll bucket's single-world roll, later
+        loaded into the batch) runs with instead of the scene's: none by default (Warp: its
+        ``roll_device``)."""
+        return {}
+
+    @classmethod
     def build(cls, scene: Scene | Sequence[Scene], **overrides: Any) -> Simulation | Batch:
         """One scene: a ``Simulation``. A sequence of scenes: a ``Batch`` of that many worlds."""
         if not isinstance(scene, Scene):

@@ -10,6 +10,7 @@ this edge: --bound takes theta's own units (k1, k2 in 1/m; a1, b1 in m; dangle_d
 from __future__ import annotations
 
 import math
+import re
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated, Optional
@@ -23,7 +24,8 @@ __all__ = ["register", "optimize_cmd", "ablate_cmd", "transfer_cmd", "realgap_cm
 
 console = Console()
 
-Executor = Annotated[str, typer.Option(help="local (process pool, all cores), serial, ray or batch")]
+Executor = Annotated[str, typer.Option(help="local (process pool, all cores), serial, ray, batch, or lockstep (softrigid: every "
+                                                  "cell at once, one batch of worlds per round; elsewhere as batch)")]
 Address = Annotated[Optional[str], typer.Option(help="Ray cluster address (with --executor ray); default: local")]
 Workers = Annotated[Optional[int], typer.Option(help="processes (local) or CPUs of a local Ray; default: all cores")]
 Popsize = Annotated[int, typer.Option(help="CMA-ES population size (>= 2)")]
@@ -115,17 +117,23 @@ def _budget(popsize: int, generations: int, seed: int, sigma0: float):
     return b
 
 
-def _device(backend: str, device: str | None) -> tuple:
-    """Problem settings for ``--device`` (backends with the ``cuda`` capability)."""
+def _device(backend: str, device: str | None, roll_device: str | None = None) -> tuple:
+    """Problem settings for ``--device`` and ``--roll-device`` (backends with ``cuda``)."""
     from ..backends.base import get_backend
     from .common import check_device
 
+    if roll_device is not None and device is None:
+        raise _user_error(f"--roll-device {roll_device}: needs --device (where the batch runs)")
     if device is None:
         return ()
     check_device(device)
     if not get_backend(backend).can("cuda"):
         raise _user_error(f"--device {device}: backend {backend} has no compute device setting (no cuda)")
-    return ((backend, (("device", device),)),)
+    if roll_device is None:
+        return ((backend, (("device", device),)),)
+    if not re.fullmatch(r"same|cpu|cuda(:\d+)?", roll_device):
+        raise _user_error(f"--roll-device {roll_device}: allowed same, cpu, cuda or cuda:N")
+    return ((backend, (("device", device), ("roll_device", roll_device))),)
 
 
 def _check_out(out: Path) -> None:
@@ -409,6 +417,8 @@ def softrigid_cmd(
     media_seed: MediaSeed = 0,
     device: Annotated[Optional[str], typer.Option(help="compute device of the backends that have one (warp): cpu, "
                                                        "cuda or cuda:N")] = None,
+    roll_device: Annotated[Optional[str], typer.Option(
+        help="where a batch's phase 1 runs (each roll bucket's one world; warp): same (as --device) or cpu")] = None,
     fidelity: FidelityOpt = "faithful",
     cheap_level: CheapLevelOpt = None,
     objective: ObjectiveOpt = "scoop",
@@ -450,7 +460,10 @@ def softrigid_cmd(
         with_device = [b for b in names if get_backend(b).can("cuda")]
         if not with_device:
             raise _user_error(f"--device {device}: none of {', '.join(names)} has a compute device setting (no cuda)")
-    settings = {b: _device(b, device) if device is not None and get_backend(b).can("cuda") else () for b in names}
+    if roll_device is not None and device is None:
+        raise _user_error(f"--roll-device {roll_device}: needs --device (where the batch runs)")
+    settings = {b: _device(b, device, roll_device) if device is not None and get_backend(b).can("cuda") else ()
+                for b in names}
     out = out or _with_fidelity(_default_out("softrigid", media, f"seed{seed}"), checked, seed)
     _check_out(out)
     n_runs = len(only) or len(names) * len(containers or CONTAINERS) * 2

@@ -1,5 +1,6 @@
 """Evaluate a population of theta: the objectives (the scoop rollout, a cheap stand-in) and the
-evaluators that run them (serial, process pool, Ray, batch), all behind one small interface.
+evaluators that run them (serial, process pool, Ray, batch, lock-step), all behind one small
+interface.
 
     objective = ScoopObjective("mujoco", "bowl-medium", "10-balls")   # picklable, theta -> Evaluation
     with make_evaluator("local") as ev:                                # all cores, a process pool
@@ -49,12 +50,14 @@ __all__ = [
     "ProcessPoolEvaluator",
     "RayEvaluator",
     "BatchEvaluator",
+    "LockstepEvaluator",
+    "scoop_pairs",
     "EXECUTORS",
     "make_evaluator",
     "EvaluatorError",
 ]
 
-EXECUTORS = ("local", "serial", "ray", "batch")
+EXECUTORS = ("local", "serial", "ray", "batch", "lockstep")
 
 
 class EvaluatorError(ValueError):
@@ -226,14 +229,36 @@ class ScoopObjective:
 
     def batch(self, thetas) -> list[Evaluation]:
         """A whole population in one call (``scoop_batch``); failures penalised per candidate."""
-        scenes = [self.scene(t)[0] for t in thetas]
-        results = scoop_batch(self.backend, scenes, self._config(), media=self.media)
-        out = []
-        for theta, r in zip(thetas, results):
-            ev = self._evaluation(theta, r) if not isinstance(r, Exception) else Evaluation(
+        return scoop_pairs([(self, t) for t in thetas])
+
+    def batch_key(self) -> "ScoopObjective":
+        """What objectives must share to run in one batch of worlds: all but the container, the
+        pour and the seed's direction (each world has its own container mesh and particles)."""
+        import dataclasses
+
+        return dataclasses.replace(self, container="", media_seed=0, direction="N")
+
+
+def scoop_pairs(pairs: Sequence[tuple["ScoopObjective", Sequence[float]]]) -> list[Evaluation]:
+    """Each (objective, theta) pair's penalised evaluation, in order, the pairs whose objectives
+    share a ``batch_key`` run as one ``scoop_batch`` (several containers' and pours' worlds side
+    by side); a theta whose scene cannot be built is penalised alone."""
+    out: list[Evaluation | None] = [None] * len(pairs)
+    groups: dict[Any, list[tuple[int, Any]]] = {}
+    for i, (objective, theta) in enumerate(pairs):
+        try:
+            groups.setdefault(objective.batch_key(), []).append((i, objective.scene(theta)[0]))
+        except Exception as err:  # noqa: BLE001 - a bad candidate is a result, not the end of the batch
+            out[i] = _penalised(Evaluation(theta=[float(t) for t in theta], loss=math.nan,
+                                           failure=f"error: {type(err).__name__}: {err}"), objective.penalty)
+    for key, members in groups.items():
+        results = scoop_batch(key.backend, [sc for _, sc in members], key._config(), media=key.media)
+        for (i, _), r in zip(members, results):
+            objective, theta = pairs[i]
+            ev = objective._evaluation(theta, r) if not isinstance(r, Exception) else Evaluation(
                 theta=[float(t) for t in theta], loss=math.nan, failure=f"error: {type(r).__name__}: {r}")
-            out.append(_penalised(ev, self.penalty))
-        return out
+            out[i] = _penalised(ev, objective.penalty)
+    return out
 
 
 @dataclass(frozen=True)
@@ -510,6 +535,88 @@ class BatchEvaluator(Evaluator):
         return [_penalised(ev, pen) for ev in out]
 
 
+class LockstepEvaluator(Evaluator):
+    """Several optimisations in lock-step, one batch of worlds for all of them: each runs in its
+    own thread (``parties`` of them, announced with ``add_parties`` before any starts and each
+    ending with ``leave``), and a call to ``evaluate`` waits until every running party has asked;
+    then all their candidates run at once (``scoop_pairs``: one ``scoop_batch`` per batch key, so
+    every container's population shares each set of launches). On a backend whose step costs
+    about the same for 10 worlds as for 100 (Warp on CUDA, launch-bound) this makes N cells cost
+    about what one costs. Without parties it is the batch evaluator. An objective without
+    ``batch_key`` runs candidate by candidate, penalised as ``safe_call`` does."""
+
+    name = "lockstep"
+
+    def __init__(self):
+        import threading
+
+        self._cv = threading.Condition()
+        self._parties = 0
+        self._pending: list[dict] = []
+        self.rounds: list[int] = []  # candidates per round, for the record
+
+    def add_parties(self, n: int) -> None:
+        with self._cv:
+            self._parties += int(n)
+
+    def leave(self) -> None:
+        """A party has finished (or failed): the others no longer wait for it."""
+        with self._cv:
+            self._parties -= 1
+            self._run_if_all_asked()
+
+    def evaluate(self, objective, thetas):
+        return self.evaluate_pairs([(objective, t) for t in thetas])
+
+    def evaluate_pairs(self, pairs):
+        request = {"pairs": list(pairs), "out": None}
+        with self._cv:
+            self._pending.append(request)
+            self._run_if_all_asked()
+            while request["out"] is None:
+                self._cv.wait()
+        if isinstance(request["out"], BaseException):
+            raise request["out"]
+        return request["out"]
+
+    def _run_if_all_asked(self) -> None:
+        """With the lock held: if every running party is waiting, run their round (lock released
+        meanwhile; nobody else can ask, since every party is waiting for it)."""
+        if not self._pending or len(self._pending) < self._parties:
+            return
+        round_, self._pending = self._pending, []
+        pairs = [p for r in round_ for p in r["pairs"]]
+        self._cv.release()
+        try:
+            out = _run_pairs(pairs)
+        except BaseException as err:  # noqa: BLE001 - every party of the round gets the error
+            out = err
+        finally:
+            self._cv.acquire()
+        self.rounds.append(len(pairs))
+        start = 0
+        for r in round_:
+            r["out"] = out if isinstance(out, BaseException) else out[start:start + len(r["pairs"])]
+            start += len(r["pairs"])
+        self._cv.notify_all()
+
+    def describe(self):
+        return {"executor": self.name, "rounds": len(self.rounds),
+                "largest_round": max(self.rounds, default=0)}
+
+
+def _run_pairs(pairs) -> list[Evaluation]:
+    """``scoop_pairs`` for the pairs whose objectives have a batch key, ``safe_call`` for the rest."""
+    out: list[Evaluation | None] = [None] * len(pairs)
+    batched = [i for i, (o, _) in enumerate(pairs) if hasattr(o, "batch_key")]
+    for i, ev in zip(batched, scoop_pairs([pairs[i] for i in batched])):
+        out[i] = ev
+    for i, (objective, theta) in enumerate(pairs):
+        if out[i] is None:
+            out[i] = safe_call(objective, theta)
+    return out
+
+
 def make_evaluator(executor: str = "local", address: str | None = None, workers: int | None = None) -> Evaluator:
     """The evaluator named ``executor`` (one of ``EXECUTORS``)."""
     if executor not in EXECUTORS:
@@ -522,4 +629,6 @@ def make_evaluator(executor: str = "local", address: str | None = None, workers:
         return ProcessPoolEvaluator(workers)
     if executor == "ray":
         return RayEvaluator(address, workers)
+    if executor == "lockstep":
+        return LockstepEvaluator()
     return BatchEvaluator()

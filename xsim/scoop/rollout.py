@@ -97,6 +97,7 @@ Metrics at the end (positions only, from the protocol):
 
 from __future__ import annotations
 
+import json
 import time
 from collections import OrderedDict
 from dataclasses import asdict, dataclass, field, replace
@@ -490,17 +491,18 @@ def clear_roll_cache() -> None:
     _ROLL_CACHE.clear()
 
 
-def _cache_key(backend: str, scene: Scene) -> str:
-    return backend + "|" + scene.model_copy(update={"trajectory": None}).model_dump_json()
+def _cache_key(backend: str, scene: Scene, overrides: dict | None = None) -> str:
+    key = backend + "|" + scene.model_copy(update={"trajectory": None}).model_dump_json()
+    return key + ("|" + json.dumps(overrides, sort_keys=True) if overrides else "")
 
 
-def _rolled(backend: str, scene: Scene, use_cache: bool, sim: Simulation | None = None
-            ) -> tuple[Simulation, dict, bool, float]:
+def _rolled(backend: str, scene: Scene, use_cache: bool, sim: Simulation | None = None,
+            overrides: dict | None = None) -> tuple[Simulation, dict, bool, float]:
     """A simulation whose hand is rolled and whose particles have settled (phase 1); ``sim``:
-    a fresh simulation of ``scene`` to do it in (else one is built)."""
+    a fresh simulation of ``scene`` to do it in (else one is built with ``overrides``)."""
     from ..rollout import roll_to_rest
 
-    key = _cache_key(backend, scene)
+    key = _cache_key(backend, scene, overrides)
     if use_cache and key in _ROLL_CACHE:
         sim, state, roll = _ROLL_CACHE[key]
         _ROLL_CACHE.move_to_end(key)
@@ -509,7 +511,7 @@ def _rolled(backend: str, scene: Scene, use_cache: bool, sim: Simulation | None 
         return sim, roll, True, time.perf_counter() - start
     start = time.perf_counter()
     if sim is None:
-        sim = get_backend(backend).build(scene)
+        sim = get_backend(backend).build(scene, **(overrides or {}))
     sim.release_particles()
     if scene.hand.model == "spoon":
         roll = settle_rigid(sim)
@@ -700,8 +702,9 @@ def run_scoop_batch(backend: str, scenes: list[Scene], config: ScoopConfig = Sco
     capabilities: one engine, one set of launches per step.
 
     Phase 1 is each scene's own single-world roll (cached per scene without its trajectory, as
-    in ``run_scoop``; an optimiser's population shares a few roll buckets), loaded into its
-    world of one ``Backend.build(scenes)``. Phases 2-4 run in lock-step at the shared control
+    in ``run_scoop``; an optimiser's population shares a few roll buckets), with the backend's
+    ``phase1_overrides`` (Warp's ``roll_device``), loaded into its world of one
+    ``Backend.build(scenes)``. Phases 2-4 run in lock-step at the shared control
     step; a world is counted at its own last control step (``_Motion``), so every world is
     measured at the same moment as alone. A world that fails (non-finite, blow-up) is counted
     at the failure and then put back to its rolled state to idle there, finite.
@@ -715,11 +718,14 @@ def run_scoop_batch(backend: str, scenes: list[Scene], config: ScoopConfig = Sco
     for sc in scenes:
         _check_scoop_scene(sc)
     t_start, cpu_start = time.perf_counter(), time.process_time()
-    rolled = [_rolled(backend, sc, use_cache) for sc in scenes]
+    phase1 = engine.phase1_overrides(scenes[0])  # e.g. Warp's rolls on the CPU for a batch on CUDA
+    rolled = [_rolled(backend, sc, use_cache, overrides=phase1) for sc in scenes]
     roll_wall = time.perf_counter() - t_start
-    settings = {**rolled[0][0].settings, **overrides}  # e.g. float32 for ball scenes, as alone
+    # the batch runs with the scenes' own settings (e.g. float32 for ball scenes, as alone)
+    own = {k: engine.settings_for(scenes[0])[k] for k in phase1}
+    settings = {**rolled[0][0].settings, **own, **overrides}
     for w, r in enumerate(rolled):
-        if {**r[0].settings, **overrides} != settings:
+        if {**r[0].settings, **own, **overrides} != settings:
             raise SceneError(f"batched scoops must share numerical settings; scene {w} differs")
     batch = engine.build(scenes, **settings)
     snapshots: dict[int, dict] = {}  # one per rolled simulation: the worlds of one bucket share it

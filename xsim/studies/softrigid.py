@@ -121,12 +121,13 @@ def run_soft_vs_rigid(
     pours: int = 1,
 ) -> dict:
     """Optimise every wanted cell (``only``, else every backend x container x hand) into its run
-    folder, one after another, rewriting the table after each; return the table
+    folder, one after another (with a ``LockstepEvaluator``: all at once, one batch of worlds per
+    round), rewriting the table after each; return the table
     (``soft_vs_rigid_table``). ``settings(backend)``: the cell's ``Problem.settings`` (e.g. Warp's
     device); ``fidelity``: every cell's plan (each backend's own cheap level); ``pours`` > 1: each
     finished cell's optimum replayed on the next pours too (``replay_pours``)."""
     from ..optimize.cmaes import Budget, Problem, optimize
-    from ..optimize.evaluators import SerialEvaluator
+    from ..optimize.evaluators import LockstepEvaluator, SerialEvaluator
 
     if not isinstance(pours, int) or pours < 1:
         raise SoftRigidError(f"--pours {pours}: need an integer >= 1 (1: the optimisation's own pour only)")
@@ -146,16 +147,50 @@ def run_soft_vs_rigid(
     for b, h in dict.fromkeys((b, h) for b, _, h in cells):
         plans[(b, h)], note = _cell_plan(fidelity, b, h)
         notes += [note] if note else []
-    for b, c, h in cells:
+    evaluator = evaluator or SerialEvaluator()
+
+    def run_cell(b: str, c: str, h: str) -> None:
         problem = Problem(b, c, media, media_seed, objective=objective, settings=settings(b), hand=h)
         label = f"{b} {c} {h}"
         r = optimize(problem, budget, evaluator, _cell_folder(out, b, c, h), resume, evaluate_seed=True,
                      progress=(lambda rec, _l=label: progress(_l, rec)) if progress else None,
                      fidelity=plans[(b, h)])
         if pours > 1:
-            replay_pours(problem, r.best, pours, evaluator or SerialEvaluator(), _cell_folder(out, b, c, h))
-        write_soft_vs_rigid(out)
+            replay_pours(problem, r.best, pours, evaluator, _cell_folder(out, b, c, h))
+
+    if isinstance(evaluator, LockstepEvaluator):
+        _in_lockstep(cells, run_cell, evaluator, lambda: write_soft_vs_rigid(out))
+    else:
+        for cell in cells:
+            run_cell(*cell)
+            write_soft_vs_rigid(out)
     return {**write_soft_vs_rigid(out), "notes": notes}
+
+
+def _in_lockstep(cells, run_cell, evaluator, after_each) -> None:
+    """Every cell in its own thread, their evaluations gathered by ``evaluator`` into one batch
+    per round (``LockstepEvaluator``); ``after_each`` (the table) once a cell ends, one at a time.
+    A cell that raises ends alone: the others go on, and the first error is raised at the end."""
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    lock, errors = threading.Lock(), []
+
+    def one(cell) -> None:
+        try:
+            run_cell(*cell)
+        except Exception as err:  # noqa: BLE001 - raised once every other cell has ended
+            errors.append(err)
+        finally:
+            evaluator.leave()
+            with lock:
+                after_each()
+
+    evaluator.add_parties(len(cells))
+    with ThreadPoolExecutor(max_workers=max(1, len(cells)), thread_name_prefix="cell") as pool:
+        list(pool.map(one, cells))
+    if errors:
+        raise errors[0]
 
 
 def replay_pours(problem, best: dict, pours: int, evaluator, folder: Path) -> dict:

@@ -67,6 +67,9 @@ class WarpBackend(Backend):
             "substeps": 10,  # XPBD substeps per step (h = dt / substeps = 100 us; see float32 note)
             "iterations": 2,  # constraint sweeps per substep
             "device": "cpu",  # "cpu", "cuda" or "cuda:N"
+            # where a batched scoop's phase 1 runs (each roll bucket's one world, then loaded into
+            # the batch on "device"): "same", or "cpu" (one world is launch-bound on a card)
+            "roll_device": "same",
             "precision": "float64",  # of positions and all solver arithmetic; "float32" on request
             "conserve_angular_momentum": True,  # cancel XPBD's second-order spin error per constraint
             "graph": True,  # capture the step's launches as a graph and replay it
@@ -95,9 +98,18 @@ class WarpBackend(Backend):
         if device != "cpu" and not device.startswith("cuda"):
             raise SceneError(f"warp setting 'device'={device!r}: use 'cpu', 'cuda' or 'cuda:N'")
         out["device"] = device
+        roll = str(out["roll_device"])
+        if roll not in ("same", "cpu") and not roll.startswith("cuda"):
+            raise SceneError(f"warp setting 'roll_device'={roll!r}: use 'same', 'cpu', 'cuda' or 'cuda:N'")
         if out["precision"] not in ("float64", "float32"):
             raise SceneError(f"warp setting 'precision'={out['precision']!r}: use 'float64' or 'float32'")
         return out
+
+    @classmethod
+    def phase1_overrides(cls, scene: Scene) -> dict:
+        settings = cls.settings_for(scene)
+        roll = str(settings.get("roll_device", "same"))
+        return {} if roll in ("same", str(settings["device"])) else {"device": roll}
 
     @classmethod
     def _build(cls, scene: Scene, settings: dict) -> "WarpSimulation":
