@@ -487,6 +487,14 @@ _ROLL_CACHE: "OrderedDict[str, tuple[Simulation, dict, dict]]" = OrderedDict()
 _ROLL_CACHE_SIZE = 32  # an optimiser's population visits a few of the 21 roll buckets
 
 
+def reserve_roll_cache(entries: int) -> None:
+    """Keep at least ``entries`` rolled hands: N optimisations in lock-step visit N times the
+    buckets of one, and a roll evicted is a roll redone (a cached Warp hand holds a few MB, a
+    MuJoCo one about 18 MB)."""
+    global _ROLL_CACHE_SIZE
+    _ROLL_CACHE_SIZE = max(_ROLL_CACHE_SIZE, int(entries))
+
+
 def clear_roll_cache() -> None:
     _ROLL_CACHE.clear()
 

@@ -167,12 +167,19 @@ def run_soft_vs_rigid(
     return {**write_soft_vs_rigid(out), "notes": notes}
 
 
+# roll buckets one cell's optimisation visits: 3-4 on MuJoCo's 24 cells (dangle_deg over +-40),
+# with room for its pour replays
+ROLL_BUCKETS_PER_CELL = 8
+
+
 def _in_lockstep(cells, run_cell, evaluator, after_each) -> None:
     """Every cell in its own thread, their evaluations gathered by ``evaluator`` into one batch
     per round (``LockstepEvaluator``); ``after_each`` (the table) once a cell ends, one at a time.
     A cell that raises ends alone: the others go on, and the first error is raised at the end."""
     import threading
     from concurrent.futures import ThreadPoolExecutor
+
+    from ..scoop.rollout import reserve_roll_cache
 
     lock, errors = threading.Lock(), []
 
@@ -186,6 +193,7 @@ def _in_lockstep(cells, run_cell, evaluator, after_each) -> None:
             with lock:
                 after_each()
 
+    reserve_roll_cache(ROLL_BUCKETS_PER_CELL * len(cells))
     evaluator.add_parties(len(cells))
     with ThreadPoolExecutor(max_workers=max(1, len(cells)), thread_name_prefix="cell") as pool:
         list(pool.map(one, cells))
