@@ -277,7 +277,7 @@ class WarpBatchSimulation(Batch):
         if w in self._grip_local:
             start = self.engine.target.numpy()[index].astype(float)
         else:
-            start = self.engine.positions()[index]
+            start = self.engine.positions(index)
             self.engine.set_targets(index, start, jump=True)
             self.engine.set_inverse_mass(index, 0.0)
         self._grip_local[w] = np.asarray(targets, float)
@@ -406,10 +406,10 @@ class WarpSimulation(Simulation):
         self._batch.steps_taken += n
 
     def sheet_vertices(self) -> np.ndarray:
-        return self.engine.positions()[self._batch.model.sheet_slice(self._world)]
+        return self.engine.positions(self._batch.model.sheet_slice(self._world))
 
     def particles(self) -> np.ndarray:
-        return self.engine.positions()[self._batch.model.ball_slice(self._world)]
+        return self.engine.positions(self._batch.model.ball_slice(self._world))
 
     def _activate_links(self, stage: int) -> None:
         stages = self.engine.stage.copy()
@@ -465,7 +465,8 @@ class WarpSimulation(Simulation):
                 "self_collision": int(m.self_face_count[w] > 0)}
 
     def _engine_warnings(self) -> list[str]:
-        x = self.engine.positions()
+        m, w = self._batch.model, self._world
+        x = self.engine.positions(slice(m.sheet_slice(w).start, m.ball_slice(w).stop))  # this world's
         if not np.isfinite(x).all():
             return ["instability: non-finite positions in the warp solver"]
         out = []
@@ -495,7 +496,7 @@ class WarpSpoonSimulation(RigidSpoonMixin, WarpSimulation):
         self._init_spoon()
 
     def _spoon_pose(self) -> tuple[np.ndarray, np.ndarray]:
-        apex = self.engine.positions()[int(self._batch.model.particle_start[self._world])]
+        apex = self.engine.positions(int(self._batch.model.particle_start[self._world]))
         return self._hand_R.copy(), np.asarray(apex, float)
 
     def contact_objects(self) -> dict[str, int]:

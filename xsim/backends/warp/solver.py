@@ -283,11 +283,12 @@ class Engine:
         self.graph_used = True
 
     # ---- host access ----------------------------------------------------------------------
-    def positions(self) -> np.ndarray:
-        """All positions (float64 copy); read from the device once per step, however often asked."""
+    def positions(self, index: slice | np.ndarray | int | None = None) -> np.ndarray:
+        """All positions, or those at ``index`` (a float64 copy); read from the device once per
+        step, however often asked (a world's view copies only its own rows)."""
         if self._x_host is None:
             self._x_host = self.x.numpy().astype(np.float64)
-        return self._x_host.copy()
+        return (self._x_host if index is None else self._x_host[index]).copy()
 
     def velocities(self) -> np.ndarray:
         return self.v.numpy().astype(np.float64)
