@@ -10,7 +10,8 @@ timed once (on ``--roll-device``) and kept out of the per-step numbers; ``--roll
 roll on that device, compiled first. Then ``--control-steps`` control steps of the
 motion run in lock-step exactly as ``xsim.scoop.rollout.run_scoop_batch`` runs them, and the wall
 time is split into the engine's step (set pose + step, synchronised) and the per-world
-observation on the host (state read, sheet-crossing count, mount clearance). The question it
+observation on the host (state read, sheet-crossing count, mount clearance:
+``xsim.scoop.rollout.observe_worlds``, as the batch runs it). The question it
 answers: does a batch of N worlds cost about what one world costs (then several populations
 belong in one batch) or N times as much (then batching does not pay).
 
@@ -30,7 +31,7 @@ import warp as wp
 from xsim.backends.base import get_backend
 from xsim.containers import CONTAINERS
 from xsim.scoop.media import scoop_scene
-from xsim.scoop.rollout import ScoopConfig, _Motion, _rolled, seed_trajectory
+from xsim.scoop.rollout import ScoopConfig, _container_surface, _Motion, _rolled, observe_worlds, seed_trajectory
 
 
 def scenes_for(n: int, containers: list[str], roll_device: str) -> list:
@@ -60,6 +61,8 @@ def measure(n: int, containers: list[str], device: str, control_steps: int, roll
     views = [batch.world(w) for w in range(n)]
     motions = [_Motion(sc, config, batch.dt, r[1]) for sc, r in zip(scenes, rolled)]
     build_s = time.perf_counter() - t0
+    for c in {sc.container for sc in scenes}:
+        _container_surface(c)  # built once per process, outside the timing
     chunk = motions[0].chunk
     step_s = observe_s = 0.0
     steps = min(control_steps, min(m.n_control for m in motions) - 1)
@@ -70,8 +73,7 @@ def measure(n: int, containers: list[str], device: str, control_steps: int, roll
         batch.step(chunk)
         wp.synchronize_device(device)
         t1 = time.perf_counter()
-        for m, v in zip(motions, views):
-            m.observe(k, v)
+        observe_worlds(k, motions, views)
         step_s += t1 - t0
         observe_s += time.perf_counter() - t1
     failed = sum(m.failure is not None for m in motions)

@@ -599,7 +599,9 @@ class _Motion:
         """The pose commanded at control step k (1 .. n_control: a world is done at its last)."""
         return self._R[k - 1], self._p[k - 1]
 
-    def observe(self, k: int, sim: Simulation) -> None:
+    def observe(self, k: int, sim: Simulation, finish: bool = True) -> None:
+        """Check and measure the state after control step k; ``finish``: count at once if this was
+        the last step or a failure (else ``due`` says so and the caller calls ``finish``)."""
         self.steps_observed = k
         x, parts = sim.sheet_vertices(), sim.particles()
         if not (np.isfinite(x).all() and np.isfinite(parts).all()):
@@ -623,8 +625,13 @@ class _Motion:
             if i is not None:
                 self.apex_error[i] = float(np.linalg.norm(sim.apex_position() - self.arrivals[i].p))
                 self.reached[i] = self.apex_error[i] <= self.config.unreached_tol_m
-        if self.failure is not None or k >= self.n_control:
+        if finish and self.due:
             self.finish(sim)
+
+    @property
+    def due(self) -> bool:
+        """Observed to its last control step or to a failure, and not yet counted."""
+        return self.final is None and (self.failure is not None or self.steps_observed >= self.n_control)
 
     def finish(self, sim: Simulation) -> None:
         parts = sim.particles()
@@ -704,6 +711,17 @@ def run_scoop(backend: str, scene: Scene, config: ScoopConfig = ScoopConfig(), u
                          phase_wall_s={"roll_and_settle": roll_wall, "motion": time.perf_counter() - t_motion})
 
 
+def observe_worlds(k: int, motions: list["_Motion"], views: list[Simulation]) -> None:
+    """Every world's observation after control step k, then each world that is due counted, in
+    order. (Threads did not pay: with a thread per core on a 2-core machine the observation of
+    40 worlds took the same 63-75 ms per control step as with one; it holds the GIL.)"""
+    for m, v in zip(motions, views):
+        m.observe(k, v, finish=False)
+    for m, v in zip(motions, views):
+        if m.due:
+            m.finish(v)
+
+
 def run_scoop_batch(backend: str, scenes: list[Scene], config: ScoopConfig = ScoopConfig(),
                     media: str | None = None, use_cache: bool = True, **overrides: Any) -> list[ScoopResult]:
     """``run_scoop`` for many scenes at once on a backend with the ``batch`` and ``snapshot``
@@ -758,8 +776,8 @@ def run_scoop_batch(backend: str, scenes: list[Scene], config: ScoopConfig = Sco
         poses = [motions[w].pose(k) for w in live]
         batch.set_hand_pose(np.array([R for R, _ in poses]), np.array([p for _, p in poses]), worlds=live)
         batch.step(chunk)
+        observe_worlds(k, [motions[w] for w in live], [views[w] for w in live])
         for w in live:
-            motions[w].observe(k, views[w])
             if motions[w].failure is not None:  # idle at its rolled state from now on
                 batch.load_worlds({w: states[w]})
     wall, cpu = time.perf_counter() - t_start, time.process_time() - cpu_start
