@@ -359,7 +359,8 @@ class ContainerSurface:
     vertices) in a KD-tree, with a coarse subset of it (one sample per ``coarse_m`` voxel) in a
     second tree: every sample lies within ``cover`` (about 5 mm) of a coarse point, so a point's
     coarse distance less ``cover`` bounds its distance to the samples from below, and the fine
-    tree is searched only for points that could be the nearest (branch and bound). A fine query
+    tree is searched only for points that could be the nearest, only as far as the nearest
+    coarse point (branch and bound). A fine query
     of far points is slow where many samples are almost equally far (the hand above a bowl is
     almost equally far from its whole rim: about 10 ms for the mount's 76 points); ``nearest``
     with ``exact_within`` answers such points from the coarse tree."""
@@ -385,16 +386,14 @@ class ContainerSurface:
         d_coarse, _ = self.coarse.query(x, distance_upper_bound=below + self.cover)
         if d_coarse.min() - self.cover >= exact_within:  # inf too: nothing nearer than below
             return float(d_coarse.min()) if d_coarse.min() < below else np.inf
-        # a coarse point is a sample: the nearest coarse distance bounds the answer from above
-        found, limit = np.inf, min(below, np.nextafter(d_coarse.min(), np.inf))
-        for i in np.argsort(d_coarse):  # nearest first; sorted, so the first too far ends it
-            if not d_coarse[i] - self.cover < limit:
-                break
-            d, _ = self.fine.query(x[i], distance_upper_bound=limit)  # strictly below limit, else inf
-            if d < found:
-                found = float(d)
-                limit = found
-        return found
+        # a coarse point is a sample: the nearest coarse distance bounds the answer from above,
+        # and only points whose lower bound is under it can hold the answer
+        limit = min(below, np.nextafter(d_coarse.min(), np.inf))
+        candidates = d_coarse - self.cover < limit
+        if not candidates.any():
+            return np.inf
+        d, _ = self.fine.query(x[candidates], distance_upper_bound=limit)  # strictly below limit, else inf
+        return float(d.min())
 
 
 @lru_cache(maxsize=16)
