@@ -11,7 +11,8 @@ roll on that device, compiled first. Then ``--control-steps`` control steps of t
 motion run in lock-step exactly as ``xsim.scoop.rollout.run_scoop_batch`` runs them, and the wall
 time is split into the engine's step (set pose + step, synchronised) and the per-world
 observation on the host (state read, sheet-crossing count, mount clearance:
-``xsim.scoop.rollout.observe_worlds``, as the batch runs it). The question it
+``xsim.scoop.rollout.observe_worlds``, as the batch runs it), in ``--observe-workers`` forked
+processes. The question it
 answers: does a batch of N worlds cost about what one world costs (then several populations
 belong in one batch) or N times as much (then batching does not pay).
 
@@ -31,7 +32,8 @@ import warp as wp
 from xsim.backends.base import get_backend
 from xsim.containers import CONTAINERS
 from xsim.scoop.media import scoop_scene
-from xsim.scoop.rollout import ScoopConfig, _container_surface, _Motion, _rolled, observe_worlds, seed_trajectory
+from xsim.scoop.rollout import (ScoopConfig, _container_surface, _Motion, _rolled, forked_observers, observe_worlds,
+                                seed_trajectory)
 
 
 def scenes_for(n: int, containers: list[str], roll_device: str) -> list:
@@ -45,7 +47,8 @@ def scenes_for(n: int, containers: list[str], roll_device: str) -> list:
     return out
 
 
-def measure(n: int, containers: list[str], device: str, control_steps: int, roll_device: str) -> dict:
+def measure(n: int, containers: list[str], device: str, control_steps: int, roll_device: str,
+            workers: int) -> dict:
     config = ScoopConfig()
     scenes = scenes_for(n, containers, roll_device)
     t0 = time.perf_counter()
@@ -64,6 +67,7 @@ def measure(n: int, containers: list[str], device: str, control_steps: int, roll
     for c in {sc.container for sc in scenes}:
         _container_surface(c)  # built once per process, outside the timing
     chunk = motions[0].chunk
+    observers = forked_observers(batch, motions, views, min(workers, n))
     step_s = observe_s = 0.0
     steps = min(control_steps, min(m.n_control for m in motions) - 1)
     for k in range(1, steps + 1):
@@ -73,13 +77,15 @@ def measure(n: int, containers: list[str], device: str, control_steps: int, roll
         batch.step(chunk)
         wp.synchronize_device(device)
         t1 = time.perf_counter()
-        observe_worlds(k, motions, views)
+        observe_worlds(k, motions, views, [w for w, m in enumerate(motions) if not m.done], observers)
         step_s += t1 - t0
         observe_s += time.perf_counter() - t1
+    if observers is not None:
+        observers.close()
     failed = sum(m.failure is not None for m in motions)
     per = (step_s + observe_s) / steps
     return {"worlds": n, "containers": len(set(sc.container for sc in scenes)), "control_steps": steps,
-            "roll_device": roll_device,
+            "roll_device": roll_device, "observe_workers": workers,
             "substeps_per_control_step": chunk * int(batch.settings.get("substeps", 1)),
             "roll_s": roll_s, "build_and_load_s": build_s,
             "engine_step_s_per_control_step": step_s / steps, "observe_s_per_control_step": observe_s / steps,
@@ -96,6 +102,8 @@ def main() -> None:
     ap.add_argument("--worlds", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--control-steps", type=int, default=20)
     ap.add_argument("--containers", nargs="+", default=list(CONTAINERS))
+    ap.add_argument("--observe-workers", type=int, nargs="+", default=[1],
+                    help="forked observer processes (run_scoop_batch's observe_workers); several: each measured")
     ap.add_argument("--roll-device", default="cpu", help="where phase 1 (each roll bucket's one world) runs")
     ap.add_argument("--roll-only", action="store_true",
                     help="time only the first container's roll (uncached, after a warm-up roll that compiles)")
@@ -118,13 +126,14 @@ def main() -> None:
         return
     rows = []
     for n in args.worlds:
-        row = measure(n, args.containers, args.device, args.control_steps, args.roll_device)
-        rows.append(row)
-        print(json.dumps(row), flush=True)
+        for workers in args.observe_workers:
+            row = measure(n, args.containers, args.device, args.control_steps, args.roll_device, workers)
+            rows.append(row)
+            print(json.dumps(row), flush=True)
     base = rows[0]
     for r in rows:
         full = r["wall_s_per_control_step"] * r["n_control_bowl_medium"]
-        print(f"{r['worlds']:5d} worlds: {1e3 * r['wall_s_per_control_step']:8.2f} ms per control step "
+        print(f"{r['worlds']:5d} worlds, {r['observe_workers']:2d} observers: {1e3 * r['wall_s_per_control_step']:8.2f} ms per control step "
               f"(engine {1e3 * r['engine_step_s_per_control_step']:.2f}, observe "
               f"{1e3 * r['observe_s_per_control_step']:.2f}); x{r['wall_s_per_control_step'] / base['wall_s_per_control_step']:.2f} "
               f"the {base['worlds']}-world step; full motion ~{full:.0f} s for all {r['worlds']} worlds")

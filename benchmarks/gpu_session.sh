@@ -71,7 +71,8 @@ ablate|softrigid)
   done
   # every Warp cell in one process: their populations in one CUDA batch of worlds per round (the
   # step is launch-bound: reports/gpu-h200-scoop-batch); ROLL_DEVICE=cpu: the rolls on the CPU
-  [ ${#warp[@]} -gt 0 ] && timeout "$lim" python3 -m xsim softrigid --executor lockstep --device cuda --pours 10 \
+  # the host's per-world observation in 12 forked processes (--workers; xsim.scoop.observers)
+  [ ${#warp[@]} -gt 0 ] && timeout "$lim" python3 -m xsim softrigid --executor lockstep --workers 12 --device cuda --pours 10 \
     --roll-device "${ROLL_DEVICE:-same}" --out "$runs" --resume "${warp[@]}" > "$logs/warp-lockstep.log" 2>&1 &
   # the device returns only a handful of files: one log for all cells, one tarball
   wait; for f in "$logs"/*.log; do echo "== $(basename "$f" .log)"; tail -c 400 "$f"; echo; done > "$out/$step-logs.txt"

@@ -45,7 +45,7 @@ def test_every_running_party_asks_before_a_round_runs_and_gets_its_own_results_b
 
 
 def test_an_error_in_a_round_reaches_every_party_of_it_and_nobody_hangs(monkeypatch):
-    def boom(pairs):
+    def boom(pairs, observe_workers=1):
         raise RuntimeError("engine lost")
 
     monkeypatch.setattr(evaluators, "_run_pairs", boom)
@@ -72,7 +72,7 @@ def test_an_error_in_a_round_reaches_every_party_of_it_and_nobody_hangs(monkeypa
 def test_scoop_candidates_of_two_containers_share_one_batch_and_another_hand_gets_its_own(monkeypatch):
     calls = []
 
-    def fake_batch(backend, scenes, config=None, media=None):
+    def fake_batch(backend, scenes, config=None, media=None, observe_workers=1):
         calls.append((backend, [s.container for s in scenes], {s.hand.model for s in scenes}))
         return [RuntimeError("not run") for _ in scenes]
 
@@ -90,7 +90,7 @@ def test_scoop_candidates_of_two_containers_share_one_batch_and_another_hand_get
 
 
 def test_a_theta_whose_scene_cannot_be_built_is_penalised_alone(monkeypatch):
-    monkeypatch.setattr(evaluators, "scoop_batch", lambda backend, scenes, config=None, media=None:
+    monkeypatch.setattr(evaluators, "scoop_batch", lambda backend, scenes, config=None, media=None, observe_workers=1:
                         [RuntimeError("ran") for _ in scenes])
     obj = ScoopObjective("warp", "bowl-medium", "10-balls")
     seed = evaluators.trajectory_of("bowl-medium", None).theta.tolist()
@@ -107,7 +107,7 @@ def test_softrigid_in_lockstep_ends_every_cell_where_it_ends_alone(tmp_path):
     alone, together = tmp_path / "alone", tmp_path / "together"
     r = xsim("softrigid", *COMMON, "--executor", "serial", "--out", str(alone))
     assert r.returncode == 0, r.stderr
-    r = xsim("softrigid", *COMMON, "--executor", "lockstep", "--out", str(together))
+    r = xsim("softrigid", *COMMON, "--executor", "lockstep", "--workers", "2", "--out", str(together))
     assert r.returncode == 0, r.stderr
     for c in ("bowl-medium", "plate-small"):
         for hand in ("sheet", "spoon"):
@@ -117,3 +117,4 @@ def test_softrigid_in_lockstep_ends_every_cell_where_it_ends_alone(tmp_path):
             assert b["executor"]["executor"] == "lockstep"
     executor = json.loads((together / "mujoco" / "bowl-medium" / "sheet" / "result.json").read_text())["executor"]
     assert executor["largest_round"] == 4 * 3  # four cells' populations in one round
+    assert executor["observe_workers"] == 2  # --workers: each batch's forked observers

@@ -106,3 +106,30 @@ def test_worlds_of_two_containers_in_one_batch_each_count_as_they_do_alone():
     gap = np.abs(np.asarray(b.detail["particles_world"]) - np.asarray(single.detail["particles_world"])).max()
     assert gap <= TOL_M, gap
     assert evs[1].loss == single.loss
+
+
+def test_observers_in_forked_processes_measure_exactly_what_the_serial_observation_does(pair):
+    _, batched, _ = pair
+    from xsim.scoop.observers import ForkedObservers
+
+    scenes = [OBJ.scene(t)[0] for t in _thetas()]
+    steps, real = [], ForkedObservers.step
+
+    def spy(self, k):
+        steps.append(k)
+        return real(self, k)
+
+    mp = pytest.MonkeyPatch()
+    mp.setattr(ForkedObservers, "step", spy)
+    try:
+        forked = xsim.scoop.rollout.run_scoop_batch("warp", scenes, media="10-balls", observe_workers=2)
+    finally:
+        mp.undo()
+    assert len(steps) > 100, "the observation did not run in the forked processes"
+    for s, f in zip(batched, forked):
+        for key in ("scooped", "overflow", "remaining", "through_sheet", "collision", "unreached", "loss", "verdict",
+                    "stable", "failure", "sim_s"):
+            assert getattr(f, key) == getattr(s, key), key
+        for key in ("particles_world", "apex_error_mm", "min_mount_clearance_mm", "first_collision_s",
+                    "sheet_crossing_samples"):
+            assert f.detail[key] == s.detail[key], key

@@ -27,7 +27,8 @@ console = Console()
 Executor = Annotated[str, typer.Option(help="local (process pool, all cores), serial, ray, batch, or lockstep (softrigid: every "
                                                   "cell at once, one batch of worlds per round; elsewhere as batch)")]
 Address = Annotated[Optional[str], typer.Option(help="Ray cluster address (with --executor ray); default: local")]
-Workers = Annotated[Optional[int], typer.Option(help="processes (local) or CPUs of a local Ray; default: all cores")]
+Workers = Annotated[Optional[int], typer.Option(help="processes (local), CPUs of a local Ray, or forked observer "
+                                                    "processes of each batch (lockstep; default 1); default: all cores")]
 Popsize = Annotated[int, typer.Option(help="CMA-ES population size (>= 2)")]
 Generations = Annotated[int, typer.Option(help="CMA-ES generations")]
 Seed = Annotated[int, typer.Option(help="CMA-ES seed (the same seed gives the same run)")]

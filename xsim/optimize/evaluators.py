@@ -239,10 +239,12 @@ class ScoopObjective:
         return dataclasses.replace(self, container="", media_seed=0, direction="N")
 
 
-def scoop_pairs(pairs: Sequence[tuple["ScoopObjective", Sequence[float]]]) -> list[Evaluation]:
+def scoop_pairs(pairs: Sequence[tuple["ScoopObjective", Sequence[float]]], observe_workers: int = 1
+                ) -> list[Evaluation]:
     """Each (objective, theta) pair's penalised evaluation, in order, the pairs whose objectives
     share a ``batch_key`` run as one ``scoop_batch`` (several containers' and pours' worlds side
-    by side); a theta whose scene cannot be built is penalised alone."""
+    by side); a theta whose scene cannot be built is penalised alone. ``observe_workers``: see
+    ``xsim.scoop.rollout.run_scoop_batch``."""
     out: list[Evaluation | None] = [None] * len(pairs)
     groups: dict[Any, list[tuple[int, Any]]] = {}
     for i, (objective, theta) in enumerate(pairs):
@@ -252,7 +254,8 @@ def scoop_pairs(pairs: Sequence[tuple["ScoopObjective", Sequence[float]]]) -> li
             out[i] = _penalised(Evaluation(theta=[float(t) for t in theta], loss=math.nan,
                                            failure=f"error: {type(err).__name__}: {err}"), objective.penalty)
     for key, members in groups.items():
-        results = scoop_batch(key.backend, [sc for _, sc in members], key._config(), media=key.media)
+        results = scoop_batch(key.backend, [sc for _, sc in members], key._config(), media=key.media,
+                              observe_workers=observe_workers)
         for (i, _), r in zip(members, results):
             objective, theta = pairs[i]
             ev = objective._evaluation(theta, r) if not isinstance(r, Exception) else Evaluation(
@@ -318,7 +321,8 @@ class AnalyticObjective:
 
 
 # --- a population in one engine call ----------------------------------------------------------
-def scoop_batch(backend: str, scenes: Sequence, config=None, media: str | None = None) -> list:
+def scoop_batch(backend: str, scenes: Sequence, config=None, media: str | None = None,
+                observe_workers: int = 1) -> list:
     """One ``ScoopResult`` (or the exception it raised) per scene, for a whole population.
 
     On a backend with the ``batch`` and ``snapshot`` capabilities the population runs as one
@@ -334,7 +338,7 @@ def scoop_batch(backend: str, scenes: Sequence, config=None, media: str | None =
     engine = get_backend(backend)
     if engine.can("batch") and engine.can("snapshot") and len(scenes) > 1:
         try:
-            return run_scoop_batch(backend, list(scenes), config, media=media)
+            return run_scoop_batch(backend, list(scenes), config, media=media, observe_workers=observe_workers)
         except Exception as err:  # noqa: BLE001 - fall back to one world at a time, each caught alone
             warnings.warn(f"{backend} batch failed ({type(err).__name__}: {err}); running the worlds one by one")
     out = []
@@ -543,13 +547,17 @@ class LockstepEvaluator(Evaluator):
     every container's population shares each set of launches). On a backend whose step costs
     about the same for 10 worlds as for 100 (Warp on CUDA, launch-bound) this makes N cells cost
     about what one costs. Without parties it is the batch evaluator. An objective without
-    ``batch_key`` runs candidate by candidate, penalised as ``safe_call`` does."""
+    ``batch_key`` runs candidate by candidate, penalised as ``safe_call`` does. ``observe_workers``:
+    the batch's per-step observation in that many forked processes (``xsim.scoop.observers``)."""
 
     name = "lockstep"
 
-    def __init__(self):
+    def __init__(self, observe_workers: int | None = None):
         import threading
 
+        if observe_workers is not None and observe_workers < 1:
+            raise EvaluatorError(f"workers {observe_workers}: need at least 1")
+        self.observe_workers = observe_workers or 1
         self._cv = threading.Condition()
         self._parties = 0
         self._pending: list[dict] = []
@@ -588,7 +596,7 @@ class LockstepEvaluator(Evaluator):
         pairs = [p for r in round_ for p in r["pairs"]]
         self._cv.release()
         try:
-            out = _run_pairs(pairs)
+            out = _run_pairs(pairs, self.observe_workers)
         except BaseException as err:  # noqa: BLE001 - every party of the round gets the error
             out = err
         finally:
@@ -602,14 +610,14 @@ class LockstepEvaluator(Evaluator):
 
     def describe(self):
         return {"executor": self.name, "rounds": len(self.rounds),
-                "largest_round": max(self.rounds, default=0)}
+                "largest_round": max(self.rounds, default=0), "observe_workers": self.observe_workers}
 
 
-def _run_pairs(pairs) -> list[Evaluation]:
+def _run_pairs(pairs, observe_workers: int = 1) -> list[Evaluation]:
     """``scoop_pairs`` for the pairs whose objectives have a batch key, ``safe_call`` for the rest."""
     out: list[Evaluation | None] = [None] * len(pairs)
     batched = [i for i, (o, _) in enumerate(pairs) if hasattr(o, "batch_key")]
-    for i, ev in zip(batched, scoop_pairs([pairs[i] for i in batched])):
+    for i, ev in zip(batched, scoop_pairs([pairs[i] for i in batched], observe_workers)):
         out[i] = ev
     for i, (objective, theta) in enumerate(pairs):
         if out[i] is None:
@@ -630,5 +638,5 @@ def make_evaluator(executor: str = "local", address: str | None = None, workers:
     if executor == "ray":
         return RayEvaluator(address, workers)
     if executor == "lockstep":
-        return LockstepEvaluator()
+        return LockstepEvaluator(workers)
     return BatchEvaluator()

@@ -627,6 +627,16 @@ class _Motion:
         if finish and self.due:
             self.finish(sim)
 
+    _OBSERVED = ("steps_observed", "failure", "crossings", "min_clear", "first_hit", "reached", "apex_error")
+
+    def observed_state(self) -> dict:
+        """What ``observe`` has measured so far (to move a world's measurement between processes)."""
+        return {k: getattr(self, k) for k in self._OBSERVED}
+
+    def adopt(self, state: dict) -> None:
+        for k in self._OBSERVED:
+            setattr(self, k, state[k])
+
     @property
     def due(self) -> bool:
         """Observed to its last control step or to a failure, and not yet counted."""
@@ -710,19 +720,40 @@ def run_scoop(backend: str, scene: Scene, config: ScoopConfig = ScoopConfig(), u
                          phase_wall_s={"roll_and_settle": roll_wall, "motion": time.perf_counter() - t_motion})
 
 
-def observe_worlds(k: int, motions: list["_Motion"], views: list[Simulation]) -> None:
-    """Every world's observation after control step k, then each world that is due counted, in
-    order. (Threads did not pay: with a thread per core on a 2-core machine the observation of
-    40 worlds took the same 63-75 ms per control step as with one; it holds the GIL.)"""
-    for m, v in zip(motions, views):
-        m.observe(k, v, finish=False)
-    for m, v in zip(motions, views):
-        if m.due:
-            m.finish(v)
+def observe_worlds(k: int, motions: list["_Motion"], views: list[Simulation], live: list[int],
+                   observers=None) -> None:
+    """The ``live`` worlds' observation after control step k, then each world that is due
+    counted, in order; with ``observers`` (``xsim.scoop.observers.ForkedObservers``) the
+    observation runs in their processes. (Threads did not pay: with a thread per core on a
+    2-core machine the observation of 40 worlds took the same 63-75 ms per control step as with
+    one; it holds the GIL.)"""
+    if observers is not None:
+        for w, state in observers.step(k):
+            motions[w].adopt(state)
+            motions[w].finish(views[w])
+        return
+    for w in live:
+        motions[w].observe(k, views[w], finish=False)
+    for w in live:
+        if motions[w].due:
+            motions[w].finish(views[w])
+
+
+def forked_observers(batch, motions: list["_Motion"], views: list[Simulation], workers: int):
+    """``ForkedObservers`` of the batch's worlds when ``workers`` > 1 and the batch can hand its
+    views a host copy of the positions; else None (observe in this process)."""
+    if workers < 2 or not hasattr(batch, "use_host_positions"):
+        return None
+    from .observers import ForkedObservers
+
+    for c in {v.scene.container for v in views}:
+        _container_surface(c)  # built once, before the fork, for every observer
+    return ForkedObservers(batch, motions, views, workers)
 
 
 def run_scoop_batch(backend: str, scenes: list[Scene], config: ScoopConfig = ScoopConfig(),
-                    media: str | None = None, use_cache: bool = True, **overrides: Any) -> list[ScoopResult]:
+                    media: str | None = None, use_cache: bool = True, observe_workers: int = 1,
+                    **overrides: Any) -> list[ScoopResult]:
     """``run_scoop`` for many scenes at once on a backend with the ``batch`` and ``snapshot``
     capabilities: one engine, one set of launches per step.
 
@@ -735,7 +766,8 @@ def run_scoop_batch(backend: str, scenes: list[Scene], config: ScoopConfig = Sco
     at the failure and then put back to its rolled state to idle there, finite.
     ``wall_s`` of each result is the batch's wall time divided by the number of worlds.
     Worlds differ from separate runs only by floating-point order (the same kernels; a test
-    states the tolerance)."""
+    states the tolerance). ``observe_workers`` > 1: the per-step observation in that many forked
+    processes (``xsim.scoop.observers``; at most one per world), with the same counts."""
     engine = get_backend(backend)
     engine.require("batch", "a batched scoop")
     engine.require("snapshot", "a batched scoop (it loads each world's rolled hand)")
@@ -768,17 +800,22 @@ def run_scoop_batch(backend: str, scenes: list[Scene], config: ScoopConfig = Sco
         if m.failure is not None:
             m.finish(v)
     chunk = motions[0].chunk
-    k = 0
-    while not all(m.done for m in motions):
-        k += 1
-        live = [w for w, m in enumerate(motions) if not m.done]
-        poses = [motions[w].pose(k) for w in live]
-        batch.set_hand_pose(np.array([R for R, _ in poses]), np.array([p for _, p in poses]), worlds=live)
-        batch.step(chunk)
-        observe_worlds(k, [motions[w] for w in live], [views[w] for w in live])
-        for w in live:
-            if motions[w].failure is not None:  # idle at its rolled state from now on
-                batch.load_worlds({w: states[w]})
+    observers = forked_observers(batch, motions, views, min(int(observe_workers), len(scenes)))
+    try:
+        k = 0
+        while not all(m.done for m in motions):
+            k += 1
+            live = [w for w, m in enumerate(motions) if not m.done]
+            poses = [motions[w].pose(k) for w in live]
+            batch.set_hand_pose(np.array([R for R, _ in poses]), np.array([p for _, p in poses]), worlds=live)
+            batch.step(chunk)
+            observe_worlds(k, motions, views, live, observers)
+            for w in live:
+                if motions[w].failure is not None:  # idle at its rolled state from now on
+                    batch.load_worlds({w: states[w]})
+    finally:
+        if observers is not None:
+            observers.close()
     wall, cpu = time.perf_counter() - t_start, time.process_time() - cpu_start
     phases = {"roll_and_settle": roll_wall, "motion": time.perf_counter() - t_motion, "worlds": len(scenes)}
     return [m.result(backend, media, v, wall_s=wall / len(scenes), cpu_s=cpu / len(scenes), cached=r[2],

@@ -316,6 +316,15 @@ class WarpBatchSimulation(Batch):
         """(W, P, 3) ball centres (a list if counts differ)."""
         return self._per_world(self.engine.positions(), self.model.ball_slice)
 
+    def host_positions(self) -> np.ndarray:
+        """Every world's positions on the host (float64, one device read per step)."""
+        return self.engine.positions()
+
+    def use_host_positions(self, x: np.ndarray) -> None:
+        """Make this batch's views read positions from ``x`` (a forked observer's copy, which
+        the parent fills; ``xsim.scoop.observers``) instead of the engine."""
+        self.engine._x_host = x
+
     def get_state(self) -> dict:
         """A snapshot of every world (plain NumPy arrays) from which ``set_state`` resumes exactly."""
         return {

@@ -1,0 +1,99 @@
+"""The batched scoop's per-step observation in forked processes.
+
+``run_scoop_batch`` observes every world after every control step on the host (state read,
+sheet-crossing count, mount clearance: ``_Motion.observe``), about 1.3 ms a world on one core;
+at a hundred worlds and more that is several times the card's step (reports/gpu-h200-scoop-batch).
+``ForkedObservers`` splits the worlds among ``workers`` processes forked after the batch is
+built: each holds its worlds' ``_Motion`` and view, reads the positions from a buffer the parent
+fills once per step, and returns a world's measured state when it is due (its last control step
+or a failure). The parent then counts it as before (``_Motion.finish``, which may read the engine).
+The children run the same code on the same numbers, so the counts are those of the serial path.
+
+Children never touch the engine: a view reads positions from the host copy installed in it
+(``WarpBatchSimulation.use_host_positions``) and its hand pose is set from the motion's own plan,
+as the parent sets it. Fork is POSIX-only and unsafe with a multithreaded BLAS already running in
+the parent; set OMP_NUM_THREADS=1 (the GPU scripts do).
+"""
+
+from __future__ import annotations
+
+import mmap
+import multiprocessing as mp
+
+import numpy as np
+
+__all__ = ["ForkedObservers"]
+
+
+def _child(conn, owned, motions, views, buffer, shape, install) -> None:
+    install(np.frombuffer(buffer, dtype=np.float64).reshape(shape))
+    sent = set()
+    while True:
+        k = conn.recv()
+        if k is None:
+            return
+        due = []
+        for w in owned:
+            m = motions[w]
+            if m.done or w in sent:
+                continue
+            R, p = m.pose(k)
+            views[w]._hand_R, views[w]._hand_p = R.copy(), p.copy()
+            m.observe(k, views[w], finish=False)
+            if m.due:
+                due.append((w, m.observed_state()))
+                sent.add(w)
+        conn.send(due)
+
+
+class ForkedObservers:
+    """``workers`` forked observers of a batch's worlds (see the module doc); ``step(k)`` after
+    the engine's control step k returns ``[(world, state), ...]`` of the worlds now due."""
+
+    def __init__(self, batch, motions, views, workers: int):
+        x = batch.host_positions()
+        self.shape, self.batch = x.shape, batch
+        self.buffer = mmap.mmap(-1, max(1, x.nbytes))
+        self.x = np.frombuffer(self.buffer, dtype=np.float64).reshape(self.shape)
+        ctx = mp.get_context("fork")
+        live = [w for w, m in enumerate(motions) if not m.done]
+        self.conns, self.procs = [], []
+        for i in range(workers):
+            parent, child = ctx.Pipe()
+            proc = ctx.Process(target=_child, args=(child, live[i::workers], motions, views, self.buffer,
+                                                    self.shape, batch.use_host_positions), daemon=True)
+            proc.start()
+            child.close()
+            self.conns.append(parent)
+            self.procs.append(proc)
+
+    def step(self, k: int) -> list[tuple[int, dict]]:
+        self.x[...] = self.batch.host_positions()
+        for c in self.conns:
+            c.send(k)
+        out = []
+        for c, proc in zip(self.conns, self.procs):
+            try:
+                out += c.recv()
+            except EOFError:
+                raise RuntimeError(f"an observer process died (exit code {proc.exitcode})") from None
+        return out
+
+    def close(self) -> None:
+        for c in self.conns:
+            try:
+                c.send(None)
+            except (BrokenPipeError, OSError):
+                pass
+        for proc in self.procs:
+            proc.join(timeout=10)
+            if proc.is_alive():
+                proc.kill()
+        for c in self.conns:
+            c.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
