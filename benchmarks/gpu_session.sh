@@ -52,6 +52,7 @@ mjwarp)
 ablate|softrigid)
   # one resumable `xsim STUDY --cell C` process per cell on a warm copy of the study's folder
   shift 2; runs="$HOME/xsim-$step"; lim=$(( $(left) - 25 )); echo "${#@} cells, ${lim} s each"
+  export XSIM_ROLL_CACHE="$HOME/xsim-rolls"  # rolled hands kept on disk for the next call while the machine is warm
   logs=$(mktemp -d)
   src=reports/ablate-mujoco-10-balls; [ "$step" = softrigid ] && src=reports/soft-vs-rigid-optimised
   [ -d "$runs" ] && echo "resuming the warm machine's $runs" || { mkdir -p "$src"; cp -r "$src" "$runs"; }
@@ -71,8 +72,9 @@ ablate|softrigid)
   done
   # every Warp cell in one process: their populations in one CUDA batch of worlds per round (the
   # step is launch-bound: reports/gpu-h200-scoop-batch); ROLL_DEVICE=cpu: the rolls on the CPU
-  # the host's per-world observation in 12 forked processes (--workers; xsim.scoop.observers)
-  [ ${#warp[@]} -gt 0 ] && timeout "$lim" python3 -m xsim softrigid --executor lockstep --workers 12 --device cuda --pours 10 \
+  # the host's per-world observation in OBSERVERS (12) forked processes (--workers; xsim.scoop.observers)
+  [ ${#warp[@]} -gt 0 ] && timeout "$lim" python3 -m xsim softrigid --executor lockstep --workers "${OBSERVERS:-12}" \
+    --device cuda --pours 10 \
     --roll-device "${ROLL_DEVICE:-same}" --out "$runs" --resume "${warp[@]}" > "$logs/warp-lockstep.log" 2>&1 &
   # the device returns only a handful of files: one log for all cells, one tarball
   wait; for f in "$logs"/*.log; do echo "== $(basename "$f" .log)"; tail -c 400 "$f"; echo; done > "$out/$step-logs.txt"

@@ -70,3 +70,23 @@ def test_two_levels_are_indented_and_each_entry_of_a_list_below_the_top_is_one_l
     assert lines[0] == "{" and lines[1] == '  "best": {' and lines[2] == '    "loss": -0.2'
     entries = [line for line in lines if line.lstrip().startswith('{"generation"')]
     assert len(entries) == 3 and all(json.loads(line.strip().rstrip(",")) in history for line in entries)
+
+
+def test_a_state_file_gives_back_the_same_nest_of_arrays_and_plain_values_without_pickle(tmp_path):
+    import numpy as np
+
+    from xsim.io import read_state, write_state
+
+    state = {"backend": "warp", "engine": {"x": np.arange(12.0).reshape(4, 3), "stage": np.array([1, 2], np.int64)},
+             "grip_local": {0: np.ones((2, 3)), 3: np.zeros((1, 3))}, "steps_taken": 7, "failure": None,
+             "ramps": [{"index": np.array([5, 6]), "total": 20, "done": 3}], "stable": True, "r": np.float64(0.25)}
+    path = write_state(tmp_path / "s.npz", state)
+    back = read_state(path)
+    assert back["grip_local"].keys() == {0, 3}  # int keys stay ints
+    assert np.array_equal(back["engine"]["x"], state["engine"]["x"]) and back["engine"]["x"].dtype == np.float64
+    assert back["engine"]["stage"].dtype == np.int64 and back["ramps"][0]["total"] == 20
+    assert back["failure"] is None and back["stable"] is True and back["r"] == 0.25 and back["steps_taken"] == 7
+    with np.load(path, allow_pickle=False) as data:  # nothing in it needs pickle to read
+        assert set(data.files) >= {"__skeleton__"}
+    with pytest.raises(TypeError, match="cannot store a object"):
+        write_state(tmp_path / "bad.npz", {"x": object()})

@@ -133,3 +133,18 @@ def test_observers_in_forked_processes_measure_exactly_what_the_serial_observati
         for key in ("particles_world", "apex_error_mm", "min_mount_clearance_mm", "first_collision_s",
                     "sheet_crossing_samples"):
             assert f.detail[key] == s.detail[key], key
+
+
+def test_a_roll_read_back_from_the_disk_cache_scoops_exactly_as_the_roll_itself(tmp_path, monkeypatch):
+    from xsim.scoop.rollout import ROLL_CACHE_ENV, clear_roll_cache
+
+    monkeypatch.setenv(ROLL_CACHE_ENV, str(tmp_path))
+    scene = OBJ.scene(_thetas()[0])[0]
+    clear_roll_cache()
+    fresh = run_scoop("warp", scene, media="10-balls")
+    assert not fresh.roll_cached and len(list(tmp_path.glob("roll-*.npz"))) == 1
+    clear_roll_cache()  # a new process: only the file is left
+    again = run_scoop("warp", scene, media="10-balls")
+    assert again.roll_cached
+    assert again.detail["particles_world"] == fresh.detail["particles_world"]
+    assert (again.scooped, again.overflow, again.loss) == (fresh.scooped, fresh.overflow, fresh.loss)

@@ -9,7 +9,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-__all__ = ["atomic_write_text", "atomic_write_bytes", "dumps_json", "write_json"]
+__all__ = ["atomic_write_text", "atomic_write_bytes", "dumps_json", "write_json", "write_state", "read_state"]
 
 
 def _file_mode(path: Path) -> int:
@@ -72,3 +72,57 @@ def dumps_json(obj: Any, depth: int = 2) -> str:
 def write_json(path: str | Path, obj: Any) -> Path:
     """Write ``obj`` atomically as ``dumps_json`` text (two levels indented)."""
     return atomic_write_text(path, dumps_json(obj) + "\n")
+
+
+def _split_arrays(obj: Any, arrays: dict) -> Any:
+    """``obj`` with every NumPy array replaced by ``{"__array__": name}`` (the array into ``arrays``)."""
+    import numpy as np
+
+    if isinstance(obj, np.ndarray):
+        name = f"a{len(arrays)}"
+        arrays[name] = obj
+        return {"__array__": name}
+    if isinstance(obj, dict):
+        return {"__dict__": [[_split_arrays(k, arrays), _split_arrays(v, arrays)] for k, v in obj.items()]}
+    if isinstance(obj, (list, tuple)):
+        return [_split_arrays(v, arrays) for v in obj]
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if obj is None or isinstance(obj, (bool, int, float, str)):
+        return obj
+    raise TypeError(f"cannot store a {type(obj).__name__} in a state file")
+
+
+def _join_arrays(obj: Any, arrays) -> Any:
+    if isinstance(obj, dict) and "__array__" in obj:
+        return arrays[obj["__array__"]]
+    if isinstance(obj, dict):
+        return {_join_arrays(k, arrays): _join_arrays(v, arrays) for k, v in obj["__dict__"]}
+    if isinstance(obj, list):
+        return [_join_arrays(v, arrays) for v in obj]
+    return obj
+
+
+def write_state(path: str | Path, obj: Any) -> Path:
+    """Write a nest of dicts (any keys of plain types), lists, numbers, strings and NumPy arrays
+    (a simulation's ``get_state``) as one ``.npz`` file, atomically: the arrays as arrays, the
+    rest as a JSON skeleton beside them. ``read_state`` gives the same nest back (tuples as
+    lists); nothing is pickled either way."""
+    import io
+
+    import numpy as np
+
+    arrays: dict = {}
+    skeleton = json.dumps(_split_arrays(obj, arrays))
+    buf = io.BytesIO()
+    np.savez(buf, __skeleton__=np.array(skeleton), **arrays)
+    return atomic_write_bytes(path, buf.getvalue())
+
+
+def read_state(path: str | Path) -> Any:
+    """What ``write_state`` wrote (``numpy.load`` with ``allow_pickle=False``)."""
+    import numpy as np
+
+    with np.load(path, allow_pickle=False) as data:
+        arrays = {k: data[k] for k in data.files if k != "__skeleton__"}
+        return _join_arrays(json.loads(str(data["__skeleton__"])), arrays)

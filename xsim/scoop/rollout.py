@@ -506,7 +506,8 @@ def _cache_key(backend: str, scene: Scene, overrides: dict | None = None) -> str
 def _rolled(backend: str, scene: Scene, use_cache: bool, sim: Simulation | None = None,
             overrides: dict | None = None) -> tuple[Simulation, dict, bool, float]:
     """A simulation whose hand is rolled and whose particles have settled (phase 1); ``sim``:
-    a fresh simulation of ``scene`` to do it in (else one is built with ``overrides``)."""
+    a fresh simulation of ``scene`` to do it in (else one is built with ``overrides``). Cached
+    in memory (``_ROLL_CACHE``) and, where ``$XSIM_ROLL_CACHE`` names a folder, on disk."""
     from ..rollout import roll_to_rest
 
     key = _cache_key(backend, scene, overrides)
@@ -517,6 +518,17 @@ def _rolled(backend: str, scene: Scene, use_cache: bool, sim: Simulation | None 
         sim.set_state(state)
         return sim, roll, True, time.perf_counter() - start
     start = time.perf_counter()
+    can_snapshot = get_backend(backend).can("snapshot")
+    disk = _disk_path(key) if use_cache and can_snapshot and sim is None else None
+    if disk is not None and disk.exists():
+        from ..io import read_state
+
+        doc = read_state(disk)
+        if doc.get("key") == key:
+            sim = get_backend(backend).build(scene, **(overrides or {}))
+            sim.set_state(doc["state"])
+            _remember(key, sim, doc["state"], doc["roll"])
+            return sim, doc["roll"], True, time.perf_counter() - start
     if sim is None:
         sim = get_backend(backend).build(scene, **(overrides or {}))
     sim.release_particles()
@@ -527,11 +539,49 @@ def _rolled(backend: str, scene: Scene, use_cache: bool, sim: Simulation | None 
         roll = {k: getattr(r, k) for k in ("half_angle_deg", "rim_diameter_mm", "out_of_round_mm", "stable", "failure",
                                            "sim_s")}
         roll["ideal"] = sim.hand.cone.summary()
-    if use_cache and get_backend(backend).can("snapshot"):
-        _ROLL_CACHE[key] = (sim, sim.get_state(), roll)
-        while len(_ROLL_CACHE) > _ROLL_CACHE_SIZE:
-            _ROLL_CACHE.popitem(last=False)
+    if use_cache and can_snapshot:
+        state = sim.get_state()
+        _remember(key, sim, state, roll)
+        if disk is not None:
+            from ..io import write_state
+
+            write_state(disk, {"key": key, "state": state, "roll": roll})
     return sim, roll, False, time.perf_counter() - start
+
+
+def _remember(key: str, sim: Simulation, state: dict, roll: dict) -> None:
+    _ROLL_CACHE[key] = (sim, state, roll)
+    while len(_ROLL_CACHE) > _ROLL_CACHE_SIZE:
+        _ROLL_CACHE.popitem(last=False)
+
+
+# A folder for rolled hands that outlive the process (one .npz per roll, named for the scene, the
+# overrides and xsim's own source: any code change starts afresh); unset: memory only.
+ROLL_CACHE_ENV = "XSIM_ROLL_CACHE"
+
+
+@lru_cache(maxsize=1)
+def _code_fingerprint() -> str:
+    import hashlib
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    for f in sorted(root.rglob("*.py")):
+        h.update(f.relative_to(root).as_posix().encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()
+
+
+def _disk_path(key: str):
+    import hashlib
+    import os
+    from pathlib import Path
+
+    folder = os.environ.get(ROLL_CACHE_ENV)
+    if not folder:
+        return None
+    return Path(folder) / f"roll-{hashlib.sha256((_code_fingerprint() + key).encode()).hexdigest()[:32]}.npz"
 
 
 def settle_rigid(sim: Simulation) -> dict:
@@ -748,7 +798,13 @@ def forked_observers(batch, motions: list["_Motion"], views: list[Simulation], w
 
     for c in {v.scene.container for v in views}:
         _container_surface(c)  # built once, before the fork, for every observer
-    return ForkedObservers(batch, motions, views, workers)
+    try:
+        return ForkedObservers(batch, motions, views, workers)
+    except (OSError, ValueError, RuntimeError) as err:  # e.g. no fork here: observe in this process
+        import warnings
+
+        warnings.warn(f"forked observers unavailable ({type(err).__name__}: {err}); observing in this process")
+        return None
 
 
 def run_scoop_batch(backend: str, scenes: list[Scene], config: ScoopConfig = ScoopConfig(),
