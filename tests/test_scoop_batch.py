@@ -148,3 +148,22 @@ def test_a_roll_read_back_from_the_disk_cache_scoops_exactly_as_the_roll_itself(
     assert again.roll_cached
     assert again.detail["particles_world"] == fresh.detail["particles_world"]
     assert (again.scooped, again.overflow, again.loss) == (fresh.scooped, fresh.overflow, fresh.loss)
+
+
+def test_rolls_made_side_by_side_in_helper_processes_scoop_exactly_as_rolls_made_in_the_batch(tmp_path, monkeypatch):
+    from xsim.scoop.rollout import ROLL_CACHE_ENV, clear_roll_cache, run_scoop_batch
+
+    scenes = [OBJ.scene(_thetas()[0])[0], OBJ.scene(_thetas()[1])[0].with_updates(**{"balls.seed": 1})]
+    clear_roll_cache()
+    here = run_scoop_batch("warp", scenes, media="10-balls")
+    clear_roll_cache()
+    monkeypatch.setenv(ROLL_CACHE_ENV, str(tmp_path))
+    real, made = xsim.scoop.rollout._roll_side_by_side, []
+    monkeypatch.setattr(xsim.scoop.rollout, "_roll_side_by_side", lambda *a: made.append(real(*a)) or made[-1])
+    helped = run_scoop_batch("warp", scenes, media="10-balls", observe_workers=2)
+    assert len(made) == 1 and len(made[0]) == 2, "the two rolls were not made by the helpers"
+    assert len(list(tmp_path.glob("roll-*.npz"))) == 2  # two pours: two rolls
+    for a, b in zip(here, helped):
+        assert not b.roll_cached
+        assert b.detail["particles_world"] == a.detail["particles_world"]
+        assert (b.scooped, b.overflow, b.loss, b.detail["roll"]) == (a.scooped, a.overflow, a.loss, a.detail["roll"])

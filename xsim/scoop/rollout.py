@@ -807,6 +807,43 @@ def forked_observers(batch, motions: list["_Motion"], views: list[Simulation], w
         return None
 
 
+def _roll_to_disk(args) -> None:
+    backend, scene, overrides = args
+    _rolled(backend, scene, True, overrides=overrides)
+
+
+def _roll_side_by_side(backend: str, scenes: list[Scene], overrides: dict, workers: int) -> set[str]:
+    """Phase 1 of the scenes whose roll is in neither cache, in up to ``workers`` spawned
+    processes, each writing its roll to the disk cache (only where ``$XSIM_ROLL_CACHE`` is set
+    and phase 1 runs on the CPU); returns the keys rolled. One roll, or one worker: none (the
+    batch rolls them itself, one after another)."""
+    import os
+
+    engine = get_backend(backend)
+    if workers < 2 or not os.environ.get(ROLL_CACHE_ENV) or not engine.can("snapshot"):
+        return set()
+    todo = {}
+    for sc in scenes:
+        key = _cache_key(backend, sc, overrides)
+        if key not in _ROLL_CACHE and key not in todo and not _disk_path(key).exists():
+            if str(engine.settings_for(sc, **overrides).get("device", "cpu")) != "cpu":
+                return set()  # a card's context per process: not for helpers
+            todo[key] = sc
+    if len(todo) < 2:
+        return set()
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    try:
+        with ProcessPoolExecutor(min(workers, len(todo)), mp_context=mp.get_context("spawn")) as pool:
+            list(pool.map(_roll_to_disk, [(backend, sc, overrides) for sc in todo.values()]))
+    except Exception as err:  # noqa: BLE001 - the batch rolls what is missing itself
+        import warnings
+
+        warnings.warn(f"rolls in helper processes failed ({type(err).__name__}: {err}); rolling here")
+    return {key for key in todo if _disk_path(key).exists()}
+
+
 def run_scoop_batch(backend: str, scenes: list[Scene], config: ScoopConfig = ScoopConfig(),
                     media: str | None = None, use_cache: bool = True, observe_workers: int = 1,
                     **overrides: Any) -> list[ScoopResult]:
@@ -832,7 +869,14 @@ def run_scoop_batch(backend: str, scenes: list[Scene], config: ScoopConfig = Sco
         _check_scoop_scene(sc)
     t_start, cpu_start = time.perf_counter(), time.process_time()
     phase1 = engine.phase1_overrides(scenes[0])  # e.g. Warp's rolls on the CPU for a batch on CUDA
+    fresh = _roll_side_by_side(backend, scenes, phase1, observe_workers) if use_cache else set()
     rolled = [_rolled(backend, sc, use_cache, overrides=phase1) for sc in scenes]
+    unclaimed = set(fresh)
+    for w, sc in enumerate(scenes):  # a roll made for this batch by a helper is no cached roll
+        key = _cache_key(backend, sc, phase1)
+        if key in unclaimed:
+            rolled[w] = (*rolled[w][:2], False, rolled[w][3])
+            unclaimed.discard(key)
     roll_wall = time.perf_counter() - t_start
     # the batch runs with the scenes' own settings (e.g. float32 for ball scenes, as alone)
     own = {k: engine.settings_for(scenes[0])[k] for k in phase1}
