@@ -22,6 +22,22 @@ OBJ = ScoopObjective("warp", "bowl-medium", "10-balls", n_waypoints=7, speed=0.4
 TOL_M = 1e-9
 
 
+def _spied(target, name: str, call):
+    """``call()`` with ``target.name`` wrapped: (what ``call`` returns, what each call of it returned)."""
+    seen, real = [], getattr(target, name)
+
+    def spy(*args, **kw):
+        seen.append(real(*args, **kw))
+        return seen[-1]
+
+    mp = pytest.MonkeyPatch()
+    mp.setattr(target, name, spy)
+    try:
+        return call(), seen
+    finally:
+        mp.undo()
+
+
 def _thetas():
     t0 = np.asarray(trajectory_of("bowl-medium", None).theta, float)
     t1 = t0.copy()
@@ -37,18 +53,7 @@ def pair():
     assert {s.hand.roll_deg for s in scenes} == {20.0}, "the test assumes the one-stage bucket"
     assert {s.hand.sheet.rings for s in scenes} == {2}
     singles = [run_scoop("warp", scenes[0], media="10-balls")]  # world 1 is compared with world 0 only
-    seen, real = [], xsim.scoop.rollout.run_scoop_batch
-
-    def spy(*args, **kw):
-        seen.append(real(*args, **kw))
-        return seen[-1]
-
-    mp = pytest.MonkeyPatch()
-    mp.setattr(xsim.scoop.rollout, "run_scoop_batch", spy)
-    try:
-        evaluations = BatchEvaluator().evaluate(OBJ, _thetas())
-    finally:
-        mp.undo()
+    evaluations, seen = _spied(xsim.scoop.rollout, "run_scoop_batch", lambda: BatchEvaluator().evaluate(OBJ, _thetas()))
     assert len(seen) == 1, "the population did not run as one warp batch"
     return singles, seen[0], evaluations
 
@@ -85,20 +90,9 @@ def test_worlds_of_two_containers_in_one_batch_each_count_as_they_do_alone():
                            sheet=(("rings", 2), ("rim_steps", 24)))
     t_other = trajectory_of("square-medium", None).theta.tolist()
     single = run_scoop("warp", other.scene(t_other)[0], media="10-balls")
-    seen, real = [], xsim.scoop.rollout.run_scoop_batch
+    from xsim.optimize.evaluators import scoop_pairs
 
-    def spy(*args, **kw):
-        seen.append(real(*args, **kw))
-        return seen[-1]
-
-    mp = pytest.MonkeyPatch()
-    mp.setattr(xsim.scoop.rollout, "run_scoop_batch", spy)
-    try:
-        from xsim.optimize.evaluators import scoop_pairs
-
-        evs = scoop_pairs([(OBJ, _thetas()[0]), (other, t_other)])
-    finally:
-        mp.undo()
+    evs, seen = _spied(xsim.scoop.rollout, "run_scoop_batch", lambda: scoop_pairs([(OBJ, _thetas()[0]), (other, t_other)]))
     assert len(seen) == 1 and [r.container for r in seen[0]] == ["bowl-medium", "square-medium"]
     b = seen[0][1]
     for key in ("scooped", "overflow", "remaining", "through_sheet", "collision", "unreached", "loss", "verdict"):
@@ -113,18 +107,8 @@ def test_observers_in_forked_processes_measure_exactly_what_the_serial_observati
     from xsim.scoop.observers import ForkedObservers
 
     scenes = [OBJ.scene(t)[0] for t in _thetas()]
-    steps, real = [], ForkedObservers.step
-
-    def spy(self, k):
-        steps.append(k)
-        return real(self, k)
-
-    mp = pytest.MonkeyPatch()
-    mp.setattr(ForkedObservers, "step", spy)
-    try:
-        forked = xsim.scoop.rollout.run_scoop_batch("warp", scenes, media="10-balls", observe_workers=2)
-    finally:
-        mp.undo()
+    forked, steps = _spied(ForkedObservers, "step", lambda: xsim.scoop.rollout.run_scoop_batch(
+        "warp", scenes, media="10-balls", observe_workers=2))
     assert len(steps) > 100, "the observation did not run in the forked processes"
     for s, f in zip(batched, forked):
         for key in ("scooped", "overflow", "remaining", "through_sheet", "collision", "unreached", "loss", "verdict",
@@ -158,9 +142,8 @@ def test_rolls_made_side_by_side_in_helper_processes_scoop_exactly_as_rolls_made
     here = run_scoop_batch("warp", scenes, media="10-balls")
     clear_roll_cache()
     monkeypatch.setenv(ROLL_CACHE_ENV, str(tmp_path))
-    real, made = xsim.scoop.rollout._roll_side_by_side, []
-    monkeypatch.setattr(xsim.scoop.rollout, "_roll_side_by_side", lambda *a: made.append(real(*a)) or made[-1])
-    helped = run_scoop_batch("warp", scenes, media="10-balls", observe_workers=2)
+    helped, made = _spied(xsim.scoop.rollout, "_roll_side_by_side", lambda: run_scoop_batch(
+        "warp", scenes, media="10-balls", observe_workers=2))
     assert len(made) == 1 and len(made[0]) == 2, "the two rolls were not made by the helpers"
     assert len(list(tmp_path.glob("roll-*.npz"))) == 2  # two pours: two rolls
     for a, b in zip(here, helped):
