@@ -82,6 +82,9 @@ def test_bad_requests_are_one_line_and_exit_code_2(tmp_path):
         (("--cell", "nosuch:bowl-small:sheet"), "'nosuch'"),
         (("--backends", "mujoco", "--container", "vase"), "vase"),
         ((), "--backends"),
+        (("--backends", "warp", "--device", "cpu", "--roll-device", "cuda:x"), "--roll-device cuda:x: allowed"),
+        (("--backends", "warp", "--roll-device", "cpu"), "--roll-device cpu: needs --device"),
+        (("--backends", "mujoco", "--executor", "lockstep", "--workers", "0"), "workers 0: need at least 1"),
     ]
     for args, needle in cases:
         r = xsim("softrigid", *COMMON, *args, "--out", str(tmp_path / "s"))

@@ -351,10 +351,10 @@ def main(argv: list[str] | None = None) -> None:
     except click_exc.NoArgsIsHelpError:
         sys.exit(0)
     except click_exc.UsageError as err:
-        err_console.print(f"xsim: error: {err.format_message()}", markup=False, highlight=False)
+        err_console.print(f"xsim: error: {err.format_message()}", markup=False, highlight=False, emoji=False)
         sys.exit(2)
     except (UserError, SceneError, BackendUnavailable) as err:
-        err_console.print(f"xsim: error: {err}", markup=False, highlight=False)
+        err_console.print(f"xsim: error: {err}", markup=False, highlight=False, emoji=False)
         sys.exit(2)
     except KeyboardInterrupt:
         err_console.print("xsim: interrupted")
