@@ -3,6 +3,8 @@
 # ends inside `budget` seconds (default 540). Logs and run folders go to $OUT (or ./gpu-out).
 #   bash benchmarks/gpu_session.sh warp [budget]      # Warp bench f64/f32, CPU-CUDA check, validate
 #   bash benchmarks/gpu_session.sh optimize [budget]  # paper-scale CMA-ES on CUDA (popsize 10, 30 gen)
+#   bash benchmarks/gpu_session.sh scoopbench [budget] # Warp batched scoop: roll device, engine vs host per
+#       control step at 12-240 worlds with 1 and 12 observers (benchmarks/bench_warp_scoop.py)
 #   bash benchmarks/gpu_session.sh mjwarp [budget]    # MJWarp on the MuJoCo backend's roll-60 model
 #   bash benchmarks/gpu_session.sh ablate [budget] CELL...  # Table I shares on the machine's CPU cores:
 #       one `xsim ablate --cell CELL --resume` process per cell (MuJoCo, 10 balls, --fidelity multi)
@@ -17,7 +19,7 @@
 #       tarball holds only the backends' folders of the cells named
 #   bash benchmarks/gpu_session.sh install            # unpack benchmarks/gpu_pack.sh's chunks from ~/gpuw
 # Needs the GPU wheels installed first (README, "GPU"), and PYTHONPATH=~/gpu-site:$PWD.
-step="${1:?usage: gpu_session.sh install|warp|optimize|mjwarp|ablate|softrigid [budget] [CELL...]}"
+step="${1:?usage: gpu_session.sh install|warp|scoopbench|optimize|mjwarp|ablate|softrigid [budget] [CELL...]}"
 out="${OUT:-gpu-out}"; mkdir -p "$out"
 export PYTHONUNBUFFERED=1
 budget="${2:-540}"; t0=$SECONDS
@@ -44,6 +46,20 @@ optimize)
     --popsize 10 --generations 30 --executor batch --device cuda --out "$run" 2>&1 | tail -n 25 | tee "$out/optimize.txt"
   echo "optimize exit: ${PIPESTATUS[0]} after $SECONDS s of the call" | tee -a "$out/optimize.txt"
   tar -czf "$out/optimize-run.tar.gz" -C /tmp "$(basename $run)" 2>/dev/null
+  ;;
+scoopbench)
+  # where phase 1 should run (one roll on each device, compiled first), then a scoop control step's
+  # cost split into engine and host observation at 12, 120 and 240 worlds (12 containers), with 1
+  # and with 12 forked observers; the faster roll device goes to $out/roll_device.txt and, for the
+  # softrigid step of a later call on the same warm machine, to ~/.xsim-roll-device
+  B=benchmarks/bench_warp_scoop.py
+  timeout 60 python3 $B --roll-only --roll-device cpu --containers bowl-medium 2>&1 | grep roll_s | tee "$out/roll.txt"
+  timeout 90 python3 $B --roll-only --roll-device cuda --containers bowl-medium 2>&1 | grep roll_s | tee -a "$out/roll.txt"
+  python3 -c "import json,sys; r=[json.loads(l) for l in open(sys.argv[1])]; print(min(r, key=lambda d: d['roll_s'])['roll_device'])" \
+    "$out/roll.txt" > "$out/roll_device.txt" 2>/dev/null || echo cpu > "$out/roll_device.txt"
+  cp "$out/roll_device.txt" ~/.xsim-roll-device; echo "roll device: $(cat "$out/roll_device.txt")"
+  timeout $(( $(left) - 10 )) python3 $B --device cuda --roll-device "$(cat "$out/roll_device.txt")" --worlds 12 120 240 \
+    --observe-workers 1 12 --control-steps 20 2>&1 | grep -v '^Warp\|^   \|^ ' | tee "$out/bench_scoop.txt"
   ;;
 mjwarp)
   timeout $(( $(left) - 10 )) python3 benchmarks/bench_mjwarp.py --device cuda --worlds 1 64 1024 8192 \
@@ -75,13 +91,13 @@ ablate|softrigid)
   # the host's per-world observation in OBSERVERS (12) forked processes (--workers; xsim.scoop.observers)
   [ ${#warp[@]} -gt 0 ] && timeout "$lim" python3 -m xsim softrigid --executor lockstep --workers "${OBSERVERS:-12}" \
     --device cuda --pours 10 \
-    --roll-device "${ROLL_DEVICE:-same}" --out "$runs" --resume "${warp[@]}" > "$logs/warp-lockstep.log" 2>&1 &
+    --roll-device "${ROLL_DEVICE:-$(cat ~/.xsim-roll-device 2>/dev/null || echo same)}" --out "$runs" --resume "${warp[@]}" > "$logs/warp-lockstep.log" 2>&1 &
   # the device returns only a handful of files: one log for all cells, one tarball
   wait; for f in "$logs"/*.log; do echo "== $(basename "$f" .log)"; tail -c 400 "$f"; echo; done > "$out/$step-logs.txt"
   # only the backends this call ran come back (softrigid: the folder BACKEND/ of each cell)
   keep=.; [ "$step" = softrigid ] && keep=$(for c in "$@"; do echo "${c%%:*}"; done | sort -u)
   tail -c 4000 "$out/$step-logs.txt"; tar -czf "$out/$step.tar.gz" -C "$runs" $keep
   ;;
-*) echo "unknown step $step: allowed install, warp, optimize, mjwarp, ablate, softrigid" >&2; exit 2 ;;
+*) echo "unknown step $step: allowed install, warp, scoopbench, optimize, mjwarp, ablate, softrigid" >&2; exit 2 ;;
 esac
 ls -la "$out"
