@@ -118,3 +118,15 @@ def test_softrigid_in_lockstep_ends_every_cell_where_it_ends_alone(tmp_path):
     executor = json.loads((together / "mujoco" / "bowl-medium" / "sheet" / "result.json").read_text())["executor"]
     assert executor["largest_round"] == 4 * 3  # four cells' populations in one round
     assert executor["observe_workers"] == 2  # --workers: each batch's forked observers
+
+
+def test_cells_in_lockstep_keep_room_for_all_their_rolled_hands(tmp_path):
+    import xsim.scoop.rollout as rollout
+    from xsim.optimize.cmaes import Budget
+    from xsim.studies.softrigid import ROLL_BUCKETS_PER_CELL, run_soft_vs_rigid
+
+    cells = [("mujoco", c, h) for c in ("bowl-medium", "bowl-big", "plate-big") for h in ("sheet", "spoon")]
+    run_soft_vs_rigid(["mujoco"], tmp_path, only=cells, budget=Budget(popsize=2, generations=1),
+                      evaluator=LockstepEvaluator(), objective="analytic")
+    # six cells each visit a few roll buckets: with the default 32 they would evict each other's
+    assert rollout._ROLL_CACHE_SIZE >= ROLL_BUCKETS_PER_CELL * len(cells) > 32
