@@ -123,8 +123,6 @@ def _device(backend: str, device: str | None, roll_device: str | None = None) ->
     from ..backends.base import get_backend
     from .common import check_device
 
-    if roll_device is not None and device is None:
-        raise _user_error(f"--roll-device {roll_device}: needs --device (where the batch runs)")
     if device is None:
         return ()
     check_device(device)

@@ -91,9 +91,3 @@ class ForkedObservers:
                 proc.kill()
         for c in self.conns:
             c.close()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()

@@ -97,11 +97,14 @@ Metrics at the end (positions only, from the protocol):
 
 from __future__ import annotations
 
+import hashlib
 import json
+import os
 import time
 from collections import OrderedDict
 from dataclasses import asdict, dataclass, field, replace
 from functools import lru_cache
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -360,10 +363,10 @@ class ContainerSurface:
     second tree: every sample lies within ``cover`` (about 5 mm) of a coarse point, so a point's
     coarse distance less ``cover`` bounds its distance to the samples from below, and the fine
     tree is searched only for points that could be the nearest, only as far as the nearest
-    coarse point (branch and bound). A fine query
-    of far points is slow where many samples are almost equally far (the hand above a bowl is
-    almost equally far from its whole rim: about 10 ms for the mount's 76 points); ``nearest``
-    with ``exact_within`` answers such points from the coarse tree."""
+    coarse point (branch and bound). A fine query of far points is slow where many samples are
+    almost equally far (the hand above a bowl is almost equally far from its whole rim: about
+    10 ms for the mount's 76 points); ``nearest`` with ``exact_within`` answers such points from
+    the coarse tree."""
 
     def __init__(self, points: np.ndarray, coarse_m: float = 4e-3):
         from scipy.spatial import cKDTree
@@ -562,9 +565,6 @@ ROLL_CACHE_ENV = "XSIM_ROLL_CACHE"
 
 @lru_cache(maxsize=1)
 def _code_fingerprint() -> str:
-    import hashlib
-    from pathlib import Path
-
     root = Path(__file__).resolve().parents[1]
     h = hashlib.sha256()
     for f in sorted(root.rglob("*.py")):
@@ -573,11 +573,7 @@ def _code_fingerprint() -> str:
     return h.hexdigest()
 
 
-def _disk_path(key: str):
-    import hashlib
-    import os
-    from pathlib import Path
-
+def _disk_path(key: str) -> Path | None:
     folder = os.environ.get(ROLL_CACHE_ENV)
     if not folder:
         return None
@@ -817,8 +813,6 @@ def _roll_side_by_side(backend: str, scenes: list[Scene], overrides: dict, worke
     processes, each writing its roll to the disk cache (only where ``$XSIM_ROLL_CACHE`` is set
     and phase 1 runs on the CPU); returns the keys rolled. One roll, or one worker: none (the
     batch rolls them itself, one after another)."""
-    import os
-
     engine = get_backend(backend)
     if workers < 2 or not os.environ.get(ROLL_CACHE_ENV) or not engine.can("snapshot"):
         return set()
