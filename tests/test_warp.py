@@ -159,3 +159,24 @@ def test_a_batch_on_a_card_rolls_on_roll_device_and_a_bad_roll_device_is_refused
     assert WarpBackend.phase1_overrides(roll_scene(60)) == {}  # default: same as device
     with pytest.raises(SceneError, match="roll_device.*'gpu'"):
         WarpBackend.build(roll_scene(60), roll_device="gpu")
+
+
+def _overloads() -> dict[str, set]:
+    from xsim.backends.warp import kernels as K
+
+    return {name: set(k.overloads) for name, k in vars(K).items() if getattr(k, "overloads", None) is not None}
+
+
+@pytest.mark.parametrize("count", [3, 70])  # balls tested pairwise, and (over 64) through the hash grid
+def test_a_solver_registers_every_overload_it_launches_before_its_first_step(count):
+    # an overload added after the first launch changes the module's hash and recompiles it
+    scene = _bowl_scene(count).with_updates(**{f"effects.{e}": True for e in (
+        "particle_contact", "particle_sheet_contact", "sheet_self_collision")})
+    sim = WarpBackend.build(scene)
+    registered = _overloads()
+    _drop(sim, seconds=0.05)
+    sim.engine.container_penetration(), sim.engine.ball_penetration()
+    assert _overloads() == registered
+    grid = "ball_ball_contacts" if count > 3 else "ball_ball_contacts_direct"
+    for kernel in ("predict", "container_contacts", "ball_sheet_contacts", "sheet_self_contacts", grid):
+        assert registered[kernel], kernel
