@@ -47,8 +47,28 @@ def scenes_for(n: int, containers: list[str], roll_device: str) -> list:
     return out
 
 
+def kernel_profile(batch, chunk: int, device: str, top: int = 15) -> list | None:
+    """One control step launched kernel by kernel (no graph), each launch timed on the card:
+    ``[name, launches, total ms]`` of the ``top`` costliest kernels (None off CUDA)."""
+    if not wp.get_device(device).is_cuda:
+        return None
+    engine = batch.engine
+    graph, want = engine.graph, engine._want_graph
+    engine.graph, engine._want_graph = None, False
+    wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)
+    batch.step(chunk)
+    results = wp.timing_end()
+    engine.graph, engine._want_graph = graph, want
+    total: dict[str, list] = {}
+    for r in results:
+        entry = total.setdefault(r.name, [r.name, 0, 0.0])
+        entry[1] += 1
+        entry[2] += r.elapsed
+    return sorted(total.values(), key=lambda e: -e[2])[:top]
+
+
 def measure(n: int, containers: list[str], device: str, control_steps: int, roll_device: str,
-            workers: int) -> dict:
+            workers: int, profile: bool = False) -> dict:
     config = ScoopConfig()
     scenes = scenes_for(n, containers, roll_device)
     t0 = time.perf_counter()
@@ -82,6 +102,7 @@ def measure(n: int, containers: list[str], device: str, control_steps: int, roll
         observe_s += time.perf_counter() - t1
     if observers is not None:
         observers.close()
+    kernels = kernel_profile(batch, chunk, device) if profile else None
     failed = sum(m.failure is not None for m in motions)
     per = (step_s + observe_s) / steps
     return {"worlds": n, "containers": len(set(sc.container for sc in scenes)), "control_steps": steps,
@@ -93,6 +114,7 @@ def measure(n: int, containers: list[str], device: str, control_steps: int, roll
             "n_control_bowl_medium": next((m.n_control for m, sc in zip(motions, scenes)
                                            if sc.container == "bowl-medium"), motions[0].n_control),
             "failed_worlds": failed, "graph": bool(getattr(batch.engine, "graph_used", False)),
+            "kernels_one_control_step": kernels,
             "settings": {k: v for k, v in batch.settings.items() if isinstance(v, (int, float, str, bool))}}
 
 
@@ -105,6 +127,8 @@ def main() -> None:
     ap.add_argument("--observe-workers", type=int, nargs="+", default=[1],
                     help="forked observer processes (run_scoop_batch's observe_workers); several: each measured")
     ap.add_argument("--roll-device", default="cpu", help="where phase 1 (each roll bucket's one world) runs")
+    ap.add_argument("--kernel-profile", action="store_true",
+                    help="on CUDA, also time one control step kernel by kernel (graph off): the costliest kernels")
     ap.add_argument("--roll-only", action="store_true",
                     help="time only the first container's roll (uncached, after a warm-up roll that compiles)")
     args = ap.parse_args()
@@ -127,7 +151,8 @@ def main() -> None:
     rows = []
     for n in args.worlds:
         for workers in args.observe_workers:
-            row = measure(n, args.containers, args.device, args.control_steps, args.roll_device, workers)
+            row = measure(n, args.containers, args.device, args.control_steps, args.roll_device, workers,
+                          args.kernel_profile)
             rows.append(row)
             print(json.dumps(row), flush=True)
     base = rows[0]

@@ -25,6 +25,13 @@ export PYTHONUNBUFFERED=1
 budget="${2:-540}"; t0=$SECONDS
 left() { echo $(( budget - (SECONDS - t0) )); }
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv | tee "$out/card.txt"
+# CUDA builds of this tree's Warp modules made on a CPU machine (benchmarks/warp_cuda_cache.py),
+# carried as .gpu-cache/cuda-cache.tgz: into Warp's kernel cache once per machine
+if [ "$step" != install ] && [ -f .gpu-cache/cuda-cache.tgz ] && [ ! -f ~/.xsim-cuda-cache ]; then
+  cache=$(python3 -c "import warp as wp; wp.config.quiet = True; wp.init(); print(wp.config.kernel_cache_dir)")
+  mkdir -p "$cache" && tar -xzf .gpu-cache/cuda-cache.tgz -C "$cache" && touch ~/.xsim-cuda-cache \
+    && echo "CUDA kernel cache: $(tar -tzf .gpu-cache/cuda-cache.tgz | grep -c '\.sm') builds into $cache"
+fi
 case "$step" in
 install)
   # the chunks of benchmarks/gpu_pack.sh, gathered in ~/gpuw by the calls before, into ~/gpu-site
@@ -59,7 +66,7 @@ scoopbench)
     "$out/roll.txt" > "$out/roll_device.txt" 2>/dev/null || echo cpu > "$out/roll_device.txt"
   cp "$out/roll_device.txt" ~/.xsim-roll-device; echo "roll device: $(cat "$out/roll_device.txt")"
   timeout $(( $(left) - 10 )) python3 $B --device cuda --roll-device "$(cat "$out/roll_device.txt")" --worlds 12 120 240 \
-    --observe-workers 1 12 --control-steps 20 2>&1 | grep -v '^Warp\|^   \|^ ' | tee "$out/bench_scoop.txt"
+    --observe-workers 1 12 --control-steps 20 --kernel-profile 2>&1 | grep -v '^Warp\|^   \|^ ' | tee "$out/bench_scoop.txt"
   # forked observers under a CUDA parent: 12 for the softrigid step only where a 12-observer row finished
   grep -q '"observe_workers": 12' "$out/bench_scoop.txt" && echo 12 > ~/.xsim-observers || echo 1 > ~/.xsim-observers
   echo "observers: $(cat ~/.xsim-observers)"

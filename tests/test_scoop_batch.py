@@ -119,6 +119,31 @@ def test_observers_in_forked_processes_measure_exactly_what_the_serial_observati
             assert f.detail[key] == s.detail[key], key
 
 
+@pytest.mark.parametrize("when", ["at start", "at the first step"])
+def test_observers_that_die_before_their_first_answer_leave_the_observation_to_this_process(pair, monkeypatch, when):
+    import os
+
+    import xsim.scoop.observers as obs
+
+    _, batched, _ = pair
+
+    def dying(conn, *args):
+        if when == "at start":
+            os._exit(3)
+        conn.send("ready")
+        conn.recv()
+        os._exit(3)
+
+    monkeypatch.setattr(obs, "_child", dying)
+    scenes = [OBJ.scene(t)[0] for t in _thetas()]
+    with pytest.warns(UserWarning, match="observing in this process"):
+        forked = xsim.scoop.rollout.run_scoop_batch("warp", scenes, media="10-balls", observe_workers=2)
+    for s, f in zip(batched, forked):
+        for key in ("scooped", "overflow", "remaining", "loss", "verdict", "failure"):
+            assert getattr(f, key) == getattr(s, key), key
+        assert f.detail["particles_world"] == s.detail["particles_world"]
+
+
 def test_a_roll_read_back_from_the_disk_cache_scoops_exactly_as_the_roll_itself(tmp_path, monkeypatch):
     from xsim.scoop.rollout import ROLL_CACHE_ENV, clear_roll_cache
 

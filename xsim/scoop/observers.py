@@ -24,9 +24,12 @@ import numpy as np
 
 __all__ = ["ForkedObservers"]
 
+READY_TIMEOUT_S = 120.0  # a forked observer's start (it only maps the positions' buffer)
+
 
 def _child(conn, owned, motions, views, buffer, shape, install) -> None:
     install(np.frombuffer(buffer, dtype=np.float64).reshape(shape))
+    conn.send("ready")
     sent = set()
     while True:
         k = conn.recv()
@@ -48,7 +51,14 @@ def _child(conn, owned, motions, views, buffer, shape, install) -> None:
 
 class ForkedObservers:
     """``workers`` forked observers of a batch's worlds (see the module doc); ``step(k)`` after
-    the engine's control step k returns ``[(world, state), ...]`` of the worlds now due."""
+    the engine's control step k returns ``[(world, state), ...]`` of the worlds now due.
+
+    An observer that dies before the first step's answer (a fork the platform or a driver
+    does not survive) costs nothing: the parent's own motions are still unobserved, so
+    ``step`` closes the rest, sets ``broken`` to the reason and returns None, and the caller
+    observes in its own process from that step on. A death after that is an error."""
+
+    broken: str | None = None
 
     def __init__(self, batch, motions, views, workers: int):
         x = batch.host_positions()
@@ -66,17 +76,43 @@ class ForkedObservers:
             child.close()
             self.conns.append(parent)
             self.procs.append(proc)
+        self.answered = False
+        try:
+            self.ready = [c.poll(READY_TIMEOUT_S) and self._recv(c, p) == "ready" for c, p in zip(self.conns, self.procs)]
+        except RuntimeError:
+            self.close()
+            raise
 
-    def step(self, k: int) -> list[tuple[int, dict]]:
-        self.x[...] = self.batch.host_positions()
-        for c in self.conns:
-            c.send(k)
-        out = []
-        for c, proc in zip(self.conns, self.procs):
-            try:
-                out += c.recv()
-            except EOFError:
-                raise RuntimeError(f"an observer process died (exit code {proc.exitcode})") from None
+    @staticmethod
+    def _recv(conn, proc):
+        try:
+            return conn.recv()
+        except EOFError:
+            proc.join(timeout=5)
+            raise RuntimeError(f"an observer process died (exit code {proc.exitcode})") from None
+
+    def step(self, k: int) -> list[tuple[int, dict]] | None:
+        if self.broken:
+            return None
+        try:
+            if not all(self.ready):
+                raise RuntimeError(f"{self.ready.count(False)} observer processes did not start")
+            self.x[...] = self.batch.host_positions()
+            for c in self.conns:
+                c.send(k)
+            out = []
+            for c, proc in zip(self.conns, self.procs):
+                out += self._recv(c, proc)
+        except (RuntimeError, BrokenPipeError, OSError) as err:
+            if self.answered:
+                raise RuntimeError(f"{err} after the first control step's answer") from None
+            import warnings
+
+            self.broken = str(err)
+            self.close()
+            warnings.warn(f"forked observers failed before their first answer ({err}); observing in this process")
+            return None
+        self.answered = True
         return out
 
     def close(self) -> None:

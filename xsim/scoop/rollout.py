@@ -770,11 +770,12 @@ def observe_worlds(k: int, motions: list["_Motion"], views: list[Simulation], li
                    observers=None) -> None:
     """The ``live`` worlds' observation after control step k, then each world that is due
     counted, in order; with ``observers`` (``xsim.scoop.observers.ForkedObservers``) the
-    observation runs in their processes. (Threads did not pay: with a thread per core on a
-    2-core machine the observation of 40 worlds took the same 63-75 ms per control step as with
-    one; it holds the GIL.)"""
-    if observers is not None:
-        for w, state in observers.step(k):
+    observation runs in their processes (in this one once they are ``broken``). (Threads did not
+    pay: with a thread per core on a 2-core machine the observation of 40 worlds took the same
+    63-75 ms per control step as with one; it holds the GIL.)"""
+    due = observers.step(k) if observers is not None else None
+    if due is not None:
+        for w, state in due:
             motions[w].adopt(state)
             motions[w].finish(views[w])
         return
