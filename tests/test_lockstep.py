@@ -130,3 +130,18 @@ def test_cells_in_lockstep_keep_room_for_all_their_rolled_hands(tmp_path):
                       evaluator=LockstepEvaluator(), objective="analytic")
     # six cells each visit a few roll buckets: with the default 32 they would evict each other's
     assert rollout._ROLL_CACHE_SIZE >= ROLL_BUCKETS_PER_CELL * len(cells) > 32
+
+
+def test_an_interrupt_ends_cells_in_lockstep_at_once_though_their_round_still_runs():
+    import _thread
+    import time
+
+    from xsim.studies.softrigid import _in_lockstep
+
+    release = threading.Event()
+    threading.Timer(0.5, _thread.interrupt_main).start()
+    t0 = time.perf_counter()
+    with pytest.raises(KeyboardInterrupt):
+        _in_lockstep([(0,), (1,)], lambda i: release.wait(20.0), LockstepEvaluator(), lambda: None)
+    assert time.perf_counter() - t0 < 5.0
+    release.set()

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import mmap
 import multiprocessing as mp
+import signal
 
 import numpy as np
 
@@ -28,6 +29,10 @@ READY_TIMEOUT_S = 120.0  # a forked observer's start (it only maps the positions
 
 
 def _child(conn, owned, motions, views, buffer, shape, install) -> None:
+    # an interrupt or ``timeout``'s SIGTERM to the process group is the parent's to handle: it
+    # ends the batch and then its observers (a child gone first would read as a failed batch)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     install(np.frombuffer(buffer, dtype=np.float64).reshape(shape))
     conn.send("ready")
     sent = set()

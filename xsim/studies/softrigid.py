@@ -175,9 +175,11 @@ ROLL_BUCKETS_PER_CELL = 8
 def _in_lockstep(cells, run_cell, evaluator, after_each) -> None:
     """Every cell in its own thread, their evaluations gathered by ``evaluator`` into one batch
     per round (``LockstepEvaluator``); ``after_each`` (the table) once a cell ends, one at a time.
-    A cell that raises ends alone: the others go on, and the first error is raised at the end."""
+    A cell that raises ends alone: the others go on, and the first error is raised at the end.
+    The threads are daemons, joined in short waits: an interrupt or SIGTERM (``timeout``) ends
+    the study at once, its round unfinished; every file a cell writes is written atomically, so
+    ``--resume`` starts again from each cell's last checkpoint."""
     import threading
-    from concurrent.futures import ThreadPoolExecutor
 
     from ..scoop.rollout import reserve_roll_cache
 
@@ -195,8 +197,12 @@ def _in_lockstep(cells, run_cell, evaluator, after_each) -> None:
 
     reserve_roll_cache(ROLL_BUCKETS_PER_CELL * len(cells))
     evaluator.add_parties(len(cells))
-    with ThreadPoolExecutor(max_workers=max(1, len(cells)), thread_name_prefix="cell") as pool:
-        list(pool.map(one, cells))
+    threads = [threading.Thread(target=one, args=(cell,), name=f"cell-{i}", daemon=True) for i, cell in enumerate(cells)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        while t.is_alive():
+            t.join(timeout=0.5)
     if errors:
         raise errors[0]
 
