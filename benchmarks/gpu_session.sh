@@ -28,8 +28,8 @@ nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv | tee "$out
 # CUDA builds of this tree's Warp modules made on a CPU machine (benchmarks/warp_cuda_cache.py),
 # carried as .gpu-cache/cuda-cache.tgz: into Warp's kernel cache once per machine
 if [ "$step" != install ] && [ -f .gpu-cache/cuda-cache.tgz ] && [ ! -f ~/.xsim-cuda-cache ]; then
-  cache=$(python3 -c "import warp as wp; wp.config.quiet = True; wp.init(); print(wp.config.kernel_cache_dir)")
-  mkdir -p "$cache" && tar -xzf .gpu-cache/cuda-cache.tgz -C "$cache" && touch ~/.xsim-cuda-cache \
+  cache=$(python3 -c "import warp as wp; wp.config.quiet = True; wp.init(); print(wp.config.kernel_cache_dir)" 2>/dev/null | tail -n 1)
+  [ -n "$cache" ] && [ "${cache#/}" != "$cache" ] && mkdir -p "$cache" && tar -xzf .gpu-cache/cuda-cache.tgz -C "$cache" && touch ~/.xsim-cuda-cache \
     && echo "CUDA kernel cache: $(tar -tzf .gpu-cache/cuda-cache.tgz | grep -c '\.sm') builds into $cache"
 fi
 case "$step" in
@@ -101,7 +101,7 @@ ablate|softrigid)
   # the host's per-world observation in OBSERVERS forked processes (--workers; xsim.scoop.observers;
   # default: scoopbench's verdict in ~/.xsim-observers, else 12)
   [ ${#warp[@]} -gt 0 ] && timeout "$lim" python3 -m xsim softrigid --executor lockstep --workers "${OBSERVERS:-$(cat ~/.xsim-observers 2>/dev/null || echo 12)}" \
-    --device cuda --pours 10 \
+    --device "${DEVICE:-cuda}" --pours 10 \
     --roll-device "${ROLL_DEVICE:-$(cat ~/.xsim-roll-device 2>/dev/null || echo same)}" --out "$runs" --resume "${warp[@]}" > "$logs/warp-lockstep.log" 2>&1 &
   # the device returns only a handful of files: one log for all cells, one tarball
   wait; for f in "$logs"/*.log; do echo "== $(basename "$f" .log)"; tail -c 400 "$f"; echo; done > "$out/$step-logs.txt"
