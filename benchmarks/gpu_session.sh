@@ -18,6 +18,9 @@
 #       optimum on 10 pours once it finishes; the
 #       tarball holds only the backends' folders of the cells named
 #   bash benchmarks/gpu_session.sh install            # unpack benchmarks/gpu_pack.sh's chunks from ~/gpuw
+# The softrigid step reads OBSERVERS, ROLL_DEVICE and DEVICE (default cuda; cpu tries the step's
+# run-tar-return path on a machine without a card). Carry .gpu-cache (benchmarks/warp_cuda_cache.py)
+# with a call and every step but install first unpacks it into Warp's kernel cache.
 # Needs the GPU wheels installed first (README, "GPU"), and PYTHONPATH=~/gpu-site:$PWD.
 step="${1:?usage: gpu_session.sh install|warp|scoopbench|optimize|mjwarp|ablate|softrigid [budget] [CELL...]}"
 out="${OUT:-gpu-out}"; mkdir -p "$out"
