@@ -70,9 +70,6 @@ scoopbench)
   cp "$out/roll_device.txt" ~/.xsim-roll-device; echo "roll device: $(cat "$out/roll_device.txt")"
   timeout $(( $(left) - 10 )) python3 $B --device cuda --roll-device "$(cat "$out/roll_device.txt")" --worlds 12 120 240 \
     --observe-workers 1 12 --control-steps 20 --kernel-profile 2>&1 | grep -v '^Warp\|^   \|^ ' | tee "$out/bench_scoop.txt"
-  # forked observers under a CUDA parent: 12 for the softrigid step only where a 12-observer row finished
-  grep -q '"observe_workers": 12' "$out/bench_scoop.txt" && echo 12 > ~/.xsim-observers || echo 1 > ~/.xsim-observers
-  echo "observers: $(cat ~/.xsim-observers)"
   ;;
 mjwarp)
   timeout $(( $(left) - 10 )) python3 benchmarks/bench_mjwarp.py --device cuda --worlds 1 64 1024 8192 \
@@ -101,9 +98,9 @@ ablate|softrigid)
   done
   # every Warp cell in one process: their populations in one CUDA batch of worlds per round (the
   # step is launch-bound: reports/gpu-h200-scoop-batch); ROLL_DEVICE=cpu: the rolls on the CPU
-  # the host's per-world observation in OBSERVERS forked processes (--workers; xsim.scoop.observers;
-  # default: scoopbench's verdict in ~/.xsim-observers, else 12)
-  [ ${#warp[@]} -gt 0 ] && timeout "$lim" python3 -m xsim softrigid --executor lockstep --workers "${OBSERVERS:-$(cat ~/.xsim-observers 2>/dev/null || echo 12)}" \
+  # the host's per-world observation in OBSERVERS (12) forked processes (--workers; xsim.scoop.observers,
+  # which observe in the parent, with a warning, if they die before their first answer)
+  [ ${#warp[@]} -gt 0 ] && timeout "$lim" python3 -m xsim softrigid --executor lockstep --workers "${OBSERVERS:-12}" \
     --device "${DEVICE:-cuda}" --pours 10 \
     --roll-device "${ROLL_DEVICE:-$(cat ~/.xsim-roll-device 2>/dev/null || echo same)}" --out "$runs" --resume "${warp[@]}" > "$logs/warp-lockstep.log" 2>&1 &
   # the device returns only a handful of files: one log for all cells, one tarball

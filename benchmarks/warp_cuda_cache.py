@@ -32,7 +32,7 @@ def main() -> None:
     ap.add_argument("--tar", type=Path, required=True, help="tarball of the cache's CUDA files (gzip)")
     ap.add_argument("xsim_args", nargs=argparse.REMAINDER, help="-- then an xsim command run on the CPU")
     args = ap.parse_args()
-    cmd = [a for a in args.xsim_args if a != "--"] if args.xsim_args[:1] == ["--"] else args.xsim_args
+    cmd = args.xsim_args[1:] if args.xsim_args[:1] == ["--"] else args.xsim_args
 
     wp.init()
     from warp._src.context import Module  # the load hook has no public equivalent

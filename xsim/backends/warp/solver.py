@@ -185,9 +185,9 @@ class Engine:
         """Instantiate every kernel this solver launches, with its argument types, before the
         first launch. The kernels are generic over the precision, and an overload added after
         its module was loaded changes the module's hash: Warp then compiles the whole module
-        again (on a bare GPU machine the first rolled hand took minutes that way). Registered
-        up front, a solver's first step compiles the module once per device, and a cached
-        build serves every later solver of the same features. The passes below launch nothing."""
+        again. Registered up front, a solver's first step compiles the module once per device,
+        and a cached build serves every later solver of the same features. The passes below
+        launch nothing."""
         self._registering = True
         try:
             self._launch_step()
@@ -197,77 +197,78 @@ class Engine:
             self.ball_penetration()
         finally:
             self._registering = False
+
     def _launch_substep(self, k: int) -> None:
         R = self.real
         h = R(self.h)
         n = len(self.model.x0)
         alpha = R((k + 1) / self.substeps)
         self._launch(K.predict, n, [self.x, self.v, self.x_prev, self.inv_mass, self.particle_world,
-                                 self.gravity, self.mass_damping, self.target_prev, self.target,
-                                 alpha, h])
+                                    self.gravity, self.mass_damping, self.target_prev, self.target,
+                                    alpha, h])
         if len(self.model.links):
             self._launch(K.shrink_link_gaps, len(self.model.links),
-                      [self.link_gap, self.link_active, R(self.settings["link_close_speed"]), h])
+                         [self.link_gap, self.link_active, R(self.settings["link_close_speed"]), h])
         self.edge_lambda.zero_()
         self.hinge_lambda.zero_()
         es, hs = self.model.edge_colour_start, self.model.hinge_colour_start
         for _ in range(self.iterations):
             for c in range(len(hs) - 1):
                 self._launch(K.solve_bending, int(hs[c + 1] - hs[c]),
-                          [self.x, self.x_prev, self.inv_mass, self.hinges, self.hinge_rest, self.hinge_k,
-                           self.hinge_lambda, int(hs[c]), h, self.keep_spin,
-                           R(1e-6 if self.precision == "float64" else 1e-3)])
+                             [self.x, self.x_prev, self.inv_mass, self.hinges, self.hinge_rest, self.hinge_k,
+                              self.hinge_lambda, int(hs[c]), h, self.keep_spin,
+                              R(1e-6 if self.precision == "float64" else 1e-3)])
             for c in range(len(es) - 1):
                 self._launch(K.solve_stretch, int(es[c + 1] - es[c]),
-                          [self.x, self.x_prev, self.inv_mass, self.edges, self.edge_rest, self.edge_k,
-                           self.edge_lambda, int(es[c]), h, self.keep_spin])
+                             [self.x, self.x_prev, self.inv_mass, self.edges, self.edge_rest, self.edge_k,
+                              self.edge_lambda, int(es[c]), h, self.keep_spin])
             self._launch_contacts()
             if len(self.model.links):
                 self._launch(K.solve_links, len(self.model.links),
-                          [self.x, self.inv_mass, self.links, self.link_gap, self.link_active])
+                             [self.x, self.inv_mass, self.links, self.link_gap, self.link_active])
         self._launch(K.update_velocity, n, [self.x, self.x_prev, self.v, self.inv_mass, h])
         if self.damped:
             for c in range(len(hs) - 1):
                 self._launch(K.damp_bending, int(hs[c + 1] - hs[c]),
-                          [self.x, self.v, self.inv_mass, self.hinges, self.hinge_k, self.hinge_damping,
-                           int(hs[c]), h])
+                             [self.x, self.v, self.inv_mass, self.hinges, self.hinge_k, self.hinge_damping,
+                              int(hs[c]), h])
             for c in range(len(es) - 1):
                 self._launch(K.damp_stretch, int(es[c + 1] - es[c]),
-                          [self.x, self.v, self.inv_mass, self.edges, self.edge_k, self.edge_damping,
-                           int(es[c]), h])
+                             [self.x, self.v, self.inv_mass, self.edges, self.edge_k, self.edge_damping,
+                              int(es[c]), h])
 
     def _launch_contacts(self) -> None:
         if self.use_ball_sheet:
             self._launch(K.ball_sheet_contacts, self.n_balls,
-                      [self.x, self.x_prev, self.inv_mass, self.ball_particle, self.ball_radius, self.ball_world,
-                       self.ball_friction, self.faces, self.face_start, self.face_count, self.face_reach,
-                       self.half_thickness, self.use_friction, self.delta, self.count])
+                         [self.x, self.x_prev, self.inv_mass, self.ball_particle, self.ball_radius, self.ball_world,
+                          self.ball_friction, self.faces, self.face_start, self.face_count, self.face_reach,
+                          self.half_thickness, self.use_friction, self.delta, self.count])
         if self.ball_direct:
             self._launch(K.ball_ball_contacts_direct, self.n_balls,
-                      [self.x, self.x_prev, self.inv_mass, self.ball_particle, self.ball_radius, self.ball_world,
-                       self.ball_friction, self.world_ball_start, self.world_ball_count, self.use_friction,
-                       self.delta, self.count])
+                         [self.x, self.x_prev, self.inv_mass, self.ball_particle, self.ball_radius, self.ball_world,
+                          self.ball_friction, self.world_ball_start, self.world_ball_count, self.use_friction,
+                          self.delta, self.count])
         elif self.use_ball_ball:
             self._launch(K.ball_ball_contacts, self.n_balls,
-                      [wp.uint64(self.grid.id), self.grid_points, self.x, self.x_prev, self.inv_mass, self.ball_particle,
-                       self.ball_radius, self.ball_world, self.ball_friction, self.grid_query_radius,
-                       self.use_friction, self.delta, self.count])
+                         [wp.uint64(self.grid.id), self.grid_points, self.x, self.x_prev, self.inv_mass, self.ball_particle,
+                          self.ball_radius, self.ball_world, self.ball_friction, self.grid_query_radius,
+                          self.use_friction, self.delta, self.count])
         if self.use_self:
             self._launch(K.sheet_self_contacts, len(self.model.self_particles),
-                      [self.x, self.x_prev, self.inv_mass, self.self_particles, self.particle_world,
-                       self.particle_friction, self.faces, self.face_start, self.self_face_count,
-                       self.face_reach, self.half_thickness, self.partner_start, self.partners,
-                       self.use_friction, self.delta, self.count])
+                         [self.x, self.x_prev, self.inv_mass, self.self_particles, self.particle_world,
+                          self.particle_friction, self.faces, self.face_start, self.self_face_count,
+                          self.face_reach, self.half_thickness, self.partner_start, self.partners,
+                          self.use_friction, self.delta, self.count])
         if self.use_ball_sheet or self.use_ball_ball or self.use_self:
             self._launch(K.apply_contact_deltas, len(self.model.x0), [self.x, self.delta, self.count])
         if self.use_container:
             self._launch(K.container_contacts, len(self.model.x0),
-                      [self.x, self.x_prev, self.inv_mass, self.particle_world, self.contact_radius,
-                       self.particle_friction, self.world_mesh, self.container_query_m, self.use_friction])
+                         [self.x, self.x_prev, self.inv_mass, self.particle_world, self.contact_radius,
+                          self.particle_friction, self.world_mesh, self.container_query_m, self.use_friction])
         if self.use_table:
             self._launch(K.table_contacts, len(self.model.x0),
-                      [self.x, self.x_prev, self.inv_mass, self.contact_radius, self.particle_friction,
-                       self.real(self.table_height), self.use_friction])
+                         [self.x, self.x_prev, self.inv_mass, self.contact_radius, self.particle_friction,
+                          self.real(self.table_height), self.use_friction])
 
     def _launch_step(self) -> None:
         for k in range(self.substeps):
@@ -277,7 +278,7 @@ class Engine:
 
     def _rebuild_grid(self) -> None:
         self._launch(K.ball_grid_points, self.n_balls,
-                  [self.x, self.ball_particle, self.ball_world, self.world_offset, self.grid_points])
+                     [self.x, self.ball_particle, self.ball_world, self.world_offset, self.grid_points])
         if not self._registering:
             self.grid.build(self.grid_points, self.grid_query_radius)
 
@@ -385,7 +386,7 @@ class Engine:
             return np.zeros(len(self.model.x0))
         out = wp.zeros(len(self.model.x0), dtype=self.real, device=self.device)
         self._launch(K.container_penetration, len(self.model.x0),
-                  [self.x, self.particle_world, self.contact_radius, self.world_mesh, self.container_query_m, out])
+                     [self.x, self.particle_world, self.contact_radius, self.world_mesh, self.container_query_m, out])
         return out.numpy().astype(np.float64)
 
     def ball_penetration(self) -> np.ndarray:
@@ -393,8 +394,8 @@ class Engine:
         if not self.use_ball_sheet:
             return np.zeros(self.n_balls)
         self._launch(K.ball_penetration, self.n_balls,
-                  [self.x, self.ball_particle, self.ball_radius, self.ball_world, self.faces, self.face_start,
-                   self.face_count, self.half_thickness, self.penetration])
+                     [self.x, self.ball_particle, self.ball_radius, self.ball_world, self.faces, self.face_start,
+                      self.face_count, self.half_thickness, self.penetration])
         return self.penetration.numpy().astype(np.float64)
 
 
