@@ -119,6 +119,46 @@ def test_observers_in_forked_processes_measure_exactly_what_the_serial_observati
             assert f.detail[key] == s.detail[key], key
 
 
+def test_the_engine_steps_ahead_while_the_observers_measure_and_a_failure_found_there_is_counted_where_it_happened(
+        pair, monkeypatch):
+    """Forked observers measure step k while the engine runs step k + 1; a world that fails at
+    step k sends the batch back to step k. A failure forced at one world's step 40: both worlds
+    come out as the serial observation leaves them, the failed one counted at step 40."""
+    from xsim.scoop.observers import ForkedObservers
+
+    real = xsim.scoop.rollout._Motion.observe
+
+    def failing(self, k, sim, finish=True):
+        real(self, k, sim, finish=False)
+        if k == 40 and self.scene.trajectory.params[3] < _thetas()[0][3]:
+            self.failure = "forced at step 40"
+        if finish and self.due:
+            self.finish(sim)
+
+    monkeypatch.setattr(xsim.scoop.rollout._Motion, "observe", failing)
+    scenes = [OBJ.scene(t)[0] for t in _thetas()]
+    serial = xsim.scoop.rollout.run_scoop_batch("warp", scenes, media="10-balls", observe_workers=1)
+    ahead = []
+    real_step = ForkedObservers.step
+
+    def spy(self, k, meanwhile=None):
+        ahead.append(meanwhile is not None)
+        return real_step(self, k, meanwhile)
+
+    monkeypatch.setattr(ForkedObservers, "step", spy)
+    forked = xsim.scoop.rollout.run_scoop_batch("warp", scenes, media="10-balls", observe_workers=2)
+    assert sum(ahead) > 100, "the engine never stepped ahead of the observers"
+    assert [r.failure for r in serial] == [None, "forced at step 40"]
+    assert serial[1].sim_s == pytest.approx(serial[1].detail["roll"]["sim_s"] + 40 * serial[1].detail["control_dt"])
+    for s, f in zip(serial, forked):
+        for key in ("scooped", "overflow", "remaining", "through_sheet", "collision", "unreached", "loss", "verdict",
+                    "stable", "failure", "sim_s"):
+            assert getattr(f, key) == getattr(s, key), key
+        for key in ("particles_world", "apex_error_mm", "min_mount_clearance_mm", "first_collision_s",
+                    "sheet_crossing_samples", "max_penetration_mm"):
+            assert f.detail[key] == s.detail[key], key
+
+
 @pytest.mark.parametrize("when", ["at start", "at the first step"])
 def test_observers_that_die_before_their_first_answer_leave_the_observation_to_this_process(pair, monkeypatch, when):
     import os

@@ -96,7 +96,10 @@ class ForkedObservers:
             proc.join(timeout=5)
             raise RuntimeError(f"an observer process died (exit code {proc.exitcode})") from None
 
-    def step(self, k: int) -> list[tuple[int, dict]] | None:
+    def step(self, k: int, meanwhile=None) -> list[tuple[int, dict]] | None:
+        """Hand the observers control step k's positions and collect their answers;
+        ``meanwhile()`` runs in between, while they measure (e.g. the engine's next step: the
+        buffer they read is this step's copy, which nothing overwrites before the answers)."""
         if self.broken:
             return None
         try:
@@ -105,6 +108,8 @@ class ForkedObservers:
             self.x[...] = self.batch.host_positions()
             for c in self.conns:
                 c.send(k)
+            if meanwhile is not None:
+                meanwhile()
             out = []
             for c, proc in zip(self.conns, self.procs):
                 out += self._recv(c, proc)

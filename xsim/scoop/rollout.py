@@ -775,15 +775,20 @@ def observe_worlds(k: int, motions: list["_Motion"], views: list[Simulation], li
     63-75 ms per control step as with one; it holds the GIL.)"""
     due = observers.step(k) if observers is not None else None
     if due is not None:
-        for w, state in due:
-            motions[w].adopt(state)
-            motions[w].finish(views[w])
+        count_due(due, motions, views)
         return
     for w in live:
         motions[w].observe(k, views[w], finish=False)
     for w in live:
         if motions[w].due:
             motions[w].finish(views[w])
+
+
+def count_due(due: list[tuple[int, dict]], motions: list["_Motion"], views: list[Simulation]) -> None:
+    """Count the worlds that forked observers returned as due, with what they measured."""
+    for w, state in due:
+        motions[w].adopt(state)
+        motions[w].finish(views[w])
 
 
 def forked_observers(batch, motions: list["_Motion"], views: list[Simulation], workers: int):
@@ -841,7 +846,7 @@ def _roll_side_by_side(backend: str, scenes: list[Scene], overrides: dict, worke
 
 def run_scoop_batch(backend: str, scenes: list[Scene], config: ScoopConfig = ScoopConfig(),
                     media: str | None = None, use_cache: bool = True, observe_workers: int = 1,
-                    **overrides: Any) -> list[ScoopResult]:
+                    observe_ahead: bool = True, **overrides: Any) -> list[ScoopResult]:
     """``run_scoop`` for many scenes at once on a backend with the ``batch`` and ``snapshot``
     capabilities: one engine, one set of launches per step.
 
@@ -855,7 +860,8 @@ def run_scoop_batch(backend: str, scenes: list[Scene], config: ScoopConfig = Sco
     ``wall_s`` of each result is the batch's wall time divided by the number of worlds.
     Worlds differ from separate runs only by floating-point order (the same kernels; a test
     states the tolerance). ``observe_workers`` > 1: the per-step observation in that many forked
-    processes (``xsim.scoop.observers``; at most one per world), with the same counts."""
+    processes (``xsim.scoop.observers``; at most one per world), with the same counts, and the
+    engine's next control step meanwhile (``observe_ahead``; ``_lockstep_motions``)."""
     engine = get_backend(backend)
     engine.require("batch", "a batched scoop")
     engine.require("snapshot", "a batched scoop (it loads each world's rolled hand)")
@@ -894,20 +900,10 @@ def run_scoop_batch(backend: str, scenes: list[Scene], config: ScoopConfig = Sco
     for m, v in zip(motions, views):
         if m.failure is not None:
             m.finish(v)
-    chunk = motions[0].chunk
     observers = forked_observers(batch, motions, views, min(int(observe_workers), len(scenes)))
     try:
-        k = 0
-        while not all(m.done for m in motions):
-            k += 1
-            live = [w for w, m in enumerate(motions) if not m.done]
-            poses = [motions[w].pose(k) for w in live]
-            batch.set_hand_pose(np.array([R for R, _ in poses]), np.array([p for _, p in poses]), worlds=live)
-            batch.step(chunk)
-            observe_worlds(k, motions, views, live, observers)
-            for w in live:
-                if motions[w].failure is not None:  # idle at its rolled state from now on
-                    batch.load_worlds({w: states[w]})
+        if not all(m.done for m in motions):
+            _lockstep_motions(batch, motions, views, states, observers, ahead=observe_ahead)
     finally:
         if observers is not None:
             observers.close()
@@ -915,6 +911,48 @@ def run_scoop_batch(backend: str, scenes: list[Scene], config: ScoopConfig = Sco
     phases = {"roll_and_settle": roll_wall, "motion": time.perf_counter() - t_motion, "worlds": len(scenes)}
     return [m.result(backend, media, v, wall_s=wall / len(scenes), cpu_s=cpu / len(scenes), cached=r[2],
                      phase_wall_s=phases) for m, v, r in zip(motions, views, rolled)]
+
+
+def _lockstep_motions(batch, motions: list["_Motion"], views: list[Simulation], states: dict, observers,
+                      ahead: bool = True) -> None:
+    """Phases 2-4 of a batch: control step k commanded to every live world, stepped, observed.
+
+    With forked ``observers`` and ``ahead``, the engine runs step k + 1 while they measure step
+    k (from their own copy of step k's positions), except at a step where a world is due by
+    its plan (its last). A world found failed at step k is due then too: the batch goes back to
+    its snapshot of step k (taken before step k + 1), counts the failed world there, and steps
+    on from step k as the serial loop does, so every world is measured at the same state."""
+    chunk = motions[0].chunk
+
+    def command(k: int) -> list[int]:
+        live = [w for w, m in enumerate(motions) if not m.done]
+        poses = [motions[w].pose(k) for w in live]
+        batch.set_hand_pose(np.array([R for R, _ in poses]), np.array([p for _, p in poses]), worlds=live)
+        batch.step(chunk)
+        return live
+
+    k, live = 1, command(1)
+    while True:
+        if ahead and observers is not None and not observers.broken and all(motions[w].n_control > k for w in live):
+            snapshot = batch.get_state()
+            following: list[list[int]] = []
+            due = observers.step(k, meanwhile=lambda: following.append(command(k + 1)))
+            if due == [] and following:
+                k, live = k + 1, following[0]
+                continue
+            batch.set_state(snapshot)  # a failure at step k, or observers gone: back to step k
+            if due is None:
+                observe_worlds(k, motions, views, live)
+            else:
+                count_due(due, motions, views)
+        else:
+            observe_worlds(k, motions, views, live, observers)
+        for w in live:
+            if motions[w].failure is not None:  # idle at its rolled state from now on
+                batch.load_worlds({w: states[w]})
+        if all(m.done for m in motions):
+            return
+        k, live = k + 1, command(k + 1)
 
 
 def seed_trajectory(container: str, theta=None, direction: str = "N", n_waypoints: int = 21,
