@@ -5,6 +5,8 @@
 #   bash benchmarks/gpu_session.sh optimize [budget]  # paper-scale CMA-ES on CUDA (popsize 10, 30 gen)
 #   bash benchmarks/gpu_session.sh scoopbench [budget] # Warp batched scoop: roll device, engine vs host per
 #       control step at 12-240 worlds with 1 and 12 observers (benchmarks/bench_warp_scoop.py)
+#   bash benchmarks/gpu_session.sh kprof [budget]     # the short form: 240 bowl-medium worlds (roll on the CPU), 3
+#       control steps with 12 observers, and one control step kernel by kernel (the 15 costliest kernels)
 #   bash benchmarks/gpu_session.sh mjwarp [budget]    # MJWarp on the MuJoCo backend's roll-60 model
 #   bash benchmarks/gpu_session.sh ablate [budget] CELL...  # Table I shares on the machine's CPU cores:
 #       one `xsim ablate --cell CELL --resume` process per cell (MuJoCo, 10 balls, --fidelity multi)
@@ -22,7 +24,7 @@
 # run-tar-return path on a machine without a card). Carry .gpu-cache (benchmarks/warp_cuda_cache.py)
 # with a call and every step but install first unpacks it into Warp's kernel cache.
 # Needs the GPU wheels installed first (README, "GPU"), and PYTHONPATH=~/gpu-site:$PWD.
-step="${1:?usage: gpu_session.sh install|warp|scoopbench|optimize|mjwarp|ablate|softrigid [budget] [CELL...]}"
+step="${1:?usage: gpu_session.sh install|warp|scoopbench|kprof|optimize|mjwarp|ablate|softrigid [budget] [CELL...]}"
 out="${OUT:-gpu-out}"; mkdir -p "$out"
 export PYTHONUNBUFFERED=1
 budget="${2:-540}"; t0=$SECONDS
@@ -71,6 +73,10 @@ scoopbench)
   timeout $(( $(left) - 10 )) python3 $B --device cuda --roll-device "$(cat "$out/roll_device.txt")" --worlds 12 120 240 \
     --observe-workers 1 12 --control-steps 20 --kernel-profile 2>&1 | grep -v '^Warp\|^   \|^ ' | tee "$out/bench_scoop.txt"
   ;;
+kprof)
+  timeout $(( $(left) - 5 )) python3 benchmarks/bench_warp_scoop.py --device "${DEVICE:-cuda}" --roll-device cpu --worlds 240 \
+    --observe-workers 12 --control-steps 3 --kernel-profile --containers bowl-medium 2>&1 | grep -v '^Warp\|^   \|^ ' | tee "$out/kprof.txt"
+  ;;
 mjwarp)
   timeout $(( $(left) - 10 )) python3 benchmarks/bench_mjwarp.py --device cuda --worlds 1 64 1024 8192 \
     --json "$out/mjwarp.json" > "$out/mjwarp.log" 2>&1; grep -v "solver iterations limit\|warn_overflow\|^Warp " "$out/mjwarp.log"; echo "iteration-limit warnings: $(grep -c "solver iterations limit" "$out/mjwarp.log")"
@@ -109,6 +115,6 @@ ablate|softrigid)
   keep=.; [ "$step" = softrigid ] && keep=$(for c in "$@"; do echo "${c%%:*}"; done | sort -u)
   tail -c 4000 "$out/$step-logs.txt"; tar -czf "$out/$step.tar.gz" -C "$runs" $keep
   ;;
-*) echo "unknown step $step: allowed install, warp, scoopbench, optimize, mjwarp, ablate, softrigid" >&2; exit 2 ;;
+*) echo "unknown step $step: allowed install, warp, scoopbench, kprof, optimize, mjwarp, ablate, softrigid" >&2; exit 2 ;;
 esac
 ls -la "$out"
