@@ -180,3 +180,21 @@ def test_a_solver_registers_every_overload_it_launches_before_its_first_step(cou
     grid = "ball_ball_contacts" if count > 3 else "ball_ball_contacts_direct"
     for kernel in ("predict", "container_contacts", "ball_sheet_contacts", "sheet_self_contacts", grid):
         assert registered[kernel], kernel
+
+
+def test_one_cpu_launch_over_every_colour_is_the_colour_by_colour_sweep():
+    # a CPU launch runs its threads in index order, and the constraints lie colour after colour
+    from xsim.backends.warp.solver import colour_spans
+
+    scene = _bowl_scene(3).with_updates(**{"effects.particle_contact": True, "effects.particle_sheet_contact": True})
+    joined, by_colour = WarpBackend.build(scene), WarpBackend.build(scene)
+    m = by_colour.engine.model
+    by_colour.engine.edge_spans = colour_spans(m.edge_colour_start, joined=False)
+    by_colour.engine.hinge_spans = colour_spans(m.hinge_colour_start, joined=False)
+    assert len(joined.engine.hinge_spans) == 1 < len(by_colour.engine.hinge_spans)
+    assert len(joined.engine.edge_spans) == 1 < len(by_colour.engine.edge_spans)
+    start = joined.engine.positions().copy()
+    a, b = _drop(joined, seconds=0.05), _drop(by_colour, seconds=0.05)
+    assert np.abs(joined.engine.positions() - start).max() > 1e-4  # the sheet and the balls moved
+    assert np.array_equal(joined.engine.positions(), by_colour.engine.positions())
+    assert np.array_equal(a, b)

@@ -3,8 +3,8 @@
 Layout: world w owns particles ``particle_start[w] : particle_start[w] + n_sheet[w] + n_balls[w]``,
 its sheet vertices first (mesh order), then its balls. Edges, hinges, links and faces hold global
 particle indices. Edges and hinges are sorted by colour, then world: colour c of edges is the
-slice ``edge_colour_start[c] : edge_colour_start[c + 1]``, one kernel launch, no two of its
-constraints sharing a dynamic vertex in any world.
+slice ``edge_colour_start[c] : edge_colour_start[c + 1]``, one kernel launch on a card, no two
+of its constraints sharing a dynamic vertex in any world.
 
 Nothing here imports warp: the arrays are plain NumPy so they can be checked in tests.
 """

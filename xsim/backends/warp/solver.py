@@ -24,7 +24,8 @@ other than its own and its partners': the overlap's layers meet only at the link
 On CUDA the whole step (all substeps) is captured once as a graph and replayed; Warp 1.20 can
 capture on CPU too, which removes per-launch Python overhead there. Everything the host changes
 between steps (link switches, mount targets, inverse masses) lives in arrays, so the graph
-stays valid.
+stays valid. On the CPU each constraint family's colours are one launch (``colour_spans``):
+a CPU launch runs its threads in index order, so that is the same Gauss-Seidel sweep.
 """
 
 from __future__ import annotations
@@ -41,6 +42,15 @@ __all__ = ["Engine", "elastic_energy_and_gradient"]
 # Worlds with at most this many balls test every ball pair directly (deterministic, and cheaper
 # than a hash grid for a handful of balls); more use wp.HashGrid.
 DIRECT_BALLS = 64
+
+
+def colour_spans(start, joined: bool) -> list[tuple[int, int]]:
+    """(first, count) launches of a colour-sorted constraint list (``start``: each colour's first
+    index, then the end): one per colour, or with ``joined`` one over every colour."""
+    start = [int(v) for v in start]
+    if joined:
+        return [(start[0], start[-1] - start[0])] if start[-1] > start[0] else []
+    return [(a, b - a) for a, b in zip(start[:-1], start[1:])]
 
 
 def _vec(a, dtype, device):
@@ -102,6 +112,14 @@ class Engine:
         self.link_active = _vec(self.link_active_host, int, d)
         self.link_gap = wp.zeros(len(m.links), dtype=R, device=d)
         self.stage = np.zeros(m.n_worlds, np.int64)
+
+        # (first, count) of each launch of a constraint family's sweep. No two constraints of one
+        # colour share a particle, so on a card a colour is one launch of parallel threads. On the
+        # CPU a launch runs its threads one after another in index order, and the constraints lie
+        # colour after colour: one launch over them all is the same colour-by-colour sweep, the
+        # same numbers with a fraction of the launches (one CPU world is launch-bound).
+        self.edge_spans = colour_spans(m.edge_colour_start, joined=d.is_cpu)
+        self.hinge_spans = colour_spans(m.hinge_colour_start, joined=d.is_cpu)
 
         self.n_balls = len(m.ball_particle)
         self.use_friction = int(any(e.friction for e in m.effects))
@@ -211,31 +229,30 @@ class Engine:
                          [self.link_gap, self.link_active, R(self.settings["link_close_speed"]), h])
         self.edge_lambda.zero_()
         self.hinge_lambda.zero_()
-        es, hs = self.model.edge_colour_start, self.model.hinge_colour_start
         for _ in range(self.iterations):
-            for c in range(len(hs) - 1):
-                self._launch(K.solve_bending, int(hs[c + 1] - hs[c]),
+            for first, count in self.hinge_spans:
+                self._launch(K.solve_bending, count,
                              [self.x, self.x_prev, self.inv_mass, self.hinges, self.hinge_rest, self.hinge_k,
-                              self.hinge_lambda, int(hs[c]), h, self.keep_spin,
+                              self.hinge_lambda, first, h, self.keep_spin,
                               R(1e-6 if self.precision == "float64" else 1e-3)])
-            for c in range(len(es) - 1):
-                self._launch(K.solve_stretch, int(es[c + 1] - es[c]),
+            for first, count in self.edge_spans:
+                self._launch(K.solve_stretch, count,
                              [self.x, self.x_prev, self.inv_mass, self.edges, self.edge_rest, self.edge_k,
-                              self.edge_lambda, int(es[c]), h, self.keep_spin])
+                              self.edge_lambda, first, h, self.keep_spin])
             self._launch_contacts()
             if len(self.model.links):
                 self._launch(K.solve_links, len(self.model.links),
                              [self.x, self.inv_mass, self.links, self.link_gap, self.link_active])
         self._launch(K.update_velocity, n, [self.x, self.x_prev, self.v, self.inv_mass, h])
         if self.damped:
-            for c in range(len(hs) - 1):
-                self._launch(K.damp_bending, int(hs[c + 1] - hs[c]),
+            for first, count in self.hinge_spans:
+                self._launch(K.damp_bending, count,
                              [self.x, self.v, self.inv_mass, self.hinges, self.hinge_k, self.hinge_damping,
-                              int(hs[c]), h])
-            for c in range(len(es) - 1):
-                self._launch(K.damp_stretch, int(es[c + 1] - es[c]),
+                              first, h])
+            for first, count in self.edge_spans:
+                self._launch(K.damp_stretch, count,
                              [self.x, self.v, self.inv_mass, self.edges, self.edge_k, self.edge_damping,
-                              int(es[c]), h])
+                              first, h])
 
     def _launch_contacts(self) -> None:
         if self.use_ball_sheet:
