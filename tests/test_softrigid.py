@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from _harness import xsim
 
 COMMON = ("--objective", "analytic", "--popsize", "3", "--generations", "2", "--executor", "serial")
@@ -138,3 +140,25 @@ def test_pours_replay_each_finished_optimum_and_a_resume_keeps_them(tmp_path):
     assert (tmp_path / "mujoco" / "bowl-small" / "spoon" / "pours.json").read_text() == before
     r = xsim("softrigid", *COMMON, "--pours", "0", "--cell", "mujoco:bowl-small:sheet", "--out", str(tmp_path / "x"))
     assert r.returncode == 2 and "--pours 0" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_a_device_this_machine_lacks_is_refused_before_any_rollout_not_scored_as_failed_scoops(tmp_path):
+    wp = pytest.importorskip("warp")
+    if wp.get_cuda_device_count():
+        pytest.skip("this machine has a CUDA device")
+    cases = [(("--device", "cuda"), "--device cuda: warp device 'cuda' asked for, but this machine has no CUDA device"),
+             (("--device", "cpu", "--roll-device", "cuda"),
+              "--device cpu --roll-device cuda: warp roll device 'cuda' asked for")]
+    for args, needle in cases:
+        r = xsim("softrigid", *COMMON, "--cell", "warp:bowl-medium:sheet", *args, "--out", str(tmp_path / "s"))
+        assert r.returncode == 2 and needle in r.stderr and len(r.stderr.strip().splitlines()) == 1, (args, r.stderr)
+        assert not (tmp_path / "s" / "warp").exists()  # no cell was run, or written as done
+    # below the command line too: a population asking for it raises, it is no candidate's failure
+    from xsim.backends.base import BackendUnavailable
+    from xsim.optimize.evaluators import ScoopObjective, scoop_batch, trajectory_of
+
+    obj = ScoopObjective("warp", "bowl-medium", "10-balls", settings=(("warp", (("device", "cuda"),)),))
+    scene = obj.scene(trajectory_of("bowl-medium", None).theta.tolist())[0]
+    for population in ([scene], [scene, scene]):
+        with pytest.raises(BackendUnavailable, match="no CUDA device"):
+            scoop_batch("warp", population, media="10-balls")

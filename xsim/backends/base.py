@@ -452,6 +452,12 @@ class Backend(ABC):
         return settings
 
     @classmethod
+    def check_settings(cls, **settings: Any) -> None:
+        """Raise ``SceneError`` (a bad value) or ``BackendUnavailable`` (e.g. a device this
+        machine lacks) where ``settings`` over the defaults cannot build here; before any
+        rollout, so a study refuses at once. None to check by default."""
+
+    @classmethod
     def phase1_overrides(cls, scene: Scene) -> dict:
         """Settings that a batched scoop's phase 1 (each roll bucket's single-world roll, later
         loaded into the batch) runs with instead of the scene's: none by default (Warp: its

@@ -120,7 +120,8 @@ def _budget(popsize: int, generations: int, seed: int, sigma0: float):
 
 def _device(backend: str, device: str | None, roll_device: str | None = None) -> tuple:
     """Problem settings for ``--device`` and ``--roll-device`` (backends with ``cuda``)."""
-    from ..backends.base import get_backend
+    from ..backends.base import BackendUnavailable, get_backend
+    from ..scene import SceneError
     from .common import check_device
 
     if device is None:
@@ -128,11 +129,15 @@ def _device(backend: str, device: str | None, roll_device: str | None = None) ->
     check_device(device)
     if not get_backend(backend).can("cuda"):
         raise _user_error(f"--device {device}: backend {backend} has no compute device setting (no cuda)")
-    if roll_device is None:
-        return ((backend, (("device", device),)),)
-    if not re.fullmatch(r"same|cpu|cuda(:\d+)?", roll_device):
+    if roll_device is not None and not re.fullmatch(r"same|cpu|cuda(:\d+)?", roll_device):
         raise _user_error(f"--roll-device {roll_device}: allowed same, cpu, cuda or cuda:N")
-    return ((backend, (("device", device), ("roll_device", roll_device))),)
+    pairs = (("device", device),) + ((("roll_device", roll_device),) if roll_device is not None else ())
+    try:  # e.g. no CUDA device here: refused now, not scored as a failed rollout per candidate
+        get_backend(backend).check_settings(**dict(pairs))
+    except (SceneError, BackendUnavailable) as err:
+        named = f"--device {device}" + (f" --roll-device {roll_device}" if roll_device is not None else "")
+        raise _user_error(f"{named}: {err}") from None
+    return ((backend, pairs),)
 
 
 def _check_out(out: Path) -> None:

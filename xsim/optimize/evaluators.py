@@ -331,7 +331,7 @@ def scoop_batch(backend: str, scenes: Sequence, config=None, media: str | None =
     scenes run one after another through ``run_scoop`` (the rolled-hand cache makes every
     rollout after the first of a roll bucket skip roll-and-settle).
     """
-    from ..backends.base import get_backend
+    from ..backends.base import BackendUnavailable, get_backend
     from ..scoop.rollout import ScoopConfig, run_scoop, run_scoop_batch
 
     config = config or ScoopConfig()
@@ -339,12 +339,16 @@ def scoop_batch(backend: str, scenes: Sequence, config=None, media: str | None =
     if engine.can("batch") and engine.can("snapshot") and len(scenes) > 1:
         try:
             return run_scoop_batch(backend, list(scenes), config, media=media, observe_workers=observe_workers)
+        except BackendUnavailable:
+            raise  # this machine cannot run it (a missing device): no candidate's failure
         except Exception as err:  # noqa: BLE001 - fall back to one world at a time, each caught alone
             warnings.warn(f"{backend} batch failed ({type(err).__name__}: {err}); running the worlds one by one")
     out = []
     for scene in scenes:
         try:
             out.append(run_scoop(backend, scene, config, media=media))
+        except BackendUnavailable:
+            raise
         except Exception as err:  # one bad world must not sink the population
             out.append(err)
     return out

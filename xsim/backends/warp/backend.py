@@ -80,6 +80,10 @@ class WarpBackend(Backend):
         }
 
     @classmethod
+    def check_settings(cls, **settings) -> None:
+        cls._validated({**cls.default_settings(), **settings})
+
+    @classmethod
     def _validated(cls, settings: dict) -> dict:
         defaults = cls.default_settings()
         unknown = sorted(set(settings) - set(defaults))
@@ -101,6 +105,8 @@ class WarpBackend(Backend):
         roll = str(out["roll_device"])
         if roll not in ("same", "cpu") and not roll.startswith("cuda"):
             raise SceneError(f"warp setting 'roll_device'={roll!r}: use 'same', 'cpu', 'cuda' or 'cuda:N'")
+        if roll.startswith("cuda") and wp.get_cuda_device_count() == 0:
+            raise BackendUnavailable(f"warp roll device '{roll}' asked for, but this machine has no CUDA device")
         if out["precision"] not in ("float64", "float32"):
             raise SceneError(f"warp setting 'precision'={out['precision']!r}: use 'float64' or 'float32'")
         return out
