@@ -99,31 +99,42 @@ class ForkedObservers:
     def step(self, k: int, meanwhile=None) -> list[tuple[int, dict]] | None:
         """Hand the observers control step k's positions and collect their answers;
         ``meanwhile()`` runs in between, while they measure (e.g. the engine's next step: the
-        buffer they read is this step's copy, which nothing overwrites before the answers)."""
+        buffer they read is this step's copy, which nothing overwrites before the answers).
+        The engine's own errors (reading the positions, ``meanwhile``) are not the observers'
+        and pass through as they are."""
         if self.broken:
             return None
+        x = self.batch.host_positions()
         try:
             if not all(self.ready):
                 raise RuntimeError(f"{self.ready.count(False)} observer processes did not start")
-            self.x[...] = self.batch.host_positions()
+            self.x[...] = x
             for c in self.conns:
                 c.send(k)
-            if meanwhile is not None:
-                meanwhile()
+        except (RuntimeError, BrokenPipeError, OSError) as err:
+            return self._lost(err)
+        if meanwhile is not None:
+            meanwhile()
+        try:
             out = []
             for c, proc in zip(self.conns, self.procs):
                 out += self._recv(c, proc)
         except (RuntimeError, BrokenPipeError, OSError) as err:
-            if self.answered:
-                raise RuntimeError(f"{err} after the first control step's answer") from None
-            import warnings
-
-            self.broken = str(err)
-            self.close()
-            warnings.warn(f"forked observers failed before their first answer ({err}); observing in this process")
-            return None
+            return self._lost(err)
         self.answered = True
         return out
+
+    def _lost(self, err: Exception) -> None:
+        """Observers gone: before their first answer, None (the caller observes from now on);
+        after it, an error (the parent's motions no longer know what they measured)."""
+        if self.answered:
+            raise RuntimeError(f"{err} after the first control step's answer") from None
+        import warnings
+
+        self.broken = str(err)
+        self.close()
+        warnings.warn(f"forked observers failed before their first answer ({err}); observing in this process")
+        return None
 
     def close(self) -> None:
         for c in self.conns:
