@@ -96,17 +96,15 @@ class WarpBackend(Backend):
         for key in ("substeps", "iterations"):
             if int(out[key]) < 1:
                 raise SceneError(f"warp setting '{key}'={out[key]!r}: must be >= 1")
-        device = str(out["device"])
-        if device.startswith("cuda") and wp.get_cuda_device_count() == 0:
-            raise BackendUnavailable(f"warp device '{device}' asked for, but this machine has no CUDA device")
+        device, roll = str(out["device"]), str(out["roll_device"])
+        for what, name in (("device", device), ("roll device", roll)):
+            if name.startswith("cuda") and wp.get_cuda_device_count() == 0:
+                raise BackendUnavailable(f"warp {what} '{name}' asked for, but this machine has no CUDA device")
         if device != "cpu" and not device.startswith("cuda"):
             raise SceneError(f"warp setting 'device'={device!r}: use 'cpu', 'cuda' or 'cuda:N'")
         out["device"] = device
-        roll = str(out["roll_device"])
         if roll not in ("same", "cpu") and not roll.startswith("cuda"):
             raise SceneError(f"warp setting 'roll_device'={roll!r}: use 'same', 'cpu', 'cuda' or 'cuda:N'")
-        if roll.startswith("cuda") and wp.get_cuda_device_count() == 0:
-            raise BackendUnavailable(f"warp roll device '{roll}' asked for, but this machine has no CUDA device")
         if out["precision"] not in ("float64", "float32"):
             raise SceneError(f"warp setting 'precision'={out['precision']!r}: use 'float64' or 'float32'")
         return out
