@@ -13,8 +13,8 @@ import re
 import numpy as np
 import pytest
 
-from xsim.optimize.evaluators import (AnalyticObjective, BatchEvaluator, Evaluation, ProcessPoolEvaluator, SerialEvaluator,
-                             penalty_loss)
+from xsim.optimize.evaluators import (AnalyticObjective, BatchEvaluator, Evaluation, ProcessPoolEvaluator,
+                                     RolloutsRaised, SerialEvaluator, penalty_loss)
 from xsim.optimize.cmaes import Budget, OptimizeError, Problem, optimize
 from xsim.scoop.trajectory import THETA_NAMES
 from _harness import kill_9_mid_optimize, xsim
@@ -109,6 +109,37 @@ def test_blow_ups_non_finite_losses_and_errors_are_penalised_and_counted_never_f
                   evaluate_seed=False)
     assert r2.penalised == 4 and all("solver exploded" in e["failure"] for h in r2.history for e in h["evaluations"]
                                      if e["penalised"])
+
+
+class _DeviceLost:
+    """The stand-in's scores until ``after`` candidates, then every rollout raises (a device lost)."""
+
+    penalty = 3.0
+
+    def __init__(self, after):
+        self.after, self.calls = after, 0
+        b = PROBLEM.bounds()
+        self.inner = AnalyticObjective("mujoco", tuple(b.lower), tuple(b.upper))
+
+    def __call__(self, theta):
+        self.calls += 1
+        if self.calls > self.after:
+            raise RuntimeError("CUDA error 999: unknown error")
+        return self.inner(theta)
+
+
+def test_a_generation_whose_every_rollout_raised_stops_the_run_at_its_checkpoint_and_resume_goes_on(tmp_path):
+    budget = Budget(popsize=4, generations=3, seed=0)
+    whole = optimize(PROBLEM, budget, SerialEvaluator(), objective=_DeviceLost(10**9), evaluate_seed=False)
+    with pytest.raises(RolloutsRaised, match=r"generation 2: every one of its 4 rollouts raised .*CUDA error 999.*"
+                                             r"checkpoint stays at generation 1"):
+        optimize(PROBLEM, budget, SerialEvaluator(), tmp_path, objective=_DeviceLost(4), evaluate_seed=False)
+    checkpoint = json.loads((tmp_path / "checkpoint.json").read_text())
+    assert len(checkpoint["history"]) == 1 and not (tmp_path / "result.json").exists()
+    resumed = optimize(PROBLEM, budget, SerialEvaluator(), tmp_path, resume=True, objective=_DeviceLost(10**9),
+                       evaluate_seed=False)
+    assert resumed.penalised == whole.penalised and resumed.best_loss == whole.best_loss
+    assert [h["x"] for h in resumed.history] == [h["x"] for h in whole.history]
 
 
 def test_an_ablation_row_holds_its_parameter_at_the_seed_value():

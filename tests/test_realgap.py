@@ -73,6 +73,31 @@ def test_means_stds_and_gaps_over_the_pours_with_mujocos_optimum_run_everywhere(
     assert again.calls == 0
 
 
+class LosesWarpSeed2(SeededCounts):
+    """SeededCounts, except that Warp's rollouts of pour 2 raise (a device lost mid-study)."""
+
+    def evaluate(self, objective, thetas):
+        if objective.backend == "warp" and objective.media_seed == 2:
+            from xsim.optimize.evaluators import _raised
+
+            return [_raised(t, RuntimeError("CUDA error 999: unknown error")) for t in thetas]
+        return super().evaluate(objective, thetas)
+
+
+def test_a_trial_that_raised_is_not_counted_and_the_resume_runs_only_it(tmp_path):
+    from xsim.optimize.evaluators import RolloutsRaised
+
+    optima = {"mujoco": THETA, "warp": OTHER}
+    with pytest.raises(RolloutsRaised, match=r"realgap trials: .* raised and are not counted.*CUDA error 999"):
+        run_realgap(["mujoco", "warp"], seeds=4, optima=optima, evaluator=LosesWarpSeed2(), out=tmp_path)
+    kept = json.loads((tmp_path / "replays.json").read_text())
+    assert kept and not [k for k in kept if "warp|" in k and k.endswith("|2")]
+    again = SeededCounts()
+    doc = run_realgap(["mujoco", "warp"], seeds=4, optima=optima, evaluator=again, out=tmp_path, resume=True)
+    assert again.calls == 3 * len(TASKS) * 4 - len(kept)  # the study stopped at the trial that raised
+    assert doc["rows"] == run_realgap(["mujoco", "warp"], seeds=4, optima=optima, evaluator=SeededCounts())["rows"]
+
+
 def test_two_optima_that_are_one_trajectory_share_each_trial(tmp_path):
     ev = SeededCounts()
     doc = run_realgap(["mujoco", "warp"], seeds=3, optima={"mujoco": THETA, "warp": THETA}, evaluator=ev,

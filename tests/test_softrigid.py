@@ -162,3 +162,32 @@ def test_a_device_this_machine_lacks_is_refused_before_any_rollout_not_scored_as
     for population in ([scene], [scene, scene]):
         with pytest.raises(BackendUnavailable, match="no CUDA device"):
             scoop_batch("warp", population, media="10-balls")
+
+
+def test_a_pour_replay_that_raised_is_not_counted_and_a_resume_replays_only_it(tmp_path):
+    from xsim.optimize.cmaes import Problem
+    from xsim.optimize.evaluators import Evaluation, RolloutsRaised, SerialEvaluator, _raised
+    from xsim.studies.softrigid import replay_pours
+
+    problem = Problem("mujoco", "bowl-small", "10-balls", objective="analytic")
+    best = Evaluation(theta=list(problem.seed_theta()), loss=-0.5, scooped=5, n_particles=10).as_dict()
+
+    class Replays(SerialEvaluator):
+        """Scores ``scooped`` per pair; the pair at ``lost`` raises as a lost device does."""
+
+        def __init__(self, scooped, lost=None):
+            self.scooped, self.lost, self.asked = scooped, lost, 0
+
+        def evaluate_pairs(self, pairs):
+            self.asked += len(pairs)
+            return [_raised(t, RuntimeError("CUDA error 700: an illegal memory access")) if i == self.lost
+                    else Evaluation(theta=list(t), loss=-0.4, scooped=self.scooped, n_particles=10)
+                    for i, (_, t) in enumerate(pairs)]
+
+    with pytest.raises(RolloutsRaised, match=r"1 of 3 rollouts raised and are not counted.*pour 2: RuntimeError: "
+                                             r"CUDA error 700"):
+        replay_pours(problem, best, 4, Replays(4, lost=1), tmp_path)  # pours 1, 2, 3 asked: 2 is lost
+    assert sorted(json.loads((tmp_path / "pours.json").read_text())["pours"], key=int) == ["0", "1", "3"]
+    again = Replays(3)
+    doc = replay_pours(problem, best, 4, again, tmp_path)
+    assert again.asked == 1 and [doc["pours"][k]["scooped"] for k in ("0", "1", "2", "3")] == [5, 4, 3, 4]

@@ -19,6 +19,7 @@ from rich.table import Table
 from ..backends.base import REGISTRY, BackendUnavailable, get_backend
 from ..scene import EFFECTS, SceneError, load_scene, roll_scene
 from ..io import atomic_write_text
+from ..optimize.evaluators import RolloutsRaised
 from .common import (ROLL_HELP, UserError, _backends, _fmt, _roll, check_device, check_output_file, console,
                      err_console)
 
@@ -338,8 +339,9 @@ def _terminated(signum, frame) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    """Entry point: typer's usage errors and xsim's own errors become one line, exit code 2;
-    SIGTERM (``kill``, ``timeout``) ends the run as an interrupt does, with exit code 143."""
+    """Entry point: typer's usage errors and xsim's own errors become one line, exit code 2; a
+    run stopped because every rollout of a generation raised, one line, exit code 1; SIGTERM
+    (``kill``, ``timeout``) ends the run as an interrupt does, with exit code 143."""
     import signal
 
     if argv is None:  # the process's own entry point, not a call from inside Python
@@ -356,6 +358,9 @@ def main(argv: list[str] | None = None) -> None:
     except (UserError, SceneError, BackendUnavailable) as err:
         err_console.print(f"xsim: error: {err}", markup=False, highlight=False, emoji=False)
         sys.exit(2)
+    except RolloutsRaised as err:  # not the input's fault: exit 1, the run's files resumable
+        err_console.print(f"xsim: stopped: {err}", markup=False, highlight=False, emoji=False)
+        sys.exit(1)
     except KeyboardInterrupt:
         err_console.print("xsim: interrupted")
         sys.exit(130)

@@ -23,7 +23,9 @@ and b1 do), and searches the others.
 **Failures.** A rollout that blows up, goes non-finite or raises gets the penalty loss of
 ``xsim.optimize.evaluators.penalty_loss`` (w1 + w2 + w3 + lam = 3.0 by default, worse than any finite
 rollout); it is told to CMA-ES like any loss, counted per generation (``penalised``) and in
-the result, and never ends the run.
+the result, and never ends the run, with one exception: a generation in which every rollout
+raised is the machine's or the setup's failure (a device lost), not a result, and stops the run
+with ``RolloutsRaised`` before CMA-ES is told, its checkpoint at the last whole generation.
 
 **Early stop at the floor.** The loss cannot go below ``xsim.optimize.evaluators.loss_floor`` = -w1
 (every particle scooped, nothing spilled, no collision, every waypoint reached). Once a candidate
@@ -88,7 +90,8 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from .evaluators import AnalyticObjective, Evaluator, ScoopObjective, trajectory_of
+from .evaluators import (RAISED, AnalyticObjective, Evaluator, RolloutsRaised, ScoopObjective, raise_uncounted,
+                         trajectory_of)
 from .fidelity import FAITHFUL, Fidelity, FidelityError, objective_at
 from ..studies.reference import VALIDATION_DIR
 from ..io import atomic_write_bytes, atomic_write_text, write_json
@@ -519,7 +522,14 @@ def optimize(
         t0 = time.perf_counter()
         X = run.es.ask()
         thetas = [problem.theta_of(x, bounds) for x in X]
-        evals = [e.as_dict() for e in evaluator.evaluate(search, thetas)]
+        evaluated = evaluator.evaluate(search, thetas)
+        if len(evaluated) > 1 and all(e.raised for e in evaluated):
+            raise RolloutsRaised(
+                f"generation {g}: every one of its {len(evaluated)} rollouts raised (first: "
+                f"{evaluated[0].failure[len(RAISED):]}): a failure of the machine or the setup, not of the "
+                f"candidates; nothing was told to CMA-ES and the checkpoint stays at generation {g - 1} "
+                "(--resume reruns it)")
+        evals = [e.as_dict() for e in evaluated]
         losses = [e["loss"] for e in evals]
         run.es.tell(X, losses)
         i_best = int(np.argmin(losses))
@@ -1034,9 +1044,11 @@ def transfer(
         if todo:
             evs = evaluator.evaluate(objective_j, [optima[src] for src in todo])
             for src, ev in zip(todo, evs):
-                done[f"{src}->{target}"] = ev.as_dict()
+                if not ev.raised:
+                    done[f"{src}->{target}"] = ev.as_dict()
             if cache is not None:
                 write_json(cache, done)
+            raise_uncounted([f"{src}->{target}" for src in todo], evs, "transfer cross-evaluations")
         for src in backends:
             ev = done[f"{src}->{target}"]
             cells[src][target] = {k: ev[k] for k in ("scooped", "n_particles", "loss", "penalised", "failure")}

@@ -20,6 +20,12 @@ spilled, a collision, no waypoint reached). The evaluation is marked ``penalised
 reason in ``failure``; the optimiser counts these per generation. A worker process that dies
 (a segfault in an engine) is restarted once per candidate; a candidate that kills it twice is
 penalised the same way.
+
+**A population that only raised is no result.** When every candidate of a generation (two or
+more) raised, the error is the machine's or the setup's (a CUDA device lost, a missing file), not
+the candidates': ``xsim.optimize.optimize`` stops with ``RolloutsRaised`` before telling CMA-ES
+anything, so the run's checkpoint stays at the last whole generation and ``--resume`` reruns it.
+A blow-up or a non-finite rollout is a result (``ScoopResult.failure``), never a raise.
 """
 
 from __future__ import annotations
@@ -55,6 +61,9 @@ __all__ = [
     "EXECUTORS",
     "make_evaluator",
     "EvaluatorError",
+    "RolloutsRaised",
+    "RAISED",
+    "raise_uncounted",
 ]
 
 EXECUTORS = ("local", "serial", "ray", "batch", "lockstep")
@@ -62,6 +71,27 @@ EXECUTORS = ("local", "serial", "ray", "batch", "lockstep")
 
 class EvaluatorError(ValueError):
     """An evaluator cannot be made as asked (one line for the user)."""
+
+
+class RolloutsRaised(RuntimeError):
+    """Every rollout asked for raised: nothing to score; the run stops at its last checkpoint."""
+
+
+RAISED = "error: "  # how ``Evaluation.failure`` begins for a candidate whose rollout raised
+
+
+def raise_uncounted(labels: Sequence[str], evaluations: Sequence["Evaluation"], what: str) -> None:
+    """``RolloutsRaised`` naming the evaluations that raised, if any: a replay or study stores the
+    others and leaves these out (no count), so that its ``--resume`` runs them again."""
+    bad = [f"{label}: {ev.failure[len(RAISED):]}" for label, ev in zip(labels, evaluations) if ev.raised]
+    if bad:
+        raise RolloutsRaised(f"{what}: {len(bad)} of {len(evaluations)} rollouts raised and are not counted "
+                             f"(--resume runs them again); first, {bad[0]}")
+
+
+def _raised(theta, err: BaseException, where: str = "", wall_s: float = 0.0) -> "Evaluation":
+    return Evaluation(theta=[float(t) for t in theta], loss=math.nan,
+                      failure=f"{RAISED}{type(err).__name__}: {err}{where}", wall_s=wall_s)
 
 
 def penalty_loss(weights=None) -> float:
@@ -102,6 +132,11 @@ class Evaluation:
     wall_s: float = 0.0
     detail: dict = field(default_factory=dict)
 
+    @property
+    def raised(self) -> bool:
+        """Whether the rollout raised (rather than ran, or blew up as a result)."""
+        return bool(self.failure) and self.failure.startswith(RAISED)
+
     def as_dict(self) -> dict:
         return asdict(self)
 
@@ -133,8 +168,7 @@ def safe_call(objective: Objective, theta: Sequence[float]) -> Evaluation:
     except Exception as err:  # a rollout error must not end the run: it is a result
         tb = traceback.extract_tb(err.__traceback__)
         where = f" ({tb[-1].filename.rsplit('/', 1)[-1]}:{tb[-1].lineno})" if tb else ""
-        ev = Evaluation(theta=[float(t) for t in theta], loss=math.nan, raw_loss=None,
-                        failure=f"error: {type(err).__name__}: {err}{where}", wall_s=time.perf_counter() - start)
+        ev = _raised(theta, err, where, time.perf_counter() - start)
     return _penalised(ev, getattr(objective, "penalty", penalty_loss()))
 
 
@@ -251,15 +285,13 @@ def scoop_pairs(pairs: Sequence[tuple["ScoopObjective", Sequence[float]]], obser
         try:
             groups.setdefault(objective.batch_key(), []).append((i, objective.scene(theta)[0]))
         except Exception as err:  # noqa: BLE001 - a bad candidate is a result, not the end of the batch
-            out[i] = _penalised(Evaluation(theta=[float(t) for t in theta], loss=math.nan,
-                                           failure=f"error: {type(err).__name__}: {err}"), objective.penalty)
+            out[i] = _penalised(_raised(theta, err), objective.penalty)
     for key, members in groups.items():
         results = scoop_batch(key.backend, [sc for _, sc in members], key._config(), media=key.media,
                               observe_workers=observe_workers)
         for (i, _), r in zip(members, results):
             objective, theta = pairs[i]
-            ev = objective._evaluation(theta, r) if not isinstance(r, Exception) else Evaluation(
-                theta=[float(t) for t in theta], loss=math.nan, failure=f"error: {type(r).__name__}: {r}")
+            ev = objective._evaluation(theta, r) if not isinstance(r, Exception) else _raised(theta, r)
             out[i] = _penalised(ev, objective.penalty)
     return out
 

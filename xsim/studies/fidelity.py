@@ -126,7 +126,7 @@ def run_fidelity_study(
     import json
 
     from ..optimize.cmaes import Problem
-    from ..optimize.evaluators import SerialEvaluator
+    from ..optimize.evaluators import SerialEvaluator, raise_uncounted
 
     if not isinstance(n, int) or n < 4:
         raise FidelityStudyError(f"--n {n}: need at least 4 candidates (a top 3 and a rank correlation)")
@@ -190,10 +190,12 @@ def run_fidelity_study(
             evs = evaluator.evaluate(obj, [cands[i] for i in todo])
             per = (time.perf_counter() - t0) / len(todo)
             for i, ev in zip(todo, evs):
-                doc["evaluations"][name][i] = ev.as_dict()
-                doc["timing"][name][i] = per
-            done += len(todo)
+                if not ev.raised:
+                    doc["evaluations"][name][i] = ev.as_dict()
+                    doc["timing"][name][i] = per
+            done += sum(not ev.raised for ev in evs)
             save()
+            raise_uncounted([f"candidate {i + 1} at {name}" for i in todo], evs, "fidelity study")
             if progress:
                 progress(done, total, f"candidates {todo[0] + 1}-{todo[-1] + 1} at {name}")
     doc["executor"] = evaluator.describe()

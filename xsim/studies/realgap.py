@@ -95,7 +95,7 @@ def run_realgap(
 ) -> dict:
     """The study (module doc); returns the document written to ``OUT/realgap.json``."""
     from ..optimize.cmaes import Budget, Problem, optimize
-    from ..optimize.evaluators import SerialEvaluator
+    from ..optimize.evaluators import SerialEvaluator, raise_uncounted
 
     if not backends:
         raise RealGapError("realgap needs at least one backend")
@@ -150,11 +150,13 @@ def run_realgap(
             if key not in objectives:
                 objectives[key] = Problem(target, container, task, seed, objective=objective).make_objective()
             batch.append((objectives[key], list(theta)))
-        for trial, ev in zip(chunk, evaluator.evaluate_pairs(batch)):
-            for key in trials[trial]:
+        evs = evaluator.evaluate_pairs(batch)
+        for trial, ev in zip(chunk, evs):
+            for key in trials[trial] if not ev.raised else ():
                 done[key] = ev.as_dict()
         if cache is not None:
             write_json(cache, done)
+        raise_uncounted([" & ".join(trials[c]) for c in chunk], evs, "realgap trials")
     shared = {b: [a for a in sources if a != b and sources[a]["theta"] == sources[b]["theta"]] for b in sources}
     for b, same in shared.items():
         if same:

@@ -210,8 +210,12 @@ def _in_lockstep(cells, run_cell, evaluator, after_each) -> None:
 def replay_pours(problem, best: dict, pours: int, evaluator, folder: Path) -> dict:
     """The optimum ``best`` (an evaluation on the problem's pour) replayed, faithful, on the next
     ``pours - 1`` pours (media seeds after the problem's): ``FOLDER/pours.json``, written after the
-    batch; pours already there for the same theta are not rerun (another theta starts it over)."""
+    batch; pours already there for the same theta are not rerun (another theta starts it over). A
+    pour whose rollout raised is no count: it is left out of the file and ``RolloutsRaised`` names
+    it once the others are written."""
     import dataclasses
+
+    from ..optimize.evaluators import raise_uncounted
 
     path = folder / "pours.json"
     theta = [float(t) for t in best["theta"]]
@@ -220,11 +224,15 @@ def replay_pours(problem, best: dict, pours: int, evaluator, folder: Path) -> di
         doc = {"theta": theta, "media_seed": problem.media_seed, "pours": {}}
     doc["pours"][str(problem.media_seed)] = {k: best[k] for k in _POUR_KEYS}
     seeds = [problem.media_seed + k for k in range(1, pours) if str(problem.media_seed + k) not in doc["pours"]]
+    evs = []
     if seeds:
         pairs = [(dataclasses.replace(problem, media_seed=k).make_objective(), theta) for k in seeds]
-        for k, ev in zip(seeds, evaluator.evaluate_pairs(pairs)):
-            doc["pours"][str(k)] = {key: ev.as_dict()[key] for key in _POUR_KEYS}
+        evs = evaluator.evaluate_pairs(pairs)
+        for k, ev in zip(seeds, evs):
+            if not ev.raised:
+                doc["pours"][str(k)] = {key: ev.as_dict()[key] for key in _POUR_KEYS}
     write_json(path, doc)
+    raise_uncounted([f"pour {k}" for k in seeds], evs, f"{folder} pour replays")
     return doc
 
 
