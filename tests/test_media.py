@@ -31,7 +31,8 @@ def test_unknown_media_is_named():
 def test_scoop_scene_turns_on_every_scooping_effect_and_the_grip():
     scene = scoop_scene("bowl-medium", "10-balls", TRAJ, seed=3, roll_deg=60)
     assert set(scene.effects.enabled()) == set(SCOOP_EFFECTS)
-    assert set(EFFECTS) - set(SCOOP_EFFECTS) == {"sheet_self_collision"}
+    # rolling resistance only where the medium's grains resist rolling (rice-rolling-*)
+    assert set(EFFECTS) - set(SCOOP_EFFECTS) == {"sheet_self_collision", "rolling_resistance"}
     assert scene.hand.grip and scene.balls.seed == 3 and scene.container == "bowl-medium"
     assert scene.settings["mujoco"]["dt"] == 0.001
     # the hand rolls clear of the container: apex well above the rim, opening up

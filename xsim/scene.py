@@ -55,6 +55,7 @@ EFFECTS = (
     "particle_sheet_contact",
     "friction",
     "table",
+    "rolling_resistance",
 )
 
 # Effects of the soft sheet alone: a rigid hand model (``hand.model = "spoon"``) has none of them.
@@ -93,6 +94,7 @@ class Effects(_Spec):
     particle_sheet_contact: bool = False
     friction: bool = False
     table: bool = False
+    rolling_resistance: bool = False  # the balls' rolling friction (BallsSpec.rolling_resistance)
 
     def enabled(self) -> tuple[str, ...]:
         return tuple(name for name in EFFECTS if getattr(self, name))
@@ -140,6 +142,10 @@ class BallsSpec(_Spec):
     diameter: float = Field(0.015, gt=0, le=0.1, description="m")
     mass: float = Field(1.8e-3, gt=0, le=1.0, description="kg")
     friction: float = Field(0.5, ge=0, le=5)
+    rolling_resistance: float = Field(0.0, ge=0, le=1, description=(
+        "dimensionless rolling-resistance coefficient mu_r: a rolling ball meets the torque "
+        "mu_r * radius * normal force (a stand-in for a non-round grain's shape); needs the "
+        "rolling_resistance effect"))
     drop_height: float = Field(0.04, ge=0, le=1, description="m above the cone opening")
     seed: int = 0
 
@@ -183,6 +189,12 @@ class Scene(_Spec):
                 raise ValueError(f"effects.{name} needs effects.particles")
         if e.friction and not e.any_contact:
             raise ValueError("effects.friction needs a contact effect")
+        rolling = self.balls.rolling_resistance if self.balls is not None else 0.0
+        if e.rolling_resistance and not (e.friction and rolling > 0):
+            raise ValueError("effects.rolling_resistance needs effects.friction and balls.rolling_resistance > 0 "
+                             f"(got {rolling})")
+        if rolling > 0 and not e.rolling_resistance:
+            raise ValueError(f"balls.rolling_resistance = {rolling} needs effects.rolling_resistance = true")
         if e.container_contact != (self.container is not None):
             raise ValueError("effects.container_contact and a container must come together")
         if self.container is not None:

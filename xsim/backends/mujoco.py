@@ -19,7 +19,9 @@ Mapping of the abstract sheet (``xsim.hand_models``) onto MuJoCo 4.x:
 * Contacts only for the scene's effects: the flex collides (``contype``) only with
   ``particle_sheet_contact``; balls are free bodies with sphere geoms only with ``particles``;
   the table plane only with ``table``; 72 rim proxy spheres (the paper's contact proxies) only
-  with ``container_contact`` or ``table``; friction is zero (condim 1) without ``friction``.
+  with ``container_contact`` or ``table``; friction is zero (condim 1) without ``friction``;
+  ``rolling_resistance`` makes the balls condim 6 with rolling friction mu_r times their radius
+  (a ball's every contact then resists rolling; torsional friction stays zero).
   Every contact is near-hard: ``contact_solimp`` (0.99, 0.999) instead of MuJoCo's default
   impedance (0.9, 0.95). With the default impedance the rim of a cone held by the mount and
   pressed 10 mm into the table went 9.9 mm through it (the soft contact gave way to the stiffer
@@ -174,6 +176,16 @@ class MujocoSimulation(Simulation):
                     what=f"{key} time constant", asked=timeconst, used=2 * self.dt,
                     why="MuJoCo raises a constraint time constant below 2 dt to 2 dt (refsafe): "
                         "the constraint is softer than asked"))
+        if self.scene.effects.rolling_resistance:
+            b = self.scene.balls
+            self.deviations.append(Deviation(
+                what="rolling resistance", asked=f"torque mu_r R N, mu_r = {b.rolling_resistance}, apart from sliding",
+                used="MuJoCo's rolling friction inside its pyramidal friction cone (condim 6)",
+                why="the cone shares one normal force between sliding and rolling friction, so a ball that "
+                    "rolls and slows down meets less than mu_r R N: measured on a 6 mm ball rolling on the "
+                    "table at 0.2 m/s (friction 0.4), its deceleration is 0.98 of the uncoupled mu_r g / 1.4 "
+                    "at mu_r 0.02, 0.95 at 0.05, 0.89 at 0.1 and 0.79 at 0.2; the fully shared (L1) cone "
+                    "predicts 0.97, 0.92, 0.85 and 0.74"))
         self._set_mocap(self._hand_R, self._hand_p)
         mj.mj_forward(self.model, self.data)
 
@@ -203,8 +215,7 @@ class MujocoSimulation(Simulation):
             (8 if e.container_contact else 0)
         selfcollide = "auto" if e.sheet_self_collision else "none"
         condim = 3 if e.friction else 1
-        # MuJoCo takes the larger coefficient of a pair: every geom gets the scene's one.
-        friction = [self.scene.friction_coefficient(), 0.005, 0.0001]
+        friction = self._friction()
         xml = _mjcf(f"xsim-{self.scene.name}", s, gravity, f"""
     <flexcomp name="sheet" type="direct" dim="2" point="{_vec(x0)}"
               element="{' '.join(map(str, mesh.faces.ravel()))}"
@@ -258,14 +269,20 @@ class MujocoSimulation(Simulation):
         self._add_world(spec, static_affinity=1 | 16 | (2 if e.particles else 0), hand_bit=1)
         return spec
 
+    def _friction(self, rolling: float = 0.0) -> list[float]:
+        """A geom's (sliding, torsional, rolling) friction. MuJoCo takes the larger coefficient of
+        a pair and the larger condim: every geom gets the scene's sliding coefficient; torsional
+        and rolling friction are zero (unused at condim 1 or 3) except the balls' rolling
+        resistance, ``rolling`` (m: mu_r times the ball's radius), on condim-6 ball geoms."""
+        return [self.scene.friction_coefficient(), 0.0, float(rolling)]
+
     def _add_world(self, spec, static_affinity: int, hand_bit: int) -> None:
         """The table, the container (convex pieces) and the balls, where the scene's effects ask
         for them; ``static_affinity`` is what the static geoms collide with, ``hand_bit`` the
         collision bit of the hand (the sheet or the spoon) that balls meet."""
         mj, s, e = _mj(), self.settings, self.scene.effects
         condim = 3 if e.friction else 1
-        # MuJoCo takes the larger coefficient of a pair: every geom gets the scene's one.
-        contact = dict(condim=condim, friction=[self.scene.friction_coefficient(), 0.005, 0.0001],
+        contact = dict(condim=condim, friction=self._friction(),
                        solref=list(s["contact_solref"]), solimp=list(s["contact_solimp"]))
         world = spec.worldbody
         if e.table:
@@ -284,11 +301,14 @@ class MujocoSimulation(Simulation):
             b = self.scene.balls
             affinity = (hand_bit if e.particle_sheet_contact else 0) | (2 if e.particle_contact else 0) | \
                 (4 if e.table else 0) | (8 if e.container_contact else 0)
+            ball = dict(contact)
+            if e.rolling_resistance:  # condim 6 on the balls: every contact of a ball has rolling friction
+                ball.update(condim=6, friction=self._friction(rolling=b.rolling_resistance * b.diameter / 2))
             for n, pos in enumerate(self.ball_start_positions()):
                 body = world.add_body(name=f"ball{n}", pos=pos.tolist())
                 body.add_freejoint(name=f"ball{n}")
                 body.add_geom(name=f"ball{n}", type=mj.mjtGeom.mjGEOM_SPHERE, size=[b.diameter / 2, 0, 0],
-                              mass=b.mass, contype=2, conaffinity=affinity, **contact)
+                              mass=b.mass, contype=2, conaffinity=affinity, **ball)
                 body.gravcomp = 1.0  # held still (gravity compensated) until release_particles
 
     def _index_equalities(self) -> None:

@@ -47,7 +47,7 @@ class MujocoSpoonSimulation(RigidSpoonMixin, MujocoSimulation):
         self._init_spoon()
         s, e = self.settings, self.scene.effects
         condim = 3 if e.friction else 1
-        friction = [self.scene.friction_coefficient(), 0.005, 0.0001]
+        friction = self._friction()
         spec = mj.MjSpec.from_string(_mjcf(f"xsim-{self.scene.name}-spoon", s, _vec(self.scene.gravity())))
         hand_body = spec.body("hand")
         spoon_type = SPOON_BIT if e.particle_sheet_contact else 0

@@ -173,7 +173,9 @@ def _point_triangle_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.
 
 class PybulletBackend(Backend):
     name = "pybullet"
-    CAPABILITIES = frozenset(EFFECTS)  # every effect a scene can name
+    # every effect a scene can name but the balls' rolling resistance (Bullet has rollingFriction;
+    # it is not mapped, so such a scene is refused rather than run without it)
+    CAPABILITIES = frozenset(EFFECTS) - {"rolling_resistance"}
     KNOWN_LIMITS = {
         "roll_bucket": "under gravity the capped sheet sags between the held seam and the rim (roll 60, held by "
                        "the mount: 49.2 deg against 56.4, rim 77.8 mm against 83.3, measured); without gravity "

@@ -17,6 +17,11 @@ stated once here:
 * ``rice-150``, ``rice-600``: the same 50 g at the same grain density and friction in half or
   twice as many spheres (7.56 mm, 4.76 mm: the diameter scales as count^(-1/3)), for the
   sensitivity of a rice result to the grain count.
+* ``rice-rolling-0.05``, ``rice-rolling-0.2``: ``rice`` whose grains resist rolling (the
+  ``rolling_resistance`` effect, coefficient mu_r: a torque mu_r x radius x normal force against
+  rolling), the usual stand-in in DEM for a grain that is not round. The two values are assumed,
+  not calibrated on rice: they bracket a weak and a strong resistance, for the sensitivity of a
+  rice result to grain shape. Backends without the effect refuse these media.
 
 Particles start as a seeded loose pour above the container floor
 (``xsim.placement.container_starts``) and settle under gravity while the hand rolls
@@ -40,6 +45,8 @@ MEDIA: dict[str, dict[str, Any]] = {
 }
 MEDIA.update({f"rice-{n}": {**MEDIA["rice"], "count": n, "diameter": 0.006 * (300 / n) ** (1 / 3), "mass": 0.050 / n}
               for n in (150, 600)})  # the same 50 g of rice in other grain counts (same grain density)
+MEDIA.update({f"rice-rolling-{mu_r}": {**MEDIA["rice"], "rolling_resistance": mu_r}
+              for mu_r in (0.05, 0.2)})  # the 300 grains resisting rolling, as non-round grains do
 
 SCOOP_EFFECTS = (
     "gravity", "sheet_stretch", "sheet_bending", "sheet_damping", "roll_links", "hand_motion",
@@ -92,6 +99,7 @@ def scoop_scene(
     if hand_model not in HAND_MODELS:
         raise SceneError(f"unknown hand model {hand_model!r}; allowed: {', '.join(HAND_MODELS)}")
     spoon = hand_model == "spoon"
+    balls = media_spec(media, seed)
     c = CONTAINERS[container]
     merged = {k: dict(v) for k, v in SCOOP_SETTINGS.items()}
     for backend, values in (settings or {}).items():
@@ -104,8 +112,9 @@ def scoop_scene(
             "hand": {"roll_deg": float(roll_deg), "axis": (0.0, 0.0, 1.0),
                      "position": (0.0, 0.0, c.height + ROLL_CLEARANCE_M), "grip": not spoon,
                      "model": hand_model},
-            "effects": {name: name in (SPOON_SCOOP_EFFECTS if spoon else SCOOP_EFFECTS) for name in SCOOP_EFFECTS},
-            "balls": media_spec(media, seed).model_dump(),
+            "effects": {**{name: name in (SPOON_SCOOP_EFFECTS if spoon else SCOOP_EFFECTS) for name in SCOOP_EFFECTS},
+                        "rolling_resistance": balls.rolling_resistance > 0},
+            "balls": balls.model_dump(),
             "container": container,
             "trajectory": trajectory,
             "settings": merged,
