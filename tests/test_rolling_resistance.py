@@ -83,4 +83,4 @@ def test_a_backend_without_rolling_resistance_refuses_it_by_name(backend):
     engine = get_backend(backend)
     assert not engine.can("rolling_resistance")
     with pytest.raises(SceneError, match=f"backend '{backend}' cannot simulate effect\\(s\\) rolling_resistance"):
-        engine.check_effects(scoop_scene("bowl-medium", "rice-rolling-0.2", None))
+        engine.build(scoop_scene("bowl-medium", "rice-rolling-0.2", None))
