@@ -240,11 +240,15 @@ def test_balls_stay_at_their_shared_start_until_released(backend):
 @pytest.mark.parametrize("backend", rows("refuses_effects"))
 def test_an_effect_the_backend_cannot_do_is_refused_by_name(backend):
     b = engine(backend)
-    lacking = [e for e in EFFECTS if not b.can(e)]
-    if not lacking:
-        pytest.skip(f"{backend} can do every effect")
-    with pytest.raises(SceneError, match=lacking[0]):
-        b.build(roll_scene(60).with_updates(**{f"effects.{lacking[0]}": True}))
+    for effect in (e for e in EFFECTS if not b.can(e)):
+        try:  # an effect the roll scene cannot carry alone (rolling_resistance needs balls) is skipped
+            scene = roll_scene(60).with_updates(**{f"effects.{effect}": True})
+        except SceneError:
+            continue
+        with pytest.raises(SceneError, match=rf"backend '{b.name}' cannot simulate effect\(s\) {effect}"):
+            b.build(scene)
+        return
+    pytest.skip(f"{backend} can do every effect a roll scene can ask for alone")
 
 
 # ---- the shared material: used, or named as a deviation ----------------------------------------
