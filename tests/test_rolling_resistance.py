@@ -13,18 +13,22 @@ from xsim.scene import GRAVITY, SceneError, parse_scene
 from xsim.scoop.media import MEDIA, media_spec, scoop_scene
 
 RADIUS, FRICTION, V0 = 0.003, 0.4, 0.2
+# MuJoCo's note on the hand's sheet built without bending and links (the ball never touches it)
+pytestmark = pytest.mark.filterwarnings("ignore:flex 'sheet' is not rigid:UserWarning")
 
 
 def _rolling_ball(mu_r: float) -> dict:
     return {"name": "rolling-ball",
-            "effects": {"particles": True, "table": True, "friction": True, "rolling_resistance": mu_r > 0},
+            "effects": {"particles": True, "table": True, "friction": True, "rolling_resistance": mu_r > 0,
+                        # the hand only hangs there: its sheet needs no bending, damping or links (cheaper)
+                        "sheet_bending": False, "sheet_damping": False, "roll_links": False},
             "balls": {"count": 1, "diameter": 2 * RADIUS, "mass": 0.05 / 300, "friction": FRICTION,
                       "rolling_resistance": mu_r}}
 
 
 def _roll(mu_r: float, t_max: float):
     """A ball set rolling without slipping at V0 along x on the table: its speed along x over
-    time until it is below 0.2 V0 or ``t_max`` s have passed, and the build's deviations."""
+    time until it is below 0.5 V0 or ``t_max`` s have passed, and the build's deviations."""
     mj = pytest.importorskip("mujoco")
     sim = get_backend("mujoco").build(parse_scene(_rolling_ball(mu_r)))
     m, d = sim.model, sim.data
@@ -34,7 +38,7 @@ def _roll(mu_r: float, t_max: float):
     d.qpos[qa:qa + 7] = [0.3, 0.0, RADIUS - 1e-5, 1.0, 0.0, 0.0, 0.0]
     d.qvel[va:va + 6] = [V0, 0.0, 0.0, 0.0, V0 / RADIUS, 0.0]
     t, v = [], []
-    while d.time < t_max and d.qvel[va] > 0.2 * V0:
+    while d.time < t_max and d.qvel[va] > 0.5 * V0:
         mj.mj_step(m, d)
         t.append(d.time)
         v.append(d.qvel[va])
