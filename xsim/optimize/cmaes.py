@@ -90,7 +90,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from .evaluators import (RAISED, AnalyticObjective, Evaluator, RolloutsRaised, ScoopObjective, raise_uncounted,
+from .evaluators import (AnalyticObjective, Evaluator, RolloutsRaised, ScoopObjective, raise_uncounted,
                          trajectory_of)
 from .fidelity import FAITHFUL, Fidelity, FidelityError, objective_at
 from ..studies.reference import VALIDATION_DIR
@@ -526,7 +526,7 @@ def optimize(
         if len(evaluated) > 1 and all(e.raised for e in evaluated):
             raise RolloutsRaised(
                 f"generation {g}: every one of its {len(evaluated)} rollouts raised (first: "
-                f"{evaluated[0].failure[len(RAISED):]}): a failure of the machine or the setup, not of the "
+                f"{evaluated[0].error}): a failure of the machine or the setup, not of the "
                 f"candidates; nothing was told to CMA-ES and the checkpoint stays at generation {g - 1} "
                 "(--resume reruns it)")
         evals = [e.as_dict() for e in evaluated]

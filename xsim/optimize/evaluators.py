@@ -83,7 +83,7 @@ RAISED = "error: "  # how ``Evaluation.failure`` begins for a candidate whose ro
 def raise_uncounted(labels: Sequence[str], evaluations: Sequence["Evaluation"], what: str) -> None:
     """``RolloutsRaised`` naming the evaluations that raised, if any: a replay or study stores the
     others and leaves these out (no count), so that its ``--resume`` runs them again."""
-    bad = [f"{label}: {ev.failure[len(RAISED):]}" for label, ev in zip(labels, evaluations) if ev.raised]
+    bad = [f"{label}: {ev.error}" for label, ev in zip(labels, evaluations) if ev.raised]
     if bad:
         raise RolloutsRaised(f"{what}: {len(bad)} of {len(evaluations)} rollouts raised and are not counted "
                              f"(--resume runs them again); first, {bad[0]}")
@@ -133,9 +133,14 @@ class Evaluation:
     detail: dict = field(default_factory=dict)
 
     @property
+    def error(self) -> str | None:
+        """What the rollout raised ("Type: message"), or None where it ran (a blow-up included)."""
+        return self.failure[len(RAISED):] if self.failure and self.failure.startswith(RAISED) else None
+
+    @property
     def raised(self) -> bool:
         """Whether the rollout raised (rather than ran, or blew up as a result)."""
-        return bool(self.failure) and self.failure.startswith(RAISED)
+        return self.error is not None
 
     def as_dict(self) -> dict:
         return asdict(self)

@@ -152,8 +152,9 @@ def run_realgap(
             batch.append((objectives[key], list(theta)))
         evs = evaluator.evaluate_pairs(batch)
         for trial, ev in zip(chunk, evs):
-            for key in trials[trial] if not ev.raised else ():
-                done[key] = ev.as_dict()
+            if not ev.raised:
+                for key in trials[trial]:
+                    done[key] = ev.as_dict()
         if cache is not None:
             write_json(cache, done)
         raise_uncounted([" & ".join(trials[c]) for c in chunk], evs, "realgap trials")
