@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 
 import numpy as np
@@ -68,13 +69,13 @@ def kernel_profile(batch, chunk: int, device: str, top: int = 15) -> list | None
 
 
 def measure(n: int, containers: list[str], device: str, control_steps: int, roll_device: str,
-            workers: int, profile: bool = False) -> dict:
+            workers: int, profile: bool = False, step_kernel: str = "one-launch") -> dict:
     config = ScoopConfig()
     scenes = scenes_for(n, containers, roll_device)
     t0 = time.perf_counter()
     rolled = [_rolled("warp", sc, True) for sc in scenes]
     roll_s = time.perf_counter() - t0
-    settings = {**rolled[0][0].settings, "device": device}
+    settings = {**rolled[0][0].settings, "device": device, "step_kernel": step_kernel}
     t0 = time.perf_counter()
     batch = get_backend("warp").build(scenes, **settings)
     snaps = {}
@@ -105,7 +106,7 @@ def measure(n: int, containers: list[str], device: str, control_steps: int, roll
     kernels = kernel_profile(batch, chunk, device) if profile else None
     failed = sum(m.failure is not None for m in motions)
     per = (step_s + observe_s) / steps
-    return {"worlds": n, "containers": len(set(sc.container for sc in scenes)), "control_steps": steps,
+    return {"step_kernel": step_kernel, "worlds": n, "containers": len(set(sc.container for sc in scenes)), "control_steps": steps,
             "roll_device": roll_device, "observe_workers": workers,
             "substeps_per_control_step": chunk * int(batch.settings.get("substeps", 1)),
             "roll_s": roll_s, "build_and_load_s": build_s,
@@ -129,6 +130,9 @@ def main() -> None:
     ap.add_argument("--roll-device", default="cpu", help="where phase 1 (each roll bucket's one world) runs")
     ap.add_argument("--kernel-profile", action="store_true",
                     help="on CUDA, also time one control step kernel by kernel (graph off): the costliest kernels")
+    ap.add_argument("--step-kernel", nargs="+", choices=("one-launch", "per-launch"), default=["one-launch"],
+                    help="the engine's step kernels; several: each measured in turn")
+    ap.add_argument("--json", default=None, help="also write every row to this file")
     ap.add_argument("--roll-only", action="store_true",
                     help="time only the first container's roll (uncached, after a warm-up roll that compiles)")
     args = ap.parse_args()
@@ -151,14 +155,19 @@ def main() -> None:
     rows = []
     for n in args.worlds:
         for workers in args.observe_workers:
-            row = measure(n, args.containers, args.device, args.control_steps, args.roll_device, workers,
-                          args.kernel_profile)
-            rows.append(row)
-            print(json.dumps(row), flush=True)
+            for kernel in args.step_kernel:
+                row = measure(n, args.containers, args.device, args.control_steps, args.roll_device, workers,
+                              args.kernel_profile, kernel)
+                rows.append(row)
+                print(json.dumps(row), flush=True)
+                if args.json:
+                    with open(args.json + ".tmp", "w") as fh:
+                        json.dump(rows, fh, indent=1)
+                    os.replace(args.json + ".tmp", args.json)
     base = rows[0]
     for r in rows:
         full = r["wall_s_per_control_step"] * r["n_control_bowl_medium"]
-        print(f"{r['worlds']:5d} worlds, {r['observe_workers']:2d} observers: {1e3 * r['wall_s_per_control_step']:8.2f} ms per control step "
+        print(f"{r['step_kernel']:>10} {r['worlds']:5d} worlds, {r['observe_workers']:2d} observers: {1e3 * r['wall_s_per_control_step']:8.2f} ms per control step "
               f"(engine {1e3 * r['engine_step_s_per_control_step']:.2f}, observe "
               f"{1e3 * r['observe_s_per_control_step']:.2f}); x{r['wall_s_per_control_step'] / base['wall_s_per_control_step']:.2f} "
               f"the {base['worlds']}-world step; full motion ~{full:.0f} s for all {r['worlds']} worlds")

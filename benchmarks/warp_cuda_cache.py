@@ -26,10 +26,16 @@ from pathlib import Path
 import warp as wp
 
 
+def device_is_cuda(device) -> bool:
+    return str(getattr(device, "alias", device)).startswith("cuda")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--arch", type=int, nargs="+", default=[90], help="CUDA architectures (90: H100, H200)")
     ap.add_argument("--tar", type=Path, required=True, help="tarball of the cache's CUDA files (gzip)")
+    ap.add_argument("--script", type=Path, default=None,
+                    help="run this Python script (with the arguments after --) instead of an xsim command")
     ap.add_argument("xsim_args", nargs=argparse.REMAINDER, help="-- then an xsim command run on the CPU")
     args = ap.parse_args()
     cmd = args.xsim_args[1:] if args.xsim_args[:1] == ["--"] else args.xsim_args
@@ -43,17 +49,24 @@ def main() -> None:
     def load_and_compile(self, device, *a, **kw):
         out = load(self, device, *a, **kw)
         key = (self.name, self.get_module_hash(self.options["block_dim"]))
-        if key not in done:
+        if key not in done and not device_is_cuda(device):
             done.add(key)
             for ptx in (False, True):
                 wp.compile_aot_module(self, arch=args.arch, use_ptx=ptx)
         return out
 
     Module.load = load_and_compile
-    from xsim.cli import main as xsim_main
 
     try:
-        xsim_main(cmd)
+        if args.script is not None:
+            import runpy
+
+            sys.argv = [str(args.script), *cmd]
+            runpy.run_path(str(args.script), run_name="__main__")
+        else:
+            from xsim.cli import main as xsim_main
+
+            xsim_main(cmd)
     finally:
         Module.load = load
         cache = Path(wp.config.kernel_cache_dir)

@@ -123,8 +123,9 @@ def bending_energy_and_gradient(
 # ------------------------------------------------------------------------------------------
 
 
-@wp.kernel
-def predict(
+@wp.func
+def predict_at(
+    i: int,
     x: wp.array(dtype=Any),
     v: wp.array(dtype=Any),
     x_prev: wp.array(dtype=Any),
@@ -141,7 +142,6 @@ def predict(
 
     The paper's mass damping -c v (per particle: the sheet's air drag, 0 for balls) is implicit
     (v / (1 + h c)): unconditionally stable."""
-    i = wp.tid()
     x_prev[i] = x[i]
     if inv_mass[i] > type(h)(0.0):
         w = particle_world[i]
@@ -152,18 +152,20 @@ def predict(
         x[i] = wp.lerp(target_prev[i], target[i], alpha)
 
 
-@wp.kernel
-def update_velocity(x: wp.array(dtype=Any), x_prev: wp.array(dtype=Any), v: wp.array(dtype=Any),
-                    inv_mass: wp.array(dtype=Any), h: Any):
-    i = wp.tid()
+@wp.func
+def update_velocity_at(i: int, x: wp.array(dtype=Any), x_prev: wp.array(dtype=Any), v: wp.array(dtype=Any),
+                       inv_mass: wp.array(dtype=Any), h: Any):
     if inv_mass[i] > type(h)(0.0):
         v[i] = (x[i] - x_prev[i]) / h
     else:
         v[i] = type(v[i])()
 
 
-@wp.kernel
-def solve_stretch(
+@wp.func
+def solve_stretch_at(
+    t: int,
+    lt: int,
+    p0: int,
     x: wp.array(dtype=Any),
     x_prev: wp.array(dtype=Any),
     inv_mass: wp.array(dtype=Any),
@@ -171,14 +173,13 @@ def solve_stretch(
     rest: wp.array(dtype=Any),
     stiffness: wp.array(dtype=Any),
     lam: wp.array(dtype=Any),
-    offset: int,
     h: Any,
     keep_spin: int,
 ):
-    """One XPBD update (Macklin et al. 2016, eq. 18) of spring C = |xj - xi| - l0, compliance 1/k_s."""
-    t = wp.tid() + offset
-    i = edges[t][0]
-    j = edges[t][1]
+    """One XPBD update (Macklin et al. 2016, eq. 18) of spring C = |xj - xi| - l0, compliance 1/k_s:
+    spring ``t`` (particles ``p0`` + its ends), multiplier ``lam[lt]``."""
+    i = p0 + edges[t][0]
+    j = p0 + edges[t][1]
     wi = inv_mass[i]
     wj = inv_mass[j]
     wsum = wi + wj
@@ -187,8 +188,8 @@ def solve_stretch(
         return
     c, n = spring_value_and_direction(x[i], x[j], rest[t])
     alpha = type(h)(1.0) / (stiffness[t] * h * h)
-    dlam = (-c - alpha * lam[t]) / (wsum + alpha)
-    lam[t] = lam[t] + dlam
+    dlam = (-c - alpha * lam[lt]) / (wsum + alpha)
+    lam[lt] = lam[lt] + dlam
     xi = x[i]
     xj = x[j]
     xi1 = xi - (wi * dlam) * n
@@ -232,7 +233,7 @@ def limit_turn(theta: Any):
 @wp.func
 def pair_without_spin(xi: Any, xj: Any, xi1: Any, xj1: Any, vi: Any, vj: Any, mi: Any, mj: Any, h: Any):
     """The updated pair (xi1, xj1) turned rigidly about its centre of mass so that the update
-    xi -> xi1, xj -> xj1 adds no angular momentum sum m (x1 - x) x v (see ``solve_bending``).
+    xi -> xi1, xj -> xj1 adds no angular momentum sum m (x1 - x) x v (see ``solve_bending_at``).
 
     A pair's inertia about its centre is mu r^2 across the line (mu the reduced mass) and 0
     along it, where the error has no component: the turn is closed-form, no 3x3 inverse."""
@@ -251,8 +252,11 @@ def pair_without_spin(xi: Any, xj: Any, xi1: Any, xj1: Any, vi: Any, vj: Any, mi
     return xi1 + wp.cross(theta, xi1 - centre), xj1 + wp.cross(theta, xj1 - centre)
 
 
-@wp.kernel
-def solve_bending(
+@wp.func
+def solve_bending_at(
+    t: int,
+    lt: int,
+    p0: int,
     x: wp.array(dtype=Any),
     x_prev: wp.array(dtype=Any),
     inv_mass: wp.array(dtype=Any),
@@ -260,14 +264,13 @@ def solve_bending(
     rest_angle: wp.array(dtype=Any),
     stiffness: wp.array(dtype=Any),
     lam: wp.array(dtype=Any),
-    offset: int,
     h: Any,
     keep_spin: int,
     spin_reg: Any,
 ):
-    """One XPBD update of the dihedral constraint C = theta - theta0, compliance 1/k_b."""
-    t = wp.tid() + offset
-    hv = hinges[t]
+    """One XPBD update of the dihedral constraint C = theta - theta0, compliance 1/k_b (hinge ``t``
+    on particles ``p0`` + its vertices, multiplier ``lam[lt]``)."""
+    hv = hinges[t] + wp.vec4i(p0, p0, p0, p0)
     p = x[hv[0]]
     q = x[hv[1]]
     a = x[hv[2]]
@@ -283,8 +286,8 @@ def solve_bending(
     if wgrad == zero:
         return
     alpha = type(h)(1.0) / (stiffness[t] * h * h)
-    dlam = (-c - alpha * lam[t]) / (wgrad + alpha)
-    lam[t] = lam[t] + dlam
+    dlam = (-c - alpha * lam[lt]) / (wgrad + alpha)
+    lam[lt] = lam[lt] + dlam
     p1 = p + (w0 * dlam) * g0
     q1 = q + (w1 * dlam) * g1
     a1 = a + (w2 * dlam) * g2
@@ -336,15 +339,16 @@ def solve_bending(
         x[hv[3]] = b1
 
 
-@wp.kernel
-def damp_stretch(
+@wp.func
+def damp_stretch_at(
+    t: int,
+    p0: int,
     x: wp.array(dtype=Any),
     v: wp.array(dtype=Any),
     inv_mass: wp.array(dtype=Any),
     edges: wp.array(dtype=wp.vec2i),
     stiffness: wp.array(dtype=Any),
     damping_s: wp.array(dtype=Any),
-    offset: int,
     h: Any,
 ):
     """Rayleigh damping force -damping_s k grad C (grad C . v) of one spring, implicit in v.
@@ -353,9 +357,8 @@ def damp_stretch(
     relative velocity along the spring is divided by 1 + h beta sum w |grad C|^2. A split
     step after the position solve, so that damping never slows the constraints' convergence.
     """
-    t = wp.tid() + offset
-    i = edges[t][0]
-    j = edges[t][1]
+    i = p0 + edges[t][0]
+    j = p0 + edges[t][1]
     wi = inv_mass[i]
     wj = inv_mass[j]
     wsum = wi + wj
@@ -371,20 +374,20 @@ def damp_stretch(
         v[j] = v[j] - (wj * mu) * n
 
 
-@wp.kernel
-def damp_bending(
+@wp.func
+def damp_bending_at(
+    t: int,
+    p0: int,
     x: wp.array(dtype=Any),
     v: wp.array(dtype=Any),
     inv_mass: wp.array(dtype=Any),
     hinges: wp.array(dtype=wp.vec4i),
     stiffness: wp.array(dtype=Any),
     damping_s: wp.array(dtype=Any),
-    offset: int,
     h: Any,
 ):
-    """Rayleigh damping of one hinge, implicit in v (as ``damp_stretch``, with grad theta)."""
-    t = wp.tid() + offset
-    hv = hinges[t]
+    """Rayleigh damping of one hinge, implicit in v (as ``damp_stretch_at``, with grad theta)."""
+    hv = hinges[t] + wp.vec4i(p0, p0, p0, p0)
     w0 = inv_mass[hv[0]]
     w1 = inv_mass[hv[1]]
     w2 = inv_mass[hv[2]]
@@ -407,16 +410,16 @@ def damp_bending(
         v[hv[3]] = v[hv[3]] - (w3 * mu) * g3
 
 
-@wp.kernel
-def shrink_link_gaps(gap: wp.array(dtype=Any), active: wp.array(dtype=int), close_speed: Any, h: Any):
+@wp.func
+def shrink_link_gap_at(l: int, gap: wp.array(dtype=Any), active: wp.array(dtype=int), close_speed: Any, h: Any):
     """Active links close at ``close_speed`` (m/s) until their allowed gap is zero."""
-    l = wp.tid()
     if active[l] != 0:
         gap[l] = wp.max(gap[l] - close_speed * h, type(h)(0.0))
 
 
-@wp.kernel
-def solve_links(
+@wp.func
+def solve_link_at(
+    l: int,
     x: wp.array(dtype=Any),
     inv_mass: wp.array(dtype=Any),
     links: wp.array(dtype=wp.vec2i),
@@ -427,7 +430,6 @@ def solve_links(
 
     The links of one stage share no vertex, so they run in one launch without atomics.
     """
-    l = wp.tid()
     if active[l] == 0:
         return
     i = links[l][0]
@@ -553,8 +555,9 @@ def push_point_from_face(
         wp.atomic_add(count, tri[2], one)
 
 
-@wp.kernel
-def ball_sheet_contacts(
+@wp.func
+def ball_sheet_contacts_at(
+    b: int,
     x: wp.array(dtype=Any),
     x_prev: wp.array(dtype=Any),
     inv_mass: wp.array(dtype=Any),
@@ -578,7 +581,6 @@ def ball_sheet_contacts(
     2014, eq. 24-26): the tangential relative displacement of this substep is removed up to
     mu times the normal correction.
     """
-    b = wp.tid()
     ip = ball_particle[b]
     w = ball_world[b]
     cb = x[ip]
@@ -616,8 +618,9 @@ def is_partner(i: int, v: int, partner_start: wp.array(dtype=int), partners: wp.
     return False
 
 
-@wp.kernel
-def sheet_self_contacts(
+@wp.func
+def sheet_self_contacts_at(
+    t: int,
     x: wp.array(dtype=Any),
     x_prev: wp.array(dtype=Any),
     inv_mass: wp.array(dtype=Any),
@@ -643,7 +646,6 @@ def sheet_self_contacts(
     on through. Corrections are split by generalised inverse masses as for balls, with Coulomb
     friction in position form where the scene has friction.
     """
-    t = wp.tid()
     i = self_particles[t]
     w = particle_world[i]
     xi = x[i]
@@ -766,8 +768,9 @@ def ball_ball_contacts(
                       delta, count)
 
 
-@wp.kernel
-def ball_ball_contacts_direct(
+@wp.func
+def ball_ball_contacts_direct_at(
+    b: int,
     x: wp.array(dtype=Any),
     x_prev: wp.array(dtype=Any),
     inv_mass: wp.array(dtype=Any),
@@ -783,7 +786,6 @@ def ball_ball_contacts_direct(
 ):
     """Ball-ball contacts against every other ball of the world, in index order: the same sums
     in a batch as alone (worlds with few balls; the hash grid serves many)."""
-    b = wp.tid()
     ip = ball_particle[b]
     wi = inv_mass[ip]
     if wi == type(wi)(0.0):
@@ -810,8 +812,9 @@ def static_contact(xi: Any, xp: Any, n: Any, pen: Any, mu: Any, use_friction: in
     return x_new
 
 
-@wp.kernel
-def table_contacts(
+@wp.func
+def table_contacts_at(
+    i: int,
     x: wp.array(dtype=Any),
     x_prev: wp.array(dtype=Any),
     inv_mass: wp.array(dtype=Any),
@@ -821,7 +824,6 @@ def table_contacts(
     use_friction: int,
 ):
     """Particles against the table plane z = table_height (world), with Coulomb friction."""
-    i = wp.tid()
     zero = type(table_height)(0.0)
     if inv_mass[i] == zero:
         return
@@ -833,8 +835,9 @@ def table_contacts(
     x[i] = static_contact(xi, x_prev[i], up, pen, friction[i], use_friction)
 
 
-@wp.kernel
-def container_contacts(
+@wp.func
+def container_contacts_at(
+    i: int,
     x: wp.array(dtype=Any),
     x_prev: wp.array(dtype=Any),
     inv_mass: wp.array(dtype=Any),
@@ -848,7 +851,6 @@ def container_contacts(
     """Particles (balls and sheet vertices) against their world's container, a closed
     ``wp.Mesh`` (outward normals): the signed distance to the wall is kept >= the particle's
     contact radius. The query runs in float32 (the mesh's precision); the push in x's type."""
-    i = wp.tid()
     r = contact_radius[i]
     zero = type(r)(0.0)
     if inv_mass[i] == zero:
@@ -873,9 +875,8 @@ def container_contacts(
     x[i] = static_contact(xi, x_prev[i], type(xi)(n32), pen, friction[i], use_friction)
 
 
-@wp.kernel
-def apply_contact_deltas(x: wp.array(dtype=Any), delta: wp.array(dtype=Any), count: wp.array(dtype=Any)):
-    i = wp.tid()
+@wp.func
+def apply_contact_delta_at(i: int, x: wp.array(dtype=Any), delta: wp.array(dtype=Any), count: wp.array(dtype=Any)):
     c = count[i]
     if c > type(c)(0.0):
         x[i] = x[i] + delta[i] / c
@@ -933,3 +934,122 @@ def container_penetration(
     if q.result:
         dist = wp.length(p - wp.mesh_eval_position(mesh, q.face, q.u, q.v))
         out[i] = wp.max(r - type(r)(q.sign * dist), type(r)(0.0))
+
+
+# ------------------------------------------------------------------------------------------
+# The per-launch path: one launch per colour (constraints) or per family (particles, contacts),
+# thread = element. ``step.py`` runs the same element functions in one launch per step.
+# ------------------------------------------------------------------------------------------
+
+
+@wp.kernel
+def predict(x: wp.array(dtype=Any), v: wp.array(dtype=Any), x_prev: wp.array(dtype=Any),
+            inv_mass: wp.array(dtype=Any), particle_world: wp.array(dtype=int), gravity: wp.array(dtype=Any),
+            mass_damping_per_s: wp.array(dtype=Any), target_prev: wp.array(dtype=Any),
+            target: wp.array(dtype=Any), alpha: Any, h: Any):
+    predict_at(wp.tid(), x, v, x_prev, inv_mass, particle_world, gravity, mass_damping_per_s, target_prev,
+               target, alpha, h)
+
+
+@wp.kernel
+def update_velocity(x: wp.array(dtype=Any), x_prev: wp.array(dtype=Any), v: wp.array(dtype=Any),
+                    inv_mass: wp.array(dtype=Any), h: Any):
+    update_velocity_at(wp.tid(), x, x_prev, v, inv_mass, h)
+
+
+@wp.kernel
+def solve_stretch(x: wp.array(dtype=Any), x_prev: wp.array(dtype=Any), inv_mass: wp.array(dtype=Any),
+                  edges: wp.array(dtype=wp.vec2i), rest: wp.array(dtype=Any), stiffness: wp.array(dtype=Any),
+                  lam: wp.array(dtype=Any), offset: int, h: Any, keep_spin: int):
+    t = wp.tid() + offset
+    solve_stretch_at(t, t, 0, x, x_prev, inv_mass, edges, rest, stiffness, lam, h, keep_spin)
+
+
+@wp.kernel
+def solve_bending(x: wp.array(dtype=Any), x_prev: wp.array(dtype=Any), inv_mass: wp.array(dtype=Any),
+                  hinges: wp.array(dtype=wp.vec4i), rest_angle: wp.array(dtype=Any), stiffness: wp.array(dtype=Any),
+                  lam: wp.array(dtype=Any), offset: int, h: Any, keep_spin: int, spin_reg: Any):
+    t = wp.tid() + offset
+    solve_bending_at(t, t, 0, x, x_prev, inv_mass, hinges, rest_angle, stiffness, lam, h, keep_spin, spin_reg)
+
+
+@wp.kernel
+def damp_stretch(x: wp.array(dtype=Any), v: wp.array(dtype=Any), inv_mass: wp.array(dtype=Any),
+                 edges: wp.array(dtype=wp.vec2i), stiffness: wp.array(dtype=Any), damping_s: wp.array(dtype=Any),
+                 offset: int, h: Any):
+    damp_stretch_at(wp.tid() + offset, 0, x, v, inv_mass, edges, stiffness, damping_s, h)
+
+
+@wp.kernel
+def damp_bending(x: wp.array(dtype=Any), v: wp.array(dtype=Any), inv_mass: wp.array(dtype=Any),
+                 hinges: wp.array(dtype=wp.vec4i), stiffness: wp.array(dtype=Any), damping_s: wp.array(dtype=Any),
+                 offset: int, h: Any):
+    damp_bending_at(wp.tid() + offset, 0, x, v, inv_mass, hinges, stiffness, damping_s, h)
+
+
+@wp.kernel
+def shrink_link_gaps(gap: wp.array(dtype=Any), active: wp.array(dtype=int), close_speed: Any, h: Any):
+    shrink_link_gap_at(wp.tid(), gap, active, close_speed, h)
+
+
+@wp.kernel
+def solve_links(x: wp.array(dtype=Any), inv_mass: wp.array(dtype=Any), links: wp.array(dtype=wp.vec2i),
+                gap: wp.array(dtype=Any), active: wp.array(dtype=int)):
+    solve_link_at(wp.tid(), x, inv_mass, links, gap, active)
+
+
+@wp.kernel
+def ball_sheet_contacts(x: wp.array(dtype=Any), x_prev: wp.array(dtype=Any), inv_mass: wp.array(dtype=Any),
+                        ball_particle: wp.array(dtype=int), ball_radius: wp.array(dtype=Any),
+                        ball_world: wp.array(dtype=int), ball_friction: wp.array(dtype=Any),
+                        faces: wp.array(dtype=wp.vec3i), face_start: wp.array(dtype=int),
+                        face_count: wp.array(dtype=int), face_reach: wp.array(dtype=Any),
+                        sheet_half_thickness: wp.array(dtype=Any), use_friction: int, delta: wp.array(dtype=Any),
+                        count: wp.array(dtype=Any)):
+    ball_sheet_contacts_at(wp.tid(), x, x_prev, inv_mass, ball_particle, ball_radius, ball_world, ball_friction,
+                           faces, face_start, face_count, face_reach, sheet_half_thickness, use_friction, delta,
+                           count)
+
+
+@wp.kernel
+def sheet_self_contacts(x: wp.array(dtype=Any), x_prev: wp.array(dtype=Any), inv_mass: wp.array(dtype=Any),
+                        self_particles: wp.array(dtype=int), particle_world: wp.array(dtype=int),
+                        particle_friction: wp.array(dtype=Any), faces: wp.array(dtype=wp.vec3i),
+                        face_start: wp.array(dtype=int), self_face_count: wp.array(dtype=int),
+                        face_reach: wp.array(dtype=Any), sheet_half_thickness: wp.array(dtype=Any),
+                        partner_start: wp.array(dtype=int), partners: wp.array(dtype=int), use_friction: int,
+                        delta: wp.array(dtype=Any), count: wp.array(dtype=Any)):
+    sheet_self_contacts_at(wp.tid(), x, x_prev, inv_mass, self_particles, particle_world, particle_friction, faces,
+                           face_start, self_face_count, face_reach, sheet_half_thickness, partner_start, partners,
+                           use_friction, delta, count)
+
+
+@wp.kernel
+def ball_ball_contacts_direct(x: wp.array(dtype=Any), x_prev: wp.array(dtype=Any), inv_mass: wp.array(dtype=Any),
+                              ball_particle: wp.array(dtype=int), ball_radius: wp.array(dtype=Any),
+                              ball_world: wp.array(dtype=int), ball_friction: wp.array(dtype=Any),
+                              world_ball_start: wp.array(dtype=int), world_ball_count: wp.array(dtype=int),
+                              use_friction: int, delta: wp.array(dtype=Any), count: wp.array(dtype=Any)):
+    ball_ball_contacts_direct_at(wp.tid(), x, x_prev, inv_mass, ball_particle, ball_radius, ball_world,
+                                 ball_friction, world_ball_start, world_ball_count, use_friction, delta, count)
+
+
+@wp.kernel
+def table_contacts(x: wp.array(dtype=Any), x_prev: wp.array(dtype=Any), inv_mass: wp.array(dtype=Any),
+                   contact_radius: wp.array(dtype=Any), friction: wp.array(dtype=Any), table_height: Any,
+                   use_friction: int):
+    table_contacts_at(wp.tid(), x, x_prev, inv_mass, contact_radius, friction, table_height, use_friction)
+
+
+@wp.kernel
+def container_contacts(x: wp.array(dtype=Any), x_prev: wp.array(dtype=Any), inv_mass: wp.array(dtype=Any),
+                       particle_world: wp.array(dtype=int), contact_radius: wp.array(dtype=Any),
+                       friction: wp.array(dtype=Any), world_mesh: wp.array(dtype=wp.uint64), max_dist: float,
+                       use_friction: int):
+    container_contacts_at(wp.tid(), x, x_prev, inv_mass, particle_world, contact_radius, friction, world_mesh,
+                          max_dist, use_friction)
+
+
+@wp.kernel
+def apply_contact_deltas(x: wp.array(dtype=Any), delta: wp.array(dtype=Any), count: wp.array(dtype=Any)):
+    apply_contact_delta_at(wp.tid(), x, delta, count)

@@ -20,7 +20,8 @@ from ...hand_models import Hand
 from ...scene import Scene
 from ...placement import ball_starts
 
-__all__ = ["WorldsModel", "RigidHand", "assemble", "greedy_colouring", "hand_key"]
+__all__ = ["WorldsModel", "RigidHand", "Templates", "assemble", "constraint_templates", "greedy_colouring",
+           "hand_key"]
 
 WORLD_SPACING_M = 2.0  # worlds laid on a lattice this far apart for the shared ball hash grid
 
@@ -315,4 +316,56 @@ def assemble(scenes: list[Scene]) -> WorldsModel:
         containers=[s.container if s.effects.container_contact else None for s in scenes],
         container_meshes={s.container: s.container_model().mesh() for s in scenes
                           if s.effects.container_contact},
+    )
+
+
+@dataclass
+class Templates:
+    """One constraint family (edges or hinges) as shared templates: worlds whose elements are
+    equal up to their particle offset (same local indices, colours and values) share one."""
+
+    elements: np.ndarray  # (T_total, k) local particle indices, template after template
+    values: list  # arrays (T_total,) in the order given
+    colour_start: np.ndarray  # (n_templates * (n_colours + 1),) global offsets into elements
+    n_colours: int
+    per_world: int  # elements of the largest template (the stride of per-world multipliers)
+    world_template: np.ndarray  # (W,)
+
+
+def constraint_templates(elements: np.ndarray, colour_start: np.ndarray, particle_world: np.ndarray,
+                         particle_start: np.ndarray, *values: np.ndarray) -> Templates:
+    """Templates of a colour-sorted constraint list (``assemble``'s edges or hinges). Within a
+    template the elements keep the list's order restricted to the world (colour, then index)."""
+    n_worlds = len(particle_start)
+    n_colours = len(colour_start) - 1
+    n = len(elements)
+    colour = np.repeat(np.arange(n_colours), np.diff(colour_start))
+    world = particle_world[elements[:, 0]] if n else np.zeros(0, np.int64)
+    order = np.lexsort((np.arange(n), colour, world))
+    bounds = np.concatenate([[0], np.cumsum(np.bincount(world, minlength=n_worlds))])
+    index: dict[tuple, int] = {}
+    world_template = np.zeros(n_worlds, np.int32)
+    parts, starts = [], []
+    base = 0
+    for w in range(n_worlds):
+        rows = order[bounds[w]:bounds[w + 1]]
+        local = (elements[rows] - particle_start[w]).astype(np.int32)
+        col = colour[rows]
+        key = (local.tobytes(), col.tobytes(), *(np.asarray(v)[rows].tobytes() for v in values))
+        if key not in index:
+            index[key] = len(parts)
+            parts.append(rows)
+            starts.append(base + np.searchsorted(col, np.arange(n_colours + 1)))
+            base += len(rows)
+        world_template[w] = index[key]
+    rows = np.concatenate(parts) if parts else np.zeros(0, np.int64)
+    local = np.concatenate([elements[r] - particle_start[particle_world[elements[r[0], 0]]] for r in parts if len(r)]
+                           or [np.zeros((0, elements.shape[1]), np.int64)])
+    return Templates(
+        elements=local.astype(np.int32),
+        values=[np.asarray(v)[rows] for v in values],
+        colour_start=(np.concatenate(starts) if starts else np.zeros(n_colours + 1)).astype(np.int32),
+        n_colours=n_colours,
+        per_world=max((len(r) for r in parts), default=0),
+        world_template=world_template,
     )

@@ -34,7 +34,8 @@ import numpy as np
 import warp as wp
 
 from . import kernels as K
-from .model import WorldsModel
+from .model import WorldsModel, constraint_templates
+from .step import Topology, step_worlds
 
 __all__ = ["Engine", "elastic_energy_and_gradient"]
 
@@ -164,11 +165,80 @@ class Engine:
             self.grid_query_radius = 2.0 * r_max + margin
             self.grid = wp.HashGrid(128, 128, 128, device=d)
         self._build_containers()
+        self.one_launch = str(settings.get("step_kernel", "one-launch")) == "one-launch"
+        if self.one_launch:
+            self._build_topology()
         self.keep_spin = int(bool(settings.get("conserve_angular_momentum", True)))
         self.graph = None
         self._want_graph = bool(settings["graph"])
         self.graph_used = False
         self._register_overloads()
+
+    def _build_topology(self) -> None:
+        """The one-launch step's templates, world ranges and per-world multipliers."""
+        m, d, f, R = self.model, self.device, self.np_real, self.real
+        W = m.n_worlds
+        # A CUDA block per world; on the CPU one thread (a CPU launch runs threads in turn).
+        self.block = 1 if d.is_cpu else int(self.settings.get("threads_per_world", 64))
+        e = constraint_templates(m.edges, m.edge_colour_start, m.particle_world, m.particle_start,
+                                 m.edge_rest.astype(f), m.edge_k.astype(f), m.edge_damping_s.astype(f))
+        hg = constraint_templates(m.hinges, m.hinge_colour_start, m.particle_world, m.particle_start,
+                                  m.hinge_rest.astype(f), m.hinge_k.astype(f), m.hinge_damping_s.astype(f))
+        top = Topology()
+        top.edges = _vec(e.elements.reshape(-1, 2), wp.vec2i, d)
+        top.edge_colour_start = _vec(e.colour_start, int, d)
+        top.n_edge_colours = e.n_colours
+        top.edges_per_world = e.per_world
+        top.hinges = _vec(hg.elements.reshape(-1, 4), wp.vec4i, d)
+        top.hinge_colour_start = _vec(hg.colour_start, int, d)
+        top.n_hinge_colours = hg.n_colours
+        top.hinges_per_world = hg.per_world
+        top.world_edge_template = _vec(e.world_template, int, d)
+        top.world_hinge_template = _vec(hg.world_template, int, d)
+        top.world_particle_start = _vec(m.particle_start.astype(np.int32), int, d)
+        top.world_particle_count = _vec((m.n_sheet + m.n_balls).astype(np.int32), int, d)
+        links_per_world = np.bincount(m.link_world, minlength=W) if len(m.links) else np.zeros(W, np.int64)
+        top.world_link_start = _vec(np.concatenate([[0], np.cumsum(links_per_world)]).astype(np.int32), int, d)
+        self_per_world = np.where(m.self_face_count > 0, m.n_sheet, 0)
+        top.world_self_start = _vec(np.concatenate([[0], np.cumsum(self_per_world)]).astype(np.int32), int, d)
+        self.topology = top
+        self.t_edge = [_vec(v, R, d) for v in e.values]  # rest, stiffness, damping
+        self.t_hinge = [_vec(v, R, d) for v in hg.values]
+        self.w_edge_lambda = wp.zeros(max(1, W * e.per_world), dtype=R, device=d)
+        self.w_hinge_lambda = wp.zeros(max(1, W * hg.per_world), dtype=R, device=d)
+        if not hasattr(self, "world_ball_start"):
+            self.world_ball_start = _vec(np.concatenate([[0], np.cumsum(m.n_balls)[:-1]]).astype(np.int32), int, d)
+            self.world_ball_count = _vec(np.asarray(m.n_balls, np.int32), int, d)
+        # Every world's balls meet each other directly (a world holds at most a few hundred).
+        self.one_launch_ball_ball = int(self.use_ball_ball)
+        # Arrays of features no world has: empty stand-ins (no loop reaches them).
+        for name, dtype in (("delta", self.vec), ("count", R), ("ball_particle", int), ("ball_world", int),
+                            ("ball_radius", R), ("ball_friction", R), ("faces", wp.vec3i), ("face_start", int),
+                            ("face_count", int), ("face_reach", R), ("half_thickness", R), ("self_particles", int),
+                            ("self_face_count", int), ("partner_start", int), ("partners", int)):
+            if not hasattr(self, name):
+                setattr(self, name, wp.zeros(0, dtype=dtype, device=d))
+
+    def _launch_one_step(self) -> None:
+        R = self.real
+        m = self.model
+        features = wp.vec4i(int(self.use_ball_sheet), self.one_launch_ball_ball, int(self.use_self),
+                            int(self.use_container))
+        inputs = [self.topology, *self.t_edge, self.w_edge_lambda, *self.t_hinge, self.w_hinge_lambda,
+                  self.x, self.x_prev, self.v, self.target, self.target_prev, self.inv_mass, self.particle_world,
+                  self.gravity, self.mass_damping, self.links, self.link_gap, self.link_active,
+                  self.ball_particle, self.ball_radius, self.ball_world, self.ball_friction, self.world_ball_start,
+                  self.world_ball_count, self.faces, self.face_start, self.face_count, self.face_reach,
+                  self.half_thickness, self.self_particles, self.self_face_count, self.partner_start, self.partners,
+                  self.contact_radius, self.particle_friction, self.world_mesh, self.container_query_m,
+                  R(self.table_height), self.delta, self.count, features, int(self.use_table), self.use_friction,
+                  self.keep_spin, int(self.damped), R(self.h), self.substeps, self.iterations,
+                  R(self.settings["link_close_speed"]), R(1e-6 if self.precision == "float64" else 1e-3),
+                  self.block]
+        if self._registering:
+            wp.overload(step_worlds, step_worlds.infer_argument_types(inputs))
+            return
+        wp.launch(step_worlds, m.n_worlds * self.block, inputs, device=self.device, block_dim=self.block)
 
     def _build_containers(self) -> None:
         """One ``wp.Mesh`` per distinct container; each world points at its own (0: none)."""
@@ -209,7 +279,7 @@ class Engine:
         self._registering = True
         try:
             self._launch_step()
-            if self.use_ball_ball and not self.ball_direct:
+            if self.use_ball_ball and not self.ball_direct and not self.one_launch:
                 self._rebuild_grid()
             self.container_penetration()
             self.ball_penetration()
@@ -288,6 +358,9 @@ class Engine:
                           self.real(self.table_height), self.use_friction])
 
     def _launch_step(self) -> None:
+        if self.one_launch:
+            self._launch_one_step()
+            return
         for k in range(self.substeps):
             self._launch_substep(k)
         if not self._registering:
@@ -302,7 +375,7 @@ class Engine:
     def step(self, n: int) -> None:
         self._x_host = None
         for _ in range(int(n)):
-            if self.use_ball_ball and not self.ball_direct:
+            if self.use_ball_ball and not self.ball_direct and not self.one_launch:
                 self._rebuild_grid()
             if self.graph is None and self._want_graph:
                 self._capture()
