@@ -186,7 +186,8 @@ def test_one_cpu_launch_over_every_colour_is_the_colour_by_colour_sweep():
     # a CPU launch runs its threads in index order, and the constraints lie colour after colour
     from xsim.backends.warp.solver import colour_spans
 
-    scene = _bowl_scene(3).with_updates(**{"effects.particle_contact": True, "effects.particle_sheet_contact": True})
+    scene = _per_launch(_bowl_scene(3).with_updates(**{"effects.particle_contact": True,
+                                                        "effects.particle_sheet_contact": True}))
     joined, by_colour = WarpBackend.build(scene), WarpBackend.build(scene)
     m = by_colour.engine.model
     by_colour.engine.edge_spans = colour_spans(m.edge_colour_start, joined=False)
@@ -198,3 +199,43 @@ def test_one_cpu_launch_over_every_colour_is_the_colour_by_colour_sweep():
     assert np.abs(joined.engine.positions() - start).max() > 1e-4  # the sheet and the balls moved
     assert np.array_equal(joined.engine.positions(), by_colour.engine.positions())
     assert np.array_equal(a, b)
+
+
+def _per_launch(scene):
+    return scene.model_copy(update={"settings": {"warp": {"step_kernel": "per-launch"}}})
+
+
+def test_the_one_launch_step_reproduces_the_per_launch_step_bit_for_bit_on_the_cpu():
+    # balls against the sheet, each other, the bowl and the table; then the roll's staged links
+    scene = _bowl_scene(3).with_updates(**{"effects.particle_contact": True, "effects.particle_sheet_contact": True})
+    one, per = WarpBackend.build(scene), WarpBackend.build(_per_launch(scene))
+    assert one.engine.one_launch and not per.engine.one_launch
+    start = one.engine.positions()
+    assert np.array_equal(_drop(one, seconds=0.05), _drop(per, seconds=0.05))
+    assert np.abs(one.engine.positions() - start).max() > 1e-4  # the sheet and the balls moved
+    assert np.array_equal(one.engine.positions(), per.engine.positions())
+    assert np.array_equal(one.engine.velocities(), per.engine.velocities())
+    roll = roll_scene(60).with_updates(**{"hand.sheet.rings": "coarse"})
+    one, per = WarpBackend.build(roll), WarpBackend.build(_per_launch(roll))
+    start = one.sheet_vertices()
+    for sim in (one, per):
+        sim.set_roll_stage(1)
+        sim.step(30)
+    assert np.abs(one.sheet_vertices() - start).max() > 1e-4  # the links pulled the sheet
+    assert np.array_equal(one.sheet_vertices(), per.sheet_vertices())
+
+
+def test_worlds_with_equal_hands_share_one_constraint_template_and_keep_their_own_order():
+    from xsim.backends.warp.model import assemble, constraint_templates
+
+    a, b = roll_scene(60), roll_scene(60).with_updates(**{"hand.sheet.rings": "coarse"})
+    m = assemble([a, b, a])
+    t = constraint_templates(m.edges, m.edge_colour_start, m.particle_world, m.particle_start, m.edge_rest)
+    assert list(t.world_template) == [0, 1, 0]
+    for w in range(3):
+        # the world's own springs, in the colour-sorted list's order, from its template
+        mine = m.edges[m.particle_world[m.edges[:, 0]] == w]
+        k = t.world_template[w]
+        c = t.n_colours + 1
+        first, last = t.colour_start[k * c], t.colour_start[k * c + t.n_colours]
+        assert np.array_equal(t.elements[first:last] + m.particle_start[w], mine)

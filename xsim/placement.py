@@ -53,11 +53,24 @@ def ball_starts(scene: Scene, hand: Hand, R: np.ndarray | None = None, p: np.nda
     return x @ R.T + p
 
 
+_POURED: dict[tuple[str, str], np.ndarray] = {}  # (container, balls) -> starts: a batch's worlds share pours
+
+
 def container_starts(scene: Scene) -> np.ndarray:
     """(P, 3) world start centres of balls poured into the scene's container: a seeded random
     loose packing, in layers 1.05 diameters apart from just above the inner floor, each ball at
     least one radius plus 1 mm inside the wall of its layer. They fall and settle once released
-    (the rollout's settling phase)."""
+    (the rollout's settling phase). A pure function of the container and the balls (seed
+    included), computed once per process for each."""
+    key = (str(scene.container), scene.balls.model_dump_json())
+    if key not in _POURED:
+        if len(_POURED) > 256:
+            _POURED.clear()
+        _POURED[key] = _pour(scene)
+    return _POURED[key].copy()
+
+
+def _pour(scene: Scene) -> np.ndarray:
     b, c = scene.balls, scene.container_model()
     rng = np.random.default_rng(b.seed)
     r = b.diameter / 2

@@ -77,6 +77,9 @@ class WarpBackend(Backend):
             # "one-launch": every world's whole step in one kernel (a thread block per world);
             # "per-launch": one launch per colour and contact family, kept to measure against
             "step_kernel": "one-launch",
+            # skip the container query where a precomputed distance grid puts a particle clear of the
+            # wall (the same results; off: every particle queries the mesh at every iteration)
+            "container_cull": True,
             "threads_per_world": THREADS_PER_WORLD,  # CUDA block size of the one-launch step (the CPU runs 1)
             "link_close_speed": 0.2,  # m/s: a newly switched link closes its gap at most this fast
             "grip_ramp_s": 0.02,  # s: engage_grip moves ring 1 onto the ideal cone over this time

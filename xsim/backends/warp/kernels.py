@@ -835,6 +835,53 @@ def table_contacts_at(
     x[i] = static_contact(xi, x_prev[i], up, pen, friction[i], use_friction)
 
 
+@wp.struct
+class DistanceGrid:
+    """A lower bound on each world's signed distance to its container (outside the wall material
+    positive): the signed distance at cell centres, float32, C order. A world with zero ``dims``
+    has none; beyond a world's grid the container is at least ``margin`` away."""
+
+    origin: wp.array(dtype=wp.vec3)  # (W,) the first cell's corner
+    dims: wp.array(dtype=wp.vec3i)  # (W,)
+    start: wp.array(dtype=int)  # (W,) offset into values
+    values: wp.array(dtype=float)
+    cell: float
+    margin: float
+
+
+@wp.func
+def container_is_far(grid: DistanceGrid, w: int, p: wp.vec3, reach: float):
+    """True where the container is certainly farther than ``reach`` from p (then no contact)."""
+    dims = grid.dims[w]
+    if dims[0] == 0:
+        return False
+    q = (p - grid.origin[w]) / grid.cell
+    i = int(wp.floor(q[0]))
+    j = int(wp.floor(q[1]))
+    k = int(wp.floor(q[2]))
+    if i < 0 or j < 0 or k < 0 or i >= dims[0] or j >= dims[1] or k >= dims[2]:
+        return reach < grid.margin
+    # p lies within half a cell diagonal of its cell's centre, and a distance is 1-Lipschitz
+    half_diagonal = 0.8660254 * grid.cell
+    return grid.values[grid.start[w] + (i * dims[1] + j) * dims[2] + k] - half_diagonal > reach
+
+
+@wp.kernel
+def container_distance_grid(mesh: wp.uint64, origin: wp.vec3, dims: wp.vec3i, cell: float, max_dist: float,
+                            values: wp.array(dtype=float)):
+    """Signed distance (the contact query's own, outside the material positive) at each cell centre;
+    ``max_dist`` where the wall is farther."""
+    t = wp.tid()
+    k = t % dims[2]
+    j = (t // dims[2]) % dims[1]
+    i = t // (dims[1] * dims[2])
+    c = origin + cell * wp.vec3(float(i) + 0.5, float(j) + 0.5, float(k) + 0.5)
+    q = wp.mesh_query_point_sign_normal(mesh, c, max_dist)
+    values[t] = max_dist
+    if q.result:
+        values[t] = q.sign * wp.length(c - wp.mesh_eval_position(mesh, q.face, q.u, q.v))
+
+
 @wp.func
 def container_contacts_at(
     i: int,
@@ -845,21 +892,27 @@ def container_contacts_at(
     contact_radius: wp.array(dtype=Any),
     friction: wp.array(dtype=Any),
     world_mesh: wp.array(dtype=wp.uint64),
+    grid: DistanceGrid,
     max_dist: float,
     use_friction: int,
 ):
     """Particles (balls and sheet vertices) against their world's container, a closed
     ``wp.Mesh`` (outward normals): the signed distance to the wall is kept >= the particle's
-    contact radius. The query runs in float32 (the mesh's precision); the push in x's type."""
+    contact radius. The query runs in float32 (the mesh's precision); the push in x's type.
+    Particles that the distance grid puts farther than their radius skip the query: it would
+    find no contact there (1 um of slack covers the query's float32 rounding)."""
     r = contact_radius[i]
     zero = type(r)(0.0)
     if inv_mass[i] == zero:
         return
-    mesh = world_mesh[particle_world[i]]
+    w = particle_world[i]
+    mesh = world_mesh[w]
     if mesh == wp.uint64(0):
         return
     xi = x[i]
     p = wp.vec3f(xi)
+    if container_is_far(grid, w, p, float(r) + 1.0e-6):
+        return
     q = wp.mesh_query_point_sign_normal(mesh, p, max_dist)
     if not q.result:
         return
@@ -1044,10 +1097,10 @@ def table_contacts(x: wp.array(dtype=Any), x_prev: wp.array(dtype=Any), inv_mass
 @wp.kernel
 def container_contacts(x: wp.array(dtype=Any), x_prev: wp.array(dtype=Any), inv_mass: wp.array(dtype=Any),
                        particle_world: wp.array(dtype=int), contact_radius: wp.array(dtype=Any),
-                       friction: wp.array(dtype=Any), world_mesh: wp.array(dtype=wp.uint64), max_dist: float,
-                       use_friction: int):
+                       friction: wp.array(dtype=Any), world_mesh: wp.array(dtype=wp.uint64), grid: DistanceGrid,
+                       max_dist: float, use_friction: int):
     container_contacts_at(wp.tid(), x, x_prev, inv_mass, particle_world, contact_radius, friction, world_mesh,
-                          max_dist, use_friction)
+                          grid, max_dist, use_friction)
 
 
 @wp.kernel

@@ -314,8 +314,8 @@ def assemble(scenes: list[Scene]) -> WorldsModel:
         hand_p=np.asarray(pos),
         effects=[s.effects for s in scenes],
         containers=[s.container if s.effects.container_contact else None for s in scenes],
-        container_meshes={s.container: s.container_model().mesh() for s in scenes
-                          if s.effects.container_contact},
+        container_meshes={name: sc.container_model().mesh() for name, sc in
+                          {s.container: s for s in scenes if s.effects.container_contact}.items()},
     )
 
 

@@ -230,8 +230,8 @@ class Engine:
                   self.ball_particle, self.ball_radius, self.ball_world, self.ball_friction, self.world_ball_start,
                   self.world_ball_count, self.faces, self.face_start, self.face_count, self.face_reach,
                   self.half_thickness, self.self_particles, self.self_face_count, self.partner_start, self.partners,
-                  self.contact_radius, self.particle_friction, self.world_mesh, self.container_query_m,
-                  R(self.table_height), self.delta, self.count, features, int(self.use_table), self.use_friction,
+                  self.contact_radius, self.particle_friction, self.world_mesh, self.container_grid,
+                  self.container_query_m, R(self.table_height), self.delta, self.count, features, int(self.use_table), self.use_friction,
                   self.keep_spin, int(self.damped), R(self.h), self.substeps, self.iterations,
                   R(self.settings["link_close_speed"]), R(1e-6 if self.precision == "float64" else 1e-3),
                   self.block]
@@ -259,6 +259,45 @@ class Engine:
         self.world_mesh = wp.array(ids, dtype=wp.uint64, device=d)
         # Queries reach a little beyond the largest particle: deeper is never a contact.
         self.container_query_m = float(m.contact_radius.max()) + 0.01 if len(m.contact_radius) else 0.01
+        self._build_distance_grids()
+
+    GRID_CELL_M = 0.004  # distance-grid cell: a particle more than ~3.5 mm clear of the wall skips the query
+    GRID_MARGIN_M = 0.02  # the grid reaches this far beyond the container's box
+
+    def _build_distance_grids(self) -> None:
+        """Per container, the wall's signed distance on a grid (``K.DistanceGrid``): the contact
+        query runs only for particles the grid cannot put clear of the wall (setting
+        ``container_cull``; the results are the same either way)."""
+        m, d = self.model, self.device
+        W = m.n_worlds
+        origin = np.zeros((W, 3), np.float32)
+        dims = np.zeros((W, 3), np.int32)
+        start = np.zeros(W, np.int32)
+        values, offset, built = [], 0, {}
+        cull = bool(self.settings.get("container_cull", True))
+        for w, name in enumerate(m.containers):
+            if name is None or not cull:
+                continue
+            if name not in built:
+                lo = np.asarray(m.container_meshes[name].bounds[0]) - self.GRID_MARGIN_M
+                hi = np.asarray(m.container_meshes[name].bounds[1]) + self.GRID_MARGIN_M
+                n = np.ceil((hi - lo) / self.GRID_CELL_M).astype(np.int32)
+                out = wp.zeros(int(np.prod(n)), dtype=float, device=d)
+                wp.launch(K.container_distance_grid, int(np.prod(n)),
+                          [self.container_meshes[name].id, wp.vec3(*lo), wp.vec3i(*n), self.GRID_CELL_M,
+                           1.0, out], device=d)
+                built[name] = (lo, n, offset)
+                values.append(out.numpy())
+                offset += int(np.prod(n))
+            origin[w], dims[w], start[w] = built[name]
+        g = K.DistanceGrid()
+        g.origin = wp.array(origin, dtype=wp.vec3, device=d)
+        g.dims = wp.array(dims, dtype=wp.vec3i, device=d)
+        g.start = wp.array(start, dtype=int, device=d)
+        g.values = wp.array(np.concatenate(values) if values else np.zeros(1, np.float32), dtype=float, device=d)
+        g.cell = self.GRID_CELL_M
+        g.margin = self.GRID_MARGIN_M
+        self.container_grid = g
 
     # ---- stepping ----------------------------------------------------------------------------
     _registering = False
@@ -351,7 +390,8 @@ class Engine:
         if self.use_container:
             self._launch(K.container_contacts, len(self.model.x0),
                          [self.x, self.x_prev, self.inv_mass, self.particle_world, self.contact_radius,
-                          self.particle_friction, self.world_mesh, self.container_query_m, self.use_friction])
+                          self.particle_friction, self.world_mesh, self.container_grid, self.container_query_m,
+                          self.use_friction])
         if self.use_table:
             self._launch(K.table_contacts, len(self.model.x0),
                          [self.x, self.x_prev, self.inv_mass, self.contact_radius, self.particle_friction,

@@ -19,7 +19,7 @@ from typing import Any
 
 import warp as wp
 
-from .kernels import (apply_contact_delta_at, ball_ball_contacts_direct_at, ball_sheet_contacts_at,
+from .kernels import (DistanceGrid, apply_contact_delta_at, ball_ball_contacts_direct_at, ball_sheet_contacts_at,
                       container_contacts_at, damp_bending_at, damp_stretch_at, predict_at, sheet_self_contacts_at,
                       shrink_link_gap_at, solve_bending_at, solve_link_at, solve_stretch_at, table_contacts_at,
                       update_velocity_at)
@@ -75,7 +75,7 @@ def step_worlds(
     self_particles: wp.array(dtype=int), self_face_count: wp.array(dtype=int), partner_start: wp.array(dtype=int),
     partners: wp.array(dtype=int),
     contact_radius: wp.array(dtype=Any), particle_friction: wp.array(dtype=Any),
-    world_mesh: wp.array(dtype=wp.uint64), container_query_m: float, table_height: Any,
+    world_mesh: wp.array(dtype=wp.uint64), grid: DistanceGrid, container_query_m: float, table_height: Any,
     delta: wp.array(dtype=Any), count: wp.array(dtype=Any),
     features: wp.vec4i,  # ball-sheet, ball-ball, self-collision, container
     use_table: int, use_friction: int, keep_spin: int, damped: int,
@@ -147,7 +147,7 @@ def step_worlds(
                     apply_contact_delta_at(i, x, delta, count)
                 if use_container:
                     container_contacts_at(i, x, x_prev, inv_mass, particle_world, contact_radius, particle_friction,
-                                          world_mesh, container_query_m, use_friction)
+                                          world_mesh, grid, container_query_m, use_friction)
                 if use_table != 0:
                     table_contacts_at(i, x, x_prev, inv_mass, contact_radius, particle_friction, table_height,
                                       use_friction)
