@@ -7,6 +7,9 @@
 #       control step at 12-240 worlds with 1 and 12 observers (benchmarks/bench_warp_scoop.py)
 #   bash benchmarks/gpu_session.sh kprof [budget]     # the short form: 240 bowl-medium worlds (roll on the CPU), 3
 #       control steps with 12 observers, and one control step kernel by kernel (the 15 costliest kernels)
+#   bash benchmarks/gpu_session.sh native [budget]    # the one-launch step against the per-launch one: cloth
+#       alone at 1-8192 worlds in float32 and float64, a scoop control step at 12 and 240 worlds with a
+#       kernel profile, into $out/*.json (benchmarks/gpu_summary.py turns them into reports/gpu/summary.json)
 #   bash benchmarks/gpu_session.sh mjwarp [budget]    # MJWarp on the MuJoCo backend's roll-60 model
 #   bash benchmarks/gpu_session.sh ablate [budget] CELL...  # Table I shares on the machine's CPU cores:
 #       one `xsim ablate --cell CELL --resume` process per cell (MuJoCo, 10 balls, --fidelity multi)
@@ -24,7 +27,7 @@
 # run-tar-return path on a machine without a card). Carry .gpu-cache (benchmarks/warp_cuda_cache.py)
 # with a call and every step but install first unpacks it into Warp's kernel cache.
 # Needs the GPU wheels installed first (README, "GPU"), and PYTHONPATH=~/gpu-site:$PWD.
-step="${1:?usage: gpu_session.sh install|warp|scoopbench|kprof|optimize|mjwarp|ablate|softrigid [budget] [CELL...]}"
+step="${1:?usage: gpu_session.sh install|native|warp|scoopbench|kprof|optimize|mjwarp|ablate|softrigid [budget] [CELL...]}"
 out="${OUT:-gpu-out}"; mkdir -p "$out"
 export PYTHONUNBUFFERED=1
 budget="${2:-540}"; t0=$SECONDS
@@ -77,6 +80,20 @@ kprof)
   timeout $(( $(left) - 5 )) python3 benchmarks/bench_warp_scoop.py --device "${DEVICE:-cuda}" --roll-device cpu --worlds 240 \
     --observe-workers 12 --control-steps 3 --kernel-profile --containers bowl-medium 2>&1 | grep -v '^Warp\|^   \|^ ' | tee "$out/kprof.txt"
   ;;
+native)
+  # the card's memory bandwidth (GB/s) for the bandwidth fraction, from its name
+  case "$(head -n 2 "$out/card.txt" | tail -n 1)" in *H200*) bw=4800 ;; *H100*) bw=3350 ;; *) bw=0 ;; esac
+  B=benchmarks/bench_warp.py
+  for prec in float32 float64; do
+    timeout $(( budget * 14 / 100 )) python3 $B --device cuda --precision $prec --worlds 1 64 1024 8192 --steps 100 \
+      --step-kernel one-launch --peak-bandwidth-gbs $bw --json "$out/cloth-one-launch-$prec.json" 2>&1 | grep -v '^Warp\|^   \|^ '
+    timeout $(( budget * 10 / 100 )) python3 $B --device cuda --precision $prec --worlds 1 64 1024 --steps 20 \
+      --step-kernel per-launch --peak-bandwidth-gbs $bw --json "$out/cloth-per-launch-$prec.json" 2>&1 | grep -v '^Warp\|^   \|^ '
+  done
+  timeout $(( $(left) - 10 )) python3 benchmarks/bench_warp_scoop.py --device cuda --roll-device cuda --worlds 12 240 \
+    --control-steps 20 --containers bowl-medium --step-kernel one-launch per-launch --kernel-profile \
+    --json "$out/scoop-control-step.json" 2>&1 | grep -v '^Warp\|^   \|^ \|^{'
+  ;;
 mjwarp)
   timeout $(( $(left) - 10 )) python3 benchmarks/bench_mjwarp.py --device cuda --worlds 1 64 1024 8192 \
     --json "$out/mjwarp.json" > "$out/mjwarp.log" 2>&1; grep -v "solver iterations limit\|warn_overflow\|^Warp " "$out/mjwarp.log"; echo "iteration-limit warnings: $(grep -c "solver iterations limit" "$out/mjwarp.log")"
@@ -115,6 +132,6 @@ ablate|softrigid)
   keep=.; [ "$step" = softrigid ] && keep=$(for c in "$@"; do echo "${c%%:*}"; done | sort -u)
   tail -c 4000 "$out/$step-logs.txt"; tar -czf "$out/$step.tar.gz" -C "$runs" $keep
   ;;
-*) echo "unknown step $step: allowed install, warp, scoopbench, kprof, optimize, mjwarp, ablate, softrigid" >&2; exit 2 ;;
+*) echo "unknown step $step: allowed install, native, warp, scoopbench, kprof, optimize, mjwarp, ablate, softrigid" >&2; exit 2 ;;
 esac
 ls -la "$out"

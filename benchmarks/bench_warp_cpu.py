@@ -1,0 +1,80 @@
+"""The Warp solver's step kernels against each other on the CPU, timed in turn in one run.
+
+    python benchmarks/bench_warp_cpu.py                      # roll 60 and the bowl-medium seed scoop, 2 pairs
+    python benchmarks/bench_warp_cpu.py --pairs 3 --json reports/warp-cpu/bench.json
+
+"before": the per-launch step with every particle querying the container mesh
+(``step_kernel=per-launch``, ``container_cull=False``: the solver as it was before the one-launch
+step); "after": the defaults. Each pair runs before then after (then the next pair after then
+before), each in a fresh simulation without the roll cache, and records CPU seconds
+(``time.process_time``: the figure a loaded machine distorts least), the shape (roll) and the
+counts (scoop), which must be equal. Prints the ratio before / after of the medians.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import time
+
+from xsim.backends.warp import WarpBackend
+from xsim.scene import roll_scene
+
+BEFORE = {"step_kernel": "per-launch", "container_cull": False}
+AFTER: dict = {}
+
+
+def roll(settings: dict) -> dict:
+    from xsim.roll import roll_to_rest
+
+    sim = WarpBackend.build(roll_scene(60).model_copy(update={"settings": {"warp": settings}}))
+    t = time.process_time()
+    r = roll_to_rest(sim)
+    cpu = time.process_time() - t
+    return {"cpu_s": cpu, "half_angle_deg": r.half_angle_deg, "rim_diameter_mm": r.rim_diameter_mm}
+
+
+def scoop(settings: dict) -> dict:
+    from xsim.scoop.rollout import scoop as run
+
+    t = time.process_time()
+    r = run("warp", "bowl-medium", "10-balls", settings={"warp": settings}, use_cache=False)
+    cpu = time.process_time() - t
+    return {"cpu_s": cpu, "scooped": r.scooped, "overflow": r.overflow, "remaining": r.remaining, "through_sheet": r.through_sheet,
+            "loss": r.loss}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--pairs", type=int, default=2)
+    ap.add_argument("--cases", nargs="+", choices=("roll", "scoop"), default=["roll", "scoop"])
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    cases = {"roll": roll, "scoop": scoop}
+    out = {}
+    for name in args.cases:
+        runs = {"before": [], "after": []}
+        for k in range(args.pairs):
+            order = ("before", "after") if k % 2 == 0 else ("after", "before")
+            for which in order:
+                r = cases[name](BEFORE if which == "before" else AFTER)
+                runs[which].append(r)
+                print(name, which, json.dumps(r), flush=True)
+        med = {w: statistics.median(r["cpu_s"] for r in rs) for w, rs in runs.items()}
+        results = {w: [{k: v for k, v in r.items() if k != "cpu_s"} for r in rs] for w, rs in runs.items()}
+        same = all(r == results["before"][0] for rs in results.values() for r in rs)
+        out[name] = {"runs": runs, "median_cpu_s": med, "before_over_after": med["before"] / med["after"],
+                     "results_equal": same}
+        print(f"{name}: CPU before {med['before']:.1f} s, after {med['after']:.1f} s, "
+              f"x{med['before'] / med['after']:.2f}; results equal: {same}", flush=True)
+    if args.json:
+        os.makedirs(os.path.dirname(args.json) or ".", exist_ok=True)
+        with open(args.json + ".tmp", "w") as fh:
+            json.dump(out, fh, indent=1)
+        os.replace(args.json + ".tmp", args.json)
+
+
+if __name__ == "__main__":
+    main()
