@@ -52,105 +52,20 @@ Mapping of the abstract sheet (``xsim.hand_models``) onto MuJoCo 4.x:
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 
-from ..scene import EFFECTS, Scene, SceneError
-from .base import MESH_LEVELS, Backend, Deviation, Simulation
+from ...scene import Scene
+from ..base import Deviation, Simulation
+from .mjcf import mjcf, mujoco_module, vec
 
-__all__ = ["MujocoBackend", "MujocoSimulation"]
-
-_mujoco = None
-
-
-def _mj():
-    global _mujoco
-    if _mujoco is None:
-        import mujoco
-
-        _mujoco = mujoco
-    return _mujoco
-
-
-def _vec(values) -> str:
-    return " ".join(f"{float(v):.9g}" for v in np.ravel(values))
-
-
-def _mjcf(model: str, s: dict, gravity: str, bodies: str = "") -> str:
-    """A model's MJCF: the options of settings ``s``, the mocap hand body, then ``bodies``."""
-    return f"""
-<mujoco model="{model}">
-  <option timestep="{s['dt']}" integrator="discrete" solver="{s['solver']}"
-          tolerance="{s['tolerance']}" iterations="{s['iterations']}" gravity="{gravity}"/>
-  <worldbody>
-    <body name="hand" mocap="true"/>{bodies}
-  </worldbody>
-</mujoco>"""
-
-
-class MujocoBackend(Backend):
-    name = "mujoco"
-    CAPABILITIES = frozenset(EFFECTS) | {"snapshot", "export", "spoon"}  # every effect a scene can name
-    SLOW_CLAIMS = frozenset({"cup", "hang"})  # 6 min of CPU per cup (dt 0.125 ms where balls touch the sheet); a roll ~100 s
-    # coarse sheet at twice the scoop's step (xsim.scoop.media.SCOOP_SETTINGS: dt 1 ms); the
-    # faithful sheet at that step. coarse-dt2 is the pick of the 30-candidate fidelity study on
-    # bowl-medium / 10 balls (Spearman rho +0.98 against faithful, 6.4x cheaper per rollout).
-    FIDELITY_LEVELS = {**MESH_LEVELS, "coarse-dt2": {**MESH_LEVELS["coarse"], "settings.mujoco.dt": 0.002},
-                       "dt2": {"settings.mujoco.dt": 0.002}}
-    DEFAULT_CHEAP_LEVEL = "coarse-dt2"
-    CHEAP_LEVEL_BY_HAND = {"spoon": (None, "on the rigid spoon coarse-dt2 ranks the losses at Spearman rho +0.40 "
-                                           "and is no cheaper (0.91x CPU per rollout; xsim fidelity --hand spoon, 30 "
-                                           "candidates); name a level with --cheap-level to search on it anyway, or "
-                                           "use --fidelity faithful")}
-
-    @classmethod
-    def version(cls) -> str:
-        return _mj().__version__
-
-    @classmethod
-    def default_settings(cls) -> dict[str, Any]:
-        return {
-            "dt": 0.00025,  # s
-            # Step used instead of dt when balls touch the sheet (and dt is not set by the scene):
-            # the cup test kept 8 of 10 balls at 0.25 ms and 10 of 10 at 0.125 ms (measured).
-            "dt_particle_sheet": 0.000125,
-            "solver": "Newton",  # CG does not converge here (module docstring)
-            "tolerance": 1e-6,
-            "iterations": 100,
-            "eq_solref": [0.0005, 1.0],
-            "eq_solimp": [0.99, 0.999, 0.001, 0.5, 2.0],
-            # 2 ms; 2 dt is stiffer at the table but spills rice from the cup (module docstring)
-            "contact_solref": [0.002, 1.0],
-            "contact_solimp": [0.99, 0.999, 0.001, 0.5, 2.0],  # near-hard contact (module docstring)
-            "flex_radius": 0.0005,  # m, collision radius of the sheet
-            "proxy_radius": 0.001,  # m, rim proxy spheres
-            "elastic2d": "both",
-        }
-
-    @classmethod
-    def _build(cls, scene: Scene, settings: dict) -> "MujocoSimulation":
-        if scene.effects.particle_sheet_contact and "dt" not in scene.settings.get(cls.name, {}):
-            settings = {**settings, "dt": settings["dt_particle_sheet"]}
-        if settings["solver"] not in ("CG", "Newton", "PGS"):
-            raise SceneError(f"mujoco setting solver={settings['solver']!r}: allowed CG, Newton, PGS")
-        if settings["elastic2d"] not in ("both", "bend", "stretch", "none"):
-            raise SceneError(f"mujoco setting elastic2d={settings['elastic2d']!r}: allowed both, bend, stretch, none")
-        return MujocoSimulation(scene, settings)
-
-    @classmethod
-    def _build_spoon(cls, scene: Scene, settings: dict) -> "MujocoSimulation":
-        from .mujoco_spoon import MujocoSpoonSimulation  # the rigid spoon (hand.model = "spoon")
-
-        return MujocoSpoonSimulation(scene, settings)
-
+__all__ = ["MujocoSimulation"]
 
 class MujocoSimulation(Simulation):
     backend = "mujoco"
 
     def __init__(self, scene: Scene, settings: dict):
         super().__init__(scene, settings)
-        mj = _mj()
+        mj = mujoco_module()
         self.spec = self._make_spec()
         self.model = self.spec.compile()
         self.data = mj.MjData(self.model)
@@ -191,7 +106,7 @@ class MujocoSimulation(Simulation):
 
     # ---- model construction ------------------------------------------------------------------
     def _make_spec(self):
-        mj = _mj()
+        mj = mujoco_module()
         s, e, hand = self.settings, self.scene.effects, self.hand
         mesh, params = hand.mesh, hand.params
         mat = hand.material
@@ -207,7 +122,7 @@ class MujocoSimulation(Simulation):
         if elastic2d != s["elastic2d"]:
             self.settings = {**s, "elastic2d": elastic2d}
         damping = mat.damping_s if e.sheet_damping else 0.0
-        gravity = _vec(self.scene.gravity())
+        gravity = vec(self.scene.gravity())
         # Collision bits: 1 sheet, 2 balls, 4 table, 8 container, 16 rim proxies.
         sheet_contype = 1 if (e.particle_sheet_contact or e.container_contact or e.table
                               or e.sheet_self_collision) else 0
@@ -216,15 +131,15 @@ class MujocoSimulation(Simulation):
         selfcollide = "auto" if e.sheet_self_collision else "none"
         condim = 3 if e.friction else 1
         friction = self._friction()
-        xml = _mjcf(f"xsim-{self.scene.name}", s, gravity, f"""
-    <flexcomp name="sheet" type="direct" dim="2" point="{_vec(x0)}"
+        xml = mjcf(f"xsim-{self.scene.name}", s, gravity, f"""
+    <flexcomp name="sheet" type="direct" dim="2" point="{vec(x0)}"
               element="{' '.join(map(str, mesh.faces.ravel()))}"
               radius="{s['flex_radius']}" mass="{params.total_mass}">
       <elasticity young="{mat.youngs_modulus}" poisson="{mat.poisson}"
                   thickness="{mesh.thickness}" damping="{damping}" elastic2d="{elastic2d}"/>
-      <contact contype="{sheet_contype}" conaffinity="{sheet_affinity}" condim="{condim}" friction="{_vec(friction)}"
-               selfcollide="{selfcollide}" solref="{_vec(s['contact_solref'])}"
-               solimp="{_vec(s['contact_solimp'])}"/>
+      <contact contype="{sheet_contype}" conaffinity="{sheet_affinity}" condim="{condim}" friction="{vec(friction)}"
+               selfcollide="{selfcollide}" solref="{vec(s['contact_solref'])}"
+               solimp="{vec(s['contact_solimp'])}"/>
     </flexcomp>""")
         spec = mj.MjSpec.from_string(xml)
         for i, m in enumerate(params.mass):
@@ -280,7 +195,7 @@ class MujocoSimulation(Simulation):
         """The table, the container (convex pieces) and the balls, where the scene's effects ask
         for them; ``static_affinity`` is what the static geoms collide with, ``hand_bit`` the
         collision bit of the hand (the sheet or the spoon) that balls meet."""
-        mj, s, e = _mj(), self.settings, self.scene.effects
+        mj, s, e = mujoco_module(), self.settings, self.scene.effects
         condim = 3 if e.friction else 1
         contact = dict(condim=condim, friction=self._friction(),
                        solref=list(s["contact_solref"]), solimp=list(s["contact_solimp"]))
@@ -312,7 +227,7 @@ class MujocoSimulation(Simulation):
                 body.gravcomp = 1.0  # held still (gravity compensated) until release_particles
 
     def _index_equalities(self) -> None:
-        mj, m = _mj(), self.model
+        mj, m = mujoco_module(), self.model
 
         def eid(name: str) -> int:
             return mj.mj_name2id(m, mj.mjtObj.mjOBJ_EQUALITY, name)
@@ -341,7 +256,7 @@ class MujocoSimulation(Simulation):
 
     # ---- protocol ----------------------------------------------------------------------------
     def _step(self, n: int) -> None:
-        mj, m, d = _mj(), self.model, self.data
+        mj, m, d = mujoco_module(), self.model, self.data
         if self._damped_dofs is None:
             mj.mj_step(m, d, nstep=n)
             return
@@ -364,7 +279,7 @@ class MujocoSimulation(Simulation):
 
     def _set_mocap(self, R: np.ndarray, p: np.ndarray) -> None:
         quat = np.zeros(4)
-        _mj().mju_mat2Quat(quat, np.ascontiguousarray(R).ravel())
+        mujoco_module().mju_mat2Quat(quat, np.ascontiguousarray(R).ravel())
         self.data.mocap_pos[0] = p
         self.data.mocap_quat[0] = quat
 
@@ -400,7 +315,7 @@ class MujocoSimulation(Simulation):
         d.time = state["time"]
         self.stage, self.steps_taken = state["stage"], state["steps_taken"]
         self._hand_R, self._hand_p = state["hand_R"].copy(), state["hand_p"].copy()
-        _mj().mj_forward(m, d)
+        mujoco_module().mj_forward(m, d)
         d.qacc_warmstart[:] = state["qacc_warmstart"]
 
     def _max_penetration(self) -> float:
@@ -427,7 +342,7 @@ class MujocoSimulation(Simulation):
         return float(max(0.0, depth[sel].max()))
 
     def _engine_warnings(self) -> list[str]:
-        mj = _mj()
+        mj = mujoco_module()
         out = []
         for kind, label in (
             (mj.mjtWarning.mjWARN_BADQACC, "instability: bad qacc"),
@@ -443,7 +358,7 @@ class MujocoSimulation(Simulation):
         return out
 
     def contact_objects(self) -> dict[str, int]:
-        mj, m = _mj(), self.model
+        mj, m = mujoco_module(), self.model
         names = [mj.mj_id2name(m, mj.mjtObj.mjOBJ_GEOM, g) or "" for g in range(m.ngeom)]
         return {"balls": sum(n.startswith("ball") for n in names), "table": int("table" in names),
                 "container": sum(n.startswith("container") for n in names),
@@ -458,7 +373,7 @@ class MujocoSimulation(Simulation):
         Grip targets and held balls are written as they are now. Not in the file: the mass
         damping -c m v, which this backend applies outside MuJoCo before every step.
         """
-        mj, m, d = _mj(), self.model, self.data
+        mj, m, d = mujoco_module(), self.model, self.data
         spec = mj.MjSpec.from_string(self.spec.to_xml())
         active = {mj.mj_id2name(m, mj.mjtObj.mjOBJ_EQUALITY, k): bool(d.eq_active[k]) for k in range(m.neq)}
         for eq in spec.equalities:

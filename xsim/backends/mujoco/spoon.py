@@ -1,6 +1,6 @@
 """MuJoCo's rigid spoon (``hand.model = "spoon"``): the spoon's convex pieces on the mocap hand.
 
-The mapping (the rest is ``xsim.backends.mujoco``'s, and the same numerical settings apply):
+The mapping (the rest is the sheet's, ``xsim.backends.mujoco.sheet``, and the same numerical settings apply):
 
 * The hand frame is the mocap body ``hand``, as for the sheet; the spoon is one mesh geom per
   convex piece (``Spoon.convex_pieces``: MuJoCo mesh geoms collide as their convex hull, so the
@@ -21,9 +21,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..scene import Scene, SceneError
-from .mujoco import MujocoSimulation, _mj, _mjcf, _vec
-from .spoon import RigidSpoonMixin
+from ...scene import Scene, SceneError
+from ..spoon import RigidSpoonMixin
+from .mjcf import mjcf, mujoco_module, vec
+from .sheet import MujocoSimulation
 
 __all__ = ["MujocoSpoonSimulation", "SPOON_BIT"]
 
@@ -43,12 +44,12 @@ class MujocoSpoonSimulation(RigidSpoonMixin, MujocoSimulation):
     def _make_spec(self):
         import trimesh
 
-        mj = _mj()
+        mj = mujoco_module()
         self._init_spoon()
         s, e = self.settings, self.scene.effects
         condim = 3 if e.friction else 1
         friction = self._friction()
-        spec = mj.MjSpec.from_string(_mjcf(f"xsim-{self.scene.name}-spoon", s, _vec(self.scene.gravity())))
+        spec = mj.MjSpec.from_string(mjcf(f"xsim-{self.scene.name}-spoon", s, vec(self.scene.gravity())))
         hand_body = spec.body("hand")
         spoon_type = SPOON_BIT if e.particle_sheet_contact else 0
         for k, points in enumerate(self.spoon.convex_pieces()):
@@ -62,7 +63,7 @@ class MujocoSpoonSimulation(RigidSpoonMixin, MujocoSimulation):
         return spec
 
     def _index_equalities(self) -> None:
-        mj, m = _mj(), self.model
+        mj, m = mujoco_module(), self.model
         self._stage_eq, self._grip_site, self._vert_body, self._damped_dofs = [], np.zeros(0, int), None, None
         self._hand_body = mj.mj_name2id(m, mj.mjtObj.mjOBJ_BODY, "hand")
         n_balls = self.scene.balls.count if self.scene.balls else 0
@@ -74,7 +75,7 @@ class MujocoSpoonSimulation(RigidSpoonMixin, MujocoSimulation):
         return np.array(d.xmat[self._hand_body]).reshape(3, 3), np.array(d.xpos[self._hand_body])
 
     def contact_objects(self) -> dict[str, int]:
-        mj, m = _mj(), self.model
+        mj, m = mujoco_module(), self.model
         names = [mj.mj_id2name(m, mj.mjtObj.mjOBJ_GEOM, g) or "" for g in range(m.ngeom)]
         colliding = [n for g, n in enumerate(names) if m.geom_contype[g] or m.geom_conaffinity[g]]
         return {"balls": sum(n.startswith("ball") for n in colliding), "table": int("table" in colliding),
