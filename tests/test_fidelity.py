@@ -17,10 +17,9 @@ import pytest
 from scipy.stats import spearmanr
 
 from xsim.optimize.cmaes import Budget, OptimizeError, Problem, manifest_of, optimize
-from xsim.optimize.evaluators import Evaluation, ScoopObjective, SerialEvaluator
+from xsim.optimize.evaluators import Evaluation, ScoopObjective, SerialEvaluator, objective_at
 from xsim.backends.base import get_backend, installed_backends
-from xsim.optimize.fidelity import (Fidelity, FidelityError, apply_updates, default_cheap, level_updates, levels_of,
-                                    objective_at)
+from xsim.optimize.fidelity import Fidelity, FidelityError, apply_updates, default_cheap, level_updates, levels_of
 from xsim.studies.fidelity import NOISE, RHO_MIN, run_fidelity_study, summarise
 from _harness import kill_9_mid_optimize, kill_9_when, xsim
 

@@ -90,9 +90,9 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from .evaluators import (AnalyticObjective, Evaluator, RolloutsRaised, ScoopObjective, raise_uncounted,
+from .evaluators import (AnalyticObjective, Evaluator, RolloutsRaised, ScoopObjective, objective_at, raise_uncounted,
                          trajectory_of)
-from .fidelity import FAITHFUL, Fidelity, FidelityError, objective_at
+from .fidelity import FAITHFUL, Fidelity, FidelityError
 from ..studies.reference import VALIDATION_DIR
 from ..io import atomic_write_bytes, atomic_write_text, write_json
 from ..scoop.trajectory import THETA_NAMES, ParameterBounds, parameter_bounds
@@ -472,7 +472,7 @@ def optimize(
     faithful level's). ``fidelity`` (default: faithful) searches on a cheap level instead
     (``cheap``) or on the cheap level with faithful re-evaluations (``multi``);
     ``cheap_objective`` overrides the cheap level's objective
-    (``xsim.optimize.fidelity.objective_at``). ``progress`` is called with each finished
+    (``xsim.optimize.evaluators.objective_at``). ``progress`` is called with each finished
     generation's record.
     """
     from .evaluators import SerialEvaluator

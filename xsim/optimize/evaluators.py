@@ -37,11 +37,13 @@ import warnings
 import traceback
 import zlib
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from functools import lru_cache
 from typing import Any, Callable, Protocol
 
 import numpy as np
+
+from .fidelity import ANALYTIC_COST, ANALYTIC_SHIFT, FAITHFUL, FidelityError, apply_updates, level_updates
 
 __all__ = [
     "Evaluation",
@@ -58,6 +60,7 @@ __all__ = [
     "BatchEvaluator",
     "LockstepEvaluator",
     "scoop_pairs",
+    "objective_at",
     "EXECUTORS",
     "make_evaluator",
     "EvaluatorError",
@@ -244,8 +247,6 @@ class ScoopObjective:
         if self.sheet:
             scene = scene.with_updates(**{f"hand.sheet.{k}": v for k, v in self.sheet})
         if self.updates:
-            from .fidelity import apply_updates
-
             scene = apply_updates(scene, dict(self.updates))
         return scene, traj
 
@@ -273,9 +274,7 @@ class ScoopObjective:
     def batch_key(self) -> "ScoopObjective":
         """What objectives must share to run in one batch of worlds: all but the container, the
         pour and the seed's direction (each world has its own container mesh and particles)."""
-        import dataclasses
-
-        return dataclasses.replace(self, container="", media_seed=0, direction="N")
+        return replace(self, container="", media_seed=0, direction="N")
 
 
 def scoop_pairs(pairs: Sequence[tuple["ScoopObjective", Sequence[float]]], observe_workers: int = 1
@@ -355,6 +354,19 @@ class AnalyticObjective:
 
     def batch(self, thetas) -> list[Evaluation]:
         return [safe_call(self, t) for t in thetas]
+
+
+def objective_at(problem, level: str):
+    """``problem``'s objective at fidelity ``level`` (``faithful``: ``problem.make_objective()``)."""
+    updates = level_updates(problem.backend, level)
+    objective = problem.make_objective()
+    if level == FAITHFUL:
+        return objective
+    if isinstance(objective, AnalyticObjective):
+        return replace(objective, shift=ANALYTIC_SHIFT, delay_s=objective.delay_s * ANALYTIC_COST)
+    if isinstance(objective, ScoopObjective):
+        return replace(objective, updates=tuple(sorted(updates.items())))
+    raise FidelityError(f"objective {type(objective).__name__} has no fidelity levels")
 
 
 # --- a population in one engine call ----------------------------------------------------------

@@ -38,7 +38,8 @@ Newton: ``coarse`` (the cheapest mesh the suite already trusts for bookkeeping),
 level: the default, unchanged), ``cheap`` (search and report on a cheap level), ``multi``
 (search on the cheap level; each generation's best and the run's final top 3 by the cheap loss
 are re-evaluated on the faithful level, and the result, its plot and the stop at the loss's floor
-use those faithful evaluations; see ``xsim.optimize.cmaes``).
+use those faithful evaluations; see ``xsim.optimize.cmaes``). A problem's objective at a level is
+``xsim.optimize.evaluators.objective_at``.
 
 The analytic stand-in (``--objective analytic``, tests) has the same levels: at any level other
 than ``faithful`` its optimum moves by ``ANALYTIC_SHIFT`` box widths (a biased approximation)
@@ -47,7 +48,6 @@ and it sleeps ``ANALYTIC_COST`` of its delay (a cheaper one).
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -61,7 +61,6 @@ __all__ = [
     "level_updates",
     "cheap_levels",
     "apply_updates",
-    "objective_at",
     "ANALYTIC_SHIFT",
     "ANALYTIC_COST",
 ]
@@ -196,17 +195,3 @@ class Fidelity:
         return {"mode": self.mode, "cheap_level": self.cheap_level,
                 "cheap_updates": level_updates(backend, self.cheap_level) if self.cheap_level else {}}
 
-
-def objective_at(problem, level: str):
-    """``problem``'s objective at fidelity ``level`` (``faithful``: ``problem.make_objective()``)."""
-    from .evaluators import AnalyticObjective, ScoopObjective
-
-    updates = level_updates(problem.backend, level)
-    objective = problem.make_objective()
-    if level == FAITHFUL:
-        return objective
-    if isinstance(objective, AnalyticObjective):
-        return dataclasses.replace(objective, shift=ANALYTIC_SHIFT, delay_s=objective.delay_s * ANALYTIC_COST)
-    if isinstance(objective, ScoopObjective):
-        return dataclasses.replace(objective, updates=tuple(sorted(updates.items())))
-    raise FidelityError(f"objective {type(objective).__name__} has no fidelity levels")

@@ -54,7 +54,8 @@ from typing import Callable
 import numpy as np
 
 from ..io import atomic_write_text, write_json
-from ..optimize.fidelity import FAITHFUL, cheap_levels, level_updates, objective_at
+from ..optimize.evaluators import objective_at
+from ..optimize.fidelity import FAITHFUL, cheap_levels, level_updates
 
 __all__ = ["FidelityStudyError", "FORMAT", "RHO_MIN", "NOISE", "sample_candidates", "run_fidelity_study", "summarise",
            "study_markdown", "study_path"]
