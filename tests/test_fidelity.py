@@ -16,7 +16,9 @@ import numpy as np
 import pytest
 from scipy.stats import spearmanr
 
-from xsim.optimize.cmaes import Budget, OptimizeError, Problem, manifest_of, optimize
+from xsim.optimize.cmaes import optimize
+from xsim.optimize.problem import Budget, OptimizeError, Problem
+from xsim.optimize.run_folder import manifest_of
 from xsim.optimize.evaluators import Evaluation, ScoopObjective, SerialEvaluator, objective_at
 from xsim.backends.base import get_backend, installed_backends
 from xsim.optimize.fidelity import Fidelity, FidelityError, apply_updates, default_cheap, level_updates, levels_of

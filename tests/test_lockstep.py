@@ -122,7 +122,7 @@ def test_softrigid_in_lockstep_ends_every_cell_where_it_ends_alone(tmp_path):
 
 def test_cells_in_lockstep_keep_room_for_all_their_rolled_hands(tmp_path):
     import xsim.scoop.rollout as rollout
-    from xsim.optimize.cmaes import Budget
+    from xsim.optimize.problem import Budget
     from xsim.studies.softrigid import ROLL_BUCKETS_PER_CELL, run_soft_vs_rigid
 
     cells = [("mujoco", c, h) for c in ("bowl-medium", "bowl-big", "plate-big") for h in ("sheet", "spoon")]

@@ -15,7 +15,8 @@ import pytest
 
 from xsim.optimize.evaluators import (AnalyticObjective, BatchEvaluator, Evaluation, ProcessPoolEvaluator,
                                      RolloutsRaised, SerialEvaluator, penalty_loss)
-from xsim.optimize.cmaes import Budget, OptimizeError, Problem, optimize
+from xsim.optimize.cmaes import optimize
+from xsim.optimize.problem import Budget, OptimizeError, Problem
 from xsim.scoop.trajectory import THETA_NAMES
 from _harness import kill_9_mid_optimize, xsim
 
@@ -242,7 +243,7 @@ def test_an_ablation_share_runs_only_its_cells_and_the_whole_run_reuses_them(tmp
     assert progress["Initialization"]["small"]["state"] == "done"  # the Full run's seed
     assert progress["No b1"]["medium"] == {"state": "not started"}
     # a share killed after its first generation reads as checkpointed at generation 1
-    from xsim.optimize.cmaes import write_ablation_progress
+    from xsim.studies.ablation import write_ablation_progress
 
     ck = tmp_path / "bowl-small" / "full" / "checkpoint.json"
     doc = json.loads(ck.read_text())

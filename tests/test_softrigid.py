@@ -165,7 +165,7 @@ def test_a_device_this_machine_lacks_is_refused_before_any_rollout_not_scored_as
 
 
 def test_a_pour_replay_that_raised_is_not_counted_and_a_resume_replays_only_it(tmp_path):
-    from xsim.optimize.cmaes import Problem
+    from xsim.optimize.problem import Problem
     from xsim.optimize.evaluators import Evaluation, RolloutsRaised, SerialEvaluator, _raised
     from xsim.studies.softrigid import replay_pours
 

@@ -206,7 +206,7 @@ def test_a_bad_hand_is_one_line_exit_2_naming_the_allowed_models():
 
 
 def test_optimize_takes_the_spoon_into_its_objective_and_refuses_a_bad_hand():
-    from xsim.optimize.cmaes import OptimizeError, Problem
+    from xsim.optimize.problem import OptimizeError, Problem
 
     problem = Problem("mujoco", "bowl-medium", "10-balls", hand="spoon")
     scene, _ = problem.make_objective().scene(problem.seed_theta())

@@ -91,7 +91,7 @@ def _check_common(backends: list[str], container: str | None, media: str, execut
 def _translated():
     """The optimiser's and evaluators' input errors as one-line user errors."""
     from ..optimize.evaluators import EvaluatorError
-    from ..optimize.cmaes import OptimizeError
+    from ..optimize.problem import OptimizeError
 
     try:
         yield
@@ -110,7 +110,7 @@ def _note_objective(objective: str) -> None:
 
 
 def _budget(popsize: int, generations: int, seed: int, sigma0: float):
-    from ..optimize.cmaes import Budget
+    from ..optimize.problem import Budget
 
     b = Budget(popsize=popsize, generations=generations, sigma0=sigma0, seed=seed)
     with _translated():
@@ -226,7 +226,8 @@ def optimize_cmd(
 ) -> None:
     """CMA-ES over (k1, k2, a1, b1, dangle) in the paper's bounds; checkpointed, resumable."""
     from ..optimize.evaluators import make_evaluator
-    from ..optimize.cmaes import Problem, optimize
+    from ..optimize.cmaes import optimize
+    from ..optimize.problem import Problem
 
     from .scoop import check_hand
 
@@ -303,7 +304,7 @@ def ablate_cmd(
 ) -> None:
     """The paper's Table I: one optimisation per row (a parameter held at its seed value) and
     bowl size, beside the paper's numbers."""
-    from ..optimize.cmaes import ABLATION_CONTAINERS, ABLATION_ROWS, ablate, write_ablation_progress
+    from ..studies.ablation import ABLATION_CONTAINERS, ABLATION_ROWS, ablate, write_ablation_progress
 
     if status:
         if out is None or not out.is_dir():
@@ -339,7 +340,8 @@ def ablate_cmd(
 
 def _parse_cell(text: str) -> tuple[str, str]:
     """("medium", "No b1") from "medium:No b1", checked against the table's columns and rows."""
-    from ..optimize.cmaes import OptimizeError, check_ablation_cell
+    from ..optimize.problem import OptimizeError
+    from ..studies.ablation import check_ablation_cell
 
     column, _, row = (part.strip() for part in text.partition(":"))
     try:
@@ -370,7 +372,7 @@ def transfer_cmd(
 ) -> None:
     """Optimise on each backend, run every optimum on every backend: a matrix of scoop counts."""
     from ..backends.base import installed_backends
-    from ..optimize.cmaes import transfer
+    from ..studies.transfer import transfer
 
     names = [n.strip() for entry in (backends or []) for n in entry.split(",") if n.strip()]
     names = list(dict.fromkeys(names)) or installed_backends()
@@ -491,7 +493,7 @@ def _optimum_of(entry: str) -> tuple[str, list[float]]:
     """``B=PATH``: backend B's optimum from a run folder (its ``result.json``) or that file."""
     import json
 
-    from ..optimize.cmaes import THETA_NAMES
+    from ..scoop.trajectory import THETA_NAMES
 
     name, sep, where = entry.partition("=")
     if not sep or not name.strip() or not where.strip():

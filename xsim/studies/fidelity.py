@@ -126,7 +126,7 @@ def run_fidelity_study(
     updates leave the rigid spoon as it is, its time step does not)."""
     import json
 
-    from ..optimize.cmaes import Problem
+    from ..optimize.problem import Problem
     from ..optimize.evaluators import SerialEvaluator, raise_uncounted
 
     if not isinstance(n, int) or n < 4:

@@ -53,7 +53,7 @@ class RealGapError(ValueError):
 
 def real_robot(task: str) -> dict:
     """Table II's row for ``task``: unit, the trials and their mean, and the source."""
-    from ..optimize.cmaes import paper_reference
+    from .reference import paper_reference
 
     t2 = paper_reference()["table2_real_robot"]
     key, unit = {"10-balls": ("balls_10", "balls"), "20-balls": ("balls_20", "balls"),
@@ -94,7 +94,8 @@ def run_realgap(
     progress: Callable[[str], None] | None = None,
 ) -> dict:
     """The study (module doc); returns the document written to ``OUT/realgap.json``."""
-    from ..optimize.cmaes import Budget, Problem, optimize
+    from ..optimize.cmaes import optimize
+    from ..optimize.problem import Budget, Problem
     from ..optimize.evaluators import SerialEvaluator, raise_uncounted
 
     if not backends:

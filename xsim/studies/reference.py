@@ -110,3 +110,12 @@ def derived_reference_toml(radius: float = 0.050) -> str:
 
 if __name__ == "__main__":
     print(atomic_write_text(default_reference_path(), derived_reference_toml()))
+
+
+PAPER_FILE = VALIDATION_DIR / "reference" / "scooping_paper.toml"
+
+
+def paper_reference(path: Path = PAPER_FILE) -> dict:
+    """The paper's Table I and Table II as stored in ``validation/reference/scooping_paper.toml``."""
+    with open(path, "rb") as fh:
+        return tomllib.load(fh)

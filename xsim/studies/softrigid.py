@@ -17,7 +17,7 @@ particles (faithful, ``OUT/BACKEND/CONTAINER/HAND/pours.json``), and the table g
 standard deviation beside the optimised count: one pour's optimum says little where the count
 depends on the pour (MuJoCo's spoon ranks candidates at rho +0.22 between two pours).
 
-**The table** is always assembled from the run folders (``xsim.optimize.cmaes.run_state``), so
+**The table** is always assembled from the run folders (``xsim.optimize.run_folder.run_state``), so
 it is current after every cell and reads the same whether the cells ran here, elsewhere or over
 several sessions: per backend and container the seed's count and the best optimised count of
 each hand (with the cell's state: done, checkpointed at generation g, not started), the
@@ -126,7 +126,8 @@ def run_soft_vs_rigid(
     (``soft_vs_rigid_table``). ``settings(backend)``: the cell's ``Problem.settings`` (e.g. Warp's
     device); ``fidelity``: every cell's plan (each backend's own cheap level); ``pours`` > 1: each
     finished cell's optimum replayed on the next pours too (``replay_pours``)."""
-    from ..optimize.cmaes import Budget, Problem, optimize
+    from ..optimize.cmaes import optimize
+    from ..optimize.problem import Budget, Problem
     from ..optimize.evaluators import LockstepEvaluator, SerialEvaluator
 
     if not isinstance(pours, int) or pours < 1:
@@ -281,7 +282,7 @@ def _fidelity_of(folder: Path) -> str:
 
 def soft_vs_rigid_table(out: str | Path) -> dict:
     """The table of the study in ``out``, read from its run folders without running anything."""
-    from ..optimize.cmaes import run_state
+    from ..optimize.run_folder import run_state
 
     out = Path(out)
     path = out / "study.json"
