@@ -48,7 +48,8 @@ def measure(backend: str) -> dict:
     from xsim.rollout import roll_to_rest
     from xsim.scene import roll_scene
     from xsim.scoop.media import scoop_scene
-    from xsim.scoop.rollout import run_scoop, seed_trajectory
+    from xsim.scoop.rollout import run_scoop
+    from xsim.scoop.trajectory import seed_trajectory
 
     try:
         cls = get_backend(backend)

@@ -77,7 +77,7 @@ def test_state_snapshot_is_refused_with_its_reason():
 @pytest.mark.slow
 def test_a_scoop_counts_every_ball_and_repeats():
     """Conservation and determinism on CPU (uncached: the snapshot is refused)."""
-    from xsim.scoop.rollout import seed_trajectory
+    from xsim.scoop.trajectory import seed_trajectory
 
     _, spec = seed_trajectory("bowl-medium")
     scene = scoop_scene("bowl-medium", "10-balls", spec)

@@ -105,7 +105,8 @@ def coarse_recorded():
     """The coarse seed scoop with its side views recorded (every 0.5 s)."""
     from xsim.scoop.frames import FrameRecorder
     from xsim.scoop.media import scoop_scene
-    from xsim.scoop.rollout import run_scoop, seed_trajectory
+    from xsim.scoop.rollout import run_scoop
+    from xsim.scoop.trajectory import seed_trajectory
 
     traj, spec = seed_trajectory("bowl-medium")
     scene = scoop_scene("bowl-medium", "10-balls", spec, roll_deg=traj.roll_bucket_deg).with_updates(**COARSE)

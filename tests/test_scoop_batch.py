@@ -10,7 +10,8 @@ pytest.importorskip("warp")
 pytestmark = pytest.mark.slow
 
 import xsim.scoop.rollout  # noqa: E402
-from xsim.optimize.evaluators import BatchEvaluator, ScoopObjective, trajectory_of  # noqa: E402
+from xsim.optimize.evaluators import BatchEvaluator, ScoopObjective  # noqa: E402
+from xsim.scoop.trajectory import trajectory_of  # noqa: E402
 from xsim.scoop.rollout import run_scoop  # noqa: E402
 
 # Fast enough for the default run: the smallest roll bucket (one stage), a quick pass and a coarse

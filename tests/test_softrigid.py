@@ -155,7 +155,8 @@ def test_a_device_this_machine_lacks_is_refused_before_any_rollout_not_scored_as
         assert not (tmp_path / "s" / "warp").exists()  # no cell was run, or written as done
     # below the command line too: a population asking for it raises, it is no candidate's failure
     from xsim.backends.base import BackendUnavailable
-    from xsim.optimize.evaluators import ScoopObjective, scoop_batch, trajectory_of
+    from xsim.optimize.evaluators import ScoopObjective, scoop_batch
+    from xsim.scoop.trajectory import trajectory_of
 
     obj = ScoopObjective("warp", "bowl-medium", "10-balls", settings=(("warp", (("device", "cuda"),)),))
     scene = obj.scene(trajectory_of("bowl-medium", None).theta.tolist())[0]

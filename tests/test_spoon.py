@@ -222,7 +222,8 @@ def test_optimize_takes_the_spoon_into_its_objective_and_refuses_a_bad_hand():
 
 
 def _seed_poses(container):
-    from xsim.scoop.rollout import ScoopConfig, UP, hand_rotation, heading, seed_trajectory
+    from xsim.scoop.rollout import ScoopConfig, UP, hand_rotation, heading
+    from xsim.scoop.trajectory import seed_trajectory
 
     traj, spec = seed_trajectory(container)
     scene = scoop_scene(container, "10-balls", spec, roll_deg=traj.roll_bucket_deg, hand_model="spoon")

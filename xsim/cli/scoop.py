@@ -67,7 +67,7 @@ def check_hand(hand: str) -> str:
 
 
 def _trajectory(container: str, params, direction: str, n_waypoints: int, speed: float | None):
-    from ..scoop.rollout import seed_trajectory
+    from ..scoop.trajectory import seed_trajectory
 
     try:
         return seed_trajectory(container, params, direction, n_waypoints, speed)

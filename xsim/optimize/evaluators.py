@@ -38,7 +38,6 @@ import traceback
 import zlib
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
-from functools import lru_cache
 from typing import Any, Callable, Protocol
 
 import numpy as np
@@ -181,25 +180,6 @@ def safe_call(objective: Objective, theta: Sequence[float]) -> Evaluation:
 
 
 # --- objectives -------------------------------------------------------------------------------
-@lru_cache(maxsize=32)
-def _seed(container: str, direction: str):
-    """(ScoopSeed, angle_initial_deg) of a container: perception once per process."""
-    from ..containers import angle_initial_deg, get_container
-    from ..scoop.perception import perceive_container
-    from ..scoop.trajectory import fit_seed
-
-    c = get_container(container)
-    return fit_seed(perceive_container(c), direction), angle_initial_deg(c)
-
-
-def trajectory_of(container: str, theta, direction: str = "N", n_waypoints: int = 21):
-    """The paper's trajectory for theta (None: the seed), with the seed fitted once per process."""
-    from ..scoop.trajectory import build_trajectory
-
-    seed, angle0 = _seed(container, direction)
-    return build_trajectory(seed, theta, angle0, n_waypoints)
-
-
 @dataclass(frozen=True)
 class ScoopObjective:
     """theta -> one scoop rollout (``xsim.scoop.rollout.run_scoop``) on a fixed scene and pour seed."""
@@ -210,7 +190,7 @@ class ScoopObjective:
     media_seed: int = 0  # the particles' pour: the same for every candidate
     direction: str = "N"
     n_waypoints: int = 21
-    speed: float | None = None  # m/s; None: xsim.scoop.rollout.DEFAULT_SPEED
+    speed: float | None = None  # m/s; None: xsim.scoop.trajectory.DEFAULT_SPEED
     settings: tuple = ()  # ((backend, ((key, value), ...)), ...): hashable scene settings overrides
     weights: tuple = ()  # ((name, value), ...) overriding ScoopWeights
     sheet: tuple = ()  # ((field, value), ...) overriding the hand's SheetSpec, e.g. (("rings", 2),): a coarser fidelity
@@ -233,14 +213,10 @@ class ScoopObjective:
     def scene(self, theta):
         """(Scene, ScoopTrajectory) of theta."""
         from ..scoop.media import scoop_scene
-        from ..scene import TrajectorySpec
-        from ..scoop.rollout import DEFAULT_SPEED
+        from ..scoop.trajectory import trajectory_of, trajectory_spec
 
         traj = trajectory_of(self.container, theta, self.direction, self.n_waypoints)
-        spec = TrajectorySpec(waypoints=[tuple(map(float, p)) for p in traj.waypoints],
-                              pitch_rad=[float(p) for p in traj.pitch_rad],
-                              speed=DEFAULT_SPEED if self.speed is None else float(self.speed),
-                              params=[float(v) for v in traj.theta])
+        spec = trajectory_spec(traj, self.speed)
         settings = {b: dict(kv) for b, kv in self.settings} or None
         scene = scoop_scene(self.container, self.media, spec, seed=self.media_seed, roll_deg=traj.roll_bucket_deg,
                             settings=settings, hand_model=self.hand)

@@ -12,8 +12,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from .evaluators import AnalyticObjective, ScoopObjective, trajectory_of
-from ..scoop.trajectory import THETA_NAMES, ParameterBounds, parameter_bounds
+from .evaluators import AnalyticObjective, ScoopObjective
+from ..scoop.trajectory import THETA_NAMES, ParameterBounds, container_seed, parameter_bounds, trajectory_of
 
 __all__ = ["OptimizeError", "Budget", "Problem", "OBJECTIVES", "OPEN_END_EPS"]
 
@@ -87,9 +87,7 @@ class Problem:
 
     # the seed, the bounds, theta <-> unit box
     def seed(self):
-        from .evaluators import _seed
-
-        return _seed(self.container, self.direction)[0]
+        return container_seed(self.container, self.direction)[0]
 
     def seed_theta(self) -> np.ndarray:
         return self.seed().theta(0.0)

@@ -112,6 +112,7 @@ import numpy as np
 from ..backends.base import Simulation, get_backend
 from ..metrics import SheetCrossings, SpoonCrossings
 from ..scene import Scene, SceneError, TrajectorySpec
+from .trajectory import seed_trajectory
 
 __all__ = [
     "ScoopWeights",
@@ -124,7 +125,6 @@ __all__ = [
     "run_scoop",
     "run_scoop_batch",
     "scoop",
-    "seed_trajectory",
     "loss_terms",
     "classify_particles",
     "scoop_verdict",
@@ -953,32 +953,6 @@ def _lockstep_motions(batch, motions: list["_Motion"], views: list[Simulation], 
         if all(m.done for m in motions):
             return
         k, live = k + 1, command(k + 1)
-
-
-def seed_trajectory(container: str, theta=None, direction: str = "N", n_waypoints: int = 21,
-                    speed: float | None = None):
-    """Perception -> seed -> the paper's trajectory for ``theta`` (None: the seed itself).
-
-    Returns (ScoopTrajectory, TrajectorySpec).
-    """
-    from ..containers import angle_initial_deg, get_container
-    from .perception import perceive_container
-    from .trajectory import build_trajectory, fit_seed
-
-    c = get_container(container)
-    seed = fit_seed(perceive_container(c), direction)
-    traj = build_trajectory(seed, theta, angle_initial_deg(c), n_waypoints)
-    spec = TrajectorySpec(
-        waypoints=[tuple(map(float, p)) for p in traj.waypoints],
-        pitch_rad=[float(p) for p in traj.pitch_rad],
-        speed=DEFAULT_SPEED if speed is None else float(speed),
-        params=[float(v) for v in traj.theta],
-    )
-    return traj, spec
-
-
-# ASSUMPTION (the paper gives no speed): 0.1 m/s along the path.
-DEFAULT_SPEED = 0.10
 
 
 def scoop(backend: str, container: str, media: str, trajectory: TrajectorySpec | None = None,

@@ -26,6 +26,7 @@ import csv
 import io
 import json
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +36,7 @@ from ..hand_models.actuation import ROLL_MAX_DEG, ROLL_MIN_DEG, roll_bucket
 from ..hand_models.cone import ideal_cone
 from ..hand_models.mount import TOOL_TILT_DEG
 from ..io import atomic_write_text
+from ..scene import TrajectorySpec
 from .perception import RingCompassSkeleton
 
 __all__ = [
@@ -65,6 +67,11 @@ __all__ = [
     "pitch_band_deg",
     "ScoopTrajectory",
     "build_trajectory",
+    "DEFAULT_SPEED",
+    "container_seed",
+    "trajectory_of",
+    "trajectory_spec",
+    "seed_trajectory",
 ]
 
 # The paper's data-driven bounds (eqs. k1_bound .. angle_bound).
@@ -418,3 +425,42 @@ def build_trajectory(
         theta=theta.copy(), angle_initial_deg=float(angle_initial_deg), direction=seed.path.direction,
         plane=seed.plane,
     )
+
+
+# --- a container's trajectory: perception -> seed -> trajectory -> the scene's TrajectorySpec ----
+# ASSUMPTION (the paper gives no speed): 0.1 m/s along the path.
+DEFAULT_SPEED = 0.10
+
+
+@lru_cache(maxsize=32)
+def container_seed(container: str, direction: str = "N") -> tuple[ScoopSeed, float]:
+    """(ScoopSeed, angle_initial_deg) of a container: perception and the seed fit once per process."""
+    from ..containers import angle_initial_deg, get_container
+    from .perception import perceive_container
+
+    c = get_container(container)
+    return fit_seed(perceive_container(c), direction), angle_initial_deg(c)
+
+
+def trajectory_of(container: str, theta=None, direction: str = "N", n_waypoints: int = 21) -> "ScoopTrajectory":
+    """The paper's trajectory for ``theta`` (None: the seed itself) in ``container``."""
+    seed, angle0 = container_seed(container, direction)
+    return build_trajectory(seed, theta, angle0, n_waypoints)
+
+
+def trajectory_spec(traj: "ScoopTrajectory", speed: float | None = None) -> TrajectorySpec:
+    """The scene's ``TrajectorySpec`` of ``traj`` at ``speed`` (m/s; None: ``DEFAULT_SPEED``)."""
+    return TrajectorySpec(
+        waypoints=[tuple(map(float, p)) for p in traj.waypoints],
+        pitch_rad=[float(p) for p in traj.pitch_rad],
+        speed=DEFAULT_SPEED if speed is None else float(speed),
+        params=[float(v) for v in traj.theta],
+    )
+
+
+def seed_trajectory(container: str, theta=None, direction: str = "N", n_waypoints: int = 21,
+                    speed: float | None = None) -> tuple["ScoopTrajectory", TrajectorySpec]:
+    """Perception -> seed -> the paper's trajectory for ``theta`` (None: the seed itself), and its
+    ``TrajectorySpec``: (ScoopTrajectory, TrajectorySpec)."""
+    traj = trajectory_of(container, theta, direction, n_waypoints)
+    return traj, trajectory_spec(traj, speed)

@@ -45,7 +45,7 @@ from .bench import provenance
 from ..io import write_json
 from ..rollout import BLOWUP_M, roll_to_rest, run_cup
 from ..scene import Scene, SceneError, cup_scene, roll_scene
-from ..scoop.rollout import DEFAULT_SPEED
+from ..scoop.trajectory import DEFAULT_SPEED
 
 __all__ = ["Case", "CASES", "QUICK_CASES", "STATUSES", "LINK_GAP_TOL_MM", "PENETRATION_TOL_MM",
            "run_case", "run_stability", "status_of", "through_sheet"]
@@ -110,7 +110,7 @@ def _fast_rice_sweep(roll: float, rings, backend: str) -> Scene:
     # The seed scoop of bowl-medium through rice, at 3x the default trajectory speed; its own
     # roll bucket (the trajectory's), not the suite's base roll.
     from ..scoop.media import scoop_scene
-    from ..scoop.rollout import seed_trajectory
+    from ..scoop.trajectory import seed_trajectory
 
     traj, spec = seed_trajectory(SWEEP_CONTAINER, speed=SWEEP_SPEED_FACTOR * DEFAULT_SPEED)
     scene = scoop_scene(SWEEP_CONTAINER, "rice", spec, roll_deg=traj.roll_bucket_deg)
