@@ -4,7 +4,7 @@
     python benchmarks/roll_and_scoop.py --backend mujoco --backend warp
 
 Per backend, one after the other in this process: the staged roll of ``xsim validate --roll 60``
-(built from the shared roll scene, ``xsim.rollout.roll_to_rest``), then the seed scoop of
+(built from the shared roll scene, ``xsim.roll.roll_to_rest``), then the seed scoop of
 bowl-medium / 10 balls (``xsim.scoop.rollout.run_scoop`` without the rolled-hand cache, so it
 rolls again in its own bucket, settles, sweeps, lifts and holds). Each is timed twice: wall
 seconds (``time.perf_counter``) and this process's CPU seconds (``time.process_time``, every
@@ -45,7 +45,7 @@ def _timed(fn):
 
 
 def measure(backend: str) -> dict:
-    from xsim.rollout import roll_to_rest
+    from xsim.roll import roll_to_rest
     from xsim.scene import roll_scene
     from xsim.scoop.media import scoop_scene
     from xsim.scoop.rollout import run_scoop

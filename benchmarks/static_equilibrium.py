@@ -65,7 +65,7 @@ from xsim.scene import roll_scene
 
 def warp_rest(scene):
     from xsim.backends.warp import WarpBackend
-    from xsim.rollout import roll_to_rest
+    from xsim.roll import roll_to_rest
 
     sim = WarpBackend.build(scene)
     res = roll_to_rest(sim)

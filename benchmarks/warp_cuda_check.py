@@ -3,7 +3,7 @@
     python benchmarks/warp_cuda_check.py                # roll 60, default settings
     python benchmarks/warp_cuda_check.py --roll 100 --precision float32
 
-Runs ``xsim.rollout.roll_to_rest(WarpBackend.build(roll_scene(roll), device=...))`` on "cpu" and
+Runs ``xsim.roll.roll_to_rest(WarpBackend.build(roll_scene(roll), device=...))`` on "cpu" and
 on "cuda" and prints half-angle, rim, out-of-roundness, drift and wall time for each, then their
 differences and the largest distance between the two runs' vertices (mm). The runs use the same
 kernels; they differ by floating-point order (atomics, fused multiply-adds), which a stiff,
@@ -19,7 +19,7 @@ import numpy as np
 import warp as wp
 
 from xsim.backends.warp import WarpBackend
-from xsim.rollout import roll_to_rest
+from xsim.roll import roll_to_rest
 from xsim.scene import roll_scene
 
 FIELDS = ("half_angle_deg", "rim_diameter_mm", "out_of_round_mm", "half_angle_drift_deg_per_s", "wall_s")

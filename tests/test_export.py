@@ -10,7 +10,7 @@ import pytest
 
 from xsim.backends.base import get_backend
 from xsim.metrics import shape_metrics, vertex_strain
-from xsim.rollout import roll_to_rest
+from xsim.roll import roll_to_rest
 from xsim.scene import parse_scene, roll_scene
 
 

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from xsim.backends.static import StaticBackend
-from xsim.rollout import RollProgress, roll_to_rest
+from xsim.roll import RollProgress, roll_to_rest
 from xsim.scene import roll_scene
 from xsim.studies.validate import RollEta, ValidateProgress, validate
 

@@ -12,7 +12,7 @@ pytest.importorskip("pybullet")
 
 from xsim.backends.base import get_backend  # noqa: E402
 from xsim.hand_models import BUCKETS_DEG  # noqa: E402
-from xsim.rollout import roll_to_rest  # noqa: E402
+from xsim.roll import roll_to_rest  # noqa: E402
 from xsim.scene import roll_scene  # noqa: E402
 
 PybulletBackend = get_backend("pybullet")

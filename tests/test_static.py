@@ -26,7 +26,7 @@ import pytest
 
 from xsim.backends.base import get_backend
 from xsim.backends.static import StaticBackend
-from xsim.rollout import roll_to_rest
+from xsim.roll import roll_to_rest
 from xsim.scene import SceneError, cup_scene, roll_scene
 
 CHEAP = {"lbfgs_maxiter": 20, "newton_polish": False}  # stops far from the minimum, in ~0.1 s

@@ -156,7 +156,7 @@ def test_a_fast_small_ball_tunnels_through_a_warp_sheet_and_is_counted(warp):
     moves 4.4 mm per solver step, four times the contact reach (radius + half thickness,
     1.1 mm), and passes the sheet between two contact checks. Coarse sheet, short roll:
     about 1 s of CPU."""
-    from xsim.rollout import run_cup
+    from xsim.roll import run_cup
 
     scene = cup_scene(20).with_updates(**{
         "hand.sheet.rings": 2, "hand.sheet.rim_steps": 36, "balls.count": 1, "balls.diameter": 0.002,

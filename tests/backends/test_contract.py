@@ -17,7 +17,7 @@ import pytest
 
 from xsim.backends.base import Batch, BackendUnavailable, get_backend, registered_backends
 from xsim.hand_models import BUCKETS_DEG
-from xsim.rollout import roll_to_rest, run_cup
+from xsim.roll import roll_to_rest, run_cup
 from xsim.scene import EFFECTS, SceneError, cup_scene, roll_scene
 from xsim.studies.stability import CASES, QUICK_CASES, cell_text, run_case
 

@@ -22,7 +22,7 @@ CLAIMS = {"roll_bucket", "settled", "model_gap", "hang", "hard_case", "cup", "bu
 
 
 def test_importing_the_package_and_its_cli_loads_no_engine():
-    code = ("import sys, xsim.cli, xsim.backends.base, xsim.rollout, xsim.scene; "
+    code = ("import sys, xsim.cli, xsim.backends.base, xsim.roll, xsim.scene; "
             f"print([m for m in {ENGINES!r} if m in sys.modules])")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr

@@ -24,7 +24,7 @@ never for a backend's name:
 
 A backend translates the scene into its engine and back. Physics decisions shared by all
 backends (the stage schedule, the metrics, what "stable" means) live outside the backends
-(``xsim.rollout``, ``xsim.metrics``). Where a backend must deviate from the abstract sheet (a
+(``xsim.roll``, ``xsim.metrics``). Where a backend must deviate from the abstract sheet (a
 stiffness cap, a coarser contact model) it says so in ``Simulation.deviations``.
 """
 

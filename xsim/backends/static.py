@@ -23,7 +23,7 @@ Refused: particles, contacts of any kind, friction, table, container, hand motio
 ``set_hand_pose`` after build raises ``SceneError``). Balls, contacts and a moving hand have
 no static equilibrium of the sheet alone.
 
-Time and stages, shaped so that ``xsim.rollout.roll_to_rest`` runs unchanged:
+Time and stages, shaped so that ``xsim.roll.roll_to_rest`` runs unchanged:
 
 * ``step(n)`` only advances simulated time by n nominal steps of ``dt``; nothing moves.
 * ``set_roll_stage(k)`` marks the equilibrium of stage k's links as wanted; ``sheet_vertices()``

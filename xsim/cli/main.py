@@ -292,7 +292,7 @@ def export(
     MJCF with keyframe 'state' and the final stage's links active), and the rolled sheet in the
     hand frame as OBJ (or PLY with per-vertex strain)."""
     from ..metrics import vertex_strain
-    from ..rollout import roll_to_rest
+    from ..roll import roll_to_rest
 
     if backend not in REGISTRY:
         raise UserError(f"--backend {backend}: unknown; registered: {', '.join(REGISTRY)}")

@@ -4,7 +4,7 @@ Phases (simulated time; every number is a module constant or a ``ScoopConfig`` f
 
 1. **Roll and settle.** The hand rolls to its bucket at the roll pose (apex
    ``media.ROLL_CLEARANCE_M`` above the rim, over the container centre, opening up), by the shared
-   staged schedule (``xsim.rollout.roll_to_rest``: ``stage_s`` per stage, then ``settle_s``).
+   staged schedule (``xsim.roll.roll_to_rest``: ``stage_s`` per stage, then ``settle_s``).
    The particles are released at the start of the roll, from a seeded loose pour above the
    floor, and settle in the container during the same time (the settling phase: 0.9 s at bucket
    20, 1.7 s at 60). The state after this phase is cached per (backend, scene without its
@@ -140,7 +140,10 @@ RESULT_KEYS = ("scooped", "overflow", "remaining", "through_sheet", "scooped_g",
                "through_sheet_g", "collision", "unreached", "loss", "verdict", "n_particles", "wall_s", "settings")
 VERDICTS = ("ok", "failed", "through the sheet")
 UP = np.array([0.0, 0.0, 1.0])
-BLOWUP_M = 1.0  # a sheet vertex farther than this from the container: the run blew up
+# A sheet vertex farther than this from the container (its centre at rim height) during the motion:
+# the scoop blew up. Not the roll's BLOWUP_DISPLACEMENT_M (xsim.roll: 0.2 m from a vertex's own
+# start, with the hand still): the moving hand carries the sheet farther than that from its start.
+SHEET_LOST_M = 1.0
 # A particle may leave the container and roll on across the table (no rolling resistance in the
 # engines): that is overflow, not a blow-up (measured: MuJoCo balls knocked out of bowl-small
 # rolled 1 m in 1.2 s at table height). Only a particle this far away counts as a blow-up.
@@ -511,7 +514,7 @@ def _rolled(backend: str, scene: Scene, use_cache: bool, sim: Simulation | None 
     """A simulation whose hand is rolled and whose particles have settled (phase 1); ``sim``:
     a fresh simulation of ``scene`` to do it in (else one is built with ``overrides``). Cached
     in memory (``_ROLL_CACHE``) and, where ``$XSIM_ROLL_CACHE`` names a folder, on disk."""
-    from ..rollout import roll_to_rest
+    from ..roll import roll_to_rest
 
     key = _cache_key(backend, scene, overrides)
     if use_cache and key in _ROLL_CACHE:
@@ -585,12 +588,12 @@ def settle_rigid(sim: Simulation) -> dict:
     the sheet's staged roll at this roll angle and its settle take (``stage_s`` per stage, then
     ``settle_s``), with the hand at its roll pose. Returns the roll record's keys: the spoon's
     rim diameter, no half-angle (None) and no out-of-round (0), ``ideal`` the spoon's summary."""
-    from ..rollout import _is_stable
+    from ..roll import is_stable
 
     scene = sim.scene
     n = max(1, int(round((sim.hand.schedule.steps * scene.stage_s + scene.settle_s) / sim.dt)))
     sim.step(n)
-    stable, why = _is_stable(sim.diagnostics())
+    stable, why = is_stable(sim.diagnostics())
     spoon = scene.spoon_model()
     return {"half_angle_deg": None, "rim_diameter_mm": 1e3 * spoon.rim_diameter, "out_of_round_mm": 0.0,
             "stable": stable, "failure": why, "sim_s": sim.time, "ideal": spoon.summary()}
@@ -654,7 +657,7 @@ class _Motion:
         else:
             far = np.linalg.norm(x - self.centre, axis=1).max()
             lost = np.linalg.norm(parts - self.centre, axis=1).max() if len(parts) else 0.0
-            if far > BLOWUP_M:
+            if far > SHEET_LOST_M:
                 self.failure = f"blow-up at t = {k * self.control_dt:.3f} s: a sheet vertex {far:.2f} m from the container"
             elif lost > PARTICLE_LOST_M:
                 self.failure = f"blow-up at t = {k * self.control_dt:.3f} s: a particle {lost:.1f} m from the container"

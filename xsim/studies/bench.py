@@ -1,6 +1,6 @@
 """``xsim bench``: what accuracy costs in time, per backend.
 
-For each backend and roll angle the bench runs the staged roll (``xsim.rollout.roll_to_rest``)
+For each backend and roll angle the bench runs the staged roll (``xsim.roll.roll_to_rest``)
 at a set of numerical settings and mesh resolutions and measures:
 
 * the error of the rolled sheet against the backend's own finest setting (half-angle difference
@@ -53,7 +53,7 @@ from ..backends.base import REGISTRY, BackendUnavailable, backend_versions, get_
 from ..hand_models import reference_energy
 from ..io import write_json
 from ..metrics import chamfer
-from ..rollout import roll_to_rest
+from ..roll import roll_to_rest
 from ..scene import Scene, SceneError, cup_scene, roll_scene
 from .validate import _error_vs_model
 

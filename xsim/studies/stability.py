@@ -5,7 +5,7 @@ Each cell (case x backend) is one of
 * ``ok``: stable, every active link gap within ``LINK_GAP_TOL_MM``, no penetration beyond
   ``PENETRATION_TOL_MM`` and no particle through the sheet;
 * ``NaN``: non-finite positions;
-* ``blow-up``: a vertex farther than ``xsim.rollout.BLOWUP_M`` from its start, or an engine
+* ``blow-up``: a vertex farther than ``xsim.roll.BLOWUP_DISPLACEMENT_M`` from its start, or an engine
   instability warning;
 * ``constraint violation``: a roll link gap above ``LINK_GAP_TOL_MM`` at the end;
 * ``penetration``: a particle through the sheet (``through_sheet`` > 0), or balls / sheet deeper
@@ -24,7 +24,7 @@ penetration at most 2 mm.
 
 ``through_sheet`` is one count everywhere: particles that passed through the sheet rather than
 over its rim, by ``xsim.metrics.SheetCrossings`` (the cup cases check it every 10 ms of the hold,
-``xsim.rollout.run_cup``; the scoop case every control step, ``xsim.scoop.rollout``). Cases of
+``xsim.roll.run_cup``; the scoop case every control step, ``xsim.scoop.rollout``). Cases of
 kind ``scoop`` run the whole scoop (roll, settle, sweep, lift, hold); their penetration is the
 backend's at the end of the hold, and ``kept`` is the scooped count.
 """
@@ -43,7 +43,7 @@ import numpy as np
 from ..backends.base import BackendUnavailable, backend_versions, get_backend
 from .bench import provenance
 from ..io import write_json
-from ..rollout import BLOWUP_M, roll_to_rest, run_cup
+from ..roll import BLOWUP_DISPLACEMENT_M, roll_to_rest, run_cup
 from ..scene import Scene, SceneError, cup_scene, roll_scene
 from ..scoop.trajectory import DEFAULT_SPEED
 
@@ -338,10 +338,10 @@ def _reason(cell: dict) -> str | None:
             return cell["failure"]
         bad = [w for w in cell.get("warnings", []) if w.startswith("instability")]
         if cell.get("kind") == "cup":
-            return ("unstable while holding the balls (xsim.rollout.run_cup: non-finite, a vertex beyond "
-                    f"{BLOWUP_M} m or an engine instability warning); at the end: max vertex displacement "
+            return ("unstable while holding the balls (xsim.roll.run_cup: non-finite, a vertex beyond "
+                    f"{BLOWUP_DISPLACEMENT_M} m or an engine instability warning); at the end: max vertex displacement "
                     f"{cell['max_displacement_m']:.3f} m" + (f", {bad[0]}" if bad else ""))
-        return bad[0] if bad else f"max vertex displacement {cell['max_displacement_m']:.3f} m (limit {BLOWUP_M} m)"
+        return bad[0] if bad else f"max vertex displacement {cell['max_displacement_m']:.3f} m (limit {BLOWUP_DISPLACEMENT_M} m)"
     if s == "constraint violation":
         return f"link gap {cell['max_link_gap_mm']:.2f} mm > {LINK_GAP_TOL_MM} mm"
     if s == "penetration":
@@ -379,7 +379,7 @@ def run_stability(backends: list[str], cases: list[str] | None = None, roll_deg:
                    "cases": [n for n in CASES if n in every_case], "roll_deg": roll_deg, "rings": rings,
                    "cell_timeout_s": timeout_s},
         "tolerances": {"link_gap_mm": LINK_GAP_TOL_MM, "penetration_mm": PENETRATION_TOL_MM,
-                       "blowup_m": BLOWUP_M, "cup_hold_s": CUP_HOLD_S},
+                       "blowup_m": BLOWUP_DISPLACEMENT_M, "cup_hold_s": CUP_HOLD_S},
         "cases": {n: {"what": CASES[n].what, "kind": CASES[n].kind,
                       "default_settings": CASES[n].default_settings} for n in CASES if n in every_case},
         "versions": {**old.get("versions", {}), **backend_versions(backends)},

@@ -16,7 +16,7 @@ from ..metrics import chamfer, cone_aligned
 from .reference import load_reference
 from .tolerances import COLLAPSED_FRACTION, LABELS, Tolerances
 from ..backends import native_output
-from ..rollout import RollProgress, roll_to_rest
+from ..roll import RollProgress, roll_to_rest
 from ..scene import Scene, SceneError
 
 __all__ = ["validate", "ValidateProgress", "RollEta", "COLD_START", "pairwise_gaps", "SHAPE_KEYS", "verdict", "VERDICTS", "FAILS_CHECK"]

@@ -18,11 +18,12 @@ from .backends.base import Batch, SerialBatch, Simulation
 from .metrics import SheetCrossings, ShapeMetrics, fit_sheet_cone, shape_metrics
 
 __all__ = ["RollResult", "RollProgress", "roll_to_rest", "CupResult", "run_cup", "DRIFT_WINDOW_S", "SETTLED_DEG_PER_S",
-           "BLOWUP_M"]
+           "BLOWUP_DISPLACEMENT_M", "is_stable"]
 
 DRIFT_WINDOW_S = 0.2
 SETTLED_DEG_PER_S = 1.0  # |d half-angle / dt| and the axis' turn rate below this over the drift window: settled
-BLOWUP_M = 0.2  # a vertex farther than this from its start: blown up
+BLOWUP_DISPLACEMENT_M = 0.2  # a vertex farther than this from its start: blown up (the scoop's test while the hand
+# moves is xsim.scoop.rollout.SHEET_LOST_M, a distance from the container)
 SAMPLES_IN_WINDOW = 5
 
 
@@ -71,10 +72,10 @@ def _steps_for(sim: Simulation, seconds: float) -> int:
     return max(1, int(round(seconds / sim.dt)))
 
 
-def _is_stable(diag) -> tuple[bool, str | None]:
+def is_stable(diag) -> tuple[bool, str | None]:
     if diag.non_finite:
         return False, "non-finite positions"
-    if diag.max_displacement > BLOWUP_M:
+    if diag.max_displacement > BLOWUP_DISPLACEMENT_M:
         return False, f"blow-up: a vertex moved {diag.max_displacement:.3f} m from its start"
     bad = [w for w in diag.warnings if w.startswith("instability")]
     if bad:
@@ -176,7 +177,7 @@ def roll_to_rest(sim: Simulation | Batch, progress: Callable[[RollProgress], Non
         tilt = float(np.rad2deg(np.arccos(np.clip(axes[-1, w, 2], -1.0, 1.0)))) if np.isfinite(turn) else float("nan")
         diag = v.diagnostics()
         converged = not [m for m in diag.warnings if m.startswith("not converged")]
-        stable, why = _is_stable(diag)
+        stable, why = is_stable(diag)
         fail = failure[w] or why
         x_hand = v.sheet_in_hand_frame()
         m = shape_metrics(v.hand, x_hand).as_dict() if stable and fail is None else _nan_metrics()
@@ -267,7 +268,7 @@ def run_cup(sim: Simulation, check_s: float = 0.01) -> CupResult:
             done += n
             diag = sim.diagnostics()
             max_pen = max(max_pen, diag.max_penetration)
-            if _is_stable(diag)[1] is not None:
+            if is_stable(diag)[1] is not None:
                 stable = False
                 break
             through = crossings.update(sim.sheet_in_hand_frame(), sim.world_to_hand(sim.particles())).copy()
