@@ -32,8 +32,11 @@ import warp as wp
 from xsim.backends.base import get_backend
 from xsim.containers import CONTAINERS
 from xsim.scoop.media import scoop_scene
-from xsim.scoop.rollout import (ScoopConfig, _container_surface, _Motion, _rolled, forked_observers, observe_worlds,
-                                seed_trajectory)
+from xsim.scoop.clearance import container_surface
+from xsim.scoop.config import ScoopConfig
+from xsim.scoop.roll_cache import rolled_hand
+from xsim.scoop.rollout import _Motion, forked_observers, observe_worlds
+from xsim.scoop.trajectory import seed_trajectory
 
 
 def scenes_for(n: int, containers: list[str], roll_device: str) -> list:
@@ -72,7 +75,7 @@ def measure(n: int, containers: list[str], device: str, control_steps: int, roll
     config = ScoopConfig()
     scenes = scenes_for(n, containers, roll_device)
     t0 = time.perf_counter()
-    rolled = [_rolled("warp", sc, True) for sc in scenes]
+    rolled = [rolled_hand("warp", sc, True) for sc in scenes]
     roll_s = time.perf_counter() - t0
     settings = {**rolled[0][0].settings, "device": device}
     t0 = time.perf_counter()
@@ -85,7 +88,7 @@ def measure(n: int, containers: list[str], device: str, control_steps: int, roll
     motions = [_Motion(sc, config, batch.dt, r[1]) for sc, r in zip(scenes, rolled)]
     build_s = time.perf_counter() - t0
     for c in {sc.container for sc in scenes}:
-        _container_surface(c)  # built once per process, outside the timing
+        container_surface(c)  # built once per process, outside the timing
     chunk = motions[0].chunk
     observers = forked_observers(batch, motions, views, min(workers, n))
     step_s = observe_s = 0.0
@@ -138,12 +141,12 @@ def main() -> None:
     wp.init()
     print(json.dumps({"device": args.device, "name": wp.get_device(args.device).name, "warp": wp.__version__}))
     if args.roll_only:
-        from xsim.scoop.rollout import clear_roll_cache
+        from xsim.scoop.roll_cache import clear_roll_cache
 
         scene = scenes_for(1, args.containers, args.roll_device)[0]
-        _rolled("warp", scene, False)  # compile
+        rolled_hand("warp", scene, False)  # compile
         t0 = time.perf_counter()
-        _rolled("warp", scene, False)
+        rolled_hand("warp", scene, False)
         print(json.dumps({"roll_device": args.roll_device, "container": scene.container,
                           "roll_deg": scene.hand.roll_deg, "roll_s": time.perf_counter() - t0}))
         clear_roll_cache()

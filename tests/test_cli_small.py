@@ -11,7 +11,8 @@ import pytest
 from xsim.cli.main import validate_table
 from xsim.cli.scoop import loss_explained
 from xsim.scene import roll_scene
-from xsim.scoop.rollout import ScoopWeights, _loss
+from xsim.scoop.config import ScoopWeights
+from xsim.scoop.scoring import scoop_loss
 
 
 def run(*args, **env):
@@ -46,7 +47,7 @@ def test_scoop_loss_is_explained_as_terms_that_sum_to_it(counts):
     n, n_wp = 10, 21
     r = SimpleNamespace(scooped=scooped, overflow=overflow, remaining=n - scooped - overflow, collision=collision,
                         unreached=unreached, n_particles=n, n_waypoints=n_wp,
-                        loss=_loss(scooped, overflow, collision, unreached, n, n_wp, ScoopWeights()))
+                        loss=scoop_loss(scooped, overflow, collision, unreached, n, n_wp, ScoopWeights()))
     lines = loss_explained(r)
     assert "collision: the mount came within 3 mm" in lines[0] and "more than 5 mm" in lines[0]
     total = float(re.match(r"loss ([+-][\d.]+) =", lines[1]).group(1))

@@ -121,7 +121,7 @@ def test_softrigid_in_lockstep_ends_every_cell_where_it_ends_alone(tmp_path):
 
 
 def test_cells_in_lockstep_keep_room_for_all_their_rolled_hands(tmp_path):
-    import xsim.scoop.rollout as rollout
+    import xsim.scoop.roll_cache as roll_cache
     from xsim.optimize.problem import Budget
     from xsim.studies.softrigid import ROLL_BUCKETS_PER_CELL, run_soft_vs_rigid
 
@@ -129,7 +129,7 @@ def test_cells_in_lockstep_keep_room_for_all_their_rolled_hands(tmp_path):
     run_soft_vs_rigid(["mujoco"], tmp_path, only=cells, budget=Budget(popsize=2, generations=1),
                       evaluator=LockstepEvaluator(), objective="analytic")
     # six cells each visit a few roll buckets: with the default 32 they would evict each other's
-    assert rollout._ROLL_CACHE_SIZE >= ROLL_BUCKETS_PER_CELL * len(cells) > 32
+    assert roll_cache._ROLL_CACHE_SIZE >= ROLL_BUCKETS_PER_CELL * len(cells) > 32
 
 
 def test_an_interrupt_ends_cells_in_lockstep_at_once_though_their_round_still_runs():

@@ -64,9 +64,9 @@ from hypothesis import strategies as st  # noqa: E402
        below=st.sampled_from([np.inf, 0.08, 0.03, 0.01, 0.003]))
 def test_the_container_distance_is_the_fine_querys_exact_one_below_exact_within_and_never_under_it(
         container, centre, spread, seed, below):
-    from xsim.scoop.rollout import _container_surface
+    from xsim.scoop.clearance import container_surface
 
-    surface = _container_surface(container)
+    surface = container_surface(container)
     x = np.asarray(centre) + np.random.default_rng(seed).normal(scale=spread, size=(76, 3))
     d, _ = surface.fine.query(x, distance_upper_bound=below)
     truth = d.min()  # inf where nothing is nearer than below
@@ -81,8 +81,8 @@ def test_the_container_distance_is_the_fine_querys_exact_one_below_exact_within_
 
 
 def test_every_sample_lies_within_the_stated_cover_of_a_coarse_point_and_the_cover_is_a_few_mm():
-    from xsim.scoop.rollout import _container_surface
+    from xsim.scoop.clearance import container_surface
 
-    surface = _container_surface("bowl-medium")
+    surface = container_surface("bowl-medium")
     assert surface.coarse.query(surface.points)[0].max() <= surface.cover
     assert 0.001 < surface.cover < 0.006 and surface.coarse.n < surface.fine.n / 10

@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 from xsim.scene import TrajectorySpec
-from xsim.scoop.rollout import (RESULT_KEYS, ScoopConfig, classify_particles, flange_pose, hand_rotation, heading,
-                        plan_motion)
+from xsim.scoop.config import RESULT_KEYS, ScoopConfig
+from xsim.scoop.pose import flange_pose, hand_rotation, heading, plan_motion
+from xsim.scoop.scoring import classify_particles
 
 FIXTURE = Path(__file__).parent.parent / "validation" / "fixtures" / "good_trajectory_bowl_medium.json"
 SOUTH = np.array([0.0, -1.0, 0.0])
@@ -79,7 +80,8 @@ def test_every_particle_is_exactly_one_of_scooped_remaining_overflow_through_she
 
 def test_grams_are_the_particle_mass_times_each_count_and_conserve_the_rice_mass():
     from xsim.scoop.media import MEDIA
-    from xsim.scoop.rollout import COUNT_KEYS, counts_in_grams
+    from xsim.scoop.config import COUNT_KEYS
+    from xsim.scoop.scoring import counts_in_grams
 
     rice = MEDIA["rice"]
     grain_g = 1e3 * rice["mass"]

@@ -186,7 +186,7 @@ def test_observers_that_die_before_their_first_answer_leave_the_observation_to_t
 
 
 def test_a_roll_read_back_from_the_disk_cache_scoops_exactly_as_the_roll_itself(tmp_path, monkeypatch):
-    from xsim.scoop.rollout import ROLL_CACHE_ENV, clear_roll_cache
+    from xsim.scoop.roll_cache import ROLL_CACHE_ENV, clear_roll_cache
 
     monkeypatch.setenv(ROLL_CACHE_ENV, str(tmp_path))
     scene = OBJ.scene(_thetas()[0])[0]
@@ -201,14 +201,15 @@ def test_a_roll_read_back_from_the_disk_cache_scoops_exactly_as_the_roll_itself(
 
 
 def test_rolls_made_side_by_side_in_helper_processes_scoop_exactly_as_rolls_made_in_the_batch(tmp_path, monkeypatch):
-    from xsim.scoop.rollout import ROLL_CACHE_ENV, clear_roll_cache, run_scoop_batch
+    from xsim.scoop.roll_cache import ROLL_CACHE_ENV, clear_roll_cache
+    from xsim.scoop.rollout import run_scoop_batch
 
     scenes = [OBJ.scene(_thetas()[0])[0], OBJ.scene(_thetas()[1])[0].with_updates(**{"balls.seed": 1})]
     clear_roll_cache()
     here = run_scoop_batch("warp", scenes, media="10-balls")
     clear_roll_cache()
     monkeypatch.setenv(ROLL_CACHE_ENV, str(tmp_path))
-    helped, made = _spied(xsim.scoop.rollout, "_roll_side_by_side", lambda: run_scoop_batch(
+    helped, made = _spied(xsim.scoop.rollout, "roll_side_by_side", lambda: run_scoop_batch(
         "warp", scenes, media="10-balls", observe_workers=2))
     assert len(made) == 1 and len(made[0]) == 2, "the two rolls were not made by the helpers"
     assert len(list(tmp_path.glob("roll-*.npz"))) == 2  # two pours: two rolls

@@ -119,7 +119,7 @@ def test_spoon_crossings_flag_a_ball_through_the_bottom_not_one_over_the_rim():
 
 
 def test_a_ball_in_the_raised_spoon_is_scooped_and_one_beside_it_is_not():
-    from xsim.scoop.rollout import classify_particles
+    from xsim.scoop.scoring import classify_particles
 
     scene = scoop_scene("bowl-medium", "10-balls", SPEC, roll_deg=60.0, hand_model="spoon")
     spoon = scene.spoon_model()
@@ -163,7 +163,7 @@ def test_a_spoon_scene_gets_only_the_contact_objects_its_effects_name():
 
 @pytest.mark.parametrize("backend", ["mujoco", "warp"])
 def test_the_spoon_follows_the_hand_pose_rigidly_and_reports_its_surface(backend):
-    from xsim.scoop.rollout import hand_rotation
+    from xsim.scoop.pose import hand_rotation
 
     scene = scoop_scene("bowl-medium", "10-balls", SPEC, roll_deg=60.0, hand_model="spoon")
     sim = _backend(backend).build(scene)
@@ -222,7 +222,8 @@ def test_optimize_takes_the_spoon_into_its_objective_and_refuses_a_bad_hand():
 
 
 def _seed_poses(container):
-    from xsim.scoop.rollout import ScoopConfig, UP, hand_rotation, heading
+    from xsim.scoop.config import ScoopConfig
+    from xsim.scoop.pose import UP, hand_rotation, heading
     from xsim.scoop.trajectory import seed_trajectory
 
     traj, spec = seed_trajectory(container)
@@ -251,14 +252,14 @@ def _spoon_margins(scene, poses):
 
 @pytest.mark.parametrize("container", ["bowl-big", "plate-small"])
 def test_the_spoon_is_held_off_the_container_along_its_whole_path(container):
-    from xsim.scoop.rollout import UP, _slerp, spoon_lifts
+    from xsim.scoop.pose import UP, slerp, spoon_lifts
 
     scene, apex, rotations = _seed_poses(container)
     clearance = 0.004
     lifts = spoon_lifts(scene, apex, rotations, clearance)
     lifted = apex + lifts[:, None] * UP
     # Between the waypoints, at fractions the rule does not sample, as the motion interpolates.
-    between = [(_slerp(rotations[i], rotations[i + 1], t), lifted[i] + t * (lifted[i + 1] - lifted[i]))
+    between = [(slerp(rotations[i], rotations[i + 1], t), lifted[i] + t * (lifted[i + 1] - lifted[i]))
                for i in range(len(apex) - 1) for t in (1 / 16, 7 / 16, 13 / 16)]
     before = _spoon_margins(scene, list(zip(rotations, apex)))
     after = _spoon_margins(scene, list(zip(rotations, lifted)) + between)
@@ -284,7 +285,7 @@ def test_a_spoon_scoop_reports_its_lifts_and_reaches_the_lifted_waypoints():
 
 def test_the_clearance_bounded_by_a_running_minimum_is_exact_below_it():
     from xsim.containers import get_container
-    from xsim.scoop.rollout import mount_clearance
+    from xsim.scoop.clearance import mount_clearance
 
     c = get_container("bowl-medium")
     rng = np.random.default_rng(3)

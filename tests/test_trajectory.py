@@ -243,7 +243,7 @@ def test_bad_theta_and_trim_are_rejected(bowl):
 
 def test_the_flange_carries_the_papers_band_pitch_and_the_hand_the_45_degree_mount():
     """pitch_rad is the hand's: band pitch - 45 deg; mapped to the flange it is the band pitch."""
-    from xsim.scoop.rollout import flange_pose, hand_rotation, heading
+    from xsim.scoop.pose import flange_pose, hand_rotation, heading
     from xsim.scoop.trajectory import seed_trajectory
     from xsim.scoop.trajectory import MOUNT_PITCH_DEG
 

@@ -96,7 +96,8 @@ def scoop(
 ) -> None:
     """Roll the hand, let the media settle, follow the scoop trajectory, lift; count and score."""
     from ..io import write_json
-    from ..scoop.rollout import ScoopConfig, scoop as run
+    from ..scoop.config import ScoopConfig
+    from ..scoop.rollout import scoop as run
 
     from .common import check_output_file
 
@@ -163,14 +164,14 @@ def scoop(
 def gram_cells(r) -> list[str]:
     """The table's second row under scooped, overflow, remaining and through sheet: each count's
     mass in grams (``scooped_g`` etc. of the result), e.g. ``20.0``."""
-    from ..scoop.rollout import COUNT_KEYS
+    from ..scoop.config import COUNT_KEYS
 
     return [f"{getattr(r, f'{k}_g'):.1f}" for k in COUNT_KEYS]
 
 
 def grams_caption(r) -> str:
     """One line under the table: the particle mass and the total the four masses sum to."""
-    from ..scoop.rollout import COUNT_KEYS
+    from ..scoop.config import COUNT_KEYS
 
     total = sum(getattr(r, f"{k}_g") for k in COUNT_KEYS)
     each = total / r.n_particles if r.n_particles else 0.0
@@ -181,7 +182,8 @@ def grams_caption(r) -> str:
 def loss_explained(r) -> list[str]:
     """What the scoop table's columns mean, and the loss as its weighted terms (four, and a fifth
     where particles passed through the sheet)."""
-    from ..scoop.rollout import ScoopConfig, loss_terms
+    from ..scoop.config import ScoopConfig
+    from ..scoop.scoring import loss_terms
 
     c = ScoopConfig()
     w = c.weights
@@ -309,7 +311,8 @@ def controller_rows(spec, roll_bucket_deg: float) -> list[dict]:
     import numpy as np
     from scipy.spatial.transform import Rotation
 
-    from ..scoop.rollout import ScoopConfig, flange_pose, hand_rotation, heading
+    from ..scoop.config import ScoopConfig
+    from ..scoop.pose import flange_pose, hand_rotation, heading
 
     w = np.asarray(spec.waypoints, float)
     f = heading(w)

@@ -12,7 +12,7 @@ radius, as the cone at roll 120 would need, narrows towards the opening), and it
 
 Size: the opening diameter and the depth of the rolled cone at the scene's roll
 (``IdealCone.rim_diameter``, ``IdealCone.depth``; the cone's own numbers are of its mid-surface
-too), so "in the hand" (``xsim.scoop.rollout.classify_particles``) is one rule for both models:
+too), so "in the hand" (``xsim.scoop.scoring.classify_particles``) is one rule for both models:
 both give ``rim_diameter`` and ``depth`` (``HandOpening``). It sits on the same mount: the
 hand frame, moved by the same trajectory through the same 45-degree flange
 (``flange_to_hand``).

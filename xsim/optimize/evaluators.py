@@ -98,7 +98,7 @@ def _raised(theta, err: BaseException, where: str = "", wall_s: float = 0.0) -> 
 
 def penalty_loss(weights=None) -> float:
     """Loss of a failed rollout: w1 + w2 + w3 + lam, above the worst finite loss w2 + w3 + lam."""
-    from ..scoop.rollout import ScoopWeights
+    from ..scoop.config import ScoopWeights
 
     w = weights or ScoopWeights()
     return float(w.w1 + w.w2 + w.w3 + w.lam)
@@ -107,7 +107,7 @@ def penalty_loss(weights=None) -> float:
 def loss_floor(weights=None) -> float:
     """The least loss a rollout can have: -w1 (every particle scooped, no spill, no collision,
     every waypoint reached; the other terms are non-negative). No candidate can improve on it."""
-    from ..scoop.rollout import ScoopWeights
+    from ..scoop.config import ScoopWeights
 
     w = weights or ScoopWeights()
     return -float(w.w1)
@@ -206,7 +206,7 @@ class ScoopObjective:
         return loss_floor(self._config().weights)
 
     def _config(self):
-        from ..scoop.rollout import ScoopConfig, with_weights
+        from ..scoop.config import ScoopConfig, with_weights
 
         return with_weights(ScoopConfig(), **dict(self.weights)) if self.weights else ScoopConfig()
 
@@ -357,7 +357,8 @@ def scoop_batch(backend: str, scenes: Sequence, config=None, media: str | None =
     rollout after the first of a roll bucket skip roll-and-settle).
     """
     from ..backends.base import BackendUnavailable, get_backend
-    from ..scoop.rollout import ScoopConfig, run_scoop, run_scoop_batch
+    from ..scoop.config import ScoopConfig
+    from ..scoop.rollout import run_scoop, run_scoop_batch
 
     config = config or ScoopConfig()
     engine = get_backend(backend)

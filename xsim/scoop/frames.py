@@ -6,7 +6,7 @@ few moments of the motion, projected on the vertical plane of travel.
 the state every ``every_s`` seconds of the motion and at its last control step.
 ``frames_png`` draws a recorder's frames as a grid of panels (matplotlib, PNG bytes); ``xsim scoop
 --frames FILE.png`` writes them. The plane of travel is the vertical plane through the
-container's axis along the travel direction (``xsim.scoop.rollout.heading``); the view looks
+container's axis along the travel direction (``xsim.scoop.pose.heading``); the view looks
 along its normal, so what is drawn is the component in that plane (a particle beside the path
 appears over it).
 Millimetres on the axes.
@@ -70,7 +70,7 @@ def frames_png(recorder: FrameRecorder, title: str, columns: int = 4) -> bytes:
     import matplotlib.pyplot as plt
     from matplotlib.patches import Circle
 
-    from .rollout import heading
+    from .pose import heading
 
     frames, scene = recorder.frames, recorder.scene
     if not frames:

@@ -93,7 +93,7 @@ PITCH_BAND_PITCH_DEG = (-45.0, -30.0, 0.0, 0.0, 30.0, 45.0)
 # is the *hand's* pitch (xsim.scoop.rollout's pose definition, p < 0 tips the opening forward): at zero
 # end-effector pitch the mount holds the opening tipped 45 deg towards the travel. Measured on
 # MuJoCo, bowl-medium, 10 balls, the seed trajectory: 0/10 scooped without the mount's tilt,
-# 7/10 with it (xsim.scoop.rollout.flange_pose then gives back exactly the band's pitch at the flange).
+# 7/10 with it (xsim.scoop.pose.flange_pose then gives back exactly the band's pitch at the flange).
 MOUNT_PITCH_DEG = -TOOL_TILT_DEG
 
 

@@ -182,7 +182,7 @@ def _in_lockstep(cells, run_cell, evaluator, after_each) -> None:
     ``--resume`` starts again from each cell's last checkpoint."""
     import threading
 
-    from ..scoop.rollout import reserve_roll_cache
+    from ..scoop.roll_cache import reserve_roll_cache
 
     lock, errors = threading.Lock(), []
 

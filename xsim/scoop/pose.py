@@ -1,0 +1,182 @@
+"""The hand's poses along a scoop, and the timed plan of them (``plan_motion``). The pose at a
+waypoint (the definition every backend shares):
+
+* position: a waypoint is a point on the scooping path (the seed lies on the container's inner
+  wall); the apex (the hand frame's origin, the rigid mount) is carried ``apex_offset_m``
+  (20 mm) straight above it, so that the soft sheet, not the mount, meets the container;
+* heading f: the horizontal unit vector from the first waypoint to the last (the travel
+  direction, e1 of the trajectory's motion plane); n = f x up is the motion-plane normal;
+* pitch p (rad, per waypoint): a rotation about n, right-handed (as ``ScoopTrajectory`` states
+  its pitch axis). The hand axis (+z, out of the opening) is z_h = cos(p) up - sin(p) f:
+  p = 0 is the cone upright (opening up), p > 0 tips the opening back (against the travel, the
+  leading lip rises), p < 0 tips it forward (the leading lip dips). Hand x = up x f = -n (the
+  seam side), hand y = z_h x x_h (= -f at p = 0). With this, ``trajectory.pitch_offset_deg``
+  (alpha_20 - alpha_bucket) keeps the *trailing* generator at the 20-degree bucket's angle to
+  the ground (90 - 70.8 = 19.2 deg) at zero band pitch, for every bucket.
+* the 45-degree tool mount (``hand_models.mount.flange_to_hand``): the paper's pitch
+  m(tilt; angle) is the end-effector's, so ``trajectory.build_trajectory`` gives the hand the
+  band pitch plus ``trajectory.MOUNT_PITCH_DEG`` (-45: the opening tipped 45 deg towards the
+  travel at zero flange pitch), and ``flange_pose`` (flange = hand * inverse(flange_to_hand))
+  returns exactly the band pitch at the flange. Its tilt axis is the hand's x axis, i.e. the
+  motion-plane normal, so the flange stays in the motion plane and pitch is one wrist rotation.
+  A trajectory given explicitly (``TrajectorySpec``, e.g. the hand-set fixture) states the
+  hand's pitch itself.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..scene import Scene, SceneError
+from .clearance import container_surface
+from .config import ScoopConfig
+
+__all__ = ["UP", "heading", "hand_rotation", "flange_pose", "slerp", "slerp_many", "Keyframe", "plan_motion",
+           "spoon_lifts", "poses_at"]
+
+UP = np.array([0.0, 0.0, 1.0])
+
+
+def heading(waypoints: np.ndarray) -> np.ndarray:
+    """Travel direction f: horizontal unit vector from the first waypoint to the last."""
+    w = np.asarray(waypoints, float)
+    d = w[-1] - w[0]
+    d[2] = 0.0
+    norm = np.linalg.norm(d)
+    if norm < 1e-9:
+        raise SceneError("trajectory starts and ends at the same horizontal place: no travel direction")
+    return d / norm
+
+
+def hand_rotation(pitch_rad: float, f: np.ndarray) -> np.ndarray:
+    """3x3 hand -> world rotation at pitch p about n = f x up (right-handed), see module doc."""
+    f = np.asarray(f, float)
+    z = np.cos(pitch_rad) * UP - np.sin(pitch_rad) * f
+    x = np.cross(UP, f)
+    x /= np.linalg.norm(x)
+    return np.stack([x, np.cross(z, x), z], axis=1)
+
+
+def flange_pose(R: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """4x4 world pose of the robot flange for hand pose (R, apex p): T_hand inv(flange_to_hand)."""
+    from ..hand_models import flange_to_hand
+
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, p
+    return T @ np.linalg.inv(flange_to_hand())
+
+
+def slerp(Ra: np.ndarray, Rb: np.ndarray, s: float) -> np.ndarray:
+    return slerp_many(Ra, Rb, np.array([s], float))[0]
+
+
+def slerp_many(Ra: np.ndarray, Rb: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """(K, 3, 3): the rotations a fraction ``s`` (K,) of the way from Ra to Rb."""
+    from scipy.spatial.transform import Rotation, Slerp
+
+    return Slerp([0.0, 1.0], Rotation.from_matrix([Ra, Rb]))(s).as_matrix()
+
+
+# --- the plan ---------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Keyframe:
+    t: float  # s from the start of the approach
+    p: np.ndarray  # apex, world
+    R: np.ndarray
+    waypoint: int | None  # index of the waypoint this keyframe reaches (None: approach/lift)
+
+
+def plan_motion(scene: Scene, start_R: np.ndarray, start_p: np.ndarray, config: ScoopConfig) -> list[Keyframe]:
+    """Timed hand keyframes: roll pose -> waypoints -> lift (linear in between; see module doc)."""
+    traj = scene.trajectory
+    c = scene.container_model()
+    w = np.asarray(traj.waypoints, float)
+    f = heading(w)
+    pitch = np.asarray(traj.pitch_rad, float)
+    apex = w + config.apex_offset_m * UP
+    rotations = [hand_rotation(pitch[i], f) for i in range(len(w))]
+    if scene.hand.model == "spoon":
+        apex = apex + spoon_lifts(scene, apex, rotations, config.spoon_clearance_m)[:, None] * UP
+    poses = [(start_p, start_R, None, 0.0)]
+    for i in range(len(w)):
+        poses.append((apex[i], rotations[i], i, pitch[i]))
+    lift = apex[-1].copy()
+    lift[2] = max(lift[2], c.height + config.lift_clearance_m)
+    poses.append((lift, hand_rotation(0.0, f), None, 0.0))
+    frames = [Keyframe(0.0, np.asarray(start_p, float), np.asarray(start_R, float), None)]
+    t = 0.0
+    for (pa, Ra, _, _), (pb, Rb, wp, _) in zip(poses[:-1], poses[1:]):
+        angle = np.arccos(np.clip((np.trace(Ra.T @ Rb) - 1) / 2, -1.0, 1.0))
+        t += max(np.linalg.norm(pb - pa) / traj.speed, angle / config.max_pitch_rate, config.control_dt)
+        frames.append(Keyframe(t, np.asarray(pb, float), Rb, wp))
+    return frames
+
+
+def spoon_lifts(scene: Scene, apex: np.ndarray, rotations: list[np.ndarray], clearance: float,
+                resolution: float = 2.5e-4, samples: int = 8) -> np.ndarray:
+    """Per waypoint, an upward shift (m) of the apex that keeps the scene's rigid spoon
+    ``clearance`` from the container's solid (signed: a point inside the wall counts as
+    negative) and from the table, in the waypoint's pose and along the straight segments to
+    its neighbours (position linear, rotation slerp, as the motion interpolates them).
+
+    The least lift each pose needs is found by bisection to ``resolution`` (every pose at once,
+    between 0 and a lift that clears everything: the container's height plus the spoon's size)
+    at ``samples`` poses per segment; a waypoint takes the most that any pose on its two
+    segments needs, so the interpolated lift is never below what a sampled pose needs. 0 where
+    every such pose is clear already."""
+    from ..containers import get_container
+
+    spoon = scene.spoon_model()
+    mesh = get_container(scene.container).mesh()
+    tree = container_surface(scene.container)
+    apex = np.asarray(apex, float)
+    n = len(apex)
+    s = np.linspace(0.0, 1.0, max(samples, 1) + 1)
+    seg = [(i, t) for i in range(max(n - 1, 1)) for t in (s if n > 1 else [0.0])]
+    poses_p = np.array([apex[i] + t * (apex[min(i + 1, n - 1)] - apex[i]) for i, t in seg])
+    poses_R = [slerp(rotations[i], rotations[min(i + 1, n - 1)], t) for i, t in seg]
+    shell = np.stack([spoon.vertices @ np.asarray(R).T for R in poses_R])  # (m, V, 3) about the apex
+    reach = clearance + spoon.thickness / 2  # only whether a point is nearer than this matters
+
+    def clear(lift: np.ndarray) -> np.ndarray:
+        x = (shell + (poses_p + lift[:, None] * UP)[:, None, :]).reshape(-1, 3)
+        d, _ = tree.query(x, distance_upper_bound=2 * reach)
+        margin = np.minimum(np.where(mesh.contains(x), -d, d), x[:, 2]) - spoon.thickness / 2
+        return margin.reshape(len(poses_p), -1).min(axis=1) >= clearance
+
+    lo = np.zeros(len(poses_p))
+    hi = np.maximum(float(mesh.bounds[1, 2]) + spoon.rim_diameter + spoon.depth - poses_p[:, 2], resolution)
+    ok0, okhi = clear(lo), clear(hi)
+    if not okhi.all():
+        i = seg[int(np.argmin(okhi))][0]
+        raise SceneError(f"the rigid spoon cannot clear {scene.container} near waypoint {i} even "
+                         f"{1e3 * hi.max():.0f} mm up")
+    hi[ok0] = 0.0
+    while (hi - lo).max() > resolution:
+        mid = 0.5 * (lo + hi)
+        ok = clear(mid)
+        hi, lo = np.where(ok, mid, hi), np.where(ok, lo, mid)
+    lifts = np.zeros(n)
+    for (i, _), need in zip(seg, hi):  # a segment's need goes to both of its waypoints
+        lifts[i] = max(lifts[i], need)
+        lifts[min(i + 1, n - 1)] = max(lifts[min(i + 1, n - 1)], need)
+    return lifts
+
+
+def poses_at(frames: list[Keyframe], ts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The commanded poses at times ``ts``: (K, 3, 3) rotations and (K, 3) apex positions,
+    slerp and linear between the keyframes around each time, the last keyframe after it. One
+    two-keyframe slerp per segment, evaluated at all its times at once."""
+    times = np.array([fr.t for fr in frames])
+    k = np.searchsorted(times, ts, side="right")
+    R = np.repeat(frames[-1].R[None], len(ts), axis=0)
+    p = np.repeat(np.asarray(frames[-1].p, float)[None], len(ts), axis=0)
+    for seg in np.unique(k[k < len(frames)]):
+        a, b = frames[seg - 1], frames[seg]
+        at = k == seg
+        s = (ts[at] - a.t) / (b.t - a.t)
+        R[at] = slerp_many(a.R, b.R, s)
+        p[at] = a.p + s[:, None] * (b.p - a.p)
+    return R, p
