@@ -10,15 +10,20 @@ from pathlib import Path
 
 import pytest
 
+from test_contract import CLAIMS  # the contract's claims, defined there once
 from xsim.backends.base import FEATURES, REGISTRY, BackendUnavailable, get_backend
 from xsim.scene import EFFECTS
 
 PACKAGE = Path(__file__).resolve().parents[2] / "xsim"
-ENGINES = ("mujoco", "pybullet", "warp")
-# The claims of tests/backends/test_contract.py that a backend may name in KNOWN_LIMITS or
-# SLOW_CLAIMS (a limit may name one parameter: "roll_bucket[120]").
-CLAIMS = {"roll_bucket", "settled", "model_gap", "hang", "hard_case", "cup", "built_objects", "balls_wait", "refuses_effects",
-          "bad_settings", "same_seed", "snapshot", "batch", "export", "material_fields"}
+# The engines' own modules that each registered backend may load (Newton runs on Warp); asking for
+# a backend loads no other engine.
+ENGINE_MODULES = {"mujoco": ("mujoco",), "pybullet": ("pybullet",), "warp": ("warp",), "newton": ("newton", "warp"),
+                  "static": ()}
+ENGINES = tuple(sorted({m for modules in ENGINE_MODULES.values() for m in modules}))
+
+
+def test_every_registered_backend_is_known_to_these_tests():
+    assert set(ENGINE_MODULES) == set(REGISTRY)
 
 
 def test_importing_the_package_and_its_cli_loads_no_engine():
@@ -31,7 +36,7 @@ def test_importing_the_package_and_its_cli_loads_no_engine():
 
 @pytest.mark.parametrize("name", list(REGISTRY))
 def test_asking_for_one_backend_loads_no_other_engine(name):
-    others = [m for m in ("mujoco", "pybullet", "warp") if m != name]
+    others = [m for m in ENGINES if m not in ENGINE_MODULES.get(name, ())]
     code = (f"import sys; from xsim.backends.base import get_backend\n"
             f"try:\n    get_backend({name!r})\nexcept Exception as e:\n    print('unavailable', e); raise SystemExit\n"
             f"print([m for m in {others!r} if m in sys.modules])")
