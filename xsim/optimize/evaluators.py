@@ -37,11 +37,12 @@ import warnings
 import traceback
 import zlib
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
-from functools import lru_cache
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Callable, Protocol
 
 import numpy as np
+
+from .fidelity import ANALYTIC_COST, ANALYTIC_SHIFT, FAITHFUL, FidelityError, apply_updates, level_updates
 
 __all__ = [
     "Evaluation",
@@ -58,6 +59,7 @@ __all__ = [
     "BatchEvaluator",
     "LockstepEvaluator",
     "scoop_pairs",
+    "objective_at",
     "EXECUTORS",
     "make_evaluator",
     "EvaluatorError",
@@ -96,7 +98,7 @@ def _raised(theta, err: BaseException, where: str = "", wall_s: float = 0.0) -> 
 
 def penalty_loss(weights=None) -> float:
     """Loss of a failed rollout: w1 + w2 + w3 + lam, above the worst finite loss w2 + w3 + lam."""
-    from ..scoop.rollout import ScoopWeights
+    from ..scoop.config import ScoopWeights
 
     w = weights or ScoopWeights()
     return float(w.w1 + w.w2 + w.w3 + w.lam)
@@ -105,7 +107,7 @@ def penalty_loss(weights=None) -> float:
 def loss_floor(weights=None) -> float:
     """The least loss a rollout can have: -w1 (every particle scooped, no spill, no collision,
     every waypoint reached; the other terms are non-negative). No candidate can improve on it."""
-    from ..scoop.rollout import ScoopWeights
+    from ..scoop.config import ScoopWeights
 
     w = weights or ScoopWeights()
     return -float(w.w1)
@@ -178,25 +180,6 @@ def safe_call(objective: Objective, theta: Sequence[float]) -> Evaluation:
 
 
 # --- objectives -------------------------------------------------------------------------------
-@lru_cache(maxsize=32)
-def _seed(container: str, direction: str):
-    """(ScoopSeed, angle_initial_deg) of a container: perception once per process."""
-    from ..containers import angle_initial_deg, get_container
-    from ..scoop.perception import perceive_container
-    from ..scoop.trajectory import fit_seed
-
-    c = get_container(container)
-    return fit_seed(perceive_container(c), direction), angle_initial_deg(c)
-
-
-def trajectory_of(container: str, theta, direction: str = "N", n_waypoints: int = 21):
-    """The paper's trajectory for theta (None: the seed), with the seed fitted once per process."""
-    from ..scoop.trajectory import build_trajectory
-
-    seed, angle0 = _seed(container, direction)
-    return build_trajectory(seed, theta, angle0, n_waypoints)
-
-
 @dataclass(frozen=True)
 class ScoopObjective:
     """theta -> one scoop rollout (``xsim.scoop.rollout.run_scoop``) on a fixed scene and pour seed."""
@@ -207,7 +190,7 @@ class ScoopObjective:
     media_seed: int = 0  # the particles' pour: the same for every candidate
     direction: str = "N"
     n_waypoints: int = 21
-    speed: float | None = None  # m/s; None: xsim.scoop.rollout.DEFAULT_SPEED
+    speed: float | None = None  # m/s; None: xsim.scoop.trajectory.DEFAULT_SPEED
     settings: tuple = ()  # ((backend, ((key, value), ...)), ...): hashable scene settings overrides
     weights: tuple = ()  # ((name, value), ...) overriding ScoopWeights
     sheet: tuple = ()  # ((field, value), ...) overriding the hand's SheetSpec, e.g. (("rings", 2),): a coarser fidelity
@@ -223,29 +206,23 @@ class ScoopObjective:
         return loss_floor(self._config().weights)
 
     def _config(self):
-        from ..scoop.rollout import ScoopConfig, with_weights
+        from ..scoop.config import ScoopConfig, with_weights
 
         return with_weights(ScoopConfig(), **dict(self.weights)) if self.weights else ScoopConfig()
 
     def scene(self, theta):
         """(Scene, ScoopTrajectory) of theta."""
         from ..scoop.media import scoop_scene
-        from ..scene import TrajectorySpec
-        from ..scoop.rollout import DEFAULT_SPEED
+        from ..scoop.trajectory import trajectory_of, trajectory_spec
 
         traj = trajectory_of(self.container, theta, self.direction, self.n_waypoints)
-        spec = TrajectorySpec(waypoints=[tuple(map(float, p)) for p in traj.waypoints],
-                              pitch_rad=[float(p) for p in traj.pitch_rad],
-                              speed=DEFAULT_SPEED if self.speed is None else float(self.speed),
-                              params=[float(v) for v in traj.theta])
+        spec = trajectory_spec(traj, self.speed)
         settings = {b: dict(kv) for b, kv in self.settings} or None
         scene = scoop_scene(self.container, self.media, spec, seed=self.media_seed, roll_deg=traj.roll_bucket_deg,
                             settings=settings, hand_model=self.hand)
         if self.sheet:
             scene = scene.with_updates(**{f"hand.sheet.{k}": v for k, v in self.sheet})
         if self.updates:
-            from .fidelity import apply_updates
-
             scene = apply_updates(scene, dict(self.updates))
         return scene, traj
 
@@ -273,9 +250,7 @@ class ScoopObjective:
     def batch_key(self) -> "ScoopObjective":
         """What objectives must share to run in one batch of worlds: all but the container, the
         pour and the seed's direction (each world has its own container mesh and particles)."""
-        import dataclasses
-
-        return dataclasses.replace(self, container="", media_seed=0, direction="N")
+        return replace(self, container="", media_seed=0, direction="N")
 
 
 def scoop_pairs(pairs: Sequence[tuple["ScoopObjective", Sequence[float]]], observe_workers: int = 1
@@ -357,6 +332,19 @@ class AnalyticObjective:
         return [safe_call(self, t) for t in thetas]
 
 
+def objective_at(problem, level: str):
+    """``problem``'s objective at fidelity ``level`` (``faithful``: ``problem.make_objective()``)."""
+    updates = level_updates(problem.backend, level)
+    objective = problem.make_objective()
+    if level == FAITHFUL:
+        return objective
+    if isinstance(objective, AnalyticObjective):
+        return replace(objective, shift=ANALYTIC_SHIFT, delay_s=objective.delay_s * ANALYTIC_COST)
+    if isinstance(objective, ScoopObjective):
+        return replace(objective, updates=tuple(sorted(updates.items())))
+    raise FidelityError(f"objective {type(objective).__name__} has no fidelity levels")
+
+
 # --- a population in one engine call ----------------------------------------------------------
 def scoop_batch(backend: str, scenes: Sequence, config=None, media: str | None = None,
                 observe_workers: int = 1) -> list:
@@ -369,7 +357,8 @@ def scoop_batch(backend: str, scenes: Sequence, config=None, media: str | None =
     rollout after the first of a roll bucket skip roll-and-settle).
     """
     from ..backends.base import BackendUnavailable, get_backend
-    from ..scoop.rollout import ScoopConfig, run_scoop, run_scoop_batch
+    from ..scoop.config import ScoopConfig
+    from ..scoop.rollout import run_scoop, run_scoop_batch
 
     config = config or ScoopConfig()
     engine = get_backend(backend)
