@@ -503,6 +503,7 @@ REGISTRY: dict[str, str] = {
     "pybullet": "xsim.backends.pybullet:PybulletBackend",
     "static": "xsim.backends.static:StaticBackend",
     "newton": "xsim.backends.newton:NewtonBackend",
+    "mujoco-warp": "xsim.backends.mujoco_warp:MujocoWarpBackend",
 }
 
 

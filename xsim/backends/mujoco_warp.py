@@ -1,0 +1,593 @@
+"""MuJoCo Warp (MJWarp): the MuJoCo backend's own model, many worlds stepped at once on a card.
+
+    sim = MujocoWarpBackend.build(roll_scene(60))                     # one world, Warp's CPU device
+    batch = MujocoWarpBackend.build([scene_a, scene_b], device="cuda") # W worlds, one graph per step
+
+The model is the one ``xsim.backends.mujoco`` compiles (the same MJCF builder and settings): it
+is put on the device with ``mujoco_warp.put_model`` / ``put_data(nworld=...)`` and stepped by
+``mujoco_warp.step``; on CUDA one step (the mass damping and ``step``) is a captured graph.
+
+* Worlds whose scenes compile to the same model (they may differ in ball seed, trajectory and
+  stage) share one device model; other worlds get their own (one graph each).
+* Per world: roll stage (``eq_active``), hand pose (mocap), grip targets (``site_pos``, batched
+  per world) and held balls (``body_gravcomp``, batched per world).
+* Mass damping -c m v: as on MuJoCo C, through ``qfrc_applied``, here set by a kernel before
+  every step inside the graph.
+* MJWarp computes in float32 (MuJoCo C in float64): see the Deviation and ``KNOWN_LIMITS``.
+* ``njmax`` / ``nconmax`` come from the scene (equality rows plus a contact allowance per
+  contact effect), unless the settings name them; a step that needs more stops with an error
+  naming the setting.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import warnings
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from ..scene import Scene, SceneError
+from .base import Backend, BackendUnavailable, Batch, Deviation, Simulation
+
+from .native_output import captured
+
+# Warp's banner and per-module load lines stay off the terminal (kept in the result documents,
+# as for the warp backend); XSIM_WARP_VERBOSE=1 keeps them.
+_VERBOSE = bool(os.environ.get("XSIM_WARP_VERBOSE"))
+try:
+    with contextlib.nullcontext() if _VERBOSE else captured("mujoco-warp"):
+        import mujoco
+        import warp as wp
+
+        if not _VERBOSE:
+            wp.config.log_level = wp.LOG_WARNING
+            wp.config.quiet = True
+        wp.init()
+        import mujoco_warp as mjw
+except ImportError as err:  # the registry turns this into BackendUnavailable
+    raise ImportError(f"{err}; install the gpu extra: pip install 'xsim[gpu]'") from None
+
+from .mujoco import MujocoBackend, MujocoSimulation
+
+__all__ = ["MujocoWarpBackend", "MujocoWarpSimulation", "MujocoWarpBatch"]
+
+# Contacts each contact effect may add per world (an allowance, not a measurement of the
+# worst case): the sheet's vertices or rim proxies against a plane or container, a ball's
+# contacts with the sheet's elements, other balls and static geoms.
+_BALL_SHEET_CONTACTS = 24
+_BALL_OTHER_CONTACTS = 12
+_ROWS_PER_CONTACT = {1: 1, 3: 4, 4: 6, 6: 10}  # pyramidal cone: 2 (condim - 1) rows, 1 frictionless
+
+
+@wp.kernel
+def _mass_damping(cm: wp.array(dtype=float), qvel: wp.array2d(dtype=float), qfrc: wp.array2d(dtype=float)):
+    w, i = wp.tid()
+    qfrc[w, i] = -cm[i] * qvel[w, i]
+
+
+class MujocoWarpBackend(Backend):
+    name = "mujoco-warp"
+    # MuJoCo C's effects (the same model); no spoon (its hand is built on MuJoCo C), no export
+    # (the MJCF is MuJoCo's: export from the mujoco backend).
+    CAPABILITIES = (MujocoBackend.CAPABILITIES - {"spoon", "export"}) | {"batch", "snapshot", "cuda"}
+    # Warp's CPU device runs MJWarp's kernels serially: a roll (6800 steps at 0.25 ms) takes
+    # minutes of one core; on two cores the claims that roll are left to -m slow.
+    SLOW_CLAIMS = frozenset({"roll_bucket", "settled", "model_gap", "hang", "hard_case", "cup"})
+    KNOWN_LIMITS = {
+        "balls_wait": "MJWarp keeps positions in float32: a ball held at its start 0.3 m up reads back "
+                      "within 3e-8 m (one float32 step at 0.3 m is 3.0e-8 m), not the claim's 1e-9 m",
+    }
+
+    @classmethod
+    def version(cls) -> str:
+        return f"mujoco-warp {getattr(mjw, '__version__', '4.0.0')} (mujoco {mujoco.__version__}, warp {wp.__version__})"
+
+    @classmethod
+    def default_settings(cls) -> dict[str, Any]:
+        return {
+            **MujocoBackend.default_settings(),
+            "device": "cpu",  # "cpu", "cuda" or "cuda:N"
+            "graph": True,  # on CUDA, capture one step as a graph and replay it
+            "nconmax": 0,  # contacts per world; 0: sized from the scene
+            "njmax": 0,  # constraint rows per world; 0: sized from the scene
+        }
+
+    @classmethod
+    def check_settings(cls, **settings) -> None:
+        cls._validated({**cls.default_settings(), **settings})
+
+    @classmethod
+    def _validated(cls, settings: dict) -> dict:
+        device = str(settings["device"])
+        if device != "cpu" and not device.startswith("cuda"):
+            raise SceneError(f"mujoco-warp setting 'device'={device!r}: use 'cpu', 'cuda' or 'cuda:N'")
+        if device.startswith("cuda") and wp.get_cuda_device_count() == 0:
+            raise BackendUnavailable(f"mujoco-warp device '{device}' asked for, but this machine has no CUDA device")
+        for key in ("nconmax", "njmax"):
+            if int(settings[key]) < 0:
+                raise SceneError(f"mujoco-warp setting '{key}'={settings[key]!r}: must be >= 0 (0: from the scene)")
+        return settings
+
+    @classmethod
+    def _build(cls, scene: Scene, settings: dict) -> "MujocoWarpSimulation":
+        settings = cls._validated(settings)
+        if scene.effects.particle_sheet_contact and "dt" not in scene.settings.get(cls.name, {}):
+            settings = {**settings, "dt": settings["dt_particle_sheet"]}
+        return MujocoWarpSimulation(scene, settings)
+
+    @classmethod
+    def build_batch(cls, scenes: Sequence[Scene], **overrides: Any) -> "MujocoWarpBatch":
+        """W worlds; every scene must ask for the same numerical settings."""
+        scenes = list(scenes)
+        if not scenes:
+            raise SceneError("a batch needs at least one scene")
+        merged = None
+        for k, scene in enumerate(scenes):
+            cls.check_effects(scene)
+            if scene.hand.model != "sheet":
+                raise SceneError(f"backend '{cls.name}' cannot build hand.model = {scene.hand.model!r}")
+            s = cls.settings_for(scene, **overrides)
+            if scene.effects.particle_sheet_contact and "dt" not in scene.settings.get(cls.name, {}):
+                s = {**s, "dt": s["dt_particle_sheet"]}
+            if merged is None:
+                merged = s
+            elif s != merged:
+                diff = sorted(key for key in s if s[key] != merged.get(key))
+                raise SceneError(f"batched worlds must share settings; scene {k} differs in '{diff[0]}'")
+        return MujocoWarpBatch(scenes, cls._validated(merged))
+
+
+def _model_key(scene: Scene) -> str:
+    """Scenes with equal keys compile to the same MuJoCo model up to state (balls' start)."""
+    d = scene.model_dump(exclude={"name", "trajectory", "stage_s", "settle_s", "hold_s"})
+    if d.get("balls"):
+        d["balls"].pop("seed", None)
+    return json.dumps(d, sort_keys=True, default=str)
+
+
+def _capacity(sim: MujocoSimulation, settings: dict) -> tuple[int, int]:
+    """(nconmax, njmax) per world for ``sim``'s model: the settings', or sized from the scene."""
+    m, e = sim.model, sim.scene.effects
+    n_balls = len(sim._ball_body)
+    contacts = 0
+    if e.table or e.container_contact:
+        pieces = int(sum(n.startswith("container") for n in
+                         (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or "" for g in range(m.ngeom))))
+        contacts += (m.nflexvert + sim.hand.mesh.rim_steps) * (1 + min(pieces, 3))
+    if e.sheet_self_collision:
+        contacts += 2 * m.nflexvert
+    if e.particles:
+        contacts += n_balls * ((_BALL_SHEET_CONTACTS if e.particle_sheet_contact else 0) + _BALL_OTHER_CONTACTS)
+    condim = int(max(m.geom_condim.max(initial=1), m.flex_condim.max(initial=1)))
+    nconmax = int(settings["nconmax"]) or max(8, contacts)
+    eq_rows = 3 * m.neq  # every connect equality at once bounds any stage's
+    njmax = int(settings["njmax"]) or max(16, eq_rows + _ROWS_PER_CONTACT.get(condim, 10) * nconmax)
+    return nconmax, njmax
+
+
+class _Group:
+    """Worlds sharing one device model: their global indices and the device model and data."""
+
+    def __init__(self, host: "MujocoWarpSimulation", worlds: list[int], scenes: list[Scene], settings: dict,
+                 device):
+        self.host, self.worlds = host, np.asarray(worlds, int)
+        self.local = {int(w): k for k, w in enumerate(worlds)}
+        mjm, mjd = host.model, host.data
+        nw = len(worlds)
+        self.nconmax, self.njmax = _capacity(host, settings)
+        batched = {}
+        if host.scene.hand.grip:
+            batched["site_pos"] = nw
+        if len(host._ball_body):
+            batched["body_gravcomp"] = nw
+        with wp.ScopedDevice(device), warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            try:
+                self.m = mjw.put_model(mjm, batch_sizes=batched or None)
+            except NotImplementedError as err:
+                raise SceneError(f"mujoco-warp cannot build this scene: {err}") from None
+            self.d = mjw.put_data(mjm, mjd, nworld=nw, nconmax=self.nconmax, njmax=self.njmax)
+        self.warnings = sorted({str(w.message).splitlines()[0] for w in caught})
+        self.device = device
+        cm = np.zeros(mjm.nv)
+        if host._damped_dofs is not None:
+            cm[host._damped_dofs] = host._dof_cm
+        self.damping = wp.array(cm, dtype=float, device=device) if cm.any() else None
+        self.ball_qpos = np.array([mjm.jnt_qposadr[mjm.body_jntadr[b]] for b in host._ball_body], int)
+        if len(self.ball_qpos) and nw > 1:  # each world's own ball starts (its seed)
+            qpos = self.d.qpos.numpy()
+            for k, scene in enumerate(scenes):
+                starts = host.__class__._ball_starts(host, scene)
+                for i, adr in enumerate(self.ball_qpos):
+                    qpos[k, adr:adr + 3] = starts[i]
+            self.d.qpos.assign(qpos)
+        self.graph = None
+        self.capture_error = ""
+        self._cache: dict[str, np.ndarray] = {}
+        with wp.ScopedDevice(device):
+            mjw.forward(self.m, self.d)
+        if wp.get_device(device).is_cuda and settings["graph"]:
+            put = self.state_arrays()
+            with wp.ScopedDevice(device):
+                self._step_once()  # compile outside the capture
+                try:
+                    with wp.ScopedCapture() as cap:
+                        self._step_once()
+                    self.graph = cap.graph
+                except Exception as err:  # noqa: BLE001 - ran uncaptured, said in the warnings
+                    self.capture_error = f"{type(err).__name__}: {err}"[:200]
+            self.set_arrays(put)  # undo the compile and capture steps
+            self.refresh()
+
+    def _step_once(self) -> None:
+        if self.damping is not None:
+            wp.launch(_mass_damping, dim=(len(self.worlds), self.m.nv), inputs=[self.damping, self.d.qvel],
+                      outputs=[self.d.qfrc_applied])
+        mjw.step(self.m, self.d)
+
+    def step(self, n: int) -> None:
+        self._cache.clear()
+        with wp.ScopedDevice(self.device):
+            for _ in range(n):
+                if self.graph is not None:
+                    wp.capture_launch(self.graph)
+                else:
+                    self._step_once()
+        self.check_capacity()
+
+    def check_capacity(self) -> None:
+        over = self.read("overflow")
+        nefc = self.read("nefc")
+        if (over & int(mjw.OverflowType.NEFC)).any() or (nefc > self.njmax).any():
+            w = int(self.worlds[np.flatnonzero((over & int(mjw.OverflowType.NEFC)) | (nefc > self.njmax))[0]])
+            raise RuntimeError(f"mujoco-warp world {w}: more constraint rows than njmax={self.njmax}; set "
+                               f"settings.mujoco-warp.njmax higher (it is sized from the scene when 0)")
+        bits = int(mjw.OverflowType.NARROWPHASE) | int(mjw.OverflowType.BROADPHASE)
+        if (over & bits).any() or int(self.read("nacon")[0]) > self.d.naconmax:
+            w = int(self.worlds[np.flatnonzero(over & bits)[0]]) if (over & bits).any() else int(self.worlds[0])
+            raise RuntimeError(f"mujoco-warp world {w}: more contacts than nconmax={self.nconmax} per world; set "
+                               f"settings.mujoco-warp.nconmax higher (it is sized from the scene when 0)")
+
+    # ---- host copies (one read per field per step) ---------------------------------------------
+    def read(self, field: str) -> np.ndarray:
+        if field not in self._cache:
+            src = self.m if field in ("site_pos", "body_gravcomp") else self.d
+            self._cache[field] = getattr(src, field).numpy()
+        return self._cache[field]
+
+    def write(self, field: str, value: np.ndarray) -> None:
+        dst = self.m if field in ("site_pos", "body_gravcomp") else self.d
+        getattr(dst, field).assign(np.ascontiguousarray(value))
+        self._cache.clear()
+
+    _STATE = ("qpos", "qvel", "act", "qacc_warmstart", "eq_active", "mocap_pos", "mocap_quat", "time")
+
+    def state_arrays(self) -> dict[str, np.ndarray]:
+        out = {f: self.read(f).copy() for f in self._STATE}
+        if "site_pos" in self._batched_fields():
+            out["site_pos"] = self.read("site_pos").copy()
+        if "body_gravcomp" in self._batched_fields():
+            out["body_gravcomp"] = self.read("body_gravcomp").copy()
+        return out
+
+    def _batched_fields(self) -> set[str]:
+        out = set()
+        if self.host.scene.hand.grip:
+            out.add("site_pos")
+        if len(self.host._ball_body):
+            out.add("body_gravcomp")
+        return out
+
+    def set_arrays(self, arrays: dict[str, np.ndarray]) -> None:
+        for f, v in arrays.items():
+            self.write(f, v)
+
+    def refresh(self) -> None:
+        """Derived quantities (positions of bodies and flex vertices) of the state now on the device."""
+        warm = self.read("qacc_warmstart").copy()
+        with wp.ScopedDevice(self.device):
+            mjw.forward(self.m, self.d)
+        self.write("qacc_warmstart", warm)
+
+
+class MujocoWarpBatch(Batch):
+    """W worlds on MJWarp. ``world(k)`` is a protocol ``Simulation`` view of world k (its host
+    model compiled once, on first use); step the batch, not the views."""
+
+    backend = "mujoco-warp"
+
+    def __init__(self, scenes: list[Scene], settings: dict, first: "MujocoWarpSimulation | None" = None):
+        self.scenes = list(scenes)
+        self.settings = settings
+        self.steps_taken = 0
+        self.device = str(settings["device"])
+        self._stage = {w: 0 for w in range(self.n_worlds)}
+        self._views: dict[int, MujocoWarpSimulation] = {}
+        self._group_of: dict[int, _Group] = {}
+        by_key: dict[str, list[int]] = {}
+        for w, scene in enumerate(self.scenes):
+            by_key.setdefault(_model_key(scene), []).append(w)
+        self.groups = []
+        for worlds in by_key.values():
+            w0 = worlds[0]
+            host = first if (first is not None and w0 == 0) else \
+                MujocoWarpSimulation(self.scenes[w0], settings, batch=self, world=w0)
+            self._views[w0] = host
+            group = _Group(host, worlds, [self.scenes[w] for w in worlds], settings, self.device)
+            self.groups.append(group)
+            for w in worlds:
+                self._group_of[w] = group
+            host.add_engine_deviations(group)
+        self._hand_R = np.stack([s.hand_rotation() for s in self.scenes])
+        self._hand_p = np.array([s.hand.position for s in self.scenes], float)
+        self._live = True
+
+    @property
+    def dt(self) -> float:
+        return float(self.settings["dt"])
+
+    def where(self, w: int) -> tuple[_Group, int]:
+        g = self._group_of[int(w)]
+        return g, g.local[int(w)]
+
+    def world(self, k: int) -> "MujocoWarpSimulation":
+        if not 0 <= k < self.n_worlds:
+            raise IndexError(f"world {k} outside 0..{self.n_worlds - 1}")
+        if k not in self._views:
+            self._views[k] = MujocoWarpSimulation(self.scenes[k], self.settings, batch=self, world=k)
+        return self._views[k]
+
+    # ---- stepping and control ------------------------------------------------------------------
+    def step(self, n: int = 1) -> None:
+        for g in self.groups:
+            g.step(int(n))
+        self.steps_taken += int(n)
+        for view in self._views.values():
+            view.steps_taken = self.steps_taken
+
+    def set_roll_stage(self, stages: int | Sequence[int]) -> None:
+        stages = np.broadcast_to(np.asarray(stages, int), (self.n_worlds,)).copy()
+        for w, s in enumerate(stages):
+            top = self._group_of[w].host.hand.schedule.steps
+            if not 0 <= s <= top:
+                raise ValueError(f"world {w}: stage {s} outside 0..{top}")
+            if s and not self.scenes[w].effects.roll_links:
+                raise SceneError(f"world {w}: roll links are off in this scene (effects.roll_links = false)")
+        for w, s in enumerate(stages):
+            self.world_stage(w, int(s))
+
+    def world_stage(self, w: int, stage: int) -> None:
+        """World ``w``'s roll links to ``stage`` (and its grip, if any, to that stage's places)."""
+        g, k = self.where(w)
+        active = g.read("eq_active").copy()
+        for ids in g.host._stage_eq:
+            active[k, ids] = False
+        if stage:
+            active[k, g.host._stage_eq[stage - 1]] = True
+        g.write("eq_active", active)
+        self._stage[w] = stage
+        if w in self._views:
+            self._views[w].stage = stage
+        if self.scenes[w].hand.grip:
+            self.set_sites(w, self._views_or_host(w).grip_targets(stage))
+
+    def _views_or_host(self, w: int) -> "MujocoWarpSimulation":
+        return self._views.get(w) or self._group_of[w].host
+
+    def set_hand_pose(self, R: np.ndarray, p: np.ndarray, worlds=None) -> None:
+        ws = self._worlds(worlds)
+        R = np.broadcast_to(np.asarray(R, float), (len(ws), 3, 3))
+        p = np.broadcast_to(np.asarray(p, float), (len(ws), 3))
+        for k, w in enumerate(ws):
+            self._hand_R[w], self._hand_p[w] = R[k], p[k]
+            if w in self._views:
+                self._views[w]._hand_R, self._views[w]._hand_p = R[k].copy(), p[k].copy()
+            self.set_mocap(int(w), R[k], p[k])
+
+    def set_mocap(self, w: int, R: np.ndarray, p: np.ndarray) -> None:
+        g, k = self.where(w)
+        quat = np.zeros(4)
+        mujoco.mju_mat2Quat(quat, np.ascontiguousarray(R, float).ravel())
+        pos, q = g.read("mocap_pos").copy(), g.read("mocap_quat").copy()
+        pos[k, 0], q[k, 0] = p, quat
+        g.write("mocap_pos", pos)
+        g.write("mocap_quat", q)
+
+    def set_sites(self, w: int, targets: np.ndarray) -> None:
+        """World ``w``'s grip sites (on the mocap hand body) at ``targets`` (G, 3), hand frame."""
+        g, k = self.where(w)
+        site = g.read("site_pos").copy()
+        site[k, g.host._grip_site] = targets
+        g.write("site_pos", site)
+
+    def engage_grip(self, worlds=None) -> None:
+        for w in self._worlds(worlds):
+            if not self.scenes[w].hand.grip:
+                raise SceneError(f"world {w}: this scene has no grip (hand.grip = false)")
+            self.set_sites(int(w), self._views_or_host(int(w)).grip_targets(self._stage[int(w)]))
+
+    def release_particles(self, worlds=None) -> None:
+        for w in self._worlds(worlds):
+            if not self.scenes[w].effects.particles:
+                raise NotImplementedError(f"world {w} has no particles")
+            g, k = self.where(w)
+            gc = g.read("body_gravcomp").copy()
+            gc[k, g.host._ball_body] = 0.0
+            g.write("body_gravcomp", gc)
+
+    # ---- state ---------------------------------------------------------------------------------
+    def get_world_state(self, w: int) -> dict:
+        g, k = self.where(w)
+        arrays = {f: np.array(v[k]) for f, v in g.state_arrays().items()}
+        return {"backend": "mujoco-warp", "arrays": arrays, "stage": self._stage[w], "steps_taken": self.steps_taken,
+                "hand_R": self._hand_R[w].copy(), "hand_p": self._hand_p[w].copy()}
+
+    def set_world_states(self, states: dict[int, dict], steps_taken: int | None = None) -> None:
+        touched = {}
+        for w, st in states.items():
+            if st.get("backend") != "mujoco-warp" or "arrays" not in st:
+                raise ValueError("not a mujoco-warp state: pass what get_state() of a mujoco-warp simulation returned")
+            g, k = self.where(w)
+            full = touched.setdefault(id(g), (g, g.state_arrays()))[1]
+            for f, v in st["arrays"].items():
+                if f not in full or np.shape(full[f][k]) != np.shape(v):
+                    raise ValueError(f"world {w}: the snapshot's {f} has shape {np.shape(v)}; this world's is "
+                                     f"{np.shape(full[f][k]) if f in full else 'absent'}: snapshots resume only "
+                                     "a scene like the one they came from")
+                full[f][k] = v
+            self._stage[w] = int(st["stage"])
+            self._hand_R[w], self._hand_p[w] = np.asarray(st["hand_R"], float), np.asarray(st["hand_p"], float)
+            if w in self._views:
+                v = self._views[w]
+                v.stage, v._hand_R, v._hand_p = self._stage[w], self._hand_R[w].copy(), self._hand_p[w].copy()
+        for g, full in touched.values():
+            warm = full["qacc_warmstart"]
+            g.set_arrays(full)
+            with wp.ScopedDevice(g.device):
+                mjw.forward(g.m, g.d)
+            g.write("qacc_warmstart", warm)
+        if steps_taken is not None:
+            self.steps_taken = int(steps_taken)
+            for view in self._views.values():
+                view.steps_taken = self.steps_taken
+
+    def load_worlds(self, states: dict[int, dict]) -> None:
+        """Put ``states[w]`` (what ``get_state()`` of a one-world simulation of a scene like
+        ``scenes[w]`` returned, e.g. a cached rolled hand) into world w; other worlds keep theirs."""
+        self.set_world_states(states)
+
+
+class MujocoWarpSimulation(MujocoSimulation):
+    """One world: built alone it owns a one-world batch; from ``batch.world(k)`` it is a view.
+
+    The host MuJoCo model and data (``model``, ``data``) are MuJoCo C's compile of the scene; the
+    state lives on the device and is read from there."""
+
+    backend = "mujoco-warp"
+
+    def __init__(self, scene: Scene, settings: dict, batch: MujocoWarpBatch | None = None, world: int = 0):
+        self._batch = None
+        super().__init__(scene, settings)  # the MuJoCo backend's model, compiled on the host
+        self.deviations.append(Deviation(
+            what="arithmetic precision", asked="MuJoCo C's float64", used="float32 (MJWarp's only precision)",
+            why="MJWarp computes in float32; the cone it rolls is compared with MuJoCo C's per bucket by "
+                "benchmarks/compare_mjwarp.py (reports/mujoco-warp/)"))
+        self._world = world
+        self._owns_batch = batch is None
+        if batch is None:
+            batch = MujocoWarpBatch([scene], settings, first=self)
+        self._batch = batch
+        if not self._owns_batch and getattr(batch, "_live", False):  # a view made after the batch: its world as it is now
+            self.stage = batch._stage[world]
+            self.steps_taken = batch.steps_taken
+            self._hand_R, self._hand_p = batch._hand_R[world].copy(), batch._hand_p[world].copy()
+            self.add_engine_deviations(batch._group_of[world])
+
+    def add_engine_deviations(self, group: _Group) -> None:
+        """What ``mujoco_warp.put_model`` warned about for this world's model, as deviations."""
+        for w in group.warnings:
+            self.deviations.append(Deviation(what="MJWarp warning", asked="the MuJoCo model", used=w,
+                                             why="mujoco_warp.put_model warned about this model"))
+
+    def _ball_starts(self, scene: Scene) -> np.ndarray:
+        from ..placement import ball_starts
+
+        return ball_starts(scene, self.hand, self._hand_R, self._hand_p)
+
+    def _live(self) -> bool:
+        return self._batch is not None and self._world in self._batch._group_of
+
+    # ---- protocol ------------------------------------------------------------------------------
+    def _step(self, n: int) -> None:
+        if not self._owns_batch:
+            raise RuntimeError("this world is part of a batch: step the batch (MujocoWarpBatch.step)")
+        for g in self._batch.groups:
+            g.step(n)
+        self._batch.steps_taken += n
+
+    def _read(self, field: str) -> np.ndarray:
+        g, k = self._batch.where(self._world)
+        return g.read(field)[k]
+
+    def sheet_vertices(self) -> np.ndarray:
+        if not self._live():
+            return super().sheet_vertices()
+        return np.asarray(self._read("flexvert_xpos")[: self.hand.mesh.n_vertices], float)
+
+    def particles(self) -> np.ndarray:
+        if not len(self._ball_body):
+            return np.zeros((0, 3))
+        if not self._live():
+            return super().particles()
+        return np.asarray(self._read("xpos")[self._ball_body], float)
+
+    def _activate_links(self, stage: int) -> None:
+        self._batch.world_stage(self._world, stage)
+
+    def set_roll_stage(self, stage: int) -> None:
+        if not 0 <= stage <= self.hand.schedule.steps:
+            raise ValueError(f"stage {stage} outside 0..{self.hand.schedule.steps}")
+        if stage and not self.scene.effects.roll_links:
+            raise SceneError("roll links are off in this scene (effects.roll_links = false)")
+        self._batch.world_stage(self._world, stage)  # grip targets included
+        self.stage = stage
+
+    def _set_mocap(self, R: np.ndarray, p: np.ndarray) -> None:
+        if not self._live():
+            super()._set_mocap(R, p)
+            return
+        self._batch.set_mocap(self._world, R, p)
+
+    def _move_hand(self, R: np.ndarray, p: np.ndarray) -> None:
+        self._batch.set_hand_pose(R, p, worlds=[self._world])
+
+    def _set_grip_targets(self, targets: np.ndarray) -> None:
+        self._batch.set_sites(self._world, targets)
+
+    def release_particles(self) -> None:
+        self._batch.release_particles([self._world])
+
+    def get_state(self) -> dict:
+        return self._batch.get_world_state(self._world)
+
+    def set_state(self, state: dict) -> None:
+        self._batch.set_world_states({self._world: state}, steps_taken=state.get("steps_taken"))
+        self.stage = int(state["stage"])
+
+    def export_model(self) -> tuple[str, str]:
+        return Simulation.export_model(self)
+
+    def _max_penetration(self) -> float:
+        """Deepest ball penetration (m) into the sheet, container or table (as on MuJoCo C)."""
+        if not len(self._ball_geom):
+            return 0.0
+        g, k = self._batch.where(self._world)
+        n = min(int(g.read("nacon")[0]), g.d.naconmax)
+        if n == 0:
+            return 0.0
+        c = g.d.contact
+        mine = c.worldid.numpy()[:n] == k
+        geom = c.geom.numpy()[:n][mine]
+        dist = c.dist.numpy()[:n][mine]
+        on_sheet = (c.flex.numpy()[:n][mine] >= 0).any(axis=1)
+        ball1, ball2 = np.isin(geom[:, 0], self._ball_geom), np.isin(geom[:, 1], self._ball_geom)
+        sel = (ball1 | ball2) & ~(ball1 & ball2)
+        if not sel.any():
+            return 0.0
+        skin = self.settings["flex_radius"] - self.hand.mesh.thickness / 2
+        depth = -dist - np.where(on_sheet, skin, 0.0)
+        return float(max(0.0, depth[sel].max()))
+
+    def _engine_warnings(self) -> list[str]:
+        out = []
+        x = self.sheet_vertices()
+        if not np.isfinite(x).all():
+            out.append("instability: non-finite positions in MJWarp")
+        g, k = self._batch.where(self._world)
+        if g.capture_error:
+            out.append(f"graph capture failed, ran uncaptured: {g.capture_error}")
+        return out
