@@ -31,7 +31,8 @@ def test_importing_the_package_and_its_cli_loads_no_engine():
 
 @pytest.mark.parametrize("name", list(REGISTRY))
 def test_asking_for_one_backend_loads_no_other_engine(name):
-    others = [m for m in ("mujoco", "pybullet", "warp") if m != name]
+    # a backend named after several engines (mujoco-warp: MuJoCo's model on Warp) loads those
+    others = [m for m in ("mujoco", "pybullet", "warp") if m not in name.split("-")]
     code = (f"import sys; from xsim.backends.base import get_backend\n"
             f"try:\n    get_backend({name!r})\nexcept Exception as e:\n    print('unavailable', e); raise SystemExit\n"
             f"print([m for m in {others!r} if m in sys.modules])")

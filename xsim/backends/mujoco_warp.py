@@ -94,6 +94,7 @@ class MujocoWarpBackend(Backend):
             "graph": True,  # on CUDA, capture one step as a graph and replay it
             "nconmax": 0,  # contacts per world; 0: sized from the scene
             "njmax": 0,  # constraint rows per world; 0: sized from the scene
+            "njmax_nnz": 0,  # constraint Jacobian non-zeros per world; 0: sized from the scene
         }
 
     @classmethod
@@ -107,7 +108,7 @@ class MujocoWarpBackend(Backend):
             raise SceneError(f"mujoco-warp setting 'device'={device!r}: use 'cpu', 'cuda' or 'cuda:N'")
         if device.startswith("cuda") and wp.get_cuda_device_count() == 0:
             raise BackendUnavailable(f"mujoco-warp device '{device}' asked for, but this machine has no CUDA device")
-        for key in ("nconmax", "njmax"):
+        for key in ("nconmax", "njmax", "njmax_nnz"):
             if int(settings[key]) < 0:
                 raise SceneError(f"mujoco-warp setting '{key}'={settings[key]!r}: must be >= 0 (0: from the scene)")
         return settings
@@ -149,8 +150,12 @@ def _model_key(scene: Scene) -> str:
     return json.dumps(d, sort_keys=True, default=str)
 
 
-def _capacity(sim: MujocoSimulation, settings: dict) -> tuple[int, int]:
-    """(nconmax, njmax) per world for ``sim``'s model: the settings', or sized from the scene."""
+def _capacity(sim: MujocoSimulation, settings: dict) -> tuple[int, int, int]:
+    """(nconmax, njmax, njmax_nnz) per world for ``sim``'s model: the settings', or sized from
+    the scene: the equality rows of the largest roll stage with those always on, plus
+    ``_ROWS_PER_CONTACT`` rows for each contact allowed; Jacobian non-zeros per row: a connect
+    between two vertex bodies has 6 (3 sliders each), a contact between a ball (6 dofs) and a
+    sheet element (3 vertices, 9 dofs) 15: 24 allowed."""
     m, e = sim.model, sim.scene.effects
     n_balls = len(sim._ball_body)
     contacts = 0
@@ -164,9 +169,12 @@ def _capacity(sim: MujocoSimulation, settings: dict) -> tuple[int, int]:
         contacts += n_balls * ((_BALL_SHEET_CONTACTS if e.particle_sheet_contact else 0) + _BALL_OTHER_CONTACTS)
     condim = int(max(m.geom_condim.max(initial=1), m.flex_condim.max(initial=1)))
     nconmax = int(settings["nconmax"]) or max(8, contacts)
-    eq_rows = 3 * m.neq  # every connect equality at once bounds any stage's
-    njmax = int(settings["njmax"]) or max(16, eq_rows + _ROWS_PER_CONTACT.get(condim, 10) * nconmax)
-    return nconmax, njmax
+    staged = [len(ids) for ids in sim._stage_eq]
+    eq_rows = 3 * (m.neq - sum(staged) + max(staged, default=0))
+    contact_rows = _ROWS_PER_CONTACT.get(condim, 10) * nconmax
+    njmax = int(settings["njmax"]) or max(16, eq_rows + contact_rows)
+    nnz = int(settings["njmax_nnz"]) or max(64, 6 * eq_rows + 24 * contact_rows)
+    return nconmax, njmax, nnz
 
 
 class _Group:
@@ -178,7 +186,7 @@ class _Group:
         self.local = {int(w): k for k, w in enumerate(worlds)}
         mjm, mjd = host.model, host.data
         nw = len(worlds)
-        self.nconmax, self.njmax = _capacity(host, settings)
+        self.nconmax, self.njmax, self.njmax_nnz = _capacity(host, settings)
         batched = {}
         if host.scene.hand.grip:
             batched["site_pos"] = nw
@@ -190,7 +198,12 @@ class _Group:
                 self.m = mjw.put_model(mjm, batch_sizes=batched or None)
             except NotImplementedError as err:
                 raise SceneError(f"mujoco-warp cannot build this scene: {err}") from None
-            self.d = mjw.put_data(mjm, mjd, nworld=nw, nconmax=self.nconmax, njmax=self.njmax)
+            self.d = mjw.put_data(mjm, mjd, nworld=nw, nconmax=self.nconmax, njmax=self.njmax,
+                                 njmax_nnz=self.njmax_nnz)
+        # MJWarp prints a line per world and step on an overflow; xsim reads the bits instead
+        # (check_capacity: an error naming the setting; the solver's iteration cap: a warning)
+        self.m.opt.warn_overflow = 0
+        self.iteration_capped = np.zeros(nw, bool)  # per world, in the last step call
         self.warnings = sorted({str(w.message).splitlines()[0] for w in caught})
         self.device = device
         cm = np.zeros(mjm.nv)
@@ -240,12 +253,22 @@ class _Group:
         self.check_capacity()
 
     def check_capacity(self) -> None:
+        """Raise where a world needed more rows or contacts than allocated; note (and clear) the
+        worlds whose solver stopped at its iteration cap in this step call."""
         over = self.read("overflow")
+        capped = int(mjw.OverflowType.ITERATIONS) | int(mjw.OverflowType.LS_ITERATIONS)
+        self.iteration_capped = (over & capped) != 0
+        if self.iteration_capped.any():
+            self.write("overflow", over & ~capped)
         nefc = self.read("nefc")
         if (over & int(mjw.OverflowType.NEFC)).any() or (nefc > self.njmax).any():
             w = int(self.worlds[np.flatnonzero((over & int(mjw.OverflowType.NEFC)) | (nefc > self.njmax))[0]])
             raise RuntimeError(f"mujoco-warp world {w}: more constraint rows than njmax={self.njmax}; set "
                                f"settings.mujoco-warp.njmax higher (it is sized from the scene when 0)")
+        if (over & int(mjw.OverflowType.NJMAX_NNZ)).any():
+            w = int(self.worlds[np.flatnonzero(over & int(mjw.OverflowType.NJMAX_NNZ))[0]])
+            raise RuntimeError(f"mujoco-warp world {w}: more constraint Jacobian non-zeros than njmax_nnz="
+                               f"{self.njmax_nnz}; set settings.mujoco-warp.njmax_nnz higher (sized from the scene when 0)")
         bits = int(mjw.OverflowType.NARROWPHASE) | int(mjw.OverflowType.BROADPHASE)
         if (over & bits).any() or int(self.read("nacon")[0]) > self.d.naconmax:
             w = int(self.worlds[np.flatnonzero(over & bits)[0]]) if (over & bits).any() else int(self.worlds[0])
@@ -455,6 +478,16 @@ class MujocoWarpBatch(Batch):
             for view in self._views.values():
                 view.steps_taken = self.steps_taken
 
+    def get_state(self) -> dict:
+        """A snapshot of every world from which ``set_state`` resumes this batch exactly."""
+        return {"backend": "mujoco-warp", "worlds": {w: self.get_world_state(w) for w in range(self.n_worlds)},
+                "steps_taken": self.steps_taken}
+
+    def set_state(self, state: dict) -> None:
+        if state.get("backend") != "mujoco-warp" or "worlds" not in state:
+            raise ValueError("not a mujoco-warp batch state: pass what get_state() of a mujoco-warp batch returned")
+        self.set_world_states({int(w): st for w, st in state["worlds"].items()}, steps_taken=state["steps_taken"])
+
     def load_worlds(self, states: dict[int, dict]) -> None:
         """Put ``states[w]`` (what ``get_state()`` of a one-world simulation of a scene like
         ``scenes[w]`` returned, e.g. a cached rolled hand) into world w; other worlds keep theirs."""
@@ -588,6 +621,9 @@ class MujocoWarpSimulation(MujocoSimulation):
         if not np.isfinite(x).all():
             out.append("instability: non-finite positions in MJWarp")
         g, k = self._batch.where(self._world)
+        if g.iteration_capped[k]:
+            out.append(f"solver stopped at its iteration cap ({self.settings['iterations']}) in the last "
+                       "step call (MJWarp's overflow bit ITERATIONS or LS_ITERATIONS)")
         if g.capture_error:
             out.append(f"graph capture failed, ran uncaptured: {g.capture_error}")
         return out

@@ -1,0 +1,166 @@
+"""MuJoCo C against MJWarp on one model: the rolled cone per roll bucket, and each against static.
+
+    python benchmarks/compare_mjwarp.py --rolls 60            # CPU: ~20 min of one core per bucket
+    python benchmarks/compare_mjwarp.py --rolls 20 40 60 80 100 120 --device cuda
+    python benchmarks/compare_mjwarp.py --rolls 60 --from-validate v.json  # rows already rolled
+    python benchmarks/compare_mjwarp.py --summary             # the table of the buckets written so far
+
+Both backends build the same MJCF (``xsim.backends.mujoco``'s builder, same settings); every
+difference between them is a solver difference (MJWarp's float32 kernels against MuJoCo C's
+float64), not a modelling one. Per bucket it runs ``xsim validate`` (``xsim.studies.validate``)
+on the roll scene for ``static`` (the model's exact answer), ``mujoco`` and ``mujoco-warp``,
+writes that document as ``reports/mujoco-warp/validate-roll-<deg>.json`` (each row with its
+verdict, as ``xsim validate --json`` does) and the comparison as ``roll-<deg>.json``: half-angle,
+rim diameter, out-of-round and axis tilt of each, MJWarp minus MuJoCo C, each minus static, and
+whether MJWarp is within ``--tol-deg`` / ``--tol-mm`` of MuJoCo C. ``--from-validate`` takes
+rows from ``xsim validate --json`` files of the same roll instead of rolling those backends
+again. A bucket already written is not rolled again (``--force`` rolls it anew). The summary of
+every bucket file, ``summary.json`` and its table ``README.md``, is written after every bucket
+(``--summary``: only that).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+METRICS = (("half_angle_deg", "deg"), ("rim_diameter_mm", "mm"), ("out_of_round_mm", "mm"), ("axis_tilt_deg", "deg"))
+BACKENDS = ("static", "mujoco", "mujoco-warp")
+OUT = Path("reports/mujoco-warp")
+ROW_KEYS = ("version", "stable", "settled", "failure", "wall_s", "sim_s", "steps", "max_link_gap_mm", "verdict")
+
+
+def validated_rows(roll_deg: float, device: str, given: list[dict]) -> tuple[dict, dict]:
+    """(validate document of the backends not in ``given``, rows by backend of all three)."""
+    from xsim.scene import roll_scene
+    from xsim.studies.validate import validate
+
+    rows: dict[str, dict] = {}
+    for doc in given:
+        if float(doc["roll_deg"]) != float(roll_deg):
+            raise SystemExit(f"--from-validate: a document of roll {doc['roll_deg']:g}, not {roll_deg:g}")
+        rows.update({n: r for n, r in doc["backends"].items() if n in BACKENDS and r.get("stable") is not None})
+    todo = [n for n in BACKENDS if n not in rows or "refused" in rows[n]]
+    scene = roll_scene(roll_deg)
+    if device != "cpu":
+        scene = scene.with_updates(settings={"mujoco-warp": {"device": device}})
+    doc = validate(scene, todo) if todo else {}
+    rows.update(doc.get("backends", {}))
+    return doc, rows
+
+
+def compare(roll_deg: float, device: str, rows: dict) -> dict:
+    """The bucket: each backend's shape and MJWarp against MuJoCo C, each against static."""
+    refused = [n for n in BACKENDS if "refused" in rows[n] or not rows[n].get("stable")]
+    if refused:
+        raise SystemExit(f"roll {roll_deg:g}: {refused[0]} gave no stable roll: "
+                         f"{rows[refused[0]].get('refused') or rows[refused[0]].get('failure')}")
+    slim = {n: {**{k: rows[n].get(k) for k in ROW_KEYS}, **{k: rows[n][k] for k, _ in METRICS}} for n in BACKENDS}
+    c, w, s = slim["mujoco"], slim["mujoco-warp"], slim["static"]
+    return {"roll_deg": roll_deg, "device": device, "rows": slim,
+            "mjwarp_minus_mujoco": {k: w[k] - c[k] for k, _ in METRICS},
+            "mujoco_minus_static": {k: c[k] - s[k] for k, _ in METRICS},
+            "mjwarp_minus_static": {k: w[k] - s[k] for k, _ in METRICS}}
+
+
+def verdict(bucket: dict, tol_deg: float, tol_mm: float) -> dict:
+    """Whether MJWarp is within the tolerance of MuJoCo C on every metric, and the worst one."""
+    diff = bucket["mjwarp_minus_mujoco"]
+    over = {k: v for (k, unit), v in ((m, diff[m[0]]) for m in METRICS)
+            if not abs(v) <= (tol_deg if unit == "deg" else tol_mm)}
+    return {"tol_deg": tol_deg, "tol_mm": tol_mm, "within": not over, "outside": over}
+
+
+def summary(out: Path) -> dict:
+    buckets = [json.loads(p.read_text()) for p in out.glob("roll-*.json")]
+    buckets.sort(key=lambda b: b["roll_deg"])
+    return {"what": "MuJoCo C against MJWarp per roll bucket (benchmarks/compare_mjwarp.py)",
+            "buckets": [{"roll_deg": b["roll_deg"], "device": b["device"], **b["verdict"],
+                         "mjwarp_minus_mujoco": b["mjwarp_minus_mujoco"],
+                         "mujoco_minus_static": b["mujoco_minus_static"],
+                         "mjwarp_minus_static": b["mjwarp_minus_static"],
+                         "settled": {n: b["rows"][n]["settled"] for n in BACKENDS},
+                         "wall_s": {n: b["rows"][n]["wall_s"] for n in BACKENDS}} for b in buckets]}
+
+
+def markdown(doc: dict) -> str:
+    """The summary as a Markdown table (reports/mujoco-warp/README.md), written from summary.json."""
+    lines = ["# MuJoCo C against MJWarp, per roll bucket", "",
+             "Written by `python benchmarks/compare_mjwarp.py` from `summary.json` (every bucket's own file beside "
+             "it). Differences MJWarp minus MuJoCo C; tilt is also given against `static` (the model).", "",
+             "| roll (deg) | device | half-angle (deg) | rim (mm) | out-of-round (mm) | tilt (deg) | tilt vs static: "
+             "C / MJWarp (deg) | within | settled C / MJWarp | wall s C / MJWarp |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for b in doc["buckets"]:
+        d, cs, ws = b["mjwarp_minus_mujoco"], b["mujoco_minus_static"], b["mjwarp_minus_static"]
+        lines.append(
+            f"| {b['roll_deg']:g} | {b['device']} | {d['half_angle_deg']:+.3f} | {d['rim_diameter_mm']:+.3f} | "
+            f"{d['out_of_round_mm']:+.3f} | {d['axis_tilt_deg']:+.3f} | {cs['axis_tilt_deg']:+.2f} / "
+            f"{ws['axis_tilt_deg']:+.2f} | {'yes' if b['within'] else 'no: ' + ', '.join(b['outside'])} | "
+            f"{b['settled']['mujoco']} / {b['settled']['mujoco-warp']} | {b['wall_s']['mujoco']:.0f} / "
+            f"{b['wall_s']['mujoco-warp']:.0f} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rolls", type=float, nargs="*", default=[60.0], help="roll buckets (deg)")
+    ap.add_argument("--device", default="cpu", help="MJWarp's device: cpu, cuda or cuda:N")
+    ap.add_argument("--tol-deg", type=float, default=0.3)
+    ap.add_argument("--tol-mm", type=float, default=0.3)
+    ap.add_argument("--out", type=Path, default=OUT)
+    ap.add_argument("--force", action="store_true", help="roll buckets already written again")
+    ap.add_argument("--from-validate", type=Path, nargs="*", default=[],
+                    help="xsim validate --json files whose rows (of the same roll) are used as they are")
+    ap.add_argument("--summary", action="store_true", help="only collect the written buckets")
+    args = ap.parse_args(argv)
+    from xsim.hand_models import ROLL_MAX_DEG, ROLL_MIN_DEG
+    from xsim.io import write_json
+
+    for roll in args.rolls:
+        if not ROLL_MIN_DEG <= roll <= ROLL_MAX_DEG:
+            print(f"--rolls {roll:g}: allowed {ROLL_MIN_DEG:g} to {ROLL_MAX_DEG:g} deg", file=sys.stderr)
+            return 2
+    if args.device != "cpu" and not args.device.startswith("cuda"):
+        print(f"--device {args.device}: allowed cpu, cuda or cuda:N", file=sys.stderr)
+        return 2
+    given = []
+    for path in args.from_validate:
+        try:
+            given.append(json.loads(path.read_text()))
+        except (OSError, ValueError) as err:
+            print(f"--from-validate {path}: not a readable JSON file ({err})", file=sys.stderr)
+            return 2
+    if not args.summary:
+        for roll in args.rolls:
+            path = args.out / f"roll-{roll:g}.json"
+            if path.exists() and not args.force:
+                print(f"roll {roll:g}: {path} exists (--force rolls it again)", flush=True)
+                continue
+            mine = [d for d in given if float(d.get("roll_deg", -1)) == roll]
+            doc, rows = validated_rows(roll, args.device, mine)
+            if doc:
+                write_json(args.out / f"validate-roll-{roll:g}.json", doc)
+            bucket = compare(roll, args.device, rows)
+            bucket["from_validate"] = [str(p) for p, d in zip(args.from_validate, given) if d in mine]
+            bucket["verdict"] = verdict(bucket, args.tol_deg, args.tol_mm)
+            write_json(path, bucket)
+            print(json.dumps({"roll_deg": roll, **bucket["verdict"], "mjwarp_minus_mujoco": bucket["mjwarp_minus_mujoco"]}),
+                  flush=True)
+    doc = summary(args.out)
+    write_json(args.out / "summary.json", doc)
+    from xsim.io import atomic_write_text
+
+    atomic_write_text(args.out / "README.md", markdown(doc))
+    for b in doc["buckets"]:
+        d = b["mjwarp_minus_mujoco"]
+        print(f"roll {b['roll_deg']:5g}  MJWarp - MuJoCo C: half-angle {d['half_angle_deg']:+.3f} deg, rim "
+              f"{d['rim_diameter_mm']:+.3f} mm, out-of-round {d['out_of_round_mm']:+.3f} mm, tilt "
+              f"{d['axis_tilt_deg']:+.3f} deg  {'within' if b['within'] else 'OUTSIDE'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
