@@ -13,7 +13,8 @@ is put on the device with ``mujoco_warp.put_model`` / ``put_data(nworld=...)`` a
   per world) and held balls (``body_gravcomp``, batched per world).
 * Mass damping -c m v: as on MuJoCo C, through ``qfrc_applied``, here set by a kernel before
   every step inside the graph.
-* MJWarp computes in float32 (MuJoCo C in float64): see the Deviation and ``KNOWN_LIMITS``.
+* MJWarp computes in float32 (MuJoCo C in float64): a Deviation, measured by
+  ``benchmarks/compare_mjwarp.py`` per roll bucket (``reports/mujoco-warp/``).
 * ``njmax`` / ``nconmax`` come from the scene (equality rows plus a contact allowance per
   contact effect), unless the settings name them; a step that needs more stops with an error
   naming the setting.
@@ -74,14 +75,13 @@ class MujocoWarpBackend(Backend):
     # MuJoCo C's effects (the same model); no spoon (its hand is built on MuJoCo C), no export
     # (the MJCF is MuJoCo's: export from the mujoco backend).
     CAPABILITIES = (MujocoBackend.CAPABILITIES - {"spoon", "export"}) | {"batch", "snapshot", "cuda"}
-    # Warp's CPU device runs MJWarp's kernels serially: a roll (6800 steps at 0.25 ms) takes
-    # minutes of one core; on two cores the claims that roll are left to -m slow.
-    SLOW_CLAIMS = frozenset({"roll_bucket", "settled", "model_gap", "hang", "hard_case", "cup"})
-    KNOWN_LIMITS = {
-        "balls_wait": "MJWarp keeps positions in float32: a ball held at its start 0.3 m up reads back "
-                      "within 3e-8 m (one float32 step at 0.3 m is 3.0e-8 m), not the claim's 1e-9 m",
-    }
-
+    # Warp's CPU device runs MJWarp's kernels serially: ~0.17 s per step of the roll-60 sheet
+    # (a roll, 6800 steps, ~20 min of one core), and the first build of a model compiles its
+    # kernels (~2.5 min; cached after). Measured on two loaded cores: the contact-objects claim
+    # 180 s, same-seed 63 s, balls-wait 54 s, snapshot 45 s, batch 44 s: every claim that
+    # builds and steps a model is -m slow.
+    SLOW_CLAIMS = frozenset({"roll_bucket", "settled", "model_gap", "hang", "hard_case", "cup", "built_objects",
+                             "balls_wait", "same_seed", "snapshot", "batch", "material_fields"})
     @classmethod
     def version(cls) -> str:
         return f"mujoco-warp {getattr(mjw, '__version__', '4.0.0')} (mujoco {mujoco.__version__}, warp {wp.__version__})"
@@ -177,6 +177,20 @@ def _capacity(sim: MujocoSimulation, settings: dict) -> tuple[int, int, int]:
     return nconmax, njmax, nnz
 
 
+def _floor_friction(mjm) -> int:
+    """Raise the friction coefficients a geom's condim uses (sliding at 3, torsional at 4,
+    rolling at 6) to MuJoCo's floor ``mjMINMU`` in place; the number raised. MJWarp warns that a
+    coefficient below it may give NaN; MuJoCo C floors them at ``mjMINMU`` when it builds a
+    contact's constraint, so the contact is the same."""
+    raised = 0
+    for index, condim in ((0, 3), (1, 4), (2, 6)):
+        use = mjm.geom_condim >= condim
+        low = use & (mjm.geom_friction[:, index] < mujoco.mjMINMU)
+        mjm.geom_friction[low, index] = mujoco.mjMINMU
+        raised += int(low.sum())
+    return raised
+
+
 class _Group:
     """Worlds sharing one device model: their global indices and the device model and data."""
 
@@ -192,6 +206,7 @@ class _Group:
             batched["site_pos"] = nw
         if len(host._ball_body):
             batched["body_gravcomp"] = nw
+        self.friction_floored = _floor_friction(mjm)
         with wp.ScopedDevice(device), warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             try:
@@ -522,6 +537,13 @@ class MujocoWarpSimulation(MujocoSimulation):
 
     def add_engine_deviations(self, group: _Group) -> None:
         """What ``mujoco_warp.put_model`` warned about for this world's model, as deviations."""
+        if group.friction_floored:
+            self.deviations.append(Deviation(
+                what="friction coefficients below mjMINMU", asked="below mjMINMU (torsional: 0, off)",
+                used=float(mujoco.mjMINMU),
+                why=f"{group.friction_floored} coefficients a geom's condim uses (torsional, with the balls' "
+                    "rolling friction at condim 6) raised to mjMINMU on the device: MJWarp warns that lower ones "
+                    "may give NaN; MuJoCo C uses mjMINMU for them in its contact constraints too"))
         for w in group.warnings:
             self.deviations.append(Deviation(what="MJWarp warning", asked="the MuJoCo model", used=w,
                                              why="mujoco_warp.put_model warned about this model"))
