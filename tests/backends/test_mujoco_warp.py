@@ -38,10 +38,57 @@ def test_a_device_that_is_not_one_is_refused_in_one_line():
 
 
 @pytest.mark.slow  # MJWarp's contact kernels compile for the CPU first (minutes)
-def test_more_contacts_than_nconmax_stop_with_the_settings_name():
+def test_more_contacts_than_nconmax_stop_with_the_settings_name_and_the_scenes_own_size_fits():
     b = _backend()
     # the apex 1 mm above the table: the pre-coned sheet's rim starts below it, in contact
     scene = roll_scene(60).with_updates(**{"effects.table": True, "hand.position": (0.0, 0.0, 0.001)})
-    sim = b.build(scene, nconmax=1)
-    with pytest.raises(RuntimeError, match=r"nconmax=1 per world; set settings.mujoco-warp.nconmax"):
-        sim.step(1)
+    with pytest.raises(SceneError, match=r"nconmax=1; set settings.mujoco-warp.nconmax higher") as err:
+        b.build(scene, nconmax=1)
+    from xsim.backends.mujoco import MujocoBackend
+
+    start = MujocoBackend.build(scene).data.ncon  # MuJoCo C's contacts at the start of the same model
+    assert "\n" not in str(err.value) and f"starts with {start} contacts" in str(err.value)
+    sim = b.build(scene)  # sized from the scene, it fits and steps
+    sim.step(2)
+    assert sim.diagnostics().warnings == []
+
+
+@pytest.mark.slow  # two scoops on MJWarp's CPU kernels (coarse sheet) and their compile: minutes
+def test_a_scoop_population_in_one_batch_counts_as_its_separate_runs():
+    """``--executor batch`` on mujoco-warp: two candidates of one roll bucket as one batch (the
+    rolled hand loaded into each world, the motion in lock-step) count and move as alone."""
+    _backend()
+    import numpy as np
+
+    import xsim.scoop.rollout as rollout
+    from xsim.optimize.evaluators import BatchEvaluator, ScoopObjective, trajectory_of
+
+    obj = ScoopObjective("mujoco-warp", "bowl-medium", "10-balls", n_waypoints=7, speed=0.4,
+                         sheet=(("rings", 2), ("rim_steps", 24)))
+    t0 = np.asarray(trajectory_of("bowl-medium", None).theta, float)
+    t1 = t0.copy()
+    t1[3] -= 0.004  # a deeper pass through the balls
+    thetas = [t0.tolist(), t1.tolist()]
+    single = rollout.run_scoop("mujoco-warp", obj.scene(thetas[1])[0], media="10-balls")
+    seen, real = [], rollout.run_scoop_batch
+
+    def spy(*args, **kw):
+        seen.append(real(*args, **kw))
+        return seen[-1]
+
+    mp = pytest.MonkeyPatch()
+    mp.setattr(rollout, "run_scoop_batch", spy)
+    try:
+        evaluations = BatchEvaluator().evaluate(obj, thetas)
+    finally:
+        mp.undo()
+    assert len(seen) == 1, "the population did not run as one mujoco-warp batch"
+    batched = seen[0][1]
+    for key in ("scooped", "overflow", "remaining", "through_sheet", "collision", "unreached", "loss", "verdict",
+                "stable"):
+        assert getattr(batched, key) == getattr(single, key), key
+    gap = np.abs(np.asarray(batched.detail["particles_world"]) - np.asarray(single.detail["particles_world"])).max()
+    assert gap <= 1e-6, gap  # float32 on the device: the same kernels per world, in the same order
+    a, b = (np.asarray(r.detail["particles_world"]) for r in seen[0])
+    assert np.abs(a - b).max() > 1e-4, "the two worlds did not differ: the comparison means nothing"
+    assert evaluations[1].loss == single.loss

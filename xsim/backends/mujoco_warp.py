@@ -159,20 +159,24 @@ def _capacity(sim: MujocoSimulation, settings: dict) -> tuple[int, int, int]:
     m, e = sim.model, sim.scene.effects
     n_balls = len(sim._ball_body)
     contacts = 0
-    if e.table or e.container_contact:
+    points = m.nflexvert + (sim.hand.mesh.rim_steps if (e.table or e.container_contact) else 0)  # + rim proxies
+    if e.table:  # a vertex or proxy sphere meets a plane at one point
+        contacts += points
+    if e.container_contact:  # ... and up to three convex pieces of the container at once (a corner)
         pieces = int(sum(n.startswith("container") for n in
                          (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or "" for g in range(m.ngeom))))
-        contacts += (m.nflexvert + sim.hand.mesh.rim_steps) * (1 + min(pieces, 3))
+        contacts += points * min(pieces, 3)
     if e.sheet_self_collision:
         contacts += 2 * m.nflexvert
     if e.particles:
         contacts += n_balls * ((_BALL_SHEET_CONTACTS if e.particle_sheet_contact else 0) + _BALL_OTHER_CONTACTS)
     condim = int(max(m.geom_condim.max(initial=1), m.flex_condim.max(initial=1)))
-    nconmax = int(settings["nconmax"]) or max(8, contacts)
+    d = sim.data  # the start, after mj_forward: what the first step needs at least
+    nconmax = int(settings["nconmax"]) or max(8, contacts, 2 * d.ncon)
     staged = [len(ids) for ids in sim._stage_eq]
     eq_rows = 3 * (m.neq - sum(staged) + max(staged, default=0))
     contact_rows = _ROWS_PER_CONTACT.get(condim, 10) * nconmax
-    njmax = int(settings["njmax"]) or max(16, eq_rows + contact_rows)
+    njmax = int(settings["njmax"]) or max(16, eq_rows + contact_rows, 2 * d.nefc)
     nnz = int(settings["njmax_nnz"]) or max(64, 6 * eq_rows + 24 * contact_rows)
     return nconmax, njmax, nnz
 
@@ -213,6 +217,12 @@ class _Group:
                 self.m = mjw.put_model(mjm, batch_sizes=batched or None)
             except NotImplementedError as err:
                 raise SceneError(f"mujoco-warp cannot build this scene: {err}") from None
+            if mjd.ncon > self.nconmax or mjd.nefc > self.njmax:
+                key, need, have = ("nconmax", mjd.ncon, self.nconmax) if mjd.ncon > self.nconmax else \
+                    ("njmax", mjd.nefc, self.njmax)
+                raise SceneError(f"mujoco-warp: the scene starts with {need} {'contacts' if key == 'nconmax' else 'constraint rows'} "
+                                 f"per world, more than {key}={have}; set settings.mujoco-warp.{key} higher "
+                                 "(0: sized from the scene)")
             self.d = mjw.put_data(mjm, mjd, nworld=nw, nconmax=self.nconmax, njmax=self.njmax,
                                  njmax_nnz=self.njmax_nnz)
         # MJWarp prints a line per world and step on an overflow; xsim reads the bits instead
@@ -278,16 +288,16 @@ class _Group:
         nefc = self.read("nefc")
         if (over & int(mjw.OverflowType.NEFC)).any() or (nefc > self.njmax).any():
             w = int(self.worlds[np.flatnonzero((over & int(mjw.OverflowType.NEFC)) | (nefc > self.njmax))[0]])
-            raise RuntimeError(f"mujoco-warp world {w}: more constraint rows than njmax={self.njmax}; set "
+            raise SceneError(f"mujoco-warp world {w}: more constraint rows than njmax={self.njmax}; set "
                                f"settings.mujoco-warp.njmax higher (it is sized from the scene when 0)")
         if (over & int(mjw.OverflowType.NJMAX_NNZ)).any():
             w = int(self.worlds[np.flatnonzero(over & int(mjw.OverflowType.NJMAX_NNZ))[0]])
-            raise RuntimeError(f"mujoco-warp world {w}: more constraint Jacobian non-zeros than njmax_nnz="
+            raise SceneError(f"mujoco-warp world {w}: more constraint Jacobian non-zeros than njmax_nnz="
                                f"{self.njmax_nnz}; set settings.mujoco-warp.njmax_nnz higher (sized from the scene when 0)")
         bits = int(mjw.OverflowType.NARROWPHASE) | int(mjw.OverflowType.BROADPHASE)
         if (over & bits).any() or int(self.read("nacon")[0]) > self.d.naconmax:
             w = int(self.worlds[np.flatnonzero(over & bits)[0]]) if (over & bits).any() else int(self.worlds[0])
-            raise RuntimeError(f"mujoco-warp world {w}: more contacts than nconmax={self.nconmax} per world; set "
+            raise SceneError(f"mujoco-warp world {w}: more contacts than nconmax={self.nconmax} per world; set "
                                f"settings.mujoco-warp.nconmax higher (it is sized from the scene when 0)")
 
     # ---- host copies (one read per field per step) ---------------------------------------------
