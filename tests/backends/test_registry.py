@@ -18,7 +18,7 @@ PACKAGE = Path(__file__).resolve().parents[2] / "xsim"
 # The engines' own modules that each registered backend may load (Newton runs on Warp); asking for
 # a backend loads no other engine.
 ENGINE_MODULES = {"mujoco": ("mujoco",), "pybullet": ("pybullet",), "warp": ("warp",), "newton": ("newton", "warp"),
-                  "static": ()}
+                  "mujoco-warp": ("mujoco", "mujoco_warp", "warp"), "static": ()}
 ENGINES = tuple(sorted({m for modules in ENGINE_MODULES.values() for m in modules}))
 
 
