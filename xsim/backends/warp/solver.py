@@ -165,7 +165,10 @@ class Engine:
             self.grid_query_radius = 2.0 * r_max + margin
             self.grid = wp.HashGrid(128, 128, 128, device=d)
         self._build_containers()
-        self.one_launch = str(settings.get("step_kernel", "one-launch")) == "one-launch"
+        # Worlds of more balls than DIRECT_BALLS (rice) keep the per-launch step and its hash grid:
+        # the one-launch step meets a world's balls pair by pair.
+        self.one_launch = (str(settings.get("step_kernel", "one-launch")) == "one-launch"
+                           and not (self.use_ball_ball and not self.ball_direct))
         if self.one_launch:
             self._build_topology()
         self.keep_spin = int(bool(settings.get("conserve_angular_momentum", True)))
@@ -209,8 +212,7 @@ class Engine:
         if not hasattr(self, "world_ball_start"):
             self.world_ball_start = _vec(np.concatenate([[0], np.cumsum(m.n_balls)[:-1]]).astype(np.int32), int, d)
             self.world_ball_count = _vec(np.asarray(m.n_balls, np.int32), int, d)
-        # Every world's balls meet each other directly (a world holds at most a few hundred).
-        self.one_launch_ball_ball = int(self.use_ball_ball)
+        self.one_launch_ball_ball = int(self.use_ball_ball)  # at most DIRECT_BALLS a world: pair by pair
         # Arrays of features no world has: empty stand-ins (no loop reaches them).
         for name, dtype in (("delta", self.vec), ("count", R), ("ball_particle", int), ("ball_world", int),
                             ("ball_radius", R), ("ball_friction", R), ("faces", wp.vec3i), ("face_start", int),
