@@ -90,8 +90,8 @@ native)
     timeout $(( budget * 10 / 100 )) python3 $B --device cuda --precision $prec --worlds 1 64 1024 --steps 20 \
       --step-kernel per-launch --peak-bandwidth-gbs $bw --json "$out/cloth-per-launch-$prec.json" 2>&1 | grep -v '^Warp\|^   \|^ '
   done
-  timeout $(( $(left) - 10 )) python3 benchmarks/bench_warp_scoop.py --device cuda --roll-device cuda --worlds 12 240 \
-    --control-steps 20 --containers bowl-medium --step-kernel one-launch per-launch --kernel-profile \
+  timeout $(( $(left) - 10 )) python3 benchmarks/bench_warp_scoop.py --device cuda --roll-device cuda --worlds 12 240 1024 \
+    --control-steps 10 --containers bowl-medium --step-kernel one-launch per-launch --kernel-profile \
     --json "$out/scoop-control-step.json" 2>&1 | grep -v '^Warp\|^   \|^ \|^{'
   ;;
 mjwarp)
