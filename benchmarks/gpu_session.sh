@@ -40,6 +40,10 @@ if [ "$step" != install ] && [ -f .gpu-cache/cuda-cache.tgz ] && [ ! -f ~/.xsim-
   [ -n "$cache" ] && [ "${cache#/}" != "$cache" ] && mkdir -p "$cache" && tar -xzf .gpu-cache/cuda-cache.tgz -C "$cache" && touch ~/.xsim-cuda-cache \
     && echo "CUDA kernel cache: $(tar -tzf .gpu-cache/cuda-cache.tgz | grep -c '\.sm') builds into $cache"
 fi
+# wheels carried beside the kernel cache (.gpu-cache/wheels: what the chunks lack) into ~/gpu-site
+if [ "$step" != install ] && ls .gpu-cache/wheels/*.whl > /dev/null 2>&1; then
+  python3 -m pip install -q --no-index --no-deps --target ~/gpu-site .gpu-cache/wheels/*.whl 2>&1 | tail -n 2
+fi
 case "$step" in
 install)
   # the chunks of benchmarks/gpu_pack.sh, gathered in ~/gpuw by the calls before, into ~/gpu-site

@@ -163,11 +163,14 @@ def test_a_batch_on_a_card_rolls_on_roll_device_and_a_bad_roll_device_is_refused
 
 def _overloads() -> dict[str, set]:
     from xsim.backends.warp import kernels as K
+    from xsim.backends.warp import step as S
 
-    return {name: set(k.overloads) for name, k in vars(K).items() if getattr(k, "overloads", None) is not None}
+    return {name: set(k.overloads) for module in (K, S) for name, k in vars(module).items()
+            if getattr(k, "overloads", None) is not None}
 
 
-@pytest.mark.parametrize("count", [3, 70])  # balls tested pairwise, and (over 64) through the hash grid
+# balls tested pairwise in the one-launch step, and (over 64) through the per-launch step's hash grid
+@pytest.mark.parametrize("count", [3, 70])
 def test_a_solver_registers_every_overload_it_launches_before_its_first_step(count):
     # an overload added after the first launch changes the module's hash and recompiles it
     scene = _bowl_scene(count).with_updates(**{f"effects.{e}": True for e in (
@@ -177,8 +180,10 @@ def test_a_solver_registers_every_overload_it_launches_before_its_first_step(cou
     _drop(sim, seconds=0.05)
     sim.engine.container_penetration(), sim.engine.ball_penetration()
     assert _overloads() == registered
-    grid = "ball_ball_contacts" if count > 3 else "ball_ball_contacts_direct"
-    for kernel in ("predict", "container_contacts", "ball_sheet_contacts", "sheet_self_contacts", grid):
+    assert sim.engine.one_launch == (count <= 64)
+    launched = (("step_worlds",) if count <= 64 else
+                ("predict", "container_contacts", "ball_sheet_contacts", "sheet_self_contacts", "ball_ball_contacts"))
+    for kernel in (*launched, "container_penetration", "ball_penetration"):
         assert registered[kernel], kernel
 
 

@@ -236,14 +236,17 @@ class WarpBatchSimulation(Batch):
             self.engine.step(n)
             return
         for _ in range(n):
-            keep = []
-            for index, start, goal, total, done in self._ramps:
+            keep, index, places = [], [], []
+            for rows, start, goal, total, done in self._ramps:  # no two ramps share a particle
                 done += 1
                 s = min(done / total, 1.0)
-                self.engine.set_targets(index, (1 - s) * start + s * goal)
+                index.append(rows)
+                places.append((1 - s) * start + s * goal)
                 if done < total:
-                    keep.append((index, start, goal, total, done))
+                    keep.append((rows, start, goal, total, done))
             self._ramps = keep
+            if index:  # every world's ramp in one transfer
+                self.engine.set_targets(np.concatenate(index), np.concatenate(places))
             self.engine.step(1)
 
     def set_roll_stage(self, stages: int | Sequence[int]) -> None:
@@ -291,7 +294,7 @@ class WarpBatchSimulation(Batch):
         ``grip_ramp_s`` from where they are (a stage's new places are a fraction of a mm away)."""
         index = self._grip_index(w)
         if w in self._grip_local:
-            start = self.engine.target.numpy()[index].astype(float)
+            start = self.engine.target_host[index].astype(float)
         else:
             start = self.engine.positions(index)
             self.engine.set_targets(index, start, jump=True)

@@ -84,6 +84,11 @@ class Engine:
         self.x_prev = wp.clone(self.x)
         self.target = wp.clone(self.x)
         self.target_prev = wp.clone(self.x)
+        # Host copies of the targets: only the host writes ``target``, and every step ends with
+        # target_prev = target on the device (``_prev_is_target``), so neither is read back.
+        self.target_host = m.x0.astype(f).copy()
+        self._target_prev_host = self.target_host.copy()
+        self._prev_is_target = True
         self.inv_mass_host = m.inv_mass.astype(f).copy()
         self.inv_mass = _vec(self.inv_mass_host, R, d)
         self.particle_world = _vec(m.particle_world, int, d)
@@ -416,6 +421,7 @@ class Engine:
 
     def step(self, n: int) -> None:
         self._x_host = None
+        self._prev_is_target = True
         for _ in range(int(n)):
             if self.use_ball_ball and not self.ball_direct and not self.one_launch:
                 self._rebuild_grid()
@@ -451,13 +457,20 @@ class Engine:
 
     def set_targets(self, index: np.ndarray, world_positions: np.ndarray, jump: bool = False) -> None:
         """Kinematic targets of particles ``index``; reached at the end of the next step."""
-        t = self.target.numpy()
-        t[index] = world_positions
-        self.target.assign(t)
         if jump:
-            tp = self.target_prev.numpy()
+            tp = self.target_prev_host
             tp[index] = world_positions
             self.target_prev.assign(tp)
+        self.target_host[index] = world_positions
+        self.target.assign(self.target_host)
+
+    @property
+    def target_prev_host(self) -> np.ndarray:
+        """The device's target_prev, kept on the host (a step makes it the target)."""
+        if self._prev_is_target:
+            self._target_prev_host = self.target_host.copy()
+            self._prev_is_target = False
+        return self._target_prev_host
 
     def set_inverse_mass(self, index: np.ndarray, values: np.ndarray) -> None:
         self.inv_mass_host[index] = values
@@ -488,8 +501,8 @@ class Engine:
         Constraint multipliers, contact accumulators and the ball hash grid are rebuilt at every
         substep or step, so they are not state."""
         return {
-            "x": self.x.numpy().copy(), "v": self.v.numpy().copy(), "target": self.target.numpy().copy(),
-            "target_prev": self.target_prev.numpy().copy(), "inv_mass": self.inv_mass_host.copy(),
+            "x": self.x.numpy().copy(), "v": self.v.numpy().copy(), "target": self.target_host.copy(),
+            "target_prev": self.target_prev_host.copy(), "inv_mass": self.inv_mass_host.copy(),
             "link_active": self.link_active_host.copy(), "link_gap": self.link_gap.numpy().copy(),
             "stage": self.stage.copy(),
         }
@@ -505,6 +518,9 @@ class Engine:
         self._x_host = None
         for key in ("x", "v", "target", "target_prev"):
             getattr(self, key).assign(np.asarray(state[key], f))
+        self.target_host = np.asarray(state["target"], f).copy()
+        self._target_prev_host = np.asarray(state["target_prev"], f).copy()
+        self._prev_is_target = False
         self.inv_mass_host = np.asarray(state["inv_mass"], f).copy()
         self.inv_mass.assign(self.inv_mass_host)
         self.link_active_host = np.asarray(state["link_active"], np.int32).copy()
