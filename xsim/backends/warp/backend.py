@@ -261,9 +261,8 @@ class WarpBatchSimulation(Batch):
         self.engine.set_stages(stages)
         for w, view in self._views.items():
             view.stage = int(stages[w])
-        for w in range(self.n_worlds):
-            if self.scenes[w].hand.grip:
-                self.set_grip_targets(w, self._grip_targets(w, int(stages[w])))
+        self._set_grips([(w, self._grip_targets(w, int(stages[w]))) for w in range(self.n_worlds)
+                         if self.scenes[w].hand.grip])
 
     def set_hand_pose(self, R: np.ndarray, p: np.ndarray, worlds=None) -> None:
         """Move hand frames: R (3, 3) or (W', 3, 3) hand -> world, p (3,) or (W', 3) apex."""
@@ -286,31 +285,46 @@ class WarpBatchSimulation(Batch):
                 index.append(self._grip_index(w))
                 goal.append(self._grip_local[w] @ self._hand_R[w].T + self._hand_p[w])
         index = np.concatenate(index)
-        self._ramps = [r for r in self._ramps if not np.isin(r[0], index).any()]
+        self._drop_ramps(index)
         self.engine.set_targets(index, np.concatenate(goal))
+
+    def _drop_ramps(self, index: np.ndarray) -> None:
+        """Forget the ramps of any of the particles ``index`` (their targets are set anew)."""
+        if self._ramps:
+            taken = np.zeros(len(self.model.x0), bool)
+            taken[index] = True
+            self._ramps = [r for r in self._ramps if not taken[r[0]].any()]
 
     def set_grip_targets(self, w: int, targets: np.ndarray) -> None:
         """Hold world ``w``'s grip vertices at ``targets`` (G, 3, hand frame), moved there over
         ``grip_ramp_s`` from where they are (a stage's new places are a fraction of a mm away)."""
-        index = self._grip_index(w)
-        if w in self._grip_local:
-            start = self.engine.target_host[index].astype(float)
-        else:
-            start = self.engine.positions(index)
-            self.engine.set_targets(index, start, jump=True)
-            self.engine.set_inverse_mass(index, 0.0)
-        self._grip_local[w] = np.asarray(targets, float)
-        goal = self._grip_local[w] @ self._hand_R[w].T + self._hand_p[w]
+        self._set_grips([(w, targets)])
+
+    def _set_grips(self, grips: list) -> None:
+        """``set_grip_targets`` for several (world, targets) at once: one transfer for them all."""
+        if not grips:
+            return
         total = max(1, int(round(float(self.settings["grip_ramp_s"]) / self.dt)))
-        self._ramps = [r for r in self._ramps if not np.isin(r[0], index).any()]
-        self._ramps.append((index, start, goal, total, 0))
+        index = {w: self._grip_index(w) for w, _ in grips}
+        new = [w for w, _ in grips if w not in self._grip_local]
+        if new:  # first hold: the vertices stay where they are and become kinematic
+            rows = np.concatenate([index[w] for w in new])
+            self.engine.set_targets(rows, self.engine.positions(rows), jump=True)
+            self.engine.set_inverse_mass(rows, 0.0)
+        self._drop_ramps(np.concatenate(list(index.values())))
+        for w, targets in grips:
+            start = self.engine.target_host[index[w]].astype(float)
+            self._grip_local[w] = np.asarray(targets, float)
+            goal = self._grip_local[w] @ self._hand_R[w].T + self._hand_p[w]
+            self._ramps.append((index[w], start, goal, total, 0))
 
     def engage_grip(self, worlds=None) -> None:
         """Hold the grip at its places for each world's current stage (scenes with hand.grip)."""
-        for w in self._worlds(worlds):
+        ws = [int(w) for w in self._worlds(worlds)]
+        for w in ws:
             if not self.scenes[w].hand.grip:
                 raise SceneError(f"world {w}: this scene has no grip (hand.grip = false)")
-            self.set_grip_targets(int(w), self._grip_targets(int(w), int(self.engine.stage[w])))
+        self._set_grips([(w, self._grip_targets(w, int(self.engine.stage[w]))) for w in ws])
 
     def release_particles(self, worlds=None) -> None:
         for w in self._worlds(worlds):
