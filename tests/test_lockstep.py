@@ -13,6 +13,7 @@ import pytest
 from _harness import xsim
 from xsim.optimize import evaluators
 from xsim.optimize.evaluators import AnalyticObjective, LockstepEvaluator, ScoopObjective, safe_call
+from xsim.scoop.trajectory import trajectory_of
 
 LO, HI = (0.0,) * 5, (1.0,) * 5
 
@@ -80,8 +81,8 @@ def test_scoop_candidates_of_two_containers_share_one_batch_and_another_hand_get
     sheet_a = ScoopObjective("warp", "bowl-medium", "10-balls")
     sheet_b = ScoopObjective("warp", "square-medium", "10-balls", media_seed=3)
     spoon = ScoopObjective("warp", "bowl-medium", "10-balls", hand="spoon")
-    seed = evaluators.trajectory_of("bowl-medium", None).theta.tolist()
-    seed_b = evaluators.trajectory_of("square-medium", None).theta.tolist()
+    seed = trajectory_of("bowl-medium", None).theta.tolist()
+    seed_b = trajectory_of("square-medium", None).theta.tolist()
     evs = evaluators.scoop_pairs([(sheet_a, seed), (spoon, seed), (sheet_b, seed_b), (sheet_a, seed)])
     assert len(calls) == 2
     by_hand = {next(iter(h)): cs for _, cs, h in calls}
@@ -93,7 +94,7 @@ def test_a_theta_whose_scene_cannot_be_built_is_penalised_alone(monkeypatch):
     monkeypatch.setattr(evaluators, "scoop_batch", lambda backend, scenes, config=None, media=None, observe_workers=1:
                         [RuntimeError("ran") for _ in scenes])
     obj = ScoopObjective("warp", "bowl-medium", "10-balls")
-    seed = evaluators.trajectory_of("bowl-medium", None).theta.tolist()
+    seed = trajectory_of("bowl-medium", None).theta.tolist()
     evs = evaluators.scoop_pairs([(obj, [0.1, 0.1]), (obj, seed)])  # two values: no trajectory
     assert evs[0].penalised and "theta must hold 5 values" in evs[0].failure
     assert evs[1].penalised and "ran" in evs[1].failure
