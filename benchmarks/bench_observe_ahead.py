@@ -20,7 +20,7 @@ import statistics
 
 import numpy as np
 
-from xsim.optimize.evaluators import ScoopObjective
+from xsim.optimize.objectives import ScoopObjective
 from xsim.scoop.trajectory import trajectory_of
 from xsim.scoop.rollout import run_scoop_batch
 

@@ -19,7 +19,8 @@ from scipy.stats import spearmanr
 from xsim.optimize.cmaes import optimize
 from xsim.optimize.problem import Budget, OptimizeError, Problem
 from xsim.optimize.run_folder import manifest_of
-from xsim.optimize.evaluators import Evaluation, ScoopObjective, SerialEvaluator, objective_at
+from xsim.optimize.evaluators import SerialEvaluator
+from xsim.optimize.objectives import Evaluation, ScoopObjective, objective_at
 from xsim.backends.base import get_backend, installed_backends
 from xsim.optimize.fidelity import Fidelity, FidelityError, apply_updates, default_cheap, level_updates, levels_of
 from xsim.studies.fidelity import NOISE, RHO_MIN, run_fidelity_study, summarise

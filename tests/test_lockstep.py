@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 from _harness import xsim
-from xsim.optimize import evaluators
-from xsim.optimize.evaluators import AnalyticObjective, LockstepEvaluator, ScoopObjective, safe_call
+from xsim.optimize import evaluators, objectives
+from xsim.optimize.evaluators import LockstepEvaluator
+from xsim.optimize.objectives import AnalyticObjective, ScoopObjective, safe_call
 from xsim.scoop.trajectory import trajectory_of
 
 LO, HI = (0.0,) * 5, (1.0,) * 5
@@ -77,13 +78,13 @@ def test_scoop_candidates_of_two_containers_share_one_batch_and_another_hand_get
         calls.append((backend, [s.container for s in scenes], {s.hand.model for s in scenes}))
         return [RuntimeError("not run") for _ in scenes]
 
-    monkeypatch.setattr(evaluators, "scoop_batch", fake_batch)
+    monkeypatch.setattr(objectives, "scoop_batch", fake_batch)
     sheet_a = ScoopObjective("warp", "bowl-medium", "10-balls")
     sheet_b = ScoopObjective("warp", "square-medium", "10-balls", media_seed=3)
     spoon = ScoopObjective("warp", "bowl-medium", "10-balls", hand="spoon")
     seed = trajectory_of("bowl-medium", None).theta.tolist()
     seed_b = trajectory_of("square-medium", None).theta.tolist()
-    evs = evaluators.scoop_pairs([(sheet_a, seed), (spoon, seed), (sheet_b, seed_b), (sheet_a, seed)])
+    evs = objectives.scoop_pairs([(sheet_a, seed), (spoon, seed), (sheet_b, seed_b), (sheet_a, seed)])
     assert len(calls) == 2
     by_hand = {next(iter(h)): cs for _, cs, h in calls}
     assert by_hand == {"sheet": ["bowl-medium", "square-medium", "bowl-medium"], "spoon": ["bowl-medium"]}
@@ -91,11 +92,11 @@ def test_scoop_candidates_of_two_containers_share_one_batch_and_another_hand_get
 
 
 def test_a_theta_whose_scene_cannot_be_built_is_penalised_alone(monkeypatch):
-    monkeypatch.setattr(evaluators, "scoop_batch", lambda backend, scenes, config=None, media=None, observe_workers=1:
+    monkeypatch.setattr(objectives, "scoop_batch", lambda backend, scenes, config=None, media=None, observe_workers=1:
                         [RuntimeError("ran") for _ in scenes])
     obj = ScoopObjective("warp", "bowl-medium", "10-balls")
     seed = trajectory_of("bowl-medium", None).theta.tolist()
-    evs = evaluators.scoop_pairs([(obj, [0.1, 0.1]), (obj, seed)])  # two values: no trajectory
+    evs = objectives.scoop_pairs([(obj, [0.1, 0.1]), (obj, seed)])  # two values: no trajectory
     assert evs[0].penalised and "theta must hold 5 values" in evs[0].failure
     assert evs[1].penalised and "ran" in evs[1].failure
 

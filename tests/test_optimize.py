@@ -13,8 +13,8 @@ import re
 import numpy as np
 import pytest
 
-from xsim.optimize.evaluators import (AnalyticObjective, BatchEvaluator, Evaluation, ProcessPoolEvaluator,
-                                     RolloutsRaised, SerialEvaluator, penalty_loss)
+from xsim.optimize.evaluators import BatchEvaluator, ProcessPoolEvaluator, SerialEvaluator
+from xsim.optimize.objectives import AnalyticObjective, Evaluation, RolloutsRaised, penalty_loss
 from xsim.optimize.cmaes import optimize
 from xsim.optimize.problem import Budget, OptimizeError, Problem
 from xsim.scoop.trajectory import THETA_NAMES

@@ -13,7 +13,8 @@ import time
 import numpy as np
 import pytest
 
-from xsim.optimize.evaluators import Evaluation, Evaluator
+from xsim.optimize.evaluators import Evaluator
+from xsim.optimize.objectives import Evaluation
 from xsim.scoop.media import media_spec
 from xsim.studies.realgap import TASKS, RealGapError, real_robot, run_realgap
 from _harness import XSIM, xsim
@@ -78,14 +79,14 @@ class LosesWarpSeed2(SeededCounts):
 
     def evaluate(self, objective, thetas):
         if objective.backend == "warp" and objective.media_seed == 2:
-            from xsim.optimize.evaluators import _raised
+            from xsim.optimize.objectives import raised_evaluation
 
-            return [_raised(t, RuntimeError("CUDA error 999: unknown error")) for t in thetas]
+            return [raised_evaluation(t, RuntimeError("CUDA error 999: unknown error")) for t in thetas]
         return super().evaluate(objective, thetas)
 
 
 def test_a_trial_that_raised_is_not_counted_and_the_resume_runs_only_it(tmp_path):
-    from xsim.optimize.evaluators import RolloutsRaised
+    from xsim.optimize.objectives import RolloutsRaised
 
     optima = {"mujoco": THETA, "warp": OTHER}
     with pytest.raises(RolloutsRaised, match=r"realgap trials: .* raised and are not counted.*CUDA error 999"):

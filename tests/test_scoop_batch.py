@@ -10,7 +10,8 @@ pytest.importorskip("warp")
 pytestmark = pytest.mark.slow
 
 import xsim.scoop.rollout  # noqa: E402
-from xsim.optimize.evaluators import BatchEvaluator, ScoopObjective  # noqa: E402
+from xsim.optimize.evaluators import BatchEvaluator  # noqa: E402
+from xsim.optimize.objectives import ScoopObjective  # noqa: E402
 from xsim.scoop.trajectory import trajectory_of  # noqa: E402
 from xsim.scoop.rollout import run_scoop  # noqa: E402
 
@@ -91,7 +92,7 @@ def test_worlds_of_two_containers_in_one_batch_each_count_as_they_do_alone():
                            sheet=(("rings", 2), ("rim_steps", 24)))
     t_other = trajectory_of("square-medium", None).theta.tolist()
     single = run_scoop("warp", other.scene(t_other)[0], media="10-balls")
-    from xsim.optimize.evaluators import scoop_pairs
+    from xsim.optimize.objectives import scoop_pairs
 
     evs, seen = _spied(xsim.scoop.rollout, "run_scoop_batch", lambda: scoop_pairs([(OBJ, _thetas()[0]), (other, t_other)]))
     assert len(seen) == 1 and [r.container for r in seen[0]] == ["bowl-medium", "square-medium"]

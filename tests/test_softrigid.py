@@ -155,7 +155,7 @@ def test_a_device_this_machine_lacks_is_refused_before_any_rollout_not_scored_as
         assert not (tmp_path / "s" / "warp").exists()  # no cell was run, or written as done
     # below the command line too: a population asking for it raises, it is no candidate's failure
     from xsim.backends.base import BackendUnavailable
-    from xsim.optimize.evaluators import ScoopObjective, scoop_batch
+    from xsim.optimize.objectives import ScoopObjective, scoop_batch
     from xsim.scoop.trajectory import trajectory_of
 
     obj = ScoopObjective("warp", "bowl-medium", "10-balls", settings=(("warp", (("device", "cuda"),)),))
@@ -167,7 +167,8 @@ def test_a_device_this_machine_lacks_is_refused_before_any_rollout_not_scored_as
 
 def test_a_pour_replay_that_raised_is_not_counted_and_a_resume_replays_only_it(tmp_path):
     from xsim.optimize.problem import Problem
-    from xsim.optimize.evaluators import Evaluation, RolloutsRaised, SerialEvaluator, _raised
+    from xsim.optimize.evaluators import SerialEvaluator
+    from xsim.optimize.objectives import Evaluation, RolloutsRaised, raised_evaluation
     from xsim.studies.softrigid import replay_pours
 
     problem = Problem("mujoco", "bowl-small", "10-balls", objective="analytic")
@@ -181,7 +182,7 @@ def test_a_pour_replay_that_raised_is_not_counted_and_a_resume_replays_only_it(t
 
         def evaluate_pairs(self, pairs):
             self.asked += len(pairs)
-            return [_raised(t, RuntimeError("CUDA error 700: an illegal memory access")) if i == self.lost
+            return [raised_evaluation(t, RuntimeError("CUDA error 700: an illegal memory access")) if i == self.lost
                     else Evaluation(theta=list(t), loss=-0.4, scooped=self.scooped, n_particles=10)
                     for i, (_, t) in enumerate(pairs)]
 

@@ -23,7 +23,7 @@ Mapping of the abstract sheet (``xsim.hand_models``) onto Newton:
 * Bending: one Newton bending edge per shared hinge, rest angle 0 (the flat disc). VBD's energy
   is 1/2 ke L (theta - theta0)^2 (L the rest length of the hinge edge), XPBD's 1/2 ke (theta -
   theta0)^2, so ke = k_b / L (VBD) or k_b (XPBD): the shared hinge energy exactly
-  (tests/test_newton.py scores Newton's arrays with its formulas against ``reference_energy``).
+  (tests/backends/test_newton.py scores Newton's arrays with its formulas against ``reference_energy``).
 * Damping: the shared stiffness-proportional Rayleigh damping on the hinges as Newton's bending
   damping (kd = damping_s ke: the Gauss-Newton part of K, as the Warp backend does). Not on the
   membrane by default (setting ``membrane_damping``): VBD treats element damping implicitly, its
@@ -218,7 +218,7 @@ class NewtonBackend(Backend):
     # material_fields ~40 s together, warm): on a fresh machine the first of them also compiles
     # Newton's kernels (the default-run Newton rows took 4 min of CPU cold, snapshot alone 130 s),
     # which a two-core CI run cannot afford; the material mapping is checked without stepping in
-    # tests/test_newton.py.
+    # tests/backends/test_newton.py.
     SLOW_CLAIMS: frozenset[str] = frozenset({"roll_bucket", "model_gap", "hang", "hard_case", "cup", "same_seed",
                                              "balls_wait", "snapshot", "built_objects", "batch", "material_fields"})
     # substeps 5: h = 0.2 ms instead of 0.1 ms

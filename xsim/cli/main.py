@@ -19,7 +19,7 @@ from rich.table import Table
 from ..backends.base import REGISTRY, BackendUnavailable, get_backend
 from ..scene import EFFECTS, SceneError, load_scene, roll_scene
 from ..io import atomic_write_text
-from ..optimize.evaluators import RolloutsRaised
+from ..optimize.objectives import RolloutsRaised
 from .common import (ROLL_HELP, UserError, _backends, _fmt, _roll, check_device, check_output_file, console,
                      err_console)
 

@@ -106,7 +106,7 @@ def _progress(total: int) -> Progress:
 
 def _note_objective(objective: str) -> None:
     if objective == "analytic":
-        console.print("[yellow]objective: the analytic stand-in (xsim.optimize.evaluators.AnalyticObjective), not a rollout[/]")
+        console.print("[yellow]objective: the analytic stand-in (xsim.optimize.objectives.AnalyticObjective), not a rollout[/]")
 
 
 def _budget(popsize: int, generations: int, seed: int, sigma0: float):

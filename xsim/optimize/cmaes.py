@@ -23,13 +23,13 @@ values (k1 = k2 = k, a1 = a, b1 = b, dangle = 0), which may lie outside the box 
 and b1 do), and searches the others.
 
 **Failures.** A rollout that blows up, goes non-finite or raises gets the penalty loss of
-``xsim.optimize.evaluators.penalty_loss`` (w1 + w2 + w3 + lam = 3.0 by default, worse than any finite
+``xsim.optimize.objectives.penalty_loss`` (w1 + w2 + w3 + lam = 3.0 by default, worse than any finite
 rollout); it is told to CMA-ES like any loss, counted per generation (``penalised``) and in
 the result, and never ends the run, with one exception: a generation in which every rollout
 raised is the machine's or the setup's failure (a device lost), not a result, and stops the run
 with ``RolloutsRaised`` before CMA-ES is told, its checkpoint at the last whole generation.
 
-**Early stop at the floor.** The loss cannot go below ``xsim.optimize.evaluators.loss_floor`` = -w1
+**Early stop at the floor.** The loss cannot go below ``xsim.optimize.objectives.loss_floor`` = -w1
 (every particle scooped, nothing spilled, no collision, every waypoint reached). Once a candidate
 reaches it the run stops (pycma's ``ftarget``; the result's ``stop`` says ``ftarget``): no later
 generation could find a better one. The budget's generations are an upper limit. A flat
@@ -73,7 +73,8 @@ from typing import Callable
 
 import numpy as np
 
-from .evaluators import Evaluator, RolloutsRaised, objective_at
+from .evaluators import Evaluator
+from .objectives import RolloutsRaised, objective_at
 from .fidelity import FAITHFUL, Fidelity, FidelityError
 from .problem import Budget, OptimizeError, Problem
 from .results import OptimizeResult, write_result_files
@@ -103,7 +104,7 @@ def optimize(
     faithful level's). ``fidelity`` (default: faithful) searches on a cheap level instead
     (``cheap``) or on the cheap level with faithful re-evaluations (``multi``);
     ``cheap_objective`` overrides the cheap level's objective
-    (``xsim.optimize.evaluators.objective_at``). ``progress`` is called with each finished
+    (``xsim.optimize.objectives.objective_at``). ``progress`` is called with each finished
     generation's record.
     """
     from .evaluators import SerialEvaluator

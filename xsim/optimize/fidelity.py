@@ -39,7 +39,7 @@ level: the default, unchanged), ``cheap`` (search and report on a cheap level), 
 (search on the cheap level; each generation's best and the run's final top 3 by the cheap loss
 are re-evaluated on the faithful level, and the result, its plot and the stop at the loss's floor
 use those faithful evaluations; see ``xsim.optimize.cmaes``). A problem's objective at a level is
-``xsim.optimize.evaluators.objective_at``.
+``xsim.optimize.objectives.objective_at``.
 
 The analytic stand-in (``--objective analytic``, tests) has the same levels: at any level other
 than ``faithful`` its optimum moves by ``ANALYTIC_SHIFT`` box widths (a biased approximation)

@@ -12,7 +12,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from .evaluators import AnalyticObjective, ScoopObjective
+from .objectives import AnalyticObjective, ScoopObjective
 from ..scoop.trajectory import THETA_NAMES, ParameterBounds, container_seed, parameter_bounds, trajectory_of
 
 __all__ = ["OptimizeError", "Budget", "Problem", "OBJECTIVES", "OPEN_END_EPS"]

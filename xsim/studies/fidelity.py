@@ -54,7 +54,7 @@ from typing import Callable
 import numpy as np
 
 from ..io import atomic_write_text, write_json
-from ..optimize.evaluators import objective_at
+from ..optimize.objectives import objective_at
 from ..optimize.fidelity import FAITHFUL, cheap_levels, level_updates
 
 __all__ = ["FidelityStudyError", "FORMAT", "RHO_MIN", "NOISE", "sample_candidates", "run_fidelity_study", "summarise",
@@ -127,7 +127,8 @@ def run_fidelity_study(
     import json
 
     from ..optimize.problem import Problem
-    from ..optimize.evaluators import SerialEvaluator, raise_uncounted
+    from ..optimize.evaluators import SerialEvaluator
+    from ..optimize.objectives import raise_uncounted
 
     if not isinstance(n, int) or n < 4:
         raise FidelityStudyError(f"--n {n}: need at least 4 candidates (a top 3 and a rank correlation)")

@@ -96,7 +96,8 @@ def run_realgap(
     """The study (module doc); returns the document written to ``OUT/realgap.json``."""
     from ..optimize.cmaes import optimize
     from ..optimize.problem import Budget, Problem
-    from ..optimize.evaluators import SerialEvaluator, raise_uncounted
+    from ..optimize.evaluators import SerialEvaluator
+    from ..optimize.objectives import raise_uncounted
 
     if not backends:
         raise RealGapError("realgap needs at least one backend")

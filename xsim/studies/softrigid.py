@@ -216,7 +216,7 @@ def replay_pours(problem, best: dict, pours: int, evaluator, folder: Path) -> di
     it once the others are written."""
     import dataclasses
 
-    from ..optimize.evaluators import raise_uncounted
+    from ..optimize.objectives import raise_uncounted
 
     path = folder / "pours.json"
     theta = [float(t) for t in best["theta"]]

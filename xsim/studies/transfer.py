@@ -10,7 +10,8 @@ from typing import Callable
 
 from ..io import atomic_write_text, write_json
 from ..optimize.cmaes import optimize
-from ..optimize.evaluators import Evaluator, raise_uncounted
+from ..optimize.evaluators import Evaluator
+from ..optimize.objectives import raise_uncounted
 from ..optimize.fidelity import FAITHFUL, Fidelity
 from ..optimize.problem import Budget, OptimizeError, Problem
 from ..optimize.run_folder import read_json
