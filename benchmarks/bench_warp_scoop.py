@@ -36,7 +36,7 @@ from xsim.scoop.media import scoop_scene
 from xsim.scoop.clearance import container_surface
 from xsim.scoop.config import ScoopConfig
 from xsim.scoop.roll_cache import rolled_hand
-from xsim.scoop.rollout import _Motion, forked_observers, observe_worlds
+from xsim.scoop.rollout import WorldMotion, forked_observers, observe_worlds
 from xsim.scoop.trajectory import seed_trajectory
 
 
@@ -86,7 +86,7 @@ def measure(n: int, containers: list[str], device: str, control_steps: int, roll
         snaps.setdefault(id(sim), sim.get_state())
     batch.load_worlds({w: snaps[id(r[0])] for w, r in enumerate(rolled)})
     views = [batch.world(w) for w in range(n)]
-    motions = [_Motion(sc, config, batch.dt, r[1]) for sc, r in zip(scenes, rolled)]
+    motions = [WorldMotion(sc, config, batch.dt, r[1]) for sc, r in zip(scenes, rolled)]
     build_s = time.perf_counter() - t0
     for c in {sc.container for sc in scenes}:
         container_surface(c)  # built once per process, outside the timing

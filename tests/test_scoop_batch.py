@@ -128,7 +128,7 @@ def test_the_engine_steps_ahead_while_the_observers_measure_and_a_failure_found_
     come out as the serial observation leaves them, the failed one counted at step 40."""
     from xsim.scoop.observers import ForkedObservers
 
-    real = xsim.scoop.rollout._Motion.observe
+    real = xsim.scoop.rollout.WorldMotion.observe
 
     def failing(self, k, sim, finish=True):
         real(self, k, sim, finish=False)
@@ -137,7 +137,7 @@ def test_the_engine_steps_ahead_while_the_observers_measure_and_a_failure_found_
         if finish and self.due:
             self.finish(sim)
 
-    monkeypatch.setattr(xsim.scoop.rollout._Motion, "observe", failing)
+    monkeypatch.setattr(xsim.scoop.rollout.WorldMotion, "observe", failing)
     scenes = [OBJ.scene(t)[0] for t in _thetas()]
     serial = xsim.scoop.rollout.run_scoop_batch("warp", scenes, media="10-balls", observe_workers=1)
     ahead = []

@@ -79,7 +79,7 @@ _PROFILE_OF_KIND = {"bowl": "spherical", "plate": "conical", "square": "conical"
 _OUTLINE_OF_KIND = {"bowl": "circle", "plate": "circle", "square": "superellipse", "irregular": "lobed"}
 
 
-def _polygon_area_centroid(xy: np.ndarray) -> tuple[float, np.ndarray]:
+def polygon_area_centroid(xy: np.ndarray) -> tuple[float, np.ndarray]:
     """Signed area and area centroid of a closed polygon (k, 2) by the shoelace formula.
 
     Written out because neither numpy, scipy nor trimesh (without shapely) offers it for a plain
@@ -192,7 +192,7 @@ class Container:
     def ring_centroid(self, level_frac: float) -> np.ndarray:
         """(3,) area centroid of the inner section at level fraction s."""
         ring = self.inner_ring(level_frac)
-        _, c = _polygon_area_centroid(ring[:, :2])
+        _, c = polygon_area_centroid(ring[:, :2])
         return np.array([c[0], c[1], float(self.level_height(level_frac))])
 
     def ray_to_wall(self, level_frac: float, origin_xy, azimuths) -> np.ndarray:

@@ -1,12 +1,12 @@
 """The batched scoop's per-step observation in forked processes.
 
 ``run_scoop_batch`` observes every world after every control step on the host (state read,
-sheet-crossing count, mount clearance: ``_Motion.observe``), about 1.3 ms a world on one core;
+sheet-crossing count, mount clearance: ``WorldMotion.observe``), about 1.3 ms a world on one core;
 at a hundred worlds and more that is several times the card's step (reports/gpu-h200-scoop-batch).
 ``ForkedObservers`` splits the worlds among ``workers`` processes forked after the batch is
-built: each holds its worlds' ``_Motion`` and view, reads the positions from a buffer the parent
+built: each holds its worlds' ``WorldMotion`` and view, reads the positions from a buffer the parent
 fills once per step, and returns a world's measured state when it is due (its last control step
-or a failure). The parent then counts it as before (``_Motion.finish``, which may read the engine).
+or a failure). The parent then counts it as before (``WorldMotion.finish``, which may read the engine).
 The children run the same code on the same numbers, so the counts are those of the serial path.
 
 Children never touch the engine: a view reads positions from the host copy installed in it

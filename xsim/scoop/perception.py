@@ -37,7 +37,7 @@ import numpy as np
 import trimesh
 from scipy import ndimage
 
-from ..containers import COMPASS_AZIMUTH_RAD, COMPASS_DIRECTIONS, Container, _polygon_area_centroid
+from ..containers import COMPASS_AZIMUTH_RAD, COMPASS_DIRECTIONS, Container, polygon_area_centroid
 from ..io import atomic_write_bytes, atomic_write_text
 
 __all__ = [
@@ -337,7 +337,7 @@ def iso_contour(hf: HeightField, level_z: float) -> np.ndarray:
         dirs = cam.intrinsics.rays_at(line[:-1]) @ cam.rotation.T
         t = (level_z - cam.origin[2]) / dirs[:, 2]
         world = cam.origin + t[:, None] * dirs
-        area = abs(_polygon_area_centroid(world[:, :2])[0])
+        area = abs(polygon_area_centroid(world[:, :2])[0])
         if area > best_area:
             best, best_area = world, area
     if best is None:
@@ -347,7 +347,7 @@ def iso_contour(hf: HeightField, level_z: float) -> np.ndarray:
 
 def _compass_on_ring(ring: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Centroid (3,) and the 8 compass points (8, 3) of a closed ring, by polar interpolation."""
-    _, c = _polygon_area_centroid(ring[:, :2])
+    _, c = polygon_area_centroid(ring[:, :2])
     rel = ring[:, :2] - c
     angle = np.arctan2(rel[:, 1], rel[:, 0])
     radius = np.hypot(rel[:, 0], rel[:, 1])

@@ -62,7 +62,7 @@ def _check_scoop_scene(scene: Scene) -> None:
         raise SceneError("a scoop needs hand.grip = true (the mount holds the moving cone)")
 
 
-class _Motion:
+class WorldMotion:
     """One world's phases 2-4: its timed poses, and what is measured at each control step.
 
     ``pose(k)`` is the hand pose commanded at control step k (1-based); ``observe(k, sim)``
@@ -206,7 +206,7 @@ def run_scoop(backend: str, scene: Scene, config: ScoopConfig = ScoopConfig(), u
     t_start, cpu_start = time.perf_counter(), time.process_time()
     sim, roll, cached, roll_wall = rolled_hand(backend, scene, use_cache and sim is None, sim)
     t_motion = time.perf_counter()
-    motion = _Motion(scene, config, sim.dt, roll)
+    motion = WorldMotion(scene, config, sim.dt, roll)
     if motion.failure is not None:
         motion.finish(sim)
     k = 0
@@ -224,7 +224,7 @@ def run_scoop(backend: str, scene: Scene, config: ScoopConfig = ScoopConfig(), u
                          phase_wall_s={"roll_and_settle": roll_wall, "motion": time.perf_counter() - t_motion})
 
 
-def observe_worlds(k: int, motions: list["_Motion"], views: list[Simulation], live: list[int],
+def observe_worlds(k: int, motions: list["WorldMotion"], views: list[Simulation], live: list[int],
                    observers=None) -> None:
     """The ``live`` worlds' observation after control step k, then each world that is due
     counted, in order; with ``observers`` (``xsim.scoop.observers.ForkedObservers``) the
@@ -242,14 +242,14 @@ def observe_worlds(k: int, motions: list["_Motion"], views: list[Simulation], li
             motions[w].finish(views[w])
 
 
-def count_due(due: list[tuple[int, dict]], motions: list["_Motion"], views: list[Simulation]) -> None:
+def count_due(due: list[tuple[int, dict]], motions: list["WorldMotion"], views: list[Simulation]) -> None:
     """Count the worlds that forked observers returned as due, with what they measured."""
     for w, state in due:
         motions[w].adopt(state)
         motions[w].finish(views[w])
 
 
-def forked_observers(batch, motions: list["_Motion"], views: list[Simulation], workers: int):
+def forked_observers(batch, motions: list["WorldMotion"], views: list[Simulation], workers: int):
     """``ForkedObservers`` of the batch's worlds when ``workers`` > 1 and the batch can hand its
     views a host copy of the positions; else None (observe in this process)."""
     if workers < 2 or not hasattr(batch, "use_host_positions"):
@@ -277,7 +277,7 @@ def run_scoop_batch(backend: str, scenes: list[Scene], config: ScoopConfig = Sco
     in ``run_scoop``; an optimiser's population shares a few roll buckets), with the backend's
     ``phase1_overrides`` (Warp's ``roll_device``), loaded into its world of one
     ``Backend.build(scenes)``. Phases 2-4 run in lock-step at the shared control
-    step; a world is counted at its own last control step (``_Motion``), so every world is
+    step; a world is counted at its own last control step (``WorldMotion``), so every world is
     measured at the same moment as alone. A world that fails (non-finite, blow-up) is counted
     at the failure and then put back to its rolled state to idle there, finite.
     ``wall_s`` of each result is the batch's wall time divided by the number of worlds.
@@ -319,7 +319,7 @@ def run_scoop_batch(backend: str, scenes: list[Scene], config: ScoopConfig = Sco
     views = [batch.world(w) for w in range(len(scenes))]
     for v, r in zip(views, rolled):
         v.deviations = list(r[0].deviations)
-    motions = [_Motion(sc, config, batch.dt, r[1]) for sc, r in zip(scenes, rolled)]
+    motions = [WorldMotion(sc, config, batch.dt, r[1]) for sc, r in zip(scenes, rolled)]
     for m, v in zip(motions, views):
         if m.failure is not None:
             m.finish(v)
@@ -336,7 +336,7 @@ def run_scoop_batch(backend: str, scenes: list[Scene], config: ScoopConfig = Sco
                      phase_wall_s=phases) for m, v, r in zip(motions, views, rolled)]
 
 
-def _lockstep_motions(batch, motions: list["_Motion"], views: list[Simulation], states: dict, observers,
+def _lockstep_motions(batch, motions: list["WorldMotion"], views: list[Simulation], states: dict, observers,
                       ahead: bool = True) -> None:
     """Phases 2-4 of a batch: control step k commanded to every live world, stepped, observed.
 

@@ -55,7 +55,7 @@ from ..io import write_json
 from ..metrics import chamfer
 from ..roll import roll_to_rest
 from ..scene import Scene, SceneError, cup_scene, roll_scene
-from .validate import _error_vs_model
+from .validate import error_vs_model
 
 __all__ = [
     "BenchConfig",
@@ -264,7 +264,7 @@ def _vs_model(r, x: np.ndarray, hand, params, model: dict) -> dict:
     if model.get("status") != "ok":
         return {k: float("nan") for k in (*MODEL_KEYS, "chamfer_vs_model_mm", "elastic_energy_ratio_vs_model")}
     rd = {k: getattr(r, k) for k in ("half_angle_deg", "rim_diameter_mm", "out_of_round_mm", "axis_tilt_deg")}
-    err = _error_vs_model({**rd, "sheet": {"vertices": x}}, model, hand)
+    err = error_vs_model({**rd, "sheet": {"vertices": x}}, model, hand)
     out = {cell_key: err[key] for cell_key, key in MODEL_KEYS.items()}
     out["chamfer_vs_model_mm"] = 1e3 * chamfer(x, np.asarray(model["sheet"]["vertices"]))  # hand frame, as they hang
     energy = reference_energy(x, params)

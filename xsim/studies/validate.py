@@ -114,7 +114,7 @@ def pairwise_gaps(results: dict[str, dict], hand) -> list[dict]:
     return out
 
 
-def _error_vs_model(r: dict, model: dict, hand) -> dict:
+def error_vs_model(r: dict, model: dict, hand) -> dict:
     """A backend's result against the shared model's own answer (the ``exact`` backend)."""
     xa = np.asarray(r["sheet"]["vertices"])
     xm = np.asarray(model["sheet"]["vertices"])
@@ -246,7 +246,7 @@ def validate(
     model = next((results[n] for n in exact if results[n]["stable"]), None)
     for name, r in results.items():
         if model is not None and r.get("stable") and r is not model:
-            r["error_vs_model"] = _error_vs_model(r, model, hand)
+            r["error_vs_model"] = error_vs_model(r, model, hand)
     tolerances = Tolerances().with_overrides(refs.tolerances.model_dump() if refs.tolerances else None)
     vs_model, vs_rest = _targets(ideal, entry, model)
     for name, r in results.items():
