@@ -10,7 +10,8 @@ pytest.importorskip("warp")
 pytestmark = pytest.mark.slow
 
 import xsim.scoop.rollout  # noqa: E402
-from xsim.optimize.evaluators import BatchEvaluator, ScoopObjective  # noqa: E402
+from xsim.optimize.evaluators import BatchEvaluator  # noqa: E402
+from xsim.optimize.objectives import ScoopObjective  # noqa: E402
 from xsim.scoop.trajectory import trajectory_of  # noqa: E402
 from xsim.scoop.rollout import run_scoop  # noqa: E402
 
@@ -91,7 +92,7 @@ def test_worlds_of_two_containers_in_one_batch_each_count_as_they_do_alone():
                            sheet=(("rings", 2), ("rim_steps", 24)))
     t_other = trajectory_of("square-medium", None).theta.tolist()
     single = run_scoop("warp", other.scene(t_other)[0], media="10-balls")
-    from xsim.optimize.evaluators import scoop_pairs
+    from xsim.optimize.objectives import scoop_pairs
 
     evs, seen = _spied(xsim.scoop.rollout, "run_scoop_batch", lambda: scoop_pairs([(OBJ, _thetas()[0]), (other, t_other)]))
     assert len(seen) == 1 and [r.container for r in seen[0]] == ["bowl-medium", "square-medium"]
@@ -127,7 +128,7 @@ def test_the_engine_steps_ahead_while_the_observers_measure_and_a_failure_found_
     come out as the serial observation leaves them, the failed one counted at step 40."""
     from xsim.scoop.observers import ForkedObservers
 
-    real = xsim.scoop.rollout._Motion.observe
+    real = xsim.scoop.rollout.WorldMotion.observe
 
     def failing(self, k, sim, finish=True):
         real(self, k, sim, finish=False)
@@ -136,7 +137,7 @@ def test_the_engine_steps_ahead_while_the_observers_measure_and_a_failure_found_
         if finish and self.due:
             self.finish(sim)
 
-    monkeypatch.setattr(xsim.scoop.rollout._Motion, "observe", failing)
+    monkeypatch.setattr(xsim.scoop.rollout.WorldMotion, "observe", failing)
     scenes = [OBJ.scene(t)[0] for t in _thetas()]
     serial = xsim.scoop.rollout.run_scoop_batch("warp", scenes, media="10-balls", observe_workers=1)
     ahead = []

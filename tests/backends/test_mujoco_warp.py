@@ -61,7 +61,9 @@ def test_a_scoop_population_in_one_batch_counts_as_its_separate_runs():
     import numpy as np
 
     import xsim.scoop.rollout as rollout
-    from xsim.optimize.evaluators import BatchEvaluator, ScoopObjective, trajectory_of
+    from xsim.optimize.evaluators import BatchEvaluator
+    from xsim.optimize.objectives import ScoopObjective
+    from xsim.scoop.trajectory import trajectory_of
 
     obj = ScoopObjective("mujoco-warp", "bowl-medium", "10-balls", n_waypoints=7, speed=0.4,
                          sheet=(("rings", 2), ("rim_steps", 24)))
