@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 
 import numpy as np
@@ -68,7 +69,10 @@ def main() -> None:
     ap.add_argument("--json", default=None, help="write the rows to this file")
     args = ap.parse_args()
     import mujoco
-    import mujoco_warp
+    try:
+        import mujoco_warp
+    except ImportError:
+        sys.exit("bench_mjwarp.py needs mujoco-warp: pip install 'xsim[gpu]'")
     import warp as wp
 
     from xsim.backends.mujoco import MujocoBackend

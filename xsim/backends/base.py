@@ -505,6 +505,9 @@ REGISTRY: dict[str, str] = {
     "newton": "xsim.backends.newton:NewtonBackend",
 }
 
+# The pip requirement that brings each backend's engine where it is not a core dependency.
+INSTALL_EXTRA: dict[str, str] = {"newton": "xsim[newton]"}
+
 
 def _declares(name: str, capability: str) -> bool:
     """Whether registered backend ``name`` has ``capability``, False where it is not installed."""
@@ -525,7 +528,8 @@ def get_backend(name: str) -> type[Backend]:
     try:
         return getattr(importlib.import_module(module), cls)
     except ImportError as err:
-        raise BackendUnavailable(f"backend '{name}' is not installed here: {err}") from None
+        raise BackendUnavailable(f"backend '{name}' is not installed here: {err} (pip install "
+                                 f"'{INSTALL_EXTRA.get(name, 'xsim')}')") from None
 
 
 def backend_versions(names: list[str]) -> dict:

@@ -14,6 +14,7 @@ try:  # typer >= 0.26 vendors click
 except ImportError:  # pragma: no cover
     from click import exceptions as click_exc
 from rich import box
+from rich.markup import escape
 from rich.table import Table
 
 from ..backends.base import REGISTRY, BackendUnavailable, get_backend
@@ -82,6 +83,11 @@ def validate_table(doc: dict, wide: bool = False) -> Table:
     against = "; ".join(f"{a} ({', '.join(names)})" for a, names in judged.items()) or "-"
     caption = (f"half-angle, tilt (cone axis from the hand axis), err (the half-angle's error as the verdict judges "
                f"it, against {against}): deg; rim, round (out-of-round): mm; wall: s")
+    if not wide and len(judged) > 1:  # the short form: the largest group is "the others"
+        most = max(judged, key=lambda a: len(judged[a]))
+        against = ", ".join(f"{', '.join(names)} against {a}" for a, names in judged.items() if a != most)
+        caption = (f"half-angle, tilt (cone axis from the hand axis), err ({against}, the others against {most}): "
+                   "deg; rim, round (out-of-round): mm; wall: s")
     if wide and derived:
         caption += ("; no err ref column: the reference at this roll is the developable cone itself (err ideal), "
                     "pass --reference FILE with measurements")
@@ -98,7 +104,7 @@ def validate_table(doc: dict, wide: bool = False) -> Table:
             t.add_row(name, "refused", *["-"] * (len(cols) - 2))
             continue
         em, ei, er = r.get("error_vs_model") or {}, r["error_vs_ideal"], r["error_vs_reference"]
-        cell = {"backend": name, "verdict": r["verdict"]["text"], "half-angle": _fmt(r["half_angle_deg"]),
+        cell = {"backend": name, "verdict": r["verdict"]["text" if wide else "kind"], "half-angle": _fmt(r["half_angle_deg"]),
                 "rim": _fmt(r["rim_diameter_mm"]),
                 "round": _fmt(r["out_of_round_mm"]), "err": _fmt(r["verdict"]["errors"].get("half_angle_deg"), "+.2f"),
                 "err model deg": _fmt(em.get("half_angle_deg"), "+.2f"),
@@ -114,8 +120,28 @@ def validate_table(doc: dict, wide: bool = False) -> Table:
     return t
 
 
-def print_validate(doc: dict, wide: bool, out) -> None:
-    """``xsim validate``'s report of ``doc`` on the rich console ``out``."""
+def _fit(head: str, items: list[str], width: int) -> str:
+    """``head`` and as many of ``items`` as fit ``width`` columns, then how many are left out."""
+    line = head + ", ".join(items)
+    for k in range(len(items), 0, -1):
+        rest = len(items) - k
+        line = head + ", ".join(items[:k]) + (f" (+{rest} more)" if rest else "")
+        if len(line) <= width:
+            return line
+    return head + f"{len(items)}"
+
+
+def _short_why(v: dict) -> list[str]:
+    """A verdict's reasons without the target and tolerance each repeats (they are in the table)."""
+    import re
+
+    short = [re.sub(r" against \S+ \(tolerance [^)]*\)", "", w) for w in v["why"]]
+    return short[:-1] + [f"{short[-1]} against {v['against']}"] if v.get("against") and short != v["why"] else short
+
+
+def print_validate(doc: dict, wide: bool, out, explain: bool = False) -> None:
+    """``xsim validate``'s report of ``doc`` on the rich console ``out``: the table, the gaps and a
+    line per backend naming its deviations (``explain``: every deviation and pair in full)."""
     ideal = doc["ideal"]
     out.print(f"roll {doc['roll_deg']:g} deg; developable cone: half-angle {ideal['half_angle_deg']:.2f} deg, "
                   f"rim {ideal['rim_diameter_mm']:.1f} mm, depth {ideal['depth_mm']:.1f} mm", highlight=False)
@@ -131,37 +157,58 @@ def print_validate(doc: dict, wide: bool, out) -> None:
         Console(width=max(out.width, natural), file=out.file, color_system=out.color_system,
                 force_terminal=out.is_terminal).print(t)
     else:  # the full table where the terminal is wide enough, else the one that fits 80 columns
-        out.print(t if natural <= out.width else validate_table(doc, wide=False))
+        t = t if natural <= out.width else validate_table(doc, wide=False)
+        t.show_edge = explain
+        out.print(t)
     tol = doc["tolerances"]
-    out.print(f"verdict: tolerances half-angle {tol['half_angle_deg']:g} deg, rim {tol['rim_diameter_mm']:g} mm, "
-                  f"out-of-round {tol['out_of_round_mm']:g} mm ({tol['from']}); collapsed: half-angle or depth "
-                  f"below half the developable cone's", highlight=False)
+    out.print(f"tolerances: half-angle {tol['half_angle_deg']:g} deg, rim {tol['rim_diameter_mm']:g} mm, "
+                  f"out-of-round {tol['out_of_round_mm']:g} mm ({tol['from']})" + (
+                      "; collapsed: half-angle or depth below half the developable cone's" if explain else ""),
+              highlight=False)
     for name, r in doc["backends"].items():
         v = r["verdict"]
         if "refused" in r:
-            out.print(f"[yellow]{name} refused:[/] {r['refused']}")
+            out.print(f"[yellow]{name} refused:[/] {escape(r['refused'])}")
         elif r.get("failure"):
-            out.print(f"[red]{name} failed:[/] {r['failure']}")
+            out.print(f"[red]{name} failed:[/] {escape(r['failure'])}")
         elif v["why"]:
             colour = "red" if v["fails_check"] else "yellow"
-            out.print(f"[{colour}]{name} {v['kind']}:[/] {'; '.join(v['why'])}", highlight=False)
-        for d in r.get("deviations", []):
-            out.print(f"[yellow]{name} deviation:[/] {d['what']}: asked {_val(d['asked'])}, used {_val(d['used'])} "
-                          f"({d['why']})")
-    if doc["pairwise"]:
-        p = Table(title="sim-to-sim gaps", box=box.SIMPLE_HEAD, collapse_padding=True, pad_edge=False,
+            why = v["why"] if explain else _short_why(v)
+            out.print(f"[{colour}]{name} {v['kind']}:[/] {escape('; '.join(why))}", highlight=False)
+        if explain:
+            for d in r.get("deviations", []):
+                out.print(f"[yellow]{name} deviation:[/] " + escape(f"{d['what']}: asked {_val(d['asked'])}, used "
+                                                                  f"{_val(d['used'])} ({d['why']})"))
+    if not explain:
+        with_devs = [(n, [d["what"] for d in r.get("deviations", [])]) for n, r in doc["backends"].items()]
+        with_devs = [(n, whats) for n, whats in with_devs if whats]
+        if with_devs:
+            out.print("deviations from the model (what, asked, used, why: --explain or --json):", highlight=False)
+            for n, whats in with_devs:
+                out.print(_fit(f"  {n}: ", whats, out.width), markup=False, highlight=False)
+    pairs = doc["pairwise"]
+    first = next(iter(doc["backends"]), None)
+    if pairs and not explain and len(pairs) > 3:  # the gaps to the first row (the model where it ran)
+        pairs = [g for g in pairs if first in (g["a"], g["b"])] or pairs
+    if pairs:
+        left_out = len(doc["pairwise"]) - len(pairs)
+        p = Table(title="sim-to-sim gaps" + (f" to {first} (all {len(doc['pairwise'])} pairs: --explain)"
+                                             if left_out else ""),
+                  box=box.SIMPLE_HEAD, collapse_padding=True, pad_edge=False, show_edge=explain,
                   caption="differences: half-angle deg, rim mm; Chamfer mm: hand frame includes how each cone hangs "
                           "(the tilt column above, which dominates it), shape compares each in its own fitted "
-                          "cone's frame")
+                          "cone's frame" if explain else
+                          "deg, mm; Chamfer hand: hand frame, shape: each cone's own frame")
         for col in ("pair", "half-angle", "rim", "Chamfer hand", "Chamfer shape"):
             p.add_column(col, justify="left" if col == "pair" else "right", no_wrap=col == "pair")
-        for g in doc["pairwise"]:
+        for g in pairs:
             p.add_row(f"{g['a']} - {g['b']}", _fmt(g["half_angle_diff_deg"], "+.2f"),
                       _fmt(g["rim_diameter_diff_mm"], "+.2f"), _fmt(g["chamfer_mm"]),
                       _fmt(g["chamfer_aligned_mm"]))
         out.print(p)
     src = doc["reference"]
-    out.print(f"reference: {src.get('source', src.get('note'))} ({src['file']})")
+    where = src["file"] if explain else Path(src["file"]).name
+    out.print(f"reference: {src.get('source', src.get('note'))} ({where})", markup=False, highlight=False)
 
 
 class _validate_progress:
@@ -213,9 +260,13 @@ def validate(
                                                       "column where they fit, else a table that fits 80 columns)")] = False,
     check: Annotated[bool, typer.Option("--check", help="exit 1 when a backend is refused, unstable, collapsed or "
                                                         "outside tolerance (for CI; not settled alone passes)")] = False,
+    explain: Annotated[bool, typer.Option("--explain", help="every deviation in full (what, asked, used, why) and "
+                                                            "every sim-to-sim pair")] = False,
 ) -> None:
-    """Roll the hand to rest on each backend; compare with the model's static minimum, the
-    developable cone, the reference values and each other; a verdict per backend."""
+    """Roll the hand to rest on each backend and give each a verdict against the model and the others.
+
+    Each is compared with the model's static minimum, the developable cone, the reference values and
+    each other."""
     from ..io import write_json
     from ..studies.validate import validate as run_validate
 
@@ -241,7 +292,7 @@ def validate(
     with _validate_progress() as show:
         doc = run_validate(spec, names, reference, progress=show)
 
-    print_validate(doc, wide, console)
+    print_validate(doc, wide, console, explain=explain)
     if json_path is not None:
         write_json(json_path, doc)
         console.print(f"wrote {json_path}")
@@ -288,9 +339,10 @@ def export(
     as_built: Annotated[bool, typer.Option("--as-built", help="write the model as built, before the roll "
                                                               "(the pre-coned disc, no links active)")] = False,
 ) -> None:
-    """Roll the hand to rest and write it: the engine's model holding the rolled state (MuJoCo:
-    MJCF with keyframe 'state' and the final stage's links active), and the rolled sheet in the
-    hand frame as OBJ (or PLY with per-vertex strain)."""
+    """Roll the hand to rest and write the engine's model of it and the rolled sheet.
+
+    The model holds the rolled state (MuJoCo: MJCF with keyframe 'state' and the final stage's links
+    active); the sheet is in the hand frame, as OBJ (or PLY with per-vertex strain)."""
     from ..metrics import vertex_strain
     from ..rollout import roll_to_rest
 
@@ -375,10 +427,12 @@ def main(argv: list[str] | None = None) -> None:
 from .study import register as _register_study  # noqa: E402
 from .scoop import register as _register_scoop  # noqa: E402
 from .optimize import register as _register_optimize  # noqa: E402
+from .docs import register as _register_docs  # noqa: E402
 
 _register_study(app)
 _register_scoop(app)
 _register_optimize(app)
+_register_docs(app)
 
 
 if __name__ == "__main__":

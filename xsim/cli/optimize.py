@@ -301,8 +301,9 @@ def ablate_cmd(
         help="run nothing: read where the study in --out stands (done, checkpointed, not started per cell) and "
              "write it to OUT/ablation-progress.md (every ablate run also writes it)")] = False,
 ) -> None:
-    """The paper's Table I: one optimisation per row (a parameter held at its seed value) and
-    bowl size, beside the paper's numbers."""
+    """The paper's Table I: one optimisation per parameter held at its seed value and bowl size, beside the paper's.
+
+    Each cell is a row (a parameter held at its seed value) and a bowl size."""
     from ..optimize.cmaes import ABLATION_CONTAINERS, ABLATION_ROWS, ablate, write_ablation_progress
 
     if status:
@@ -429,8 +430,9 @@ def softrigid_cmd(
     pours: Annotated[int, typer.Option(help="replay each finished cell's optimum on this many pours (the "
                                             "optimisation's own and the next ones), faithful: mean and std")] = 1,
 ) -> None:
-    """The soft hand against a rigid spoon: each optimised on every container, seed and optimised
-    counts side by side, beside the project page's claim (xsim.studies.softrigid)."""
+    """The soft hand against a rigid spoon, each optimised on every container, beside the project page's claim.
+
+    Seed and optimised counts side by side (xsim.studies.softrigid)."""
     from ..backends.base import get_backend
     from ..containers import CONTAINERS
     from ..optimize.fidelity import Fidelity
@@ -524,8 +526,9 @@ def realgap_cmd(
     cheap_level: CheapLevelOpt = None,
     objective: ObjectiveOpt = "scoop",
 ) -> None:
-    """The paper's robot experiments predicted: each backend's 10-ball optimum over N pours of
-    10 balls, 20 balls and rice, mean and std beside Table II (xsim.studies.realgap)."""
+    """The paper's robot experiments predicted: each backend's 10-ball optimum over N pours, beside Table II.
+
+    The tasks are 10 balls, 20 balls and rice; per cell the mean and std (xsim.studies.realgap)."""
     from ..backends.base import get_backend, installed_backends
     from ..optimize.evaluators import make_evaluator
     from ..studies.realgap import TASKS, RealGapError, run_realgap

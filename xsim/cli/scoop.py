@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
+from rich.markup import escape
 from rich.console import Console
 from rich.table import Table
 
@@ -143,7 +144,7 @@ def scoop(
     for line in loss_explained(r):
         console.print(line, highlight=False, markup=False, soft_wrap=True)
     if r.failure:
-        console.print(f"[red]failed:[/] {r.failure}")
+        console.print(f"[red]failed:[/] {escape(r.failure)}")
     elif r.through_sheet:
         console.print(f"[red]flagged:[/] {r.through_sheet} of {r.n_particles} particle(s) passed through the sheet "
                       "(an engine failure: the counts are not to be trusted)")
@@ -248,8 +249,10 @@ def trajectory_export(
     direction: Annotated[str, typer.Option(help="compass direction d* of the seed path")] = "N",
     n_waypoints: Annotated[int, typer.Option(help="waypoints along the curve")] = 21,
 ) -> None:
-    """Write the scoop trajectory for a robot controller: per waypoint the path point, the hand
-    (apex) pose and the flange pose (the 45-degree mount), pitch and the roll bucket."""
+    """Write the scoop trajectory for a robot controller: per waypoint the path point and the poses.
+
+    The poses are the hand's (apex) and the flange's (the 45-degree mount), with the pitch and the roll
+    bucket."""
     from ..io import atomic_write_text
 
     _check("mujoco", container, None)

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
+from rich.markup import escape
 from rich.console import Console
 from rich.table import Table
 
@@ -272,7 +273,7 @@ def select(
                   _fmt(r["wall_s"], ".1f"), _fmt(r["eligible"]), _fmt(r["within_tolerance"]), "; ".join(r["reasons"]))
     console.print(t)
     for note in doc["notes"]:
-        console.print(f"[yellow]note:[/] {note}")
+        console.print(f"[yellow]note:[/] {escape(note)}")
     console.print(f"choice: [bold]{doc['choice'] or 'none'}[/]")
     if json_path is not None:
         write_json(json_path, doc)
@@ -300,8 +301,9 @@ def fidelity(
                                               "leaves of the ranking")] = True,
     hand: Annotated[str, typer.Option(help="hand model: sheet (the soft SCU-Hand) or spoon (the rigid spoon)")] = "sheet",
 ) -> None:
-    """Cheap fidelity levels against faithful: rank correlation of the losses, top-3 agreement,
-    CPU per rollout; picks the cheapest level with Spearman rho >= 0.8."""
+    """Cheap fidelity levels against faithful, picking the cheapest with Spearman rho >= 0.8.
+
+    Per level: rank correlation of the losses, top-3 agreement, CPU per rollout."""
     from .common import UserError, check_output_dir
     from .optimize import _check_common
     from ..optimize.evaluators import EvaluatorError, make_evaluator

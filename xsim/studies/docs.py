@@ -1,0 +1,604 @@
+"""The figure tables of the docs, written from the JSON under ``reports/``.
+
+Every table in ``docs/*.md``, ``docs/backends/*.md`` and ``README.md`` sits between two markers,
+``<!-- table:NAME -->`` and ``<!-- /table:NAME -->``; ``python -m xsim.studies.docs`` (or
+``xsim docs``) rewrites what lies between them from the table's data files, with a line naming
+those files and the command that remakes them. ``--check`` writes nothing and exits 1 when a
+committed table differs from what it would write. It only reads JSON: no engine is imported.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+ROOT = Path(__file__).resolve().parents[2]
+MARKER = re.compile(r"<!-- table:(?P<name>[a-z0-9-]+) -->\n(?P<body>.*?)<!-- /table:(?P=name) -->", re.S)
+ROLLS_DEG = (20, 40, 60, 80, 100, 120)
+ENGINE_LABEL = {"static": "model (static)", "mujoco": "MuJoCo", "warp": "Warp", "pybullet": "PyBullet",
+                "newton": "Newton"}
+VALIDATE_ROLLS = "bash benchmarks/validate_rolls.sh grip hang newton"
+
+
+class DocsError(Exception):
+    """A marker names no known table, or a table's data file is missing or malformed."""
+
+
+@dataclass(frozen=True)
+class FigureTable:
+    """One generated table: the data files it reads (relative to the repository root), the
+    command that remakes them, and the function that renders it (Markdown, no trailing newline)."""
+
+    sources: tuple[str, ...]
+    command: str
+    render: Callable[[Path], str]
+
+
+def _load(root: Path, rel: str):
+    path = root / rel
+    if not path.is_file():
+        raise DocsError(f"{rel}: no such data file (remake it with the command beside its table)")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise DocsError(f"{rel}: not valid JSON ({e})") from None
+
+
+def _f(v, spec: str = ".2f") -> str:
+    return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, spec)
+
+
+def _md(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+# ---- roll validation (reports/validation/) -------------------------------------------------------
+
+def _validation(root: Path, hold: str, roll: int) -> dict:
+    return _load(root, f"reports/validation/{hold}-roll{roll}.json")
+
+
+def _shape(r: dict) -> str:
+    if "refused" in r:
+        return "refused"
+    if r.get("failure"):
+        return "failed"
+    text = f"{_f(r['half_angle_deg'])} / {_f(r['rim_diameter_mm'])} / {_f(r['out_of_round_mm'])}"
+    v = r["verdict"]
+    return text if v["kind"] == "ok" else f"{text}, {v['text']}"
+
+
+def _error(r: dict) -> str:
+    e = r.get("error_vs_model")
+    if not e:
+        return "-"
+    return " / ".join(_f(e.get(k), "+.2f") for k in ("half_angle_deg", "rim_diameter_mm", "out_of_round_mm"))
+
+
+def _engine_header(doc: dict, name: str) -> str:
+    version = (doc.get("backends", {}).get(name) or {}).get("version")
+    label = ENGINE_LABEL.get(name, name)
+    return f"{label} {version}" if version and name != "static" else label
+
+
+def _roll_shapes(root: Path, hold: str, engines: tuple[str, ...]) -> str:
+    docs = {r: _validation(root, hold, r) for r in ROLLS_DEG}
+    header = ["roll (ideal half-angle, rim)"] + [_engine_header(docs[60], n) for n in engines]
+    rows = []
+    for roll, doc in docs.items():
+        ideal = doc["ideal"]
+        rows.append([f"{roll} ({ideal['half_angle_deg']:.2f}, {ideal['rim_diameter_mm']:.1f})"]
+                    + [_shape(doc["backends"][n]) if n in doc["backends"] else "-" for n in engines])
+    return _md(header, rows)
+
+
+def _roll_errors(root: Path, hold: str, engines: tuple[str, ...]) -> str:
+    docs = {r: _validation(root, hold, r) for r in ROLLS_DEG}
+    header = ["roll"] + [_engine_header(docs[60], n) for n in engines]
+    rows = [[str(roll)] + [_error(doc["backends"][n]) if n in doc["backends"] else "-" for n in engines]
+            for roll, doc in docs.items()]
+    return _md(header, rows)
+
+
+def _pairwise(root: Path, rel: str) -> str:
+    doc = _load(root, rel)
+    rows = [[f"{ENGINE_LABEL.get(g['a'], g['a'])} - {ENGINE_LABEL.get(g['b'], g['b'])}",
+             _f(g["half_angle_diff_deg"], "+.2f"), _f(g["rim_diameter_diff_mm"], "+.2f"), _f(g["chamfer_mm"]),
+             _f(g["chamfer_aligned_mm"])] for g in doc["pairwise"]]
+    return _md(["pair", "half-angle deg", "rim mm", "Chamfer, hand frame mm", "Chamfer, cone frame mm"], rows)
+
+
+def _settled(root: Path, hold: str) -> str:
+    docs = {r: _validation(root, hold, r) for r in ROLLS_DEG}
+    engines = [n for n in docs[60]["backends"] if n != "static"]
+    rows = []
+    for roll, doc in docs.items():
+        row = [str(roll)]
+        for n in engines:
+            r = doc["backends"].get(n) or {}
+            if "half_angle_deg" not in r:
+                row.append("-")
+                continue
+            row.append(f"{_f(r['axis_tilt_deg'], '.1f')} / {_f(r['axis_turn_deg_per_s'], '.1f')}"
+                       f"{'' if r['settled'] else ', not settled'} / {_f(r['wall_s'], '.0f')}")
+        rows.append(row)
+    return _md(["roll"] + [ENGINE_LABEL.get(n, n) for n in engines], rows)
+
+
+def _headline(root: Path) -> str:
+    """Each backend at roll 60 against the model (mount-held), and one seed scoop."""
+    grip = _validation(root, "grip", 60)
+    newton = _load(root, "reports/validation/newton-grip-roll60.json")
+    scoop = _load(root, "reports/roll-and-scoop/roll-and-scoop.json")["rows"]
+    rows = []
+    results = dict(grip["backends"])
+    results.update({k: v for k, v in newton["backends"].items() if k != "static"})
+    for name, r in results.items():
+        s = (scoop.get(name) or {}).get("scoop")
+        scooped = "-" if s is None else (f"{s['scooped']} / {s['overflow']} / {s['remaining']}"
+                                         f" / {s.get('through_sheet', 0)}")
+        rows.append([_engine_header(grip if name in grip["backends"] else newton, name),
+                     r["verdict"]["text"] if "verdict" in r else "refused", _shape(r).split(",")[0], _error(r),
+                     scooped])
+    return _md(["backend", "verdict", "roll 60: half-angle deg / rim mm / out-of-round mm",
+                "minus the model", "seed scoop, bowl-medium / 10 balls: scooped / spilled / left / through"],
+               rows)
+
+
+def _deviations(root: Path, backend: str) -> str:
+    doc = _validation(root, "grip", 60)
+    if backend == "newton":
+        doc = _load(root, "reports/validation/newton-grip-roll60.json")
+    r = doc["backends"][backend]
+    devs = r.get("deviations", [])
+    if not devs:
+        return "None at roll 60: every material field is built as the model asks."
+    return _md(["what", "asked", "used", "why"],
+               [[d["title"] if "title" in d else d["what"], _val(d["asked"]), _val(d["used"]), d["why"]]
+                for d in devs])
+
+
+def _val(v) -> str:
+    return format(v, ".4g") if isinstance(v, float) else str(v)
+
+
+def _settings(root: Path, backend: str) -> str:
+    doc = _validation(root, "grip", 60)
+    if backend == "newton":
+        doc = _load(root, "reports/validation/newton-grip-roll60.json")
+    s = doc["backends"][backend].get("settings") or {}
+    return _md(["setting", "default"], [[f"`{k}`", _val(v)] for k, v in s.items()])
+
+
+# ---- the hard cases and the convergence bench ---------------------------------------------------
+
+def _stability(root: Path) -> str:
+    from .stability import cell_text
+
+    doc = _load(root, "reports/stability/stability.json")
+    engines = doc["config"]["backends"]
+    rows = []
+    for case, meta in doc["cases"].items():
+        mark = "" if meta["default_settings"] else " *"
+        cells = []
+        for b in engines:
+            cell = doc["cells"].get(f"{case}|{b}")
+            if cell is None:
+                cells.append("-")
+                continue
+            text = cell_text(cell)
+            if cell["status"] not in ("ok", "refused") and cell.get("reason"):
+                text = f"**{text}** ({re.sub(r' [(]xsim[.][^)]*[)]', '', cell['reason'].split('; ')[0])})"
+            cells.append(text)
+        rows.append([f"{case}{mark}", meta["what"], *cells])
+    return _md(["case", "what", *engines], rows)
+
+
+def _convergence(root: Path) -> str:
+    doc = _load(root, "reports/bench-warp-convergence.json")
+    by_roll: dict[float, dict[tuple, dict]] = {}
+    for c in doc["cells"].values():
+        s = c["settings_used"]
+        key = (s["dt"] * 1e3, s["substeps"], s["iterations"], c["label"])
+        by_roll.setdefault(c["roll_deg"], {})[key] = c
+    rolls = sorted(by_roll, reverse=True)
+    first = by_roll[rolls[0]]
+    order = sorted(first, key=lambda k: first[k].get("cpu_s") or math.inf)
+    rows = []
+    for key in order:
+        dt_ms, sub, it, label = key
+        name = f" ({label})" if label in ("default", "finest") else ""
+        row = [f"{dt_ms:g}, {sub}, {it}{name}", f"{dt_ms * 1e3 / sub:g}"]
+        for roll in rolls:
+            c = by_roll[roll].get(key)
+            if c is None:
+                row.append("-")
+                continue
+            err = " / ".join(_f(c.get(k), "+.2f") for k in ("half_angle_err_vs_model_deg", "rim_err_vs_model_mm",
+                                                          "out_of_round_err_vs_model_mm"))
+            text = (f"{err}, {_f(c.get('elastic_energy_ratio_vs_model'))}, {_f(c.get('cpu_s'), '.1f')} s"
+                    f"{'' if c.get('settled') else ', ns'}")
+            row.append(text)
+        rows.append(row)
+    return _md(["cell: dt ms, substeps, iterations", "h us"] + [f"roll {r:g}" for r in rolls], rows)
+
+
+# ---- scooping and the studies --------------------------------------------------------------------
+
+def _roll_and_scoop(root: Path) -> str:
+    doc = _load(root, "reports/roll-and-scoop/roll-and-scoop.json")
+    base = doc["rows"]["mujoco"]["scoop"]["cpu_s"] if "mujoco" in doc["rows"] else None
+    rows = []
+    for name, r in doc["rows"].items():
+        roll, s = r["roll"], r["scoop"]
+        rows.append([f"{ENGINE_LABEL.get(name, name)} ({doc['versions'].get(name, '-')})",
+                     f"{roll['cpu_s']:.1f} / {roll['wall_s']:.1f}", f"{s['cpu_s']:.1f} / {s['wall_s']:.1f}",
+                     _f(s["cpu_s"] / base if base else None), f"{s['scooped']} / {s['overflow']} / {s['remaining']} / "
+                     f"{s.get('through_sheet', 0)}", s["verdict"]])
+    return _md(["backend", "roll 60: CPU / wall s", "seed scoop: CPU / wall s", "scoop CPU / MuJoCo's",
+                "scooped / spilled / left / through", "verdict"], rows)
+
+
+def _sweep(root: Path) -> str:
+    rows = _load(root, "reports/scoop-sweep/summary.json")
+    by = {(r["backend"], r["container"], r["media"]): r for r in rows}
+    engines = list(dict.fromkeys(r["backend"] for r in rows))
+    media = list(dict.fromkeys(r["media"] for r in rows))
+    containers = list(dict.fromkeys(r["container"] for r in rows))
+
+    def cell(r):
+        if r is None:
+            return "-"
+        if r.get("error"):
+            return r["error"]
+        through = r.get("through_sheet") or 0
+        return (f"{r['scooped']}/{r['overflow']}/{r['remaining']}" + (f"+{through}" if through else "")
+                + (" c" if r["collision"] else ""))
+
+    header = ["container"] + [f"{ENGINE_LABEL.get(b, b)} {m.split('-')[0]}" for b in engines for m in media]
+    return _md(header, [[c] + [cell(by.get((b, c, m))) for b in engines for m in media] for c in containers])
+
+
+def _soft_vs_rigid_seed(root: Path) -> str:
+    rows = _load(root, "reports/soft-vs-rigid/summary.json")
+    engines = list(dict.fromkeys(r["backend"] for r in rows))
+    out = []
+    for b in engines:
+        mine = [r for r in rows if r["backend"] == b and not r.get("error")]
+        n = {h: sum(r["n_particles"] for r in mine if r["hand"] == h) for h in ("sheet", "spoon")}
+        got = {h: sum(r["scooped"] for r in mine if r["hand"] == h) for h in ("sheet", "spoon")}
+        where = [f"{r['container']} {r['scooped']}" for r in mine if r["hand"] == "sheet" and r["scooped"]]
+        out.append([ENGINE_LABEL.get(b, b), *(f"{got[h]}/{n[h]} ({100 * got[h] / n[h]:.0f} %)" if n[h] else "-"
+                                              for h in ("sheet", "spoon")), ", ".join(where) or "nowhere"])
+    return _md(["backend", "soft sheet: scooped", "rigid spoon: scooped", "where the sheet scoops"], out)
+
+
+def _softrigid(root: Path) -> str:
+    doc = _load(root, "reports/soft-vs-rigid-optimised/soft-vs-rigid.json")
+
+    def hand(h: dict) -> str:
+        if h.get("state") != "done":
+            return h.get("state", "-")
+        p = h.get("pours")
+        over = f", {p['mean']:.1f} +- {p['std']:.1f}" if p else ""
+        return f"{h['seed']['scooped']} / {h['best']['scooped']}{over}"
+
+    rows = [[f"{r['container']} ({r['min_opening_mm']:g} mm{', in range' if r['in_claim_range'] else ''})",
+             hand(r["sheet"]), hand(r["spoon"]), _f(r.get("difference_over_pours"), "+.1f")]
+            for r in doc["rows"]]
+    table = _md(["container (min opening)", "sheet: seed / optimised, over pours", "spoon: seed / optimised, over pours",
+                 "sheet - spoon, over pours"], rows)
+    totals = []
+    for b, t in doc["totals"].items():
+        for part, v in t.items():
+            totals.append([b, part, str(v["containers"]), f"{v['sheet']}/{v['n']}", f"{v['spoon']}/{v['n']}",
+                           f"{v['sheet_seed']} / {v['spoon_seed']}"])
+    return table + "\n\n" + _md(["backend", "containers", "n", "sheet optimised", "spoon optimised",
+                                 "seed: sheet / spoon"], totals)
+
+
+def _realgap(root: Path) -> str:
+    doc = _load(root, "reports/sim-to-real/mujoco-bowl-medium/realgap.json")
+    by = {(r["run_on"], r["task"]): r for r in doc["rows"] if r["optimised_on"] == "mujoco"}
+    engines = doc["backends"]
+    rows = []
+    for task in doc["tasks"]:
+        name = task if isinstance(task, str) else task.get("name", task.get("media"))
+        cells = []
+        real = None
+        for b in engines:
+            r = by.get((b, name))
+            if r is None:
+                cells.append("-")
+                continue
+            real = r["real_mean"]
+            cells.append(f"{r['mean']:.1f} +- {r['std']:.1f} {r['unit']} ({min(r['values']):g}-{max(r['values']):g})")
+        gaps = " / ".join(_f((by.get((b, name)) or {}).get("gap"), "+.1f") for b in engines)
+        rows.append([name, *cells, _f(real, "g"), gaps])
+    return _md(["task", *[f"{ENGINE_LABEL.get(b, b)}, MuJoCo's optimum, mean +- std over pours" for b in engines],
+                "real robot (Table II)", "gap " + " / ".join(ENGINE_LABEL.get(b, b) for b in engines)], rows)
+
+
+def _media_sweep(root: Path, rel: str) -> str:
+    rows = _load(root, rel)
+    by: dict[str, list[dict]] = {}
+    for r in rows:
+        if not r.get("error"):
+            by.setdefault(r["media"], []).append(r)
+    out = []
+    for media, rs in by.items():
+        g = [r["scooped_g"] for r in rs]
+        mean = sum(g) / len(g)
+        std = math.sqrt(sum((x - mean) ** 2 for x in g) / (len(g) - 1)) if len(g) > 1 else None
+        out.append([media, str(rs[0]["n_particles"]), ", ".join(f"{x:.1f}" for x in g),
+                    f"{mean:.1f}" + ("" if std is None else f" +- {std:.1f}"), ", ".join(str(r["pour"]) for r in rs),
+                    ", ".join(str(r["overflow"]) for r in rs), ", ".join(f"{r['wall_s']:.0f}" for r in rs)])
+    return _md(["media", "grains", "scooped g, per pour", "mean (+- std)", "pours", "spilled grains", "wall s"], out)
+
+
+def _fidelity(root: Path, rel: str) -> str:
+    doc = _load(root, rel)
+    rows = []
+    for name, r in doc["summary"]["levels"].items():
+        if name == "faithful":
+            rows.append([name, "-", "-", "-", _f(r["cpu_s_per_rollout"], ".1f"), "1"])
+            continue
+        rho = "undefined" if r["spearman_rho"] is None else f"{r['spearman_rho']:+.2f}"
+        rows.append([name, rho, f"{r['top3_overlap']}/3 ({_f(r['top3_overlap_with_ties'], 'd')}/3)",
+                     "yes" if r["faithful_best_in_top3"] else "no", _f(r["cpu_s_per_rollout"], ".1f"),
+                     "-" if name == "faithful-next-pour" else _f(r["speedup"], ".1f")])
+    pick = doc["summary"]["pick_note"]
+    return _md(["level", "Spearman rho vs faithful", "top 3 (with ties)", "faithful best in its top 3",
+                "CPU s / rollout", "speed-up"], rows) + f"\n\nPick: {pick}."
+
+
+def _transfer(root: Path) -> str:
+    doc = _load(root, "reports/transfer-mujoco-warp/transfer.json")
+    engines = doc["backends"]
+    rows = []
+    for a in engines:
+        o = doc["optimised_on"][a]
+        rows.append([f"{ENGINE_LABEL.get(a, a)} (best loss {o['best_loss']:+.2f}, {o['evaluations']} rollouts, "
+                     f"{o['wall_s']:.0f} s)"] + [f"{doc['cells'][a][b]['scooped']}/{doc['cells'][a][b]['n_particles']}"
+                                                 for b in engines])
+    real = doc["real_robot"]
+    rows.append([f"real robot, {real['optimised_on']} optimum", f"{real['value']:g} {real['unit']}"]
+                + [""] * (len(engines) - 1))
+    return _md(["optimised on \\ run on", *[ENGINE_LABEL.get(b, b) for b in engines]], rows)
+
+
+def _ablation(root: Path) -> str:
+    doc = _load(root, "reports/ablate-mujoco-10-balls/ablation.json")
+    header = [""] + [f"{c} ({doc['containers'][c]})" for c in doc["columns"]]
+    rows = []
+    for row in doc["rows"]:
+        cells = []
+        for col in doc["columns"]:
+            c = doc["cells"].get(row, {}).get(col)
+            paper = doc["paper"].get(row, {}).get(col)
+            if c is None:
+                cells.append(f"- ({paper})")
+                continue
+            wall = f", {c['wall_s']:.0f} s" if c.get("wall_s") is not None else ""
+            cells.append(f"{c['scooped']} ({paper}){wall}")
+        rows.append([row, *cells])
+    return _md(header, rows)
+
+
+def _optimize_pair(root: Path) -> str:
+    rows = []
+    for label, rel in (("faithful", "reports/optimize-mujoco-bowl-medium-10-balls/result.json"),
+                       ("multi", "reports/optimize-mujoco-bowl-medium-10-balls-multi/result.json"),
+                       ("faithful, rigid spoon", "reports/optimize-mujoco-bowl-medium-10-balls-spoon/result.json")):
+        r = _load(root, rel)
+        best = r["best"]
+        rows.append([label, f"{best['scooped']}/{best['n_particles']}, loss {r['best_loss']:+.2f}",
+                     str(r["best_generation"]), str(r["generations_done"]), str(r["evaluations"]),
+                     f"{r['wall_s']:.0f}", ", ".join(r.get("stop") or {}) or "-"])
+    return _md(["run", "best (faithful)", "found in generation", "generations", "rollouts", "wall s", "stopped by"],
+               rows)
+
+
+def _replays(root: Path) -> str:
+    rows = []
+    for b in ("warp", "pybullet"):
+        r = _load(root, f"reports/optimize-mujoco-bowl-medium-10-balls/transfer-{b}.json")
+        rows.append([ENGINE_LABEL[b], f"{r['scooped']}/{r['overflow']}/{r['remaining']}", _f(r.get("loss"), "+.2f"),
+                     _f(r.get("wall_s"), ".0f")])
+    return _md(["run on", "scooped / spilled / left", "loss", "wall s"], rows)
+
+
+# ---- the GPU --------------------------------------------------------------------------------------
+
+def _cuda_check(root: Path) -> str:
+    rel = "reports/gpu-h200-first-run/warp_cuda_check.txt"
+    path = root / rel
+    if not path.is_file():
+        raise DocsError(f"{rel}: no such data file (remake it with the command beside its table)")
+    rows = []
+    for line in path.read_text().splitlines():
+        m = re.match(r"\s*(cpu|cuda) \(([^)]*)\): (.*)", line)
+        if m:
+            vals = dict(kv.split(" ", 1) for kv in m.group(3).split(", "))
+            rows.append([m.group(1), m.group(2), vals["half_angle_deg"], vals["rim_diameter_mm"],
+                         vals["out_of_round_mm"], vals["wall_s"]])
+    if not rows:
+        raise DocsError(f"{rel}: no 'cpu (...)' or 'cuda (...)' result line")
+    return _md(["device", "card or machine", "half-angle deg", "rim mm", "out-of-round mm", "wall s"], rows)
+
+
+def _tables() -> dict[str, FigureTable]:
+    grip_files = tuple(f"reports/validation/grip-roll{r}.json" for r in ROLLS_DEG)
+    hang_files = tuple(f"reports/validation/hang-roll{r}.json" for r in ROLLS_DEG)
+    newton = "reports/validation/newton-grip-roll60.json"
+    grip_engines = ("static", "mujoco", "warp", "pybullet")
+    t = {
+        "headline": FigureTable(
+            ("reports/validation/grip-roll60.json", newton, "reports/roll-and-scoop/roll-and-scoop.json"),
+            f"{VALIDATE_ROLLS}; python benchmarks/roll_and_scoop.py --backend mujoco --backend warp --backend newton "
+            "--out reports/roll-and-scoop", _headline),
+        "roll-grip": FigureTable(grip_files, VALIDATE_ROLLS, lambda r: _roll_shapes(r, "grip", grip_engines)),
+        "roll-grip-error": FigureTable(grip_files, VALIDATE_ROLLS,
+                                       lambda r: _roll_errors(r, "grip", grip_engines[1:])),
+        "roll-grip-settle": FigureTable(grip_files, VALIDATE_ROLLS, lambda r: _settled(r, "grip")),
+        "roll-grip-pairs": FigureTable(("reports/validation/grip-roll60.json",), VALIDATE_ROLLS,
+                                       lambda r: _pairwise(r, "reports/validation/grip-roll60.json")),
+        "roll-newton": FigureTable((newton,), VALIDATE_ROLLS, lambda r: _pairwise(r, newton)),
+        "roll-hang": FigureTable(hang_files, VALIDATE_ROLLS, lambda r: _roll_shapes(r, "hang", grip_engines[:3])),
+        "roll-hang-error": FigureTable(hang_files, VALIDATE_ROLLS,
+                                       lambda r: _roll_errors(r, "hang", grip_engines[1:3])),
+        "roll-hang-settle": FigureTable(hang_files, VALIDATE_ROLLS, lambda r: _settled(r, "hang")),
+        "stability": FigureTable(
+            ("reports/stability/stability.json",),
+            "xsim stability --backend mujoco --backend warp --backend pybullet --cell-timeout-s 900 "
+            "--json reports/stability/stability.json", _stability),
+        "warp-convergence": FigureTable(
+            ("reports/bench-warp-convergence.json",),
+            "xsim bench --backend warp --roll 80,20 --rings 4 --dt-factors 0.5,1,2 --substeps-factors 0.5,1,2,4 "
+            "--iterations-factors 0.5,1,2 --grid substeps,iterations --no-effects --hang "
+            "--json reports/bench-warp-convergence.json --plot reports", _convergence),
+        "roll-and-scoop": FigureTable(
+            ("reports/roll-and-scoop/roll-and-scoop.json",),
+            "python benchmarks/roll_and_scoop.py --backend mujoco --backend warp --backend newton "
+            "--out reports/roll-and-scoop", _roll_and_scoop),
+        "scoop-sweep": FigureTable(("reports/scoop-sweep/summary.json",), "python benchmarks/scoop_sweep.py",
+                                   _sweep),
+        "soft-vs-rigid-seed": FigureTable(
+            ("reports/soft-vs-rigid/summary.json",),
+            "python benchmarks/scoop_sweep.py --backend mujoco warp --media 10-balls --hand sheet spoon "
+            "--out reports/soft-vs-rigid", _soft_vs_rigid_seed),
+        "soft-vs-rigid-optimised": FigureTable(
+            ("reports/soft-vs-rigid-optimised/soft-vs-rigid.json",),
+            "xsim softrigid --backends mujoco --fidelity multi --pours 10 --out reports/soft-vs-rigid-optimised",
+            _softrigid),
+        "sim-to-real": FigureTable(
+            ("reports/sim-to-real/mujoco-bowl-medium/realgap.json",),
+            "xsim realgap --backends mujoco,warp --optimum mujoco=reports/optimize-mujoco-bowl-medium-10-balls "
+            "--optimum warp=reports/transfer-mujoco-warp/optimise-warp --seeds 10 --workers 1 "
+            "--out reports/sim-to-real/mujoco-bowl-medium", _realgap),
+        "rice-grain-count": FigureTable(
+            ("reports/rice-grain-count/summary.json",),
+            "python benchmarks/scoop_sweep.py --backend mujoco --container bowl-medium --media rice-150 rice-600 "
+            "--params THETA --seeds 3 --out reports/rice-grain-count",
+            lambda r: _media_sweep(r, "reports/rice-grain-count/summary.json")),
+        "rice-rolling": FigureTable(
+            ("reports/rice-rolling/summary.json",),
+            "python benchmarks/scoop_sweep.py --backend mujoco --container bowl-medium --media rice "
+            "rice-rolling-0.05 rice-rolling-0.2 --params THETA --seeds 2 --out reports/rice-rolling",
+            lambda r: _media_sweep(r, "reports/rice-rolling/summary.json")),
+        "fidelity-mujoco": FigureTable(
+            ("reports/fidelity/mujoco-n30/fidelity-mujoco-bowl-medium-10-balls.json",),
+            "xsim fidelity --backend mujoco --n 30 --out reports/fidelity/mujoco-n30",
+            lambda r: _fidelity(r, "reports/fidelity/mujoco-n30/fidelity-mujoco-bowl-medium-10-balls.json")),
+        "fidelity-warp": FigureTable(
+            ("reports/fidelity/warp-n30/fidelity-warp-bowl-medium-10-balls.json",),
+            "xsim fidelity --backend warp --n 30 --levels coarse,medium --out reports/fidelity/warp-n30",
+            lambda r: _fidelity(r, "reports/fidelity/warp-n30/fidelity-warp-bowl-medium-10-balls.json")),
+        "fidelity-mujoco-spoon": FigureTable(
+            ("reports/fidelity/mujoco-spoon-n30/fidelity-mujoco-bowl-medium-10-balls-spoon.json",),
+            "xsim fidelity --backend mujoco --hand spoon --n 30 --levels coarse-dt2 "
+            "--out reports/fidelity/mujoco-spoon-n30",
+            lambda r: _fidelity(r, "reports/fidelity/mujoco-spoon-n30/fidelity-mujoco-bowl-medium-10-balls-spoon.json")),
+        "optimize": FigureTable(
+            ("reports/optimize-mujoco-bowl-medium-10-balls/result.json",
+             "reports/optimize-mujoco-bowl-medium-10-balls-multi/result.json",
+             "reports/optimize-mujoco-bowl-medium-10-balls-spoon/result.json"),
+            "xsim optimize --backend mujoco --container bowl-medium --media 10-balls [--fidelity multi "
+            "--cheap-level coarse-dt2 | --hand spoon] --out DIR", _optimize_pair),
+        "optimum-replays": FigureTable(
+            ("reports/optimize-mujoco-bowl-medium-10-balls/transfer-warp.json",
+             "reports/optimize-mujoco-bowl-medium-10-balls/transfer-pybullet.json"),
+            "xsim scoop --backend B --container bowl-medium --media 10-balls --params THETA --json FILE", _replays),
+        "transfer": FigureTable(
+            ("reports/transfer-mujoco-warp/transfer.json",),
+            "xsim transfer --backends mujoco,warp --fidelity multi --cheap-level warp=coarse "
+            "--out reports/transfer-mujoco-warp", _transfer),
+        "ablation": FigureTable(
+            ("reports/ablate-mujoco-10-balls/ablation.json",),
+            "xsim ablate --backend mujoco --media 10-balls --fidelity multi --out reports/ablate-mujoco-10-balls",
+            _ablation),
+        "cuda-check": FigureTable(("reports/gpu-h200-first-run/warp_cuda_check.txt",),
+                                  "python benchmarks/warp_cuda_check.py", _cuda_check),
+    }
+    for b in ("mujoco", "warp", "pybullet", "newton"):
+        src = (newton,) if b == "newton" else ("reports/validation/grip-roll60.json",)
+        t[f"deviations-{b}"] = FigureTable(src, VALIDATE_ROLLS, lambda r, b=b: _deviations(r, b))
+        t[f"settings-{b}"] = FigureTable(src, VALIDATE_ROLLS, lambda r, b=b: _settings(r, b))
+    return t
+
+
+TABLES = _tables()
+
+
+def block(name: str, root: Path = ROOT) -> str:
+    """What stands between the markers of table ``name``: the table, then its sources and command."""
+    if name not in TABLES:
+        raise DocsError(f"table '{name}': no such table (known: {', '.join(sorted(TABLES))})")
+    t = TABLES[name]
+    files = ", ".join(f"`{s}`" for s in t.sources)
+    return f"{t.render(root)}\n\nData: {files}; remade by `{t.command}`.\n"
+
+
+def rewrite(text: str, root: Path = ROOT) -> tuple[str, list[str]]:
+    """``text`` with every marked table regenerated, and the names of the tables it holds."""
+    names: list[str] = []
+
+    def one(m: re.Match) -> str:
+        names.append(m["name"])
+        return f"<!-- table:{m['name']} -->\n{block(m['name'], root)}<!-- /table:{m['name']} -->"
+
+    return MARKER.sub(one, text), names
+
+
+def doc_files(root: Path = ROOT) -> list[Path]:
+    """The Markdown files that hold generated tables: README.md and everything under docs/."""
+    return [root / "README.md", *sorted((root / "docs").rglob("*.md"))]
+
+
+def run(root: Path = ROOT, check: bool = False) -> list[str]:
+    """Regenerate (or, with ``check``, compare) every table; returns what differs or was rewritten."""
+    from ..io import atomic_write_text
+
+    changed = []
+    for path in doc_files(root):
+        if not path.is_file():
+            continue
+        old = path.read_text()
+        new, names = rewrite(old, root)
+        if new != old:
+            rel = path.relative_to(root)
+            stale = [n for n, a, b in zip(names, MARKER.finditer(old), MARKER.finditer(new)) if a[0] != b[0]]
+            changed.append(f"{rel}: {', '.join(stale)}")
+            if not check:
+                atomic_write_text(path, new)
+    return changed
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m xsim.studies.docs", description=__doc__.splitlines()[0])
+    p.add_argument("--check", action="store_true", help="write nothing; exit 1 when a committed table differs")
+    args = p.parse_args(argv)
+    try:
+        changed = run(check=args.check)
+    except DocsError as e:
+        print(f"xsim docs: {e}", file=sys.stderr)
+        return 2
+    verb = "differs from its data" if args.check else "rewritten"
+    for c in changed:
+        print(f"{verb}: {c}")
+    if not changed:
+        print("every table matches its data")
+    return 1 if (changed and args.check) else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
