@@ -12,14 +12,12 @@ Mapping of the abstract sheet (``xsim.hand_models``) onto Newton:
   particles are moved to the shared pre-cone start. Masses are the shared area-lumped masses.
 * Stretch (setting ``membrane``; ``auto`` picks by solver): ``"triangles"`` (VBD's default):
   Newton's own stable neo-Hookean membrane per face from the same E, nu, t (Lame parameters of
-  plane stress times t: mu = E t / (2 (1 + nu)), lambda = E t nu / (1 - nu^2)). Under a uniform
-  equibiaxial stretch of 0.1 % its energy is the shared springs' within 0.1 % (both give
-  E t eps^2 A / (1 - nu)); under a uniaxial 0.1 % stretch it is 0.95 of theirs (the springs'
-  own Poisson error): a stated deviation. ``"springs"`` (XPBD's, which has no triangle
-  elements): one Newton spring per mesh edge with the shared k_s and rest length, the shared
-  model term by term. VBD with springs is unstable here: a compressed spring's Hessian
-  k (1 - l0 / l) is indefinite across it and Newton does not clamp it, and at k_s ~ 4e6 N/m on
-  ~1e-6 kg vertices that outweighs the inertia (m / h^2 ~ 80 N/m).
+  plane stress times t: mu = E t / (2 (1 + nu)), lambda = E t nu / (1 - nu^2)); both it and the
+  shared springs give E t eps^2 A / (1 - nu) under an equibiaxial stretch, not under a uniaxial
+  one (the springs' own Poisson error): a stated deviation. ``"springs"`` (XPBD's, which has no
+  triangle elements): one Newton spring per mesh edge with the shared k_s and rest length, the
+  shared model term by term. Not with VBD: a compressed spring's Hessian k (1 - l0 / l) is
+  indefinite across it and Newton does not clamp it.
 * Bending: one Newton bending edge per shared hinge, rest angle 0 (the flat disc). VBD's energy
   is 1/2 ke L (theta - theta0)^2 (L the rest length of the hinge edge), XPBD's 1/2 ke (theta -
   theta0)^2, so ke = k_b / L (VBD) or k_b (XPBD): the shared hinge energy exactly
@@ -27,21 +25,14 @@ Mapping of the abstract sheet (``xsim.hand_models``) onto Newton:
 * Damping: the shared stiffness-proportional Rayleigh damping on the hinges as Newton's bending
   damping (kd = damping_s ke: the Gauss-Newton part of K, as the Warp backend does). Not on the
   membrane by default (setting ``membrane_damping``): VBD treats element damping implicitly, its
-  Hessian kd / h adds damping_s / h = 20 times the membrane stiffness at h = 0.1 ms, and the
-  per-vertex sweeps then stop converging: 2.5 % edge strain before the first roll stage at roll
-  60 with 2 iterations, 0.34 % without (measured). The membrane's in-plane modes are damped by
-  the implicit step itself. The paper's mass damping -c m v is an external particle force set
-  before every substep (explicit; c h = 4e-4).
+  Hessian kd / h adds damping_s / h times the membrane stiffness, and the per-vertex sweeps then
+  stop converging. The membrane's in-plane modes are damped by the implicit step itself. The
+  paper's mass damping -c m v is an external particle force set before every substep (explicit).
 * Roll links: Newton springs of rest length 0 between each linked pair, all stages prebuilt with
   stiffness 0, switched per stage by writing the spring stiffness (``link_stiffness``). A
   zero-length spring's Hessian is k I (always positive), so VBD takes it implicitly and a link
   closes within a few substeps; VBD's colouring includes the links (a linked pair never shares
-  a colour). Measured, roll 60: largest link gap 0.0016 mm at rest. Shrinking each link's rest
-  length from its gap at a closing speed (as the Warp backend does) was tried and dropped: a
-  link shorter than its rest length has the indefinite Hessian above and blew up in stage 1,
-  and the slit opened to 68 mm in stage 0, so a 0.2 m/s ramp needed 0.34 s per stage. A
-  kinematic target (holding linked vertices at prescribed places) would close the links
-  exactly but prescribe the shape this validation is meant to measure.
+  a colour).
 * Mount: the apex (and the grip, ``engage_grip``) are particles of zero mass whose positions
   are written with the hand pose before every substep; the grip moves onto each stage's places
   over ``grip_ramp_s``.
@@ -53,10 +44,9 @@ Mapping of the abstract sheet (``xsim.hand_models``) onto Newton:
   stepped by VBD's rigid-body half (AVBD) with the cloth. Each carries two shapes: a sphere for
   the other balls (``particle_contact``), the container and the table, and an icosphere mesh of
   80 facets (``ball_subdivisions`` 1) against the sheet (``particle_sheet_contact``), because
-  Newton collides a primitive sphere with cloth *vertices* only: the sheet's edges are ~9 mm
-  (13 mm at most), so a 15 mm ball sinks between them (3.4 mm into the sheet, measured in the
-  cup) where a mesh shape gets Newton's full-surface contacts (vertex-face, face-vertex and
-  edge-edge against the cloth triangles; 0.4 mm, the facets). The facets lie between the
+  Newton collides a primitive sphere with cloth *vertices* only, and a 15 mm ball sinks between
+  the sheet's ~9 mm edges, where a mesh shape gets Newton's full-surface contacts (vertex-face,
+  face-vertex and edge-edge against the cloth triangles). The facets lie between the
   circumscribed and the inscribed radius, +-0.26 mm about the ball's radius. Until
   ``release_particles`` a ball is written back to its start after every substep (held still,
   it still pushes the sheet away).

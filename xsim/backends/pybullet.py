@@ -1,7 +1,7 @@
 """PyBullet backend: the sheet as a mass-spring soft body in PyBullet's deformable world.
 
-Mapping of the abstract sheet (``xsim.hand_models``) onto PyBullet 3.2.x (each choice below
-was measured for this module; the numbers are stated where they are used):
+Mapping of the abstract sheet (``xsim.hand_models``) onto PyBullet 3.2.x (what each choice was
+measured against is in docs/backends/pybullet.md):
 
 * World: ``resetSimulation(RESET_USE_DEFORMABLE_WORLD)``; only that world uses the mass-spring
   parameters. Sleeping is disabled on the sheet.
@@ -28,21 +28,15 @@ was measured for this module; the numbers are stated where they are used):
   polypropylene asks for ~1e5 N/m, four orders of magnitude more. Every cap is a ``Deviation``.
 * Damping: Rayleigh damping (``damping_s`` times k_s) would make the capped springs a viscous
   paste. PyBullet damps each spring's relative velocity in all directions with
-  ``damping_gain * damping_s`` (N s/m; 0.00015 at the default 2 ms), floored at ``damping_min``:
-  along-spring damping alone left the sheet sloshing for seconds, all-direction 0.003 N s/m kept
-  it from rolling within a stage, none made it crumple. Deformable steps cost more with more
-  damping (PyBullet's implicit damping solve iterates longer).
+  ``damping_gain * damping_s`` (N s/m), floored at ``damping_min``.
 * Gravity: with the capped springs and second-neighbour bending the sheet cannot carry its own
-  weight: held by the apex alone a cone collapses (measured: about 15-18 degrees at roll 60, still
-  moving); held by the mount (ring 1 and the seam) it sags to 49.2 deg at roll 60 (the model's
-  56.5), 61.3 at 20 (70.8) and 37.4 at 120 (41.8), still moving (measured). A
-  gravity scene carries a ``Deviation`` naming this; the result's ``settled`` and drift say it.
+  weight: held by the apex alone a cone collapses, held by the mount it sags. A gravity scene
+  carries a ``Deviation`` naming this; the result's ``settled`` and drift say it.
 * Roll links: "pull then merge". Entering stage n, each node of the stage's pairs is anchored to
   its own static body (no collision shape), the bodies move to their pair's midpoint over
   ``pull_s``; then both nodes of a pair are anchored to one small dynamic body (no collision
   shape) at that point, so the gap is 0 and the seam may move. The previous stage's links are
-  released when the next stage's pull starts. Anchoring two separated nodes to one body at once
-  gave NaN; jumping them to the midpoint folded the sheet at roll 120.
+  released when the next stage's pull starts.
 * Mount: a static body without collision shape carries the hand frame (moved kinematically by
   ``set_hand_pose``); the apex copies are anchored to it. With ``hand.grip`` each ring-1 vertex is
   anchored to its own static body that follows the protocol's grip targets (hand frame) over
@@ -59,12 +53,7 @@ was measured for this module; the numbers are stated where they are used):
   ``btManifoldResult::calculateCombinedFriction``, soft-rigid pairs as the soft body's kDF times
   the rigid friction), so every body, sheet included, gets sqrt(mu) and every pair mu.
 * State: ``get_state``/``set_state`` raise ``NotImplementedError`` (``STATE_UNSUPPORTED`` says
-  why, measured); ``xsim.scoop.rollout`` then rolls afresh for every rollout instead of caching.
-* Cost (measured on the shared 2-core machine, pybullet 3.2.7, bowl-medium, 10 balls, seed
-  trajectory, bucket 60): roll and settle ~12-22 s; the motion 391 s of wall time with the
-  convex pieces (403 s in all, another job sharing the cores). Against the concave 34k-triangle
-  bowl mesh a single 5 ms control step took minutes once the sheet came near the wall, and a
-  full scoop did not finish in 15 min: hence the convex default.
+  why); ``xsim.scoop.rollout`` then rolls afresh for every rollout instead of caching.
 """
 
 from __future__ import annotations

@@ -54,14 +54,6 @@ result is honest only through what the final stage reports:
 Solver figures (iterations, residual force, gtol, eigenvalues, energy, solve time, cache) are in
 ``diagnostics().static`` (the result's ``diagnostics["static"]`` in JSON).
 
-Cost of one roll, cold, default sheet (293 vertices), one core (``OMP_NUM_THREADS=1``) of a
-2-core machine with other work on the other core, ``roll_to_rest(StaticBackend.build(
-roll_scene(R)))``: about 1 s for every roll 20-120 (26-45 Newton iterations at ~15 ms for the
-Hessian and ~7 ms for its factorisation, plus the line search's energies); from the cache
-0.1-0.2 s. The earlier solver (5000 L-BFGS-B iterations + a trust-exact polish with a
-finite-difference Hessian, ``xsim-static-2``) took 80-160 s and found the same minima (to
-~1e-14 m, up to a spin about the vertical: a null mode, fixed differently).
-
 Cache: a final-stage (or any solved) minimum is stored in ``$XDG_CACHE_HOME/xsim/static`` (else
 ``~/.cache/xsim/static``) as JSON (floats written with repr, so the positions load back bit for
 bit; no pickle), written atomically (``xsim.io.atomic_write_bytes``), named by a SHA-256 of the
