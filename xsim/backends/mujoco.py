@@ -5,8 +5,7 @@ Mapping of the abstract sheet (``xsim.hand_models``) onto MuJoCo 4.x:
 * Sheet: ``flexcomp type="direct"`` from the shared mesh, one vertex body per mesh vertex (same
   order), body masses set from the shared area-lumped masses. Elasticity from the material
   (young, poisson, thickness, damping): ``elastic2d="both"`` (MuJoCo's own membrane + bending
-  model with D = E t^3 / (12 (1 - nu^2))), measured closer to the developable cone than bending +
-  ``<edge equality>`` at the same step (backend-facts.md). MuJoCo does not use our k_s and k_b;
+  model with D = E t^3 / (12 (1 - nu^2))). MuJoCo does not use our k_s and k_b;
   it derives its own from the same E, nu, t; the reference energy of the final state is reported.
 * Mass damping (the paper's c): MuJoCo refuses joint damping on flex vertex bodies, so the force
   -c m_i v_i is applied through ``qfrc_applied`` before every step (explicit; c dt ~ 1e-3).
@@ -23,31 +22,12 @@ Mapping of the abstract sheet (``xsim.hand_models``) onto MuJoCo 4.x:
   ``rolling_resistance`` makes the balls condim 6 with rolling friction mu_r times their radius
   (a ball's every contact then resists rolling; torsional friction stays zero).
   Every contact is near-hard: ``contact_solimp`` (0.99, 0.999) instead of MuJoCo's default
-  impedance (0.9, 0.95). With the default impedance the rim of a cone held by the mount and
-  pressed 10 mm into the table went 9.9 mm through it (the soft contact gave way to the stiffer
-  mount and link equalities; 1.5 mm near-hard, at the same cost: 30.0 s of CPU against 29.4 s),
-  and balls sank 3.3-3.8 mm into the sheet with a rice grain through it (``xsim stability``
-  balls_20, heavy_balls, rice; near-hard: within 0.6 mm, none through). ``contact_solref`` stays
-  at a 2 ms time constant: held by its apex and pressed 10 mm into the table (table_press) the
-  rim goes 2.20 mm into it there, 0.12 mm at 2 dt = 0.5 ms (the stiffest MuJoCo accepts at
-  the roll's 0.25 ms step; 33.7 s of CPU against 39.6 s), but at 2 dt the cup of 300 rice
-  grains (dt 0.125 ms) kept 82 of them against 257 at 2 ms (Warp: 193; the cone holds about
-  50 cm3, the grains' bulk about 55): stiffer contacts throw the poured grains out. Measured
-  with this tree, one after the other (``reports/stability/``).
-* Integrator ``discrete`` (4.x; implicit integrators refuse flex elasticity), Newton solver: it
-  converges in one iteration per step on this sheet. CG stopped at its 100-iteration cap on every
-  step (MuJoCo warns that the flex stiffness is too ill-conditioned for its preconditioner), and
-  the unconverged forces left the apex-held cone hanging 44-66 deg from the hand axis and turning
-  at up to 254 deg/s (the model: 9-13 deg, at rest), at the same cost per step (measured, MuJoCo
-  4.0.1, rolls 20-120). Equality solref/solimp far stiffer than the defaults: a 1.4 g sheet has
-  vertex masses of ~5 mg. The solver's ``iterations`` also cap MuJoCo's iterative solve of
-  M + K (the flex stiffness taken implicitly): the roll's 100 suffice up to dt 2 ms; at 4 ms
-  they ran out (MuJoCo's inertia warning, a blow-up) and 200 were needed (``xsim stability``
-  dt_4ms).
-* Held by the mount (the roll scene's default) the cone settles at every bucket 20-120 (tilt
-  below 0.1 deg); held by the apex alone (``--hang``) it hangs within 1.0 deg of the model's tilt
-  but its axis still turns 1.2 / 2.1 / 4.6 deg/s at rolls 60 / 80 / 120 at the end of the 0.5 s
-  settle (0.2-0.3 deg/s at 20 and 40; measured), so those results say ``settled = false``.
+  impedance (0.9, 0.95); ``contact_solref`` at a 2 ms time constant (docs/backends/mujoco.md
+  says what both were measured against).
+* Integrator ``discrete`` (4.x; implicit integrators refuse flex elasticity), Newton solver (CG
+  does not converge on this sheet). Equality solref/solimp far stiffer than the defaults: a 1.4 g
+  sheet has vertex masses of ~5 mg. The solver's ``iterations`` also cap MuJoCo's iterative solve
+  of M + K (the flex stiffness taken implicitly).
 """
 
 from __future__ import annotations
