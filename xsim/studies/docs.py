@@ -179,10 +179,10 @@ def _settings(root: Path, backend: str) -> str:
 
 # ---- the hard cases and the convergence bench ---------------------------------------------------
 
-def _stability(root: Path) -> str:
+def _stability(root: Path, rel: str) -> str:
     from .stability import cell_text
 
-    doc = _load(root, "reports/stability/stability.json")
+    doc = _load(root, rel)
     engines = doc["config"]["backends"]
     rows = []
     for case, meta in doc["cases"].items():
@@ -434,6 +434,20 @@ def _cuda_check(root: Path) -> str:
     return _md(["device", "card or machine", "half-angle deg", "rim mm", "out-of-round mm", "wall s"], rows)
 
 
+def _scoop_batch(root: Path) -> str:
+    rel = "reports/gpu-h200-scoop-batch/bench_scoop.txt"
+    path = root / rel
+    if not path.is_file():
+        raise DocsError(f"{rel}: no such data file (remake it with the command beside its table)")
+    lines = [json.loads(line) for line in path.read_text().splitlines() if line.strip().startswith("{")]
+    card = next((d for d in lines if "worlds" not in d), {})
+    rows = [[str(d["worlds"]), f"{1e3 * d['engine_step_s_per_control_step']:.0f}",
+             f"{1e3 * d['observe_s_per_control_step']:.0f}", f"{d['world_control_steps_per_s']:.1f}",
+             f"{d['roll_s']:.1f}"] for d in lines if "worlds" in d]
+    return _md([f"worlds ({card.get('name', '-')}, Warp {card.get('warp', '-')})", "engine ms / control step",
+                "host observation ms / control step", "world control steps / s", "roll s"], rows)
+
+
 def _tables() -> dict[str, FigureTable]:
     grip_files = tuple(f"reports/validation/grip-roll{r}.json" for r in ROLLS_DEG)
     hang_files = tuple(f"reports/validation/hang-roll{r}.json" for r in ROLLS_DEG)
@@ -458,7 +472,12 @@ def _tables() -> dict[str, FigureTable]:
         "stability": FigureTable(
             ("reports/stability/stability.json",),
             "xsim stability --backend mujoco --backend warp --backend pybullet --cell-timeout-s 900 "
-            "--json reports/stability/stability.json", _stability),
+            "--json reports/stability/stability.json", lambda r: _stability(r, "reports/stability/stability.json")),
+        "stability-contact-2dt": FigureTable(
+            ("reports/stability/stability-mujoco-contact-2dt.json",),
+            "xsim stability --backend mujoco with settings.mujoco.contact_solref at 2 dt, the contact cases "
+            "(table_press to small_balls_drop) --json reports/stability/stability-mujoco-contact-2dt.json",
+            lambda r: _stability(r, "reports/stability/stability-mujoco-contact-2dt.json")),
         "warp-convergence": FigureTable(
             ("reports/bench-warp-convergence.json",),
             "xsim bench --backend warp --roll 80,20 --rings 4 --dt-factors 0.5,1,2 --substeps-factors 0.5,1,2,4 "
@@ -524,9 +543,15 @@ def _tables() -> dict[str, FigureTable]:
             ("reports/ablate-mujoco-10-balls/ablation.json",),
             "xsim ablate --backend mujoco --media 10-balls --fidelity multi --out reports/ablate-mujoco-10-balls",
             _ablation),
+        "gpu-scoop-batch": FigureTable(
+            ("reports/gpu-h200-scoop-batch/bench_scoop.txt",),
+            "python benchmarks/bench_warp_scoop.py --device cuda --worlds 1 10 40 120 --control-steps 60 "
+            "--containers bowl-medium", _scoop_batch),
         "cuda-check": FigureTable(("reports/gpu-h200-first-run/warp_cuda_check.txt",),
                                   "python benchmarks/warp_cuda_check.py", _cuda_check),
     }
+    t["deviations-static"] = FigureTable(("reports/validation/grip-roll60.json",), VALIDATE_ROLLS,
+                                         lambda r: _deviations(r, "static"))
     for b in ("mujoco", "warp", "pybullet", "newton"):
         src = (newton,) if b == "newton" else ("reports/validation/grip-roll60.json",)
         t[f"deviations-{b}"] = FigureTable(src, VALIDATE_ROLLS, lambda r, b=b: _deviations(r, b))
