@@ -263,7 +263,16 @@ def _sweep(root: Path) -> str:
                 + (" c" if r["collision"] else ""))
 
     header = ["container"] + [f"{ENGINE_LABEL.get(b, b)} {m.split('-')[0]}" for b in engines for m in media]
-    return _md(header, [[c] + [cell(by.get((b, c, m))) for b in engines for m in media] for c in containers])
+    table = _md(header, [[c] + [cell(by.get((b, c, m))) for b in engines for m in media] for c in containers])
+    solvers = {}
+    for r in rows:
+        if not r.get("error"):
+            s = _run_file(root, "reports/scoop-sweep", r).get("settings") or {}
+            if "solver" in s:
+                solvers.setdefault(r["backend"], set()).add(str(s["solver"]))
+    notes = "; ".join(f"{ENGINE_LABEL.get(b, b)}'s rows ran its {' and '.join(sorted(v))} solver"
+                      for b, v in solvers.items())
+    return table + (f"\n\n{notes}." if notes else "")
 
 
 def _soft_vs_rigid_seed(root: Path) -> str:
@@ -326,8 +335,16 @@ def _realgap(root: Path) -> str:
                 "real robot (Table II)", "gap " + " / ".join(ENGINE_LABEL.get(b, b) for b in engines)], rows)
 
 
+def _run_file(root: Path, folder: str, r: dict) -> dict:
+    """The per-run JSON beside a sweep's summary (``benchmarks/scoop_sweep.py`` names it so)."""
+    hand = "" if r.get("hand", "sheet") == "sheet" else f"-{r['hand']}"
+    pour = f"-seed{r['pour']}" if r.get("pour") else ""
+    return _load(root, f"{folder}/{r['backend']}-{r['container']}-{r['media']}{hand}{pour}.json")
+
+
 def _media_sweep(root: Path, rel: str) -> str:
     rows = _load(root, rel)
+    folder = rel.rsplit("/", 1)[0]
     by: dict[str, list[dict]] = {}
     for r in rows:
         if not r.get("error"):
@@ -339,8 +356,10 @@ def _media_sweep(root: Path, rel: str) -> str:
         std = math.sqrt(sum((x - mean) ** 2 for x in g) / (len(g) - 1)) if len(g) > 1 else None
         out.append([media, str(rs[0]["n_particles"]), ", ".join(f"{x:.1f}" for x in g),
                     f"{mean:.1f}" + ("" if std is None else f" +- {std:.1f}"), ", ".join(str(r["pour"]) for r in rs),
-                    ", ".join(str(r["overflow"]) for r in rs), ", ".join(f"{r['wall_s']:.0f}" for r in rs)])
-    return _md(["media", "grains", "scooped g, per pour", "mean (+- std)", "pours", "spilled grains", "wall s"], out)
+                    ", ".join(str(r["overflow"]) for r in rs),
+                    ", ".join(_f(_run_file(root, folder, r).get("cpu_s"), ".0f") for r in rs)])
+    return _md(["media", "grains", "scooped g, per pour", "mean (+- std)", "pours", "spilled grains",
+                "CPU s per scoop"], out)
 
 
 def _fidelity(root: Path, rel: str) -> str:
@@ -583,8 +602,8 @@ def rewrite(text: str, root: Path = ROOT) -> tuple[str, list[str]]:
 
 
 def doc_files(root: Path = ROOT) -> list[Path]:
-    """The Markdown files that hold generated tables: README.md and everything under docs/."""
-    return [root / "README.md", *sorted((root / "docs").rglob("*.md"))]
+    """The Markdown files that hold generated tables: README.md, reports/README.md and docs/."""
+    return [root / "README.md", root / "reports" / "README.md", *sorted((root / "docs").rglob("*.md"))]
 
 
 def run(root: Path = ROOT, check: bool = False) -> list[str]:
@@ -606,14 +625,14 @@ def run(root: Path = ROOT, check: bool = False) -> list[str]:
     return changed
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, root: Path = ROOT) -> int:
     import argparse
 
     p = argparse.ArgumentParser(prog="python -m xsim.studies.docs", description=__doc__.splitlines()[0])
     p.add_argument("--check", action="store_true", help="write nothing; exit 1 when a committed table differs")
     args = p.parse_args(argv)
     try:
-        changed = run(check=args.check)
+        changed = run(root, check=args.check)
     except DocsError as e:
         print(f"xsim docs: {e}", file=sys.stderr)
         return 2
