@@ -85,7 +85,7 @@ def _error(r: dict) -> str:
 def _engine_header(doc: dict, name: str) -> str:
     version = (doc.get("backends", {}).get(name) or {}).get("version")
     label = ENGINE_LABEL.get(name, name)
-    return f"{label} {version}" if version and name != "static" else label
+    return f"{label} {version.split()[-1]}" if version and name != "static" else label
 
 
 def _roll_shapes(root: Path, hold: str, engines: tuple[str, ...]) -> str:
@@ -145,7 +145,7 @@ def _headline(root: Path) -> str:
         scooped = "-" if s is None else (f"{s['scooped']} / {s['overflow']} / {s['remaining']}"
                                          f" / {s.get('through_sheet', 0)}")
         rows.append([_engine_header(grip if name in grip["backends"] else newton, name),
-                     r["verdict"]["text"] if "verdict" in r else "refused", _shape(r).split(",")[0], _error(r),
+                     r["verdict"]["kind"] if "verdict" in r else "refused", _shape(r).split(",")[0], _error(r),
                      scooped])
     return _md(["backend", "verdict", "roll 60: half-angle deg / rim mm / out-of-round mm",
                 "minus the model", "seed scoop, bowl-medium / 10 balls: scooped / spilled / left / through"],
@@ -238,7 +238,7 @@ def _roll_and_scoop(root: Path) -> str:
     rows = []
     for name, r in doc["rows"].items():
         roll, s = r["roll"], r["scoop"]
-        rows.append([f"{ENGINE_LABEL.get(name, name)} ({doc['versions'].get(name, '-')})",
+        rows.append([f"{ENGINE_LABEL.get(name, name)} {doc['versions'].get(name, '-').split()[-1]}",
                      f"{roll['cpu_s']:.1f} / {roll['wall_s']:.1f}", f"{s['cpu_s']:.1f} / {s['wall_s']:.1f}",
                      _f(s["cpu_s"] / base if base else None), f"{s['scooped']} / {s['overflow']} / {s['remaining']} / "
                      f"{s.get('through_sheet', 0)}", s["verdict"]])
@@ -328,7 +328,9 @@ def _realgap(root: Path) -> str:
                 cells.append("-")
                 continue
             real = r["real_mean"]
-            cells.append(f"{r['mean']:.1f} +- {r['std']:.1f} {r['unit']} ({min(r['values']):g}-{max(r['values']):g})")
+            spec = "g" if r["unit"] == "balls" else ".1f"
+            cells.append(f"{r['mean']:.1f} +- {r['std']:.1f} {r['unit']} "
+                         f"({min(r['values']):{spec}}-{max(r['values']):{spec}})")
         gaps = " / ".join(_f((by.get((b, name)) or {}).get("gap"), "+.1f") for b in engines)
         rows.append([name, *cells, _f(real, "g"), gaps])
     return _md(["task", *[f"{ENGINE_LABEL.get(b, b)}, MuJoCo's optimum, mean +- std over pours" for b in engines],
