@@ -90,9 +90,8 @@ def _five_backend_roll60() -> dict:
     doc = json.loads((ROOT / "reports/validation/grip-roll60.json").read_text())
     newton = json.loads((ROOT / "reports/validation/newton-grip-roll60.json").read_text())
     doc["backends"]["newton"] = newton["backends"]["newton"]
-    names = list(doc["backends"])
-    doc["pairwise"] += [{**g, "a": a, "b": "newton"} for a in names[1:-1]
-                        for g in newton["pairwise"][:1]]  # the other pairs' numbers stand in
+    doc["pairwise"] += newton["pairwise"] + [  # static - newton measured; the other pairs' numbers stand in
+        {**newton["pairwise"][0], "a": a, "b": "newton"} for a in ("mujoco", "warp", "pybullet")]
     return doc
 
 
@@ -124,8 +123,8 @@ def test_the_default_report_names_each_deviation_by_title_and_explain_gives_its_
         assert devs[0]["what"] in line
         assert len(devs) == 1 or devs[1]["what"] in line or f"(+{len(devs) - 1} more)" in line
         for d in devs:
-            assert " ".join(d["why"].split()) in " ".join(full.split()), (name, d["what"])
-    assert "asked" not in short and "asked" in full
+            why = " ".join(d["why"].split())
+            assert why in " ".join(full.split()) and why not in " ".join(short.split()), (name, d["what"])
 
 
 def test_a_refusal_keeps_its_install_extra_on_the_terminal():
