@@ -1,6 +1,6 @@
 """The figure tables of the docs, written from the JSON under ``reports/``.
 
-Every table in ``docs/*.md``, ``docs/backends/*.md`` and ``README.md`` sits between two markers,
+Every table in ``docs/``, ``README.md`` and ``reports/README.md`` sits between two markers,
 ``<!-- table:NAME -->`` and ``<!-- /table:NAME -->``; ``python -m xsim.studies.docs`` (or
 ``xsim docs``) rewrites what lies between them from the table's data files, with a line naming
 those files and the command that remakes them. ``--check`` writes nothing and exits 1 when a
