@@ -221,7 +221,8 @@ class _validate_progress:
 
         self.bar = Progress(SpinnerColumn(), TextColumn("{task.description}", table_column=Column(no_wrap=True)),
                             BarColumn(bar_width=12),
-                            TextColumn("{task.fields[status]}"), console=console, transient=True)
+                            TextColumn("{task.fields[status]}"), console=console, transient=True,
+                            disable=not console.is_terminal)  # piped output: no blank line where it was
         self.tasks: dict[str, int] = {}
         self.bar.__enter__()
         return self
