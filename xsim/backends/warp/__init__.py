@@ -38,7 +38,7 @@ adds dlam sum_i grad_i C x v_i). Held by its apex alone, the hanging cone's spin
 is a free mode, and the stiff hinges' error drove it at ~0.2-0.5 rad/s (more with more
 substeps or iterations). Every hinge and spring update now cancels its own error with a rigid
 rotation of its free vertices about their centre of mass (``conserve_angular_momentum``); the
-spin stays below 0.002 rad/s (tests/test_warp.py). Only free vertices count and turn, and only
+spin stays below 0.002 rad/s (tests/backends/test_warp.py). Only free vertices count and turn, and only
 in hinges with at most one held vertex: a point hold (the apex) takes no torque about axes
 through it, while a hinge with two held vertices (an edge on the grip) is held against turning.
 (An earlier version corrected every hinge and counted held vertices: it inverted a
