@@ -25,8 +25,10 @@ validation/containers.md. Azimuth phi is measured from +x (east) towards +y (nor
 
 from __future__ import annotations
 
+import importlib
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, lru_cache
+from pathlib import Path
 
 import numpy as np
 import trimesh
@@ -41,6 +43,9 @@ __all__ = [
     "Container",
     "CONTAINERS",
     "get_container",
+    "ContainerRegistry",
+    "USER_CONTAINER_LOADERS",
+    "user_container_loader",
     "roll_for_opening_deg",
     "angle_initial_deg",
     "containers_table",
@@ -354,14 +359,67 @@ def _build(name: str) -> Container:
     )
 
 
-CONTAINERS: dict[str, Container] = {name: _build(name) for name in _SPECS}
+# A user's container is named by a spec, a file path with its settings (``xsim.user_container``):
+# the file's suffix picks the loader ("module:function", imported on first use, as the backends are).
+USER_CONTAINER_LOADERS = {
+    ".stl": "xsim.user_container:load_mesh_container",
+    ".obj": "xsim.user_container:load_mesh_container",
+    ".ply": "xsim.user_container:load_mesh_container",
+    ".png": "xsim.scoop.depth:load_depth_container",
+    ".npy": "xsim.scoop.depth:load_depth_container",
+}
+
+
+def user_container_loader(name: str):
+    """The loader of a user container's spec (a path ending in a known suffix, then its settings
+    after ``?``), or None for anything else."""
+    if not isinstance(name, str):
+        return None
+    path = name.rpartition("?")[0] if "?" in name else name
+    target = USER_CONTAINER_LOADERS.get(Path(path).suffix.lower())
+    if target is None:
+        return None
+    module, _, func = target.partition(":")
+    return getattr(importlib.import_module(module), func)
+
+
+@lru_cache(maxsize=32)
+def _load_user_container(name: str):
+    return user_container_loader(name)(name)
+
+
+class ContainerRegistry(dict):
+    """The built-in containers by name. A user container's spec is found too (``in``, ``[]``),
+    loaded and checked once per process, without joining the listing: iterating gives the twelve."""
+
+    def __contains__(self, name) -> bool:
+        if dict.__contains__(self, name):
+            return True
+        if user_container_loader(name) is None:
+            return False
+        try:
+            _load_user_container(name)
+        except ValueError:
+            return False
+        return True
+
+    def __missing__(self, name):
+        if user_container_loader(name) is None:
+            raise KeyError(name)
+        return _load_user_container(name)  # its own one-line ValueError if it cannot be used
+
+
+CONTAINERS: ContainerRegistry = ContainerRegistry({name: _build(name) for name in _SPECS})
 
 
 def get_container(name: str) -> Container:
+    """A built-in container by name, or a user container by its spec (a ValueError saying why not)."""
     try:
         return CONTAINERS[name]
     except KeyError:
-        raise ValueError(f"unknown container {name!r}: allowed {', '.join(CONTAINERS)}") from None
+        raise ValueError(f"unknown container {name!r}: allowed {', '.join(CONTAINERS)}, or a mesh file "
+                         f"({', '.join(k for k in USER_CONTAINER_LOADERS if k not in ('.png', '.npy'))}) "
+                         "with its units") from None
 
 
 def roll_for_opening_deg(opening_m: float, sheet_radius_m: float = HAND_SHEET_RADIUS_M) -> float:

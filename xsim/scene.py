@@ -170,7 +170,8 @@ class Scene(_Spec):
     hand: HandSpec = HandSpec()
     effects: Effects = Effects()
     balls: BallsSpec | None = None
-    container: str | None = Field(None, description="a name from xsim.containers.CONTAINERS")
+    container: str | None = Field(None, description="a name from xsim.containers.CONTAINERS, or a user "
+                                                    "container's spec (xsim.user_container)")
     trajectory: TrajectorySpec | None = None
     stage_s: float = Field(0.1, gt=0, le=10, description="simulated time per roll stage")
     settle_s: float = Field(0.5, ge=0.2, le=60, description="simulated time after the last stage")
@@ -198,10 +199,9 @@ class Scene(_Spec):
         if e.container_contact != (self.container is not None):
             raise ValueError("effects.container_contact and a container must come together")
         if self.container is not None:
-            from .containers import CONTAINERS
+            from .containers import get_container
 
-            if self.container not in CONTAINERS:
-                raise ValueError(f"unknown container {self.container!r}; allowed: {', '.join(CONTAINERS)}")
+            get_container(self.container)  # a built-in name or a user container's spec, else why not
         if self.hand.model != "sheet":
             sheet_only = [name for name in SHEET_EFFECTS if getattr(e, name)]
             if sheet_only:
@@ -312,6 +312,12 @@ def load_scene(path: str | Path) -> Scene:
     if not data:
         raise SceneError(f"scene file '{path}' holds no keys (only comments); a scene names at least one, "
                          "e.g. [hand] roll_deg = 60")
+    from .user_container import scene_container
+
+    try:
+        data = scene_container(data, path.parent)  # container = "PATH" of a mesh file, with container_units
+    except ValueError as err:
+        raise SceneError(f"scene file '{path}': {err}") from None
     return parse_scene(data)
 
 

@@ -20,6 +20,8 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from .container_option import Camera, ContainerUnits, Depth, Mask, container_label, container_name
+
 __all__ = ["register", "optimize_cmd", "ablate_cmd", "transfer_cmd", "realgap_cmd", "softrigid_cmd", "parse_bound"]
 
 console = Console()
@@ -202,7 +204,12 @@ def _run_labelled(description: str, total: int, executor: str, address: str | No
 
 def optimize_cmd(
     backend: Annotated[str, typer.Option(help="backend name")] = "mujoco",
-    container: Annotated[str, typer.Option(help="container name (xsim containers)")] = "bowl-medium",
+    container: Annotated[str, typer.Option(help="container name (xsim containers) or a mesh file with "
+                                                "--container-units")] = "bowl-medium",
+    container_units: ContainerUnits = None,
+    depth: Depth = None,
+    camera: Camera = None,
+    mask: Mask = None,
     media: Annotated[str, typer.Option(help="10-balls, 20-balls or rice")] = "10-balls",
     popsize: Popsize = 10,
     generations: Generations = 30,
@@ -230,13 +237,14 @@ def optimize_cmd(
 
     from .scoop import check_hand
 
+    container = container_name(container, container_units, depth, camera, mask)
     _check_common([backend], container, media, executor, objective)
     check_hand(hand)
     plan = _fidelity_plan(fidelity, cheap_level, [backend], hand)
     budget = _budget(popsize, generations, seed, sigma0)
     bounds = tuple(parse_bound(b) for b in bound or [])
     out_default = out is None
-    out = out or _default_out("optimize", backend, container, media, *(["spoon"] if hand == "spoon" else []),
+    out = out or _default_out("optimize", backend, container_label(container), media, *(["spoon"] if hand == "spoon" else []),
                               f"seed{seed}")
     if out_default:
         out = _with_fidelity(out, plan, seed)

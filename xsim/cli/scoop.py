@@ -16,6 +16,8 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from .container_option import Camera, ContainerUnits, Depth, Mask, container_name, container_source
+
 __all__ = ["app", "register", "scoop", "containers", "trajectory_export", "parse_params"]
 
 app = typer.Typer(add_completion=False)
@@ -78,7 +80,12 @@ def _trajectory(container: str, params, direction: str, n_waypoints: int, speed:
 @app.command()
 def scoop(
     backend: Annotated[str, typer.Option(help="backend name")] = "mujoco",
-    container: Annotated[str, typer.Option(help="container name (xsim containers)")] = "bowl-medium",
+    container: Annotated[str, typer.Option(help="container name (xsim containers) or a mesh file (.stl, .obj, "
+                                                ".ply) with --container-units")] = "bowl-medium",
+    container_units: ContainerUnits = None,
+    depth: Depth = None,
+    camera: Camera = None,
+    mask: Mask = None,
     media: Annotated[str, typer.Option(help="10-balls, 20-balls or rice (rice-150, rice-600: the same 50 g in "
                                             "other grain counts)")] = "10-balls",
     params: Annotated[Optional[str], typer.Option(help="k1,k2,a1,b1,dangle (1/m, 1/m, m, m, deg); default: the seed")] = None,
@@ -100,6 +107,7 @@ def scoop(
 
     from .common import check_output_file
 
+    container = container_name(container, container_units, depth, camera, mask)
     _check(backend, container, media)
     check_hand(hand)
     if json_path is not None:
@@ -130,6 +138,7 @@ def scoop(
         r = run(backend, container, media, spec, roll_deg=roll, seed=seed, hand_model=hand, observer=recorder,
                 config=config)
     doc = r.as_dict()
+    doc["container_source"] = container_source(container)
     what = "rigid spoon of the cone at" if hand == "spoon" else "roll"
     t = Table(title=f"{container}, {media}, {backend}, {what} {r.roll_bucket_deg:g} deg")
     for col in ("scooped", "overflow", "remaining", "through sheet", "collision", "unreached", "loss", "n", "verdict",
@@ -243,7 +252,11 @@ def containers() -> None:
 @app.command("trajectory-export")
 def trajectory_export(
     out: Annotated[Path, typer.Argument(help="output file: .json or .csv")],
-    container: Annotated[str, typer.Option(help="container name")] = "bowl-medium",
+    container: Annotated[str, typer.Option(help="container name or a mesh file with --container-units")] = "bowl-medium",
+    container_units: ContainerUnits = None,
+    depth: Depth = None,
+    camera: Camera = None,
+    mask: Mask = None,
     params: Annotated[Optional[str], typer.Option(help="k1,k2,a1,b1,dangle; default: the seed")] = None,
     direction: Annotated[str, typer.Option(help="compass direction d* of the seed path")] = "N",
     n_waypoints: Annotated[int, typer.Option(help="waypoints along the curve")] = 21,
@@ -252,6 +265,7 @@ def trajectory_export(
     (apex) pose and the flange pose (the 45-degree mount), pitch and the roll bucket."""
     from ..io import atomic_write_text
 
+    container = container_name(container, container_units, depth, camera, mask)
     _check("mujoco", container, None)
     if n_waypoints < 2:
         raise _user_error(f"--n-waypoints {n_waypoints}: need at least 2")
@@ -266,6 +280,7 @@ def trajectory_export(
     if suffix == ".json":
         doc = traj.to_dict()
         doc["speed_m_per_s"] = spec.speed
+        doc["container"] = container_source(container)
         doc["controller"] = {
             "frames": "world: z up, table at z = 0; quaternions (w, x, y, z), hand -> world",
             "hand_pose": "apex of the cone (the hand frame's origin), carried apex_offset_m above each waypoint; "
@@ -276,7 +291,8 @@ def trajectory_export(
         atomic_write_text(out, json.dumps(doc, indent=2) + "\n")
     else:
         cols = list(rows[0])
-        lines = [f"# {line}" for line in CSV_HEADER] + [",".join(cols)]
+        source = ", ".join(f"{k} {v}" for k, v in container_source(container).items())
+        lines = [f"# {line}" for line in CSV_HEADER] + [f"# container: {source}", ",".join(cols)]
         lines += [",".join(_fmt(row[c]) for c in cols) for row in rows]
         atomic_write_text(out, "\n".join(lines) + "\n")
     console.print(f"wrote {out} ({len(rows)} waypoints, roll bucket {traj.roll_bucket_deg:g} deg)")

@@ -1,0 +1,485 @@
+"""A container of the user's own, from a mesh file (STL, OBJ, PLY) in stated units.
+
+The file is read with trimesh, scaled to metres, checked and placed on the table as the built-in
+containers stand (underside at z = 0, the footprint's bounding box centred on the z axis); its own
+triangles are its surface for every backend: the closed mesh where an engine takes a triangle mesh
+(Warp, Newton, PyBullet's concave setting) and an approximate convex decomposition (CoACD) where
+it needs convex pieces (MuJoCo, PyBullet), cached on disk by the placed mesh's hash.
+
+A user container is named by its spec, a string that a scene, a result and a worker process
+carry as they carry a built-in name: ``/abs/path/bowl.stl?units=mm&sha256=<file hash>``
+(``mesh_spec`` writes it; the hash is the file's, checked whenever the spec is loaded, so a result
+names exactly the file it came from). ``xsim.containers.CONTAINERS`` finds such a spec.
+
+What the hand needs of a container is read from above, as the camera sees it: an orthographic
+height map of the mesh (the first surface a vertical ray meets, ``PIXEL_M`` apart). Its basin,
+lower than the rim all round, is the opening; the basin must have a floor (no ray through it
+reaches the table); iso-height contours of the basin are the inner wall's sections. Walls that
+curl inwards (an undercut) hide part of the wall from above: the sections are then the opening's
+outline at that height, not the hidden wall.
+
+Checks, each a one-line ``ContainerError`` naming the value: a file trimesh reads as triangles,
+finite vertices, a size in metres between ``MIN_EXTENT_M`` and ``MAX_EXTENT_M`` (a unit mismatch
+is 1000x off), a closed (watertight) solid, an opening facing up at least ``MIN_DEPTH_M`` deep, a
+floor, and a rim opening the hand's cone can enter: the cone's rim spans
+``2 R (1 - roll/360)``, 94.4 mm at roll 20 to 66.7 mm at roll 120 (``HAND_SHEET_RADIUS_M``
+50 mm), so a narrowest opening below the smallest cone's rim is refused.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import os
+from functools import cached_property, lru_cache
+from pathlib import Path
+from urllib.parse import parse_qs, quote, unquote, urlencode
+
+import numpy as np
+import trimesh
+
+from .hand_models.actuation import ROLL_MAX_DEG, ROLL_MIN_DEG
+
+__all__ = [
+    "MESH_SUFFIXES",
+    "UNITS",
+    "ContainerError",
+    "MeshContainer",
+    "mesh_spec",
+    "parse_spec",
+    "load_mesh_container",
+    "cone_rim_range_m",
+    "file_sha256",
+    "convex_decomposition",
+    "CONVEX_CACHE_ENV",
+]
+
+MESH_SUFFIXES = (".stl", ".obj", ".ply")
+UNITS = {"mm": 1e-3, "m": 1.0}
+MIN_EXTENT_M = 0.02  # a container narrower than 20 mm in every direction: the units are off (or a toy)
+MAX_EXTENT_M = 1.0  # wider or taller than 1 m: the units are off (a mm file read as m is 1000x)
+MIN_DEPTH_M = 5e-3  # an opening at least this far below the rim
+PIXEL_M = 0.5e-3  # spacing of the height map's vertical rays
+RIM_EPS_M = 0.5e-3  # the rim's section is taken this far below the rim top (a plateau has no iso-line)
+CONVEX_CACHE_ENV = "XSIM_CACHE"  # folder for cached convex pieces (default ~/.cache/xsim)
+# CoACD's settings for the pieces (threshold: concavity, a fraction of the bounding box diagonal;
+# preprocessing off: the mesh is checked watertight already). Measured on a 136 x 96 x 48 mm
+# elliptical bowl: see docs.
+COACD_SETTINGS = {"threshold": 0.05, "preprocess_mode": "off", "seed": 0}
+
+
+class ContainerError(ValueError):
+    """A user container that cannot be used: one line naming the value and what is allowed."""
+
+
+def cone_rim_range_m(sheet_radius_m: float | None = None) -> tuple[float, float]:
+    """(smallest, largest) rim diameter (m) of the hand's cone: at roll ROLL_MAX_DEG and ROLL_MIN_DEG."""
+    from .containers import HAND_SHEET_RADIUS_M
+
+    r = HAND_SHEET_RADIUS_M if sheet_radius_m is None else sheet_radius_m
+    return 2 * r * (1 - ROLL_MAX_DEG / 360.0), 2 * r * (1 - ROLL_MIN_DEG / 360.0)
+
+
+def file_sha256(path: str | Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+# --- specs ------------------------------------------------------------------------------------
+def mesh_spec(path: str | Path, units: str) -> str:
+    """The spec of a mesh file in ``units`` (mm or m): absolute path, units, the file's sha256."""
+    path = Path(path)
+    if path.suffix.lower() not in MESH_SUFFIXES:
+        raise ContainerError(f"container file {path}: type {path.suffix or '(none)'!r}; allowed "
+                             f"{', '.join(MESH_SUFFIXES)}")
+    if units not in UNITS:
+        raise ContainerError(f"container units {units!r}: allowed {', '.join(UNITS)}")
+    if not path.is_file():
+        raise ContainerError(f"container file {path}: no such file")
+    return f"{quote(str(path.resolve()))}?{urlencode({'units': units, 'sha256': file_sha256(path)})}"
+
+
+def parse_spec(spec: str) -> tuple[Path, dict[str, str]]:
+    """(path, {key: value}) of a user container's spec (no check that the file is there)."""
+    head, _, query = spec.rpartition("?") if "?" in spec else (spec, "", "")
+    params = {k: v[-1] for k, v in parse_qs(query, keep_blank_values=True).items()}
+    return Path(unquote(head)), params
+
+
+def _read_checked(path: Path, params: dict[str, str]) -> bytes:
+    if not path.is_file():
+        raise ContainerError(f"container file {path}: no such file")
+    data = path.read_bytes()
+    want = params.get("sha256")
+    if want and hashlib.sha256(data).hexdigest() != want:
+        raise ContainerError(f"container file {path} has changed: its sha256 is no longer {want[:12]}... "
+                             "(name the file again to use it as it is now)")
+    return data
+
+
+# --- the height map -----------------------------------------------------------------------------
+class HeightMap:
+    """Heights (m) of the first surface met by vertical rays down onto ``mesh``, on a grid of
+    ``pixel_m``: ``z[i, j]`` at (x0 + j p, y0 + i p); NaN where a ray misses (the table)."""
+
+    def __init__(self, mesh: trimesh.Trimesh, pixel_m: float = PIXEL_M, margin_px: int = 3):
+        lo, hi = mesh.bounds
+        self.pixel = float(pixel_m)
+        self.x0, self.y0 = lo[0] - margin_px * pixel_m, lo[1] - margin_px * pixel_m
+        nx = int(np.ceil((hi[0] - self.x0) / pixel_m)) + margin_px + 1
+        ny = int(np.ceil((hi[1] - self.y0) / pixel_m)) + margin_px + 1
+        x, y = self.x0 + np.arange(nx) * pixel_m, self.y0 + np.arange(ny) * pixel_m
+        gx, gy = np.meshgrid(x, y)
+        origins = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, hi[2] + 0.01)], -1)
+        dirs = np.broadcast_to([0.0, 0.0, -1.0], origins.shape)
+        z = np.full(gx.size, np.nan)
+        locations, index, _ = mesh.ray.intersects_location(origins, dirs, multiple_hits=False)
+        z[index] = locations[:, 2]
+        self.z = z.reshape(ny, nx)
+
+    def to_world(self, col_row: np.ndarray) -> np.ndarray:
+        """(k, 2) world xy of grid positions (k, 2) = (col, row)."""
+        col_row = np.asarray(col_row, float)
+        return np.stack([self.x0 + col_row[:, 0] * self.pixel, self.y0 + col_row[:, 1] * self.pixel], -1)
+
+    def contours(self, level_z: float) -> list[np.ndarray]:
+        """Closed iso-height lines at ``level_z``, each (k, 2) world xy (the table draws no line)."""
+        import contourpy
+
+        z = np.ma.masked_invalid(self.z)
+        lines = contourpy.contour_generator(z=z, line_type="Separate", corner_mask=True).lines(level_z)
+        return [self.to_world(ln[:-1]) for ln in lines if len(ln) >= 8 and np.allclose(ln[0], ln[-1])]
+
+
+def _area_centroid(xy: np.ndarray) -> tuple[float, np.ndarray]:
+    from .containers import _polygon_area_centroid
+
+    return _polygon_area_centroid(xy)
+
+
+def _contains(ring_xy: np.ndarray, point_xy: np.ndarray) -> bool:
+    from matplotlib.path import Path as MplPath
+
+    return bool(MplPath(ring_xy).contains_point(tuple(point_xy)))
+
+
+def _resample(ring_xy: np.ndarray, n: int) -> np.ndarray:
+    """(n, 2) points equally spaced in arc length along a closed ring, counter-clockwise."""
+    if _area_centroid(ring_xy)[0] < 0:
+        ring_xy = ring_xy[::-1]
+    closed = np.vstack([ring_xy, ring_xy[:1]])
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(closed, axis=0), axis=1))])
+    t = np.linspace(0.0, s[-1], n, endpoint=False)
+    return np.stack([np.interp(t, s, closed[:, 0]), np.interp(t, s, closed[:, 1])], -1)
+
+
+def _polar_radius(ring_xy: np.ndarray, centre: np.ndarray, azimuth) -> np.ndarray:
+    """Distance from ``centre`` to the ring at each azimuth (polar interpolation, radians from +x)."""
+    rel = ring_xy - centre
+    angle = np.arctan2(rel[:, 1], rel[:, 0])
+    radius = np.hypot(rel[:, 0], rel[:, 1])
+    order = np.argsort(angle)
+    return np.interp(np.asarray(azimuth, float), angle[order], radius[order], period=2 * np.pi)
+
+
+# --- the container ------------------------------------------------------------------------------
+class MeshContainer:
+    """A user's container: their closed mesh, placed on the table, with what the hand needs of it
+    (rim height, floor height, inner sections) read from its height map. SI units.
+
+    It answers what the scoop, the placement of the pour and the backends ask of a built-in
+    ``xsim.containers.Container`` (``mesh``, ``convex_pieces``, ``height``, ``base_thickness``,
+    ``inner_ring``, ``inner_surface_point``, ``min_opening``, ``summary``, ...)."""
+
+    kind = "user"
+    size = "user"
+    profile = "mesh"  # not a revolved or lofted profile: the user's own triangles
+    outline = "mesh"
+
+    def __init__(self, name: str, mesh: trimesh.Trimesh, source: dict, wall_thickness: float | None = None):
+        self.name = name
+        self._mesh = mesh
+        self.source = source
+        self._wall = wall_thickness
+        self._check()
+
+    # --- checks ------------------------------------------------------------------------------
+    def _check(self) -> None:
+        hm = self.height_map
+        top = self.height
+        where = self.name_short
+        footprint = ~np.isnan(hm.z)
+        from scipy import ndimage
+
+        filled = ndimage.binary_fill_holes(footprint)
+        with np.errstate(invalid="ignore"):
+            low = filled & (np.isnan(hm.z) | (hm.z < top - MIN_DEPTH_M))
+        labels, n = ndimage.label(low)
+        outside = ndimage.binary_dilation(~filled)
+        basins = [k for k in range(1, n + 1) if not (outside & (labels == k)).any()]
+        if not basins:
+            raise ContainerError(
+                f"container {where}: no opening facing up: seen from above, nowhere inside its outline lies "
+                f"{MIN_DEPTH_M * 1e3:g} mm below its top at {top * 1e3:.1f} mm (a closed box, or +z not up?)")
+        sizes = [(labels == k).sum() for k in basins]
+        basin = labels == basins[int(np.argmax(sizes))]
+        through = basin & np.isnan(hm.z)
+        if through.sum() > 4:
+            row, col = np.argwhere(through)[0]
+            x, y = hm.to_world(np.array([[col, row]]))[0]
+            raise ContainerError(
+                f"container {where}: no floor: looking down through the opening at ({x * 1e3:.1f}, {y * 1e3:.1f}) mm "
+                "the view reaches the table (a ring or tube; a container needs a floor)")
+        self._basin = basin
+        floor = float(np.nanmin(np.where(basin, hm.z, np.nan)))
+        self._floor = floor
+        rows, cols = np.nonzero(basin & (hm.z <= floor + 0.25 * (top - floor)))
+        self._floor_point = hm.to_world(np.stack([cols, rows], -1)).mean(axis=0)
+        self.inner_ring(1.0)  # a closed rim section, or an error
+        lo, hi = cone_rim_range_m()
+        if self.min_opening < lo:
+            raise ContainerError(
+                f"container {where}: too narrow for the hand: its narrowest opening is {self.min_opening * 1e3:.1f} mm "
+                f"({self.opening_x * 1e3:.1f} x {self.opening_y * 1e3:.1f} mm), the hand's cone rim spans "
+                f"{lo * 1e3:.1f} mm (roll {ROLL_MAX_DEG:g} deg) to {hi * 1e3:.1f} mm (roll {ROLL_MIN_DEG:g} deg)"
+                + (f"; are --container-units {self.source.get('units')} right?" if self.min_opening < 0.2 * lo else ""))
+
+    @property
+    def name_short(self) -> str:
+        f = self.source.get("file")
+        return Path(f).name if f else self.name
+
+    # --- geometry --------------------------------------------------------------------------
+    @cached_property
+    def height_map(self) -> HeightMap:
+        return HeightMap(self._mesh)
+
+    @property
+    def height(self) -> float:
+        """The rim top above the table (m): the mesh's highest point."""
+        return float(self._mesh.bounds[1, 2])
+
+    @property
+    def base_thickness(self) -> float:
+        """The inner floor's height above the table (m): the basin's lowest point seen from above."""
+        return self._floor
+
+    @property
+    def inner_depth(self) -> float:
+        return self.height - self.base_thickness
+
+    @property
+    def wall_thickness(self) -> float:
+        """The wall's thickness (m) where known (a reconstruction's assumed one), else the rim top's
+        width along +x, measured on the height map."""
+        if self._wall is not None:
+            return self._wall
+        hm, top = self.height_map, self.height
+        row = hm.z[int(np.argmin(np.abs(hm.y0 + np.arange(hm.z.shape[0]) * hm.pixel)))]
+        with np.errstate(invalid="ignore"):
+            flat = np.flatnonzero(row > top - RIM_EPS_M)
+        right = flat[hm.x0 + flat * hm.pixel > 0]
+        return float((right.max() - right.min() + 1) * hm.pixel) if len(right) else float("nan")
+
+    @property
+    def floor_scale(self) -> float:
+        """Mean radius (m) of the section just above the floor."""
+        ring = self.inner_ring(0.0)
+        return float(np.sqrt(abs(_area_centroid(ring[:, :2])[0]) / np.pi))
+
+    def level_height(self, level_frac) -> np.ndarray:
+        return self.base_thickness + np.asarray(level_frac, dtype=float) * self.inner_depth
+
+    def level_frac(self, z) -> np.ndarray:
+        return (np.asarray(z, dtype=float) - self.base_thickness) / self.inner_depth
+
+    @lru_cache(maxsize=64)
+    def _section(self, level_z: float) -> np.ndarray:
+        """The inner wall's section at height ``level_z``: the smallest closed iso-height line
+        around the floor, (k, 2) world xy."""
+        rings = [r for r in self.height_map.contours(level_z) if _contains(r, self._floor_point)]
+        if not rings:
+            raise ContainerError(f"container {self.name_short}: no closed section at height {level_z * 1e3:.1f} mm "
+                                 "(the rim is open there, seen from above)")
+        return min(rings, key=lambda r: abs(_area_centroid(r)[0]))
+
+    def _level_z(self, level_frac: float) -> float:
+        z = float(self.level_height(level_frac))
+        return float(np.clip(z, self.base_thickness + RIM_EPS_M, self.height - RIM_EPS_M))
+
+    def inner_ring(self, level_frac: float, n: int = 2048) -> np.ndarray:
+        """(n, 3) points of the inner section at level fraction s (CCW, equal arc length)."""
+        z = self._level_z(level_frac)
+        xy = _resample(self._section(round(z, 7)), n)
+        return np.c_[xy, np.full(n, z)]
+
+    def ring_centroid(self, level_frac: float) -> np.ndarray:
+        z = self._level_z(level_frac)
+        _, c = _area_centroid(self._section(round(z, 7)))
+        return np.array([c[0], c[1], z])
+
+    def inner_surface_point(self, level_frac, azimuth) -> np.ndarray:
+        """The inner-wall point (..., 3) at level fraction s and azimuth phi (from the z axis)."""
+        s, phi = np.broadcast_arrays(np.asarray(level_frac, float), np.asarray(azimuth, float))
+        out = np.empty(s.shape + (3,))
+        for value in np.unique(s):
+            at = s == value
+            z = self._level_z(float(value))
+            r = _polar_radius(self._section(round(z, 7)), np.zeros(2), phi[at])
+            out[at] = np.stack([r * np.cos(phi[at]), r * np.sin(phi[at]), np.full(r.shape, z)], -1)
+        return out
+
+    def inner_compass_points(self, level_frac: float) -> np.ndarray:
+        """(8, 3) where rays from the section's centroid in the compass directions meet the section."""
+        from .containers import COMPASS_AZIMUTH_RAD
+
+        c = self.ring_centroid(level_frac)
+        r = _polar_radius(self._section(round(float(c[2]), 7)), c[:2], COMPASS_AZIMUTH_RAD)
+        return np.stack([c[0] + r * np.cos(COMPASS_AZIMUTH_RAD), c[1] + r * np.sin(COMPASS_AZIMUTH_RAD),
+                         np.full(8, c[2])], -1)
+
+    @cached_property
+    def opening_x(self) -> float:
+        return float(np.ptp(self.inner_ring(1.0)[:, 0]))
+
+    @cached_property
+    def opening_y(self) -> float:
+        return float(np.ptp(self.inner_ring(1.0)[:, 1]))
+
+    @cached_property
+    def min_opening(self) -> float:
+        """Narrowest width (m) of the rim section through its centroid, over all directions."""
+        ring = self._section(round(self._level_z(1.0), 7))
+        c = _area_centroid(ring)[1]
+        phi = np.linspace(0.0, np.pi, 181, endpoint=False)
+        return float((_polar_radius(ring, c, phi) + _polar_radius(ring, c, phi + np.pi)).min())
+
+    # --- solids ------------------------------------------------------------------------------
+    def mesh(self, n_azimuth: int | None = None, n_levels: int | None = None) -> trimesh.Trimesh:
+        """The container's closed mesh on the table (a copy; the resolution arguments of the
+        built-in containers do not apply: these are the user's own triangles)."""
+        return self._mesh.copy()
+
+    def convex_pieces(self, n_azimuth: int | None = None, n_levels: int | None = None) -> list[trimesh.Trimesh]:
+        """Convex pieces whose union approximates the container (CoACD, cached by the mesh's hash)."""
+        return convex_decomposition(self._mesh)
+
+    def summary(self) -> dict:
+        from .containers import angle_initial_deg
+
+        return {
+            "name": self.name,
+            "kind": self.kind,
+            "size": self.size,
+            "profile": self.profile,
+            "outline": self.outline,
+            "opening_x_mm": round(self.opening_x * 1e3, 1),
+            "opening_y_mm": round(self.opening_y * 1e3, 1),
+            "min_opening_mm": round(self.min_opening * 1e3, 1),
+            "floor_scale_mm": round(self.floor_scale * 1e3, 1),
+            "height_mm": round(self.height * 1e3, 1),
+            "inner_depth_mm": round(self.inner_depth * 1e3, 1),
+            "wall_thickness_mm": round(self.wall_thickness * 1e3, 1),
+            "base_thickness_mm": round(self.base_thickness * 1e3, 1),
+            "angle_initial_deg": round(angle_initial_deg(self), 1),
+            "source": dict(self.source),
+        }
+
+
+# --- convex pieces ------------------------------------------------------------------------------
+def _cache_dir() -> Path:
+    return Path(os.environ.get(CONVEX_CACHE_ENV) or Path.home() / ".cache" / "xsim") / "convex"
+
+
+def convex_decomposition(mesh: trimesh.Trimesh) -> list[trimesh.Trimesh]:
+    """CoACD's convex pieces of a closed mesh, cached on disk by the hash of the mesh, CoACD's
+    version and its settings (one .npz of plain arrays, no pickle)."""
+    import coacd
+
+    from .io import atomic_write_bytes
+
+    v = np.ascontiguousarray(mesh.vertices, np.float64)
+    f = np.ascontiguousarray(mesh.faces, np.int64)
+    h = hashlib.sha256(v.tobytes() + f.tobytes() + repr((getattr(coacd, "__version__", "?"),
+                                                          sorted(COACD_SETTINGS.items()))).encode())
+    path = _cache_dir() / f"coacd-{h.hexdigest()[:32]}.npz"
+    if path.is_file():
+        with np.load(path, allow_pickle=False) as data:
+            n = int(data["count"])
+            return [trimesh.Trimesh(data[f"v{k}"], data[f"f{k}"], process=False) for k in range(n)]
+    coacd.set_log_level("error")
+    parts = coacd.run_coacd(coacd.Mesh(v, f), **COACD_SETTINGS)
+    pieces = [trimesh.Trimesh(np.asarray(pv, float), np.asarray(pf, np.int64)).convex_hull for pv, pf in parts]
+    arrays = {"count": np.array(len(pieces))}
+    for k, p in enumerate(pieces):
+        arrays[f"v{k}"], arrays[f"f{k}"] = np.asarray(p.vertices, float), np.asarray(p.faces, np.int64)
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    try:
+        atomic_write_bytes(path, buf.getvalue())
+    except OSError:
+        pass  # a read-only cache folder: the pieces are still right, only not kept
+    return pieces
+
+
+# --- loading --------------------------------------------------------------------------------------
+def _read_mesh(data: bytes, suffix: str, where: str) -> trimesh.Trimesh:
+    try:
+        loaded = trimesh.load(io.BytesIO(data), file_type=suffix.lstrip("."), force="mesh", process=True)
+    except Exception as err:  # any reader's failure is the same answer to the user: not a mesh
+        raise ContainerError(f"container file {where}: not a {suffix} mesh trimesh can read "
+                             f"({type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''})") from None
+    if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
+        raise ContainerError(f"container file {where}: holds no triangles (not a {suffix} mesh)")
+    return loaded
+
+
+def load_mesh_container(spec: str) -> MeshContainer:
+    """The checked, placed ``MeshContainer`` of a spec (``mesh_spec``)."""
+    path, params = parse_spec(spec)
+    units = params.get("units")
+    if units not in UNITS:
+        raise ContainerError(f"container {path.name}: units {units!r}: state them, allowed {', '.join(UNITS)} "
+                             "(xsim does not guess a mesh file's units)")
+    data = _read_checked(path, params)
+    mesh = _read_mesh(data, path.suffix.lower(), path.name)
+    if not np.isfinite(mesh.vertices).all():
+        raise ContainerError(f"container file {path.name}: vertices are not all finite (NaN or inf)")
+    mesh.apply_scale(UNITS[units])
+    extent = mesh.extents
+    size = " x ".join(f"{e / UNITS[units]:.4g}" for e in extent) + f" {units}"
+    if extent.max() > MAX_EXTENT_M:
+        raise ContainerError(f"container {path.name}: {size} with units {units}: larger than "
+                             f"{MAX_EXTENT_M:g} m; is the file in mm?")
+    if extent[:2].max() < MIN_EXTENT_M:
+        raise ContainerError(f"container {path.name}: {size} with units {units}: narrower than "
+                             f"{MIN_EXTENT_M * 1e3:g} mm; is the file in m?")
+    if not mesh.is_watertight:
+        open_edges = len(trimesh.grouping.group_rows(mesh.edges_sorted, require_count=1))
+        raise ContainerError(f"container file {path.name}: not a closed solid ({open_edges} edges belong to one "
+                             "triangle only); the backends need a watertight mesh (a wall with a thickness)")
+    trimesh.repair.fix_normals(mesh)
+    lo, hi = mesh.bounds
+    mesh.apply_translation([-(lo[0] + hi[0]) / 2, -(lo[1] + hi[1]) / 2, -lo[2]])
+    source = {"type": "mesh", "file": str(path), "sha256": hashlib.sha256(data).hexdigest(), "units": units,
+              "placed": "underside on the table (z = 0), footprint's bounding box centred on the z axis"}
+    return MeshContainer(spec, mesh, source)
+
+
+def scene_container(data: dict, folder: Path) -> dict:
+    """A scene file's keys with ``container = "PATH"`` (and ``container_units``) made into the
+    container's spec; a relative path is relative to the scene file's ``folder``."""
+    from .containers import user_container_loader
+
+    name, units = data.get("container"), data.get("container_units")
+    if units is None and not (isinstance(name, str) and Path(name).suffix.lower() in MESH_SUFFIXES and "?" not in name):
+        return data
+    data = {k: v for k, v in data.items() if k != "container_units"}
+    if not isinstance(name, str) or user_container_loader(name) is None:
+        raise ContainerError(f"container_units = {units!r}: applies only to container = \"PATH\" of a mesh file "
+                             f"({', '.join(MESH_SUFFIXES)})")
+    if units is None:
+        raise ContainerError(f"container = {name!r}: add container_units = \"mm\" or \"m\" (the unit of the file's "
+                             "coordinates; xsim does not guess)")
+    path = Path(name) if Path(name).is_absolute() else folder / name
+    data["container"] = mesh_spec(path, str(units))
+    return data
