@@ -1,0 +1,173 @@
+"""The user's own container from a mesh file: read, checked, placed, and seen by every command as a
+built-in container is; bad files refused in one line."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import trimesh
+
+from xsim.cli.main import main
+from xsim.containers import CONTAINERS, angle_initial_deg, get_container
+from xsim.studies.user_container import elliptical_bowl, write_elliptical_bowl
+from xsim.user_container import cone_rim_range_m, mesh_spec
+
+
+def cli(capsys, *argv) -> tuple[int, str, str]:
+    """(exit code, stdout, stderr) of ``xsim argv`` run in this process."""
+    try:
+        main(list(argv))
+        code = 0
+    except SystemExit as exit_:
+        code = int(exit_.code or 0)
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+@pytest.fixture(scope="module")
+def bowl_stl(tmp_path_factory):
+    return write_elliptical_bowl(tmp_path_factory.mktemp("bowl") / "bowl.stl")
+
+
+def test_mesh_bowl_reads_back_its_opening_depth_and_floor(bowl_stl):
+    c = get_container(mesh_spec(bowl_stl, "mm"))
+    # the inner rim's ellipse is 130 x 90 mm at the rim top; its section is taken 0.5 mm below it
+    assert c.opening_x * 1e3 == pytest.approx(130.0, abs=1.0)
+    assert c.opening_y * 1e3 == pytest.approx(90.0, abs=1.0)
+    assert c.min_opening == pytest.approx(c.opening_y, abs=1e-3)
+    assert c.height * 1e3 == pytest.approx(48.0, abs=1e-6)
+    assert c.base_thickness * 1e3 == pytest.approx(3.0, abs=0.1)
+    # placed as the built-ins stand: underside on the table, centred on the z axis
+    lo, hi = c.mesh().bounds
+    assert lo[2] == pytest.approx(0.0, abs=1e-9) and np.allclose(lo[:2] + hi[:2], 0.0, atol=1e-9)
+    # the prior roll is the largest cone through the 90 mm opening
+    assert angle_initial_deg(c) == pytest.approx(360 * (1 - c.min_opening / 0.1), abs=1e-9)
+
+
+def test_user_container_is_in_the_registry_without_joining_its_listing(bowl_stl):
+    name = mesh_spec(bowl_stl, "mm")
+    assert name in CONTAINERS and CONTAINERS[name].source["units"] == "mm"
+    assert list(CONTAINERS) == list(dict.fromkeys(CONTAINERS))[:12] and len(CONTAINERS) == 12
+    assert "nosuch.stl?units=mm" not in CONTAINERS
+
+
+def test_spec_names_the_file_hash_and_a_changed_file_is_refused(tmp_path):
+    path = write_elliptical_bowl(tmp_path / "b.stl")
+    name = mesh_spec(path, "mm")
+    assert "units=mm" in name and "sha256=" in name
+    write_elliptical_bowl(path, depth_mm=40.0)
+    with pytest.raises(ValueError, match="has changed"):
+        get_container(name)
+
+
+def test_mesh_container_pours_and_builds_a_scoop_scene(bowl_stl):
+    from xsim.placement import container_starts
+    from xsim.scoop.media import scoop_scene
+    from xsim.scoop.rollout import seed_trajectory
+
+    name = mesh_spec(bowl_stl, "mm")
+    traj, spec = seed_trajectory(name)
+    scene = scoop_scene(name, "10-balls", spec, roll_deg=traj.roll_bucket_deg)
+    starts = container_starts(scene)
+    mesh = scene.container_model().mesh()
+    assert len(starts) == 10 and not mesh.contains(starts).any()
+    # the seed runs rim to rim through the floor centre along N-S (the 90 mm axis)
+    assert traj.waypoints[0, 1] * 1e3 == pytest.approx(45.0, abs=2.0)
+    assert traj.waypoints[-1, 1] * 1e3 == pytest.approx(-45.0, abs=2.0)
+    assert traj.waypoints[:, 2].min() * 1e3 == pytest.approx(3.0, abs=0.5)
+
+
+def test_scene_file_names_a_mesh_relative_to_itself_with_its_units(tmp_path, bowl_stl):
+    from xsim.scene import SceneError, load_scene
+
+    (tmp_path / "bowl.stl").write_bytes(bowl_stl.read_bytes())
+    body = ('[effects]\ncontainer_contact = true\n')
+    (tmp_path / "s.toml").write_text(f'container = "bowl.stl"\ncontainer_units = "mm"\n{body}')
+    scene = load_scene(tmp_path / "s.toml")
+    assert scene.container_model().source["file"] == str((tmp_path / "bowl.stl").resolve())
+    (tmp_path / "t.toml").write_text(f'container = "bowl.stl"\n{body}')
+    with pytest.raises(SceneError, match="container_units"):
+        load_scene(tmp_path / "t.toml")
+
+
+def test_trajectory_export_names_the_containers_source(tmp_path, capsys, bowl_stl):
+    code, _, err = cli(capsys, "trajectory-export", str(tmp_path / "t.json"), "--container", str(bowl_stl),
+                       "--container-units", "mm")
+    assert code == 0, err
+    doc = json.loads((tmp_path / "t.json").read_text())
+    assert doc["container"]["sha256"] == mesh_spec(bowl_stl, "mm").rsplit("sha256=", 1)[1]
+    assert doc["container"]["units"] == "mm" and doc["container"]["file"] == str(bowl_stl.resolve())
+    code, _, err = cli(capsys, "trajectory-export", str(tmp_path / "t.csv"), "--container", str(bowl_stl),
+                       "--container-units", "mm")
+    assert code == 0, err
+    assert any(line.startswith("# container: type mesh") and "units mm" in line
+               for line in (tmp_path / "t.csv").read_text().splitlines())
+
+
+# --- bad input: one line, exit 2, nothing written -----------------------------------------------
+def _box(path):
+    trimesh.creation.box(extents=(100.0, 100.0, 50.0)).export(path)
+
+
+def _narrow(path):
+    write_elliptical_bowl(path, opening_x_mm=60.0, opening_y_mm=50.0, depth_mm=30.0)
+
+
+def _tube(path):
+    trimesh.creation.annulus(r_min=45.0, r_max=50.0, height=40.0).export(path)
+
+
+def _upside_down(path):
+    m = elliptical_bowl()
+    m.apply_transform(trimesh.transformations.rotation_matrix(np.pi, [1, 0, 0]))
+    m.export(path)
+
+
+def _not_a_mesh(path):
+    path.write_text("a shopping list, not a mesh\n")
+
+
+def _open_surface(path):
+    m = elliptical_bowl()
+    m.update_faces(np.arange(len(m.faces)) != 0)  # one triangle missing: not closed
+    m.export(path)
+
+
+@pytest.mark.parametrize("make, units, message", [
+    (_not_a_mesh, "mm", "holds no triangles (not a .stl mesh)"),
+    (_box, "mm", "no opening facing up"),
+    (_upside_down, "mm", "no opening facing up"),
+    (_tube, "mm", "no floor"),
+    (_open_surface, "mm", "not a closed solid"),
+    (_narrow, "mm", "too narrow for the hand: its narrowest opening is 49.7 mm (59.7 x 49.7 mm), the hand's cone "
+                    "rim spans 66.7 mm (roll 120 deg) to 94.4 mm (roll 20 deg)"),
+    (write_elliptical_bowl, "m", "136 x 96 x 48 m with units m: larger than 1 m; is the file in mm?"),
+])
+def test_bad_container_file_is_one_line_exit_2_and_nothing_written(tmp_path, capsys, make, units, message):
+    path = tmp_path / "c.stl"
+    make(path)
+    out = tmp_path / "t.json"
+    code, _, err = cli(capsys, "trajectory-export", str(out), "--container", str(path), "--container-units", units)
+    lines = err.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and message in lines[0], err
+    assert "Traceback" not in err and not out.exists()
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--container", "{stl}"], "give --container-units mm or m"),
+    (["--container", "bowl-medium", "--container-units", "mm"], "applies to a mesh file, not to the built-in"),
+    (["--container", "{stl}", "--container-units", "inch"], "container units 'inch': allowed mm, m"),
+    (["--container", "nosuch.stl", "--container-units", "mm"], "nosuch.stl: no such file"),
+])
+def test_bad_container_options_are_one_line_exit_2(tmp_path, capsys, bowl_stl, argv, message):
+    argv = [a.format(stl=bowl_stl) for a in argv]
+    code, _, err = cli(capsys, "trajectory-export", str(tmp_path / "t.json"), *argv)
+    assert code == 2 and len(err.strip().splitlines()) == 1 and message in err, err
+    assert not (tmp_path / "t.json").exists()
+
+
+def test_cone_rim_range_is_the_developable_cones_at_the_roll_limits():
+    lo, hi = cone_rim_range_m()
+    assert (lo * 1e3, hi * 1e3) == pytest.approx((66.67, 94.44), abs=0.01)

@@ -1,0 +1,117 @@
+"""A container that is none of the twelve, end to end: an elliptical bowl written as an STL in
+millimetres, read back as the user's container, scooped with the seed trajectory on each backend
+asked; and the same bowl seen by the virtual depth camera and read back from the frame.
+
+``elliptical_bowl`` makes the bowl (a closed solid: inner wall, outer wall offset by the wall
+thickness, flat rim top, base slab); ``user_container_study`` runs it and writes
+``user-container.json`` (counts, wall times, the container's source) into a reports folder.
+"""
+
+from __future__ import annotations
+
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+__all__ = ["elliptical_bowl", "write_elliptical_bowl", "user_container_study"]
+
+
+def elliptical_bowl(opening_x_mm: float = 130.0, opening_y_mm: float = 90.0, depth_mm: float = 45.0,
+                    wall_mm: float = 3.0, base_mm: float = 3.0, floor_frac: float = 0.45,
+                    n_azimuth: int = 128, n_levels: int = 24) -> trimesh.Trimesh:
+    """A closed elliptical bowl in millimetres, standing on z = 0: the inner section at level
+    t (0 floor, 1 rim) is the ellipse of semi-axes (opening/2) * rho(t), rho = f + (1 - f) t^0.6
+    (the wall flares out everywhere and stands steepest at the rim); the outer wall is offset by
+    ``wall_mm`` along the ellipse's normal and carried down to the table; the inner floor at
+    ``base_mm``, the rim top at ``base_mm + depth_mm``."""
+    a, b = opening_x_mm / 2, opening_y_mm / 2
+    phi = np.linspace(0.0, 2 * np.pi, n_azimuth, endpoint=False)
+    t = np.linspace(0.0, 1.0, n_levels + 1)
+    rho = floor_frac + (1 - floor_frac) * t**0.6
+    inner = np.stack([a * rho[:, None] * np.cos(phi), b * rho[:, None] * np.sin(phi),
+                      np.broadcast_to(base_mm + depth_mm * t[:, None], (len(t), n_azimuth))], -1)
+    normal = np.stack([np.cos(phi) / a, np.sin(phi) / b], -1)
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    outer = inner.copy()
+    outer[..., :2] += wall_mm * normal
+    bottom = outer[0].copy()
+    bottom[:, 2] = 0.0
+    big_l, m = n_levels + 1, n_azimuth
+    vertices = np.concatenate([inner.reshape(-1, 3), outer.reshape(-1, 3), bottom, [[0, 0, base_mm], [0, 0, 0]]])
+    i_in = np.arange(big_l * m).reshape(big_l, m)
+    i_out = big_l * m + i_in
+    i_bot = 2 * big_l * m + np.arange(m)
+    c_floor, c_under = 2 * big_l * m + m, 2 * big_l * m + m + 1
+
+    def strip(p, q):
+        p1, q1 = np.roll(p, -1), np.roll(q, -1)
+        return np.concatenate([np.stack([p, p1, q1], 1), np.stack([p, q1, q], 1)])
+
+    faces = [strip(i_in[j + 1], i_in[j]) for j in range(n_levels)]
+    faces += [strip(i_out[j], i_out[j + 1]) for j in range(n_levels)]
+    faces += [strip(i_out[-1], i_in[-1]), strip(i_bot, i_out[0])]
+    faces.append(np.stack([np.full(m, c_floor), i_in[0], np.roll(i_in[0], -1)], 1))
+    faces.append(np.stack([np.full(m, c_under), np.roll(i_bot, -1), i_bot], 1))
+    return trimesh.Trimesh(vertices, np.concatenate(faces), process=True)
+
+
+def write_elliptical_bowl(path: str | Path, **sizes) -> Path:
+    """``elliptical_bowl(**sizes)`` written (atomically) as a binary STL in millimetres."""
+    from ..io import atomic_write_bytes
+
+    return atomic_write_bytes(path, elliptical_bowl(**sizes).export(file_type="stl"))
+
+
+def user_container_study(out: str | Path, backends: tuple[str, ...] = ("mujoco",), media: str = "10-balls",
+                         seed: int = 0, depth: bool = False) -> dict:
+    """Write the 130 x 90 x 45 mm bowl into ``out``, load it as the user's container, scoop it with
+    the seed trajectory on each backend, and (``depth``) scoop the container reconstructed from its
+    virtual depth frame on the first backend; ``out/user-container.json`` holds the counts, wall
+    times and sources."""
+    from ..containers import get_container
+    from ..io import write_json
+    from ..scoop.rollout import scoop, seed_trajectory
+    from ..user_container import mesh_spec
+
+    out = Path(out)
+    stl = write_elliptical_bowl(out / "elliptical-bowl-130x90x45mm.stl")
+    name = mesh_spec(stl, "mm")
+    t0 = time.perf_counter()
+    container = get_container(name)
+    load_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    n_pieces = len(container.convex_pieces())
+    pieces_s = time.perf_counter() - t0
+    traj, spec = seed_trajectory(name)
+    rows = []
+    doc = {"kind": "user-container", "container": container.summary(), "load_s": load_s,
+           "convex_pieces": {"count": n_pieces, "wall_s": pieces_s, "note": "CoACD; 0 s when cached"},
+           "media": media, "seed": seed, "trajectory": "the seed (perception of the mesh -> ring compass -> parabola)",
+           "roll_bucket_deg": traj.roll_bucket_deg, "machine": platform.processor() or platform.machine(),
+           "rows": rows}
+
+    def run(backend: str, which: str, cname: str, sp) -> None:
+        r = scoop(backend, cname, media, sp, seed=seed, roll_deg=traj.roll_bucket_deg if which == "mesh" else None)
+        rows.append({"container": which, "backend": backend, "scooped": r.scooped, "overflow": r.overflow,
+                     "remaining": r.remaining, "through_sheet": r.through_sheet, "collision": r.collision,
+                     "unreached": r.unreached, "loss": r.loss, "verdict": r.verdict, "failure": r.failure,
+                     "wall_s": r.wall_s, "sim_s": r.sim_s, "n_particles": r.n_particles,
+                     "source": get_container(cname).source})
+        write_json(out / "user-container.json", doc)
+
+    for backend in backends:
+        run(backend, "mesh", name, spec)
+    if depth:
+        from ..scoop.depth import depth_spec, render_container_depth
+
+        frame, camera = render_container_depth(name, out / "elliptical-bowl-depth.png")
+        dname = depth_spec(frame, camera)
+        dtraj, dspec = seed_trajectory(dname)
+        doc["depth"] = {"frame": str(frame), "camera": str(camera), "container": get_container(dname).summary(),
+                        "seed_waypoints_max_diff_mm": float(1e3 * np.abs(dtraj.waypoints - traj.waypoints).max())}
+        run(backends[0], "depth", dname, dspec)
+    write_json(out / "user-container.json", doc)
+    return doc
