@@ -51,6 +51,7 @@ __all__ = [
     "cone_rim_range_m",
     "file_sha256",
     "convex_decomposition",
+    "polar_radius",
     "CONVEX_CACHE_ENV",
 ]
 
@@ -172,7 +173,7 @@ def _resample(ring_xy: np.ndarray, n: int) -> np.ndarray:
     return np.stack([np.interp(t, s, closed[:, 0]), np.interp(t, s, closed[:, 1])], -1)
 
 
-def _polar_radius(ring_xy: np.ndarray, centre: np.ndarray, azimuth) -> np.ndarray:
+def polar_radius(ring_xy: np.ndarray, centre: np.ndarray, azimuth) -> np.ndarray:
     """Distance from ``centre`` to the ring at each azimuth (polar interpolation, radians from +x)."""
     rel = ring_xy - centre
     angle = np.arctan2(rel[:, 1], rel[:, 0])
@@ -324,7 +325,7 @@ class MeshContainer:
         for value in np.unique(s):
             at = s == value
             z = self._level_z(float(value))
-            r = _polar_radius(self._section(round(z, 7)), np.zeros(2), phi[at])
+            r = polar_radius(self._section(round(z, 7)), np.zeros(2), phi[at])
             out[at] = np.stack([r * np.cos(phi[at]), r * np.sin(phi[at]), np.full(r.shape, z)], -1)
         return out
 
@@ -333,7 +334,7 @@ class MeshContainer:
         from .containers import COMPASS_AZIMUTH_RAD
 
         c = self.ring_centroid(level_frac)
-        r = _polar_radius(self._section(round(float(c[2]), 7)), c[:2], COMPASS_AZIMUTH_RAD)
+        r = polar_radius(self._section(round(float(c[2]), 7)), c[:2], COMPASS_AZIMUTH_RAD)
         return np.stack([c[0] + r * np.cos(COMPASS_AZIMUTH_RAD), c[1] + r * np.sin(COMPASS_AZIMUTH_RAD),
                          np.full(8, c[2])], -1)
 
@@ -351,7 +352,7 @@ class MeshContainer:
         ring = self._section(round(self._level_z(1.0), 7))
         c = _area_centroid(ring)[1]
         phi = np.linspace(0.0, np.pi, 181, endpoint=False)
-        return float((_polar_radius(ring, c, phi) + _polar_radius(ring, c, phi + np.pi)).min())
+        return float((polar_radius(ring, c, phi) + polar_radius(ring, c, phi + np.pi)).min())
 
     # --- solids ------------------------------------------------------------------------------
     def mesh(self, n_azimuth: int | None = None, n_levels: int | None = None) -> trimesh.Trimesh:

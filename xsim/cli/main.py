@@ -375,10 +375,12 @@ def main(argv: list[str] | None = None) -> None:
 from .study import register as _register_study  # noqa: E402
 from .scoop import register as _register_scoop  # noqa: E402
 from .optimize import register as _register_optimize  # noqa: E402
+from .user_container import register as _register_user_container  # noqa: E402
 
 _register_study(app)
 _register_scoop(app)
 _register_optimize(app)
+_register_user_container(app)
 
 
 if __name__ == "__main__":
