@@ -171,3 +171,91 @@ def test_bad_container_options_are_one_line_exit_2(tmp_path, capsys, bowl_stl, a
 def test_cone_rim_range_is_the_developable_cones_at_the_roll_limits():
     lo, hi = cone_rim_range_m()
     assert (lo * 1e3, hi * 1e3) == pytest.approx((66.67, 94.44), abs=0.01)
+
+
+# --- a container from a depth frame -------------------------------------------------------------
+@pytest.fixture(scope="module")
+def bowl_frame(tmp_path_factory, bowl_stl):
+    from xsim.scoop.depth import render_container_depth
+
+    return render_container_depth(mesh_spec(bowl_stl, "mm"), tmp_path_factory.mktemp("frame") / "bowl.png")
+
+
+def test_render_depth_writes_the_frame_and_its_camera_beside_it(tmp_path, capsys):
+    from xsim.scoop.perception import load_depth, load_intrinsics
+
+    code, _, err = cli(capsys, "containers", "--render-depth", "bowl-small", str(tmp_path / "f.png"))
+    assert code == 0, err
+    camera = load_intrinsics(tmp_path / "f.camera.json")
+    depth = load_depth(tmp_path / "f.png")
+    assert depth.shape == (camera.intrinsics.height, camera.intrinsics.width)
+    # straight down from 0.30 m above the 30 mm rim: the table reads 330 mm, the floor 328
+    assert np.nanmax(depth) == pytest.approx(0.330, abs=1e-3) and np.nanmin(depth) == pytest.approx(0.300, abs=1e-3)
+
+
+def test_depth_frame_reads_back_the_meshs_rim_and_seed(bowl_stl, bowl_frame):
+    from xsim.scoop.depth import depth_spec
+    from xsim.scoop.perception import perceive_files
+    from xsim.scoop.rollout import seed_trajectory
+    from xsim.scoop.trajectory import build_trajectory, fit_seed
+
+    mesh_name = mesh_spec(bowl_stl, "mm")
+    mesh_c = get_container(mesh_name)
+    frame, camera = bowl_frame
+    skeleton = perceive_files(frame, camera)
+    # the frame's top ring-compass points against the mesh's section at the same height
+    top = skeleton.points[-1]
+    truth = mesh_c.inner_compass_points(float(mesh_c.level_frac(top[0, 2])))
+    assert np.linalg.norm(top - truth, axis=1).max() < 2e-3
+    # and against the rim itself (its section just below the rim top), horizontally
+    rim = mesh_c.inner_compass_points(1.0)
+    assert np.linalg.norm(top[:, :2] - rim[:, :2], axis=1).max() < 2e-3
+    mesh_traj, _ = seed_trajectory(mesh_name)
+    from_frame = build_trajectory(fit_seed(skeleton), None, angle_initial_deg(mesh_c))
+    assert np.linalg.norm(from_frame.waypoints - mesh_traj.waypoints, axis=1).max() < 3e-3
+    # the container rebuilt from the frame: closed, the same opening and depth, the same seed
+    depth_name = depth_spec(frame, camera)
+    c = get_container(depth_name)
+    assert c.mesh().is_watertight and c.source["type"] == "depth" and c.source["wall_thickness_mm"] == 3.0
+    assert (c.opening_x, c.opening_y, c.inner_depth) == pytest.approx(
+        (mesh_c.opening_x, mesh_c.opening_y, mesh_c.inner_depth), abs=1.5e-3)
+    depth_traj, _ = seed_trajectory(depth_name)
+    assert depth_traj.roll_bucket_deg == mesh_traj.roll_bucket_deg
+    assert np.linalg.norm(depth_traj.waypoints - mesh_traj.waypoints, axis=1).max() < 3e-3
+
+
+def _table_only(tmp_path):
+    from xsim.scoop.perception import camera_looking_down, render_depth, save_depth, save_intrinsics, table_mesh
+
+    camera = camera_looking_down((0.0, 0.0), 0.3, 0.1, 1e-3)
+    frame = save_depth(tmp_path / "table.png", render_depth([table_mesh()], camera))
+    return frame, save_intrinsics(tmp_path / "table.camera.json", camera)
+
+
+def test_bad_depth_input_is_one_line_exit_2_and_nothing_written(tmp_path, capsys, bowl_frame):
+    frame, camera = bowl_frame
+    out = tmp_path / "t.json"
+    table, table_camera = _table_only(tmp_path)
+    (tmp_path / "bad.camera.json").write_text('{"fx": 500, "fy": 500}')
+    cases = [
+        (["--depth", str(frame)], "needs --camera CAMERA.json"),
+        (["--depth", str(table), "--camera", str(table_camera)], "no container in the depth image"),
+        (["--depth", str(frame), "--camera", str(tmp_path / "bad.camera.json")], "lack cx, cy, width, height"),
+        (["--camera", str(camera)], "--camera and --mask go with --depth FRAME"),
+        (["--depth", str(frame), "--camera", str(camera), "--container-units", "mm"], "applies to a --container mesh"),
+    ]
+    for argv, message in cases:
+        code, _, err = cli(capsys, "trajectory-export", str(out), *argv)
+        lines = err.strip().splitlines()
+        assert code == 2 and len(lines) == 1 and message in lines[0], (argv, err)
+        assert not out.exists()
+
+
+def test_depth_export_names_the_frame_and_camera(tmp_path, capsys, bowl_frame):
+    frame, camera = bowl_frame
+    code, _, err = cli(capsys, "trajectory-export", str(tmp_path / "t.json"), "--depth", str(frame),
+                       "--camera", str(camera))
+    assert code == 0, err
+    source = json.loads((tmp_path / "t.json").read_text())["container"]
+    assert source["type"] == "depth" and source["file"] == str(frame.resolve())
+    assert source["camera"] == str(camera.resolve()) and len(source["camera_sha256"]) == 64

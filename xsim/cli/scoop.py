@@ -232,13 +232,71 @@ def _load_trajectory(path: Path):
 
 
 @app.command()
-def containers() -> None:
-    """The twelve containers and their sizes (mm) and prior roll."""
+def containers(
+    render_depth: Annotated[Optional[tuple[str, Path]], typer.Option(
+        "--render-depth", metavar="NAME OUT", help="write the virtual depth camera's frame of container NAME (a "
+                                                   "built-in, or a mesh file with --container-units) to OUT (.png "
+                                                   "16-bit mm, or .npy float m) and its camera beside it "
+                                                   "(OUT-stem.camera.json)")] = None,
+    container_units: ContainerUnits = None,
+    depth: Depth = None,
+    camera: Camera = None,
+    mask: Mask = None,
+    write_mesh: Annotated[Optional[Path], typer.Option(
+        "--write-mesh", help="with --depth: write the reconstructed container as an STL in mm")] = None,
+) -> None:
+    """The twelve containers and their sizes (mm) and prior roll; or the user's container from a
+    depth frame (--depth), or a depth frame of a container (--render-depth)."""
     from ..containers import containers_table
 
-    rows = containers_table()
-    t = Table(title="containers (mm)", caption="sizes are xsim's assumptions: the paper gives no container "
-                                                "dimensions (validation/containers.md)")
+    if render_depth is not None:
+        from ..scoop.depth import camera_file_for, render_container_depth
+        from .common import check_output_file
+
+        name, out = render_depth
+        if out.suffix.lower() not in (".png", ".npy"):
+            raise _user_error(f"--render-depth {name} {out}: suffix must be .png or .npy")
+        check_output_file(out, "--render-depth")
+        check_output_file(camera_file_for(out), "--render-depth")
+        name = container_name(name, container_units, option="--render-depth")
+        frame, cam = render_container_depth(name, out)
+        console.print(f"wrote {frame} and {cam} (the camera: intrinsics and camera_to_world)")
+        return
+    if depth is not None or camera is not None or mask is not None:
+        from ..containers import get_container
+
+        if write_mesh is not None:
+            from .common import check_output_file
+
+            if write_mesh.suffix.lower() != ".stl":
+                raise _user_error(f"--write-mesh {write_mesh}: suffix must be .stl")
+            check_output_file(write_mesh, "--write-mesh")
+        if depth is None:
+            raise _user_error("--camera and --mask go with --depth FRAME")
+        name = container_name("", container_units, depth, camera, mask)
+        c = get_container(name)
+        rows = [{**c.summary(), "name": depth.name}]
+        caption = (f"reconstructed from the frame: the inner wall as seen, the {c.wall_thickness * 1e3:g} mm wall "
+                   "thickness assumed")
+        t = Table(title=f"container seen in {depth.name} (mm): rim ring-compass points")
+        for col in ("direction", "x", "y", "z"):
+            t.add_column(col, justify="right")
+        from ..containers import COMPASS_DIRECTIONS
+
+        for d, p in zip(COMPASS_DIRECTIONS, c.source["rim_compass_mm"]):
+            t.add_row(d, *(f"{v:.1f}" for v in p))
+        console.print(t)
+        if write_mesh is not None:
+            from ..io import atomic_write_bytes
+
+            mesh = c.mesh()
+            mesh.apply_scale(1e3)
+            atomic_write_bytes(write_mesh, mesh.export(file_type="stl"))
+            console.print(f"wrote {write_mesh} (mm; the wall thickness {c.wall_thickness * 1e3:g} mm is assumed)")
+    else:
+        rows = containers_table()
+        caption = "sizes are xsim's assumptions: the paper gives no container dimensions (validation/containers.md)"
+    t = Table(title="containers (mm)", caption=caption)
     cols = ("name", "opening_x_mm", "opening_y_mm", "min_opening_mm", "floor_scale_mm", "height_mm",
             "inner_depth_mm", "wall_thickness_mm", "base_thickness_mm", "angle_initial_deg")
     heads = ("name", "open x", "open y", "min open", "floor", "height", "depth", "wall", "base", "roll0 deg")
