@@ -259,3 +259,19 @@ def test_depth_export_names_the_frame_and_camera(tmp_path, capsys, bowl_frame):
     source = json.loads((tmp_path / "t.json").read_text())["container"]
     assert source["type"] == "depth" and source["file"] == str(frame.resolve())
     assert source["camera"] == str(camera.resolve()) and len(source["camera_sha256"]) == 64
+
+
+def test_select_reads_scoops_on_the_users_container_and_names_it():
+    from xsim.studies.select import select_backend
+
+    from test_select import validate_doc  # the synthetic validate document of the select tests
+
+    source = {"type": "mesh", "file": "/data/my-bowl.stl", "sha256": "ab" * 32, "units": "mm"}
+    scoop = {"backend": "mujoco", "container": "/data/my-bowl.stl?units=mm&sha256=" + "ab" * 32, "media": "10-balls",
+             "scooped": 7, "overflow": 3, "remaining": 0, "through_sheet": 0, "n_particles": 10, "verdict": "ok",
+             "wall_s": 60.0, "container_source": source}
+    doc = select_backend([validate_doc(), scoop], task="scoop")
+    assert doc["containers"] == [source]
+    mujoco = next(r for r in doc["ranking"] if r["backend"] == "mujoco")
+    assert any(r.startswith("scoop on my-bowl.stl (mesh, sha256 abababab): 7/10 scooped") for r in mujoco["reasons"])
+    assert mujoco["numbers"]["scoops"][0]["container_source"] == source

@@ -98,6 +98,7 @@ def select_backend(docs: list[dict], task: str = "roll", needs: tuple[str, ...] 
         raise ValueError("no validate result" + (f" at roll {roll_deg:g} deg (have: {have})" if roll_deg is not None
                                                   else "") + ": run `xsim validate --json PATH` first")
     stabilities = [d for d, k in zip(docs, kinds) if k == "stability"]
+    scoops = [d for d, k in zip(docs, kinds) if k == "scoop" and "backend" in d and "scooped" in d]
     benches = [d for d, k in zip(docs, kinds) if k == "bench"]
     need = tuple(dict.fromkeys(TASK_EFFECTS[task] + tuple(needs)))
 
@@ -171,6 +172,15 @@ def select_backend(docs: list[dict], task: str = "roll", needs: tuple[str, ...] 
             e.reasons.append(f"stability {ok}/{tot} ok" + (f", {refused} refused" if refused else "")
                              + (f" (failed: {', '.join(failed[:4])}{'...' if len(failed) > 4 else ''})" if failed else ""))
         e.numbers["stability"] = {"ok": ok, "total": tot, "refused": refused, "failed": failed}
+        for sc in scoops:  # the task's own scoops (e.g. on the user's container): reported beside the ranking
+            if sc["backend"] != name:
+                continue
+            where = _container_label(sc)
+            e.reasons.append(f"scoop on {where}: {sc['scooped']}/{sc.get('n_particles', '?')} scooped, "
+                             f"{sc.get('verdict', '?')}, {sc.get('wall_s', float('nan')):.0f} s")
+            e.numbers.setdefault("scoops", []).append(
+                {k: sc.get(k) for k in ("container", "media", "scooped", "overflow", "remaining", "through_sheet",
+                                        "verdict", "wall_s")} | {"container_source": sc.get("container_source")})
         for b in benches:
             t = (b.get("summary", {}).get("time_to_1deg", {}).get(name) or {})
             for roll, v in t.items():
@@ -216,4 +226,14 @@ def select_backend(docs: list[dict], task: str = "roll", needs: tuple[str, ...] 
         "require_tolerance": require_tolerance,
         "ranking": ranking,
         "notes": notes,
+        "containers": list({_container_label(d): d.get("container_source") or {"name": d.get("container")}
+                            for d in scoops}.values()),
     }
+
+
+def _container_label(doc: dict) -> str:
+    """A scoop result's container in a few words: a built-in's name, a user container's file name."""
+    source = doc.get("container_source") or {}
+    if source.get("file"):
+        return f"{source['file'].rsplit('/', 1)[-1]} ({source.get('type', 'user')}, sha256 {source.get('sha256', '')[:8]})"
+    return str(doc.get("container"))
