@@ -275,3 +275,12 @@ def test_select_reads_scoops_on_the_users_container_and_names_it():
     mujoco = next(r for r in doc["ranking"] if r["backend"] == "mujoco")
     assert any(r.startswith("scoop on my-bowl.stl (mesh, sha256 abababab): 7/10 scooped") for r in mujoco["reasons"])
     assert mujoco["numbers"]["scoops"][0]["container_source"] == source
+
+
+def test_mesh_containers_inner_radius_is_the_bowls_ellipse(bowl_stl):
+    c = get_container(mesh_spec(bowl_stl, "mm"))
+    phi = np.linspace(0.0, 2 * np.pi, 13)
+    r = c.inner_radius(1.0, phi)
+    a, b = c.opening_x / 2, c.opening_y / 2
+    ellipse = a * b / np.hypot(b * np.cos(phi), a * np.sin(phi))
+    assert np.abs(r - ellipse).max() < 0.5e-3

@@ -329,6 +329,11 @@ class MeshContainer:
             out[at] = np.stack([r * np.cos(phi[at]), r * np.sin(phi[at]), np.full(r.shape, z)], -1)
         return out
 
+    def inner_radius(self, level_frac, azimuth) -> np.ndarray:
+        """Distance (m) from the z axis to the inner wall at level fraction s, azimuth phi."""
+        p = self.inner_surface_point(level_frac, azimuth)
+        return np.hypot(p[..., 0], p[..., 1])
+
     def inner_compass_points(self, level_frac: float) -> np.ndarray:
         """(8, 3) where rays from the section's centroid in the compass directions meet the section."""
         from .containers import COMPASS_AZIMUTH_RAD
