@@ -284,3 +284,14 @@ def test_mesh_containers_inner_radius_is_the_bowls_ellipse(bowl_stl):
     a, b = c.opening_x / 2, c.opening_y / 2
     ellipse = a * b / np.hypot(b * np.cos(phi), a * np.sin(phi))
     assert np.abs(r - ellipse).max() < 0.5e-3
+
+
+@pytest.mark.slow
+def test_elliptical_bowl_and_its_depth_frames_rebuild_scoop_alike_on_mujoco(tmp_path):
+    from xsim.studies.user_container import user_container_study
+
+    doc = user_container_study(tmp_path, ("mujoco",), depth=True)
+    mesh, depth = (next(r for r in doc["rows"] if r["container"] == k) for k in ("mesh", "depth"))
+    assert mesh["verdict"] == "ok" and mesh["scooped"] >= 1, mesh
+    assert depth["verdict"] == "ok" and abs(depth["scooped"] - mesh["scooped"]) <= 1, (mesh, depth)
+    assert doc["depth"]["seed_waypoints_max_diff_mm"] < 3.0

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-__all__ = ["elliptical_bowl", "write_elliptical_bowl", "user_container_study"]
+__all__ = ["elliptical_bowl", "write_elliptical_bowl", "user_container_study", "summary_markdown"]
 
 
 def elliptical_bowl(opening_x_mm: float = 130.0, opening_y_mm: float = 90.0, depth_mm: float = 45.0,
@@ -72,7 +72,7 @@ def user_container_study(out: str | Path, backends: tuple[str, ...] = ("mujoco",
     virtual depth frame on the first backend; ``out/user-container.json`` holds the counts, wall
     times and sources."""
     from ..containers import get_container
-    from ..io import write_json
+    from ..io import atomic_write_text, write_json
     from ..scoop.rollout import scoop, seed_trajectory
     from ..user_container import mesh_spec
 
@@ -101,6 +101,7 @@ def user_container_study(out: str | Path, backends: tuple[str, ...] = ("mujoco",
                      "wall_s": r.wall_s, "sim_s": r.sim_s, "n_particles": r.n_particles,
                      "source": get_container(cname).source})
         write_json(out / "user-container.json", doc)
+        atomic_write_text(out / "README.md", summary_markdown(doc))
 
     for backend in backends:
         run(backend, "mesh", name, spec)
@@ -114,4 +115,37 @@ def user_container_study(out: str | Path, backends: tuple[str, ...] = ("mujoco",
                         "seed_waypoints_max_diff_mm": float(1e3 * np.abs(dtraj.waypoints - traj.waypoints).max())}
         run(backends[0], "depth", dname, dspec)
     write_json(out / "user-container.json", doc)
+    atomic_write_text(out / "README.md", summary_markdown(doc))
     return doc
+
+
+def summary_markdown(doc: dict) -> str:
+    """The study's document as a short markdown page (every number from ``doc``)."""
+    c = doc["container"]
+    lines = [
+        "# A container that is none of the twelve",
+        "",
+        "Written by `xsim user-container-study` (from `user-container.json` beside this file; rerun it to",
+        "refresh). The bowl: an ellipse of 130 x 90 mm at the rim, 45 mm deep, 3 mm wall and base",
+        "(`xsim.studies.user_container.elliptical_bowl`), written as an STL in mm and read back as the user's",
+        f"container: opening {c['opening_x_mm']} x {c['opening_y_mm']} mm, inner depth {c['inner_depth_mm']} mm, "
+        f"prior roll {c['angle_initial_deg']} deg (bucket {doc['roll_bucket_deg']:g}).",
+        f"Loading and checking it took {doc['load_s']:.1f} s; its {doc['convex_pieces']['count']} convex pieces "
+        f"(CoACD) {doc['convex_pieces']['wall_s']:.1f} s (0 when cached). Machine: {doc['machine']}, CPU.",
+        "",
+        f"Seed trajectory, {doc['media']}, pour seed {doc['seed']}:",
+        "",
+        "| container | backend | scooped | overflow | remaining | through sheet | collision | verdict | wall s |",
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: | --- | ---: |",
+    ]
+    for r in doc["rows"]:
+        lines.append(f"| {r['container']} | {r['backend']} | {r['scooped']} | {r['overflow']} | {r['remaining']} | "
+                     f"{r['through_sheet']} | {r['collision']} | {r['verdict']} | {r['wall_s']:.0f} |")
+    if "depth" in doc:
+        d = doc["depth"]
+        lines += ["", "`depth`: the container rebuilt from the bowl's virtual depth frame "
+                      f"(`{Path(d['frame']).name}`, camera `{Path(d['camera']).name}`): the inner wall lofted "
+                      f"through the frame's iso-height contours, a {d['container']['wall_thickness_mm']} mm wall "
+                      "assumed. Its seed trajectory differs from the mesh's by at most "
+                      f"{d['seed_waypoints_max_diff_mm']:.2f} mm at a waypoint."]
+    return "\n".join(lines) + "\n"
