@@ -51,7 +51,9 @@ __all__ = [
     "cone_rim_range_m",
     "file_sha256",
     "convex_decomposition",
+    "convex_cached",
     "polar_radius",
+    "pieces_intrusion",
     "CONVEX_CACHE_ENV",
 ]
 
@@ -396,6 +398,20 @@ def _cache_dir() -> Path:
     return Path(os.environ.get(CONVEX_CACHE_ENV) or Path.home() / ".cache" / "xsim") / "convex"
 
 
+def _convex_cache_path(mesh: trimesh.Trimesh) -> Path:
+    from importlib.metadata import version
+
+    v = np.ascontiguousarray(mesh.vertices, np.float64)
+    f = np.ascontiguousarray(mesh.faces, np.int64)
+    h = hashlib.sha256(v.tobytes() + f.tobytes() + repr((version("coacd"), sorted(COACD_SETTINGS.items()))).encode())
+    return _cache_dir() / f"coacd-{h.hexdigest()[:32]}.npz"
+
+
+def convex_cached(mesh: trimesh.Trimesh) -> bool:
+    """Whether ``convex_decomposition(mesh)`` will read its pieces from the cache."""
+    return _convex_cache_path(mesh).is_file()
+
+
 def convex_decomposition(mesh: trimesh.Trimesh) -> list[trimesh.Trimesh]:
     """CoACD's convex pieces of a closed mesh, cached on disk by the hash of the mesh, CoACD's
     version and its settings (one .npz of plain arrays, no pickle)."""
@@ -405,9 +421,7 @@ def convex_decomposition(mesh: trimesh.Trimesh) -> list[trimesh.Trimesh]:
 
     v = np.ascontiguousarray(mesh.vertices, np.float64)
     f = np.ascontiguousarray(mesh.faces, np.int64)
-    h = hashlib.sha256(v.tobytes() + f.tobytes() + repr((getattr(coacd, "__version__", "?"),
-                                                          sorted(COACD_SETTINGS.items()))).encode())
-    path = _cache_dir() / f"coacd-{h.hexdigest()[:32]}.npz"
+    path = _convex_cache_path(mesh)
     if path.is_file():
         with np.load(path, allow_pickle=False) as data:
             n = int(data["count"])
@@ -425,6 +439,26 @@ def convex_decomposition(mesh: trimesh.Trimesh) -> list[trimesh.Trimesh]:
     except OSError:
         pass  # a read-only cache folder: the pieces are still right, only not kept
     return pieces
+
+
+def pieces_intrusion(container: "MeshContainer", n: int = 20000, seed: int = 0) -> dict:
+    """How far the convex pieces reach into the cavity: of ``n`` seeded random points in the
+    cavity (inside the rim's section, between floor and rim, outside the solid), those inside a
+    piece, and the deepest of them (its distance to the mesh's surface, m)."""
+    from matplotlib.path import Path as MplPath
+
+    mesh = container.mesh()
+    rim = container.inner_ring(1.0, 512)[:, :2]
+    rng = np.random.default_rng(seed)
+    lo, hi = rim.min(axis=0), rim.max(axis=0)
+    p = rng.uniform([lo[0], lo[1], container.base_thickness], [hi[0], hi[1], container.height], (n, 3))
+    p = p[MplPath(rim).contains_points(p[:, :2]) & ~mesh.contains(p)]
+    inside = np.zeros(len(p), bool)
+    for piece in container.convex_pieces():
+        inside |= piece.contains(p)
+    depth = trimesh.proximity.closest_point(mesh, p[inside])[1] if inside.any() else np.zeros(0)
+    return {"cavity_points": int(len(p)), "inside_a_piece": int(inside.sum()),
+            "deepest_m": float(depth.max()) if len(depth) else 0.0}
 
 
 # --- loading --------------------------------------------------------------------------------------

@@ -74,7 +74,7 @@ def user_container_study(out: str | Path, backends: tuple[str, ...] = ("mujoco",
     from ..containers import get_container
     from ..io import atomic_write_text, write_json
     from ..scoop.rollout import scoop, seed_trajectory
-    from ..user_container import mesh_spec
+    from ..user_container import mesh_spec, pieces_intrusion
 
     out = Path(out)
     stl = write_elliptical_bowl(out / "elliptical-bowl-130x90x45mm.stl")
@@ -82,13 +82,21 @@ def user_container_study(out: str | Path, backends: tuple[str, ...] = ("mujoco",
     t0 = time.perf_counter()
     container = get_container(name)
     load_s = time.perf_counter() - t0
+    from ..user_container import convex_cached
+
+    cached = convex_cached(container.mesh())
     t0 = time.perf_counter()
     n_pieces = len(container.convex_pieces())
     pieces_s = time.perf_counter() - t0
+    intrusion = pieces_intrusion(container)
     traj, spec = seed_trajectory(name)
     rows = []
     doc = {"kind": "user-container", "container": container.summary(), "load_s": load_s,
-           "convex_pieces": {"count": n_pieces, "wall_s": pieces_s, "note": "CoACD; 0 s when cached"},
+           "convex_pieces": {"count": n_pieces, "wall_s": pieces_s, "cached": cached,
+                             "deepest_into_cavity_mm": 1e3 * intrusion["deepest_m"],
+                             "cavity_points_inside_a_piece": intrusion["inside_a_piece"],
+                             "cavity_points": intrusion["cavity_points"],
+                             "note": "CoACD (xsim.user_container.COACD_SETTINGS); wall_s is the cache's read when cached"},
            "media": media, "seed": seed, "trajectory": "the seed (perception of the mesh -> ring compass -> parabola)",
            "roll_bucket_deg": traj.roll_bucket_deg, "machine": platform.processor() or platform.machine(),
            "rows": rows}
@@ -131,7 +139,11 @@ def summary_markdown(doc: dict) -> str:
         f"container: opening {c['opening_x_mm']} x {c['opening_y_mm']} mm, inner depth {c['inner_depth_mm']} mm, "
         f"prior roll {c['angle_initial_deg']} deg (bucket {doc['roll_bucket_deg']:g}).",
         f"Loading and checking it took {doc['load_s']:.1f} s; its {doc['convex_pieces']['count']} convex pieces "
-        f"(CoACD) {doc['convex_pieces']['wall_s']:.1f} s (0 when cached). Machine: {doc['machine']}, CPU.",
+        f"(CoACD) {doc['convex_pieces']['wall_s']:.1f} s"
+        f"{' (read from the cache)' if doc['convex_pieces']['cached'] else ' (computed)'}; they reach at most "
+        f"{doc['convex_pieces']['deepest_into_cavity_mm']:.1f} mm into the cavity "
+        f"({doc['convex_pieces']['cavity_points_inside_a_piece']} of {doc['convex_pieces']['cavity_points']} random "
+        f"cavity points lie inside a piece). Machine: {doc['machine']}, CPU.",
         "",
         f"Seed trajectory, {doc['media']}, pour seed {doc['seed']}:",
         "",
