@@ -17,12 +17,13 @@ def user_container_study_cmd(
     out: Annotated[Path, typer.Option(help="report folder")] = Path("reports/user-container"),
     backend: Annotated[Optional[list[str]], typer.Option(help="backend (repeatable); default mujoco")] = None,
     media: Annotated[str, typer.Option(help="media name")] = "10-balls",
-    seed: Annotated[int, typer.Option(help="seed of the particles' pour")] = 0,
+    seed: Annotated[Optional[list[int]], typer.Option(help="seed of the particles' pour (repeatable); default 0")] = None,
     depth: Annotated[bool, typer.Option("--depth/--no-depth", help="also scoop the container reconstructed from "
                                                                    "the bowl's virtual depth frame (first backend)")] = False,
 ) -> None:
     """A 130 x 90 x 45 mm elliptical bowl written as an STL in mm, read back as the user's container
-    and scooped with the seed trajectory; counts and wall times to OUT/user-container.json."""
+    and scooped with the seed trajectory; counts and wall times to OUT/user-container.json (rows
+    already there for the same files are kept)."""
     from ..scoop.media import MEDIA
     from ..studies.user_container import user_container_study
     from .common import UserError
@@ -31,14 +32,14 @@ def user_container_study_cmd(
     if media not in MEDIA:
         raise UserError(f"--media {media}: unknown; allowed: {', '.join(MEDIA)}")
     check_output_dir(out, "--out")
-    doc = user_container_study(out, tuple(names), media, seed, depth)
+    doc = user_container_study(out, tuple(names), media, tuple(seed or [0]), depth)
     t = Table(title=f"user container {doc['container']['opening_x_mm']} x {doc['container']['opening_y_mm']} mm, "
                     f"{media}, seed trajectory, roll {doc['roll_bucket_deg']:g} deg")
-    for col in ("container", "backend", "scooped", "overflow", "remaining", "through sheet", "collision", "verdict",
+    for col in ("container", "backend", "seed", "scooped", "overflow", "remaining", "through sheet", "collision", "verdict",
                 "wall s"):
         t.add_column(col)
     for r in doc["rows"]:
-        t.add_row(r["container"], r["backend"], str(r["scooped"]), str(r["overflow"]), str(r["remaining"]),
+        t.add_row(r["container"], r["backend"], str(r.get("seed", 0)), str(r["scooped"]), str(r["overflow"]), str(r["remaining"]),
                   str(r["through_sheet"]), str(r["collision"]), r["verdict"], f"{r['wall_s']:.1f}")
     console.print(t)
     console.print(f"wrote {out / 'user-container.json'}")

@@ -66,15 +66,17 @@ def write_elliptical_bowl(path: str | Path, **sizes) -> Path:
 
 
 def user_container_study(out: str | Path, backends: tuple[str, ...] = ("mujoco",), media: str = "10-balls",
-                         seed: int = 0, depth: bool = False) -> dict:
+                         seeds: tuple[int, ...] = (0,), depth: bool = False, depth_seeds: tuple[int, ...] | None = None,
+                         resume: bool = True) -> dict:
     """Write the 130 x 90 x 45 mm bowl into ``out``, load it as the user's container, scoop it with
-    the seed trajectory on each backend, and (``depth``) scoop the container reconstructed from its
-    virtual depth frame on the first backend; ``out/user-container.json`` holds the counts, wall
-    times and sources."""
+    the seed trajectory on each backend and pour seed, and (``depth``) scoop the container rebuilt
+    from its virtual depth frame on the first backend (pours ``depth_seeds``, default ``seeds``);
+    ``out/user-container.json`` holds the counts, wall times and sources. ``resume``: rows already
+    there for the same files (sha256), backend, media and seed are kept, not run again."""
     from ..containers import get_container
     from ..io import atomic_write_text, write_json
     from ..scoop.rollout import scoop, seed_trajectory
-    from ..user_container import mesh_spec, pieces_intrusion
+    from ..user_container import convex_cached, mesh_spec, pieces_intrusion
 
     out = Path(out)
     stl = write_elliptical_bowl(out / "elliptical-bowl-130x90x45mm.stl")
@@ -82,37 +84,50 @@ def user_container_study(out: str | Path, backends: tuple[str, ...] = ("mujoco",
     t0 = time.perf_counter()
     container = get_container(name)
     load_s = time.perf_counter() - t0
-    from ..user_container import convex_cached
-
     cached = convex_cached(container.mesh())
     t0 = time.perf_counter()
     n_pieces = len(container.convex_pieces())
     pieces_s = time.perf_counter() - t0
     intrusion = pieces_intrusion(container)
     traj, spec = seed_trajectory(name)
-    rows = []
+    old_rows = []
+    if resume and (out / "user-container.json").is_file():
+        import json
+
+        old_rows = json.loads((out / "user-container.json").read_text()).get("rows", [])
+    rows: list[dict] = []
     doc = {"kind": "user-container", "container": container.summary(), "load_s": load_s,
            "convex_pieces": {"count": n_pieces, "wall_s": pieces_s, "cached": cached,
                              "deepest_into_cavity_mm": 1e3 * intrusion["deepest_m"],
                              "cavity_points_inside_a_piece": intrusion["inside_a_piece"],
                              "cavity_points": intrusion["cavity_points"],
                              "note": "CoACD (xsim.user_container.COACD_SETTINGS); wall_s is the cache's read when cached"},
-           "media": media, "seed": seed, "trajectory": "the seed (perception of the mesh -> ring compass -> parabola)",
+           "media": media, "trajectory": "the seed (perception of the mesh -> ring compass -> parabola)",
            "roll_bucket_deg": traj.roll_bucket_deg, "machine": platform.processor() or platform.machine(),
            "rows": rows}
 
-    def run(backend: str, which: str, cname: str, sp) -> None:
-        r = scoop(backend, cname, media, sp, seed=seed, roll_deg=traj.roll_bucket_deg if which == "mesh" else None)
-        rows.append({"container": which, "backend": backend, "scooped": r.scooped, "overflow": r.overflow,
-                     "remaining": r.remaining, "through_sheet": r.through_sheet, "collision": r.collision,
-                     "unreached": r.unreached, "loss": r.loss, "verdict": r.verdict, "failure": r.failure,
-                     "wall_s": r.wall_s, "sim_s": r.sim_s, "n_particles": r.n_particles,
-                     "source": get_container(cname).source})
+    def save() -> None:
         write_json(out / "user-container.json", doc)
         atomic_write_text(out / "README.md", summary_markdown(doc))
 
+    def run(backend: str, which: str, cname: str, sp, seed: int) -> None:
+        source = get_container(cname).source
+        for r in old_rows:
+            if (r.get("container"), r.get("backend"), r.get("seed", 0), r.get("media", media)) == (which, backend, seed, media) \
+                    and r.get("source", {}).get("sha256") == source["sha256"]:
+                rows.append(r)
+                return
+        r = scoop(backend, cname, media, sp, seed=seed, roll_deg=traj.roll_bucket_deg if which == "mesh" else None)
+        rows.append({"container": which, "backend": backend, "media": media, "seed": seed, "scooped": r.scooped,
+                     "overflow": r.overflow, "remaining": r.remaining, "through_sheet": r.through_sheet,
+                     "collision": r.collision, "unreached": r.unreached, "loss": r.loss, "verdict": r.verdict,
+                     "failure": r.failure, "wall_s": r.wall_s, "sim_s": r.sim_s, "n_particles": r.n_particles,
+                     "roll_bucket_deg": r.roll_bucket_deg, "source": source})
+        save()
+
     for backend in backends:
-        run(backend, "mesh", name, spec)
+        for seed in seeds:
+            run(backend, "mesh", name, spec, seed)
     if depth:
         from ..scoop.depth import depth_spec, render_container_depth
 
@@ -121,9 +136,12 @@ def user_container_study(out: str | Path, backends: tuple[str, ...] = ("mujoco",
         dtraj, dspec = seed_trajectory(dname)
         doc["depth"] = {"frame": str(frame), "camera": str(camera), "container": get_container(dname).summary(),
                         "seed_waypoints_max_diff_mm": float(1e3 * np.abs(dtraj.waypoints - traj.waypoints).max())}
-        run(backends[0], "depth", dname, dspec)
-    write_json(out / "user-container.json", doc)
-    atomic_write_text(out / "README.md", summary_markdown(doc))
+        for seed in seeds if depth_seeds is None else depth_seeds:
+            run(backends[0], "depth", dname, dspec, seed)
+    # rows of earlier runs on the same files, not asked for this time, stay
+    current = {container.source["sha256"]} | ({get_container(dname).source["sha256"]} if depth else set())
+    rows += [r for r in old_rows if r not in rows and r.get("source", {}).get("sha256") in current]
+    save()
     return doc
 
 
@@ -145,13 +163,13 @@ def summary_markdown(doc: dict) -> str:
         f"({doc['convex_pieces']['cavity_points_inside_a_piece']} of {doc['convex_pieces']['cavity_points']} random "
         f"cavity points lie inside a piece). Machine: {doc['machine']}, CPU.",
         "",
-        f"Seed trajectory, {doc['media']}, pour seed {doc['seed']}:",
+        f"Seed trajectory, {doc['media']}, one row per backend and pour seed:",
         "",
-        "| container | backend | scooped | overflow | remaining | through sheet | collision | verdict | wall s |",
-        "| --- | --- | ---: | ---: | ---: | ---: | ---: | --- | ---: |",
+        "| container | backend | pour seed | scooped | overflow | remaining | through sheet | collision | verdict | wall s |",
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- | ---: |",
     ]
     for r in doc["rows"]:
-        lines.append(f"| {r['container']} | {r['backend']} | {r['scooped']} | {r['overflow']} | {r['remaining']} | "
+        lines.append(f"| {r['container']} | {r['backend']} | {r.get('seed', 0)} | {r['scooped']} | {r['overflow']} | {r['remaining']} | "
                      f"{r['through_sheet']} | {r['collision']} | {r['verdict']} | {r['wall_s']:.0f} |")
     if "depth" in doc:
         d = doc["depth"]
