@@ -295,3 +295,42 @@ def test_elliptical_bowl_and_its_depth_frames_rebuild_scoop_alike_on_mujoco(tmp_
     assert mesh["verdict"] == "ok" and mesh["scooped"] >= 1, mesh
     assert depth["verdict"] == "ok" and abs(depth["scooped"] - mesh["scooped"]) <= 1, (mesh, depth)
     assert doc["depth"]["seed_waypoints_max_diff_mm"] < 3.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("backend, shapes", [("mujoco", "pieces"), ("pybullet", "pieces"), ("warp", "mesh")])
+def test_every_backend_builds_the_users_container_from_its_mesh(bowl_stl, backend, shapes):
+    from xsim.backends.base import BackendUnavailable, get_backend
+    from xsim.scoop.media import scoop_scene
+    from xsim.scoop.rollout import seed_trajectory
+
+    try:
+        engine = get_backend(backend)
+    except BackendUnavailable as err:
+        pytest.skip(str(err))
+    name = mesh_spec(bowl_stl, "mm")
+    traj, spec = seed_trajectory(name)
+    c = get_container(name)
+    sim = engine.build(scoop_scene(name, "10-balls", spec, roll_deg=traj.roll_bucket_deg))
+    expected = len(c.convex_pieces()) if shapes == "pieces" else 1
+    assert sim.contact_objects()["container"] == expected
+
+
+def test_depth_with_a_mask_rebuilds_the_bowl_and_writes_it_as_an_stl(tmp_path, capsys, bowl_stl, bowl_frame):
+    from PIL import Image
+
+    from xsim.scoop.perception import load_depth
+
+    frame, camera = bowl_frame
+    depth = load_depth(frame)
+    mask = np.isfinite(depth) & (depth < np.nanmax(depth) - 1.5e-3)  # nearer than the table: the bowl
+    Image.fromarray((mask * 255).astype(np.uint8)).save(tmp_path / "mask.png")
+    out = tmp_path / "rebuilt.stl"
+    code, stdout, err = cli(capsys, "containers", "--depth", str(frame), "--camera", str(camera),
+                            "--mask", str(tmp_path / "mask.png"), "--write-mesh", str(out))
+    assert code == 0, err
+    assert "3 mm wall thickness" in " ".join(stdout.split())
+    rebuilt = get_container(mesh_spec(out, "mm"))
+    original = get_container(mesh_spec(bowl_stl, "mm"))
+    assert (rebuilt.opening_x, rebuilt.opening_y, rebuilt.inner_depth) == pytest.approx(
+        (original.opening_x, original.opening_y, original.inner_depth), abs=1.5e-3)
