@@ -94,7 +94,8 @@ def user_container_study(out: str | Path, backends: tuple[str, ...] = ("mujoco",
     if resume and (out / "user-container.json").is_file():
         import json
 
-        old_rows = json.loads((out / "user-container.json").read_text()).get("rows", [])
+        old_rows = [{"seed": 0, "media": media, **r}  # rows written before seeds were recorded: pour 0
+                    for r in json.loads((out / "user-container.json").read_text()).get("rows", [])]
     rows: list[dict] = []
     doc = {"kind": "user-container", "container": container.summary(), "load_s": load_s,
            "convex_pieces": {"count": n_pieces, "wall_s": pieces_s, "cached": cached,
