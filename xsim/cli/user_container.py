@@ -18,6 +18,8 @@ def user_container_study_cmd(
     backend: Annotated[Optional[list[str]], typer.Option(help="backend (repeatable); default mujoco")] = None,
     media: Annotated[str, typer.Option(help="media name")] = "10-balls",
     seed: Annotated[Optional[list[int]], typer.Option(help="seed of the particles' pour (repeatable); default 0")] = None,
+    coacd_seed: Annotated[Optional[list[int]], typer.Option(help="also scoop the mesh (first backend, first pour) "
+                                                                 "with convex pieces from this CoACD seed (repeatable)")] = None,
     depth: Annotated[bool, typer.Option("--depth/--no-depth", help="also scoop the container reconstructed from "
                                                                    "the bowl's virtual depth frame (first backend)")] = False,
 ) -> None:
@@ -32,7 +34,7 @@ def user_container_study_cmd(
     if media not in MEDIA:
         raise UserError(f"--media {media}: unknown; allowed: {', '.join(MEDIA)}")
     check_output_dir(out, "--out")
-    doc = user_container_study(out, tuple(names), media, tuple(seed or [0]), depth)
+    doc = user_container_study(out, tuple(names), media, tuple(seed or [0]), depth, coacd_seeds=tuple(coacd_seed or ()))
     t = Table(title=f"user container {doc['container']['opening_x_mm']} x {doc['container']['opening_y_mm']} mm, "
                     f"{media}, seed trajectory, roll {doc['roll_bucket_deg']:g} deg")
     for col in ("container", "backend", "seed", "scooped", "overflow", "remaining", "through sheet", "collision", "verdict",

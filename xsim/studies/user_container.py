@@ -67,15 +67,18 @@ def write_elliptical_bowl(path: str | Path, **sizes) -> Path:
 
 def user_container_study(out: str | Path, backends: tuple[str, ...] = ("mujoco",), media: str = "10-balls",
                          seeds: tuple[int, ...] = (0,), depth: bool = False, depth_seeds: tuple[int, ...] | None = None,
-                         resume: bool = True) -> dict:
+                         resume: bool = True, coacd_seeds: tuple[int, ...] = ()) -> dict:
     """Write the 130 x 90 x 45 mm bowl into ``out``, load it as the user's container, scoop it with
     the seed trajectory on each backend and pour seed, and (``depth``) scoop the container rebuilt
     from its virtual depth frame on the first backend (pours ``depth_seeds``, default ``seeds``);
     ``out/user-container.json`` holds the counts, wall times and sources. ``resume``: rows already
-    there for the same files (sha256), backend, media and seed are kept, not run again."""
+    there for the same files (sha256), backend, media and seed are kept, not run again.
+    ``coacd_seeds``: the mesh again on the first backend and first pour, with convex pieces from
+    CoACD run with each of these seeds (how much the count owes to the decomposition)."""
     from ..containers import get_container
     from ..io import atomic_write_text, write_json
     from ..scoop.rollout import scoop, seed_trajectory
+    from ..user_container import COACD_SETTINGS as uc_settings
     from ..user_container import convex_cached, mesh_spec, pieces_intrusion
 
     out = Path(out)
@@ -102,6 +105,7 @@ def user_container_study(out: str | Path, backends: tuple[str, ...] = ("mujoco",
                              "deepest_into_cavity_mm": 1e3 * intrusion["deepest_m"],
                              "cavity_points_inside_a_piece": intrusion["inside_a_piece"],
                              "cavity_points": intrusion["cavity_points"],
+                             "coacd_seed": uc_settings["seed"],
                              "note": "CoACD (xsim.user_container.COACD_SETTINGS); wall_s is the cache's read when cached"},
            "media": media, "trajectory": "the seed (perception of the mesh -> ring compass -> parabola)",
            "roll_bucket_deg": traj.roll_bucket_deg, "machine": platform.processor() or platform.machine(),
@@ -111,14 +115,15 @@ def user_container_study(out: str | Path, backends: tuple[str, ...] = ("mujoco",
         write_json(out / "user-container.json", doc)
         atomic_write_text(out / "README.md", summary_markdown(doc))
 
-    def run(backend: str, which: str, cname: str, sp, seed: int) -> None:
+    def run(backend: str, which: str, cname: str, sp, seed: int, use_cache: bool = True) -> None:
         source = get_container(cname).source
         for r in old_rows:
             if (r.get("container"), r.get("backend"), r.get("seed", 0), r.get("media", media)) == (which, backend, seed, media) \
                     and r.get("source", {}).get("sha256") == source["sha256"]:
                 rows.append(r)
                 return
-        r = scoop(backend, cname, media, sp, seed=seed, roll_deg=traj.roll_bucket_deg if which == "mesh" else None)
+        r = scoop(backend, cname, media, sp, seed=seed, roll_deg=traj.roll_bucket_deg if which == "mesh" else None,
+                  use_cache=use_cache)
         rows.append({"container": which, "backend": backend, "media": media, "seed": seed, "scooped": r.scooped,
                      "overflow": r.overflow, "remaining": r.remaining, "through_sheet": r.through_sheet,
                      "collision": r.collision, "unreached": r.unreached, "loss": r.loss, "verdict": r.verdict,
@@ -129,6 +134,16 @@ def user_container_study(out: str | Path, backends: tuple[str, ...] = ("mujoco",
     for backend in backends:
         for seed in seeds:
             run(backend, "mesh", name, spec, seed)
+    from .. import user_container as uc
+
+    for coacd_seed in coacd_seeds:  # a rolled hand kept in memory holds the other pieces: no roll cache
+        saved = dict(uc.COACD_SETTINGS)
+        uc.COACD_SETTINGS["seed"] = int(coacd_seed)
+        try:
+            run(backends[0], f"mesh, CoACD seed {coacd_seed}", name, spec, seeds[0], use_cache=False)
+        finally:
+            uc.COACD_SETTINGS.clear()
+            uc.COACD_SETTINGS.update(saved)
     if depth:
         from ..scoop.depth import depth_spec, render_container_depth
 
@@ -162,7 +177,8 @@ def summary_markdown(doc: dict) -> str:
         f"{' (read from the cache)' if doc['convex_pieces']['cached'] else ' (computed)'}; they reach at most "
         f"{doc['convex_pieces']['deepest_into_cavity_mm']:.1f} mm into the cavity "
         f"({doc['convex_pieces']['cavity_points_inside_a_piece']} of {doc['convex_pieces']['cavity_points']} random "
-        f"cavity points lie inside a piece). Machine: {doc['machine']}, CPU.",
+        f"cavity points lie inside a piece, CoACD seed {doc['convex_pieces'].get('coacd_seed', 0)}). Machine: "
+        f"{doc['machine']}, CPU, shared with other work: wall times vary with its load.",
         "",
         f"Seed trajectory, {doc['media']}, one row per backend and pour seed:",
         "",
