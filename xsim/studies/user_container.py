@@ -113,7 +113,7 @@ def user_container_study(out: str | Path, backends: tuple[str, ...] = ("mujoco",
 
     def save() -> None:
         write_json(out / "user-container.json", doc)
-        atomic_write_text(out / "README.md", summary_markdown(doc))
+        atomic_write_text(out / "README.md", summary_markdown(doc, out))
 
     def run(backend: str, which: str, cname: str, sp, seed: int, use_cache: bool = True) -> None:
         source = get_container(cname).source
@@ -161,8 +161,9 @@ def user_container_study(out: str | Path, backends: tuple[str, ...] = ("mujoco",
     return doc
 
 
-def summary_markdown(doc: dict) -> str:
-    """The study's document as a short markdown page (every number from ``doc``)."""
+def summary_markdown(doc: dict, out: str | Path | None = None) -> str:
+    """The study's document as a short markdown page (every number from ``doc``, and from the
+    ``xsim optimize`` runs in ``out/optimize-*/result.json`` where there are any)."""
     c = doc["container"]
     lines = [
         "# A container that is none of the twelve",
@@ -195,4 +196,15 @@ def summary_markdown(doc: dict) -> str:
                       f"through the frame's iso-height contours, a {d['container']['wall_thickness_mm']} mm wall "
                       "assumed. Its seed trajectory differs from the mesh's by at most "
                       f"{d['seed_waypoints_max_diff_mm']:.2f} mm at a waypoint."]
+    for result in sorted(Path(out).glob("optimize-*/result.json")) if out is not None else []:
+        import json
+
+        r = json.loads(result.read_text())
+        seed, best, m = r["seed_evaluation"], r["best"], r["manifest"]
+        lines += ["", f"`xsim optimize` on this bowl ({result.parent.name}/): {m['problem']['backend']}, "
+                      f"{m['problem']['media']}, popsize {m['budget']['popsize']}, {r['generations_done']} generations, "
+                      f"{r['evaluations']} rollouts in {r['wall_s']:.0f} s. Seed: {seed['scooped']}/{seed['n_particles']} "
+                      f"scooped, collision {seed['collision']}, loss {seed['loss']:+.2f}; best (generation "
+                      f"{r['best_generation']}): {best['scooped']}/{best['n_particles']} scooped, collision "
+                      f"{best['collision']}, loss {best['loss']:+.2f}, roll {best['roll_bucket_deg']:g} deg."]
     return "\n".join(lines) + "\n"
