@@ -26,7 +26,6 @@ own camera's and for the tests.
 from __future__ import annotations
 
 import hashlib
-import json
 from pathlib import Path
 from urllib.parse import quote, urlencode
 
