@@ -66,8 +66,8 @@ PIXEL_M = 0.5e-3  # spacing of the height map's vertical rays
 RIM_EPS_M = 0.5e-3  # the rim's section is taken this far below the rim top (a plateau has no iso-line)
 CONVEX_CACHE_ENV = "XSIM_CACHE"  # folder for cached convex pieces (default ~/.cache/xsim)
 # CoACD's settings for the pieces (threshold: concavity, a fraction of the bounding box diagonal;
-# preprocessing off: the mesh is checked watertight already). Measured on a 136 x 96 x 48 mm
-# elliptical bowl: see docs.
+# preprocessing off: the mesh is checked watertight already). What the pieces cost and how far
+# they reach into a bowl's cavity: reports/user-container (xsim user-container-study).
 COACD_SETTINGS = {"threshold": 0.05, "preprocess_mode": "off", "seed": 0}
 
 
