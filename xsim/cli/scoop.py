@@ -17,6 +17,8 @@ from rich.markup import escape
 from rich.console import Console
 from rich.table import Table
 
+from .container_option import Camera, ContainerUnits, Depth, Mask, container_name, container_source
+
 __all__ = ["app", "register", "scoop", "containers", "trajectory_export", "parse_params"]
 
 app = typer.Typer(add_completion=False)
@@ -79,7 +81,12 @@ def _trajectory(container: str, params, direction: str, n_waypoints: int, speed:
 @app.command()
 def scoop(
     backend: Annotated[str, typer.Option(help="backend name")] = "mujoco",
-    container: Annotated[str, typer.Option(help="container name (xsim containers)")] = "bowl-medium",
+    container: Annotated[str, typer.Option(help="container name (xsim containers) or a mesh file (.stl, .obj, "
+                                                ".ply) with --container-units")] = "bowl-medium",
+    container_units: ContainerUnits = None,
+    depth: Depth = None,
+    camera: Camera = None,
+    mask: Mask = None,
     media: Annotated[str, typer.Option(help="10-balls, 20-balls or rice (rice-150, rice-600: the same 50 g in "
                                             "other grain counts)")] = "10-balls",
     params: Annotated[Optional[str], typer.Option(help="k1,k2,a1,b1,dangle (1/m, 1/m, m, m, deg); default: the seed")] = None,
@@ -102,6 +109,7 @@ def scoop(
 
     from .common import check_output_file
 
+    container = container_name(container, container_units, depth, camera, mask)
     _check(backend, container, media)
     check_hand(hand)
     if json_path is not None:
@@ -132,6 +140,7 @@ def scoop(
         r = run(backend, container, media, spec, roll_deg=roll, seed=seed, hand_model=hand, observer=recorder,
                 config=config)
     doc = r.as_dict()
+    doc["container_source"] = container_source(container)
     what = "rigid spoon of the cone at" if hand == "spoon" else "roll"
     t = Table(title=f"{container}, {media}, {backend}, {what} {r.roll_bucket_deg:g} deg")
     for col in ("scooped", "overflow", "remaining", "through sheet", "collision", "unreached", "loss", "n", "verdict",
@@ -226,13 +235,71 @@ def _load_trajectory(path: Path):
 
 
 @app.command()
-def containers() -> None:
-    """The twelve containers and their sizes (mm) and prior roll."""
+def containers(
+    render_depth: Annotated[Optional[tuple[str, Path]], typer.Option(
+        "--render-depth", metavar="NAME OUT", help="write the virtual depth camera's frame of container NAME (a "
+                                                   "built-in, or a mesh file with --container-units) to OUT (.png "
+                                                   "16-bit mm, or .npy float m) and its camera beside it "
+                                                   "(OUT-stem.camera.json)")] = None,
+    container_units: ContainerUnits = None,
+    depth: Depth = None,
+    camera: Camera = None,
+    mask: Mask = None,
+    write_mesh: Annotated[Optional[Path], typer.Option(
+        "--write-mesh", help="with --depth: write the reconstructed container as an STL in mm")] = None,
+) -> None:
+    """The twelve containers and their sizes (mm) and prior roll; or the user's container from a
+    depth frame (--depth), or a depth frame of a container (--render-depth)."""
     from ..containers import containers_table
 
-    rows = containers_table()
-    t = Table(title="containers (mm)", caption="sizes are xsim's assumptions: the paper gives no container "
-                                                "dimensions (validation/containers.md)")
+    if render_depth is not None:
+        from ..scoop.depth import camera_file_for, render_container_depth
+        from .common import check_output_file
+
+        name, out = render_depth
+        if out.suffix.lower() not in (".png", ".npy"):
+            raise _user_error(f"--render-depth {name} {out}: suffix must be .png or .npy")
+        check_output_file(out, "--render-depth")
+        check_output_file(camera_file_for(out), "--render-depth")
+        name = container_name(name, container_units, option="--render-depth")
+        frame, cam = render_container_depth(name, out)
+        console.print(f"wrote {frame} and {cam} (the camera: intrinsics and camera_to_world)")
+        return
+    if depth is not None or camera is not None or mask is not None:
+        from ..containers import get_container
+
+        if write_mesh is not None:
+            from .common import check_output_file
+
+            if write_mesh.suffix.lower() != ".stl":
+                raise _user_error(f"--write-mesh {write_mesh}: suffix must be .stl")
+            check_output_file(write_mesh, "--write-mesh")
+        if depth is None:
+            raise _user_error("--camera and --mask go with --depth FRAME")
+        name = container_name("", container_units, depth, camera, mask)
+        c = get_container(name)
+        rows = [{**c.summary(), "name": depth.name}]
+        caption = (f"reconstructed from the frame: the inner wall as seen, the {c.wall_thickness * 1e3:g} mm wall "
+                   "thickness assumed")
+        t = Table(title=f"container seen in {depth.name} (mm): rim ring-compass points")
+        for col in ("direction", "x", "y", "z"):
+            t.add_column(col, justify="right")
+        from ..containers import COMPASS_DIRECTIONS
+
+        for d, p in zip(COMPASS_DIRECTIONS, c.source["rim_compass_mm"]):
+            t.add_row(d, *(f"{v:.1f}" for v in p))
+        console.print(t)
+        if write_mesh is not None:
+            from ..io import atomic_write_bytes
+
+            mesh = c.mesh()
+            mesh.apply_scale(1e3)
+            atomic_write_bytes(write_mesh, mesh.export(file_type="stl"))
+            console.print(f"wrote {write_mesh} (mm; the wall thickness {c.wall_thickness * 1e3:g} mm is assumed)")
+    else:
+        rows = containers_table()
+        caption = "sizes are xsim's assumptions: the paper gives no container dimensions (validation/containers.md)"
+    t = Table(title="containers (mm)", caption=caption)
     cols = ("name", "opening_x_mm", "opening_y_mm", "min_opening_mm", "floor_scale_mm", "height_mm",
             "inner_depth_mm", "wall_thickness_mm", "base_thickness_mm", "angle_initial_deg")
     heads = ("name", "open x", "open y", "min open", "floor", "height", "depth", "wall", "base", "roll0 deg")
@@ -246,7 +313,11 @@ def containers() -> None:
 @app.command("trajectory-export")
 def trajectory_export(
     out: Annotated[Path, typer.Argument(help="output file: .json or .csv")],
-    container: Annotated[str, typer.Option(help="container name")] = "bowl-medium",
+    container: Annotated[str, typer.Option(help="container name or a mesh file with --container-units")] = "bowl-medium",
+    container_units: ContainerUnits = None,
+    depth: Depth = None,
+    camera: Camera = None,
+    mask: Mask = None,
     params: Annotated[Optional[str], typer.Option(help="k1,k2,a1,b1,dangle; default: the seed")] = None,
     direction: Annotated[str, typer.Option(help="compass direction d* of the seed path")] = "N",
     n_waypoints: Annotated[int, typer.Option(help="waypoints along the curve")] = 21,
@@ -257,6 +328,7 @@ def trajectory_export(
     bucket."""
     from ..io import atomic_write_text
 
+    container = container_name(container, container_units, depth, camera, mask)
     _check("mujoco", container, None)
     if n_waypoints < 2:
         raise _user_error(f"--n-waypoints {n_waypoints}: need at least 2")
@@ -271,6 +343,7 @@ def trajectory_export(
     if suffix == ".json":
         doc = traj.to_dict()
         doc["speed_m_per_s"] = spec.speed
+        doc["container"] = container_source(container)
         doc["controller"] = {
             "frames": "world: z up, table at z = 0; quaternions (w, x, y, z), hand -> world",
             "hand_pose": "apex of the cone (the hand frame's origin), carried apex_offset_m above each waypoint; "
@@ -281,7 +354,8 @@ def trajectory_export(
         atomic_write_text(out, json.dumps(doc, indent=2) + "\n")
     else:
         cols = list(rows[0])
-        lines = [f"# {line}" for line in CSV_HEADER] + [",".join(cols)]
+        source = ", ".join(f"{k} {v}" for k, v in container_source(container).items())
+        lines = [f"# {line}" for line in CSV_HEADER] + [f"# container: {source}", ",".join(cols)]
         lines += [",".join(_fmt(row[c]) for c in cols) for row in rows]
         atomic_write_text(out, "\n".join(lines) + "\n")
     console.print(f"wrote {out} ({len(rows)} waypoints, roll bucket {traj.roll_bucket_deg:g} deg)")
