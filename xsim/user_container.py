@@ -154,9 +154,9 @@ class HeightMap:
 
 
 def _area_centroid(xy: np.ndarray) -> tuple[float, np.ndarray]:
-    from .containers import _polygon_area_centroid
+    from .containers import polygon_area_centroid
 
-    return _polygon_area_centroid(xy)
+    return polygon_area_centroid(xy)
 
 
 def _contains(ring_xy: np.ndarray, point_xy: np.ndarray) -> bool:

@@ -141,10 +141,10 @@ def reconstruct(rings: list[np.ndarray], floor_z: float, rim_z: float, wall_m: f
     """The closed solid lofted through the inner-wall contours ``rings`` (bottom -> top, each
     (k, 3) at one height), floor at ``floor_z``, rim top at ``rim_z``, an outer wall ``wall_m``
     outside the inner one down to the table at ``table_z``."""
-    from ..containers import _polygon_area_centroid
+    from ..containers import polygon_area_centroid
     from ..user_container import polar_radius
 
-    centre = _polygon_area_centroid(np.asarray(rings[0], float)[:, :2])[1]
+    centre = polygon_area_centroid(np.asarray(rings[0], float)[:, :2])[1]
     phi = np.linspace(0.0, 2 * np.pi, n_azimuth, endpoint=False)
     u = np.stack([np.cos(phi), np.sin(phi)], -1)
     levels = []
