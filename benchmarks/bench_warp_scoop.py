@@ -72,13 +72,16 @@ def kernel_profile(batch, chunk: int, device: str, top: int = 15) -> list | None
 
 
 def measure(n: int, containers: list[str], device: str, control_steps: int, roll_device: str,
-            workers: int, profile: bool = False, step_kernel: str = "one-launch") -> dict:
+            workers: int, profile: bool = False, step_kernel: str = "one-launch", observe: bool = True,
+            precision: str | None = None) -> dict:
     config = ScoopConfig()
     scenes = scenes_for(n, containers, roll_device)
     t0 = time.perf_counter()
     rolled = [rolled_hand("warp", sc, True) for sc in scenes]
     roll_s = time.perf_counter() - t0
     settings = {**rolled[0][0].settings, "device": device, "step_kernel": step_kernel}
+    if precision is not None:
+        settings["precision"] = precision
     t0 = time.perf_counter()
     batch = get_backend("warp").build(scenes, **settings)
     snaps = {}
@@ -101,7 +104,8 @@ def measure(n: int, containers: list[str], device: str, control_steps: int, roll
         batch.step(chunk)
         wp.synchronize_device(device)
         t1 = time.perf_counter()
-        observe_worlds(k, motions, views, [w for w, m in enumerate(motions) if not m.done], observers)
+        if observe:
+            observe_worlds(k, motions, views, [w for w, m in enumerate(motions) if not m.done], observers)
         step_s += t1 - t0
         observe_s += time.perf_counter() - t1
     if observers is not None:
@@ -109,7 +113,8 @@ def measure(n: int, containers: list[str], device: str, control_steps: int, roll
     kernels = kernel_profile(batch, chunk, device) if profile else None
     failed = sum(m.failure is not None for m in motions)
     per = (step_s + observe_s) / steps
-    return {"step_kernel": step_kernel, "worlds": n, "containers": len(set(sc.container for sc in scenes)), "control_steps": steps,
+    return {"step_kernel": step_kernel, "observed": observe, "precision": batch.settings.get("precision"),
+            "world_steps_per_s": n * chunk / (step_s / steps), "worlds": n, "containers": len(set(sc.container for sc in scenes)), "control_steps": steps,
             "roll_device": roll_device, "observe_workers": workers,
             "substeps_per_control_step": chunk * int(batch.settings.get("substeps", 1)),
             "roll_s": roll_s, "build_and_load_s": build_s,
@@ -136,6 +141,9 @@ def main() -> None:
     ap.add_argument("--step-kernel", nargs="+", choices=("one-launch", "per-launch"), default=["one-launch"],
                     help="the engine's step kernels; several: each measured in turn")
     ap.add_argument("--json", default=None, help="also write every row to this file")
+    ap.add_argument("--no-observe", action="store_true",
+                    help="step the engine only (no host observation): the engine's world-steps/s at large counts")
+    ap.add_argument("--precision", choices=("float64", "float32"), default=None, help="of the batch (the rolls keep theirs)")
     ap.add_argument("--roll-only", action="store_true",
                     help="time only the first container's roll (uncached, after a warm-up roll that compiles)")
     args = ap.parse_args()
@@ -160,7 +168,7 @@ def main() -> None:
         for workers in args.observe_workers:
             for kernel in args.step_kernel:
                 row = measure(n, args.containers, args.device, args.control_steps, args.roll_device, workers,
-                              args.kernel_profile, kernel)
+                              args.kernel_profile, kernel, not args.no_observe, args.precision)
                 rows.append(row)
                 print(json.dumps(row), flush=True)
                 if args.json:

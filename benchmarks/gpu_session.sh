@@ -98,6 +98,20 @@ native)
     --control-steps 10 --containers bowl-medium --step-kernel one-launch per-launch --kernel-profile \
     --json "$out/scoop-control-step.json" 2>&1 | grep -v '^Warp\|^   \|^ \|^{'
   ;;
+sidebyside)
+  # world-steps/s of our Warp solver (one-launch; cloth: roll-60 sheet, scoop: bowl-medium with 10 balls,
+  # the engine alone) and of MJWarp on the same scenes, at 1 to 8192 worlds, on this card
+  case "$(head -n 2 "$out/card.txt" | tail -n 1)" in *H200*) bw=4800 ;; *H100*) bw=3350 ;; *) bw=0 ;; esac
+  for prec in float32 float64; do
+    timeout $(( budget * 10 / 100 )) python3 benchmarks/bench_warp.py --device cuda --precision $prec --worlds 1 64 1024 8192 \
+      --steps 100 --step-kernel one-launch --peak-bandwidth-gbs $bw --json "$out/cloth-one-launch-$prec.json" 2>&1 | grep -v '^Warp\|^   \|^ '
+    timeout $(( budget * 12 / 100 )) python3 benchmarks/bench_warp_scoop.py --device cuda --roll-device cuda --worlds 1 64 1024 8192 \
+      --control-steps 4 --containers bowl-medium --no-observe --precision $prec --json "$out/scoop-engine-$prec.json" 2>&1 \
+      | grep -v '^Warp\|^   \|^ \|^{'
+  done
+  timeout $(( $(left) - 10 )) python3 benchmarks/bench_mjwarp.py --device cuda --worlds 1 64 1024 8192 --steps 50 \
+    --json "$out/mjwarp.json" > "$out/mjwarp.log" 2>&1; grep -v "solver iterations limit\|warn_overflow\|^Warp " "$out/mjwarp.log" | tail -n 20
+  ;;
 mjwarp)
   timeout $(( $(left) - 10 )) python3 benchmarks/bench_mjwarp.py --device cuda --worlds 1 64 1024 8192 \
     --json "$out/mjwarp.json" > "$out/mjwarp.log" 2>&1; grep -v "solver iterations limit\|warn_overflow\|^Warp " "$out/mjwarp.log"; echo "iteration-limit warnings: $(grep -c "solver iterations limit" "$out/mjwarp.log")"
@@ -136,6 +150,6 @@ ablate|softrigid)
   keep=.; [ "$step" = softrigid ] && keep=$(for c in "$@"; do echo "${c%%:*}"; done | sort -u)
   tail -c 4000 "$out/$step-logs.txt"; tar -czf "$out/$step.tar.gz" -C "$runs" $keep
   ;;
-*) echo "unknown step $step: allowed install, native, warp, scoopbench, kprof, optimize, mjwarp, ablate, softrigid" >&2; exit 2 ;;
+*) echo "unknown step $step: allowed install, native, sidebyside, warp, scoopbench, kprof, optimize, mjwarp, ablate, softrigid" >&2; exit 2 ;;
 esac
 ls -la "$out"
