@@ -1,12 +1,11 @@
-"""Collect one GPU call's raw outputs (``gpu_session.sh native`` and ``mjwarp``) into reports/gpu/.
+"""Collect GPU calls' raw outputs (``gpu_session.sh native``, ``sidebyside``) into reports/gpu/summary.json.
 
-    python benchmarks/gpu_summary.py GPU_OUT_DIR [--reports reports/gpu]
+    python benchmarks/gpu_summary.py reports/gpu/h200-native reports/gpu/h100-sidebyside
 
-Copies the raw files (card.txt, *.json, *.txt) into ``REPORTS/raw/`` and writes
-``REPORTS/summary.json``: the card, world-substeps/s per precision and world count for each step
-kernel, the scoop control step's wall and engine time per world count, MJWarp's world-steps/s
-(where measured) and the optimiser's wall times (null until measured). Figures that a call did
-not measure keep the value of an earlier summary, with the card that measured them.
+Each folder is what one call returned ($OUT, copied under reports/gpu/), with its card.txt. Every
+figure in the summary names the card it was measured on; where two folders measured the same
+figure, the later folder's stands. Figures no call measured are null. The README and docs/gpu.md
+quote this file (``xsim docs``).
 """
 
 from __future__ import annotations
@@ -14,7 +13,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shutil
 from pathlib import Path
 
 
@@ -22,60 +20,68 @@ def _read(path: Path):
     return json.loads(path.read_text()) if path.exists() else None
 
 
-def _atomic_json(path: Path, data) -> None:
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(data, indent=1) + "\n")
-    os.replace(tmp, path)
+def _card(folder: Path) -> str | None:
+    lines = (folder / "card.txt").read_text().strip().splitlines() if (folder / "card.txt").exists() else []
+    return lines[-1].split(",")[0].strip() if lines else None
 
 
-def summarise(raw: Path, previous: dict | None) -> dict:
-    card = (raw / "card.txt").read_text().strip().splitlines()[-1] if (raw / "card.txt").exists() else None
-    out = dict(previous or {})
-    out["card"] = card
-    cloth: dict = {}
-    for kernel in ("one-launch", "per-launch"):
+def _by_worlds(rows, key: str) -> dict:
+    return {str(r["worlds"]): r[key] for r in rows if key in r}
+
+
+def summarise(folders: list[Path]) -> dict:
+    out: dict = {"optimize_paper_scale_wall_s": None, "optimize_popsize256_wall_s": None}
+    for folder in folders:
+        card, source = _card(folder), folder.name
+        for kernel, key in (("one-launch", "warp_world_substeps_per_s"), ("per-launch", "warp_world_substeps_per_s_per_launch")):
+            for prec in ("float32", "float64"):
+                data = _read(folder / f"cloth-{kernel}-{prec}.json")
+                if data:
+                    entry = out.setdefault(key, {})
+                    entry[prec] = _by_worlds(data["rows"], "world_substeps_per_s")
+                    entry["card"], entry["source"] = card, source
+                    same = _read(folder / f"cloth-one-launch-{prec}.json")
+                    if kernel == "per-launch" and same:  # the one-launch figure of the same call, for the ratio
+                        entry.setdefault("one_launch_same_call", {})[prec] = _by_worlds(same["rows"], "world_substeps_per_s")
+                    if kernel == "one-launch":
+                        frac = out.setdefault("warp_bandwidth_fraction", {})
+                        frac[prec] = _by_worlds(data["rows"], "bandwidth_fraction")
+                        frac["card"], frac["source"] = card, source
+        scoop = _read(folder / "scoop-control-step.json")
+        if scoop:
+            for kernel, key in (("one-launch", "scoop_control_step_ms"), ("per-launch", "scoop_control_step_ms_per_launch")):
+                rows = [r for r in scoop if r.get("step_kernel", "one-launch") == kernel]
+                out[key] = {**{str(r["worlds"]): 1e3 * r["wall_s_per_control_step"] for r in rows},
+                            "engine": {str(r["worlds"]): 1e3 * r["engine_step_s_per_control_step"] for r in rows},
+                            "observers": rows[0]["observe_workers"] if rows else None, "card": card, "source": source}
         for prec in ("float32", "float64"):
-            data = _read(raw / f"cloth-{kernel}-{prec}.json")
-            if not data:
-                continue
-            cloth.setdefault(kernel, {})[prec] = {str(r["worlds"]): r["world_substeps_per_s"] for r in data["rows"]}
-            cloth.setdefault(f"{kernel}_bandwidth_fraction", {})[prec] = {
-                str(r["worlds"]): r.get("bandwidth_fraction") for r in data["rows"]}
-    if cloth:
-        out["warp_world_substeps_per_s"] = cloth.get("one-launch", {})
-        out["warp_world_substeps_per_s_per_launch"] = cloth.get("per-launch", {})
-        out["warp_bandwidth_fraction"] = cloth.get("one-launch_bandwidth_fraction", {})
-        out["warp_cloth_card"] = card
-    scoop = _read(raw / "scoop-control-step.json")
-    if scoop:
-        for kernel, key in (("one-launch", "scoop_control_step_ms"), ("per-launch", "scoop_control_step_ms_per_launch")):
-            rows = [r for r in scoop if r.get("step_kernel", "one-launch") == kernel]
-            out[key] = {str(r["worlds"]): 1e3 * r["wall_s_per_control_step"] for r in rows}
-            out[key.replace("control_step_ms", "engine_ms")] = {
-                str(r["worlds"]): 1e3 * r["engine_step_s_per_control_step"] for r in rows}
-        out["scoop_card"] = card
-    mj = _read(raw / "mjwarp.json")
-    if mj:
-        rows = mj["rows"] if isinstance(mj, dict) and "rows" in mj else mj
-        out["mjwarp_world_steps_per_s"] = {str(r["worlds"]): r["world_steps_per_s"] for r in rows}
-        out["mjwarp_card"] = card
-    out.setdefault("optimize_paper_scale_wall_s", None)
-    out.setdefault("optimize_popsize256_wall_s", None)
+            engine = _read(folder / f"scoop-engine-{prec}.json")
+            if engine:
+                entry = out.setdefault("warp_scoop_engine_world_steps_per_s", {})
+                entry[prec] = _by_worlds(engine, "world_steps_per_s")
+                entry["card"], entry["source"] = card, source
+        for name in ("mjwarp-roll60.json", "mjwarp-scoop.json", "mjwarp.json"):
+            data = _read(folder / name)
+            if data:
+                entry = out.setdefault("mjwarp_world_steps_per_s", {})
+                for r in data["rows"]:
+                    if "world_steps_per_s" in r:
+                        entry.setdefault(r["scene"], {})[str(r["worlds"])] = r["world_steps_per_s"]
+                    else:
+                        entry.setdefault(f"{r['scene']}_errors", {})[str(r["worlds"])] = r.get("error")
+                entry["card"], entry["source"] = card, source
     return out
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("raw", type=Path, help="the folder a GPU call returned ($OUT)")
-    ap.add_argument("--reports", type=Path, default=Path("reports/gpu"))
+    ap.add_argument("folders", type=Path, nargs="+", help="the calls' folders, oldest first")
+    ap.add_argument("--out", type=Path, default=Path("reports/gpu/summary.json"))
     args = ap.parse_args()
-    dest = args.reports / "raw"
-    dest.mkdir(parents=True, exist_ok=True)
-    for f in sorted(args.raw.iterdir()):
-        if f.is_file() and f.suffix in (".json", ".txt"):
-            shutil.copyfile(f, dest / f.name)
-    summary = summarise(dest, _read(args.reports / "summary.json"))
-    _atomic_json(args.reports / "summary.json", summary)
+    summary = summarise(args.folders)
+    tmp = args.out.with_suffix(".tmp")
+    tmp.write_text(json.dumps(summary, indent=1) + "\n")
+    os.replace(tmp, args.out)
     print(json.dumps(summary, indent=1))
 
 
