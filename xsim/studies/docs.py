@@ -469,6 +469,77 @@ def _scoop_batch(root: Path) -> str:
                 "host observation ms / control step", "world control steps / s", "roll s"], rows)
 
 
+GPU_SUMMARY = "reports/gpu/summary.json"
+
+
+def _gpu(root: Path) -> dict:
+    return _load(root, GPU_SUMMARY)
+
+
+def _sci(v) -> str:
+    return "-" if v is None else f"{v:.3g}"
+
+
+def _gpu_step_kernels(root: Path) -> str:
+    """The one-launch step against the per-launch one, cloth alone, one card, one call."""
+    per = _gpu(root)["warp_world_substeps_per_s_per_launch"]
+    one = per["one_launch_same_call"]
+    rows = []
+    for prec in ("float32", "float64"):
+        for n in sorted(per.get(prec, {}), key=int):
+            a, b = one[prec].get(n), per[prec][n]
+            rows.append([prec, n, _sci(a), _sci(b), f"{a / b:.2f}" if a and b else "-"])
+    return _md([f"precision ({per['card']})", "worlds", "one-launch world-substeps/s",
+                "per-launch world-substeps/s", "one / per"], rows)
+
+
+def _gpu_side_by_side(root: Path) -> str:
+    """Our Warp solver and MJWarp, simulated seconds per wall second over all worlds, one card."""
+    g = _gpu(root)
+    cloth, mj, scoop = g["warp_world_substeps_per_s"], g["mjwarp_world_steps_per_s"], g["warp_scoop_engine_world_steps_per_s"]
+    dt_cloth, dt_mj_roll = 1e-4, 2.5e-4  # a Warp substep, an MJWarp step of the MuJoCo backend's roll model
+    rows = []
+    for n in sorted(set(cloth["float32"]) | set(mj.get("roll60", {})), key=int):
+        w32, w64 = cloth["float32"].get(n), cloth.get("float64", {}).get(n)
+        m = mj.get("roll60", {}).get(n)
+        s32 = w32 * dt_cloth if w32 else None
+        s64 = w64 * dt_cloth if w64 else None
+        sm = m * dt_mj_roll if m else None
+        rows.append(["roll-60 sheet", n, _f(s32), _f(s64), _f(sm, ".3f") if sm else ("out of memory" if "out of memory" in mj.get("roll60_errors", {}).get(n, "")
+                                                       else "-"),
+                     f"{s32 / sm:.0f}" if s32 and sm else "-", f"{s64 / sm:.0f}" if s64 and sm else "-"])
+    for n in sorted(set(scoop.get("float64", {})) | set(mj.get("scoop", {})), key=int):
+        w64, m = scoop.get("float64", {}).get(n), mj.get("scoop", {}).get(n)
+        w32 = scoop.get("float32", {}).get(n)
+        rows.append(["bowl-medium, 10 balls (engine)", n, _f(w32 * 1e-3) if w32 else "-", _f(w64 * 1e-3) if w64 else "-",
+                     _f(m * 1e-3, ".3f") if m else "-", f"{w32 / m:.1f}" if w32 and m else "-",
+                     f"{w64 / m:.1f}" if w64 and m else "-"])
+    return _md([f"scene ({cloth['card']})", "worlds", "Warp f32 sim s / s", "Warp f64 sim s / s", "MJWarp sim s / s",
+                "f32 / MJWarp", "f64 / MJWarp"], rows)
+
+
+def _gpu_headline(root: Path) -> str:
+    """One line per scene at 1024 worlds: our Warp solver's simulated time per wall second and MJWarp's."""
+    g = _gpu(root)
+    cloth, mj, scoop = g["warp_world_substeps_per_s"], g["mjwarp_world_steps_per_s"], g["warp_scoop_engine_world_steps_per_s"]
+    n = "1024"
+    rows = [["roll-60 sheet (float32)", _f(cloth["float32"][n] * 1e-4), _f(mj["roll60"][n] * 2.5e-4, ".2f"),
+             f"{cloth['float32'][n] * 1e-4 / (mj['roll60'][n] * 2.5e-4):.0f}x"],
+            ["bowl-medium, 10 balls, the engine (float64)", _f(scoop["float64"][n] * 1e-3), _f(mj["scoop"][n] * 1e-3),
+             f"{scoop['float64'][n] / mj['scoop'][n]:.1f}x"]]
+    return _md([f"1024 worlds on one {cloth['card']}", "Warp (ours) sim s / s", "MJWarp sim s / s", "ratio"], rows)
+
+
+def _gpu_scoop_step(root: Path) -> str:
+    """A batched scoop's control step (5 ms simulated), engine and host observation, both step kernels."""
+    g = _gpu(root)
+    one, per = g["scoop_control_step_ms"], g["scoop_control_step_ms_per_launch"]
+    rows = [[n, f"{one['engine'][n]:.1f}", f"{one[n] - one['engine'][n]:.0f}", f"{one[n]:.0f}",
+             f"{per['engine'][n]:.1f}", f"{per[n]:.0f}"] for n in sorted(one["engine"], key=int)]
+    return _md([f"worlds ({one['card']}, {one['observers']} observer)", "one-launch engine ms", "host observation ms",
+                "one-launch total ms", "per-launch engine ms", "per-launch total ms"], rows)
+
+
 def _tables() -> dict[str, FigureTable]:
     grip_files = tuple(f"reports/validation/grip-roll{r}.json" for r in ROLLS_DEG)
     hang_files = tuple(f"reports/validation/hang-roll{r}.json" for r in ROLLS_DEG)
@@ -570,6 +641,18 @@ def _tables() -> dict[str, FigureTable]:
             "--containers bowl-medium", _scoop_batch),
         "cuda-check": FigureTable(("reports/gpu-h200-first-run/warp_cuda_check.txt",),
                                   "python benchmarks/warp_cuda_check.py", _cuda_check),
+        "gpu-step-kernels": FigureTable((GPU_SUMMARY,), "bash benchmarks/gpu_session.sh native, then "
+                                        "python benchmarks/gpu_summary.py reports/gpu/h200-native reports/gpu/h100-sidebyside",
+                                        _gpu_step_kernels),
+        "gpu-side-by-side": FigureTable((GPU_SUMMARY,), "bash benchmarks/gpu_session.sh sidebyside, then "
+                                        "python benchmarks/gpu_summary.py reports/gpu/h200-native reports/gpu/h100-sidebyside",
+                                        _gpu_side_by_side),
+        "gpu-headline": FigureTable((GPU_SUMMARY,), "bash benchmarks/gpu_session.sh sidebyside, then "
+                                    "python benchmarks/gpu_summary.py reports/gpu/h200-native reports/gpu/h100-sidebyside",
+                                    _gpu_headline),
+        "gpu-scoop-step": FigureTable((GPU_SUMMARY,), "bash benchmarks/gpu_session.sh native, then "
+                                      "python benchmarks/gpu_summary.py reports/gpu/h200-native reports/gpu/h100-sidebyside",
+                                      _gpu_scoop_step),
     }
     t["deviations-static"] = FigureTable(("reports/validation/grip-roll60.json",), VALIDATE_ROLLS,
                                          lambda r: _deviations(r, "static"))
