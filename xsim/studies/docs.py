@@ -540,6 +540,22 @@ def _gpu_scoop_step(root: Path) -> str:
                 "one-launch total ms", "per-launch engine ms", "per-launch total ms"], rows)
 
 
+def _warp_cpu(root: Path) -> str:
+    """The Warp solver before and after its one-launch step and container grid, on the CPU, timed in turn."""
+    d = _load(root, "reports/warp-cpu/bench.json")
+    rows = []
+    for case, r in d.items():
+        res = r["runs"]["after"][0]
+        what = (f"half-angle {res['half_angle_deg']:.4f} deg, rim {res['rim_diameter_mm']:.4f} mm" if case == "roll"
+                else f"{res['scooped']} scooped / {res['overflow']} spilled / {res['remaining']} left / "
+                     f"{res['through_sheet']} through")
+        rows.append([case, str(len(r["runs"]["before"])), f"{r['median_cpu_s']['before']:.1f}",
+                     f"{r['median_cpu_s']['after']:.1f}", f"{r['before_over_after']:.2f}",
+                     "yes" if r["results_equal"] else "NO", what])
+    return _md(["case", "pairs", "before: CPU s (median)", "after: CPU s", "before / after", "results equal", "result"],
+               rows)
+
+
 def _tables() -> dict[str, FigureTable]:
     grip_files = tuple(f"reports/validation/grip-roll{r}.json" for r in ROLLS_DEG)
     hang_files = tuple(f"reports/validation/hang-roll{r}.json" for r in ROLLS_DEG)
@@ -647,6 +663,8 @@ def _tables() -> dict[str, FigureTable]:
         "gpu-side-by-side": FigureTable((GPU_SUMMARY,), "bash benchmarks/gpu_session.sh sidebyside, then "
                                         "python benchmarks/gpu_summary.py reports/gpu/h200-native reports/gpu/h100-sidebyside",
                                         _gpu_side_by_side),
+        "warp-cpu": FigureTable(("reports/warp-cpu/bench.json",),
+                                "python benchmarks/bench_warp_cpu.py --pairs 2 --json reports/warp-cpu/bench.json", _warp_cpu),
         "gpu-headline": FigureTable((GPU_SUMMARY,), "bash benchmarks/gpu_session.sh sidebyside, then "
                                     "python benchmarks/gpu_summary.py reports/gpu/h200-native reports/gpu/h100-sidebyside",
                                     _gpu_headline),
