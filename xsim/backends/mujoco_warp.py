@@ -246,6 +246,7 @@ class _Group:
         self.graph = None
         self.capture_error = ""
         self._cache: dict[str, np.ndarray] = {}
+        self._dirty: set[str] = set()
         with wp.ScopedDevice(device):
             mjw.forward(self.m, self.d)
         if wp.get_device(device).is_cuda and settings["graph"]:
@@ -268,6 +269,7 @@ class _Group:
         mjw.step(self.m, self.d)
 
     def step(self, n: int) -> None:
+        self.flush()
         self._cache.clear()
         with wp.ScopedDevice(self.device):
             for _ in range(n):
@@ -300,17 +302,29 @@ class _Group:
             raise SceneError(f"mujoco-warp world {w}: more contacts than nconmax={self.nconmax} per world; set "
                                f"settings.mujoco-warp.nconmax higher (it is sized from the scene when 0)")
 
-    # ---- host copies (one read per field per step) ---------------------------------------------
+    # ---- host copies: one read per field per step; edits go to the device before the next step
     def read(self, field: str) -> np.ndarray:
+        """The host copy of ``field`` (all worlds of the group), with any edits not yet flushed."""
         if field not in self._cache:
             src = self.m if field in ("site_pos", "body_gravcomp") else self.d
             self._cache[field] = getattr(src, field).numpy()
         return self._cache[field]
 
     def write(self, field: str, value: np.ndarray) -> None:
-        dst = self.m if field in ("site_pos", "body_gravcomp") else self.d
-        getattr(dst, field).assign(np.ascontiguousarray(value))
-        self._cache.clear()
+        """Set the host copy of ``field``; it reaches the device at the next ``flush``."""
+        self._cache[field] = np.ascontiguousarray(value)
+        self._dirty.add(field)
+
+    def edit(self, field: str) -> np.ndarray:
+        """The host copy of ``field`` to change in place (one device write per field per step)."""
+        self._dirty.add(field)
+        return self.read(field)
+
+    def flush(self) -> None:
+        for field in sorted(self._dirty):
+            dst = self.m if field in ("site_pos", "body_gravcomp") else self.d
+            getattr(dst, field).assign(self._cache[field])
+        self._dirty.clear()
 
     _STATE = ("qpos", "qvel", "act", "qacc_warmstart", "eq_active", "mocap_pos", "mocap_quat", "time")
 
@@ -335,11 +349,15 @@ class _Group:
             self.write(f, v)
 
     def refresh(self) -> None:
-        """Derived quantities (positions of bodies and flex vertices) of the state now on the device."""
+        """Derived quantities (positions of bodies and flex vertices) of the state as edited;
+        the solver's warm start as it was (``forward`` leaves it for the next step)."""
         warm = self.read("qacc_warmstart").copy()
+        self.flush()
         with wp.ScopedDevice(self.device):
             mjw.forward(self.m, self.d)
+        self._cache.clear()
         self.write("qacc_warmstart", warm)
+        self.flush()
 
 
 class MujocoWarpBatch(Batch):
@@ -411,12 +429,11 @@ class MujocoWarpBatch(Batch):
     def world_stage(self, w: int, stage: int) -> None:
         """World ``w``'s roll links to ``stage`` (and its grip, if any, to that stage's places)."""
         g, k = self.where(w)
-        active = g.read("eq_active").copy()
+        active = g.edit("eq_active")
         for ids in g.host._stage_eq:
             active[k, ids] = False
         if stage:
             active[k, g.host._stage_eq[stage - 1]] = True
-        g.write("eq_active", active)
         self._stage[w] = stage
         if w in self._views:
             self._views[w].stage = stage
@@ -440,17 +457,13 @@ class MujocoWarpBatch(Batch):
         g, k = self.where(w)
         quat = np.zeros(4)
         mujoco.mju_mat2Quat(quat, np.ascontiguousarray(R, float).ravel())
-        pos, q = g.read("mocap_pos").copy(), g.read("mocap_quat").copy()
-        pos[k, 0], q[k, 0] = p, quat
-        g.write("mocap_pos", pos)
-        g.write("mocap_quat", q)
+        g.edit("mocap_pos")[k, 0] = p
+        g.edit("mocap_quat")[k, 0] = quat
 
     def set_sites(self, w: int, targets: np.ndarray) -> None:
         """World ``w``'s grip sites (on the mocap hand body) at ``targets`` (G, 3), hand frame."""
         g, k = self.where(w)
-        site = g.read("site_pos").copy()
-        site[k, g.host._grip_site] = targets
-        g.write("site_pos", site)
+        g.edit("site_pos")[k, g.host._grip_site] = targets
 
     def engage_grip(self, worlds=None) -> None:
         for w in self._worlds(worlds):
@@ -463,9 +476,7 @@ class MujocoWarpBatch(Batch):
             if not self.scenes[w].effects.particles:
                 raise NotImplementedError(f"world {w} has no particles")
             g, k = self.where(w)
-            gc = g.read("body_gravcomp").copy()
-            gc[k, g.host._ball_body] = 0.0
-            g.write("body_gravcomp", gc)
+            g.edit("body_gravcomp")[k, g.host._ball_body] = 0.0
 
     # ---- state ---------------------------------------------------------------------------------
     def get_world_state(self, w: int) -> dict:
@@ -493,11 +504,8 @@ class MujocoWarpBatch(Batch):
                 v = self._views[w]
                 v.stage, v._hand_R, v._hand_p = self._stage[w], self._hand_R[w].copy(), self._hand_p[w].copy()
         for g, full in touched.values():
-            warm = full["qacc_warmstart"]
             g.set_arrays(full)
-            with wp.ScopedDevice(g.device):
-                mjw.forward(g.m, g.d)
-            g.write("qacc_warmstart", warm)
+            g.refresh()
         if steps_taken is not None:
             self.steps_taken = int(steps_taken)
             for view in self._views.values():
