@@ -310,6 +310,13 @@ class _Group:
             self._cache[field] = getattr(src, field).numpy()
         return self._cache[field]
 
+    def contact(self, field: str) -> np.ndarray:
+        """The host copy of ``d.contact.<field>`` (every world's contacts, first ``nacon`` valid)."""
+        key = f"contact.{field}"
+        if key not in self._cache:
+            self._cache[key] = getattr(self.d.contact, field).numpy()
+        return self._cache[key]
+
     def write(self, field: str, value: np.ndarray) -> None:
         """Set the host copy of ``field``; it reaches the device at the next ``flush``."""
         self._cache[field] = np.ascontiguousarray(value)
@@ -643,11 +650,13 @@ class MujocoWarpSimulation(MujocoSimulation):
         n = min(int(g.read("nacon")[0]), g.d.naconmax)
         if n == 0:
             return 0.0
-        c = g.d.contact
-        mine = c.worldid.numpy()[:n] == k
-        geom = c.geom.numpy()[:n][mine]
-        dist = c.dist.numpy()[:n][mine]
-        on_sheet = (c.flex.numpy()[:n][mine] >= 0).any(axis=1)
+        # contacts of the constraint solver (ContactType.CONSTRAINT, bit 0, not exported by mujoco_warp),
+        # not the sensor's or the effective metric's passive ones
+        constraint = (g.contact("type")[:n] & 1) != 0
+        mine = (g.contact("worldid")[:n] == k) & constraint
+        geom = g.contact("geom")[:n][mine]
+        dist = g.contact("dist")[:n][mine]
+        on_sheet = (g.contact("flex")[:n][mine] >= 0).any(axis=1)
         ball1, ball2 = np.isin(geom[:, 0], self._ball_geom), np.isin(geom[:, 1], self._ball_geom)
         sel = (ball1 | ball2) & ~(ball1 & ball2)
         if not sel.any():
