@@ -4,6 +4,7 @@
     python benchmarks/compare_mjwarp.py --rolls 20 40 60 80 100 120 --device cuda
     python benchmarks/compare_mjwarp.py --rolls 60 --from-validate v.json  # rows already rolled
     python benchmarks/compare_mjwarp.py --summary             # the table of the buckets written so far
+    python benchmarks/compare_mjwarp.py --rolls --scoop       # the seed scoop pair, C and an MJWarp batch
 
 Both backends build the same MJCF (``xsim.backends.mujoco``'s builder, same settings); every
 difference between them is a solver difference (MJWarp's float32 kernels against MuJoCo C's
@@ -65,6 +66,41 @@ def compare(roll_deg: float, device: str, rows: dict) -> dict:
             "mjwarp_minus_static": {k: w[k] - s[k] for k, _ in METRICS}}
 
 
+SCOOP_KEYS = ("scooped", "overflow", "remaining", "through_sheet", "collision", "unreached", "loss", "verdict", "stable",
+              "failure", "sim_s")
+
+
+def scoop_pair(device: str) -> dict:
+    """The seed scoop of bowl-medium / 10 balls and a pass 4 mm deeper, on the coarse sheet (2 rings
+    x 24 rim steps, the quick scoop of the tests) at roll 20: MuJoCo C one after the other, MJWarp
+    as one batch of two worlds (``--executor batch``'s path)."""
+    import time
+
+    import numpy as np
+
+    from xsim.optimize.evaluators import ScoopObjective, trajectory_of
+    from xsim.scoop.rollout import run_scoop, run_scoop_batch
+
+    theta = np.asarray(trajectory_of("bowl-medium", None).theta, float)
+    deeper = theta.copy()
+    deeper[3] -= 0.004  # b1: the vertex 4 mm lower
+    out = {"container": "bowl-medium", "media": "10-balls", "sheet": {"rings": 2, "rim_steps": 24},
+           "thetas": [theta.tolist(), deeper.tolist()], "device": device}
+    for backend in ("mujoco", "mujoco-warp"):
+        obj = ScoopObjective(backend, "bowl-medium", "10-balls", n_waypoints=7, speed=0.4,
+                             sheet=(("rings", 2), ("rim_steps", 24)))
+        scenes = [obj.scene(t.tolist())[0] for t in (theta, deeper)]
+        if backend == "mujoco-warp" and device != "cpu":
+            scenes = [s.with_updates(settings={**s.settings, backend: {**s.settings.get(backend, {}), "device": device}})
+                      for s in scenes]
+        cpu = time.process_time()
+        runs = run_scoop_batch(backend, scenes, media="10-balls") if backend == "mujoco-warp" else \
+            [run_scoop(backend, sc, media="10-balls") for sc in scenes]
+        out[backend] = {"cpu_s": time.process_time() - cpu, "runs": [{k: getattr(r, k) for k in SCOOP_KEYS} for r in runs]}
+        print(json.dumps({"scoop": backend, **out[backend]}), flush=True)
+    return out
+
+
 def verdict(bucket: dict, tol_deg: float, tol_mm: float) -> dict:
     """Whether MJWarp is within the tolerance of MuJoCo C on every metric, and the worst one."""
     diff = bucket["mjwarp_minus_mujoco"]
@@ -96,8 +132,8 @@ def markdown(doc: dict) -> str:
     for b in doc["buckets"]:
         d, cs, ws = b["mjwarp_minus_mujoco"], b["mujoco_minus_static"], b["mjwarp_minus_static"]
         lines.append(
-            f"| {b['roll_deg']:g} | {b['device']} | {d['half_angle_deg']:+.3f} | {d['rim_diameter_mm']:+.3f} | "
-            f"{d['out_of_round_mm']:+.3f} | {d['axis_tilt_deg']:+.3f} | {cs['axis_tilt_deg']:+.2f} / "
+            f"| {b['roll_deg']:g} | {b['device']} | {d['half_angle_deg']:+.1e} | {d['rim_diameter_mm']:+.1e} | "
+            f"{d['out_of_round_mm']:+.1e} | {d['axis_tilt_deg']:+.1e} | {cs['axis_tilt_deg']:+.2f} / "
             f"{ws['axis_tilt_deg']:+.2f} | {'yes' if b['within'] else 'no: ' + ', '.join(b['outside'])} | "
             f"{b['settled']['mujoco']} / {b['settled']['mujoco-warp']} | {b['wall_s']['mujoco']:.0f} / "
             f"{b['wall_s']['mujoco-warp']:.0f} |")
@@ -115,6 +151,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--from-validate", type=Path, nargs="*", default=[],
                     help="xsim validate --json files whose rows (of the same roll) are used as they are")
     ap.add_argument("--summary", action="store_true", help="only collect the written buckets")
+    ap.add_argument("--scoop", action="store_true", help="also the seed scoop pair on the coarse sheet "
+                    "(scoop-bowl-medium-10-balls-coarse.json)")
     args = ap.parse_args(argv)
     from xsim.hand_models import ROLL_MAX_DEG, ROLL_MIN_DEG
     from xsim.io import write_json
@@ -149,6 +187,8 @@ def main(argv: list[str] | None = None) -> int:
             write_json(path, bucket)
             print(json.dumps({"roll_deg": roll, **bucket["verdict"], "mjwarp_minus_mujoco": bucket["mjwarp_minus_mujoco"]}),
                   flush=True)
+    if args.scoop and not args.summary:
+        write_json(args.out / "scoop-bowl-medium-10-balls-coarse.json", scoop_pair(args.device))
     doc = summary(args.out)
     write_json(args.out / "summary.json", doc)
     from xsim.io import atomic_write_text
@@ -156,9 +196,9 @@ def main(argv: list[str] | None = None) -> int:
     atomic_write_text(args.out / "README.md", markdown(doc))
     for b in doc["buckets"]:
         d = b["mjwarp_minus_mujoco"]
-        print(f"roll {b['roll_deg']:5g}  MJWarp - MuJoCo C: half-angle {d['half_angle_deg']:+.3f} deg, rim "
-              f"{d['rim_diameter_mm']:+.3f} mm, out-of-round {d['out_of_round_mm']:+.3f} mm, tilt "
-              f"{d['axis_tilt_deg']:+.3f} deg  {'within' if b['within'] else 'OUTSIDE'}")
+        print(f"roll {b['roll_deg']:5g}  MJWarp - MuJoCo C: half-angle {d['half_angle_deg']:+.1e} deg, rim "
+              f"{d['rim_diameter_mm']:+.1e} mm, out-of-round {d['out_of_round_mm']:+.1e} mm, tilt "
+              f"{d['axis_tilt_deg']:+.1e} deg  {'within' if b['within'] else 'OUTSIDE'}")
     return 0
 
 
