@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from ..scene import Scene, SceneError
-from .base import Backend, BackendUnavailable, Batch, Deviation, Simulation
+from .base import Backend, BackendUnavailable, Batch, Deviation, Simulation, merge_settings
 
 from .native_output import captured
 
@@ -98,6 +98,21 @@ class MujocoWarpBackend(Backend):
         }
 
     @classmethod
+    def settings_for(cls, scene: Scene, **overrides: Any) -> dict:
+        """The MuJoCo model's settings as the scene gives them to ``mujoco`` (the same model, e.g.
+        the scoop's dt 1 ms), then the scene's ``mujoco-warp`` settings, then ``overrides``."""
+        mujoco_own = scene.settings.get(MujocoBackend.name, {})
+        base = scene.with_updates(settings={**scene.settings, cls.name: {
+            **mujoco_own, **scene.settings.get(cls.name, {})}}) if mujoco_own else scene
+        settings = merge_settings(cls.default_settings(), base, cls.name)
+        settings.update(overrides)
+        return settings
+
+    @staticmethod
+    def _own_dt(scene: Scene) -> bool:
+        return any("dt" in scene.settings.get(n, {}) for n in (MujocoBackend.name, MujocoWarpBackend.name))
+
+    @classmethod
     def check_settings(cls, **settings) -> None:
         cls._validated({**cls.default_settings(), **settings})
 
@@ -116,7 +131,7 @@ class MujocoWarpBackend(Backend):
     @classmethod
     def _build(cls, scene: Scene, settings: dict) -> "MujocoWarpSimulation":
         settings = cls._validated(settings)
-        if scene.effects.particle_sheet_contact and "dt" not in scene.settings.get(cls.name, {}):
+        if scene.effects.particle_sheet_contact and not cls._own_dt(scene):
             settings = {**settings, "dt": settings["dt_particle_sheet"]}
         return MujocoWarpSimulation(scene, settings)
 
@@ -132,7 +147,7 @@ class MujocoWarpBackend(Backend):
             if scene.hand.model != "sheet":
                 raise SceneError(f"backend '{cls.name}' cannot build hand.model = {scene.hand.model!r}")
             s = cls.settings_for(scene, **overrides)
-            if scene.effects.particle_sheet_contact and "dt" not in scene.settings.get(cls.name, {}):
+            if scene.effects.particle_sheet_contact and not cls._own_dt(scene):
                 s = {**s, "dt": s["dt_particle_sheet"]}
             if merged is None:
                 merged = s

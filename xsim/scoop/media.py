@@ -61,8 +61,7 @@ SPOON_SCOOP_EFFECTS = tuple(name for name in SCOOP_EFFECTS if name not in SHEET_
 # close to the developable one as at 0.25 ms (roll 20: 70.9 deg vs 70.8 ideal, rim 94.6 mm vs
 # 94.4; roll 60: 56.3 vs 56.4 deg, 83.3 mm), and a rollout fits the 60 s budget. MuJoCo raises
 # the 0.5 ms equality time constant to 2 dt = 2 ms and reports that as a deviation.
-SCOOP_SETTINGS: dict[str, dict[str, Any]] = {"mujoco": {"dt": 0.001, "iterations": 200},
-                                             "mujoco-warp": {"dt": 0.001, "iterations": 200}}  # the same model
+SCOOP_SETTINGS: dict[str, dict[str, Any]] = {"mujoco": {"dt": 0.001, "iterations": 200}}
 
 # The hand rolls this far above the rim, over the container's centre: a flat 100 mm disc there
 # touches neither the container nor the particles settling in it.
