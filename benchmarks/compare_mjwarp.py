@@ -112,7 +112,9 @@ def verdict(bucket: dict, tol_deg: float, tol_mm: float) -> dict:
 def summary(out: Path) -> dict:
     buckets = [json.loads(p.read_text()) for p in out.glob("roll-*.json")]
     buckets.sort(key=lambda b: b["roll_deg"])
+    scoop = out / "scoop-bowl-medium-10-balls-coarse.json"
     return {"what": "MuJoCo C against MJWarp per roll bucket (benchmarks/compare_mjwarp.py)",
+            "scoop": json.loads(scoop.read_text()) if scoop.exists() else None,
             "buckets": [{"roll_deg": b["roll_deg"], "device": b["device"], **b["verdict"],
                          "mjwarp_minus_mujoco": b["mjwarp_minus_mujoco"],
                          "mujoco_minus_static": b["mujoco_minus_static"],
@@ -137,6 +139,18 @@ def markdown(doc: dict) -> str:
             f"{ws['axis_tilt_deg']:+.2f} | {'yes' if b['within'] else 'no: ' + ', '.join(b['outside'])} | "
             f"{b['settled']['mujoco']} / {b['settled']['mujoco-warp']} | {b['wall_s']['mujoco']:.0f} / "
             f"{b['wall_s']['mujoco-warp']:.0f} |")
+    scoop = doc.get("scoop")
+    if scoop:
+        lines += ["", "The seed scoop of bowl-medium / 10 balls and a pass 4 mm deeper (b1), coarse sheet (2 rings x "
+                  "24 rim steps), roll 20 (`--scoop`; MuJoCo C one run after the other, MJWarp one batch of two "
+                  "worlds; `scoop-bowl-medium-10-balls-coarse.json`):", "",
+                  "| pass | backend | scooped | overflow | remaining | through sheet | loss | verdict |",
+                  "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+        for i, name in enumerate(("seed", "b1 - 4 mm")):
+            for backend in ("mujoco", "mujoco-warp"):
+                r = scoop[backend]["runs"][i]
+                lines.append(f"| {name} | {backend} | {r['scooped']} | {r['overflow']} | {r['remaining']} | "
+                             f"{r['through_sheet']} | {r['loss']:.2f} | {r['verdict']} |")
     return "\n".join(lines) + "\n"
 
 
