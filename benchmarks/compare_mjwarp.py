@@ -1,6 +1,6 @@
 """MuJoCo C against MJWarp on one model: the rolled cone per roll bucket, and each against static.
 
-    python benchmarks/compare_mjwarp.py --rolls 60            # CPU: ~20 min of one core per bucket
+    python benchmarks/compare_mjwarp.py --rolls 60            # CPU: ~7 min of one core at roll 60
     python benchmarks/compare_mjwarp.py --rolls 20 40 60 80 100 120 --device cuda
     python benchmarks/compare_mjwarp.py --rolls 60 --from-validate v.json  # rows already rolled
     python benchmarks/compare_mjwarp.py --summary             # the table of the buckets written so far

@@ -75,8 +75,8 @@ class MujocoWarpBackend(Backend):
     # MuJoCo C's effects (the same model); no spoon (its hand is built on MuJoCo C), no export
     # (the MJCF is MuJoCo's: export from the mujoco backend).
     CAPABILITIES = (MujocoBackend.CAPABILITIES - {"spoon", "export"}) | {"batch", "snapshot", "cuda"}
-    # Warp's CPU device runs MJWarp's kernels serially: ~0.17 s per step of the roll-60 sheet
-    # (a roll, 6800 steps, ~20 min of one core), and the first build of a model compiles its
+    # Warp's CPU device runs MJWarp's kernels serially: 0.06-0.17 s per step of the roll-60 sheet
+    # (a roll, 6800 steps, about 7 min of one core), and the first build of a model compiles its
     # kernels (~2.5 min; cached after). Measured on two loaded cores: the contact-objects claim
     # 180 s, same-seed 63 s, balls-wait 54 s, snapshot 45 s, batch 44 s: every claim that
     # builds and steps a model is -m slow.
