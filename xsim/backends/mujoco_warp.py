@@ -562,9 +562,9 @@ class MujocoWarpSimulation(MujocoSimulation):
         super().__init__(scene, settings)  # the MuJoCo backend's model, compiled on the host
         self.deviations.append(Deviation(
             what="arithmetic precision", asked="MuJoCo C's float64", used="float32 (MJWarp's only precision)",
-            why="MJWarp computes in float32; measured on Warp's CPU device at roll 60 (the roll scene, "
-                "benchmarks/compare_mjwarp.py, reports/mujoco-warp/), its rolled cone is MuJoCo C's to 8e-6 deg of "
-                "half-angle, 3e-6 mm of rim, 1.7e-4 mm out of round and 5e-4 deg of tilt"))
+            why="MJWarp computes in float32; measured on Warp's CPU device at rolls 20-120 (the roll scene, "
+                "benchmarks/compare_mjwarp.py, reports/mujoco-warp/), its rolled cone is MuJoCo C's to 1e-4 deg of "
+                "half-angle, 3e-5 mm of rim, 8e-4 mm out of round and 7e-4 deg of tilt"))
         self._world = world
         self._owns_batch = batch is None
         if batch is None:
