@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from ..scene import Scene, SceneError
-from .base import Backend, BackendUnavailable, Batch, Deviation, Simulation
+from .base import Backend, BackendUnavailable, Batch, Deviation, Simulation, merge_settings
 
 from .native_output import captured
 
@@ -75,8 +75,8 @@ class MujocoWarpBackend(Backend):
     # MuJoCo C's effects (the same model); no spoon (its hand is built on MuJoCo C), no export
     # (the MJCF is MuJoCo's: export from the mujoco backend).
     CAPABILITIES = (MujocoBackend.CAPABILITIES - {"spoon", "export"}) | {"batch", "snapshot", "cuda"}
-    # Warp's CPU device runs MJWarp's kernels serially: ~0.17 s per step of the roll-60 sheet
-    # (a roll, 6800 steps, ~20 min of one core), and the first build of a model compiles its
+    # Warp's CPU device runs MJWarp's kernels serially: 0.06-0.17 s per step of the roll-60 sheet
+    # (a roll, 6800 steps, about 7 min of one core), and the first build of a model compiles its
     # kernels (~2.5 min; cached after). Measured on two loaded cores: the contact-objects claim
     # 180 s, same-seed 63 s, balls-wait 54 s, snapshot 45 s, batch 44 s: every claim that
     # builds and steps a model is -m slow.
@@ -98,6 +98,21 @@ class MujocoWarpBackend(Backend):
         }
 
     @classmethod
+    def settings_for(cls, scene: Scene, **overrides: Any) -> dict:
+        """The MuJoCo model's settings as the scene gives them to ``mujoco`` (the same model, e.g.
+        the scoop's dt 1 ms), then the scene's ``mujoco-warp`` settings, then ``overrides``."""
+        mujoco_own = scene.settings.get(MujocoBackend.name, {})
+        base = scene.with_updates(settings={**scene.settings, cls.name: {
+            **mujoco_own, **scene.settings.get(cls.name, {})}}) if mujoco_own else scene
+        settings = merge_settings(cls.default_settings(), base, cls.name)
+        settings.update(overrides)
+        return settings
+
+    @staticmethod
+    def _own_dt(scene: Scene) -> bool:
+        return any("dt" in scene.settings.get(n, {}) for n in (MujocoBackend.name, MujocoWarpBackend.name))
+
+    @classmethod
     def check_settings(cls, **settings) -> None:
         cls._validated({**cls.default_settings(), **settings})
 
@@ -116,7 +131,7 @@ class MujocoWarpBackend(Backend):
     @classmethod
     def _build(cls, scene: Scene, settings: dict) -> "MujocoWarpSimulation":
         settings = cls._validated(settings)
-        if scene.effects.particle_sheet_contact and "dt" not in scene.settings.get(cls.name, {}):
+        if scene.effects.particle_sheet_contact and not cls._own_dt(scene):
             settings = {**settings, "dt": settings["dt_particle_sheet"]}
         return MujocoWarpSimulation(scene, settings)
 
@@ -132,7 +147,7 @@ class MujocoWarpBackend(Backend):
             if scene.hand.model != "sheet":
                 raise SceneError(f"backend '{cls.name}' cannot build hand.model = {scene.hand.model!r}")
             s = cls.settings_for(scene, **overrides)
-            if scene.effects.particle_sheet_contact and "dt" not in scene.settings.get(cls.name, {}):
+            if scene.effects.particle_sheet_contact and not cls._own_dt(scene):
                 s = {**s, "dt": s["dt_particle_sheet"]}
             if merged is None:
                 merged = s
@@ -246,6 +261,7 @@ class _Group:
         self.graph = None
         self.capture_error = ""
         self._cache: dict[str, np.ndarray] = {}
+        self._dirty: set[str] = set()
         with wp.ScopedDevice(device):
             mjw.forward(self.m, self.d)
         if wp.get_device(device).is_cuda and settings["graph"]:
@@ -268,6 +284,7 @@ class _Group:
         mjw.step(self.m, self.d)
 
     def step(self, n: int) -> None:
+        self.flush()
         self._cache.clear()
         with wp.ScopedDevice(self.device):
             for _ in range(n):
@@ -300,17 +317,36 @@ class _Group:
             raise SceneError(f"mujoco-warp world {w}: more contacts than nconmax={self.nconmax} per world; set "
                                f"settings.mujoco-warp.nconmax higher (it is sized from the scene when 0)")
 
-    # ---- host copies (one read per field per step) ---------------------------------------------
+    # ---- host copies: one read per field per step; edits go to the device before the next step
     def read(self, field: str) -> np.ndarray:
+        """The host copy of ``field`` (all worlds of the group), with any edits not yet flushed."""
         if field not in self._cache:
             src = self.m if field in ("site_pos", "body_gravcomp") else self.d
             self._cache[field] = getattr(src, field).numpy()
         return self._cache[field]
 
+    def contact(self, field: str) -> np.ndarray:
+        """The host copy of ``d.contact.<field>`` (every world's contacts, first ``nacon`` valid)."""
+        key = f"contact.{field}"
+        if key not in self._cache:
+            self._cache[key] = getattr(self.d.contact, field).numpy()
+        return self._cache[key]
+
     def write(self, field: str, value: np.ndarray) -> None:
-        dst = self.m if field in ("site_pos", "body_gravcomp") else self.d
-        getattr(dst, field).assign(np.ascontiguousarray(value))
-        self._cache.clear()
+        """Set the host copy of ``field``; it reaches the device at the next ``flush``."""
+        self._cache[field] = np.ascontiguousarray(value)
+        self._dirty.add(field)
+
+    def edit(self, field: str) -> np.ndarray:
+        """The host copy of ``field`` to change in place (one device write per field per step)."""
+        self._dirty.add(field)
+        return self.read(field)
+
+    def flush(self) -> None:
+        for field in sorted(self._dirty):
+            dst = self.m if field in ("site_pos", "body_gravcomp") else self.d
+            getattr(dst, field).assign(self._cache[field])
+        self._dirty.clear()
 
     _STATE = ("qpos", "qvel", "act", "qacc_warmstart", "eq_active", "mocap_pos", "mocap_quat", "time")
 
@@ -335,11 +371,15 @@ class _Group:
             self.write(f, v)
 
     def refresh(self) -> None:
-        """Derived quantities (positions of bodies and flex vertices) of the state now on the device."""
+        """Derived quantities (positions of bodies and flex vertices) of the state as edited;
+        the solver's warm start as it was (``forward`` leaves it for the next step)."""
         warm = self.read("qacc_warmstart").copy()
+        self.flush()
         with wp.ScopedDevice(self.device):
             mjw.forward(self.m, self.d)
+        self._cache.clear()
         self.write("qacc_warmstart", warm)
+        self.flush()
 
 
 class MujocoWarpBatch(Batch):
@@ -411,12 +451,11 @@ class MujocoWarpBatch(Batch):
     def world_stage(self, w: int, stage: int) -> None:
         """World ``w``'s roll links to ``stage`` (and its grip, if any, to that stage's places)."""
         g, k = self.where(w)
-        active = g.read("eq_active").copy()
+        active = g.edit("eq_active")
         for ids in g.host._stage_eq:
             active[k, ids] = False
         if stage:
             active[k, g.host._stage_eq[stage - 1]] = True
-        g.write("eq_active", active)
         self._stage[w] = stage
         if w in self._views:
             self._views[w].stage = stage
@@ -440,17 +479,13 @@ class MujocoWarpBatch(Batch):
         g, k = self.where(w)
         quat = np.zeros(4)
         mujoco.mju_mat2Quat(quat, np.ascontiguousarray(R, float).ravel())
-        pos, q = g.read("mocap_pos").copy(), g.read("mocap_quat").copy()
-        pos[k, 0], q[k, 0] = p, quat
-        g.write("mocap_pos", pos)
-        g.write("mocap_quat", q)
+        g.edit("mocap_pos")[k, 0] = p
+        g.edit("mocap_quat")[k, 0] = quat
 
     def set_sites(self, w: int, targets: np.ndarray) -> None:
         """World ``w``'s grip sites (on the mocap hand body) at ``targets`` (G, 3), hand frame."""
         g, k = self.where(w)
-        site = g.read("site_pos").copy()
-        site[k, g.host._grip_site] = targets
-        g.write("site_pos", site)
+        g.edit("site_pos")[k, g.host._grip_site] = targets
 
     def engage_grip(self, worlds=None) -> None:
         for w in self._worlds(worlds):
@@ -463,9 +498,7 @@ class MujocoWarpBatch(Batch):
             if not self.scenes[w].effects.particles:
                 raise NotImplementedError(f"world {w} has no particles")
             g, k = self.where(w)
-            gc = g.read("body_gravcomp").copy()
-            gc[k, g.host._ball_body] = 0.0
-            g.write("body_gravcomp", gc)
+            g.edit("body_gravcomp")[k, g.host._ball_body] = 0.0
 
     # ---- state ---------------------------------------------------------------------------------
     def get_world_state(self, w: int) -> dict:
@@ -493,11 +526,8 @@ class MujocoWarpBatch(Batch):
                 v = self._views[w]
                 v.stage, v._hand_R, v._hand_p = self._stage[w], self._hand_R[w].copy(), self._hand_p[w].copy()
         for g, full in touched.values():
-            warm = full["qacc_warmstart"]
             g.set_arrays(full)
-            with wp.ScopedDevice(g.device):
-                mjw.forward(g.m, g.d)
-            g.write("qacc_warmstart", warm)
+            g.refresh()
         if steps_taken is not None:
             self.steps_taken = int(steps_taken)
             for view in self._views.values():
@@ -532,8 +562,9 @@ class MujocoWarpSimulation(MujocoSimulation):
         super().__init__(scene, settings)  # the MuJoCo backend's model, compiled on the host
         self.deviations.append(Deviation(
             what="arithmetic precision", asked="MuJoCo C's float64", used="float32 (MJWarp's only precision)",
-            why="MJWarp computes in float32; the cone it rolls is compared with MuJoCo C's per bucket by "
-                "benchmarks/compare_mjwarp.py (reports/mujoco-warp/)"))
+            why="MJWarp computes in float32; measured on Warp's CPU device at rolls 20-120 (the roll scene, "
+                "benchmarks/compare_mjwarp.py, reports/mujoco-warp/), its rolled cone is MuJoCo C's to 1e-4 deg of "
+                "half-angle, 3e-5 mm of rim, 8e-4 mm out of round and 7e-4 deg of tilt"))
         self._world = world
         self._owns_batch = batch is None
         if batch is None:
@@ -634,11 +665,13 @@ class MujocoWarpSimulation(MujocoSimulation):
         n = min(int(g.read("nacon")[0]), g.d.naconmax)
         if n == 0:
             return 0.0
-        c = g.d.contact
-        mine = c.worldid.numpy()[:n] == k
-        geom = c.geom.numpy()[:n][mine]
-        dist = c.dist.numpy()[:n][mine]
-        on_sheet = (c.flex.numpy()[:n][mine] >= 0).any(axis=1)
+        # contacts of the constraint solver (ContactType.CONSTRAINT, bit 0, not exported by mujoco_warp),
+        # not the sensor's or the effective metric's passive ones
+        constraint = (g.contact("type")[:n] & 1) != 0
+        mine = (g.contact("worldid")[:n] == k) & constraint
+        geom = g.contact("geom")[:n][mine]
+        dist = g.contact("dist")[:n][mine]
+        on_sheet = (g.contact("flex")[:n][mine] >= 0).any(axis=1)
         ball1, ball2 = np.isin(geom[:, 0], self._ball_geom), np.isin(geom[:, 1], self._ball_geom)
         sel = (ball1 | ball2) & ~(ball1 & ball2)
         if not sel.any():
