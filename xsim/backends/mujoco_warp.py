@@ -82,6 +82,8 @@ class MujocoWarpBackend(Backend):
     # builds and steps a model is -m slow.
     SLOW_CLAIMS = frozenset({"roll_bucket", "settled", "model_gap", "hang", "hard_case", "cup", "built_objects",
                              "balls_wait", "same_seed", "snapshot", "batch", "material_fields"})
+    NO_CHEAP_LEVEL = ("no fidelity study has ranked a cheaper level like faithful on mujoco-warp (xsim fidelity "
+                      "--backend mujoco-warp); name one with --cheap-level, or use --fidelity faithful")
     @classmethod
     def version(cls) -> str:
         return f"mujoco-warp {getattr(mjw, '__version__', '4.0.0')} (mujoco {mujoco.__version__}, warp {wp.__version__})"

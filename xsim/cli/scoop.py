@@ -248,8 +248,9 @@ def containers(
     write_mesh: Annotated[Optional[Path], typer.Option(
         "--write-mesh", help="with --depth: write the reconstructed container as an STL in mm")] = None,
 ) -> None:
-    """The twelve containers and their sizes (mm) and prior roll; or the user's container from a
-    depth frame (--depth), or a depth frame of a container (--render-depth)."""
+    """The twelve containers with their sizes and prior roll, a user's container read from a depth frame, or a container's rendered depth frame.
+
+    ``--depth`` reads a frame (with ``--camera``, optionally ``--mask``); ``--render-depth`` writes one."""
     from ..containers import containers_table
 
     if render_depth is not None:

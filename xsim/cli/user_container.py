@@ -23,9 +23,9 @@ def user_container_study_cmd(
     depth: Annotated[bool, typer.Option("--depth/--no-depth", help="also scoop the container reconstructed from "
                                                                    "the bowl's virtual depth frame (first backend)")] = False,
 ) -> None:
-    """A 130 x 90 x 45 mm elliptical bowl written as an STL in mm, read back as the user's container
-    and scooped with the seed trajectory; counts and wall times to OUT/user-container.json (rows
-    already there for the same files are kept)."""
+    """Scoop a 130 x 90 x 45 mm elliptical bowl, written as an STL and read back as a user's container, with the seed trajectory.
+
+    Counts and wall times go to OUT/user-container.json (rows already there for the same files are kept)."""
     from ..scoop.media import MEDIA
     from ..studies.user_container import user_container_study
     from .common import UserError

@@ -152,10 +152,16 @@ def _headline(root: Path) -> str:
                rows)
 
 
-def _deviations(root: Path, backend: str) -> str:
+def _roll60_doc(root: Path, backend: str) -> dict:
+    """The roll-60 validation document that holds ``backend``'s row (the main run's or a run of its own)."""
     doc = _validation(root, "grip", 60)
-    if backend == "newton":
-        doc = _load(root, "reports/validation/newton-grip-roll60.json")
+    if backend in doc["backends"]:
+        return doc
+    return _load(root, f"reports/validation/{backend}-grip-roll60.json")
+
+
+def _deviations(root: Path, backend: str) -> str:
+    doc = _roll60_doc(root, backend)
     r = doc["backends"][backend]
     devs = r.get("deviations", [])
     if not devs:
@@ -170,10 +176,7 @@ def _val(v) -> str:
 
 
 def _settings(root: Path, backend: str) -> str:
-    doc = _validation(root, "grip", 60)
-    if backend == "newton":
-        doc = _load(root, "reports/validation/newton-grip-roll60.json")
-    s = doc["backends"][backend].get("settings") or {}
+    s = _roll60_doc(root, backend)["backends"][backend].get("settings") or {}
     return _md(["setting", "default"], [[f"`{k}`", _val(v)] for k, v in s.items()])
 
 
