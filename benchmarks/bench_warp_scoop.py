@@ -90,6 +90,8 @@ def measure(n: int, containers: list[str], device: str, control_steps: int, roll
     batch.load_worlds({w: snaps[id(r[0])] for w, r in enumerate(rolled)})
     views = [batch.world(w) for w in range(n)]
     motions = [WorldMotion(sc, config, batch.dt, r[1]) for sc, r in zip(scenes, rolled)]
+    for m, v in zip(motions, views):
+        m.begin(v)
     build_s = time.perf_counter() - t0
     for c in {sc.container for sc in scenes}:
         container_surface(c)  # built once per process, outside the timing

@@ -12,7 +12,8 @@ __all__ = ["ScoopWeights", "ScoopConfig", "ScoopResult", "with_weights", "VERDIC
 
 COUNT_KEYS = ("scooped", "overflow", "remaining", "through_sheet")
 RESULT_KEYS = ("scooped", "overflow", "remaining", "through_sheet", "scooped_g", "overflow_g", "remaining_g",
-               "through_sheet_g", "collision", "unreached", "loss", "verdict", "n_particles", "wall_s", "settings")
+               "through_sheet_g", "collision", "unreached", "loss", "verdict", "n_particles", "wall_s", "settings",
+               "phase_counts")
 VERDICTS = ("ok", "failed", "through the sheet")
 
 
@@ -76,6 +77,10 @@ class ScoopResult:
     detail: dict = field(default_factory=dict)
     deviations: list = field(default_factory=list)
     hand_model: str = "sheet"  # the scene's hand.model: the soft sheet or the rigid spoon
+    # where each particle's fate was decided (xsim.scoop.fates): {phase: {outcome: n}}, summing per
+    # outcome to the counts, and per particle {"outcome", "phase", "decided_s"}
+    phase_counts: dict = field(default_factory=dict)
+    particle_fates: list = field(default_factory=list)
 
     def as_dict(self) -> dict:
         return asdict(self)

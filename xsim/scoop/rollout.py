@@ -37,9 +37,10 @@ from ..metrics import SheetCrossings, SpoonCrossings
 from ..scene import Scene, SceneError, TrajectorySpec
 from .clearance import container_surface, mount_clearance
 from .config import ScoopConfig, ScoopResult
+from .fates import ParticleFates, outcome_codes, phase_end_steps
 from .pose import plan_motion, poses_at
 from .roll_cache import cache_key, roll_side_by_side, rolled_hand
-from .scoring import classify_particles, counts_in_grams, scoop_loss, scoop_verdict
+from .scoring import classify_particles, classify_positions, counts_in_grams, scoop_loss, scoop_verdict
 from .trajectory import seed_trajectory
 
 __all__ = ["run_scoop", "run_scoop_batch", "scoop", "observe_worlds", "count_due", "forked_observers",
@@ -65,9 +66,11 @@ def _check_scoop_scene(scene: Scene) -> None:
 class WorldMotion:
     """One world's phases 2-4: its timed poses, and what is measured at each control step.
 
-    ``pose(k)`` is the hand pose commanded at control step k (1-based); ``observe(k, sim)``
-    checks the state after that step (finite, no blow-up, mount clearance, waypoint arrivals);
-    once ``done`` (the last control step observed or a failure), ``result`` counts and scores.
+    ``begin(sim)`` reads the state at the motion's start; ``pose(k)`` is the hand pose commanded
+    at control step k (1-based); ``observe(k, sim)`` checks the state after that step (finite, no
+    blow-up, mount clearance, waypoint arrivals, each particle's outcome so far:
+    ``xsim.scoop.fates``); once ``done`` (the last control step observed or a failure),
+    ``result`` counts and scores.
     The single rollout and the batched one share this, so a world in a batch is measured
     exactly as it is alone."""
 
@@ -92,11 +95,17 @@ class WorldMotion:
         r = scene.balls.diameter / 2
         self.crossings = (SpoonCrossings(scene.spoon_model(), r) if scene.hand.model == "spoon"
                           else SheetCrossings(scene.hand_model(), r))
+        self.fates = ParticleFates(phase_end_steps(self.frames, self.control_dt, self.n_control), self.control_dt)
         self.final: dict | None = None  # masks, particle positions, diagnostics at the end
 
     @property
     def done(self) -> bool:
         return self.final is not None
+
+    def begin(self, sim: Simulation) -> None:
+        """Read each particle's outcome at the start of the motion (control step 0), before any
+        ``observe`` or ``finish``."""
+        self.fates.update(0, outcome_codes(classify_particles(sim, self.config, self.crossings.through)))
 
     def pose(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         """The pose commanded at control step k (1 .. n_control: a world is done at its last)."""
@@ -117,7 +126,12 @@ class WorldMotion:
             elif lost > PARTICLE_LOST_M:
                 self.failure = f"blow-up at t = {k * self.control_dt:.3f} s: a particle {lost:.1f} m from the container"
         if self.failure is None:
-            self.crossings.update(sim.sheet_in_hand_frame(), sim.world_to_hand(parts))
+            if self.fates.step < 0:
+                raise RuntimeError("WorldMotion.begin(sim) must read the motion's start before observe")
+            parts_hand = sim.world_to_hand(parts)
+            self.crossings.update(sim.sheet_in_hand_frame(), parts_hand)
+            self.fates.update(k, outcome_codes(classify_positions(self.scene, parts, parts_hand, self.config,
+                                                                  self.crossings.through)))
             # the running minimum bounds the search: a closer pose is found exactly, and so is a first
             # hit (before one, min_clear >= collision_dist_m)
             clear = mount_clearance(sim, below=self.min_clear)
@@ -131,7 +145,7 @@ class WorldMotion:
         if finish and self.due:
             self.finish(sim)
 
-    _OBSERVED = ("steps_observed", "failure", "crossings", "min_clear", "first_hit", "reached", "apex_error")
+    _OBSERVED = ("steps_observed", "failure", "crossings", "fates", "min_clear", "first_hit", "reached", "apex_error")
 
     def observed_state(self) -> dict:
         """What ``observe`` has measured so far (to move a world's measurement between processes)."""
@@ -148,7 +162,13 @@ class WorldMotion:
 
     def finish(self, sim: Simulation) -> None:
         parts = sim.particles()
-        self.final = {"masks": classify_particles(sim, self.config, self.crossings.through), "diag": sim.diagnostics(),
+        masks = classify_particles(sim, self.config, self.crossings.through)
+        # the counted outcome is the last one read (the same positions after the last step; after a
+        # failure, what the count makes of the failed state, decided at the failing step)
+        if self.fates.step < 0:
+            raise RuntimeError("WorldMotion.begin(sim) must read the motion's start before finish")
+        self.fates.update(self.steps_observed, outcome_codes(masks))
+        self.final = {"masks": masks, "diag": sim.diagnostics(),
                       "particles_world": np.where(np.isfinite(parts), parts, np.nan).tolist()}
 
     def result(self, backend: str, media: str | None, sim: Simulation, *, wall_s: float, cpu_s: float,
@@ -171,6 +191,7 @@ class WorldMotion:
             sim_s=float(self.roll["sim_s"]) + self.steps_observed * self.control_dt,
             settings=dict(sim.settings), roll_bucket_deg=scene.hand.roll_deg, seed=scene.balls.seed,
             stable=self.failure is None, failure=self.failure, roll_cached=cached, phase_wall_s=phase_wall_s,
+            phase_counts=self.fates.phase_counts(), particle_fates=self.fates.records(),
             detail={
                 "roll": self.roll,
                 "motion_s": self.t_end,
@@ -207,6 +228,7 @@ def run_scoop(backend: str, scene: Scene, config: ScoopConfig = ScoopConfig(), u
     sim, roll, cached, roll_wall = rolled_hand(backend, scene, use_cache and sim is None, sim)
     t_motion = time.perf_counter()
     motion = WorldMotion(scene, config, sim.dt, roll)
+    motion.begin(sim)
     if motion.failure is not None:
         motion.finish(sim)
     k = 0
@@ -321,6 +343,7 @@ def run_scoop_batch(backend: str, scenes: list[Scene], config: ScoopConfig = Sco
         v.deviations = list(r[0].deviations)
     motions = [WorldMotion(sc, config, batch.dt, r[1]) for sc, r in zip(scenes, rolled)]
     for m, v in zip(motions, views):
+        m.begin(v)
         if m.failure is not None:
             m.finish(v)
     observers = forked_observers(batch, motions, views, min(int(observe_workers), len(scenes)))

@@ -58,7 +58,7 @@ import numpy as np
 from ..backends.base import Simulation
 from .config import COUNT_KEYS, ScoopConfig, ScoopWeights
 
-__all__ = ["classify_particles", "counts_in_grams", "scoop_verdict", "loss_terms", "scoop_loss"]
+__all__ = ["classify_particles", "classify_positions", "counts_in_grams", "scoop_verdict", "loss_terms", "scoop_loss"]
 
 
 def classify_particles(sim: Simulation, config: ScoopConfig = ScoopConfig(),
@@ -66,15 +66,25 @@ def classify_particles(sim: Simulation, config: ScoopConfig = ScoopConfig(),
     """Boolean masks (P,) scooped / remaining / overflow / through_sheet; exactly one is true per
     particle. ``through``: the particles that passed through the sheet during the run
     (``xsim.metrics.SheetCrossings``; none if not given); they are only that."""
-    b = sim.scene.balls
-    r = b.diameter / 2
-    c = sim.scene.container_model()
     x = sim.particles()
+    finite = np.isfinite(x).all(axis=1)
+    xs = np.where(finite[:, None], x, 0.0)
+    return classify_positions(sim.scene, x, sim.world_to_hand(xs), config, through)
+
+
+def classify_positions(scene, x: np.ndarray, x_hand: np.ndarray, config: ScoopConfig = ScoopConfig(),
+                       through: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """``classify_particles`` of particle centres ``x`` (P, 3, world; non-finite ones are
+    overflow) and the same centres in the hand frame, ``x_hand`` (finite where ``x`` is)."""
+    b = scene.balls
+    r = b.diameter / 2
+    c = scene.container_model()
+    x = np.asarray(x, float)
     through = np.zeros(len(x), bool) if through is None else np.asarray(through, bool)
     finite = np.isfinite(x).all(axis=1)
     xs = np.where(finite[:, None], x, 0.0)
-    opening = sim.scene.hand_opening()  # the sheet's ideal cone or the spoon: rim diameter and depth
-    xh = sim.world_to_hand(xs)
+    opening = scene.hand_opening()  # the sheet's ideal cone or the spoon: rim diameter and depth
+    xh = np.asarray(x_hand, float)
     rho_h = np.linalg.norm(xh[:, :2], axis=1)
     in_hand = (xh[:, 2] > -r) & (xh[:, 2] < opening.depth + 2 * r) & (rho_h < opening.rim_diameter / 2 + r)
     scooped = finite & ~through & in_hand & (xs[:, 2] > c.height + config.scooped_margin_m)
