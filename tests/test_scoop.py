@@ -102,9 +102,22 @@ mujoco = pytest.importorskip("mujoco")
 COARSE = {"hand.sheet.rings": 2, "hand.sheet.rim_steps": 24}
 
 
+class _OutcomeLog:
+    """An observer that classifies every particle at the start and after every control step."""
+
+    def __init__(self):
+        self.t, self.outcomes = [], []
+
+    def __call__(self, t, sim, last=False):
+        masks = classify_particles(sim)
+        self.t.append(t)
+        self.outcomes.append([next(k for k, m in masks.items() if m[i]) for i in range(len(masks["scooped"]))])
+
+
 @pytest.fixture(scope="module")
-def coarse_recorded():
-    """The coarse seed scoop with its side views recorded (every 0.5 s)."""
+def coarse_logged():
+    """The coarse seed scoop with its side views recorded (every 0.5 s) and every particle's
+    outcome read by an observer at every control step."""
     from xsim.scoop.frames import FrameRecorder
     from xsim.scoop.media import scoop_scene
     from xsim.scoop.rollout import run_scoop
@@ -112,13 +125,23 @@ def coarse_recorded():
 
     traj, spec = seed_trajectory("bowl-medium")
     scene = scoop_scene("bowl-medium", "10-balls", spec, roll_deg=traj.roll_bucket_deg).with_updates(**COARSE)
-    recorder = FrameRecorder(0.5)
-    return run_scoop("mujoco", scene, media="10-balls", use_cache=False, observer=recorder), recorder
+    recorder, log = FrameRecorder(0.5), _OutcomeLog()
+
+    def both(t, sim, last=False):
+        recorder(t, sim, last)
+        log(t, sim, last)
+
+    return run_scoop("mujoco", scene, media="10-balls", use_cache=False, observer=both), recorder, log
 
 
 @pytest.fixture(scope="module")
-def coarse_run(coarse_recorded):
-    return coarse_recorded[0]
+def coarse_recorded(coarse_logged):
+    return coarse_logged[:2]
+
+
+@pytest.fixture(scope="module")
+def coarse_run(coarse_logged):
+    return coarse_logged[0]
 
 
 def test_side_views_start_at_the_roll_pose_and_end_on_the_state_that_was_counted(coarse_recorded):
@@ -162,6 +185,30 @@ def test_seed_rollout_conserves_counts_and_carries_the_json_keys(coarse_run):
     assert abs(r.detail["sheet_crossing_samples"] - r.detail["motion_s"] / r.detail["control_dt"]) <= 1
     assert not r.roll_cached
     json.dumps(d)  # plain JSON
+
+
+def test_seed_rollout_decides_each_particle_where_its_outcome_last_changed_and_the_phases_sum_to_the_counts(
+        coarse_logged):
+    from xsim.scoop.config import COUNT_KEYS
+    from xsim.scoop.fates import PHASES
+
+    r, _, log = coarse_logged
+    assert r.through_sheet == 0  # the observer's classification knows no crossings: none to know here
+    for k in COUNT_KEYS:
+        assert sum(row[k] for row in r.phase_counts.values()) == getattr(r, k), k
+    assert list(r.phase_counts) == list(PHASES) and len(r.particle_fates) == r.n_particles
+    outcomes = np.array(log.outcomes)  # (steps + 1, P), read by the observer independently
+    assert len(log.t) == r.detail["sheet_crossing_samples"] + 1
+    for i, fate in enumerate(r.particle_fates):
+        changed = np.flatnonzero(outcomes[1:, i] != outcomes[:-1, i]) + 1
+        last = log.t[changed[-1]] if len(changed) else 0.0
+        assert fate["outcome"] == outcomes[-1, i] and fate["decided_s"] == pytest.approx(last), (i, fate)
+        assert (fate["phase"] == "roll_and_settle") == (len(changed) == 0), (i, fate)
+        ends = [0.0] + [r.detail["phase_ends_s"][p] for p in PHASES[1:]]
+        j = PHASES.index(fate["phase"])
+        assert j == 0 or ends[j - 1] < last <= ends[j] + 1e-9, (i, fate, ends)
+    # the seed's motion moves balls: some fate is decided during it, so the comparison means something
+    assert any(f["phase"] != "roll_and_settle" for f in r.particle_fates)
 
 
 def test_seed_rollout_reports_each_count_in_grams_and_they_sum_to_the_media_mass(coarse_run):

@@ -64,7 +64,7 @@ def test_batched_worlds_count_and_move_exactly_as_separate_runs(pair):
     singles, batched, _ = pair
     for s, b in zip(singles, batched):
         for key in ("scooped", "overflow", "remaining", "through_sheet", "collision", "unreached", "loss", "verdict",
-                    "stable"):
+                    "stable", "phase_counts", "particle_fates"):
             assert getattr(b, key) == getattr(s, key), key
         gap = np.abs(np.asarray(b.detail["particles_world"]) - np.asarray(s.detail["particles_world"])).max()
         assert gap <= TOL_M, gap
@@ -114,7 +114,7 @@ def test_observers_in_forked_processes_measure_exactly_what_the_serial_observati
     assert len(steps) > 100, "the observation did not run in the forked processes"
     for s, f in zip(batched, forked):
         for key in ("scooped", "overflow", "remaining", "through_sheet", "collision", "unreached", "loss", "verdict",
-                    "stable", "failure", "sim_s"):
+                    "stable", "failure", "sim_s", "phase_counts", "particle_fates"):
             assert getattr(f, key) == getattr(s, key), key
         for key in ("particles_world", "apex_error_mm", "min_mount_clearance_mm", "first_collision_s",
                     "sheet_crossing_samples"):
@@ -154,7 +154,7 @@ def test_the_engine_steps_ahead_while_the_observers_measure_and_a_failure_found_
     assert serial[1].sim_s == pytest.approx(serial[1].detail["roll"]["sim_s"] + 40 * serial[1].detail["control_dt"])
     for s, f in zip(serial, forked):
         for key in ("scooped", "overflow", "remaining", "through_sheet", "collision", "unreached", "loss", "verdict",
-                    "stable", "failure", "sim_s"):
+                    "stable", "failure", "sim_s", "phase_counts", "particle_fates"):
             assert getattr(f, key) == getattr(s, key), key
         for key in ("particles_world", "apex_error_mm", "min_mount_clearance_mm", "first_collision_s",
                     "sheet_crossing_samples", "max_penetration_mm"):
@@ -181,7 +181,7 @@ def test_observers_that_die_before_their_first_answer_leave_the_observation_to_t
     with pytest.warns(UserWarning, match="observing in this process"):
         forked = xsim.scoop.rollout.run_scoop_batch("warp", scenes, media="10-balls", observe_workers=2)
     for s, f in zip(batched, forked):
-        for key in ("scooped", "overflow", "remaining", "loss", "verdict", "failure"):
+        for key in ("scooped", "overflow", "remaining", "loss", "verdict", "failure", "particle_fates"):
             assert getattr(f, key) == getattr(s, key), key
         assert f.detail["particles_world"] == s.detail["particles_world"]
 

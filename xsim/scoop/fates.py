@@ -77,6 +77,10 @@ class ParticleFates:
             self.outcome = outcome.copy()
         self.step = int(k)
 
+    def phase_ends_s(self) -> dict[str, float]:
+        """``{phase: s of the motion at its last control step}`` (``roll_and_settle``: 0)."""
+        return dict(zip(PHASES, [0.0] + [k * self.control_dt for k in self.phase_ends]))
+
     def decided_phase(self) -> np.ndarray:
         """(P,) index into ``PHASES`` of each particle's deciding step."""
         return np.array([self.phase_of_step(int(k)) for k in self.decided_step], int)

@@ -201,6 +201,7 @@ class WorldMotion:
                                       for fr, w in zip((self.arrivals[i] for i in range(self.n_wp)),
                                                        scene.trajectory.waypoints)]}
                    if scene.hand.model == "spoon" else {}),
+                "phase_ends_s": self.fates.phase_ends_s(),
                 "first_collision_s": self.first_hit,
                 "apex_error_mm": [None if np.isnan(e) else 1e3 * e for e in self.apex_error],
                 "particles_world": self.final["particles_world"],
