@@ -157,6 +157,8 @@ def test_side_views_start_at_the_roll_pose_and_end_on_the_state_that_was_counted
     np.testing.assert_array_equal(rec.frames[-1].particles, np.array(r.detail["particles_world"]))
     assert all(f.hand.shape == rec.frames[0].hand.shape and len(f.particles) == 10 for f in rec.frames)
     assert frames_png(rec, "coarse seed").startswith(b"\x89PNG")
+    marked = frames_png(rec, "coarse seed", fates=r.particle_fates, phase_ends_s=r.detail["phase_ends_s"])
+    assert marked.startswith(b"\x89PNG")
 
 
 @pytest.mark.parametrize("container", ["bowl-small", "square-medium", "irregular-big"])

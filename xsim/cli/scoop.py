@@ -167,7 +167,8 @@ def scoop(
 
         title = (f"{container}, {media}, {backend}, {hand} at roll {r.roll_bucket_deg:g} deg, pour {seed}: "
                  f"scooped {r.scooped}, spilled {r.overflow}, remaining {r.remaining} of {r.n_particles}")
-        atomic_write_bytes(frames, frames_png(recorder, title))
+        atomic_write_bytes(frames, frames_png(recorder, title, fates=r.particle_fates,
+                                              phase_ends_s=r.detail["phase_ends_s"]))
         console.print(f"wrote {frames} ({len(recorder.frames)} side views)")
 
 

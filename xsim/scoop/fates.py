@@ -22,7 +22,7 @@ import numpy as np
 
 from .config import COUNT_KEYS
 
-__all__ = ["PHASES", "OUTCOMES", "ParticleFates", "phase_end_steps", "outcome_codes"]
+__all__ = ["PHASES", "OUTCOMES", "ParticleFates", "phase_end_steps", "outcome_codes", "phase_at"]
 
 PHASES = ("roll_and_settle", "approach", "waypoints", "lift", "hold")
 OUTCOMES = COUNT_KEYS
@@ -35,6 +35,16 @@ def phase_end_steps(frames, control_dt: float, n_control: int) -> tuple[int, int
     n_wp = sum(fr.waypoint is not None for fr in frames)
     ends = (arrivals[1], arrivals[n_wp], arrivals[n_wp + 1], int(n_control))
     return tuple(min(e, int(n_control)) for e in ends)
+
+
+def phase_at(t: float, phase_ends_s: dict[str, float]) -> str:
+    """The phase that time t (s of the motion) falls in, by a result's ``detail["phase_ends_s"]``."""
+    if t <= 0.0:
+        return PHASES[0]
+    for phase in PHASES[1:]:
+        if t <= phase_ends_s[phase] + 1e-9:
+            return phase
+    return PHASES[-1]
 
 
 def outcome_codes(masks: dict[str, np.ndarray]) -> np.ndarray:

@@ -5,7 +5,8 @@ few moments of the motion, projected on the vertical plane of travel.
 ``FrameRecorder`` is an observer for ``xsim.scoop.rollout.run_scoop`` (``observer=``): it keeps
 the state every ``every_s`` seconds of the motion and at its last control step.
 ``frames_png`` draws a recorder's frames as a grid of panels (matplotlib, PNG bytes); ``xsim scoop
---frames FILE.png`` writes them. The plane of travel is the vertical plane through the
+--frames FILE.png`` writes them, each panel titled with its phase and each particle coloured by
+its counted outcome, faint until the moment its fate was decided (``xsim.scoop.fates``). The plane of travel is the vertical plane through the
 container's axis along the travel direction (``xsim.scoop.pose.heading``); the view looks
 along its normal, so what is drawn is the component in that plane (a particle beside the path
 appears over it).
@@ -62,14 +63,22 @@ def inner_profile(container, e: np.ndarray, n: int = 64) -> np.ndarray:
     return np.c_[pts[:, :2] @ e[:2], pts[:, 2]]
 
 
-def frames_png(recorder: FrameRecorder, title: str, columns: int = 4) -> bytes:
-    """A recorder's frames as a grid of side views (PNG bytes)."""
+OUTCOME_COLOURS = {"scooped": "tab:green", "overflow": "tab:red", "remaining": "tab:orange",
+                   "through_sheet": "tab:purple"}
+
+
+def frames_png(recorder: FrameRecorder, title: str, columns: int = 4, fates: list[dict] | None = None,
+               phase_ends_s: dict | None = None) -> bytes:
+    """A recorder's frames as a grid of side views (PNG bytes). With a result's
+    ``particle_fates``, each particle in its outcome's colour (``OUTCOME_COLOURS``), faint before
+    its ``decided_s``; with its ``detail["phase_ends_s"]``, each panel names its phase."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.patches import Circle
 
+    from .fates import phase_at
     from .pose import heading
 
     frames, scene = recorder.frames, recorder.scene
@@ -94,19 +103,26 @@ def frames_png(recorder: FrameRecorder, title: str, columns: int = 4) -> bytes:
         ax.scatter(f.hand @ e * 1e3, f.hand[:, 2] * 1e3, s=1.5, color="tab:blue", lw=0)
         if len(f.mount):
             ax.scatter(f.mount @ e * 1e3, f.mount[:, 2] * 1e3, s=1.5, color="0.2", lw=0)
-        for p in f.particles:
+        for i, p in enumerate(f.particles):
             if np.isfinite(p).all():
                 xy = np.clip([p @ e * 1e3, p[2] * 1e3], lo, hi)
-                ax.add_patch(Circle(tuple(xy), radius_mm, color="tab:orange", alpha=0.7, lw=0))
+                colour, alpha = "tab:orange", 0.7
+                if fates is not None:
+                    colour = OUTCOME_COLOURS[fates[i]["outcome"]]
+                    alpha = 0.9 if f.t >= fates[i]["decided_s"] - 1e-9 else 0.3
+                ax.add_patch(Circle(tuple(xy), radius_mm, color=colour, alpha=alpha, lw=0))
         ax.set_xlim(lo[0], hi[0])
         ax.set_ylim(lo[1], hi[1])
         ax.set_aspect("equal")
-        ax.set_title(f"t = {f.t:.2f} s", fontsize=9)
+        phase = f", {phase_at(f.t, phase_ends_s)}" if phase_ends_s is not None else ""
+        ax.set_title(f"t = {f.t:.2f} s{phase}", fontsize=9)
         ax.tick_params(labelsize=7)
     for ax in list(axes.flat)[len(frames):]:
         ax.axis("off")
+    particles = ("particles by outcome: scooped green, spilled red, remaining orange, through the sheet purple; "
+                 "faint until decided" if fates is not None else "particles orange")
     fig.suptitle(title + "\n(side view along the travel, mm: container section grey, hand blue, mount black, "
-                 "particles orange, waypoints red)", fontsize=9)
+                 f"waypoints red;\n{particles})", fontsize=9)
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100)
