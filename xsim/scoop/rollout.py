@@ -21,7 +21,9 @@ Phases (simulated time; every number is a module constant or a ``ScoopConfig`` f
 The hand pose is commanded every ``control_dt`` (5 ms) through ``set_hand_pose``.
 
 The hand's pose along the path is ``xsim.scoop.pose``'s; what is counted and scored at the end
-is ``xsim.scoop.scoring``'s; the rolled-hand cache of phase 1 is ``xsim.scoop.roll_cache``.
+is ``xsim.scoop.scoring``'s; the rolled-hand cache of phase 1 is ``xsim.scoop.roll_cache``; in
+which of these phases each particle's outcome was decided (``roll_and_settle``, ``approach``,
+``waypoints``, ``lift``, ``hold``: phase 4 split at the lift pose) is ``xsim.scoop.fates``'s.
 """
 
 from __future__ import annotations
