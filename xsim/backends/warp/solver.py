@@ -21,6 +21,12 @@ default mesh (4 rings x 72) a roll 120 cost 140 s of CPU against 10.9 s without 
 the held cone's result was unchanged to 0.001 deg / 0.001 mm (no vertex within 1.08 mm of a face
 other than its own and its partners': the overlap's layers meet only at the links; measured).
 
+Two ways to launch the same element functions (setting ``step_kernel``): "one-launch" (default,
+``step.py``) advances every world by a whole step in one kernel, a thread block per world; "per-launch"
+launches each colour and contact family over all worlds. On the CPU the two give the same numbers.
+Container contacts skip the mesh query where a distance grid of the container puts a particle clear
+of the wall (``container_cull``; the same results).
+
 On CUDA the whole step (all substeps) is captured once as a graph and replayed; Warp 1.20 can
 capture on CPU too, which removes per-launch Python overhead there. Everything the host changes
 between steps (link switches, mount targets, inverse masses) lives in arrays, so the graph
