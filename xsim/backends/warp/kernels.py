@@ -556,6 +556,59 @@ def push_point_from_face(
 
 
 @wp.func
+def ball_face_contact_at(
+    b: int,
+    f: int,
+    x: wp.array(dtype=Any),
+    x_prev: wp.array(dtype=Any),
+    inv_mass: wp.array(dtype=Any),
+    ball_particle: wp.array(dtype=int),
+    ball_radius: wp.array(dtype=Any),
+    ball_world: wp.array(dtype=int),
+    ball_friction: wp.array(dtype=Any),
+    faces: wp.array(dtype=wp.vec3i),
+    face_reach: wp.array(dtype=Any),
+    sheet_half_thickness: wp.array(dtype=Any),
+    use_friction: int,
+    delta: wp.array(dtype=Any),
+    count: wp.array(dtype=Any),
+):
+    """Ball b against face f of its world's sheet: pushed apart along the closest-point normal.
+
+    The correction is split by generalised inverse masses (ball vs. the face's three vertices
+    weighted by barycentric coordinates). Coulomb friction in position form (Macklin et al.
+    2014, eq. 24-26): the tangential relative displacement of this substep is removed up to
+    mu times the normal correction. Accumulated (Jacobi): positions are not written here.
+    """
+    ip = ball_particle[b]
+    w = ball_world[b]
+    cb = x[ip]
+    reach = ball_radius[b] + sheet_half_thickness[w]
+    mu = ball_friction[b]
+    zero = type(reach)(0.0)
+    tri = faces[f]
+    x0 = x[tri[0]]
+    if wp.length(cb - x0) > reach + face_reach[f]:
+        return
+    x1 = x[tri[1]]
+    x2 = x[tri[2]]
+    bc = closest_point_barycentric(cb, x0, x1, x2)
+    p = bc[0] * x0 + bc[1] * x1 + bc[2] * x2
+    d = cb - p
+    dist = wp.length(d)
+    if dist >= reach:
+        return
+    n = type(d)()
+    if dist > type(reach)(1.0e-9):
+        n = d / dist
+    else:
+        n = wp.normalize(wp.cross(x1 - x0, x2 - x0))
+        if wp.dot(n, x_prev[ip] - p) < zero:
+            n = -n
+    push_point_from_face(ip, tri, bc, n, reach - dist, mu, use_friction, x, x_prev, inv_mass, delta, count)
+
+
+@wp.func
 def ball_sheet_contacts_at(
     b: int,
     x: wp.array(dtype=Any),
@@ -574,40 +627,11 @@ def ball_sheet_contacts_at(
     delta: wp.array(dtype=Any),
     count: wp.array(dtype=Any),
 ):
-    """Ball against every face of its world's sheet: push apart along the closest-point normal.
-
-    The correction is split by generalised inverse masses (ball vs. the face's three vertices
-    weighted by barycentric coordinates). Coulomb friction in position form (Macklin et al.
-    2014, eq. 24-26): the tangential relative displacement of this substep is removed up to
-    mu times the normal correction.
-    """
-    ip = ball_particle[b]
+    """Ball b against every face of its world's sheet, in face order (``ball_face_contact_at``)."""
     w = ball_world[b]
-    cb = x[ip]
-    reach = ball_radius[b] + sheet_half_thickness[w]
-    mu = ball_friction[b]
-    zero = type(reach)(0.0)
     for f in range(face_start[w], face_start[w] + face_count[w]):
-        tri = faces[f]
-        x0 = x[tri[0]]
-        if wp.length(cb - x0) > reach + face_reach[f]:
-            continue
-        x1 = x[tri[1]]
-        x2 = x[tri[2]]
-        bc = closest_point_barycentric(cb, x0, x1, x2)
-        p = bc[0] * x0 + bc[1] * x1 + bc[2] * x2
-        d = cb - p
-        dist = wp.length(d)
-        if dist >= reach:
-            continue
-        n = type(d)()
-        if dist > type(reach)(1.0e-9):
-            n = d / dist
-        else:
-            n = wp.normalize(wp.cross(x1 - x0, x2 - x0))
-            if wp.dot(n, x_prev[ip] - p) < zero:
-                n = -n
-        push_point_from_face(ip, tri, bc, n, reach - dist, mu, use_friction, x, x_prev, inv_mass, delta, count)
+        ball_face_contact_at(b, f, x, x_prev, inv_mass, ball_particle, ball_radius, ball_world, ball_friction, faces,
+                             face_reach, sheet_half_thickness, use_friction, delta, count)
 
 
 @wp.func

@@ -19,7 +19,7 @@ from typing import Any
 
 import warp as wp
 
-from .kernels import (DistanceGrid, apply_contact_delta_at, ball_ball_contacts_direct_at, ball_sheet_contacts_at,
+from .kernels import (DistanceGrid, apply_contact_delta_at, ball_ball_contacts_direct_at, ball_face_contact_at,
                       container_contacts_at, damp_bending_at, damp_stretch_at, predict_at, sheet_self_contacts_at,
                       shrink_link_gap_at, solve_bending_at, solve_link_at, solve_stretch_at, table_contacts_at,
                       update_velocity_at)
@@ -96,7 +96,12 @@ def step_worlds(
     hc0 = top.world_hinge_template[w] * (top.n_hinge_colours + 1)
     e_lam = w * top.edges_per_world - top.edge_colour_start[ec0]
     h_lam = w * top.hinges_per_world - top.hinge_colour_start[hc0]
-    use_ball_sheet = features[0] != 0 and b1 > b0
+    f0 = int(0)
+    n_faces = int(0)
+    if features[0] != 0:
+        f0 = face_start[w]
+        n_faces = face_count[w]
+    use_ball_sheet = features[0] != 0 and b1 > b0 and n_faces > 0
     use_ball_ball = features[1] != 0 and b1 > b0
     use_self = features[2] != 0 and s1 > s0
     use_deltas = use_ball_sheet or use_ball_ball or use_self
@@ -125,10 +130,12 @@ def step_worlds(
                                      edge_lambda, h, keep_spin)
                 block_sync()
             if use_ball_sheet:
-                for b in range(b0 + lane, b1, block):
-                    ball_sheet_contacts_at(b, x, x_prev, inv_mass, ball_particle, ball_radius, ball_world,
-                                           ball_friction, faces, face_start, face_count, face_reach, half_thickness,
-                                           use_friction, delta, count)
+                # (ball, face) pairs over the block, ball after ball: a ball's faces in their order
+                for t in range(lane, (b1 - b0) * n_faces, block):
+                    k = t // n_faces
+                    ball_face_contact_at(b0 + k, f0 + t - k * n_faces, x, x_prev, inv_mass, ball_particle,
+                                         ball_radius, ball_world, ball_friction, faces, face_reach, half_thickness,
+                                         use_friction, delta, count)
             if use_ball_ball:
                 for b in range(b0 + lane, b1, block):
                     ball_ball_contacts_direct_at(b, x, x_prev, inv_mass, ball_particle, ball_radius, ball_world,
