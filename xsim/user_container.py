@@ -185,6 +185,32 @@ def polar_radius(ring_xy: np.ndarray, centre: np.ndarray, azimuth) -> np.ndarray
 
 
 # --- the container ------------------------------------------------------------------------------
+def walled_solid(inner: np.ndarray, outer: np.ndarray, table_z: float, floor_point, under_point) -> trimesh.Trimesh:
+    """The closed solid of a container wall: ``inner`` and ``outer`` (L, M, 3) rings bottom to top
+    (counter-clockwise, the same M azimuths), the outer wall carried down to the table at
+    ``table_z``, the inner floor a fan about ``floor_point`` and the underside one about
+    ``under_point``."""
+    big_l, m = inner.shape[:2]
+    bottom = outer[0].copy()
+    bottom[:, 2] = table_z
+    vertices = np.concatenate([inner.reshape(-1, 3), outer.reshape(-1, 3), bottom, [floor_point, under_point]])
+    i_in = np.arange(big_l * m).reshape(big_l, m)
+    i_out = big_l * m + i_in
+    i_bot = 2 * big_l * m + np.arange(m)
+    c_floor, c_under = 2 * big_l * m + m, 2 * big_l * m + m + 1
+
+    def strip(p, q):
+        p1, q1 = np.roll(p, -1), np.roll(q, -1)
+        return np.concatenate([np.stack([p, p1, q1], 1), np.stack([p, q1, q], 1)])
+
+    faces = [strip(i_in[j + 1], i_in[j]) for j in range(big_l - 1)]
+    faces += [strip(i_out[j], i_out[j + 1]) for j in range(big_l - 1)]
+    faces += [strip(i_out[-1], i_in[-1]), strip(i_bot, i_out[0])]
+    faces.append(np.stack([np.full(m, c_floor), i_in[0], np.roll(i_in[0], -1)], 1))
+    faces.append(np.stack([np.full(m, c_under), np.roll(i_bot, -1), i_bot], 1))
+    return trimesh.Trimesh(vertices, np.concatenate(faces), process=True)
+
+
 class MeshContainer:
     """A user's container: their closed mesh, placed on the table, with what the hand needs of it
     (rim height, floor height, inner sections) read from its height map. SI units.
@@ -372,25 +398,10 @@ class MeshContainer:
         return convex_decomposition(self._mesh)
 
     def summary(self) -> dict:
-        from .containers import angle_initial_deg
+        """The built-in containers' summary (millimetres), with the mesh's source."""
+        from .containers import Container
 
-        return {
-            "name": self.name,
-            "kind": self.kind,
-            "size": self.size,
-            "profile": self.profile,
-            "outline": self.outline,
-            "opening_x_mm": round(self.opening_x * 1e3, 1),
-            "opening_y_mm": round(self.opening_y * 1e3, 1),
-            "min_opening_mm": round(self.min_opening * 1e3, 1),
-            "floor_scale_mm": round(self.floor_scale * 1e3, 1),
-            "height_mm": round(self.height * 1e3, 1),
-            "inner_depth_mm": round(self.inner_depth * 1e3, 1),
-            "wall_thickness_mm": round(self.wall_thickness * 1e3, 1),
-            "base_thickness_mm": round(self.base_thickness * 1e3, 1),
-            "angle_initial_deg": round(angle_initial_deg(self), 1),
-            "source": dict(self.source),
-        }
+        return {**Container.summary(self), "source": dict(self.source)}
 
 
 # --- convex pieces ------------------------------------------------------------------------------

@@ -674,13 +674,7 @@ class MujocoWarpSimulation(MujocoSimulation):
         geom = g.contact("geom")[:n][mine]
         dist = g.contact("dist")[:n][mine]
         on_sheet = (g.contact("flex")[:n][mine] >= 0).any(axis=1)
-        ball1, ball2 = np.isin(geom[:, 0], self._ball_geom), np.isin(geom[:, 1], self._ball_geom)
-        sel = (ball1 | ball2) & ~(ball1 & ball2)
-        if not sel.any():
-            return 0.0
-        skin = self.settings["flex_radius"] - self.hand.mesh.thickness / 2
-        depth = -dist - np.where(on_sheet, skin, 0.0)
-        return float(max(0.0, depth[sel].max()))
+        return self._ball_penetration(geom[:, 0], geom[:, 1], dist, on_sheet)
 
     def _engine_warnings(self) -> list[str]:
         out = []

@@ -142,7 +142,7 @@ def reconstruct(rings: list[np.ndarray], floor_z: float, rim_z: float, wall_m: f
     (k, 3) at one height), floor at ``floor_z``, rim top at ``rim_z``, an outer wall ``wall_m``
     outside the inner one down to the table at ``table_z``."""
     from ..containers import polygon_area_centroid
-    from ..user_container import polar_radius
+    from ..user_container import polar_radius, walled_solid
 
     centre = polygon_area_centroid(np.asarray(rings[0], float)[:, :2])[1]
     phi = np.linspace(0.0, 2 * np.pi, n_azimuth, endpoint=False)
@@ -157,26 +157,7 @@ def reconstruct(rings: list[np.ndarray], floor_z: float, rim_z: float, wall_m: f
     outer = inner.copy()
     for j in range(len(inner)):
         outer[j, :, :2] += wall_m * _ring_normals(inner[j, :, :2])
-    bottom = outer[0].copy()
-    bottom[:, 2] = table_z
-    big_l, m = len(inner), n_azimuth
-    vertices = np.concatenate([inner.reshape(-1, 3), outer.reshape(-1, 3), bottom,
-                               [[centre[0], centre[1], floor_z], [centre[0], centre[1], table_z]]])
-    i_in = np.arange(big_l * m).reshape(big_l, m)
-    i_out = big_l * m + i_in
-    i_bot = 2 * big_l * m + np.arange(m)
-    c_floor, c_under = 2 * big_l * m + m, 2 * big_l * m + m + 1
-
-    def strip(p, q):
-        p1, q1 = np.roll(p, -1), np.roll(q, -1)
-        return np.concatenate([np.stack([p, p1, q1], 1), np.stack([p, q1, q], 1)])
-
-    faces = [strip(i_in[j + 1], i_in[j]) for j in range(big_l - 1)]
-    faces += [strip(i_out[j], i_out[j + 1]) for j in range(big_l - 1)]
-    faces += [strip(i_out[-1], i_in[-1]), strip(i_bot, i_out[0])]
-    faces.append(np.stack([np.full(m, c_floor), i_in[0], np.roll(i_in[0], -1)], 1))
-    faces.append(np.stack([np.full(m, c_under), np.roll(i_bot, -1), i_bot], 1))
-    mesh = trimesh.Trimesh(vertices, np.concatenate(faces), process=True)
+    mesh = walled_solid(inner, outer, table_z, [centre[0], centre[1], floor_z], [centre[0], centre[1], table_z])
     trimesh.repair.fix_normals(mesh)
     return mesh
 

@@ -559,6 +559,12 @@ def _warp_cpu(root: Path) -> str:
                rows)
 
 
+def _gpu_table(step: str, render: Callable[[Path], str]) -> FigureTable:
+    """A table of reports/gpu/summary.json, whose figures ``gpu_session.sh STEP`` measures."""
+    return FigureTable((GPU_SUMMARY,), f"bash benchmarks/gpu_session.sh {step}, then python benchmarks/gpu_summary.py "
+                                       "reports/gpu/h200-native reports/gpu/h100-sidebyside", render)
+
+
 def _tables() -> dict[str, FigureTable]:
     grip_files = tuple(f"reports/validation/grip-roll{r}.json" for r in ROLLS_DEG)
     hang_files = tuple(f"reports/validation/hang-roll{r}.json" for r in ROLLS_DEG)
@@ -660,20 +666,12 @@ def _tables() -> dict[str, FigureTable]:
             "--containers bowl-medium", _scoop_batch),
         "cuda-check": FigureTable(("reports/gpu-h200-first-run/warp_cuda_check.txt",),
                                   "python benchmarks/warp_cuda_check.py", _cuda_check),
-        "gpu-step-kernels": FigureTable((GPU_SUMMARY,), "bash benchmarks/gpu_session.sh native, then "
-                                        "python benchmarks/gpu_summary.py reports/gpu/h200-native reports/gpu/h100-sidebyside",
-                                        _gpu_step_kernels),
-        "gpu-side-by-side": FigureTable((GPU_SUMMARY,), "bash benchmarks/gpu_session.sh sidebyside, then "
-                                        "python benchmarks/gpu_summary.py reports/gpu/h200-native reports/gpu/h100-sidebyside",
-                                        _gpu_side_by_side),
+        "gpu-step-kernels": _gpu_table("native", _gpu_step_kernels),
+        "gpu-side-by-side": _gpu_table("sidebyside", _gpu_side_by_side),
         "warp-cpu": FigureTable(("reports/warp-cpu/bench.json",),
                                 "python benchmarks/bench_warp_cpu.py --pairs 2 --json reports/warp-cpu/bench.json", _warp_cpu),
-        "gpu-headline": FigureTable((GPU_SUMMARY,), "bash benchmarks/gpu_session.sh sidebyside, then "
-                                    "python benchmarks/gpu_summary.py reports/gpu/h200-native reports/gpu/h100-sidebyside",
-                                    _gpu_headline),
-        "gpu-scoop-step": FigureTable((GPU_SUMMARY,), "bash benchmarks/gpu_session.sh native, then "
-                                      "python benchmarks/gpu_summary.py reports/gpu/h200-native reports/gpu/h100-sidebyside",
-                                      _gpu_scoop_step),
+        "gpu-headline": _gpu_table("sidebyside", _gpu_headline),
+        "gpu-scoop-step": _gpu_table("native", _gpu_scoop_step),
     }
     t["deviations-static"] = FigureTable(("reports/validation/grip-roll60.json",), VALIDATE_ROLLS,
                                          lambda r: _deviations(r, "static"))

@@ -16,6 +16,8 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from ..user_container import walled_solid
+
 __all__ = ["elliptical_bowl", "write_elliptical_bowl", "user_container_study", "summary_markdown"]
 
 
@@ -37,25 +39,7 @@ def elliptical_bowl(opening_x_mm: float = 130.0, opening_y_mm: float = 90.0, dep
     normal /= np.linalg.norm(normal, axis=1, keepdims=True)
     outer = inner.copy()
     outer[..., :2] += wall_mm * normal
-    bottom = outer[0].copy()
-    bottom[:, 2] = 0.0
-    big_l, m = n_levels + 1, n_azimuth
-    vertices = np.concatenate([inner.reshape(-1, 3), outer.reshape(-1, 3), bottom, [[0, 0, base_mm], [0, 0, 0]]])
-    i_in = np.arange(big_l * m).reshape(big_l, m)
-    i_out = big_l * m + i_in
-    i_bot = 2 * big_l * m + np.arange(m)
-    c_floor, c_under = 2 * big_l * m + m, 2 * big_l * m + m + 1
-
-    def strip(p, q):
-        p1, q1 = np.roll(p, -1), np.roll(q, -1)
-        return np.concatenate([np.stack([p, p1, q1], 1), np.stack([p, q1, q], 1)])
-
-    faces = [strip(i_in[j + 1], i_in[j]) for j in range(n_levels)]
-    faces += [strip(i_out[j], i_out[j + 1]) for j in range(n_levels)]
-    faces += [strip(i_out[-1], i_in[-1]), strip(i_bot, i_out[0])]
-    faces.append(np.stack([np.full(m, c_floor), i_in[0], np.roll(i_in[0], -1)], 1))
-    faces.append(np.stack([np.full(m, c_under), np.roll(i_bot, -1), i_bot], 1))
-    return trimesh.Trimesh(vertices, np.concatenate(faces), process=True)
+    return walled_solid(inner, outer, 0.0, [0, 0, base_mm], [0, 0, 0])
 
 
 def write_elliptical_bowl(path: str | Path, **sizes) -> Path:

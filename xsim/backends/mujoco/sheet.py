@@ -313,6 +313,12 @@ class MujocoSimulation(Simulation):
         g1, g2 = np.asarray(con.geom1[:n]), np.asarray(con.geom2[:n])
         dist = np.asarray(con.dist[:n])
         on_sheet = (np.asarray(con.flex[:n]) >= 0).any(axis=1)
+        return self._ball_penetration(g1, g2, dist, on_sheet)
+
+    def _ball_penetration(self, g1: np.ndarray, g2: np.ndarray, dist: np.ndarray, on_sheet: np.ndarray) -> float:
+        """Deepest overlap (m) of a ball with anything but another ball, from contacts (geoms,
+        signed distances, whether the sheet's flex is one side); the flex's skin beyond half the
+        sheet's thickness is not overlap."""
         ball1, ball2 = np.isin(g1, self._ball_geom), np.isin(g2, self._ball_geom)
         sel = (ball1 | ball2) & ~(ball1 & ball2)  # ball-ball overlap is no penetration
         if not sel.any():

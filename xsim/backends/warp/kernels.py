@@ -609,32 +609,6 @@ def ball_face_contact_at(
 
 
 @wp.func
-def ball_sheet_contacts_at(
-    b: int,
-    x: wp.array(dtype=Any),
-    x_prev: wp.array(dtype=Any),
-    inv_mass: wp.array(dtype=Any),
-    ball_particle: wp.array(dtype=int),
-    ball_radius: wp.array(dtype=Any),
-    ball_world: wp.array(dtype=int),
-    ball_friction: wp.array(dtype=Any),
-    faces: wp.array(dtype=wp.vec3i),
-    face_start: wp.array(dtype=int),
-    face_count: wp.array(dtype=int),
-    face_reach: wp.array(dtype=Any),
-    sheet_half_thickness: wp.array(dtype=Any),
-    use_friction: int,
-    delta: wp.array(dtype=Any),
-    count: wp.array(dtype=Any),
-):
-    """Ball b against every face of its world's sheet, in face order (``ball_face_contact_at``)."""
-    w = ball_world[b]
-    for f in range(face_start[w], face_start[w] + face_count[w]):
-        ball_face_contact_at(b, f, x, x_prev, inv_mass, ball_particle, ball_radius, ball_world, ball_friction, faces,
-                             face_reach, sheet_half_thickness, use_friction, delta, count)
-
-
-@wp.func
 def is_partner(i: int, v: int, partner_start: wp.array(dtype=int), partners: wp.array(dtype=int)):
     for k in range(partner_start[i], partner_start[i + 1]):
         if partners[k] == v:
@@ -1083,9 +1057,11 @@ def ball_sheet_contacts(x: wp.array(dtype=Any), x_prev: wp.array(dtype=Any), inv
                         face_count: wp.array(dtype=int), face_reach: wp.array(dtype=Any),
                         sheet_half_thickness: wp.array(dtype=Any), use_friction: int, delta: wp.array(dtype=Any),
                         count: wp.array(dtype=Any)):
-    ball_sheet_contacts_at(wp.tid(), x, x_prev, inv_mass, ball_particle, ball_radius, ball_world, ball_friction,
-                           faces, face_start, face_count, face_reach, sheet_half_thickness, use_friction, delta,
-                           count)
+    b = wp.tid()
+    w = ball_world[b]
+    for f in range(face_start[w], face_start[w] + face_count[w]):  # a ball's faces in their order
+        ball_face_contact_at(b, f, x, x_prev, inv_mass, ball_particle, ball_radius, ball_world, ball_friction, faces,
+                             face_reach, sheet_half_thickness, use_friction, delta, count)
 
 
 @wp.kernel

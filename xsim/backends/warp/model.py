@@ -345,7 +345,7 @@ def constraint_templates(elements: np.ndarray, colour_start: np.ndarray, particl
     bounds = np.concatenate([[0], np.cumsum(np.bincount(world, minlength=n_worlds))])
     index: dict[tuple, int] = {}
     world_template = np.zeros(n_worlds, np.int32)
-    parts, starts = [], []
+    parts, locals_, starts = [], [], []  # per template: its rows of the list, local indices, colour offsets
     base = 0
     for w in range(n_worlds):
         rows = order[bounds[w]:bounds[w + 1]]
@@ -355,14 +355,13 @@ def constraint_templates(elements: np.ndarray, colour_start: np.ndarray, particl
         if key not in index:
             index[key] = len(parts)
             parts.append(rows)
+            locals_.append(local)
             starts.append(base + np.searchsorted(col, np.arange(n_colours + 1)))
             base += len(rows)
         world_template[w] = index[key]
     rows = np.concatenate(parts) if parts else np.zeros(0, np.int64)
-    local = np.concatenate([elements[r] - particle_start[particle_world[elements[r[0], 0]]] for r in parts if len(r)]
-                           or [np.zeros((0, elements.shape[1]), np.int64)])
     return Templates(
-        elements=local.astype(np.int32),
+        elements=np.concatenate(locals_) if locals_ else np.zeros((0, elements.shape[1]), np.int32),
         values=[np.asarray(v)[rows] for v in values],
         colour_start=(np.concatenate(starts) if starts else np.zeros(n_colours + 1)).astype(np.int32),
         n_colours=n_colours,
