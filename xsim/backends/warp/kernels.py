@@ -69,8 +69,14 @@ def dihedral_gradient(p: Any, q: Any, a: Any, b: Any):
 
 @wp.func
 def wrap_angle(x: Any):
-    """x folded into (-pi, pi]: a hinge folded through pi is the same fold."""
-    return wp.atan2(wp.sin(x), wp.cos(x))
+    """x folded into (-pi, pi]: a hinge folded through pi is the same fold. ``x`` is a difference
+    of two angles in (-pi, pi], so one fold of 2 pi suffices (unchanged, bit for bit, inside)."""
+    pi = type(x)(3.14159265358979323846)
+    if x > pi:
+        return x - type(x)(2.0) * pi
+    if x <= -pi:
+        return x + type(x)(2.0) * pi
+    return x
 
 
 # ------------------------------------------------------------------------------------------
@@ -240,9 +246,47 @@ def mass_of(w: Any):
 
 
 @wp.func
-def inertia_of(m: Any, r: Any):
-    """Inertia tensor m (|r|^2 I - r r^T) of a point mass at r from the reference point."""
-    return m * (wp.dot(r, r) * wp.identity(n=3, dtype=type(m)) - wp.outer(r, r))
+def second_moment(m: Any, r: Any):
+    """m r r^T of a point mass at r, its six entries (xx, yy, zz, xy, xz, yz)."""
+    mx = m * r[0]
+    my = m * r[1]
+    return mx * r[0], my * r[1], m * r[2] * r[2], mx * r[1], mx * r[2], my * r[2]
+
+
+@wp.func
+def spin_turn(m0: Any, m1: Any, m2: Any, m3: Any, r0: Any, r1: Any, r2: Any, r3: Any, spin: Any, h: Any,
+              spin_reg: Any):
+    """The turn theta = -h I^-1 spin of four point masses at r0..r3 from their centre of mass,
+    I = sum m (|r|^2 Id - r r^T) regularised by ``spin_reg`` tr(I) on its diagonal; zero when
+    tr(I) = 0. I is symmetric: solved by its adjugate in closed form (no general 3x3 inverse)."""
+    a0, b0, c0, d0, e0, f0 = second_moment(m0, r0)
+    a1, b1, c1, d1, e1, f1 = second_moment(m1, r1)
+    a2, b2, c2, d2, e2, f2 = second_moment(m2, r2)
+    a3, b3, c3, d3, e3, f3 = second_moment(m3, r3)
+    sxx = a0 + a1 + a2 + a3
+    syy = b0 + b1 + b2 + b3
+    szz = c0 + c1 + c2 + c3
+    tr_s = sxx + syy + szz  # tr(I) = 2 tr(S)
+    if tr_s <= type(h)(0.0):
+        return type(spin)()
+    reg = spin_reg * (tr_s + tr_s)
+    # I = tr(S) Id - S, entries [[a, b, c], [b, d, e], [c, e, f]]
+    a = tr_s - sxx + reg
+    d = tr_s - syy + reg
+    f = tr_s - szz + reg
+    b = -(d0 + d1 + d2 + d3)
+    c = -(e0 + e1 + e2 + e3)
+    e = -(f0 + f1 + f2 + f3)
+    k00 = d * f - e * e
+    k01 = c * e - b * f
+    k02 = b * e - c * d
+    k11 = a * f - c * c
+    k12 = b * c - a * e
+    k22 = a * d - b * b
+    s = -h / (a * k00 + b * k01 + c * k02)
+    return limit_turn(type(spin)(s * (k00 * spin[0] + k01 * spin[1] + k02 * spin[2]),
+                                 s * (k01 * spin[0] + k11 * spin[1] + k12 * spin[2]),
+                                 s * (k02 * spin[0] + k12 * spin[1] + k22 * spin[2])))
 
 
 @wp.func
@@ -346,15 +390,9 @@ def solve_bending_at(
         m3 = mass_of(w3)
         msum = m0 + m1 + m2 + m3
         centre = (m0 * p1 + m1 * q1 + m2 * a1 + m3 * b1) / msum
-        inertia = (inertia_of(m0, p1 - centre) + inertia_of(m1, q1 - centre) + inertia_of(m2, a1 - centre)
-                   + inertia_of(m3, b1 - centre))
-        tr = wp.trace(inertia)
         # Regularised (relative ``spin_reg``: 1e-6 in float64, 1e-3 in float32) for free
         # vertices on one line.
-        inertia = inertia + (spin_reg * tr) * wp.identity(n=3, dtype=type(h))
-        theta = type(spin)()
-        if tr > zero:
-            theta = limit_turn(-h * (wp.inverse(inertia) * spin))
+        theta = spin_turn(m0, m1, m2, m3, p1 - centre, q1 - centre, a1 - centre, b1 - centre, spin, h, spin_reg)
         p1 = p1 + wp.cross(theta, p1 - centre) * f0
         q1 = q1 + wp.cross(theta, q1 - centre) * f1
         a1 = a1 + wp.cross(theta, a1 - centre) * f2
