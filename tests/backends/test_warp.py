@@ -4,9 +4,11 @@ the abstract sheet's energy exactly, batch settings, snapshots per scene, free m
 import numpy as np
 import pytest
 
-pytest.importorskip("warp")
+wp = pytest.importorskip("warp")
 
 from xsim.backends.warp import WarpBackend, elastic_energy_and_gradient  # noqa: E402
+from xsim.backends.warp.kernels import face_is_clear  # noqa: E402
+from xsim.backends.warp.step import FACE_CHUNK, chunk_bound_at, chunk_is_clear  # noqa: E402
 from xsim.hand_models import reference_energy_and_gradient  # noqa: E402
 from xsim.scene import SceneError, parse_scene, roll_scene  # noqa: E402
 
@@ -274,3 +276,58 @@ def test_worlds_with_equal_hands_share_one_constraint_template_and_keep_their_ow
         c = t.n_colours + 1
         first, last = t.colour_start[k * c], t.colour_start[k * c + t.n_colours]
         assert np.array_equal(t.elements[first:last] + m.particle_start[w], mine)
+
+
+@wp.kernel
+def _chunk_bounds(x: wp.array(dtype=wp.vec3d), faces: wp.array(dtype=wp.vec3i), face_reach: wp.array(dtype=wp.float64),
+                  n_faces: int, centre: wp.array(dtype=wp.vec3d), chunk_reach: wp.array(dtype=wp.float64)):
+    chunk_bound_at(wp.tid(), 0, 0, n_faces, 0, x, faces, face_reach, centre, chunk_reach)
+
+
+@wp.kernel
+def _chunk_claims(x: wp.array(dtype=wp.vec3d), faces: wp.array(dtype=wp.vec3i), face_reach: wp.array(dtype=wp.float64),
+                  n_faces: int, balls: wp.array(dtype=wp.vec3d), reach: wp.float64, centre: wp.array(dtype=wp.vec3d),
+                  chunk_reach: wp.array(dtype=wp.float64), out: wp.array(dtype=int)):
+    b, c = wp.tid()
+    kept = int(0)
+    for f in range(c * FACE_CHUNK, wp.min((c + 1) * FACE_CHUNK, n_faces)):
+        if not face_is_clear(balls[b], reach, x[faces[f][0]], face_reach[f]):
+            kept += 1
+    if chunk_is_clear(balls[b], reach, centre[c], chunk_reach[c]):
+        wp.atomic_add(out, 0, 1)  # (ball, chunk) pairs the broad phase skips
+        if kept > 0:
+            wp.atomic_add(out, 1, 1)  # ... though a face's own test keeps it: a lost contact
+    elif kept > 0:
+        wp.atomic_add(out, 2, 1)  # pairs passed on where a face's own test keeps the ball
+
+
+def test_the_ball_sheet_broad_phase_skips_only_chunks_whose_every_face_its_own_test_skips():
+    # a crumpled sheet (rest mesh, each vertex moved up to 3 mm) and balls placed around its vertices at
+    # about the distance where a face's own test flips, so that a bound a little too tight loses contacts
+    sim = WarpBackend.build(_bowl_scene(1).with_updates(**{"effects.particle_sheet_contact": True}))
+    m = sim.engine.model
+    f0, n = int(m.face_start[0]), int(m.face_count[0])
+    faces, reach_f = m.faces[f0:f0 + n], m.face_reach[f0:f0 + n]
+    rng = np.random.default_rng(3)
+    x = m.x0.copy()
+    x[: m.n_sheet[0]] += rng.uniform(-3e-3, 3e-3, (m.n_sheet[0], 3))
+    reach = float(m.ball_radius[0]) + float(sim.engine.half_thickness.numpy()[0])
+    corners = faces[rng.integers(0, n, 4000), 0]
+    direction = rng.normal(size=(4000, 3))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    distance = reach + rng.uniform(0.0, 1.2, 4000) * reach_f.max()
+    balls = x[corners] + distance[:, None] * direction
+    n_chunks = (n + FACE_CHUNK - 1) // FACE_CHUNK
+    d = "cpu"
+    xa = wp.array(x, dtype=wp.vec3d, device=d)
+    fa = wp.array(faces.astype(np.int32), dtype=wp.vec3i, device=d)
+    ra = wp.array(reach_f.astype(np.float64), dtype=wp.float64, device=d)
+    centre = wp.zeros(n_chunks, dtype=wp.vec3d, device=d)
+    chunk_reach = wp.zeros(n_chunks, dtype=wp.float64, device=d)
+    out = wp.zeros(3, dtype=int, device=d)
+    wp.launch(_chunk_bounds, n_chunks, [xa, fa, ra, n, centre, chunk_reach], device=d)
+    wp.launch(_chunk_claims, (len(balls), n_chunks),
+              [xa, fa, ra, n, wp.array(balls, dtype=wp.vec3d, device=d), reach, centre, chunk_reach, out], device=d)
+    skipped, lost, passed = out.numpy()
+    assert lost == 0
+    assert passed > 1000 and skipped > 0.25 * len(balls) * n_chunks  # the test meets contacts, and the bound culls

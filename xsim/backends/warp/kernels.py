@@ -44,8 +44,8 @@ def dihedral_angle(p: Any, q: Any, a: Any, b: Any):
     e = q - p
     n1 = wp.cross(e, a - p)
     n2 = wp.cross(b - p, e)
-    e_hat = wp.normalize(e)
-    return wp.atan2(wp.dot(wp.cross(n1, n2), e_hat), wp.dot(n1, n2))
+    # atan2((n1 x n2) . e / |e|, n1 . n2) with both arguments scaled by |e| (no division)
+    return wp.atan2(wp.dot(wp.cross(n1, n2), e), wp.length(e) * wp.dot(n1, n2))
 
 
 @wp.func
@@ -54,14 +54,15 @@ def dihedral_gradient(p: Any, q: Any, a: Any, b: Any):
     e = q - p
     n1 = wp.cross(e, a - p)
     n2 = wp.cross(b - p, e)
-    le = wp.length(e)
+    ee = wp.dot(e, e)
+    le = wp.sqrt(ee)
     one = type(le)(1.0)
     tiny = type(le)(1.0e-30)
-    e_hat = e / le
     g_a = -(le / wp.max(wp.dot(n1, n1), tiny)) * n1
     g_b = -(le / wp.max(wp.dot(n2, n2), tiny)) * n2
-    ta = wp.dot(a - p, e_hat) / le
-    tb = wp.dot(b - p, e_hat) / le
+    inv_ee = one / ee
+    ta = wp.dot(a - p, e) * inv_ee
+    tb = wp.dot(b - p, e) * inv_ee
     g_p = -(one - ta) * g_a - (one - tb) * g_b
     g_q = -ta * g_a - tb * g_b
     return g_p, g_q, g_a, g_b
@@ -226,11 +227,11 @@ def solve_stretch_at(
     lam[lt] = lam[lt] + dlam
     xi = x[si]
     xj = x[sj]
-    xi1 = xi - (wi * dlam) * n
-    xj1 = xj + (wj * dlam) * n
+    impulse = dlam * n
+    xi1 = xi - wi * impulse
+    xj1 = xj + wj * impulse
     if keep_spin != 0:
-        xi1, xj1 = pair_without_spin(xi, xj, xi1, xj1, (xi - x_prev[si]) / h, (xj - x_prev[sj]) / h,
-                                     mass_of(wi), mass_of(wj), h)
+        xi1, xj1 = pair_without_spin(xi1, xj1, impulse, xi - x_prev[si], xj - x_prev[sj], wi, wj)
     if wi > zero:
         x[si] = xi1
     if wj > zero:
@@ -254,9 +255,9 @@ def second_moment(m: Any, r: Any):
 
 
 @wp.func
-def spin_turn(m0: Any, m1: Any, m2: Any, m3: Any, r0: Any, r1: Any, r2: Any, r3: Any, spin: Any, h: Any,
+def spin_turn(m0: Any, m1: Any, m2: Any, m3: Any, r0: Any, r1: Any, r2: Any, r3: Any, spin_h: Any,
               spin_reg: Any):
-    """The turn theta = -h I^-1 spin of four point masses at r0..r3 from their centre of mass,
+    """The turn theta = -h I^-1 spin (``spin_h`` = h spin) of four point masses at r0..r3 from their centre of mass,
     I = sum m (|r|^2 Id - r r^T) regularised by ``spin_reg`` tr(I) on its diagonal; zero when
     tr(I) = 0. I is symmetric: solved by its adjugate in closed form (no general 3x3 inverse)."""
     a0, b0, c0, d0, e0, f0 = second_moment(m0, r0)
@@ -267,8 +268,8 @@ def spin_turn(m0: Any, m1: Any, m2: Any, m3: Any, r0: Any, r1: Any, r2: Any, r3:
     syy = b0 + b1 + b2 + b3
     szz = c0 + c1 + c2 + c3
     tr_s = sxx + syy + szz  # tr(I) = 2 tr(S)
-    if tr_s <= type(h)(0.0):
-        return type(spin)()
+    if tr_s <= type(spin_reg)(0.0):
+        return type(spin_h)()
     reg = spin_reg * (tr_s + tr_s)
     # I = tr(S) Id - S, entries [[a, b, c], [b, d, e], [c, e, f]]
     a = tr_s - sxx + reg
@@ -283,10 +284,10 @@ def spin_turn(m0: Any, m1: Any, m2: Any, m3: Any, r0: Any, r1: Any, r2: Any, r3:
     k11 = a * f - c * c
     k12 = b * c - a * e
     k22 = a * d - b * b
-    s = -h / (a * k00 + b * k01 + c * k02)
-    return limit_turn(type(spin)(s * (k00 * spin[0] + k01 * spin[1] + k02 * spin[2]),
-                                 s * (k01 * spin[0] + k11 * spin[1] + k12 * spin[2]),
-                                 s * (k02 * spin[0] + k12 * spin[1] + k22 * spin[2])))
+    s = type(spin_reg)(-1.0) / (a * k00 + b * k01 + c * k02)
+    return limit_turn(type(spin_h)(s * (k00 * spin_h[0] + k01 * spin_h[1] + k02 * spin_h[2]),
+                                   s * (k01 * spin_h[0] + k11 * spin_h[1] + k12 * spin_h[2]),
+                                   s * (k02 * spin_h[0] + k12 * spin_h[1] + k22 * spin_h[2])))
 
 
 @wp.func
@@ -303,24 +304,28 @@ def limit_turn(theta: Any):
 
 
 @wp.func
-def pair_without_spin(xi: Any, xj: Any, xi1: Any, xj1: Any, vi: Any, vj: Any, mi: Any, mj: Any, h: Any):
+def pair_without_spin(xi1: Any, xj1: Any, impulse: Any, di: Any, dj: Any, wi: Any, wj: Any):
     """The updated pair (xi1, xj1) turned rigidly about its centre of mass so that the update
-    xi -> xi1, xj -> xj1 adds no angular momentum sum m (x1 - x) x v (see ``solve_bending_at``).
+    adds no angular momentum (see ``solve_bending_at``): the update moved i by -w_i ``impulse``
+    and j by +w_j ``impulse``, so it added impulse x (v_j - v_i) with v = d / h, d = x - x_prev
+    before the update (``di``, ``dj``).
 
-    A pair's inertia about its centre is mu r^2 across the line (mu the reduced mass) and 0
-    along it, where the error has no component: the turn is closed-form, no 3x3 inverse."""
-    zero = type(h)(0.0)
-    if mi == zero or mj == zero:
+    A pair's inertia about its centre is mu r^2 across the line (1 / mu = w_i + w_j) and 0
+    along it, where the error has no component: the turn -h I^-1 (impulse x (d_j - d_i)) / h is
+    closed-form (h cancels), no 3x3 inverse; the centre of mass is (w_j x_i + w_i x_j) / (w_i + w_j)."""
+    zero = type(wi)(0.0)
+    if wi == zero or wj == zero:
         return xi1, xj1
-    spin = mi * wp.cross(xi1 - xi, vi) + mj * wp.cross(xj1 - xj, vj)
+    spin = wp.cross(impulse, dj - di)
     r = xj1 - xi1
     r2 = wp.dot(r, r)
     if r2 <= zero:
         return xi1, xj1
-    mu = mi * mj / (mi + mj)
-    across = spin - (wp.dot(spin, r) / r2) * r
-    theta = limit_turn(-h * across / (mu * r2))
-    centre = (mi * xi1 + mj * xj1) / (mi + mj)
+    inv_r2 = type(wi)(1.0) / r2
+    across = spin - (wp.dot(spin, r) * inv_r2) * r
+    wsum = wi + wj
+    theta = limit_turn(across * (-wsum * inv_r2))
+    centre = (wj * xi1 + wi * xj1) * (type(wi)(1.0) / wsum)
     return xi1 + wp.cross(theta, xi1 - centre), xj1 + wp.cross(theta, xj1 - centre)
 
 
@@ -382,17 +387,18 @@ def solve_bending_at(
         # hinge: it inverted a one-free-vertex "inertia" of rounding noise, which blew up every
         # float64 gripped sheet within one step, the former "float64 contact bug", and turned
         # two free vertices against the springs, which blew up scoops of bowl-big.)
+        # h times the spin (h cancels in the turn -h I^-1 spin)
         spin = dlam * (f0 * wp.cross(g0, p - x_prev[sv[0]]) + f1 * wp.cross(g1, q - x_prev[sv[1]])
-                       + f2 * wp.cross(g2, a - x_prev[sv[2]]) + f3 * wp.cross(g3, b - x_prev[sv[3]])) / h
+                       + f2 * wp.cross(g2, a - x_prev[sv[2]]) + f3 * wp.cross(g3, b - x_prev[sv[3]]))
         m0 = mass_of(w0)
         m1 = mass_of(w1)
         m2 = mass_of(w2)
         m3 = mass_of(w3)
         msum = m0 + m1 + m2 + m3
-        centre = (m0 * p1 + m1 * q1 + m2 * a1 + m3 * b1) / msum
+        centre = (m0 * p1 + m1 * q1 + m2 * a1 + m3 * b1) * (type(h)(1.0) / msum)
         # Regularised (relative ``spin_reg``: 1e-6 in float64, 1e-3 in float32) for free
         # vertices on one line.
-        theta = spin_turn(m0, m1, m2, m3, p1 - centre, q1 - centre, a1 - centre, b1 - centre, spin, h, spin_reg)
+        theta = spin_turn(m0, m1, m2, m3, p1 - centre, q1 - centre, a1 - centre, b1 - centre, spin, spin_reg)
         p1 = p1 + wp.cross(theta, p1 - centre) * f0
         q1 = q1 + wp.cross(theta, q1 - centre) * f1
         a1 = a1 + wp.cross(theta, a1 - centre) * f2
@@ -636,6 +642,13 @@ def push_point_from_face(
 
 
 @wp.func
+def face_is_clear(ball: Any, reach: Any, x0: Any, face_reach: Any):
+    """Whether a ball at ``ball`` (reach: radius + half thickness) is clear of a face whose first
+    vertex is at ``x0`` and whose other vertices lie within ``face_reach`` of it."""
+    return wp.length(ball - x0) > reach + face_reach
+
+
+@wp.func
 def ball_face_contact_at(
     b: int,
     f: int,
@@ -669,7 +682,7 @@ def ball_face_contact_at(
     zero = type(reach)(0.0)
     tri = faces[f]
     x0 = x[tri[0] - off]
-    if wp.length(cb - x0) > reach + face_reach[f]:
+    if face_is_clear(cb, reach, x0, face_reach[f]):
         return
     x1 = x[tri[1] - off]
     x2 = x[tri[2] - off]

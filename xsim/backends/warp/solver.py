@@ -45,7 +45,7 @@ import warp as wp
 
 from . import kernels as K
 from .model import WorldsModel, constraint_templates
-from .step import MAX_PARTICLES, Topology, step_worlds, step_worlds_shared
+from .step import FACE_CHUNK, MAX_PARTICLES, Topology, step_worlds, step_worlds_shared
 
 __all__ = ["Engine", "elastic_energy_and_gradient"]
 
@@ -224,6 +224,12 @@ class Engine:
         top.world_link_start = _vec(np.concatenate([[0], np.cumsum(links_per_world)]).astype(np.int32), int, d)
         self_per_world = np.where(m.self_face_count > 0, m.n_sheet, 0)
         top.world_self_start = _vec(np.concatenate([[0], np.cumsum(self_per_world)]).astype(np.int32), int, d)
+        # The ball-sheet broad phase: per world, its contact faces in chunks of FACE_CHUNK, each
+        # chunk's bound recomputed on the current positions before every ball-sheet pass.
+        chunks = (m.face_count + FACE_CHUNK - 1) // FACE_CHUNK if self.use_ball_sheet else np.zeros(W, np.int64)
+        top.world_chunk_start = _vec(np.concatenate([[0], np.cumsum(chunks)]).astype(np.int32), int, d)
+        self.chunk_centre = wp.zeros(max(1, int(chunks.sum())), dtype=self.vec, device=d)
+        self.chunk_reach = wp.zeros(max(1, int(chunks.sum())), dtype=R, device=d)
         self.topology = top
         self.t_edge = [_vec(v, R, d) for v in e.values]  # rest, stiffness, damping
         self.t_hinge = [_vec(v, R, d) for v in hg.values]
@@ -251,7 +257,8 @@ class Engine:
                   self.gravity, self.mass_damping, self.links, self.link_gap, self.link_active,
                   self.ball_particle, self.ball_radius, self.ball_world, self.ball_friction, self.world_ball_start,
                   self.world_ball_count, self.faces, self.face_start, self.face_count, self.face_reach,
-                  self.half_thickness, self.self_particles, self.self_face_count, self.partner_start, self.partners,
+                  self.half_thickness, self.chunk_centre, self.chunk_reach, self.self_particles, self.self_face_count,
+                  self.partner_start, self.partners,
                   self.contact_radius, self.particle_friction, self.world_mesh, self.container_grid,
                   self.container_query_m, R(self.table_height), self.delta, self.count, features, int(self.use_table), self.use_friction,
                   self.keep_spin, int(self.damped), R(self.h), self.substeps, self.iterations,

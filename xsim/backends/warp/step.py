@@ -85,6 +85,38 @@ class Topology:
     world_particle_count: wp.array(dtype=int)
     world_link_start: wp.array(dtype=int)  # (W + 1,) CSR into the global links
     world_self_start: wp.array(dtype=int)  # (W + 1,) CSR into self_particles
+    world_chunk_start: wp.array(dtype=int)  # (W + 1,) CSR into the face chunks' bounds
+
+
+# Faces a chunk of the ball-sheet broad phase holds (consecutive faces of one world's sheet).
+FACE_CHUNK = 16
+# Slack of the chunk test, m: a chunk is skipped only when it is clear by more than this, so
+# rounding in the triangle inequality never skips a face its own test would keep.
+CHUNK_SLACK_M = 1.0e-6
+
+
+@wp.func
+def chunk_bound_at(c: int, ch0: int, f0: int, n_faces: int, off: int, x: Any, faces: wp.array(dtype=wp.vec3i),
+                   face_reach: wp.array(dtype=Any), centre: Any, reach: Any):
+    """Chunk ``c`` of a world (faces f0 + 16 c ...): its centre (the first face's first vertex)
+    and the largest |first vertex - centre| + face reach over its faces, so that a ball farther
+    than that plus its own reach from the centre passes no face's own test."""
+    a = f0 + c * FACE_CHUNK
+    b = wp.min(a + FACE_CHUNK, f0 + n_faces)
+    x0 = x[faces[a][0] - off]
+    r = face_reach[a]
+    for f in range(a + 1, b):
+        r = wp.max(r, wp.length(x[faces[f][0] - off] - x0) + face_reach[f])
+    centre[ch0 + c] = x0
+    reach[ch0 + c] = r
+
+
+@wp.func
+def chunk_is_clear(ball: Any, reach: Any, centre: Any, chunk_reach: Any):
+    """Whether a ball at ``ball`` (its reach: radius + the sheet's half thickness) is clear of
+    every face of a chunk (``chunk_bound_at``): then each face's own test (``face_is_clear``)
+    says so too, by the triangle inequality."""
+    return wp.length(ball - centre) > reach + chunk_reach + type(reach)(CHUNK_SLACK_M)
 
 
 @wp.func
@@ -103,6 +135,7 @@ def advance_world(
     world_ball_count: wp.array(dtype=int),
     faces: wp.array(dtype=wp.vec3i), face_start: wp.array(dtype=int), face_count: wp.array(dtype=int),
     face_reach: wp.array(dtype=Any), half_thickness: wp.array(dtype=Any),
+    chunk_centre: wp.array(dtype=Any), chunk_reach: wp.array(dtype=Any),
     self_particles: wp.array(dtype=int), self_face_count: wp.array(dtype=int), partner_start: wp.array(dtype=int),
     partners: wp.array(dtype=int),
     contact_radius: wp.array(dtype=Any), particle_friction: wp.array(dtype=Any),
@@ -130,6 +163,8 @@ def advance_world(
         f0 = face_start[w]
         n_faces = face_count[w]
     use_ball_sheet = features[0] != 0 and b1 > b0 and n_faces > 0
+    ch0 = top.world_chunk_start[w]
+    n_chunks = top.world_chunk_start[w + 1] - ch0
     use_ball_ball = features[1] != 0 and b1 > b0
     use_self = features[2] != 0 and s1 > s0
     use_deltas = use_ball_sheet or use_ball_ball or use_self
@@ -158,12 +193,22 @@ def advance_world(
                                      edge_lambda, h, keep_spin)
                 block_sync()
             if use_ball_sheet:
-                # (ball, face) pairs over the block, ball after ball: a ball's faces in their order
-                for t in range(lane, (b1 - b0) * n_faces, block):
-                    k = t // n_faces
-                    ball_face_contact_at(b0 + k, f0 + t - k * n_faces, off, x, x_prev, inv_mass, ball_particle,
-                                         ball_radius, ball_world, ball_friction, faces, face_reach, half_thickness,
-                                         use_friction, delta, count)
+                # Broad phase: each chunk of faces bounded on the current positions, then (ball,
+                # chunk) pairs over the block, ball after ball, chunks and their faces in order
+                # (the faces a ball meets in the order of a test of every face: the same sums).
+                for c in range(lane, n_chunks, block):
+                    chunk_bound_at(c, ch0, f0, n_faces, off, x, faces, face_reach, chunk_centre, chunk_reach)
+                block_sync()
+                for t in range(lane, (b1 - b0) * n_chunks, block):
+                    k = t // n_chunks
+                    c = t - k * n_chunks
+                    b = b0 + k
+                    if not chunk_is_clear(x[ball_particle[b] - off], ball_radius[b] + half_thickness[w],
+                                          chunk_centre[ch0 + c], chunk_reach[ch0 + c]):
+                        for f in range(f0 + c * FACE_CHUNK, wp.min(f0 + (c + 1) * FACE_CHUNK, f0 + n_faces)):
+                            ball_face_contact_at(b, f, off, x, x_prev, inv_mass, ball_particle, ball_radius,
+                                                 ball_world, ball_friction, faces, face_reach, half_thickness,
+                                                 use_friction, delta, count)
             if use_ball_ball:
                 for b in range(b0 + lane, b1, block):
                     ball_ball_contacts_direct_at(b, off, x, x_prev, inv_mass, ball_particle, ball_radius, ball_world,
@@ -222,6 +267,7 @@ def step_worlds(
     world_ball_count: wp.array(dtype=int),
     faces: wp.array(dtype=wp.vec3i), face_start: wp.array(dtype=int), face_count: wp.array(dtype=int),
     face_reach: wp.array(dtype=Any), half_thickness: wp.array(dtype=Any),
+    chunk_centre: wp.array(dtype=Any), chunk_reach: wp.array(dtype=Any),
     self_particles: wp.array(dtype=int), self_face_count: wp.array(dtype=int), partner_start: wp.array(dtype=int),
     partners: wp.array(dtype=int),
     contact_radius: wp.array(dtype=Any), particle_friction: wp.array(dtype=Any),
@@ -240,7 +286,7 @@ def step_worlds(
                   target, target_prev, inv_mass, particle_world, gravity, mass_damping, links, link_gap,
                   link_active, ball_particle, ball_radius, ball_world, ball_friction, world_ball_start,
                   world_ball_count, faces, face_start, face_count, face_reach, half_thickness,
-                  self_particles, self_face_count, partner_start, partners, contact_radius,
+                  chunk_centre, chunk_reach, self_particles, self_face_count, partner_start, partners, contact_radius,
                   particle_friction, world_mesh, grid, container_query_m, table_height, features,
                   use_table, use_friction, keep_spin, damped, h, substeps, iterations, close_speed,
                   spin_reg, block)
@@ -262,6 +308,7 @@ def step_worlds_shared(
     world_ball_count: wp.array(dtype=int),
     faces: wp.array(dtype=wp.vec3i), face_start: wp.array(dtype=int), face_count: wp.array(dtype=int),
     face_reach: wp.array(dtype=Any), half_thickness: wp.array(dtype=Any),
+    chunk_centre: wp.array(dtype=Any), chunk_reach: wp.array(dtype=Any),
     self_particles: wp.array(dtype=int), self_face_count: wp.array(dtype=int), partner_start: wp.array(dtype=int),
     partners: wp.array(dtype=int),
     contact_radius: wp.array(dtype=Any), particle_friction: wp.array(dtype=Any),
@@ -292,7 +339,7 @@ def step_worlds_shared(
                   target, target_prev, inv_mass, particle_world, gravity, mass_damping, links, link_gap,
                   link_active, ball_particle, ball_radius, ball_world, ball_friction, world_ball_start,
                   world_ball_count, faces, face_start, face_count, face_reach, half_thickness,
-                  self_particles, self_face_count, partner_start, partners, contact_radius,
+                  chunk_centre, chunk_reach, self_particles, self_face_count, partner_start, partners, contact_radius,
                   particle_friction, world_mesh, grid, container_query_m, table_height, features,
                   use_table, use_friction, keep_spin, damped, h, substeps, iterations, close_speed,
                   spin_reg, block)
