@@ -15,6 +15,7 @@
 #       counts), MJWarp's validate row on CUDA, the one-launch step's block (threads_per_world 32, 64, 128) on
 #       cloth at 1024 and 8192 worlds in float32, into $out/*.json
 #   bash benchmarks/gpu_session.sh measure [budget]   # one call with a kernel cache (benchmarks/gpu_cache_all.sh):
+#       (CMAES_RUNS="10:3" CMAES_ONLY=1: only CMA-ES, popsize 10 for 3 generations; CMAES_RUNS="": none)
 #       shared against global world state (the block check, cloth at 1-8192 worlds in both precisions), the
 #       scoop control step at 12 and 240 worlds observed on the device against the host, the seed scoop's CUDA
 #       counts against the CPU's (.gpu-cache/cpu-scoop.json), CMA-ES generations at popsize 10 and 256
@@ -80,7 +81,9 @@ optimize)
   ;;
 measure)
   case "$(head -n 2 "$out/card.txt" | tail -n 1)" in *H200*) bw=4800 ;; *H100*) bw=3350 ;; *) bw=0 ;; esac
-  F='^Warp\|^Module'
+  F='^Warp\|^Module.*(cached'  # Warp's lines for modules found in the kernel cache; a miss ("compiled") stays
+  # CMAES_ONLY=1: only the CMA-ES runs below (a call of their own)
+  if [ "${CMAES_ONLY:-0}" = 0 ]; then
   timeout 45 python3 benchmarks/warp_block_check.py --device cuda --steps 5 --blocks 64 2>&1 | grep -v "$F" | tee "$out/block_check.txt"
   timeout 80 python3 benchmarks/bench_warp.py --device cuda --precision float32 --worlds 1 64 1024 8192 --steps 100 \
     --world-state shared global --peak-bandwidth-gbs $bw --json "$out/cloth-one-launch-float32.json" 2>&1 | grep -v "$F"
@@ -88,11 +91,16 @@ measure)
     --world-state shared global --peak-bandwidth-gbs $bw --json "$out/cloth-one-launch-float64.json" 2>&1 | grep -v "$F"
   timeout 150 python3 benchmarks/bench_warp_scoop.py --device cuda --roll-device cuda --worlds 12 240 --control-steps 10 \
     --containers bowl-medium --observe device host --json "$out/scoop-control-step.json" 2>&1 | grep -v "$F\|^   \|^ \|^{"
-  timeout 80 python3 benchmarks/warp_cuda_check.py --no-roll --scoop --scoop-devices cuda --against .gpu-cache/cpu-scoop.json \
+  timeout 150 python3 benchmarks/warp_cuda_check.py --no-roll --scoop --scoop-devices cuda --against .gpu-cache/cpu-scoop.json \
+    --optimum reports/scoop-gap/scoop-gap.json --optimum-friction 0.3 \
     --json "$out/cuda-check.json" 2>&1 | grep -v "$F" | tee "$out/cuda_check.txt"
-  for pg in 10:2 256:1; do
+  fi
+  # CMA-ES (POPSIZE:GENERATIONS per run, in turn; CMAES_RUNS="" skips them), the time left shared
+  # equally by the runs still to go
+  runs=(${CMAES_RUNS-10:2 256:1}); n_runs=${#runs[@]}
+  for pg in "${runs[@]}"; do
     pop=${pg%%:*}; gens=${pg##*:}; run=/tmp/xsim-gpu-optimize-$pop; t_opt=$SECONDS
-    lim=$(( $(left) - 10 )); [ "$pop" = 10 ] && lim=$(( lim / 2 ))
+    lim=$(( ($(left) - 10) / n_runs )); n_runs=$(( n_runs - 1 ))
     timeout "$lim" python3 -m xsim optimize --backend warp --container bowl-medium --media 10-balls --popsize "$pop" \
       --generations "$gens" --executor batch --device cuda --out "$run" 2>&1 | tail -n 8 | tee "$out/optimize-$pop.txt"
     rc=${PIPESTATUS[0]}; echo "optimize popsize $pop exit $rc after $(( SECONDS - t_opt )) s" | tee -a "$out/optimize-$pop.txt"

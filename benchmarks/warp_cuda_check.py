@@ -34,6 +34,72 @@ FIELDS = ("half_angle_deg", "rim_diameter_mm", "out_of_round_mm", "half_angle_dr
 TOLERANCE = {"half_angle_deg": 0.05, "rim_diameter_mm": 0.05, "out_of_round_mm": 0.1}
 
 
+COUNTS = ("scooped", "overflow", "remaining", "through_sheet")
+
+
+def optimum_counts(path: str, friction: float | None, devices, over: dict) -> dict:
+    """The scoop of the optimum's trajectory (pour 0, ``friction`` if given) on each device: a scoop
+    whose outcome is far from a tipping point, where equal counts test the engines, not the chaos."""
+    from xsim.optimize.objectives import ScoopObjective
+    from xsim.scoop.rollout import run_scoop
+
+    with open(path) as f:
+        doc = json.load(f)
+    scene, _ = ScoopObjective("warp", doc["container"], doc["media"]).scene(list(doc["theta"]))
+    if friction is not None:
+        scene = scene.with_updates(**{"balls.friction": friction})
+    counts = {}
+    for device in devices:
+        sc = scene.with_updates(settings={**scene.settings, "warp": {**scene.settings.get("warp", {}), "device": device,
+                                                                     **over}})
+        r = run_scoop("warp", sc, use_cache=False, media=doc["media"])
+        counts[device] = {k: int(getattr(r, k)) for k in COUNTS}
+        print(f"optimum scoop {device:>6}: {counts[device]}, wall {r.wall_s:.1f} s", flush=True)
+    equal = len({json.dumps(c, sort_keys=True) for c in counts.values()}) == 1
+    print(f"optimum scoop counts equal over {', '.join(counts)}: {'yes' if equal else 'NO'}")
+    return {"source": path, "theta": doc["theta"], "friction": friction, "counts": counts, "counts_equal": equal}
+
+
+def seed_spread(runs: int, eps: float, over: dict) -> dict:
+    """The bowl-medium seed scoop on the CPU, unperturbed and ``runs`` times with every ball's start
+    moved by N(0, eps) per coordinate (rng seeds 0..): the counts each gives, and the largest ball
+    displacement at the motion's start from the unperturbed run. Counts that move this much under a
+    nudge far below the CPU-CUDA roll difference say that a CPU-CUDA count difference is the scoop's
+    sensitivity, not a solver difference."""
+    from xsim.scoop.media import scoop_scene
+    from xsim.scoop.rollout import run_scoop
+    from xsim.scoop.trajectory import seed_trajectory
+
+    traj, spec = seed_trajectory("bowl-medium")
+    scene = scoop_scene("bowl-medium", "10-balls", spec, seed=0, roll_deg=traj.roll_bucket_deg,
+                        settings={"warp": {"device": "cpu", **over}})
+    runs_out, x0 = [], None
+    for k in range(-1, runs):
+        sim = WarpBackend.build(scene)
+        if k >= 0:
+            state = sim.engine.get_state()
+            balls = sim.engine.model.ball_particle
+            state["x"][balls] += np.random.default_rng(k).normal(0.0, eps, (len(balls), 3))
+            state["target"][balls] = state["x"][balls]
+            state["target_prev"][balls] = state["x"][balls]
+            sim.engine.set_state(state)
+        start = {}
+
+        def observer(t, s, last=False):
+            if t == 0.0:
+                start["x"] = s.particles().copy()
+
+        r = run_scoop("warp", scene, use_cache=False, media="10-balls", sim=sim, observer=observer)
+        if x0 is None:
+            x0 = start["x"]
+        run = {"rng_seed": k if k >= 0 else None, "eps_m": eps if k >= 0 else 0.0,
+               **{c: int(getattr(r, c)) for c in COUNTS},
+               "start_gap_mm": float(1e3 * np.abs(start["x"] - x0).max())}
+        print(json.dumps({"spread": run}), flush=True)
+        runs_out.append(run)
+    return {"scoop": "bowl-medium seed, 10 balls, pour 0, CPU", "eps_m": eps, "runs": runs_out}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--roll", type=float, default=60.0)
@@ -45,6 +111,14 @@ def main() -> None:
                          "CPU run elsewhere through --against")
     ap.add_argument("--against", default=None, help="a JSON of this script whose scoop counts the ones here must equal")
     ap.add_argument("--no-roll", action="store_true", help="skip the roll comparison")
+    ap.add_argument("--optimum", default=None,
+                    help="a scoop-gap JSON (theta of an optimum): also that trajectory's scoop (pour 0) on the scoop "
+                         "devices, with --optimum-friction, counts compared")
+    ap.add_argument("--optimum-friction", type=float, default=None, help="the scene's friction for --optimum")
+    ap.add_argument("--spread", type=int, default=0,
+                    help="N: the seed scoop on the CPU N more times with every ball's start moved by N(0, "
+                         "--spread-eps) per coordinate: how far the counts move on one device alone")
+    ap.add_argument("--spread-eps", type=float, default=1e-9, help="m (default 1e-9)")
     ap.add_argument("--json", default=None, help="write the figures and verdicts to this file")
     args = ap.parse_args()
     wp.config.log_level = wp.LOG_WARNING
@@ -90,6 +164,20 @@ def main() -> None:
         out["scoop"] = counts
         out["scoop_counts_equal"] = len({json.dumps(c, sort_keys=True) for c in counts.values()}) == 1
         print(f"scoop counts equal over {', '.join(counts)}: {'yes' if out['scoop_counts_equal'] else 'NO'}")
+    if args.optimum:
+        out["optimum"] = optimum_counts(args.optimum, args.optimum_friction, args.scoop_devices or ("cpu", args.cuda),
+                                        over)
+        if args.against:
+            with open(args.against) as f:
+                theirs = json.load(f).get("optimum")
+            if theirs:
+                counts = {**out["optimum"]["counts"], **{f"{d} ({args.against})": c for d, c in theirs["counts"].items()}}
+                out["optimum"]["counts"] = counts
+                out["optimum"]["counts_equal"] = len({json.dumps(c, sort_keys=True) for c in counts.values()}) == 1
+                print(f"optimum scoop counts equal over {', '.join(counts)}: "
+                      f"{'yes' if out['optimum']['counts_equal'] else 'NO'}")
+    if args.spread:
+        out["spread"] = seed_spread(args.spread, args.spread_eps, over)
     if args.json:
         tmp = args.json + ".tmp"
         with open(tmp, "w") as f:
