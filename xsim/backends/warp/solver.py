@@ -459,9 +459,19 @@ class Engine:
                 self._launch_step()
 
     def _capture(self) -> None:
-        """Record one step's launches as a graph (nothing runs: ``step`` replays it)."""
+        """Record one step's launches as a graph (nothing runs: ``step`` replays it).
+
+        Only the modules the step launches are loaded before the capture (a capture cannot load
+        one), at the block it launches with: forcing every module loaded (``ScopedCapture``'s
+        ``force_module_load``) would build modules this solver never launches, with whatever
+        overloads they have so far, and those builds match neither a later load nor a kernel
+        cache made where nothing captures (the CPU)."""
         try:
-            with wp.ScopedCapture(device=self.device, force_module_load=True) as capture:
+            if self.one_launch:
+                wp.load_module(self.step_worlds_kernel.module, device=self.device, block_dim=self.block)
+            else:
+                wp.load_module(K.predict.module, device=self.device)
+            with wp.ScopedCapture(device=self.device, force_module_load=False) as capture:
                 self._launch_step()
         except Exception as err:  # capture is an optimisation: fall back to plain launches
             self._want_graph = False
