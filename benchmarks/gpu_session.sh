@@ -84,14 +84,16 @@ measure)
   F='^Warp\|^Module.*(cached'  # Warp's lines for modules found in the kernel cache; a miss ("compiled") stays
   # CMAES_ONLY=1: only the CMA-ES runs below (a call of their own)
   if [ "${CMAES_ONLY:-0}" = 0 ]; then
-  timeout 45 python3 benchmarks/warp_block_check.py --device cuda --steps 5 --blocks 64 2>&1 | grep -v "$F" | tee "$out/block_check.txt"
-  timeout 80 python3 benchmarks/bench_warp.py --device cuda --precision float32 --worlds 1 64 1024 8192 --steps 100 \
+  timeout 40 python3 benchmarks/warp_block_check.py --device cuda --steps 5 --blocks 64 2>&1 | grep -v "$F" | tee "$out/block_check.txt"
+  # a short call: CLOTH_WORLDS="1 1024 8192" CLOTH64=0 SCOOP_WORLDS=240 OBSERVE=device SEED_CHECK=0
+  timeout 80 python3 benchmarks/bench_warp.py --device cuda --precision float32 --worlds ${CLOTH_WORLDS:-1 64 1024 8192} --steps 100 \
     --world-state shared global --peak-bandwidth-gbs $bw --json "$out/cloth-one-launch-float32.json" 2>&1 | grep -v "$F"
-  timeout 60 python3 benchmarks/bench_warp.py --device cuda --precision float64 --worlds 1024 8192 --steps 100 \
+  [ "${CLOTH64:-1}" = 0 ] || timeout 60 python3 benchmarks/bench_warp.py --device cuda --precision float64 --worlds 1024 8192 --steps 100 \
     --world-state shared global --peak-bandwidth-gbs $bw --json "$out/cloth-one-launch-float64.json" 2>&1 | grep -v "$F"
-  timeout 150 python3 benchmarks/bench_warp_scoop.py --device cuda --roll-device cuda --worlds 12 240 --control-steps 10 \
-    --containers bowl-medium --observe device host --json "$out/scoop-control-step.json" 2>&1 | grep -v "$F\|^   \|^ \|^{"
-  timeout 150 python3 benchmarks/warp_cuda_check.py --no-roll --scoop --scoop-devices cuda --against .gpu-cache/cpu-scoop.json \
+  timeout 150 python3 benchmarks/bench_warp_scoop.py --device cuda --roll-device cuda --worlds ${SCOOP_WORLDS:-12 240} --control-steps 10 \
+    --containers bowl-medium --observe ${OBSERVE:-device host} --json "$out/scoop-control-step.json" 2>&1 | grep -v "$F\|^   \|^ \|^{"
+  seed=--scoop; [ "${SEED_CHECK:-1}" = 0 ] && seed=
+  timeout 150 python3 benchmarks/warp_cuda_check.py --no-roll $seed --scoop-devices cuda --against .gpu-cache/cpu-scoop.json \
     --optimum reports/scoop-gap/scoop-gap.json --optimum-friction 0.3 \
     --json "$out/cuda-check.json" 2>&1 | grep -v "$F" | tee "$out/cuda_check.txt"
   fi
