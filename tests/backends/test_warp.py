@@ -251,6 +251,32 @@ def test_self_collision_on_the_world_in_shared_memory_is_the_global_memory_step_
     assert through == 0 and np.array_equal(shared, glob)
 
 
+def _cooperative(scene, block, steps, **settings):
+    """``steps`` steps of ``scene`` with ``block`` threads a world: Warp's cooperative CPU blocks
+    (fibers that switch at every block barrier), the CPU's stand-in for a card's thread block."""
+    sim = WarpBackend.build(_warp(scene, graph=False, **settings))
+    sim.engine.block = block
+    start = sim.engine.x.numpy().copy()
+    sim.set_roll_stage(1)
+    sim.step(steps)
+    return sim.engine.x.numpy(), sim.engine.v.numpy(), sim.engine.shared_state, start
+
+
+# another build of the step module (for 64-thread CPU blocks): -m slow
+@pytest.mark.slow
+def test_a_block_of_64_threads_a_world_rolls_as_one_thread_with_the_state_in_shared_or_global_memory(monkeypatch):
+    # with a barrier between phases that every thread reaches, and state writes that are not barriers,
+    # a block of any size applies each colour to the same positions: the one-thread roll bit for bit
+    monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
+    roll = roll_scene(60).with_updates(**{"hand.sheet.rings": "coarse"})
+    x1, v1, _, start = _cooperative(roll, 1, 5)
+    assert np.abs(x1 - start).max() > 1e-4  # the links pulled the sheet
+    for state in ("shared", "global"):
+        x, v, shared, _ = _cooperative(roll, 64, 5, world_state=state)
+        assert shared == (state == "shared")
+        assert np.array_equal(x, x1) and np.array_equal(v, v1)
+
+
 def test_a_world_too_big_for_the_shared_tiles_keeps_its_state_in_global_memory(monkeypatch):
     from xsim.backends.warp import solver
 

@@ -140,6 +140,26 @@ def bending_energy_and_gradient(
 def tile_atomic_add(a: Any, i: int, value: Any): ...
 
 
+@wp.func_native(snippet="a.data(wp::tile_coord(i)) = value;")
+def tile_store(a: Any, i: int, value: Any): ...
+
+
+@wp.func
+def store(a: wp.array(dtype=Any), i: int, value: Any):
+    """a[i] = value (a global array)."""
+    a[i] = value
+
+
+@wp.func
+def store(a: Any, i: int, value: Any):  # noqa: F811 (an overload: a shared-memory tile)
+    """a[i] = value in a shared-memory tile, by this thread alone. Warp's element assignment
+    (``tile[i] = value``) ends with a block barrier: inside a loop whose trip count differs between
+    threads, or a branch, the block then waits at a barrier some threads never reach (a hang on
+    CUDA, wrongly paired barriers on the CPU's fibers). The step orders its phases with its own
+    barriers (``step.block_sync``)."""
+    tile_store(a, i, value)
+
+
 @wp.func
 def accumulate(a: wp.array(dtype=Any), i: int, value: Any):
     """a[i] += value, atomically (a global array)."""
@@ -174,23 +194,23 @@ def predict_at(
     The paper's mass damping -c v (per particle: the sheet's air drag, 0 for balls) is implicit
     (v / (1 + h c)): unconditionally stable."""
     s = i - off
-    x_prev[s] = x[s]
+    store(x_prev, s, x[s])
     if inv_mass[i] > type(h)(0.0):
         w = particle_world[i]
         vi = (v[s] + h * gravity[w]) / (type(h)(1.0) + h * mass_damping_per_s[i])
-        v[s] = vi
-        x[s] = x[s] + h * vi
+        store(v, s, vi)
+        store(x, s, x[s] + h * vi)
     else:
-        x[s] = wp.lerp(target_prev[i], target[i], alpha)
+        store(x, s, wp.lerp(target_prev[i], target[i], alpha))
 
 
 @wp.func
 def update_velocity_at(i: int, off: int, x: Any, x_prev: Any, v: Any, inv_mass: wp.array(dtype=Any), h: Any):
     s = i - off
     if inv_mass[i] > type(h)(0.0):
-        v[s] = (x[s] - x_prev[s]) / h
+        store(v, s, (x[s] - x_prev[s]) / h)
     else:
-        v[s] = type(v[s])()
+        store(v, s, type(v[s])())
 
 
 @wp.func
@@ -233,9 +253,9 @@ def solve_stretch_at(
     if keep_spin != 0:
         xi1, xj1 = pair_without_spin(xi1, xj1, impulse, xi - x_prev[si], xj - x_prev[sj], wi, wj)
     if wi > zero:
-        x[si] = xi1
+        store(x, si, xi1)
     if wj > zero:
-        x[sj] = xj1
+        store(x, sj, xj1)
 
 
 @wp.func
@@ -404,13 +424,13 @@ def solve_bending_at(
         a1 = a1 + wp.cross(theta, a1 - centre) * f2
         b1 = b1 + wp.cross(theta, b1 - centre) * f3
     if w0 > zero:
-        x[sv[0]] = p1
+        store(x, sv[0], p1)
     if w1 > zero:
-        x[sv[1]] = q1
+        store(x, sv[1], q1)
     if w2 > zero:
-        x[sv[2]] = a1
+        store(x, sv[2], a1)
     if w3 > zero:
-        x[sv[3]] = b1
+        store(x, sv[3], b1)
 
 
 @wp.func
@@ -446,9 +466,9 @@ def damp_stretch_at(
     hb = h * damping_s[t] * stiffness[t]
     mu = hb * wp.dot(n, v[sj] - v[si]) / (type(h)(1.0) + hb * wsum)
     if wi > zero:
-        v[si] = v[si] + (wi * mu) * n
+        store(v, si, v[si] + (wi * mu) * n)
     if wj > zero:
-        v[sj] = v[sj] - (wj * mu) * n
+        store(v, sj, v[sj] - (wj * mu) * n)
 
 
 @wp.func
@@ -480,13 +500,13 @@ def damp_bending_at(
     rate = wp.dot(g0, v[sv[0]]) + wp.dot(g1, v[sv[1]]) + wp.dot(g2, v[sv[2]]) + wp.dot(g3, v[sv[3]])
     mu = hb * rate / (type(h)(1.0) + hb * wgrad)
     if w0 > zero:
-        v[sv[0]] = v[sv[0]] - (w0 * mu) * g0
+        store(v, sv[0], v[sv[0]] - (w0 * mu) * g0)
     if w1 > zero:
-        v[sv[1]] = v[sv[1]] - (w1 * mu) * g1
+        store(v, sv[1], v[sv[1]] - (w1 * mu) * g1)
     if w2 > zero:
-        v[sv[2]] = v[sv[2]] - (w2 * mu) * g2
+        store(v, sv[2], v[sv[2]] - (w2 * mu) * g2)
     if w3 > zero:
-        v[sv[3]] = v[sv[3]] - (w3 * mu) * g3
+        store(v, sv[3], v[sv[3]] - (w3 * mu) * g3)
 
 
 @wp.func
@@ -535,9 +555,9 @@ def solve_link_at(
     xi1 = xi + (wi / wsum) * corr
     xj1 = xj - (wj / wsum) * corr
     if wi > zero:
-        x[si] = xi1
+        store(x, si, xi1)
     if wj > zero:
-        x[sj] = xj1
+        store(x, sj, xj1)
 
 
 # ------------------------------------------------------------------------------------------
@@ -926,7 +946,7 @@ def table_contacts_at(
     if pen <= zero:
         return
     up = type(xi)(zero, zero, type(table_height)(1.0))
-    x[i - off] = static_contact(xi, x_prev[i - off], up, pen, friction[i], use_friction)
+    store(x, i - off, static_contact(xi, x_prev[i - off], up, pen, friction[i], use_friction))
 
 
 @wp.struct
@@ -1020,7 +1040,7 @@ def container_contacts_at(
     pen = r - type(r)(q.sign * dist)
     if pen <= zero:
         return
-    x[i - off] = static_contact(xi, x_prev[i - off], type(xi)(n32), pen, friction[i], use_friction)
+    store(x, i - off, static_contact(xi, x_prev[i - off], type(xi)(n32), pen, friction[i], use_friction))
 
 
 @wp.func
@@ -1033,9 +1053,9 @@ def apply_contact_delta_at(i: int, off: int, x: Any, delta: Any, count: Any, zer
     s = i - off
     c = count[s]
     if c > zero:
-        x[s] = x[s] + delta[s] / c
-        delta[s] = type(delta[s])()
-        count[s] = zero
+        store(x, s, x[s] + delta[s] / c)
+        store(delta, s, type(delta[s])())
+        store(count, s, zero)
 
 
 @wp.kernel

@@ -22,12 +22,11 @@ Where the world's changing state lives for the step (setting ``world_state``):
   kernel's dynamic shared memory; Hopper allows 227 KB per block).
 - ``step_worlds`` ("global", the default): the state stays in the global arrays.
 
-"shared" is opt-in: on Warp's cooperative CPU blocks (``wp.config.enable_cpu_blocks``, several
-threads a world as fibers switching at barriers) "global" reproduces the one-thread roll bit for
-bit and "shared" does not (``benchmarks/warp_block_check.py``). A 64-particle toy with the same
-phases shows the same: a thread reads, after a barrier, a shared-tile value from before another
-thread's last writes, where the same read of a global array is right; a CPU-side effect as far as
-found (CUDA's barrier orders shared memory), but unproven until the card agrees.
+"shared" is opt-in until measured on a card. State writes go through ``kernels.store``: Warp's
+own element assignment into a shared tile ends with a block barrier, which inside this body's
+per-thread loops and branches hung the card's blocks and paired the CPU fibers' barriers wrongly;
+with ``store`` a block of 64 cooperative CPU threads (``wp.config.enable_cpu_blocks``) reproduces
+the one-thread roll bit for bit in both states (``benchmarks/warp_block_check.py``, and a slow test).
 
 Both run one body, ``advance_world``, which indexes the state as ``x[i - off]`` (``off`` = the
 world's first particle for the tiles, 0 for the arrays): the same element functions, in the same
@@ -45,7 +44,7 @@ from typing import Any
 
 import warp as wp
 
-from .kernels import (DistanceGrid, apply_contact_delta_at, ball_ball_contacts_direct_at, ball_face_contact_at,
+from .kernels import (DistanceGrid, apply_contact_delta_at, store, ball_ball_contacts_direct_at, ball_face_contact_at,
                       container_contacts_at, damp_bending_at, damp_stretch_at, predict_at, sheet_self_contacts_at,
                       shrink_link_gap_at, solve_bending_at, solve_link_at, solve_stretch_at, table_contacts_at,
                       update_velocity_at)
@@ -330,9 +329,9 @@ def step_worlds_shared(
     ds = wp.tile_zeros(shape=MAX_PARTICLES, dtype=x.dtype, storage="shared")
     cs = wp.tile_zeros(shape=MAX_PARTICLES, dtype=count.dtype, storage="shared")
     for i in range(lane, n, block):
-        xs[i] = x[p0 + i]
-        ps[i] = x_prev[p0 + i]
-        vs[i] = v[p0 + i]
+        store(xs, i, x[p0 + i])
+        store(ps, i, x_prev[p0 + i])
+        store(vs, i, v[p0 + i])
     block_sync()
     advance_world(w, lane, p0, xs, ps, vs, ds, cs, top, edge_rest, edge_k, edge_damping, edge_lambda,
                   hinge_rest, hinge_k, hinge_damping, hinge_lambda,
