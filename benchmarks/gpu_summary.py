@@ -101,10 +101,23 @@ def summarise(folders: list[Path]) -> dict:
             if run and run.get("history"):
                 entry = out.setdefault("optimize_generation_wall_s", {})
                 entry[pop] = [h["wall_s"] for h in run["history"]]
+                seed = (run.get("seed_evaluation") or {}).get("wall_s")
+                if seed is not None:
+                    entry.setdefault("seed_evaluation", {})[pop] = seed
                 entry["card"], entry["source"] = card, source
             done = _read(folder / f"optimize-{pop}.json")
             if done and done.get("exit") == 0 and pop == "10" and done.get("generations") == 30:
                 out["optimize_paper_scale_wall_s"] = {"wall_s": done["wall_s"], "card": card, "source": source}
+        check = _read(folder / "cuda-check.json")
+        if check:  # CPU against CUDA counts: the seed scoop and a robust one (the optimum), where measured
+            entry = out.setdefault("cpu_cuda_scoop_counts", {})
+            for key, counts, equal in (("seed", check.get("scoop"), check.get("scoop_counts_equal")),
+                                       ("optimum", (check.get("optimum") or {}).get("counts"),
+                                        (check.get("optimum") or {}).get("counts_equal"))):
+                if counts:
+                    entry[key] = {"counts": counts, "equal": equal, "card": card, "source": source}
+            if check.get("optimum"):
+                entry["optimum"]["friction"] = check["optimum"].get("friction")
         for prec in ("float32", "float64"):
             engine = _read(folder / f"scoop-engine-{prec}.json")
             if engine:

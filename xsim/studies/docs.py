@@ -636,6 +636,7 @@ def _scoop_spread(root: Path) -> str:
 
 
 GPU_SUMMARY = "reports/gpu/summary.json"
+SEED_SPREAD = "reports/warp-cpu/seed-scoop-spread.json"
 
 
 def _gpu(root: Path) -> dict:
@@ -710,8 +711,42 @@ def _gpu_scoop_step(root: Path) -> str:
     rows = [[n, cell(dev, "engine", n, ".1f"), cell(dev, "observation", n, ".1f"), cell(dev, None, n, ".1f"),
              cell(host, "engine", n, ".1f"), cell(host, "observation", n, ".0f"), cell(host, None, n, ".0f")]
             for n in worlds]
-    return _md([f"worlds ({dev['card']})", "engine ms", "device observation ms", "total ms (device observation)",
-                "engine ms (host run)", "host observation ms", "total ms (host observation)"], rows)
+    table = _md([f"worlds ({dev['card']})", "engine ms", "device observation ms", "total ms (device observation)",
+                 "engine ms (host run)", "host observation ms", "total ms (host observation)"], rows)
+    return table + (f"\n\nDevice observation: `reports/gpu/{dev['source']}`; host observation: "
+                    f"`reports/gpu/{host['source']}`." if host and host.get("source") != dev.get("source") else "")
+
+
+def _gpu_cmaes(root: Path) -> str:
+    """Paper-scale CMA-ES on the card: the seed evaluation and each generation's wall time per popsize."""
+    g = _gpu(root).get("optimize_generation_wall_s")
+    if not g:
+        raise DocsError(f"{GPU_SUMMARY}: no optimize_generation_wall_s (run gpu_session.sh measure with CMA-ES)")
+    rows = [[pop, _f(g.get("seed_evaluation", {}).get(pop), ".1f"), len(g[pop]), ", ".join(f"{w:.1f}" for w in g[pop]),
+             f"{30 * sum(g[pop]) / len(g[pop]):.0f}"] for pop in sorted((k for k in g if k.isdigit()), key=int)]
+    return _md([f"popsize ({g['card']}, `reports/gpu/{g['source']}`)", "seed evaluation s", "generations measured",
+                "generation wall s", "30 generations at that rate, s"], rows)
+
+
+def _cpu_cuda_scoop(root: Path) -> str:
+    """The same scoop's counts on the CPU and on the card, beside the CPU's own spread under a 1 nm nudge."""
+    g = _gpu(root).get("cpu_cuda_scoop_counts", {})
+    spread = _load(root, SEED_SPREAD)["spread"]
+    keys = ("scooped", "overflow", "remaining", "through_sheet")
+    rows = []
+    for what, label in (("seed", "bowl-medium seed"), ("optimum", "the gap study's optimum, friction "
+                                                                   f"{g.get('optimum', {}).get('friction')}")):
+        entry = g.get(what)
+        if not entry:
+            continue
+        for device, c in entry["counts"].items():
+            where = entry["card"] if device.startswith("cuda") else "CPU"
+            rows.append([label, f"{device} ({where}, `reports/gpu/{entry['source']}`)", *(str(c[k]) for k in keys)])
+    for r in spread["runs"]:
+        rows.append(["bowl-medium seed", f"cpu, ball starts nudged by N(0, {_f(r['eps_m'], 'g')} m), rng "
+                     f"{r['rng_seed']} (`{SEED_SPREAD}`)" if r["eps_m"] else f"cpu, unnudged (`{SEED_SPREAD}`)",
+                     *(str(r[k]) for k in keys)])
+    return _md(["scoop (pour 0)", "run", *keys], rows)
 
 
 def _warp_cpu(root: Path) -> str:
@@ -733,7 +768,7 @@ def _warp_cpu(root: Path) -> str:
 
 
 GPU_SUMMARY_COMMAND = ("python benchmarks/gpu_summary.py reports/gpu/h200-native reports/gpu/h100-sidebyside "
-                       "reports/gpu/h200-check reports/gpu/h200-measure")
+                       "reports/gpu/h200-check reports/gpu/h200-measure reports/gpu/h200-measure-2")
 
 
 def _gpu_table(step: str, render: Callable[[Path], str]) -> FigureTable:
@@ -900,6 +935,12 @@ def _tables() -> dict[str, FigureTable]:
                                 _warp_cpu),
         "gpu-headline": _gpu_table("sidebyside", _gpu_headline),
         "gpu-scoop-step": _gpu_table("measure", _gpu_scoop_step),
+        "gpu-cmaes": _gpu_table("measure", _gpu_cmaes),
+        "cpu-cuda-scoop": FigureTable(
+            (GPU_SUMMARY, SEED_SPREAD),
+            f"bash benchmarks/gpu_session.sh measure, then {GPU_SUMMARY_COMMAND}; python benchmarks/warp_cuda_check.py "
+            "--no-roll --spread 3 --spread-eps 1e-9 --optimum reports/scoop-gap/scoop-gap.json --optimum-friction 0.3 "
+            f"--scoop-devices cpu --json {SEED_SPREAD}", _cpu_cuda_scoop),
     }
     t["deviations-static"] = FigureTable(("reports/validation/grip-roll60.json",), VALIDATE_ROLLS,
                                          lambda r: _deviations(r, "static"))
