@@ -316,10 +316,9 @@ def limit_turn(theta: Any):
     normally ~1e-6 rad per update; a larger one (nearly collinear free vertices, or a sheet
     crushed against a wall) is no longer a small correction, and unlimited (measured: 30-170 mm
     moves in one sweep) it blew up scoops."""
-    norm = wp.length(theta)
-    cap = type(norm)(1.0e-2)
-    if norm > cap:
-        return theta * (cap / norm)
+    cap = type(theta[0])(1.0e-2)
+    if wp.dot(theta, theta) > cap * cap:  # the square root only for a turn that is capped
+        return theta * (cap / wp.length(theta))
     return theta
 
 
@@ -410,10 +409,23 @@ def solve_bending_at(
         # h times the spin (h cancels in the turn -h I^-1 spin)
         spin = dlam * (f0 * wp.cross(g0, p - x_prev[sv[0]]) + f1 * wp.cross(g1, q - x_prev[sv[1]])
                        + f2 * wp.cross(g2, a - x_prev[sv[2]]) + f3 * wp.cross(g3, b - x_prev[sv[3]]))
-        m0 = mass_of(w0)
-        m1 = mass_of(w1)
-        m2 = mass_of(w2)
-        m3 = mass_of(w3)
+        m0 = zero
+        m1 = zero
+        m2 = zero
+        m3 = zero
+        if f0 + f1 + f2 + f3 > type(h)(3.5):  # all four free (most hinges): one division for the four masses
+            w01 = w0 * w1
+            w23 = w2 * w3
+            r = type(h)(1.0) / (w01 * w23)
+            m0 = w1 * w23 * r
+            m1 = w0 * w23 * r
+            m2 = w3 * w01 * r
+            m3 = w2 * w01 * r
+        else:
+            m0 = mass_of(w0)
+            m1 = mass_of(w1)
+            m2 = mass_of(w2)
+            m3 = mass_of(w3)
         msum = m0 + m1 + m2 + m3
         centre = (m0 * p1 + m1 * q1 + m2 * a1 + m3 * b1) * (type(h)(1.0) / msum)
         # Regularised (relative ``spin_reg``: 1e-6 in float64, 1e-3 in float32) for free
