@@ -320,6 +320,29 @@ def test_mesh_containers_inner_radius_is_the_bowls_ellipse(bowl_stl):
     assert np.abs(r - ellipse).max() < 0.5e-3
 
 
+def test_the_seeds_collision_is_the_mount_passing_the_far_rim_of_the_axis_it_sweeps(bowl_stl):
+    """The seed follows the rim it perceives, not a circle: along N it sweeps the 90 mm axis, and
+    the mount's nearest approach is on the way out, over the rim's inner edge at that axis's far
+    end, outside the solid; along E (the 130 mm axis) the mount keeps more room."""
+    from xsim.scoop.clearance import commanded_mount_clearance
+    from xsim.scoop.config import ScoopConfig
+    from xsim.scoop.media import scoop_scene
+    from xsim.scoop.trajectory import trajectory_of, trajectory_spec
+
+    name = mesh_spec(bowl_stl, "mm")
+    c = get_container(name)
+    near = {}
+    for direction in ("N", "E"):
+        traj = trajectory_of(name, direction=direction)
+        near[direction] = commanded_mount_clearance(
+            scoop_scene(name, "10-balls", trajectory_spec(traj), roll_deg=traj.roll_bucket_deg))
+    n = near["N"]
+    x, y, z = n["nearest_surface"]
+    assert 0 < n["clearance_m"] and n["segment"][0] >= len(traj.waypoints) // 2, n
+    assert abs(x) < 1e-3 and abs(y + c.opening_y / 2) < 1e-3 and abs(z - c.height) < 1e-3, n
+    assert near["E"]["clearance_m"] > n["clearance_m"] + 1e-3 and near["E"]["clearance_m"] >= ScoopConfig().collision_dist_m
+
+
 @pytest.fixture(scope="module")
 def study(tmp_path_factory):
     from xsim.studies.user_container import user_container_study
@@ -329,11 +352,21 @@ def study(tmp_path_factory):
 
 @pytest.mark.slow
 @pytest.mark.xfail(reason="measured with the surface pieces: the mesh scoops 0, 1, 0, 0 balls over pours 0-3 (4, 1, 3 on 0-2 "
-                          "with CoACD's pieces, which reach 3.3 mm into the cavity; Warp's triangle mesh 0 on pour 0): "
-                          "the seed trajectory meets the wall (collision 1) (reports/user-container)", strict=False)
+                          "with CoACD's pieces, which reach 3.3 mm into the cavity; Warp's triangle mesh 0 on pour 0); "
+                          "its collision 1 is the mount passing 2.7 mm from the far rim on the way out, not contact "
+                          "(reports/user-container)", strict=False)
 def test_elliptical_bowl_scoops_on_mujoco_with_the_seed_trajectory(study):
     mesh = next(r for r in study["rows"] if r["container"] == "mesh")
     assert mesh["verdict"] == "ok" and mesh["scooped"] >= 1, mesh
+
+
+@pytest.mark.slow
+def test_the_scoops_mount_clearance_is_the_planned_one(study):
+    """The grip is held at the ideal cone, so the mount's clearance measured in the scoop is the one
+    its plan predicts (``seed_clearance``), on the mesh and on the container rebuilt from the frame."""
+    for which in ("mesh", "depth"):
+        row = next(r for r in study["rows"] if r["container"] == which)
+        assert row["min_mount_clearance_mm"] == pytest.approx(study["seed_clearance"][which]["clearance_mm"], abs=0.5)
 
 
 @pytest.mark.slow

@@ -19,7 +19,7 @@ import trimesh
 
 from ..user_container import walled_solid
 
-__all__ = ["elliptical_bowl", "write_elliptical_bowl", "user_container_study", "summary_markdown"]
+__all__ = ["elliptical_bowl", "write_elliptical_bowl", "seed_clearance", "user_container_study", "summary_markdown"]
 
 
 def elliptical_bowl(opening_x_mm: float = 130.0, opening_y_mm: float = 90.0, depth_mm: float = 45.0,
@@ -118,6 +118,30 @@ def _pieces_label(row: dict) -> str:
     return f"coacd seed {c.rsplit(' ', 1)[-1]}" if "CoACD seed" in c else "coacd seed 0"
 
 
+def seed_clearance(name: str, traj) -> dict:
+    """Where the mount comes nearest the container on the seed's planned motion
+    (``commanded_mount_clearance``, before any engine), in mm, with the container's half-openings
+    along x and y to read it against."""
+    from ..containers import get_container
+    from ..scoop.clearance import commanded_mount_clearance
+    from ..scoop.config import ScoopConfig
+    from ..scoop.media import scoop_scene
+    from ..scoop.trajectory import trajectory_spec
+
+    c = get_container(name)
+    scene = scoop_scene(name, "10-balls", trajectory_spec(traj), roll_deg=traj.roll_bucket_deg)
+    m = commanded_mount_clearance(scene)
+    below = m["below_collision_s"]
+    return {"clearance_mm": round(1e3 * m["clearance_m"], 2), "t_s": m["t_s"], "segment": m["segment"],
+            "fraction": round(m["fraction"], 2), "n_waypoints": len(traj.waypoints), "direction": traj.direction,
+            "mount_vertex": m["mount_vertex"], "mount_point_mm": [round(1e3 * v, 1) + 0.0 for v in m["mount_point"]],
+            "nearest_surface_mm": [round(1e3 * v, 1) + 0.0 for v in m["nearest_surface"]],
+            "half_opening_mm": [round(500 * c.opening_x, 1), round(500 * c.opening_y, 1)],
+            "collision_dist_mm": 1e3 * ScoopConfig().collision_dist_m,
+            "below_collision_s": [below[0], below[-1]] if below else None,
+            "table_clearance_mm": round(1e3 * m["table_clearance_m"], 1)}
+
+
 def _old_row(row: dict) -> dict:
     row = {"seed": 0, **row, "pieces": _pieces_label(row)}  # rows written before seeds were recorded: pour 0
     row["container"] = row["container"].split(",")[0]
@@ -188,6 +212,8 @@ def user_container_study(out: str | Path, backends: tuple[str, ...] = ("mujoco",
                      "scooped": r.scooped, "overflow": r.overflow, "remaining": r.remaining,
                      "through_sheet": r.through_sheet, "collision": r.collision, "unreached": r.unreached,
                      "loss": r.loss, "verdict": r.verdict, "failure": r.failure, "wall_s": r.wall_s, "sim_s": r.sim_s,
+                     "min_mount_clearance_mm": r.detail["min_mount_clearance_mm"],
+                     "first_collision_s": r.detail["first_collision_s"],
                      "n_particles": r.n_particles, "roll_bucket_deg": r.roll_bucket_deg, "source": source})
         save()
 
@@ -195,6 +221,7 @@ def user_container_study(out: str | Path, backends: tuple[str, ...] = ("mujoco",
         return _pieces_label({"backend": backend, "pieces": uc.CONVEX_METHOD}) if backend in ("mujoco", "pybullet") \
             else "triangle mesh"
 
+    doc["seed_clearance"] = {"mesh": seed_clearance(name, traj)}
     for backend in backends:
         for seed in seeds:
             run(backend, "mesh", name, spec, seed, own_pieces(backend))
@@ -227,6 +254,7 @@ def user_container_study(out: str | Path, backends: tuple[str, ...] = ("mujoco",
         doc["depth"] = {"frame": str(frame), "camera": str(camera), "container": dc.summary(),
                         "seed_waypoints_max_diff_mm": float(1e3 * np.abs(dtraj.waypoints - traj.waypoints).max()),
                         "against_mesh": compare_containers(container, dc)}
+        doc["seed_clearance"]["depth"] = seed_clearance(dname, dtraj)
         doc["convex_pieces"]["depth"] = _pieces_fit(dc, uc.CONVEX_METHOD, old_fits.get("depth"))
         if fit_coacd:
             doc["convex_pieces"]["coacd_depth"] = _pieces_fit(dc, "coacd", old_fits.get("coacd_depth"))
@@ -286,6 +314,20 @@ def summary_markdown(doc: dict, out: str | Path | None = None) -> str:
         lines.append(f"| {r['container']} | {r['backend']} | {_pieces_label(r)} | {r.get('seed', 0)} | {r['scooped']} | "
                      f"{r['overflow']} | {r['remaining']} | {r['through_sheet']} | {r['collision']} | {r['verdict']} | "
                      f"{r['wall_s']:.0f} |")
+    for which, sc in doc.get("seed_clearance", {}).items():
+        seg = (f"between waypoints {sc['segment'][0]} and {sc['segment'][1]} (of 0 to {sc['n_waypoints'] - 1}, "
+               f"{sc['fraction']:.2f} of the way)" if sc["segment"] else "off the waypoints (approach or lift)")
+        lines += ["", f"Where the seed's mount comes nearest the {which} container (`seed_clearance`: the seed's planned "
+                      f"motion along {sc['direction']}, the mount at the ideal cone of the roll, before any engine): "
+                      f"{sc['clearance_mm']:.2f} mm at t = {sc['t_s']:.3f} s, {seg}; mount vertex {sc['mount_vertex']} "
+                      f"at ({', '.join(map(str, sc['mount_point_mm']))}) mm, nearest surface point "
+                      f"({', '.join(map(str, sc['nearest_surface_mm']))}) mm (half-openings x {sc['half_opening_mm'][0]}, "
+                      f"y {sc['half_opening_mm'][1]} mm). "
+                      + (f"Under the {sc['collision_dist_mm']:g} mm collision distance from t = {sc['below_collision_s'][0]:.3f} to "
+                         f"{sc['below_collision_s'][1]:.3f} s: a scoop that follows the plan reads collision 1"
+                         if sc["below_collision_s"] else f"Never under the {sc['collision_dist_mm']:g} mm collision distance")
+                      + (" (a near miss: the mount stays outside the solid)." if sc["clearance_mm"] > 0 else
+                         " (inside the solid).")]
     if "depth" in doc:
         d = doc["depth"]
         lines += ["", "`depth`: the container rebuilt from the bowl's virtual depth frame "
