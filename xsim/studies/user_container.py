@@ -137,7 +137,7 @@ def seed_clearance(name: str, traj) -> dict:
             "mount_vertex": m["mount_vertex"], "mount_point_mm": [round(1e3 * v, 1) + 0.0 for v in m["mount_point"]],
             "nearest_surface_mm": [round(1e3 * v, 1) + 0.0 for v in m["nearest_surface"]],
             "half_opening_mm": [round(500 * c.opening_x, 1), round(500 * c.opening_y, 1)],
-            "collision_dist_mm": 1e3 * ScoopConfig().collision_dist_m,
+            "roll_bucket_deg": traj.roll_bucket_deg, "collision_dist_mm": 1e3 * ScoopConfig().collision_dist_m,
             "below_collision_s": [below[0], below[-1]] if below else None,
             "table_clearance_mm": round(1e3 * m["table_clearance_m"], 1)}
 
@@ -161,9 +161,10 @@ def user_container_study(out: str | Path, backends: tuple[str, ...] = ("mujoco",
     with CoACD's pieces from each of these seeds; ``fit_coacd``: also measure how CoACD's pieces
     (seed 0) fit each container."""
     from .. import user_container as uc
-    from ..containers import get_container
+    from ..containers import CONTAINERS, get_container
     from ..io import atomic_write_text, write_json
     from ..scoop.rollout import scoop, seed_trajectory
+    from ..scoop.trajectory import trajectory_of
     from ..user_container import convex_cached, mesh_spec
 
     out = Path(out)
@@ -222,6 +223,7 @@ def user_container_study(out: str | Path, backends: tuple[str, ...] = ("mujoco",
             else "triangle mesh"
 
     doc["seed_clearance"] = {"mesh": seed_clearance(name, traj)}
+    doc["seed_clearance_builtin"] = {c: seed_clearance(c, trajectory_of(c)) for c in list(CONTAINERS)}
     for backend in backends:
         for seed in seeds:
             run(backend, "mesh", name, spec, seed, own_pieces(backend))
@@ -328,6 +330,16 @@ def summary_markdown(doc: dict, out: str | Path | None = None) -> str:
                          if sc["below_collision_s"] else f"Never under the {sc['collision_dist_mm']:g} mm collision distance")
                       + (" (a near miss: the mount stays outside the solid)." if sc["clearance_mm"] > 0 else
                          " (inside the solid).")]
+    builtin = doc.get("seed_clearance_builtin")
+    if builtin:
+        lines += ["", "The same reading on the twelve built-in containers' seeds (roll: the seed's bucket; segment: the "
+                      "waypoints the mount is between at its nearest; nearest surface point, mm):", "",
+                  "| container | roll deg | nearest mm | segment | nearest surface point | under collision distance |",
+                  "| --- | ---: | ---: | --- | --- | --- |"]
+        for cname, sc in builtin.items():
+            seg = f"{sc['segment'][0]}-{sc['segment'][1]}" if sc["segment"] else "-"
+            lines.append(f"| {cname} | {sc['roll_bucket_deg']:g} | {sc['clearance_mm']:.2f} | {seg} | "
+                         f"({', '.join(map(str, sc['nearest_surface_mm']))}) | {'yes' if sc['below_collision_s'] else 'no'} |")
     if "depth" in doc:
         d = doc["depth"]
         lines += ["", "`depth`: the container rebuilt from the bowl's virtual depth frame "
