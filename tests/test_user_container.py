@@ -347,13 +347,14 @@ def test_the_seeds_collision_is_the_mount_passing_the_far_rim_of_the_axis_it_swe
 def study(tmp_path_factory):
     from xsim.studies.user_container import user_container_study
 
-    return user_container_study(tmp_path_factory.mktemp("study"), ("mujoco",), depth=True)
+    return user_container_study(tmp_path_factory.mktemp("study"), ("mujoco",), depth=True, directions=("N", "E"))
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="measured with the surface pieces: the mesh scoops 0, 1, 0, 0 balls over pours 0-3 (4, 1, 3 on 0-2 "
-                          "with CoACD's pieces, which reach 3.3 mm into the cavity; Warp's triangle mesh 0 on pour 0); "
-                          "its collision 1 is the mount passing 2.7 mm from the far rim on the way out, not contact "
+@pytest.mark.xfail(reason="measured with the surface pieces: the seed along N (the 90 mm axis) scoops 0, 1, 0, 0 balls over "
+                          "pours 0-3 (4, 1, 3 on 0-2 with CoACD's pieces, which reach 3.3 mm into the cavity; Warp's "
+                          "triangle mesh 0 on pour 0); its collision 1 is the mount passing 2.7 mm from the far rim on "
+                          "the way out, not contact. Along E (the 130 mm axis) it scoops 7, 5, 7, 5 "
                           "(reports/user-container)", strict=False)
 def test_elliptical_bowl_scoops_on_mujoco_with_the_seed_trajectory(study):
     mesh = next(r for r in study["rows"] if r["container"] == "mesh")
@@ -361,12 +362,19 @@ def test_elliptical_bowl_scoops_on_mujoco_with_the_seed_trajectory(study):
 
 
 @pytest.mark.slow
+def test_elliptical_bowl_scoops_on_mujoco_with_the_seed_along_its_long_axis(study):
+    mesh = next(r for r in study["rows"] if r["container"] == "mesh" and r["direction"] == "E")
+    assert mesh["verdict"] == "ok" and mesh["scooped"] >= 1 and mesh["collision"] == 0, mesh
+
+
+@pytest.mark.slow
 def test_the_scoops_mount_clearance_is_the_planned_one(study):
     """The grip is held at the ideal cone, so the mount's clearance measured in the scoop is the one
     its plan predicts (``seed_clearance``), on the mesh and on the container rebuilt from the frame."""
     for which in ("mesh", "depth"):
-        row = next(r for r in study["rows"] if r["container"] == which)
-        assert row["min_mount_clearance_mm"] == pytest.approx(study["seed_clearance"][which]["clearance_mm"], abs=0.5)
+        for direction, key in (("N", which), ("E", f"{which} along E")):
+            row = next(r for r in study["rows"] if r["container"] == which and r["direction"] == direction)
+            assert row["min_mount_clearance_mm"] == pytest.approx(study["seed_clearance"][key]["clearance_mm"], abs=0.5)
 
 
 @pytest.mark.slow

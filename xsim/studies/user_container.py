@@ -142,24 +142,32 @@ def seed_clearance(name: str, traj) -> dict:
             "table_clearance_mm": round(1e3 * m["table_clearance_m"], 1)}
 
 
+def _clearance_key(which: str, direction: str) -> str:
+    return which if direction == "N" else f"{which} along {direction}"
+
+
 def _old_row(row: dict) -> dict:
-    row = {"seed": 0, **row, "pieces": _pieces_label(row)}  # rows written before seeds were recorded: pour 0
+    # rows written before seeds and directions were recorded: pour 0, along N
+    row = {"seed": 0, "direction": "N", **row, "pieces": _pieces_label(row)}
     row["container"] = row["container"].split(",")[0]
     return row
 
 
 def user_container_study(out: str | Path, backends: tuple[str, ...] = ("mujoco",), media: str = "10-balls",
                          seeds: tuple[int, ...] = (0,), depth: bool = False, depth_seeds: tuple[int, ...] | None = None,
-                         resume: bool = True, coacd_seeds: tuple[int, ...] = (), fit_coacd: bool = False) -> dict:
+                         resume: bool = True, coacd_seeds: tuple[int, ...] = (), fit_coacd: bool = False,
+                         directions: tuple[str, ...] = ("N",)) -> dict:
     """Write the 130 x 90 x 45 mm bowl into ``out``, load it as the user's container, scoop it with
     the seed trajectory on each backend and pour seed, and (``depth``) scoop the container rebuilt
     from its virtual depth frame on the first backend (pours ``depth_seeds``, default ``seeds``);
     ``out/user-container.json`` holds the counts, wall times and sources, how the convex pieces fit
     each container, and how the rebuilt container's rim, floor and wall differ from the mesh's.
-    ``resume``: rows already there for the same files (sha256), backend, pieces, media and seed
-    are kept, not run again. ``coacd_seeds``: the mesh again on the first backend and first pour,
-    with CoACD's pieces from each of these seeds; ``fit_coacd``: also measure how CoACD's pieces
-    (seed 0) fit each container."""
+    ``directions``: the compass directions d* of the seed paths scooped (each backend, pour and
+    container; the first one is the seed the depth frame's is compared with, and the one the
+    CoACD rows use). ``resume``: rows already there for the same files (sha256), backend, pieces,
+    media, direction and seed are kept, not run again. ``coacd_seeds``: the mesh again on the
+    first backend and first pour, with CoACD's pieces from each of these seeds; ``fit_coacd``: also
+    measure how CoACD's pieces (seed 0) fit each container."""
     from .. import user_container as uc
     from ..containers import CONTAINERS, get_container
     from ..io import atomic_write_text, write_json
@@ -177,7 +185,8 @@ def user_container_study(out: str | Path, backends: tuple[str, ...] = ("mujoco",
     t0 = time.perf_counter()
     container.convex_pieces()
     pieces_s = time.perf_counter() - t0
-    traj, spec = seed_trajectory(name)
+    seeds_by_direction = {d: seed_trajectory(name, direction=d) for d in directions}
+    traj, spec = seeds_by_direction[directions[0]]
     old_rows, old_fits = [], {}
     if resume and (out / "user-container.json").is_file():
         import json
@@ -200,16 +209,18 @@ def user_container_study(out: str | Path, backends: tuple[str, ...] = ("mujoco",
         write_json(out / "user-container.json", doc)
         atomic_write_text(out / "README.md", summary_markdown(doc, out))
 
-    def run(backend: str, which: str, cname: str, sp, seed: int, pieces: str, use_cache: bool = True) -> None:
+    def run(backend: str, which: str, cname: str, sp, seed: int, pieces: str, direction: str,
+            use_cache: bool = True) -> None:
         source = get_container(cname).source
         for r in old_rows:
-            if (r["container"], r["backend"], r["seed"], r.get("media", media), r["pieces"]) == \
-                    (which, backend, seed, media, pieces) and r.get("source", {}).get("sha256") == source["sha256"]:
+            if (r["container"], r["backend"], r["seed"], r.get("media", media), r["pieces"], r["direction"]) == \
+                    (which, backend, seed, media, pieces, direction) and r.get("source", {}).get("sha256") == source["sha256"]:
                 rows.append(r)
                 return
         r = scoop(backend, cname, media, sp, seed=seed, roll_deg=traj.roll_bucket_deg if which == "mesh" else None,
                   use_cache=use_cache)
         rows.append({"container": which, "backend": backend, "pieces": pieces, "media": media, "seed": seed,
+                     "direction": direction,
                      "scooped": r.scooped, "overflow": r.overflow, "remaining": r.remaining,
                      "through_sheet": r.through_sheet, "collision": r.collision, "unreached": r.unreached,
                      "loss": r.loss, "verdict": r.verdict, "failure": r.failure, "wall_s": r.wall_s, "sim_s": r.sim_s,
@@ -222,11 +233,12 @@ def user_container_study(out: str | Path, backends: tuple[str, ...] = ("mujoco",
         return _pieces_label({"backend": backend, "pieces": uc.CONVEX_METHOD}) if backend in ("mujoco", "pybullet") \
             else "triangle mesh"
 
-    doc["seed_clearance"] = {"mesh": seed_clearance(name, traj)}
+    doc["seed_clearance"] = {_clearance_key("mesh", d): seed_clearance(name, t) for d, (t, _) in seeds_by_direction.items()}
     doc["seed_clearance_builtin"] = {c: seed_clearance(c, trajectory_of(c)) for c in list(CONTAINERS)}
     for backend in backends:
-        for seed in seeds:
-            run(backend, "mesh", name, spec, seed, own_pieces(backend))
+        for d, (_, sp) in seeds_by_direction.items():
+            for seed in seeds:
+                run(backend, "mesh", name, sp, seed, own_pieces(backend), d)
 
     def with_coacd(seed: int):
         saved = dict(uc.COACD_SETTINGS), uc.CONVEX_METHOD
@@ -241,7 +253,7 @@ def user_container_study(out: str | Path, backends: tuple[str, ...] = ("mujoco",
     for coacd_seed in coacd_seeds:  # a rolled hand kept in memory holds the other pieces: no roll cache
         saved = with_coacd(coacd_seed)
         try:
-            run(backends[0], "mesh", name, spec, seeds[0], f"coacd seed {coacd_seed}", use_cache=False)
+            run(backends[0], "mesh", name, spec, seeds[0], f"coacd seed {coacd_seed}", directions[0], use_cache=False)
         finally:
             restore(saved)
     if fit_coacd:
@@ -252,16 +264,19 @@ def user_container_study(out: str | Path, backends: tuple[str, ...] = ("mujoco",
         frame, camera = render_container_depth(name, out / "elliptical-bowl-depth.png")
         dname = depth_spec(frame, camera)
         dc = get_container(dname)
-        dtraj, dspec = seed_trajectory(dname)
+        depth_by_direction = {d: seed_trajectory(dname, direction=d) for d in directions}
+        dtraj = depth_by_direction[directions[0]][0]
         doc["depth"] = {"frame": str(frame), "camera": str(camera), "container": dc.summary(),
                         "seed_waypoints_max_diff_mm": float(1e3 * np.abs(dtraj.waypoints - traj.waypoints).max()),
                         "against_mesh": compare_containers(container, dc)}
-        doc["seed_clearance"]["depth"] = seed_clearance(dname, dtraj)
+        doc["seed_clearance"].update({_clearance_key("depth", d): seed_clearance(dname, t)
+                                      for d, (t, _) in depth_by_direction.items()})
         doc["convex_pieces"]["depth"] = _pieces_fit(dc, uc.CONVEX_METHOD, old_fits.get("depth"))
         if fit_coacd:
             doc["convex_pieces"]["coacd_depth"] = _pieces_fit(dc, "coacd", old_fits.get("coacd_depth"))
-        for seed in seeds if depth_seeds is None else depth_seeds:
-            run(backends[0], "depth", dname, dspec, seed, own_pieces(backends[0]))
+        for d, (_, dspec) in depth_by_direction.items():
+            for seed in seeds if depth_seeds is None else depth_seeds:
+                run(backends[0], "depth", dname, dspec, seed, own_pieces(backends[0]), d)
     # rows of earlier runs on the same files, not asked for this time, stay
     current = {container.source["sha256"]} | ({get_container(dname).source["sha256"]} if depth else set())
     rows += [r for r in old_rows if r not in rows and r.get("source", {}).get("sha256") in current]
@@ -304,32 +319,55 @@ def summary_markdown(doc: dict, out: str | Path | None = None) -> str:
     lines += [
         f"Machine: {doc['machine']}, CPU, shared with other work: wall times vary with its load.",
         "",
-        f"Seed trajectory, {doc['media']}, one row per container, backend, collision shapes and pour seed "
-        "(`surface`: the pieces above; `coacd seed N`: CoACD's; `triangle mesh`: the closed mesh itself):",
+        f"Seed trajectory, {doc['media']}, one row per container, backend, collision shapes, seed path and pour seed "
+        "(`surface`: the pieces above; `coacd seed N`: CoACD's; `triangle mesh`: the closed mesh itself; seed path: "
+        "the compass direction d* it sweeps, N = +y along the 90 mm axis, E = +x along the 130 mm axis):",
         "",
-        "| container | backend | shapes | pour seed | scooped | overflow | remaining | through sheet | collision | verdict | wall s |",
-        "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- | ---: |",
+        "| container | backend | shapes | seed path | pour seed | scooped | overflow | remaining | through sheet | collision | "
+        "verdict | wall s |",
+        "| --- | --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- | ---: |",
     ]
     rows = sorted(doc["rows"], key=lambda r: (r["container"] != "mesh", r["backend"], _pieces_label(r) != pieces.get("method"),
-                                              _pieces_label(r), r.get("seed", 0)))
+                                              _pieces_label(r), r.get("direction", "N") != "N", r.get("direction", "N"),
+                                              r.get("seed", 0)))
     for r in rows:
-        lines.append(f"| {r['container']} | {r['backend']} | {_pieces_label(r)} | {r.get('seed', 0)} | {r['scooped']} | "
-                     f"{r['overflow']} | {r['remaining']} | {r['through_sheet']} | {r['collision']} | {r['verdict']} | "
-                     f"{r['wall_s']:.0f} |")
+        lines.append(f"| {r['container']} | {r['backend']} | {_pieces_label(r)} | {r.get('direction', 'N')} | "
+                     f"{r.get('seed', 0)} | {r['scooped']} | {r['overflow']} | {r['remaining']} | {r['through_sheet']} | "
+                     f"{r['collision']} | {r['verdict']} | {r['wall_s']:.0f} |")
+    totals: dict[tuple, list[int]] = {}
+    for r in rows:
+        if _pieces_label(r) == pieces.get("method", "surface") or r["backend"] not in ("mujoco", "pybullet"):
+            t = totals.setdefault((r["container"], r["backend"], r.get("direction", "N")), [0, 0, 0])
+            t[0], t[1], t[2] = t[0] + r["scooped"], t[1] + r["n_particles"], t[2] + 1
+    if totals:
+        lines += ["", "Scooped over the pours, per container, backend (its own shapes) and seed path: " + "; ".join(
+            f"{c} {b} {d}: {s}/{n} ({k} pour{'s' if k > 1 else ''})" for (c, b, d), (s, n, k) in totals.items()) + "."]
+    own = {(r["container"], r["backend"], r.get("direction", "N"), r.get("seed", 0)): r["scooped"] for r in rows
+           if _pieces_label(r) == pieces.get("method", "surface")}
+    diffs = {}
+    for (c, b, d, seed), n in sorted(own.items(), key=lambda kv: kv[0][3]):
+        if c == "depth" and ("mesh", b, d, seed) in own:
+            diffs.setdefault((b, d), []).append(f"{seed}: {n - own[('mesh', b, d, seed)]:+d}")
+    if diffs:
+        lines += ["", "The rebuilt container's count minus the mesh's, pour by pour (pour: difference): " + "; ".join(
+            f"{b} {d}: {', '.join(v)}" for (b, d), v in diffs.items()) + "."]
     for which, sc in doc.get("seed_clearance", {}).items():
         seg = (f"between waypoints {sc['segment'][0]} and {sc['segment'][1]} (of 0 to {sc['n_waypoints'] - 1}, "
                f"{sc['fraction']:.2f} of the way)" if sc["segment"] else "off the waypoints (approach or lift)")
-        lines += ["", f"Where the seed's mount comes nearest the {which} container (`seed_clearance`: the seed's planned "
-                      f"motion along {sc['direction']}, the mount at the ideal cone of the roll, before any engine): "
-                      f"{sc['clearance_mm']:.2f} mm at t = {sc['t_s']:.3f} s, {seg}; mount vertex {sc['mount_vertex']} "
-                      f"at ({', '.join(map(str, sc['mount_point_mm']))}) mm, nearest surface point "
-                      f"({', '.join(map(str, sc['nearest_surface_mm']))}) mm (half-openings x {sc['half_opening_mm'][0]}, "
-                      f"y {sc['half_opening_mm'][1]} mm). "
-                      + (f"Under the {sc['collision_dist_mm']:g} mm collision distance from t = {sc['below_collision_s'][0]:.3f} to "
-                         f"{sc['below_collision_s'][1]:.3f} s: a scoop that follows the plan reads collision 1"
-                         if sc["below_collision_s"] else f"Never under the {sc['collision_dist_mm']:g} mm collision distance")
-                      + (" (a near miss: the mount stays outside the solid)." if sc["clearance_mm"] > 0 else
-                         " (inside the solid).")]
+        if sc["clearance_mm"] <= 0:
+            verdict = " It lies inside the container's solid there."
+        elif sc["below_collision_s"]:
+            verdict = (f" Under the {sc['collision_dist_mm']:g} mm collision distance from t = {sc['below_collision_s'][0]:.3f} "
+                       f"to {sc['below_collision_s'][1]:.3f} s: a scoop that follows the plan reads collision 1, a near miss "
+                       "(the mount stays outside the solid).")
+        else:
+            verdict = f" Never under the {sc['collision_dist_mm']:g} mm collision distance."
+        lines += ["", f"Where the seed's mount comes nearest the {which.split(' along ')[0]} container on the seed path "
+                      f"along {sc['direction']} (`seed_clearance`: the planned motion, the mount at the ideal cone of the "
+                      f"roll, before any engine): {sc['clearance_mm']:.2f} mm at t = {sc['t_s']:.3f} s, {seg}; mount "
+                      f"vertex {sc['mount_vertex']} at ({', '.join(map(str, sc['mount_point_mm']))}) mm, nearest surface "
+                      f"point ({', '.join(map(str, sc['nearest_surface_mm']))}) mm (half-openings x "
+                      f"{sc['half_opening_mm'][0]}, y {sc['half_opening_mm'][1]} mm)." + verdict]
     builtin = doc.get("seed_clearance_builtin")
     if builtin:
         lines += ["", "The same reading on the twelve built-in containers' seeds (roll: the seed's bucket; segment: the "
