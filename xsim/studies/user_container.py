@@ -203,6 +203,10 @@ def user_container_study(out: str | Path, backends: tuple[str, ...] = ("mujoco",
                                      "piece; wall_s is the cache's read when cached"},
            "media": media, "trajectory": "the seed (perception of the mesh -> ring compass -> parabola)",
            "roll_bucket_deg": traj.roll_bucket_deg, "machine": platform.processor() or platform.machine(),
+           "command": " ".join(["xsim user-container-study", f"--out {out}", *(f"--backend {b}" for b in backends),
+                                f"--media {media}", *(f"--seed {k}" for k in seeds),
+                                *(f"--direction {d}" for d in directions), *(["--depth"] if depth else []),
+                                *(f"--coacd-seed {k}" for k in coacd_seeds), *(["--fit-coacd"] if fit_coacd else [])]),
            "rows": rows}
 
     def save() -> None:
@@ -301,7 +305,7 @@ def summary_markdown(doc: dict, out: str | Path | None = None) -> str:
         "# A container that is none of the twelve",
         "",
         "Written by `xsim user-container-study` (from `user-container.json` beside this file; rerun it to",
-        "refresh). The bowl: an ellipse of 130 x 90 mm at the rim, 45 mm deep, 3 mm wall and base",
+        "refresh; rows already there are kept). The bowl: an ellipse of 130 x 90 mm at the rim, 45 mm deep, 3 mm wall and base",
         "(`xsim.studies.user_container.elliptical_bowl`), written as an STL in mm and read back as the user's",
         f"container: opening {c['opening_x_mm']} x {c['opening_y_mm']} mm, inner depth {c['inner_depth_mm']} mm, "
         f"prior roll {c['angle_initial_deg']} deg (bucket {doc['roll_bucket_deg']:g}).",
@@ -317,7 +321,8 @@ def summary_markdown(doc: dict, out: str | Path | None = None) -> str:
         if key in pieces:
             lines.append(f"CoACD's (seed 0) on {what}: {_fit_sentence(pieces[key])}.")
     lines += [
-        f"Machine: {doc['machine']}, CPU, shared with other work: wall times vary with its load.",
+        f"Machine: {doc['machine']}, CPU, shared with other work: wall times vary with its load."
+        + (f" Last run as `{doc['command']}`." if doc.get("command") else ""),
         "",
         f"Seed trajectory, {doc['media']}, one row per container, backend, collision shapes, seed path and pour seed "
         "(`surface`: the pieces above; `coacd seed N`: CoACD's; `triangle mesh`: the closed mesh itself; seed path: "
