@@ -353,7 +353,7 @@ def study(tmp_path_factory):
 @pytest.mark.slow
 @pytest.mark.xfail(reason="measured with the surface pieces: the seed along N (the 90 mm axis) scoops 0, 1, 0, 0 balls over "
                           "pours 0-3 (4, 1, 3 on 0-2 with CoACD's pieces, which reach 3.3 mm into the cavity; Warp's "
-                          "triangle mesh 0 on pour 0); its collision 1 is the mount passing 2.7 mm from the far rim on "
+                          "triangle mesh 0, 0, 6, 5); its collision 1 is the mount passing 2.7 mm from the far rim on "
                           "the way out, not contact. Along E (the 130 mm axis) it scoops 7, 5, 7, 5 "
                           "(reports/user-container)", strict=False)
 def test_elliptical_bowl_scoops_on_mujoco_with_the_seed_trajectory(study):
