@@ -19,7 +19,7 @@ import trimesh
 
 from ..user_container import walled_solid
 
-__all__ = ["elliptical_bowl", "write_elliptical_bowl", "user_container_study", "summary_markdown"]
+__all__ = ["elliptical_bowl", "write_elliptical_bowl", "seed_clearance", "user_container_study", "summary_markdown"]
 
 
 def elliptical_bowl(opening_x_mm: float = 130.0, opening_y_mm: float = 90.0, depth_mm: float = 45.0,
@@ -118,28 +118,61 @@ def _pieces_label(row: dict) -> str:
     return f"coacd seed {c.rsplit(' ', 1)[-1]}" if "CoACD seed" in c else "coacd seed 0"
 
 
+def seed_clearance(name: str, traj) -> dict:
+    """Where the mount comes nearest the container on the seed's planned motion
+    (``commanded_mount_clearance``, before any engine), in mm, with the container's half-openings
+    along x and y to read it against."""
+    from ..containers import get_container
+    from ..scoop.clearance import commanded_mount_clearance
+    from ..scoop.config import ScoopConfig
+    from ..scoop.media import scoop_scene
+    from ..scoop.trajectory import trajectory_spec
+
+    c = get_container(name)
+    scene = scoop_scene(name, "10-balls", trajectory_spec(traj), roll_deg=traj.roll_bucket_deg)
+    m = commanded_mount_clearance(scene)
+    below = m["below_collision_s"]
+    return {"clearance_mm": round(1e3 * m["clearance_m"], 2), "t_s": m["t_s"], "segment": m["segment"],
+            "fraction": round(m["fraction"], 2), "n_waypoints": len(traj.waypoints), "direction": traj.direction,
+            "mount_vertex": m["mount_vertex"], "mount_point_mm": [round(1e3 * v, 1) + 0.0 for v in m["mount_point"]],
+            "nearest_surface_mm": [round(1e3 * v, 1) + 0.0 for v in m["nearest_surface"]],
+            "half_opening_mm": [round(500 * c.opening_x, 1), round(500 * c.opening_y, 1)],
+            "roll_bucket_deg": traj.roll_bucket_deg, "collision_dist_mm": 1e3 * ScoopConfig().collision_dist_m,
+            "below_collision_s": [below[0], below[-1]] if below else None,
+            "table_clearance_mm": round(1e3 * m["table_clearance_m"], 1)}
+
+
+def _clearance_key(which: str, direction: str) -> str:
+    return which if direction == "N" else f"{which} along {direction}"
+
+
 def _old_row(row: dict) -> dict:
-    row = {"seed": 0, **row, "pieces": _pieces_label(row)}  # rows written before seeds were recorded: pour 0
+    # rows written before seeds and directions were recorded: pour 0, along N
+    row = {"seed": 0, "direction": "N", **row, "pieces": _pieces_label(row)}
     row["container"] = row["container"].split(",")[0]
     return row
 
 
 def user_container_study(out: str | Path, backends: tuple[str, ...] = ("mujoco",), media: str = "10-balls",
                          seeds: tuple[int, ...] = (0,), depth: bool = False, depth_seeds: tuple[int, ...] | None = None,
-                         resume: bool = True, coacd_seeds: tuple[int, ...] = (), fit_coacd: bool = False) -> dict:
+                         resume: bool = True, coacd_seeds: tuple[int, ...] = (), fit_coacd: bool = False,
+                         directions: tuple[str, ...] = ("N",)) -> dict:
     """Write the 130 x 90 x 45 mm bowl into ``out``, load it as the user's container, scoop it with
     the seed trajectory on each backend and pour seed, and (``depth``) scoop the container rebuilt
     from its virtual depth frame on the first backend (pours ``depth_seeds``, default ``seeds``);
     ``out/user-container.json`` holds the counts, wall times and sources, how the convex pieces fit
     each container, and how the rebuilt container's rim, floor and wall differ from the mesh's.
-    ``resume``: rows already there for the same files (sha256), backend, pieces, media and seed
-    are kept, not run again. ``coacd_seeds``: the mesh again on the first backend and first pour,
-    with CoACD's pieces from each of these seeds; ``fit_coacd``: also measure how CoACD's pieces
-    (seed 0) fit each container."""
+    ``directions``: the compass directions d* of the seed paths scooped (each backend, pour and
+    container; the first one is the seed the depth frame's is compared with, and the one the
+    CoACD rows use). ``resume``: rows already there for the same files (sha256), backend, pieces,
+    media, direction and seed are kept, not run again. ``coacd_seeds``: the mesh again on the
+    first backend and first pour, with CoACD's pieces from each of these seeds; ``fit_coacd``: also
+    measure how CoACD's pieces (seed 0) fit each container."""
     from .. import user_container as uc
-    from ..containers import get_container
+    from ..containers import CONTAINERS, get_container
     from ..io import atomic_write_text, write_json
     from ..scoop.rollout import scoop, seed_trajectory
+    from ..scoop.trajectory import trajectory_of
     from ..user_container import convex_cached, mesh_spec
 
     out = Path(out)
@@ -152,7 +185,8 @@ def user_container_study(out: str | Path, backends: tuple[str, ...] = ("mujoco",
     t0 = time.perf_counter()
     container.convex_pieces()
     pieces_s = time.perf_counter() - t0
-    traj, spec = seed_trajectory(name)
+    seeds_by_direction = {d: seed_trajectory(name, direction=d) for d in directions}
+    traj, spec = seeds_by_direction[directions[0]]
     old_rows, old_fits = [], {}
     if resume and (out / "user-container.json").is_file():
         import json
@@ -169,25 +203,33 @@ def user_container_study(out: str | Path, backends: tuple[str, ...] = ("mujoco",
                                      "piece; wall_s is the cache's read when cached"},
            "media": media, "trajectory": "the seed (perception of the mesh -> ring compass -> parabola)",
            "roll_bucket_deg": traj.roll_bucket_deg, "machine": platform.processor() or platform.machine(),
+           "command": " ".join(["xsim user-container-study", f"--out {out}", *(f"--backend {b}" for b in backends),
+                                f"--media {media}", *(f"--seed {k}" for k in seeds),
+                                *(f"--direction {d}" for d in directions), *(["--depth"] if depth else []),
+                                *(f"--coacd-seed {k}" for k in coacd_seeds), *(["--fit-coacd"] if fit_coacd else [])]),
            "rows": rows}
 
     def save() -> None:
         write_json(out / "user-container.json", doc)
         atomic_write_text(out / "README.md", summary_markdown(doc, out))
 
-    def run(backend: str, which: str, cname: str, sp, seed: int, pieces: str, use_cache: bool = True) -> None:
+    def run(backend: str, which: str, cname: str, sp, seed: int, pieces: str, direction: str,
+            use_cache: bool = True) -> None:
         source = get_container(cname).source
         for r in old_rows:
-            if (r["container"], r["backend"], r["seed"], r.get("media", media), r["pieces"]) == \
-                    (which, backend, seed, media, pieces) and r.get("source", {}).get("sha256") == source["sha256"]:
+            if (r["container"], r["backend"], r["seed"], r.get("media", media), r["pieces"], r["direction"]) == \
+                    (which, backend, seed, media, pieces, direction) and r.get("source", {}).get("sha256") == source["sha256"]:
                 rows.append(r)
                 return
         r = scoop(backend, cname, media, sp, seed=seed, roll_deg=traj.roll_bucket_deg if which == "mesh" else None,
                   use_cache=use_cache)
         rows.append({"container": which, "backend": backend, "pieces": pieces, "media": media, "seed": seed,
+                     "direction": direction,
                      "scooped": r.scooped, "overflow": r.overflow, "remaining": r.remaining,
                      "through_sheet": r.through_sheet, "collision": r.collision, "unreached": r.unreached,
                      "loss": r.loss, "verdict": r.verdict, "failure": r.failure, "wall_s": r.wall_s, "sim_s": r.sim_s,
+                     "min_mount_clearance_mm": r.detail["min_mount_clearance_mm"],
+                     "first_collision_s": r.detail["first_collision_s"],
                      "n_particles": r.n_particles, "roll_bucket_deg": r.roll_bucket_deg, "source": source})
         save()
 
@@ -195,9 +237,12 @@ def user_container_study(out: str | Path, backends: tuple[str, ...] = ("mujoco",
         return _pieces_label({"backend": backend, "pieces": uc.CONVEX_METHOD}) if backend in ("mujoco", "pybullet") \
             else "triangle mesh"
 
+    doc["seed_clearance"] = {_clearance_key("mesh", d): seed_clearance(name, t) for d, (t, _) in seeds_by_direction.items()}
+    doc["seed_clearance_builtin"] = {c: seed_clearance(c, trajectory_of(c)) for c in list(CONTAINERS)}
     for backend in backends:
-        for seed in seeds:
-            run(backend, "mesh", name, spec, seed, own_pieces(backend))
+        for d, (_, sp) in seeds_by_direction.items():
+            for seed in seeds:
+                run(backend, "mesh", name, sp, seed, own_pieces(backend), d)
 
     def with_coacd(seed: int):
         saved = dict(uc.COACD_SETTINGS), uc.CONVEX_METHOD
@@ -212,7 +257,7 @@ def user_container_study(out: str | Path, backends: tuple[str, ...] = ("mujoco",
     for coacd_seed in coacd_seeds:  # a rolled hand kept in memory holds the other pieces: no roll cache
         saved = with_coacd(coacd_seed)
         try:
-            run(backends[0], "mesh", name, spec, seeds[0], f"coacd seed {coacd_seed}", use_cache=False)
+            run(backends[0], "mesh", name, spec, seeds[0], f"coacd seed {coacd_seed}", directions[0], use_cache=False)
         finally:
             restore(saved)
     if fit_coacd:
@@ -223,15 +268,19 @@ def user_container_study(out: str | Path, backends: tuple[str, ...] = ("mujoco",
         frame, camera = render_container_depth(name, out / "elliptical-bowl-depth.png")
         dname = depth_spec(frame, camera)
         dc = get_container(dname)
-        dtraj, dspec = seed_trajectory(dname)
+        depth_by_direction = {d: seed_trajectory(dname, direction=d) for d in directions}
+        dtraj = depth_by_direction[directions[0]][0]
         doc["depth"] = {"frame": str(frame), "camera": str(camera), "container": dc.summary(),
                         "seed_waypoints_max_diff_mm": float(1e3 * np.abs(dtraj.waypoints - traj.waypoints).max()),
                         "against_mesh": compare_containers(container, dc)}
+        doc["seed_clearance"].update({_clearance_key("depth", d): seed_clearance(dname, t)
+                                      for d, (t, _) in depth_by_direction.items()})
         doc["convex_pieces"]["depth"] = _pieces_fit(dc, uc.CONVEX_METHOD, old_fits.get("depth"))
         if fit_coacd:
             doc["convex_pieces"]["coacd_depth"] = _pieces_fit(dc, "coacd", old_fits.get("coacd_depth"))
-        for seed in seeds if depth_seeds is None else depth_seeds:
-            run(backends[0], "depth", dname, dspec, seed, own_pieces(backends[0]))
+        for d, (_, dspec) in depth_by_direction.items():
+            for seed in seeds if depth_seeds is None else depth_seeds:
+                run(backends[0], "depth", dname, dspec, seed, own_pieces(backends[0]), d)
     # rows of earlier runs on the same files, not asked for this time, stay
     current = {container.source["sha256"]} | ({get_container(dname).source["sha256"]} if depth else set())
     rows += [r for r in old_rows if r not in rows and r.get("source", {}).get("sha256") in current]
@@ -256,7 +305,7 @@ def summary_markdown(doc: dict, out: str | Path | None = None) -> str:
         "# A container that is none of the twelve",
         "",
         "Written by `xsim user-container-study` (from `user-container.json` beside this file; rerun it to",
-        "refresh). The bowl: an ellipse of 130 x 90 mm at the rim, 45 mm deep, 3 mm wall and base",
+        "refresh; rows already there are kept). The bowl: an ellipse of 130 x 90 mm at the rim, 45 mm deep, 3 mm wall and base",
         "(`xsim.studies.user_container.elliptical_bowl`), written as an STL in mm and read back as the user's",
         f"container: opening {c['opening_x_mm']} x {c['opening_y_mm']} mm, inner depth {c['inner_depth_mm']} mm, "
         f"prior roll {c['angle_initial_deg']} deg (bucket {doc['roll_bucket_deg']:g}).",
@@ -272,20 +321,68 @@ def summary_markdown(doc: dict, out: str | Path | None = None) -> str:
         if key in pieces:
             lines.append(f"CoACD's (seed 0) on {what}: {_fit_sentence(pieces[key])}.")
     lines += [
-        f"Machine: {doc['machine']}, CPU, shared with other work: wall times vary with its load.",
+        f"Machine: {doc['machine']}, CPU, shared with other work: wall times vary with its load."
+        + (f" Last run as `{doc['command']}`." if doc.get("command") else ""),
         "",
-        f"Seed trajectory, {doc['media']}, one row per container, backend, collision shapes and pour seed "
-        "(`surface`: the pieces above; `coacd seed N`: CoACD's; `triangle mesh`: the closed mesh itself):",
+        f"Seed trajectory, {doc['media']}, one row per container, backend, collision shapes, seed path and pour seed "
+        "(`surface`: the pieces above; `coacd seed N`: CoACD's; `triangle mesh`: the closed mesh itself; seed path: "
+        "the compass direction d* it sweeps, N = +y along the 90 mm axis, E = +x along the 130 mm axis):",
         "",
-        "| container | backend | shapes | pour seed | scooped | overflow | remaining | through sheet | collision | verdict | wall s |",
-        "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- | ---: |",
+        "| container | backend | shapes | seed path | pour seed | scooped | overflow | remaining | through sheet | collision | "
+        "verdict | wall s |",
+        "| --- | --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- | ---: |",
     ]
     rows = sorted(doc["rows"], key=lambda r: (r["container"] != "mesh", r["backend"], _pieces_label(r) != pieces.get("method"),
-                                              _pieces_label(r), r.get("seed", 0)))
+                                              _pieces_label(r), r.get("direction", "N") != "N", r.get("direction", "N"),
+                                              r.get("seed", 0)))
     for r in rows:
-        lines.append(f"| {r['container']} | {r['backend']} | {_pieces_label(r)} | {r.get('seed', 0)} | {r['scooped']} | "
-                     f"{r['overflow']} | {r['remaining']} | {r['through_sheet']} | {r['collision']} | {r['verdict']} | "
-                     f"{r['wall_s']:.0f} |")
+        lines.append(f"| {r['container']} | {r['backend']} | {_pieces_label(r)} | {r.get('direction', 'N')} | "
+                     f"{r.get('seed', 0)} | {r['scooped']} | {r['overflow']} | {r['remaining']} | {r['through_sheet']} | "
+                     f"{r['collision']} | {r['verdict']} | {r['wall_s']:.0f} |")
+    totals: dict[tuple, list[int]] = {}
+    for r in rows:
+        if _pieces_label(r) == pieces.get("method", "surface") or r["backend"] not in ("mujoco", "pybullet"):
+            t = totals.setdefault((r["container"], r["backend"], r.get("direction", "N")), [0, 0, 0])
+            t[0], t[1], t[2] = t[0] + r["scooped"], t[1] + r["n_particles"], t[2] + 1
+    if totals:
+        lines += ["", "Scooped over the pours, per container, backend (its own shapes) and seed path: " + "; ".join(
+            f"{c} {b} {d}: {s}/{n} ({k} pour{'s' if k > 1 else ''})" for (c, b, d), (s, n, k) in totals.items()) + "."]
+    own = {(r["container"], r["backend"], r.get("direction", "N"), r.get("seed", 0)): r["scooped"] for r in rows
+           if _pieces_label(r) == pieces.get("method", "surface")}
+    diffs = {}
+    for (c, b, d, seed), n in sorted(own.items(), key=lambda kv: kv[0][3]):
+        if c == "depth" and ("mesh", b, d, seed) in own:
+            diffs.setdefault((b, d), []).append(f"{seed}: {n - own[('mesh', b, d, seed)]:+d}")
+    if diffs:
+        lines += ["", "The rebuilt container's count minus the mesh's, pour by pour (pour: difference): " + "; ".join(
+            f"{b} {d}: {', '.join(v)}" for (b, d), v in diffs.items()) + "."]
+    for which, sc in doc.get("seed_clearance", {}).items():
+        seg = (f"between waypoints {sc['segment'][0]} and {sc['segment'][1]} (of 0 to {sc['n_waypoints'] - 1}, "
+               f"{sc['fraction']:.2f} of the way)" if sc["segment"] else "off the waypoints (approach or lift)")
+        if sc["clearance_mm"] <= 0:
+            verdict = " It lies inside the container's solid there."
+        elif sc["below_collision_s"]:
+            verdict = (f" Under the {sc['collision_dist_mm']:g} mm collision distance from t = {sc['below_collision_s'][0]:.3f} "
+                       f"to {sc['below_collision_s'][1]:.3f} s: a scoop that follows the plan reads collision 1, a near miss "
+                       "(the mount stays outside the solid).")
+        else:
+            verdict = f" Never under the {sc['collision_dist_mm']:g} mm collision distance."
+        lines += ["", f"Where the seed's mount comes nearest the {which.split(' along ')[0]} container on the seed path "
+                      f"along {sc['direction']} (`seed_clearance`: the planned motion, the mount at the ideal cone of the "
+                      f"roll, before any engine): {sc['clearance_mm']:.2f} mm at t = {sc['t_s']:.3f} s, {seg}; mount "
+                      f"vertex {sc['mount_vertex']} at ({', '.join(map(str, sc['mount_point_mm']))}) mm, nearest surface "
+                      f"point ({', '.join(map(str, sc['nearest_surface_mm']))}) mm (half-openings x "
+                      f"{sc['half_opening_mm'][0]}, y {sc['half_opening_mm'][1]} mm)." + verdict]
+    builtin = doc.get("seed_clearance_builtin")
+    if builtin:
+        lines += ["", "The same reading on the twelve built-in containers' seeds (roll: the seed's bucket; segment: the "
+                      "waypoints the mount is between at its nearest; nearest surface point, mm):", "",
+                  "| container | roll deg | nearest mm | segment | nearest surface point | under collision distance |",
+                  "| --- | ---: | ---: | --- | --- | --- |"]
+        for cname, sc in builtin.items():
+            seg = f"{sc['segment'][0]}-{sc['segment'][1]}" if sc["segment"] else "-"
+            lines.append(f"| {cname} | {sc['roll_bucket_deg']:g} | {sc['clearance_mm']:.2f} | {seg} | "
+                         f"({', '.join(map(str, sc['nearest_surface_mm']))}) | {'yes' if sc['below_collision_s'] else 'no'} |")
     if "depth" in doc:
         d = doc["depth"]
         lines += ["", "`depth`: the container rebuilt from the bowl's virtual depth frame "
