@@ -275,6 +275,24 @@ class Container:
         bottom[:, 2] = 0.0
         return inner, outer, bottom
 
+    def section(self, n_levels: int | None = None) -> np.ndarray | None:
+        """The wall's cross-section in the (radius, z) half-plane, a closed polygon (K, 2) counter-
+        clockwise (the material on its left), whose revolution about the z axis is the solid ``mesh`` approximates (the same
+        levels; the mesh's rings are its chords): the floor's centre, the inner wall from floor to
+        rim top, the outer wall down, the outer ring on the table, the underside's centre. None for
+        an outline that is not a circle (a lofted container is no solid of revolution)."""
+        if self.outline != "circle":
+            return None
+        n_levels = self._default_levels("mesh") if n_levels is None else int(n_levels)
+        s = np.linspace(0.0, 1.0, n_levels + 1)
+        r_in = self.scale(s)
+        z = self.level_height(s)
+        inner = np.stack([r_in, z], 1)
+        outer = np.stack([r_in + self.wall_thickness, z], 1)[::-1]
+        walk = np.concatenate([[[0.0, self.base_thickness]], inner, outer, [[r_in[0] + self.wall_thickness, 0.0]],
+                               [[0.0, 0.0]]])  # clockwise
+        return walk[::-1].copy()
+
     def mesh(self, n_azimuth: int = 256, n_levels: int | None = None) -> trimesh.Trimesh:
         """The solid container as one closed, consistently wound triangle mesh (concave)."""
         n_levels = self._default_levels("mesh") if n_levels is None else int(n_levels)

@@ -7,7 +7,7 @@ import pytest
 wp = pytest.importorskip("warp")
 
 from xsim.backends.warp import WarpBackend, elastic_energy_and_gradient  # noqa: E402
-from xsim.backends.warp.kernels import face_is_clear  # noqa: E402
+from xsim.backends.warp.kernels import face_is_clear, section_distance  # noqa: E402
 from xsim.backends.warp.step import FACE_CHUNK, chunk_bound_at, chunk_is_clear  # noqa: E402
 from xsim.hand_models import reference_energy_and_gradient  # noqa: E402
 from xsim.scene import SceneError, parse_scene, roll_scene  # noqa: E402
@@ -357,3 +357,42 @@ def test_the_ball_sheet_broad_phase_skips_only_chunks_whose_every_face_its_own_t
     skipped, lost, passed = out.numpy()
     assert lost == 0
     assert passed > 1000 and skipped > 0.25 * len(balls) * n_chunks  # the test meets contacts, and the bound culls
+
+
+@wp.kernel
+def _section_and_mesh(mesh: wp.uint64, section: wp.array(dtype=wp.vec2), n: int, pts: wp.array(dtype=wp.vec3),
+                      out: wp.array(dtype=wp.vec2)):
+    t = wp.tid()
+    sd, normal = section_distance(section, 0, n, pts[t])
+    q = wp.mesh_query_point_sign_normal(mesh, pts[t], 1.0)
+    out[t] = wp.vec2(sd, q.sign * wp.length(pts[t] - wp.mesh_eval_position(mesh, q.face, q.u, q.v)))
+
+
+@pytest.mark.parametrize("name", ["bowl-medium", "plate-big"])
+def test_a_revolved_containers_section_gives_its_meshs_signed_distance_within_the_chords_sagitta(name):
+    # the mesh is the section revolved through 256 chords: the two distances differ by at most the
+    # chords' sagitta at the outermost radius, inside the wall and out, on every side of the wall
+    from xsim.containers import get_container
+
+    c = get_container(name)
+    m, sec = c.mesh(), c.section().astype(np.float32)
+    r_max = float(sec[:, 0].max())
+    sagitta = r_max * (1.0 - np.cos(np.pi / 256))
+    rng = np.random.default_rng(5)
+    near = m.vertices[rng.integers(0, len(m.vertices), 20000)] + rng.normal(0.0, 4e-3, (20000, 3))
+    mesh = wp.Mesh(points=wp.array(np.asarray(m.vertices, np.float32), dtype=wp.vec3),
+                   indices=wp.array(np.asarray(m.faces, np.int32).ravel(), dtype=int))
+    out = wp.zeros(len(near), dtype=wp.vec2)
+    wp.launch(_section_and_mesh, len(near), [mesh.id, wp.array(sec, dtype=wp.vec2), len(sec),
+                                             wp.array(near.astype(np.float32), dtype=wp.vec3), out])
+    sd, md = out.numpy().T
+    assert (sd < 0).sum() > 1000 and (sd > 0).sum() > 1000  # points inside the wall and outside
+    tol = sagitta + 2e-6  # float32 rounding
+    assert np.abs(np.abs(sd) - np.abs(md)).max() <= tol
+    assert np.abs(sd - md).max() > 0.1 * sagitta  # the chords are there: the two are not one query
+    # Where the signs differ, the mesh query's sign (from the nearest face's normal, unreliable
+    # next to the wall's edges inside its material) is the wrong one: the ray test agrees with the section.
+    off = np.abs(sd - md) > tol
+    assert off.mean() < 0.005
+    if off.any():
+        assert np.array_equal(m.contains(near[off]), sd[off] < 0)

@@ -80,6 +80,9 @@ class WarpBackend(Backend):
             # skip the container query where a precomputed distance grid puts a particle clear of the
             # wall (the same results; off: every particle queries the mesh at every iteration)
             "container_cull": True,
+            # a container that is a solid of revolution: its cross-section ("section") or its
+            # triangle mesh ("mesh") in the contact query (see the deviations)
+            "container_query": "section",
             "threads_per_world": THREADS_PER_WORLD,  # CUDA block size of the one-launch step (the CPU runs 1)
             # where the one-launch step keeps each world's positions, previous positions and velocities:
             # "global" (global memory) or "shared" (its block's shared memory for the whole step, where
@@ -110,6 +113,8 @@ class WarpBackend(Backend):
         for key in ("substeps", "iterations"):
             if int(out[key]) < 1:
                 raise SceneError(f"warp setting '{key}'={out[key]!r}: must be >= 1")
+        if out["container_query"] not in ("section", "mesh"):
+            raise SceneError(f"warp setting 'container_query'={out['container_query']!r}: allowed section, mesh")
         device, roll = str(out["device"]), str(out["roll_device"])
         for what, name in (("device", device), ("roll device", roll)):
             if name.startswith("cuda") and wp.get_cuda_device_count() == 0:
@@ -173,6 +178,17 @@ def _deviations(scene: Scene) -> list[Deviation]:
             used="K = sum k grad C grad C^T (Gauss-Newton part) along each spring and hinge",
             why="XPBD's damping form (Macklin et al. 2016, eq. 26); the geometric-stiffness term "
                 "k C Hess(C) is left out of the damping only, not of the elastic forces",
+        ))
+    container = scene.container_model() if scene.effects.container_contact else None
+    section = getattr(container, "section", lambda: None)() if container is not None else None
+    if section is not None and (scene.settings or {}).get("warp", {}).get("container_query", "section") == "section":
+        sagitta_um = 1e6 * float(section[:, 0].max()) * (1.0 - np.cos(np.pi / 256))
+        out.append(Deviation(
+            what="container",
+            asked="the container's closed triangle mesh (256 chords around)",
+            used=f"its cross-section revolved exactly: distances differ from the mesh's by at most {sagitta_um:.1f} um",
+            why="a solid of revolution's distance is one 2-D polygon query, a mesh query walks its triangles "
+                "(setting container_query = 'mesh' restores the mesh)",
         ))
     if scene.effects.particles:
         out.append(Deviation(

@@ -963,9 +963,12 @@ def table_contacts_at(
 
 @wp.struct
 class DistanceGrid:
-    """A lower bound on each world's signed distance to its container (outside the wall material
-    positive): the signed distance at cell centres, float32, C order. A world with zero ``dims``
-    has none; beyond a world's grid the container is at least ``margin`` away."""
+    """Each world's container beyond its mesh. A lower bound on the signed distance to it
+    (outside the wall material positive): the signed distance at cell centres, float32, C order;
+    a world with zero ``dims`` has none; beyond a world's grid the container is at least
+    ``margin`` away. And, for a solid of revolution about the world's z axis, its cross-section
+    (``Container.section``): ``section_points[section_start[w] : ... + section_count[w]]``, a
+    closed counter-clockwise polygon in (radius, z); count 0: the mesh is queried instead."""
 
     origin: wp.array(dtype=wp.vec3)  # (W,) the first cell's corner
     dims: wp.array(dtype=wp.vec3i)  # (W,)
@@ -973,6 +976,66 @@ class DistanceGrid:
     values: wp.array(dtype=float)
     cell: float
     margin: float
+    section_start: wp.array(dtype=int)  # (W,)
+    section_count: wp.array(dtype=int)  # (W,)
+    section_points: wp.array(dtype=wp.vec2)
+
+
+@wp.func
+def section_distance(points: wp.array(dtype=wp.vec2), s0: int, n: int, p: wp.vec3):
+    """Signed distance from p to the solid of revolution of a closed counter-clockwise (radius, z)
+    polygon (outside the material positive) and the outward normal there: the nearest point of
+    the section's edges in p's half-plane, inside by the crossing count of a ray towards +radius."""
+    rho = wp.sqrt(p[0] * p[0] + p[1] * p[1])
+    q = wp.vec2(rho, p[2])
+    best = float(1.0e30)
+    nearest = wp.vec2()
+    edge = wp.vec2(1.0, 0.0)
+    crossings = int(0)
+    for k in range(n):
+        a = points[s0 + k]
+        b = points[s0 + (k + 1) % n]
+        ab = b - a
+        t = wp.clamp(wp.dot(q - a, ab) / wp.max(wp.dot(ab, ab), 1.0e-30), 0.0, 1.0)
+        c = a + t * ab
+        d2 = wp.length_sq(q - c)
+        if d2 < best:
+            best = d2
+            nearest = c
+            edge = ab
+        if (a[1] > q[1]) != (b[1] > q[1]):
+            if q[0] < a[0] + (q[1] - a[1]) * ab[0] / ab[1]:
+                crossings += 1
+    dist = wp.sqrt(best)
+    sign = float(1.0)
+    if crossings % 2 == 1:
+        sign = -1.0
+    n2 = wp.normalize(wp.vec2(edge[1], -edge[0]))  # the edge's outward normal (counter-clockwise)
+    if dist > 1.0e-7:
+        n2 = (q - nearest) * (sign / dist)
+    er = wp.vec2(1.0, 0.0)
+    if rho > 1.0e-9:
+        er = wp.vec2(p[0] / rho, p[1] / rho)
+    return sign * dist, wp.vec3(n2[0] * er[0], n2[0] * er[1], n2[1])
+
+
+@wp.func
+def container_distance(mesh: wp.uint64, grid: DistanceGrid, w: int, p: wp.vec3, max_dist: float):
+    """(found, signed distance, outward normal) of p against world w's container: its section
+    where it has one (exact for the solid of revolution), else the mesh within ``max_dist``."""
+    n = grid.section_count[w]
+    if n > 0:
+        sd, normal = section_distance(grid.section_points, grid.section_start[w], n, p)
+        return True, sd, normal
+    q = wp.mesh_query_point_sign_normal(mesh, p, max_dist)
+    if not q.result:
+        return False, 0.0, wp.vec3()
+    d = p - wp.mesh_eval_position(mesh, q.face, q.u, q.v)
+    dist = wp.length(d)
+    normal = wp.mesh_eval_face_normal(mesh, q.face)
+    if dist > 1.0e-7:
+        normal = d / dist * q.sign  # outward: away from the wall's material
+    return True, q.sign * dist, normal
 
 
 @wp.func
@@ -993,17 +1056,21 @@ def container_is_far(grid: DistanceGrid, w: int, p: wp.vec3, reach: float):
 
 
 @wp.kernel
-def container_distance_grid(mesh: wp.uint64, origin: wp.vec3, dims: wp.vec3i, cell: float, max_dist: float,
-                            values: wp.array(dtype=float)):
+def container_distance_grid(mesh: wp.uint64, section: wp.array(dtype=wp.vec2), section_count: int, origin: wp.vec3,
+                            dims: wp.vec3i, cell: float, max_dist: float, values: wp.array(dtype=float)):
     """Signed distance (the contact query's own, outside the material positive) at each cell centre;
-    ``max_dist`` where the wall is farther."""
+    ``max_dist`` where the wall is farther (the section, where the container has one)."""
     t = wp.tid()
     k = t % dims[2]
     j = (t // dims[2]) % dims[1]
     i = t // (dims[1] * dims[2])
     c = origin + cell * wp.vec3(float(i) + 0.5, float(j) + 0.5, float(k) + 0.5)
-    q = wp.mesh_query_point_sign_normal(mesh, c, max_dist)
     values[t] = max_dist
+    if section_count > 0:
+        sd, normal = section_distance(section, 0, section_count, c)
+        values[t] = wp.min(sd, max_dist)
+        return
+    q = wp.mesh_query_point_sign_normal(mesh, c, max_dist)
     if q.result:
         values[t] = q.sign * wp.length(c - wp.mesh_eval_position(mesh, q.face, q.u, q.v))
 
@@ -1040,16 +1107,10 @@ def container_contacts_at(
     p = wp.vec3f(xi)
     if container_is_far(grid, w, p, float(r) + 1.0e-6):
         return
-    q = wp.mesh_query_point_sign_normal(mesh, p, max_dist)
-    if not q.result:
+    found, sd, n32 = container_distance(mesh, grid, w, p, max_dist)
+    if not found:
         return
-    on_wall = wp.mesh_eval_position(mesh, q.face, q.u, q.v)
-    d = p - on_wall
-    dist = wp.length(d)
-    n32 = wp.mesh_eval_face_normal(mesh, q.face)
-    if dist > 1.0e-7:
-        n32 = d / dist * q.sign  # outward: away from the wall's material
-    pen = r - type(r)(q.sign * dist)
+    pen = r - type(r)(sd)
     if pen <= zero:
         return
     store(x, i - off, static_contact(xi, x_prev[i - off], type(xi)(n32), pen, friction[i], use_friction))
@@ -1105,6 +1166,7 @@ def container_penetration(
     particle_world: wp.array(dtype=int),
     contact_radius: wp.array(dtype=Any),
     world_mesh: wp.array(dtype=wp.uint64),
+    grid: DistanceGrid,
     max_dist: float,
     out: wp.array(dtype=Any),
 ):
@@ -1112,14 +1174,13 @@ def container_penetration(
     i = wp.tid()
     r = contact_radius[i]
     out[i] = type(r)(0.0)
-    mesh = world_mesh[particle_world[i]]
+    w = particle_world[i]
+    mesh = world_mesh[w]
     if mesh == wp.uint64(0):
         return
-    p = wp.vec3f(x[i])
-    q = wp.mesh_query_point_sign_normal(mesh, p, max_dist)
-    if q.result:
-        dist = wp.length(p - wp.mesh_eval_position(mesh, q.face, q.u, q.v))
-        out[i] = wp.max(r - type(r)(q.sign * dist), type(r)(0.0))
+    found, sd, normal = container_distance(mesh, grid, w, wp.vec3f(x[i]), max_dist)
+    if found:
+        out[i] = wp.max(r - type(r)(sd), type(r)(0.0))
 
 
 # ------------------------------------------------------------------------------------------

@@ -128,6 +128,8 @@ class WorldsModel:
     effects: list = field(default_factory=list)
     containers: list = field(default_factory=list)  # (W,) container name or None per world
     container_meshes: dict = field(default_factory=dict)  # name -> closed trimesh, world frame
+    # name -> (K, 2) (radius, z) cross-section of a solid of revolution (``Container.section``), or None
+    container_sections: dict = field(default_factory=dict)
 
     def sheet_slice(self, w: int) -> slice:
         s = int(self.particle_start[w])
@@ -316,7 +318,15 @@ def assemble(scenes: list[Scene]) -> WorldsModel:
         containers=[s.container if s.effects.container_contact else None for s in scenes],
         container_meshes={name: sc.container_model().mesh() for name, sc in
                           {s.container: s for s in scenes if s.effects.container_contact}.items()},
+        container_sections={name: _section(sc.container_model()) for name, sc in
+                            {s.container: s for s in scenes if s.effects.container_contact}.items()},
     )
+
+
+def _section(container) -> np.ndarray | None:
+    """A container's cross-section where it is a solid of revolution (a user's mesh has none)."""
+    section = getattr(container, "section", None)
+    return None if section is None else section()
 
 
 @dataclass

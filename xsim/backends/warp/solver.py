@@ -307,6 +307,20 @@ class Engine:
         start = np.zeros(W, np.int32)
         values, offset, built = [], 0, {}
         cull = bool(self.settings.get("container_cull", True))
+        # The section of a container that is a solid of revolution (setting ``container_query``:
+        # "section", the default, or "mesh" to query the triangle mesh everywhere)
+        sections = self._container_sections()
+        sec_start = np.zeros(W, np.int32)
+        sec_count = np.zeros(W, np.int32)
+        sec_points, sec_offset, sec_of = [], 0, {}
+        for w, name in enumerate(m.containers):
+            if name is None or sections.get(name) is None:
+                continue
+            if name not in sec_of:
+                sec_of[name] = sec_offset
+                sec_points.append(sections[name])
+                sec_offset += len(sections[name])
+            sec_start[w], sec_count[w] = sec_of[name], len(sections[name])
         for w, name in enumerate(m.containers):
             if name is None or not cull:
                 continue
@@ -315,9 +329,11 @@ class Engine:
                 hi = np.asarray(m.container_meshes[name].bounds[1]) + self.GRID_MARGIN_M
                 n = np.ceil((hi - lo) / self.GRID_CELL_M).astype(np.int32)
                 out = wp.zeros(int(np.prod(n)), dtype=float, device=d)
+                sec = sections.get(name)
+                sec_arr = wp.array(sec if sec is not None else np.zeros((1, 2), np.float32), dtype=wp.vec2, device=d)
                 wp.launch(K.container_distance_grid, int(np.prod(n)),
-                          [self.container_meshes[name].id, wp.vec3(*lo), wp.vec3i(*n), self.GRID_CELL_M,
-                           1.0, out], device=d)
+                          [self.container_meshes[name].id, sec_arr, 0 if sec is None else len(sec), wp.vec3(*lo),
+                           wp.vec3i(*n), self.GRID_CELL_M, 1.0, out], device=d)
                 built[name] = (lo, n, offset)
                 values.append(out.numpy())
                 offset += int(np.prod(n))
@@ -329,7 +345,21 @@ class Engine:
         g.values = wp.array(np.concatenate(values) if values else np.zeros(1, np.float32), dtype=float, device=d)
         g.cell = self.GRID_CELL_M
         g.margin = self.GRID_MARGIN_M
+        g.section_start = wp.array(sec_start, dtype=int, device=d)
+        g.section_count = wp.array(sec_count, dtype=int, device=d)
+        g.section_points = wp.array(np.concatenate(sec_points) if sec_points else np.zeros((1, 2), np.float32),
+                                    dtype=wp.vec2, device=d)
         self.container_grid = g
+
+    def _container_sections(self) -> dict:
+        """Container name -> its (radius, z) cross-section, float32, where the container is a solid
+        of revolution (``Container.section``) and the setting ``container_query`` is "section";
+        else None (its mesh is queried). The mesh is the section revolved through 256 chords: the
+        section's distances differ from the mesh's by at most the chords' sagitta."""
+        if str(self.settings.get("container_query", "section")) != "section":
+            return {}
+        return {name: None if sec is None else np.asarray(sec, np.float32)
+                for name, sec in self.model.container_sections.items()}
 
     # ---- stepping ----------------------------------------------------------------------------
     _registering = False
@@ -570,7 +600,8 @@ class Engine:
             return np.zeros(len(self.model.x0))
         out = wp.zeros(len(self.model.x0), dtype=self.real, device=self.device)
         self._launch(K.container_penetration, len(self.model.x0),
-                     [self.x, self.particle_world, self.contact_radius, self.world_mesh, self.container_query_m, out])
+                     [self.x, self.particle_world, self.contact_radius, self.world_mesh, self.container_grid,
+                      self.container_query_m, out])
         return out.numpy().astype(np.float64)
 
     def ball_penetration(self) -> np.ndarray:
