@@ -7,6 +7,8 @@ from types import SimpleNamespace
 
 import pytest
 
+from _harness import xsim
+
 from xsim.studies import sensitivity as S
 
 
@@ -71,19 +73,22 @@ def test_ranking_resume_and_outputs(tmp_path, monkeypatch):
 def test_batch_gives_each_world_its_own_variant_and_pour(tmp_path, monkeypatch):
     import xsim.scoop.rollout as rollout
 
-    batches = []
+    batches, workers = [], []
 
-    def batch(backend, scenes):
+    def batch(backend, scenes, observe_workers=1):
         batches.append(scenes)
+        workers.append(observe_workers)
         return [_fake_result(sc) for sc in scenes]
 
     monkeypatch.setattr(rollout, "run_scoop_batch", batch)
     doc = S.run_sensitivity("warp", "bowl-medium", "10-balls", pours=2, parameters=["friction"], executor="batch",
-                            batch_size=4, device="cpu", out=tmp_path)
-    assert [len(b) for b in batches] == [4, 2]
+                            batch_size=4, device="cpu", roll_device="cpu", workers=3, out=tmp_path)
+    assert [len(b) for b in batches] == [4, 2] and workers == [3, 3]
     worlds = [(sc.balls.friction, sc.balls.seed) for b in batches for sc in b]
     assert sorted(worlds) == sorted((f, s) for f in (0.5, 0.3, 0.8) for s in (0, 1))
-    assert all(sc.settings["warp"]["device"] == "cpu" for b in batches for sc in b)
+    assert all(sc.settings["warp"] == {"device": "cpu", "roll_device": "cpu"} for b in batches for sc in b)
+    with pytest.raises(S.SensitivityError, match="workers"):
+        S.run_sensitivity("warp", workers=2)  # helper processes belong to a batch
     assert doc["ignored"].keys() == {"contact_timeconst", "contact_dampratio"}
     with pytest.raises(S.SensitivityError, match="no batch"):
         S.run_sensitivity("mujoco", executor="batch")
@@ -111,3 +116,14 @@ def test_status_writes_the_table_from_what_is_done(tmp_path, monkeypatch):
     assert doc["rollouts_done"] == 3 and doc["rollouts_left"] == 3
     md = (tmp_path / "sensitivity-mujoco.md").read_text()
     assert "3 left: `--resume` runs them" in md and "(1 pours)" in md and "`python -m xsim sensitivity --pours 2`" in md
+
+
+def test_bad_batch_options_are_one_line_and_exit_code_2(tmp_path):
+    cases = [(("--workers", "3"), "--workers 3: only with --executor batch"),
+             (("--executor", "batch", "--workers", "0"), "--workers 0: at least 1"),
+             (("--executor", "batch", "--roll-device", "cpu"), "--roll-device cpu: needs --device"),
+             (("--executor", "batch", "--device", "cpu", "--roll-device", "gpu"), "--roll-device gpu: allowed")]
+    for args, needle in cases:
+        r = xsim("sensitivity", "--backend", "warp", *args, "--out", str(tmp_path / "s"))
+        assert r.returncode == 2 and needle in r.stderr and len(r.stderr.strip().splitlines()) == 1, (args, r.stderr)
+        assert not (tmp_path / "s").exists()

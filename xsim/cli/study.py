@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -366,6 +367,12 @@ def sensitivity(
                                                "worlds: every pending rollout its own world)")] = "serial",
     batch_size: Annotated[int, typer.Option(help="worlds per batch with --executor batch; 0: all pending at once")] = 0,
     device: Annotated[Optional[str], typer.Option(help="Warp device of the rollouts: cpu, cuda or cuda:N")] = None,
+    roll_device: Annotated[Optional[str], typer.Option(
+        help="where a batch's phase 1 runs (each variant's and pour's one-world roll; warp): same (as --device), cpu, "
+             "cuda or cuda:N")] = None,
+    workers: Annotated[int, typer.Option(help="processes beside a batch (--executor batch): its rolls side by side "
+                                              "where $XSIM_ROLL_CACHE names a folder and phase 1 runs on the CPU, "
+                                              "and the host's per-world observation")] = 1,
     out: Annotated[Path, typer.Option(help="output folder")] = Path("reports/scoop-sensitivity"),
     resume: Annotated[bool, typer.Option("--resume", help="continue the study in --out (finished rollouts are "
                                                           "kept; new pours or parameters are added)")] = False,
@@ -386,10 +393,18 @@ def sensitivity(
         raise UserError(f"--pours {pours}: at least 1")
     if batch_size < 0:
         raise UserError(f"--batch-size {batch_size}: 0 (all at once) or more")
+    if workers < 1:
+        raise UserError(f"--workers {workers}: at least 1")
+    if workers > 1 and executor != "batch":
+        raise UserError(f"--workers {workers}: only with --executor batch (serial runs one rollout in this process)")
+    if roll_device is not None and device is None:
+        raise UserError(f"--roll-device {roll_device}: needs --device (where the batch runs)")
     if device is not None:
         from .common import check_device
 
         check_device(device)
+    if roll_device is not None and not re.fullmatch(r"same|cpu|cuda(:\d+)?", roll_device):
+        raise UserError(f"--roll-device {roll_device}: allowed same, cpu, cuda or cuda:N")
     names = list(dict.fromkeys(trajectory or (["seed", "optimum"] if optimum is not None else ["seed"])))
     for t in names:
         if t not in TRAJECTORIES:
@@ -417,19 +432,30 @@ def sensitivity(
     if media not in MEDIA:
         raise UserError(f"--media {media}: allowed {', '.join(MEDIA)}")
     check_output_dir(out, "--out")
-    get_backend(backend)  # not installed: one line, before any rollout
+    engine = get_backend(backend)  # not installed: one line, before any rollout
+    if device is not None and engine.can("cuda"):
+        from ..backends.base import BackendUnavailable
+        from ..scene import SceneError
+
+        try:  # e.g. no CUDA device here: refused now, not after the plan is built
+            engine.check_settings(device=device, **({"roll_device": roll_device} if roll_device else {}))
+        except (SceneError, BackendUnavailable) as err:
+            raise UserError(f"--device {device}" + (f" --roll-device {roll_device}" if roll_device else "")
+                            + f": {err}") from None
     # the command that makes this study (what --status and --resume continue), for the table's header
     args = ["--backend", backend, "--container", container, "--media", media, "--pours", str(pours)]
     args += [a for t in names for a in ("--trajectory", t)] + (["--optimum", str(optimum)] if optimum else [])
     args += [a for n in (parameter or []) for a in ("--parameter", n)]
     if executor != "serial":
         args += ["--executor", executor] + (["--batch-size", str(batch_size)] if batch_size else [])
-    args += (["--device", device] if device else []) + ["--out", str(out)]
+    args += (["--device", device] if device else []) + (["--roll-device", roll_device] if roll_device else [])
+    args += (["--workers", str(workers)] if workers > 1 else []) + ["--out", str(out)]
     command = "python -m xsim sensitivity " + shlex.join(args)
     try:
         with console.status("sensitivity study") as spinner:
             doc = run_sensitivity(backend, container, media, trajectories, pours, parameter, executor, batch_size,
-                                  device, out, resume, command, progress=spinner.update, run=not status)
+                                  device, out, resume, command, progress=spinner.update, run=not status,
+                                  roll_device=roll_device, workers=workers)
     except SensitivityError as err:
         raise UserError(str(err)) from None
     t = Table(title=f"sensitivity on {backend}: {container}, {media}, {pours} pours; change of the mean "

@@ -29,7 +29,11 @@ the noise a change must beat (the table says which do).
 **Executors.** ``serial``: ``run_scoop`` one rollout after another. ``batch`` (a backend with
 ``batch`` and ``snapshot``: Warp): ``run_scoop_batch`` over every pending rollout as one batch of
 worlds (``batch_size`` at a time), each world its own variant and pour; ``device`` names the
-Warp device of the batch.
+Warp device of the batch. Every variant that changes the scene below the trajectory (all but
+``speed``) and every pour has its own phase 1 (roll and settle, one world each): on a card those
+one-world rolls, not the batch's lock-step, are most of the time. ``roll_device="cpu"`` runs them
+on the CPU, and ``workers`` > 1 with ``$XSIM_ROLL_CACHE`` set runs that many side by side in
+helper processes (``xsim.scoop.roll_cache.roll_side_by_side``).
 
 **State.** ``OUT/rollouts-B.json`` holds every finished rollout of backend B, written atomically
 after each rollout (serial) or batch; ``resume`` skips them, so a killed study continues, and a
@@ -219,9 +223,12 @@ def run_sensitivity(backend: str, container: str = "bowl-medium", media: str = "
                     trajectories: dict[str, list[float] | None] | None = None, pours: int = 3,
                     parameters: list[str] | None = None, executor: str = "serial", batch_size: int = 0,
                     device: str | None = None, out: str | Path | None = None, resume: bool = False,
-                    command: str = "", progress: Callable[[str], None] | None = None, run: bool = True) -> dict:
+                    command: str = "", progress: Callable[[str], None] | None = None, run: bool = True,
+                    roll_device: str | None = None, workers: int = 1) -> dict:
     """The study (module doc); returns the document written to ``OUT/sensitivity-B.json``.
-    ``run=False``: run nothing, write the table from the rollouts finished so far."""
+    ``run=False``: run nothing, write the table from the rollouts finished so far. ``roll_device``:
+    where a batch's phase 1 runs (Warp's ``roll_device`` setting); ``workers``: ``run_scoop_batch``'s
+    ``observe_workers`` (the batch's rolls side by side, where ``$XSIM_ROLL_CACHE`` is set)."""
     from ..backends.base import get_backend
     from ..scoop.rollout import run_scoop, run_scoop_batch
 
@@ -234,9 +241,14 @@ def run_sensitivity(backend: str, container: str = "bowl-medium", media: str = "
         raise SensitivityError(f"executor batch: {backend} has no batch of worlds (use serial)")
     if device is not None and not engine.can("cuda"):
         raise SensitivityError(f"device {device!r}: {backend} has no compute device setting (no cuda)")
+    if roll_device is not None and device is None:
+        raise SensitivityError(f"roll device {roll_device!r}: needs a device (where the batch runs)")
+    if workers < 1 or (workers > 1 and executor != "batch"):
+        raise SensitivityError(f"workers={workers}: at least 1, and more only with the batch executor")
     trajectories = dict(trajectories or {"seed": None})
     params = parameters_for(backend, media, parameters)
-    settings = {backend: {"device": device}} if device is not None else None
+    settings = ({backend: {"device": device, **({"roll_device": roll_device} if roll_device else {})}}
+                if device is not None else None)
     plan = plan_rollouts(backend, container, media, trajectories, pours, params, settings)
     out = Path(out) if out is not None else None
     state_path = out / f"rollouts-{backend}.json" if out is not None else None
@@ -269,7 +281,7 @@ def run_sensitivity(backend: str, container: str = "bowl-medium", media: str = "
             if progress:
                 progress(f"batch {k // size + 1}: rollouts {k + 1}-{k + len(chunk)} of {len(todo)} as one batch of "
                          f"{len(chunk)} worlds")
-            results = run_scoop_batch(backend, [r["scene"] for r in chunk])
+            results = run_scoop_batch(backend, [r["scene"] for r in chunk], observe_workers=workers)
             for r, res in zip(chunk, results):
                 done[r["key"]] = _record(res, media_of(r))
             save()
