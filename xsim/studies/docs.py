@@ -744,18 +744,24 @@ def _gpu_table(step: str, render: Callable[[Path], str]) -> FigureTable:
 SCOOP_SENSITIVITY_MUJOCO = "reports/scoop-sensitivity/sensitivity-mujoco.json"
 SCOOP_SENSITIVITY_WARP = "reports/scoop-sensitivity/sensitivity-warp.json"
 SCOOP_SENSITIVITY_WARP_OPTIMUM = "reports/scoop-sensitivity/warp-optimum-friction/sensitivity-warp.json"
-SCOOP_SENSITIVITY_MUJOCO_OPTIMUM = "reports/scoop-sensitivity/mujoco-optimum-friction/sensitivity-mujoco.json"
+SCOOP_SENSITIVITY_MUJOCO_OPTIMUM = "reports/scoop-sensitivity/mujoco-optimum/sensitivity-mujoco.json"
 
 
 def _scoop_sensitivity(root: Path, rel: str) -> str:
     """One engine's one-at-a-time sensitivity, ranked by the largest change in the mean count."""
     d = _load(root, rel)
     rows, several = [], len(d["base"]) > 1  # name the trajectory of a cell only where there are several
-    for rank, r in enumerate(sorted(d["rows"], key=lambda r: -r["effect"]), 1):
-        cells = "; ".join(f"{c['trajectory'] + ' ' if several else ''}{c['value']}: {c['delta']:+.1f} (n {c['n']}"
-                          f"{', ' + str(c['flagged']) + ' flagged' if c.get('flagged') else ''})" for c in r["cells"])
-        rows.append([str(rank), r["parameter"], f"{r['base']} {r['unit']}", cells, f"{r['effect']:.1f}"])
+    # a study still running (``--status``) has cells not run yet: last in the ranking, and said so
+    for rank, r in enumerate(sorted(d["rows"], key=lambda r: (r["effect"] is None, -(r["effect"] or 0.0))), 1):
+        cells = "; ".join(f"{c['trajectory'] + ' ' if several else ''}{c['value']}: " +
+                          ("not run" if c["delta"] is None else
+                           f"{c['delta']:+.1f} (n {c['n']}"
+                           f"{', ' + str(c['flagged']) + ' flagged' if c.get('flagged') else ''})") for c in r["cells"])
+        rows.append([str(rank), r["parameter"], f"{r['base']} {r['unit']}", cells,
+                     "-" if r["effect"] is None else f"{r['effect']:.1f}"])
     head = f"rank ({d['backend']}, {d['container']}, {d['media']}, {d['pours']} pours)"
+    if d.get("rollouts_left"):
+        head += f"; {d['rollouts_done']} of {d['rollouts_planned']} rollouts done"
     note = "base " + ", ".join(f"{t} {b['mean']:.1f} +- {b['std']:.1f}" for t, b in d["base"].items())
     return _md([head, "parameter", "scene's value", f"value: change of the mean count ({note})", "largest change"],
                rows)
@@ -833,10 +839,10 @@ def _tables() -> dict[str, FigureTable]:
             "--pours 10 --trajectory optimum --optimum reports/optimize-mujoco-bowl-medium-10-balls --parameter friction "
             "--executor batch --batch-size 7 --device cpu --out reports/scoop-sensitivity/warp-optimum-friction",
             lambda r: _scoop_sensitivity(r, SCOOP_SENSITIVITY_WARP_OPTIMUM)),
-        "scoop-sensitivity-mujoco-optimum-friction": FigureTable(
+        "scoop-sensitivity-mujoco-optimum": FigureTable(
             (SCOOP_SENSITIVITY_MUJOCO_OPTIMUM,), "xsim sensitivity --backend mujoco --container bowl-medium --media "
-            "10-balls --pours 3 --trajectory optimum --optimum reports/optimize-mujoco-bowl-medium-10-balls --parameter "
-            "friction --out reports/scoop-sensitivity/mujoco-optimum-friction",
+            "10-balls --pours 3 --trajectory optimum --optimum reports/optimize-mujoco-bowl-medium-10-balls "
+            "--out reports/scoop-sensitivity/mujoco-optimum",
             lambda r: _scoop_sensitivity(r, SCOOP_SENSITIVITY_MUJOCO_OPTIMUM)),
         "scoop-seeds-threshold": FigureTable((SCOOP_SEEDS,), SCOOP_SEEDS_CMD, _scoop_seeds_threshold),
         "rice-grain-count": FigureTable(
