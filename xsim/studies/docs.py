@@ -841,7 +841,7 @@ def _tables() -> dict[str, FigureTable]:
             lambda r: _scoop_sensitivity(r, SCOOP_SENSITIVITY_WARP_OPTIMUM)),
         "scoop-sensitivity-mujoco-optimum": FigureTable(
             (SCOOP_SENSITIVITY_MUJOCO_OPTIMUM,), "xsim sensitivity --backend mujoco --container bowl-medium --media "
-            "10-balls --pours 3 --trajectory optimum --optimum reports/optimize-mujoco-bowl-medium-10-balls "
+            "10-balls --pours 4 --trajectory optimum --optimum reports/optimize-mujoco-bowl-medium-10-balls "
             "--out reports/scoop-sensitivity/mujoco-optimum",
             lambda r: _scoop_sensitivity(r, SCOOP_SENSITIVITY_MUJOCO_OPTIMUM)),
         "scoop-seeds-threshold": FigureTable((SCOOP_SEEDS,), SCOOP_SEEDS_CMD, _scoop_seeds_threshold),
