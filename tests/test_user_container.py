@@ -324,7 +324,7 @@ def test_the_seeds_collision_is_the_mount_passing_the_far_rim_of_the_axis_it_swe
     """The seed follows the rim it perceives, not a circle: along N it sweeps the 90 mm axis, and
     the mount's nearest approach is on the way out, over the rim's inner edge at that axis's far
     end, outside the solid; along E (the 130 mm axis) the mount keeps more room."""
-    from xsim.scoop.clearance import commanded_mount_clearance
+    from xsim.scoop.pose import commanded_mount_clearance
     from xsim.scoop.config import ScoopConfig
     from xsim.scoop.media import scoop_scene
     from xsim.scoop.trajectory import trajectory_of, trajectory_spec

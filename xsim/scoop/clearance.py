@@ -10,8 +10,7 @@ import numpy as np
 
 from ..backends.base import Simulation
 
-__all__ = ["ContainerSurface", "container_surface", "MOUNT_CLEARANCE_EXACT_M", "mount_clearance",
-           "commanded_mount_clearance"]
+__all__ = ["ContainerSurface", "container_surface", "MOUNT_CLEARANCE_EXACT_M", "mount_clearance"]
 
 
 class ContainerSurface:
@@ -87,55 +86,3 @@ def mount_clearance(sim: Simulation, below: float = np.inf) -> float:
         return float("nan")
     d = container_surface(sim.scene.container).nearest(x, below, exact_within=MOUNT_CLEARANCE_EXACT_M)
     return float(min(d, x[:, 2].min()))
-
-
-def commanded_mount_clearance(scene, config=None) -> dict:
-    """Where the hand's rigid parts come nearest the container on the scene's planned motion,
-    before any engine runs: the mount's vertices (apex and grip) at the ideal cone of the roll,
-    carried through the pose commanded at every control step (``plan_motion``, ``poses_at``: what
-    a scoop commands), measured to the sampled surface (``container_surface``) and the table.
-    The grip is held at those places, so a scoop's measured clearance follows this one closely.
-    A sheet hand only (a rigid spoon is held off the container by ``spoon_lifts``).
-
-    Returns SI values: ``clearance_m`` (negative where the point lies inside the container's
-    solid), ``t_s`` (from the start of the motion), ``segment`` (waypoints (i, i + 1) the motion
-    is between; None on the approach and the lift), ``fraction`` (of the way along it),
-    ``mount_point`` and ``nearest_surface`` (world, m), ``mount_vertex`` (the sheet vertex),
-    ``below_collision_s`` (the control-step times with the clearance under the config's
-    ``collision_dist_m``: a scoop that follows the plan reads collision 1 if there are any) and
-    ``table_clearance_m`` (the lowest mount point's height)."""
-    from ..containers import get_container
-    from ..hand_models.cone import ideal_cone
-    from .config import ScoopConfig
-    from .pose import plan_motion, poses_at
-
-    config = ScoopConfig() if config is None else config
-    if scene.hand.model != "sheet":
-        raise ValueError(f"commanded mount clearance: a sheet hand only, not {scene.hand.model!r}")
-    hand = scene.hand_model()
-    local = ideal_cone(float(np.deg2rad(scene.hand.roll_deg)), hand.mesh.radius).positions(hand.mesh)
-    vertices = hand.mount.vertices
-    local = local[vertices]
-    frames = plan_motion(scene, scene.hand_rotation(), np.asarray(scene.hand.position, float), config)
-    n = int(np.ceil((frames[-1].t + config.hold_s) / config.control_dt))
-    ts = np.arange(1, n + 1) * config.control_dt
-    R, p = poses_at(frames, ts)
-    x = np.einsum("kij,mj->kmi", R, local) + p[:, None, :]  # (steps, mount, 3)
-    surface = container_surface(scene.container)
-    d, j = surface.query(x.reshape(-1, 3))
-    d = d.reshape(len(ts), -1)
-    near = np.flatnonzero(d.reshape(-1) < config.collision_dist_m)
-    if len(near):  # the sign only matters near the wall
-        inside = get_container(scene.container).mesh().contains(x.reshape(-1, 3)[near])
-        d.reshape(-1)[near[inside]] *= -1.0
-    k, m = np.unravel_index(int(np.argmin(d)), d.shape)
-    times = np.array([fr.t for fr in frames])
-    seg = int(np.searchsorted(times, ts[k], side="right"))
-    a, b = frames[seg - 1], frames[min(seg, len(frames) - 1)]
-    segment = (a.waypoint, b.waypoint) if a.waypoint is not None and b.waypoint is not None else None
-    return {"clearance_m": float(d[k, m]), "t_s": float(ts[k]), "segment": segment,
-            "fraction": float((ts[k] - a.t) / (b.t - a.t)) if b.t > a.t else 1.0,
-            "mount_point": x[k, m].tolist(), "nearest_surface": surface.points[j.reshape(d.shape)[k, m]].tolist(),
-            "mount_vertex": int(vertices[m]),
-            "below_collision_s": ts[(d < config.collision_dist_m).any(axis=1)].tolist(),
-            "table_clearance_m": float(x[..., 2].min())}

@@ -123,7 +123,7 @@ def seed_clearance(name: str, traj) -> dict:
     (``commanded_mount_clearance``, before any engine), in mm, with the container's half-openings
     along x and y to read it against."""
     from ..containers import get_container
-    from ..scoop.clearance import commanded_mount_clearance
+    from ..scoop.pose import commanded_mount_clearance
     from ..scoop.config import ScoopConfig
     from ..scoop.media import scoop_scene
     from ..scoop.trajectory import trajectory_spec
