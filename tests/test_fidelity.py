@@ -380,3 +380,18 @@ def test_the_spoon_has_no_default_cheap_level_on_mujoco_and_multi_says_why(tmp_p
     assert "mujoco with the spoon has no default cheap level: on the rigid spoon coarse-dt2" in r.stderr
     r = xsim(*args, "--cheap-level", "coarse-dt2", "--out", str(tmp_path / "b"))  # named: searched on anyway
     assert r.returncode == 0, r.stderr
+
+
+def test_optimize_starts_from_the_seed_along_the_direction_asked_and_refuses_an_unknown_one(tmp_path):
+    r = xsim("optimize", "--objective", "analytic", "--direction", "Q", "--out", str(tmp_path / "bad"))
+    assert r.returncode == 2 and "--direction Q: unknown; allowed: N, NE" in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "bad").exists()
+    seeds = {}
+    for d in ("N", "E"):
+        r = xsim("optimize", "--objective", "analytic", "--direction", d, "--popsize", "2", "--generations", "1",
+                 "--executor", "serial", "--container", "irregular-big", "--out", str(tmp_path / d))
+        assert r.returncode == 0, r.stderr
+        assert json.loads((tmp_path / d / "manifest.json").read_text())["problem"]["direction"] == d
+        seeds[d] = json.loads((tmp_path / d / "result.json").read_text())["seed_evaluation"]["theta"]
+    # the seed follows the direction's compass profile: the irregular bowl's N and E profiles differ by 5 1/m in k1
+    assert abs(seeds["N"][0] - seeds["E"][0]) > 1.0

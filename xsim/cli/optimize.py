@@ -230,6 +230,7 @@ def optimize_cmd(
     analytic_delay: DelayOpt = 0.0,
     hand: Annotated[str, typer.Option(help="hand model: sheet (the soft SCU-Hand) or spoon (a rigid spoon of the "
                                            "rolled cone's opening and depth)")] = "sheet",
+    direction: Annotated[str, typer.Option(help="compass direction d* of the seed path (N, NE, ... NW)")] = "N",
 ) -> None:
     """CMA-ES over (k1, k2, a1, b1, dangle) in the paper's bounds; checkpointed, resumable."""
     from ..optimize.evaluators import make_evaluator
@@ -238,6 +239,10 @@ def optimize_cmd(
 
     from .scoop import check_hand
 
+    from ..containers import COMPASS_DIRECTIONS
+
+    if direction not in COMPASS_DIRECTIONS:
+        raise _user_error(f"--direction {direction}: unknown; allowed: {', '.join(COMPASS_DIRECTIONS)}")
     container = container_name(container, container_units, depth, camera, mask)
     _check_common([backend], container, media, executor, objective)
     check_hand(hand)
@@ -253,7 +258,7 @@ def optimize_cmd(
     with _translated():
         problem = Problem(backend, container, media, media_seed, fixed=tuple(fix or ()), bounds_override=bounds,
                           objective=objective, analytic_delay_s=analytic_delay, settings=_device(backend, device),
-                          hand=hand)
+                          hand=hand, direction=direction)
         problem.bounds()
         with make_evaluator(executor, address, workers) as ev, _progress(generations) as bar:
             task = bar.add_task(f"{container} {media} {backend}", total=generations, info="")
