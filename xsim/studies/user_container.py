@@ -413,7 +413,8 @@ def summary_markdown(doc: dict, out: str | Path | None = None) -> str:
         shapes = (f" ({m['collision_pieces']} pieces)" if "collision_pieces" in m
                   else " (coacd seed 0 pieces, the only ones when it ran)" if engine_pieces else "")
         lines += ["", f"`xsim optimize` on this bowl ({result.parent.name}/): {m['problem']['backend']}{shapes}, "
-                      f"{m['problem']['media']}, popsize {m['budget']['popsize']}, {r['generations_done']} generations, "
+                      f"{m['problem']['media']}, seed path along {m['problem'].get('direction', 'N')}, popsize "
+                      f"{m['budget']['popsize']}, {r['generations_done']} generations, "
                       f"{r['evaluations']} rollouts in {r['wall_s']:.0f} s. Seed: {seed['scooped']}/{seed['n_particles']} "
                       f"scooped, collision {seed['collision']}, loss {seed['loss']:+.2f}; best (generation "
                       f"{r['best_generation']}): {best['scooped']}/{best['n_particles']} scooped, collision "
