@@ -31,6 +31,11 @@
 #       populations one CUDA batch per round (--executor lockstep, faithful); every cell replays its
 #       optimum on 10 pours once it finishes; the
 #       tarball holds only the backends' folders of the cells named
+#   bash benchmarks/gpu_session.sh contract [budget] ROW...  # a backend's contract rows (BACKEND, default mujoco-warp)
+#       on the machine's CPU cores, JOBS (default: every core) pytest processes at once, the rows whose id holds a
+#       ROW first to last (benchmarks/contract_rows.py --jobs): started in its own session on the first call, waited
+#       on by each call (the next call on the warm machine waits on the same run); each call returns what is
+#       recorded so far as $out/contract.json (merge it: contract_rows.py --out reports/BACKEND/contract --merge FILE)
 #   bash benchmarks/gpu_session.sh install            # unpack benchmarks/gpu_pack.sh's chunks from ~/gpuw
 # The softrigid step reads OBSERVERS, ROLL_DEVICE and DEVICE (default cuda; cpu tries the step's
 # run-tar-return path on a machine without a card). Carry .gpu-cache (benchmarks/warp_cuda_cache.py)
@@ -196,6 +201,20 @@ ablate|softrigid)
   keep=.; [ "$step" = softrigid ] && keep=$(for c in "$@"; do echo "${c%%:*}"; done | sort -u)
   tail -c 4000 "$out/$step-logs.txt"; tar -czf "$out/$step.tar.gz" -C "$runs" $keep
   ;;
-*) echo "unknown step $step: allowed install, native, sidebyside, warp, scoopbench, kprof, optimize, mjwarp, ablate, softrigid" >&2; exit 2 ;;
+contract)
+  shift 2; runs="$HOME/xsim-contract"; mkdir -p "$runs"
+  if [ ! -f "$runs/pid" ]; then
+    only=(); for r in "$@"; do only+=(--only "$r"); done
+    OMP_NUM_THREADS=1 setsid nohup python3 benchmarks/contract_rows.py --backend "${BACKEND:-mujoco-warp}" \
+      --out "$runs/contract" --jobs "${JOBS:-$(nproc)}" --timeout-s "${ROW_TIMEOUT_S:-3600}" "${only[@]}" \
+      > "$runs/log.txt" 2>&1 < /dev/null &
+    echo $! > "$runs/pid"; echo "started the rows (pid $(cat "$runs/pid"))"
+  fi
+  while kill -0 "$(cat "$runs/pid")" 2>/dev/null && [ "$(left)" -gt 20 ]; do sleep 5; done
+  kill -0 "$(cat "$runs/pid")" 2>/dev/null && echo "still running" || echo "the run has ended"
+  cp "$runs/log.txt" "$out/contract-log.txt"; [ -f "$runs/contract.json" ] && cp "$runs/contract.json" "$out/"
+  grep -v '^running' "$runs/log.txt" | tail -n 40; uptime
+  ;;
+*) echo "unknown step $step: allowed install, native, sidebyside, warp, scoopbench, kprof, optimize, mjwarp, ablate, softrigid, contract" >&2; exit 2 ;;
 esac
 ls -la "$out"
