@@ -780,6 +780,7 @@ SCOOP_SENSITIVITY_MUJOCO = "reports/scoop-sensitivity/sensitivity-mujoco.json"
 SCOOP_SENSITIVITY_WARP = "reports/scoop-sensitivity/sensitivity-warp.json"
 SCOOP_SENSITIVITY_WARP_OPTIMUM = "reports/scoop-sensitivity/warp-optimum-friction/sensitivity-warp.json"
 SCOOP_SENSITIVITY_MUJOCO_OPTIMUM = "reports/scoop-sensitivity/mujoco-optimum/sensitivity-mujoco.json"
+SCOOP_SENSITIVITY_WARP_OPTIMUM_ALL = "reports/scoop-sensitivity/warp-optimum/sensitivity-warp.json"
 
 
 def _scoop_sensitivity(root: Path, rel: str) -> str:
@@ -879,6 +880,11 @@ def _tables() -> dict[str, FigureTable]:
             "10-balls --pours 4 --trajectory optimum --optimum reports/optimize-mujoco-bowl-medium-10-balls "
             "--out reports/scoop-sensitivity/mujoco-optimum",
             lambda r: _scoop_sensitivity(r, SCOOP_SENSITIVITY_MUJOCO_OPTIMUM)),
+        "scoop-sensitivity-warp-optimum": FigureTable(
+            (SCOOP_SENSITIVITY_WARP_OPTIMUM_ALL,), "xsim sensitivity --backend warp --container bowl-medium --media "
+            "10-balls --pours 3 --trajectory optimum --optimum reports/optimize-mujoco-bowl-medium-10-balls "
+            "--executor batch --batch-size 13 --device cpu --out reports/scoop-sensitivity/warp-optimum",
+            lambda r: _scoop_sensitivity(r, SCOOP_SENSITIVITY_WARP_OPTIMUM_ALL)),
         "scoop-seeds-threshold": FigureTable((SCOOP_SEEDS,), SCOOP_SEEDS_CMD, _scoop_seeds_threshold),
         "rice-grain-count": FigureTable(
             ("reports/rice-grain-count/summary.json",),
