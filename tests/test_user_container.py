@@ -421,3 +421,16 @@ def test_depth_with_a_mask_rebuilds_the_bowl_and_writes_it_as_an_stl(tmp_path, c
     original = get_container(mesh_spec(bowl_stl, "mm"))
     assert (rebuilt.opening_x, rebuilt.opening_y, rebuilt.inner_depth) == pytest.approx(
         (original.opening_x, original.opening_y, original.inner_depth), abs=1.5e-3)
+
+
+def test_an_optimisations_manifest_names_a_user_containers_collision_pieces(bowl_stl):
+    # which convex pieces stand in for a user's mesh is part of the problem on MuJoCo and PyBullet
+    from xsim.optimize.problem import Budget, Problem
+    from xsim.optimize.run_folder import manifest_of
+    from xsim.user_container import CONVEX_METHOD
+
+    spec = f"{bowl_stl}?units=mm"
+    budget = Budget(popsize=2, generations=1)
+    assert manifest_of(Problem("mujoco", spec, "10-balls"), budget, True)["collision_pieces"] == CONVEX_METHOD
+    assert "collision_pieces" not in manifest_of(Problem("warp", spec, "10-balls"), budget, True)
+    assert "collision_pieces" not in manifest_of(Problem("mujoco", "bowl-medium", "10-balls"), budget, True)

@@ -57,9 +57,10 @@ def manifest_of(problem: Problem, budget: Budget, evaluate_seed: bool, fidelity:
            "bounds": b.to_dict(), "evaluate_seed": evaluate_seed, "open_end_eps": OPEN_END_EPS}
     if fidelity is not None and fidelity.mode != FAITHFUL:  # a faithful run's manifest is what it always was
         doc["fidelity"] = fidelity.manifest(problem.backend)
-    from ..containers import CONTAINERS
+    from ..containers import user_container_loader
 
-    if problem.container not in CONTAINERS and problem.backend in ("mujoco", "pybullet"):
+    # (``CONTAINERS`` finds a user's spec too: ask whether the name is one)
+    if user_container_loader(problem.container) is not None and problem.backend in ("mujoco", "pybullet"):
         from .. import user_container
 
         # a user's container reaches these engines as convex pieces: which ones is part of the problem
