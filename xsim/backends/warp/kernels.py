@@ -1010,9 +1010,9 @@ def section_distance(points: wp.array(dtype=wp.vec2), s0: int, n: int, p: wp.vec
     sign = float(1.0)
     if crossings % 2 == 1:
         sign = -1.0
-    n2 = wp.normalize(wp.vec2(edge[1], -edge[0]))  # the edge's outward normal (counter-clockwise)
-    if dist > 1.0e-7:
-        n2 = (q - nearest) * (sign / dist)
+    n2 = (q - nearest) * (sign / wp.max(dist, 1.0e-30))
+    if dist <= 1.0e-7:  # on the wall: the edge's outward normal (counter-clockwise)
+        n2 = wp.normalize(wp.vec2(edge[1], -edge[0]))
     er = wp.vec2(1.0, 0.0)
     if rho > 1.0e-9:
         er = wp.vec2(p[0] / rho, p[1] / rho)
