@@ -255,3 +255,30 @@ def test_the_flange_carries_the_papers_band_pitch_and_the_hand_the_45_degree_mou
     for p_hand, p_band in zip(traj.pitch_rad, np.deg2rad(band)):
         R_flange = flange_pose(hand_rotation(p_hand, f), np.zeros(3))[:3, :3]
         assert np.allclose(R_flange, hand_rotation(p_band, f), atol=1e-12)
+
+
+def test_poses_at_is_each_segments_two_keyframe_slerp_bit_for_bit():
+    """The commanded poses, evaluated for all times at once, are the slerp and the linear
+    interpolation between the two keyframes around each time (the last keyframe after the end),
+    to the last bit: times on a control grid, on the keyframes themselves and past the end."""
+    from xsim.scoop.config import ScoopConfig
+    from xsim.scoop.media import scoop_scene
+    from xsim.scoop.pose import plan_motion, poses_at, slerp_many
+    from xsim.scoop.trajectory import seed_trajectory
+
+    config = ScoopConfig()
+    traj, spec = seed_trajectory("bowl-medium")
+    scene = scoop_scene("bowl-medium", "10-balls", spec, seed=0, roll_deg=traj.roll_bucket_deg)
+    frames = plan_motion(scene, scene.hand_rotation(), np.asarray(scene.hand.position, float), config)
+    times = np.array([fr.t for fr in frames])
+    ts = np.concatenate([np.arange(1, 400) * 0.0037, times, [times[-1] + 0.5]])
+    R, p = poses_at(frames, ts)
+    for i, t in enumerate(ts):
+        k = int(np.searchsorted(times, t, side="right"))
+        if k == len(frames):
+            want_R, want_p = frames[-1].R, frames[-1].p
+        else:
+            a, b = frames[k - 1], frames[k]
+            s = (t - a.t) / (b.t - a.t)
+            want_R, want_p = slerp_many(a.R, b.R, np.array([s]))[0], a.p + s * (b.p - a.p)
+        assert np.array_equal(R[i], want_R) and np.array_equal(p[i], want_p), (i, t)

@@ -346,8 +346,7 @@ class SheetCrossings(_Crossings):
         super().__init__(particle_radius)
         mesh = hand.mesh
         self.faces = np.asarray(mesh.faces)
-        edges = np.sort(np.concatenate([self.faces[:, [0, 1]], self.faces[:, [1, 2]], self.faces[:, [2, 0]]]), axis=1)
-        uniq, count = np.unique(edges, axis=0, return_counts=True)
+        uniq, count = mesh.edge_counts
         free = uniq[count == 1]
         slit = (np.isclose(mesh.psi, 0.0) | np.isclose(mesh.psi, 2 * np.pi)) & (mesh.ring < mesh.n_rings)
         self.edge = free[~(slit[free[:, 0]] | slit[free[:, 1]])]  # (E, 2): the rim and a notch's edges

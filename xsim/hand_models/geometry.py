@@ -19,7 +19,7 @@ sheet every validation number refers to.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from functools import cached_property
+from functools import cached_property, lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -82,6 +82,14 @@ class SheetMesh:
     def edges(self) -> np.ndarray:
         """(E, 2) unique undirected edges."""
         return np.asarray(self.trimesh.edges_unique, dtype=np.int64)
+
+    @cached_property
+    def edge_counts(self) -> tuple[np.ndarray, np.ndarray]:
+        """The unique undirected edges, each as (low, high) in lexicographic order, and how many
+        faces each borders (1 on the free edge, 2 inside)."""
+        f = self.faces
+        edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+        return np.unique(edges, axis=0, return_counts=True)
 
     @cached_property
     def hinges(self) -> np.ndarray:
@@ -154,7 +162,11 @@ def build_sheet(
     rim_steps: int = RIM_STEPS,
     notch_deg: float = 0.0,
 ) -> SheetMesh:
-    """Triangulate the slit disc: ``rings`` concentric rings of ``rim_steps`` + 1 vertices each."""
+    """Triangulate the slit disc: ``rings`` concentric rings of ``rim_steps`` + 1 vertices each.
+
+    One mesh per distinct set of arguments is built and shared (a batch of worlds asks for the
+    same sheet thousands of times); its arrays are read-only, so a caller that needs to change
+    one copies it first."""
     if isinstance(rings, str):
         if rings not in RESOLUTIONS:
             raise ValueError(f"resolution {rings!r} is not one of {sorted(RESOLUTIONS)}")
@@ -163,6 +175,11 @@ def build_sheet(
         raise ValueError(f"rings={rings}: need at least 1")
     if not 0 <= notch_deg < 180:
         raise ValueError(f"notch_deg={notch_deg}: allowed 0 <= notch_deg < 180")
+    return _sheet(int(rings), float(radius), float(thickness), int(rim_steps), float(notch_deg))
+
+
+@lru_cache(maxsize=64)
+def _sheet(rings: int, radius: float, thickness: float, rim_steps: int, notch_deg: float) -> SheetMesh:
 
     verts = [(0.0, 0.0, 0.0)]
     ring_of = [0]
@@ -208,6 +225,8 @@ def build_sheet(
         verts, ring_of, psi_of = verts[used], ring_of[used], psi_of[used]
         grid = {key: int(remap[v]) for key, v in grid.items() if used[v]}
 
+    for a in (verts, faces, ring_of, psi_of):
+        a.setflags(write=False)
     return SheetMesh(
         vertices=verts,
         faces=faces,

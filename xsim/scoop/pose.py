@@ -33,7 +33,7 @@ from ..scene import Scene, SceneError
 from .clearance import container_surface
 from .config import ScoopConfig
 
-__all__ = ["UP", "heading", "hand_rotation", "flange_pose", "slerp", "slerp_many", "Keyframe", "plan_motion",
+__all__ = ["UP", "heading", "hand_rotation", "hand_rotations", "flange_pose", "slerp", "slerp_many", "Keyframe", "plan_motion",
            "spoon_lifts", "poses_at", "commanded_mount_clearance"]
 
 UP = np.array([0.0, 0.0, 1.0])
@@ -52,11 +52,17 @@ def heading(waypoints: np.ndarray) -> np.ndarray:
 
 def hand_rotation(pitch_rad: float, f: np.ndarray) -> np.ndarray:
     """3x3 hand -> world rotation at pitch p about n = f x up (right-handed), see module doc."""
+    return hand_rotations(np.array([pitch_rad], float), f)[0]
+
+
+def hand_rotations(pitch_rad: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """(K, 3, 3): ``hand_rotation`` at each of K pitches along one travel direction f."""
     f = np.asarray(f, float)
-    z = np.cos(pitch_rad) * UP - np.sin(pitch_rad) * f
+    pitch = np.asarray(pitch_rad, float)
+    z = np.cos(pitch)[:, None] * UP - np.sin(pitch)[:, None] * f
     x = np.cross(UP, f)
     x /= np.linalg.norm(x)
-    return np.stack([x, np.cross(z, x), z], axis=1)
+    return np.stack([np.broadcast_to(x, z.shape), np.cross(z, x), z], axis=2)
 
 
 def flange_pose(R: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -96,7 +102,7 @@ def plan_motion(scene: Scene, start_R: np.ndarray, start_p: np.ndarray, config: 
     f = heading(w)
     pitch = np.asarray(traj.pitch_rad, float)
     apex = w + config.apex_offset_m * UP
-    rotations = [hand_rotation(pitch[i], f) for i in range(len(w))]
+    rotations = list(hand_rotations(pitch, f))
     if scene.hand.model == "spoon":
         apex = apex + spoon_lifts(scene, apex, rotations, config.spoon_clearance_m)[:, None] * UP
     poses = [(start_p, start_R, None, 0.0)]
@@ -168,18 +174,24 @@ def spoon_lifts(scene: Scene, apex: np.ndarray, rotations: list[np.ndarray], cle
 
 def poses_at(frames: list[Keyframe], ts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The commanded poses at times ``ts``: (K, 3, 3) rotations and (K, 3) apex positions,
-    slerp and linear between the keyframes around each time, the last keyframe after it. One
-    two-keyframe slerp per segment, evaluated at all its times at once."""
+    slerp and linear between the keyframes around each time, the last keyframe after it. The
+    segments' relative rotations are found at once and every time is evaluated in one call (the
+    arithmetic of a two-keyframe slerp per segment, so the same numbers at a fraction of the cost)."""
+    from scipy.spatial.transform import Rotation
+
     times = np.array([fr.t for fr in frames])
     k = np.searchsorted(times, ts, side="right")
     R = np.repeat(frames[-1].R[None], len(ts), axis=0)
     p = np.repeat(np.asarray(frames[-1].p, float)[None], len(ts), axis=0)
-    for seg in np.unique(k[k < len(frames)]):
-        a, b = frames[seg - 1], frames[seg]
-        at = k == seg
-        s = (ts[at] - a.t) / (b.t - a.t)
-        R[at] = slerp_many(a.R, b.R, s)
-        p[at] = a.p + s[:, None] * (b.p - a.p)
+    at = (k < len(frames)) & (k > 0)
+    if at.any():
+        keys = Rotation.from_matrix(np.stack([fr.R for fr in frames]))
+        turns = (keys[:-1].inv() * keys[1:]).as_rotvec()  # each segment's rotation, as a vector
+        seg = k[at] - 1
+        s = (ts[at] - times[seg]) / (times[seg + 1] - times[seg])
+        R[at] = (keys[seg] * Rotation.from_rotvec(turns[seg] * s[:, None])).as_matrix()
+        P = np.stack([np.asarray(fr.p, float) for fr in frames])
+        p[at] = P[seg] + s[:, None] * (P[seg + 1] - P[seg])
     return R, p
 
 

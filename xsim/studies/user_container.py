@@ -356,6 +356,17 @@ def summary_markdown(doc: dict, out: str | Path | None = None) -> str:
     if diffs:
         lines += ["", "The rebuilt container's count minus the mesh's, pour by pour (pour: difference): " + "; ".join(
             f"{b} {d}: {', '.join(v)}" for (b, d), v in diffs.items()) + "."]
+        means = []
+        for b, d in diffs:
+            pours = sorted(seed for (c, b2, d2, seed) in own if c == "mesh" and (b2, d2) == (b, d)
+                           and ("depth", b, d, seed) in own)
+            mesh_n = np.array([own[("mesh", b, d, k)] for k in pours], float)
+            depth_n = np.array([own[("depth", b, d, k)] for k in pours], float)
+            means.append(f"{b} {d}: {mesh_n.mean():.2f} / {depth_n.mean():.2f} balls, difference {depth_n.mean() - mesh_n.mean():+.2f}; "
+                         f"the mesh's own pours range over {mesh_n.max() - mesh_n.min():.0f} balls")
+        lines += ["", "Mean over the same pours (mesh / rebuilt), with the spread of the mesh's own pours, which a "
+                      "difference pour by pour cannot be told from (a scoop's count moves by a ball or two with where the "
+                      "balls land): " + "; ".join(means) + "."]
     for which, sc in doc.get("seed_clearance", {}).items():
         seg = (f"between waypoints {sc['segment'][0]} and {sc['segment'][1]} (of 0 to {sc['n_waypoints'] - 1}, "
                f"{sc['fraction']:.2f} of the way)" if sc["segment"] else "off the waypoints (approach or lift)")
