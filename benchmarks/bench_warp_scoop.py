@@ -75,13 +75,13 @@ def kernel_profile(batch, chunk: int, device: str, top: int = 15) -> list | None
 
 def measure(n: int, containers: list[str], device: str, control_steps: int, roll_device: str,
             workers: int, profile: bool = False, step_kernel: str = "one-launch", observe: bool = True,
-            precision: str | None = None, where: str = "host") -> dict:
+            precision: str | None = None, where: str = "host", world_state: str = "global") -> dict:
     config = ScoopConfig()
     scenes = scenes_for(n, containers, roll_device)
     t0 = time.perf_counter()
     rolled = [rolled_hand("warp", sc, True) for sc in scenes]
     roll_s = time.perf_counter() - t0
-    settings = {**rolled[0][0].settings, "device": device, "step_kernel": step_kernel}
+    settings = {**rolled[0][0].settings, "device": device, "step_kernel": step_kernel, "world_state": world_state}
     if precision is not None:
         settings["precision"] = precision
     t0 = time.perf_counter()
@@ -124,7 +124,7 @@ def measure(n: int, containers: list[str], device: str, control_steps: int, roll
     kernels = kernel_profile(batch, chunk, device) if profile else None
     failed = sum(m.failure is not None for m in motions)
     per = (step_s + observe_s) / steps
-    return {"step_kernel": step_kernel, "observed": observe, "observe": where, "precision": batch.settings.get("precision"),
+    return {"step_kernel": step_kernel, "world_state": world_state, "observed": observe, "observe": where, "precision": batch.settings.get("precision"),
             "world_steps_per_s": n * chunk / (step_s / steps), "worlds": n, "containers": len(set(sc.container for sc in scenes)), "control_steps": steps,
             "roll_device": roll_device, "observe_workers": workers if observation is None else 0,
             "substeps_per_control_step": chunk * int(batch.settings.get("substeps", 1)),
@@ -151,6 +151,8 @@ def main() -> None:
                     help="on CUDA, also time one control step kernel by kernel (graph off): the costliest kernels")
     ap.add_argument("--step-kernel", nargs="+", choices=("one-launch", "per-launch"), default=["one-launch"],
                     help="the engine's step kernels; several: each measured in turn")
+    ap.add_argument("--world-state", nargs="+", choices=("shared", "global"), default=["global"],
+                    help="where the one-launch step keeps a world's state (shared memory or global); several: each in turn")
     ap.add_argument("--json", default=None, help="also write every row to this file")
     ap.add_argument("--no-observe", action="store_true",
                     help="step the engine only (no host observation): the engine's world-steps/s at large counts")
@@ -179,12 +181,13 @@ def main() -> None:
     rows = []
     for n in args.worlds:
         for workers in args.observe_workers:
-            for kernel in args.step_kernel:
+            for kernel, state in [(k, s) for k in args.step_kernel for s in args.world_state
+                                  if k == "one-launch" or s == args.world_state[0]]:
                 for where in args.observe:
                     if where == "device" and workers > 1 and workers != args.observe_workers[0]:
                         continue  # the device observation forks no observers: measured once
                     row = measure(n, args.containers, args.device, args.control_steps, args.roll_device, workers,
-                                  args.kernel_profile, kernel, not args.no_observe, args.precision, where)
+                                  args.kernel_profile, kernel, not args.no_observe, args.precision, where, state)
                     rows.append(row)
                     print(json.dumps(row), flush=True)
                     if args.json:
@@ -194,7 +197,7 @@ def main() -> None:
     base = rows[0]
     for r in rows:
         full = r["wall_s_per_control_step"] * r["n_control_bowl_medium"]
-        print(f"{r['step_kernel']:>10} {r['worlds']:5d} worlds, {r['observe']:>6} observation, {r['observe_workers']:2d} observers: {1e3 * r['wall_s_per_control_step']:8.2f} ms per control step "
+        print(f"{r['step_kernel']:>10} {r['world_state']:>6} {r['worlds']:5d} worlds, {r['observe']:>6} observation, {r['observe_workers']:2d} observers: {1e3 * r['wall_s_per_control_step']:8.2f} ms per control step "
               f"(engine {1e3 * r['engine_step_s_per_control_step']:.2f}, observe "
               f"{1e3 * r['observe_s_per_control_step']:.2f}); x{r['wall_s_per_control_step'] / base['wall_s_per_control_step']:.2f} "
               f"the {base['worlds']}-world step; full motion ~{full:.0f} s for all {r['worlds']} worlds")

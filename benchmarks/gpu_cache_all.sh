@@ -15,7 +15,7 @@ for prec in float64 float32; do
     --world-state shared global
 done
 $C --tar .gpu-cache/scoop.tgz --script benchmarks/bench_warp_scoop.py -- --worlds 1 --control-steps 1 \
-  --containers bowl-medium --roll-device cpu --observe device host
+  --containers bowl-medium --roll-device cpu --observe device host --world-state shared global
 $C --tar .gpu-cache/check.tgz --script benchmarks/warp_cuda_check.py -- --no-roll --scoop --scoop-devices cpu \
   --optimum reports/scoop-gap/scoop-gap.json --optimum-friction 0.3 --json .gpu-cache/cpu-scoop.json
 cp .gpu-cache/check.tgz .gpu-cache/cuda-cache.tgz  # the cache directory holds every build so far: the last tarball has them all

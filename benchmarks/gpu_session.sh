@@ -16,8 +16,8 @@
 #       cloth at 1024 and 8192 worlds in float32, into $out/*.json
 #   bash benchmarks/gpu_session.sh measure [budget]   # one call with a kernel cache (benchmarks/gpu_cache_all.sh):
 #       (CMAES_RUNS="10:3" CMAES_ONLY=1: only CMA-ES, popsize 10 for 3 generations; CMAES_RUNS="": none)
-#       shared against global world state (the block check, cloth at 1-8192 worlds in both precisions), the
-#       scoop control step at 12 and 240 worlds observed on the device against the host, the seed scoop's CUDA
+#       shared against global world state (the block check, cloth at 1-8192 worlds in both precisions, the
+#       scoop control step at 12 and 240 worlds observed on the device; OBSERVE="device host" adds the host), the seed scoop's CUDA
 #       counts against the CPU's (.gpu-cache/cpu-scoop.json), CMA-ES generations at popsize 10 and 256
 #   POPSIZE=256 GENERATIONS=2 bash benchmarks/gpu_session.sh optimize [budget]  # other sizes; each generation's
 #       wall time is in the run folder's history (optimize-run.tar.gz) and $out/optimize-POPSIZE.json
@@ -96,7 +96,7 @@ measure)
   [ "${CLOTH64:-1}" = 0 ] || timeout 60 python3 benchmarks/bench_warp.py --device cuda --precision float64 --worlds 1024 8192 --steps 100 \
     --world-state shared global --peak-bandwidth-gbs $bw --json "$out/cloth-one-launch-float64.json" 2>&1 | grep -v "$F"
   timeout 150 python3 benchmarks/bench_warp_scoop.py --device cuda --roll-device cuda --worlds ${SCOOP_WORLDS:-12 240} --control-steps 10 \
-    --containers bowl-medium --observe ${OBSERVE:-device host} --json "$out/scoop-control-step.json" 2>&1 | grep -v "$F\|^   \|^ \|^{"
+    --containers bowl-medium --observe ${OBSERVE:-device} --world-state ${SCOOP_STATE:-shared global} --json "$out/scoop-control-step.json" 2>&1 | grep -v "$F\|^   \|^ \|^{"
   seed=--scoop; [ "${SEED_CHECK:-1}" = 0 ] && seed=
   timeout 150 python3 benchmarks/warp_cuda_check.py --no-roll $seed --scoop-devices cuda --against .gpu-cache/cpu-scoop.json \
     --optimum reports/scoop-gap/scoop-gap.json --optimum-friction 0.3 \
