@@ -64,9 +64,18 @@ def summarise(folders: list[Path]) -> dict:
                 if data:
                     entry = out.setdefault(key, {})
                     # the default world state's rows (global, the setting's default; files from before the
-                    # setting have no world_state and count as global)
-                    entry[prec] = _by_worlds(data["rows"], "world_substeps_per_s", world_state="global")
+                    # setting have no world_state and count as global); world counts this call did not
+                    # measure keep an earlier call's figure where that call had the same card
+                    figures = _by_worlds(data["rows"], "world_substeps_per_s", world_state="global")
+                    if entry.get("card") == card:
+                        figures = {**entry.get(prec, {}), **figures}
+                        sources = entry.get("sources", [entry.get("source")])
+                    else:
+                        entry.clear()
+                        sources = []
+                    entry[prec] = dict(sorted(figures.items(), key=lambda kv: int(kv[0])))
                     entry["card"], entry["source"] = card, source
+                    entry["sources"] = sources + [source] if source not in sources else sources
                     states = {r.get("world_state") for r in data["rows"]} - {None}
                     if kernel == "one-launch" and states:
                         by = out.setdefault("warp_world_substeps_per_s_by_world_state", {})
@@ -87,7 +96,8 @@ def summarise(folders: list[Path]) -> dict:
                      (("per-launch", "host"), "scoop_control_step_ms_per_launch")]
             for (kernel, where), key in pairs:
                 rows = [r for r in scoop if r.get("step_kernel", "one-launch") == kernel and r.get("observe", "host") == where
-                        and r.get("observed", True) and not r.get("first_in_call")]
+                        and r.get("observed", True) and not r.get("first_in_call")
+                        and r.get("world_state", "global") == "global"]  # the setting's default
                 if not rows:
                     continue
                 out[key] = {**{str(r["worlds"]): 1e3 * r["wall_s_per_control_step"] for r in rows},
@@ -96,6 +106,12 @@ def summarise(folders: list[Path]) -> dict:
                                if all("observe_s_per_control_step" in r for r in rows) else {}),
                             "observers": rows[0]["observe_workers"] if rows else None, "observed_on": where,
                             "card": card, "source": source}
+            states = sorted({r.get("world_state") for r in scoop if r.get("observe") == "device"} - {None})
+            if len(states) > 1:  # the same control step with the world state in shared memory and in global memory
+                out["scoop_control_step_ms_by_world_state"] = {
+                    st: {str(r["worlds"]): 1e3 * r["wall_s_per_control_step"] for r in scoop
+                         if r.get("world_state") == st and r.get("observe") == "device" and r.get("step_kernel") == "one-launch"}
+                    for st in states} | {"card": card, "source": source}
         for pop in ("10", "256"):
             run = _read(folder / f"optimize-{pop}-result.json") or _read(folder / f"optimize-{pop}-checkpoint.json")
             if run and run.get("history"):
@@ -134,6 +150,13 @@ def summarise(folders: list[Path]) -> dict:
                     else:
                         entry.setdefault(f"{r['scene']}_errors", {})[str(r["worlds"])] = r.get("error")
                 entry["card"], entry["source"] = card, source
+                # our solver's figures of the same call, so that a ratio compares two things measured together
+                same = entry["warp_same_call"] = {}
+                for prec in ("float32", "float64"):
+                    cloth, engine = _read(folder / f"cloth-one-launch-{prec}.json"), _read(folder / f"scoop-engine-{prec}.json")
+                    same[f"roll60_{prec}_world_substeps_per_s"] = (
+                        _by_worlds(cloth["rows"], "world_substeps_per_s", world_state="global") if cloth else {})
+                    same[f"scoop_{prec}_world_steps_per_s"] = _by_worlds(engine, "world_steps_per_s") if engine else {}
     if "scoop_control_step_ms" not in out and "scoop_control_step_ms_host_observation" in out:
         out["scoop_control_step_ms"] = out["scoop_control_step_ms_host_observation"]  # no device-observed figure yet
     return out

@@ -662,8 +662,12 @@ def _gpu_step_kernels(root: Path) -> str:
 
 def _gpu_side_by_side(root: Path) -> str:
     """Our Warp solver and MJWarp, simulated seconds per wall second over all worlds, one card."""
-    g = _gpu(root)
-    cloth, mj, scoop = g["warp_world_substeps_per_s"], g["mjwarp_world_steps_per_s"], g["warp_scoop_engine_world_steps_per_s"]
+    mj = _gpu(root)["mjwarp_world_steps_per_s"]
+    ours = mj.get("warp_same_call")  # our solver's figures of MJWarp's own call: ratios of things timed together
+    if not ours:
+        raise DocsError(f"{GPU_SUMMARY}: MJWarp's figures lack our solver's of the same call (rerun gpu_summary.py)")
+    cloth = {p: ours[f"roll60_{p}_world_substeps_per_s"] for p in ("float32", "float64")}
+    scoop = {p: ours[f"scoop_{p}_world_steps_per_s"] for p in ("float32", "float64")}
     dt_cloth, dt_mj_roll = 1e-4, 2.5e-4  # a Warp substep, an MJWarp step of the MuJoCo backend's roll model
     rows = []
     for n in sorted(set(cloth["float32"]) | set(mj.get("roll60", {})), key=int):
@@ -681,20 +685,26 @@ def _gpu_side_by_side(root: Path) -> str:
         rows.append(["bowl-medium, 10 balls (engine)", n, _f(w32 * 1e-3) if w32 else "-", _f(w64 * 1e-3) if w64 else "-",
                      _f(m * 1e-3, ".3f") if m else "-", f"{w32 / m:.1f}" if w32 and m else "-",
                      f"{w64 / m:.1f}" if w64 and m else "-"])
-    return _md([f"scene ({cloth['card']})", "worlds", "Warp f32 sim s / s", "Warp f64 sim s / s", "MJWarp sim s / s",
+    return _md([f"scene ({mj['card']}, one call: `reports/gpu/{mj['source']}`)", "worlds", "Warp f32 sim s / s",
+                "Warp f64 sim s / s", "MJWarp sim s / s",
                 "f32 / MJWarp", "f64 / MJWarp"], rows)
 
 
 def _gpu_headline(root: Path) -> str:
     """One line per scene at 1024 worlds: our Warp solver's simulated time per wall second and MJWarp's."""
     g = _gpu(root)
-    cloth, mj, scoop = g["warp_world_substeps_per_s"], g["mjwarp_world_steps_per_s"], g["warp_scoop_engine_world_steps_per_s"]
+    mj = g["mjwarp_world_steps_per_s"]
+    ours = mj.get("warp_same_call")  # measured in MJWarp's call: a ratio of two things timed together
+    if not ours:
+        raise DocsError(f"{GPU_SUMMARY}: MJWarp's figures lack our solver's of the same call (rerun gpu_summary.py)")
+    cloth, scoop = ours["roll60_float32_world_substeps_per_s"], ours["scoop_float64_world_steps_per_s"]
     n = "1024"
-    rows = [["roll-60 sheet (float32)", _f(cloth["float32"][n] * 1e-4), _f(mj["roll60"][n] * 2.5e-4, ".2f"),
-             f"{cloth['float32'][n] * 1e-4 / (mj['roll60'][n] * 2.5e-4):.0f}x"],
-            ["bowl-medium, 10 balls, the engine (float64)", _f(scoop["float64"][n] * 1e-3), _f(mj["scoop"][n] * 1e-3),
-             f"{scoop['float64'][n] / mj['scoop'][n]:.1f}x"]]
-    return _md([f"1024 worlds on one {cloth['card']}", "Warp (ours) sim s / s", "MJWarp sim s / s", "ratio"], rows)
+    rows = [["roll-60 sheet (float32)", _f(cloth[n] * 1e-4), _f(mj["roll60"][n] * 2.5e-4, ".2f"),
+             f"{cloth[n] * 1e-4 / (mj['roll60'][n] * 2.5e-4):.0f}x"],
+            ["bowl-medium, 10 balls, the engine (float64)", _f(scoop[n] * 1e-3), _f(mj["scoop"][n] * 1e-3),
+             f"{scoop[n] / mj['scoop'][n]:.1f}x"]]
+    return _md([f"1024 worlds on one {mj['card']}, one call (`reports/gpu/{mj['source']}`)", "Warp (ours) sim s / s",
+                "MJWarp sim s / s", "ratio"], rows)
 
 
 def _gpu_scoop_step(root: Path) -> str:
@@ -715,6 +725,30 @@ def _gpu_scoop_step(root: Path) -> str:
                  "engine ms (host run)", "host observation ms", "total ms (host observation)"], rows)
     return table + (f"\n\nDevice observation: `reports/gpu/{dev['source']}`; host observation: "
                     f"`reports/gpu/{host['source']}`." if host and host.get("source") != dev.get("source") else "")
+
+
+def _gpu_world_state(root: Path) -> str:
+    """The one-launch step with each world's state in shared memory and in global memory, timed in
+    turn in one call: cloth world-substeps/s per precision and the scoop's control step."""
+    g = _gpu(root)
+    cloth, step = g.get("warp_world_substeps_per_s_by_world_state"), g.get("scoop_control_step_ms_by_world_state")
+    if not cloth and not step:
+        raise DocsError(f"{GPU_SUMMARY}: no figures by world state (run gpu_session.sh measure)")
+    rows = []
+    for prec in ("float32", "float64"):
+        by = (cloth or {}).get(prec)
+        if by:
+            for n in sorted(set(by.get("shared", {})) | set(by.get("global", {})), key=int):
+                sh, gl = by.get("shared", {}).get(n), by.get("global", {}).get(n)
+                rows.append([f"cloth, {prec}, world-substeps/s", n, _f(sh, ".3g"), _f(gl, ".3g"),
+                             "-" if sh is None or gl is None else f"{sh / gl:.2f}"])
+    for n in sorted(set((step or {}).get("shared", {})) | set((step or {}).get("global", {})), key=int):
+        sh, gl = step.get("shared", {}).get(n), step.get("global", {}).get(n)
+        rows.append(["scoop control step, float64, ms (less is faster)", n, _f(sh, ".1f"), _f(gl, ".1f"),
+                     "-" if sh is None or gl is None else f"{sh / gl:.2f}"])
+    card = (cloth or step)["card"]
+    return _md([f"figure ({card}, `reports/gpu/{(cloth or step)['source']}`)", "worlds", "shared", "global",
+                "shared / global"], rows)
 
 
 def _gpu_cmaes(root: Path) -> str:
@@ -768,7 +802,7 @@ def _warp_cpu(root: Path) -> str:
 
 
 GPU_SUMMARY_COMMAND = ("python benchmarks/gpu_summary.py reports/gpu/h200-native reports/gpu/h100-sidebyside "
-                       "reports/gpu/h200-check reports/gpu/h200-measure reports/gpu/h200-measure-2")
+                       "reports/gpu/h200-check reports/gpu/h200-measure reports/gpu/h200-measure-2 reports/gpu/h100-measure-3")
 
 
 def _gpu_table(step: str, render: Callable[[Path], str]) -> FigureTable:
@@ -948,6 +982,7 @@ def _tables() -> dict[str, FigureTable]:
         "gpu-headline": _gpu_table("sidebyside", _gpu_headline),
         "gpu-scoop-step": _gpu_table("measure", _gpu_scoop_step),
         "gpu-cmaes": _gpu_table("measure", _gpu_cmaes),
+        "gpu-world-state": _gpu_table("measure", _gpu_world_state),
         "cpu-cuda-scoop": FigureTable(
             (GPU_SUMMARY, SEED_SPREAD),
             f"bash benchmarks/gpu_session.sh measure, then {GPU_SUMMARY_COMMAND}; python benchmarks/warp_cuda_check.py "
