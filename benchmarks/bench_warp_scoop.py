@@ -73,9 +73,25 @@ def kernel_profile(batch, chunk: int, device: str, top: int = 15) -> list | None
     return sorted(total.values(), key=lambda e: -e[2])[:top]
 
 
+# --without: an effect left out of the batch's engine (the rolls and the observation keep it), so
+# that the control step's time splits by what the step computes; each variant is timed in turn
+WITHOUT = {"bending": {"effects.sheet_bending": False}, "stretch": {"effects.sheet_stretch": False},
+           "damping": {"effects.sheet_damping": False}, "ball-sheet": {"effects.particle_sheet_contact": False},
+           "ball-ball": {"effects.particle_contact": False},
+           "container": {"effects.container_contact": False}}
+
+
+def without_effect(scene, name: str):
+    """``scene`` with one effect off, unvalidated: the container stays named (the observation reads it)
+    where its contact is off, a pairing a scene file may not ask for."""
+    (key, value), = WITHOUT[name].items()
+    return scene.model_copy(update={"effects": scene.effects.model_copy(update={key.split(".", 1)[1]: value})})
+
+
 def measure(n: int, containers: list[str], device: str, control_steps: int, roll_device: str,
             workers: int, profile: bool = False, step_kernel: str = "one-launch", observe: bool = True,
-            precision: str | None = None, where: str = "host", world_state: str = "global") -> dict:
+            precision: str | None = None, where: str = "host", world_state: str = "global",
+            without: str | None = None, iterations: int | None = None) -> dict:
     config = ScoopConfig()
     scenes = scenes_for(n, containers, roll_device)
     t0 = time.perf_counter()
@@ -84,8 +100,11 @@ def measure(n: int, containers: list[str], device: str, control_steps: int, roll
     settings = {**rolled[0][0].settings, "device": device, "step_kernel": step_kernel, "world_state": world_state}
     if precision is not None:
         settings["precision"] = precision
+    if iterations is not None:
+        settings["iterations"] = iterations
+    engine_scenes = [without_effect(sc, without) for sc in scenes] if without else scenes
     t0 = time.perf_counter()
-    batch = get_backend("warp").build(scenes, **settings)
+    batch = get_backend("warp").build(engine_scenes, **settings)
     snaps = {}
     for sim, *_ in rolled:
         snaps.setdefault(id(sim), sim.get_state())
@@ -124,7 +143,7 @@ def measure(n: int, containers: list[str], device: str, control_steps: int, roll
     kernels = kernel_profile(batch, chunk, device) if profile else None
     failed = sum(m.failure is not None for m in motions)
     per = (step_s + observe_s) / steps
-    return {"step_kernel": step_kernel, "world_state": world_state, "observed": observe, "observe": where, "precision": batch.settings.get("precision"),
+    return {"step_kernel": step_kernel, "world_state": world_state, "without": without, "observed": observe, "observe": where, "precision": batch.settings.get("precision"),
             "world_steps_per_s": n * chunk / (step_s / steps), "worlds": n, "containers": len(set(sc.container for sc in scenes)), "control_steps": steps,
             "roll_device": roll_device, "observe_workers": workers if observation is None else 0,
             "substeps_per_control_step": chunk * int(batch.settings.get("substeps", 1)),
@@ -153,6 +172,11 @@ def main() -> None:
                     help="the engine's step kernels; several: each measured in turn")
     ap.add_argument("--world-state", nargs="+", choices=("shared", "global"), default=["global"],
                     help="where the one-launch step keeps a world's state (shared memory or global); several: each in turn")
+    ap.add_argument("--without", nargs="+", choices=("none", *WITHOUT), default=["none"],
+                    help="leave this effect out of the engine (the rolls and the observation keep it); several: each "
+                         "in turn, 'none' the full step")
+    ap.add_argument("--iterations", type=int, nargs="+", default=[None],
+                    help="the engine's constraint sweeps per substep (default: the backend's); several: each in turn")
     ap.add_argument("--json", default=None, help="also write every row to this file")
     ap.add_argument("--no-observe", action="store_true",
                     help="step the engine only (no host observation): the engine's world-steps/s at large counts")
@@ -181,13 +205,16 @@ def main() -> None:
     rows = []
     for n in args.worlds:
         for workers in args.observe_workers:
-            for kernel, state in [(k, s) for k in args.step_kernel for s in args.world_state
-                                  if k == "one-launch" or s == args.world_state[0]]:
+            variants = [(k, s, wo, it) for k in args.step_kernel for s in args.world_state
+                        if k == "one-launch" or s == args.world_state[0]
+                        for wo in args.without for it in args.iterations]
+            for kernel, state, without, iterations in variants:
                 for where in args.observe:
                     if where == "device" and workers > 1 and workers != args.observe_workers[0]:
                         continue  # the device observation forks no observers: measured once
                     row = measure(n, args.containers, args.device, args.control_steps, args.roll_device, workers,
-                                  args.kernel_profile, kernel, not args.no_observe, args.precision, where, state)
+                                  args.kernel_profile, kernel, not args.no_observe, args.precision, where, state,
+                                  None if without == "none" else without, iterations)
                     rows.append(row)
                     print(json.dumps(row), flush=True)
                     if args.json:
@@ -197,7 +224,9 @@ def main() -> None:
     base = rows[0]
     for r in rows:
         full = r["wall_s_per_control_step"] * r["n_control_bowl_medium"]
-        print(f"{r['step_kernel']:>10} {r['world_state']:>6} {r['worlds']:5d} worlds, {r['observe']:>6} observation, {r['observe_workers']:2d} observers: {1e3 * r['wall_s_per_control_step']:8.2f} ms per control step "
+        variant = (f" without {r['without']}" if r.get("without") else "") + (
+            f" iterations {r['settings']['iterations']}" if len(args.iterations) > 1 else "")
+        print(f"{r['step_kernel']:>10} {r['world_state']:>6}{variant} {r['worlds']:5d} worlds, {r['observe']:>6} observation, {r['observe_workers']:2d} observers: {1e3 * r['wall_s_per_control_step']:8.2f} ms per control step "
               f"(engine {1e3 * r['engine_step_s_per_control_step']:.2f}, observe "
               f"{1e3 * r['observe_s_per_control_step']:.2f}); x{r['wall_s_per_control_step'] / base['wall_s_per_control_step']:.2f} "
               f"the {base['worlds']}-world step; full motion ~{full:.0f} s for all {r['worlds']} worlds")

@@ -5,6 +5,8 @@
 #   bash benchmarks/gpu_session.sh optimize [budget]  # paper-scale CMA-ES on CUDA (popsize 10, 30 gen)
 #   bash benchmarks/gpu_session.sh scoopbench [budget] # Warp batched scoop: roll device, engine vs host per
 #       control step at 12-240 worlds with 1 and 12 observers (benchmarks/bench_warp_scoop.py)
+#   bash benchmarks/gpu_session.sh phases [budget]    # the scoop's control step with one effect left out of the engine
+#       at a time (bending, stretch, damping, container, ball-sheet) and at 1 and 2 iterations, 12 and 240 worlds
 #   bash benchmarks/gpu_session.sh kprof [budget]     # the short form: 240 bowl-medium worlds (roll on the CPU), 3
 #       control steps with 12 observers, and one control step kernel by kernel (the 15 costliest kernels)
 #   bash benchmarks/gpu_session.sh native [budget]    # the one-launch step against the per-launch one: cloth
@@ -42,7 +44,7 @@
 # run-tar-return path on a machine without a card). Carry .gpu-cache (benchmarks/warp_cuda_cache.py)
 # with a call and every step but install first unpacks it into Warp's kernel cache.
 # Needs the GPU wheels installed first (README, "GPU"), and PYTHONPATH=~/gpu-site:$PWD.
-step="${1:?usage: gpu_session.sh install|native|check|warp|scoopbench|kprof|optimize|mjwarp|ablate|softrigid [budget] [CELL...]}"
+step="${1:?usage: gpu_session.sh install|measure|phases|native|check|warp|scoopbench|kprof|optimize|mjwarp|ablate|softrigid|contract [budget] [CELL...]}"
 out="${OUT:-gpu-out}"; mkdir -p "$out"
 export PYTHONUNBUFFERED=1
 budget="${2:-540}"; t0=$SECONDS
@@ -140,6 +142,14 @@ scoopbench)
   cp "$out/roll_device.txt" ~/.xsim-roll-device; echo "roll device: $(cat "$out/roll_device.txt")"
   timeout $(( $(left) - 10 )) python3 $B --device cuda --roll-device "$(cat "$out/roll_device.txt")" --worlds 12 120 240 \
     --observe-workers 1 12 --observe host device --control-steps 20 --kernel-profile 2>&1 | grep -v '^Warp\|^   \|^ ' | tee "$out/bench_scoop.txt"
+  ;;
+phases)
+  # where the scoop's control step goes on the card: the full step against the step with one effect
+  # left out of the engine, at 2 and 1 constraint iterations, 12 and 240 worlds, each in turn (runtime
+  # switches of the one kernel: the kernel cache of `measure` covers them)
+  timeout $(( $(left) - 5 )) python3 benchmarks/bench_warp_scoop.py --device cuda --roll-device cuda --worlds ${SCOOP_WORLDS:-12 240} \
+    --control-steps 10 --containers bowl-medium --observe device --without none bending stretch damping container ball-sheet \
+    --iterations 2 1 --json "$out/scoop-phases.json" 2>&1 | grep -v '^Warp\|^   \|^ \|^{' | tee "$out/scoop-phases.txt"
   ;;
 kprof)
   timeout $(( $(left) - 5 )) python3 benchmarks/bench_warp_scoop.py --device "${DEVICE:-cuda}" --roll-device cpu --worlds 240 \
