@@ -517,6 +517,32 @@ def _ablation(root: Path) -> str:
     return _md(header, rows)
 
 
+ABLATION_SMALL = "reports/ablate-mujoco-10-balls-small/ablation-progress.json"
+
+
+def _ablation_small(root: Path) -> str:
+    """Table I's small column, re-run: each row's best (faithful) with what it left where, the roll
+    it chose and how near the mount came to the bowl, beside the earlier run's count and the paper's."""
+    doc = _load(root, ABLATION_SMALL)
+    old = _load(root, "reports/ablate-mujoco-10-balls/ablation.json")
+    rows = []
+    for row in doc["rows"]:
+        c = doc["cells"].get(row, {}).get("small", {})
+        before = old["cells"].get(row, {}).get("small", {}).get("scooped")
+        best = c.get("best")
+        if c.get("state") == "done" and best:
+            gens = f"{c['generations']}" if c.get("generations") else "seed"
+            wall = _f(c.get("wall_s", best.get("wall_s")), ".0f")
+            clear = _f((best.get("detail") or {}).get("min_mount_clearance_mm"), ".1f")
+            rows.append([row, f"{best['scooped']}/{best['n_particles']}", f"{best['overflow']} / {best['remaining']}",
+                         f"{best['roll_bucket_deg']:g}", clear, gens, wall, _f(before, "d"), str(doc["paper"][row]["small"])])
+        else:
+            state = c.get("state", "not started") + (f" (generation {c['generation']})" if c.get("generation") else "")
+            rows.append([row, state, "-", "-", "-", "-", "-", _f(before, "d"), str(doc["paper"][row]["small"])])
+    return _md(["row (bowl-small)", "scooped", "spilled / left in the bowl", "roll deg", "mount's least clearance mm",
+                "generations", "wall s", "earlier run", "paper"], rows)
+
+
 def _optimize_pair(root: Path) -> str:
     rows = []
     for label, rel in (("faithful", "reports/optimize-mujoco-bowl-medium-10-balls/result.json"),
@@ -961,6 +987,10 @@ def _tables() -> dict[str, FigureTable]:
             ("reports/ablate-mujoco-10-balls/ablation.json",),
             "xsim ablate --backend mujoco --media 10-balls --fidelity multi --out reports/ablate-mujoco-10-balls",
             _ablation),
+        "ablation-small": FigureTable(
+            (ABLATION_SMALL, "reports/ablate-mujoco-10-balls/ablation.json"),
+            "xsim ablate --backend mujoco --media 10-balls --fidelity multi --out reports/ablate-mujoco-10-balls-small "
+            "--resume --cell 'small:ROW' (each row), then xsim ablate ... --status", _ablation_small),
         "gpu-scoop-batch": FigureTable(
             ("reports/gpu-h200-scoop-batch/bench_scoop.txt",),
             "python benchmarks/bench_warp_scoop.py --device cuda --worlds 1 10 40 120 --control-steps 60 "
