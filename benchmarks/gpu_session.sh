@@ -79,8 +79,9 @@ optimize)
   pop="${POPSIZE:-10}"; gens="${GENERATIONS:-30}"; run=/tmp/xsim-gpu-optimize-$pop
   lim=$(( $(left) - 20 )); echo "optimize (popsize $pop, $gens generations) gets ${lim} s"
   t_opt=$SECONDS
+  resume=; [ -f "$run/checkpoint.json" ] && resume=--resume  # continue a run an earlier call on this machine left
   timeout "$lim" python3 -m xsim optimize --backend warp --container bowl-medium --media 10-balls \
-    --popsize "$pop" --generations "$gens" --executor batch --device cuda --out "$run" 2>&1 | tail -n 25 | tee "$out/optimize-$pop.txt"
+    --popsize "$pop" --generations "$gens" --executor batch --device cuda --out "$run" $resume 2>&1 | tail -n 25 | tee "$out/optimize-$pop.txt"
   rc=${PIPESTATUS[0]}
   echo "optimize exit: $rc after $(( SECONDS - t_opt )) s of wall time" | tee -a "$out/optimize-$pop.txt"
   printf '{"popsize": %s, "generations": %s, "exit": %s, "wall_s": %s}\n' "$pop" "$gens" "$rc" "$(( SECONDS - t_opt ))" > "$out/optimize-$pop.json"
@@ -110,8 +111,11 @@ measure)
   for pg in "${runs[@]}"; do
     pop=${pg%%:*}; gens=${pg##*:}; run=/tmp/xsim-gpu-optimize-$pop; t_opt=$SECONDS
     lim=$(( ($(left) - 10) / n_runs )); n_runs=$(( n_runs - 1 ))
+    # a run left by an earlier call on this warm machine is continued (its checkpoint), so 30 generations
+    # can span several calls; its wall time then counts from where that call left it
+    resume=; [ -f "$run/checkpoint.json" ] && resume=--resume
     timeout "$lim" python3 -m xsim optimize --backend warp --container bowl-medium --media 10-balls --popsize "$pop" \
-      --generations "$gens" --executor batch --device cuda --out "$run" 2>&1 | tail -n 8 | tee "$out/optimize-$pop.txt"
+      --generations "$gens" --executor batch --device cuda --out "$run" $resume 2>&1 | tail -n 8 | tee "$out/optimize-$pop.txt"
     rc=${PIPESTATUS[0]}; echo "optimize popsize $pop exit $rc after $(( SECONDS - t_opt )) s" | tee -a "$out/optimize-$pop.txt"
     printf '{"popsize": %s, "generations": %s, "exit": %s, "wall_s": %s}\n' "$pop" "$gens" "$rc" "$(( SECONDS - t_opt ))" > "$out/optimize-$pop.json"
     cp "$run/result.json" "$out/optimize-$pop-result.json" 2>/dev/null || cp "$run/checkpoint.json" "$out/optimize-$pop-checkpoint.json" 2>/dev/null || true

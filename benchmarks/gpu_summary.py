@@ -122,8 +122,11 @@ def summarise(folders: list[Path]) -> dict:
                     entry.setdefault("seed_evaluation", {})[pop] = seed
                 entry["card"], entry["source"] = card, source
             done = _read(folder / f"optimize-{pop}.json")
-            if done and done.get("exit") == 0 and pop == "10" and done.get("generations") == 30:
-                out["optimize_paper_scale_wall_s"] = {"wall_s": done["wall_s"], "card": card, "source": source}
+            if done and done.get("exit") == 0 and done.get("generations") == 30:
+                # the run folder's wall time counts every call that ran it (a run resumed over several calls)
+                result = _read(folder / f"optimize-{pop}-result.json") or {}
+                key = {"10": "optimize_paper_scale_wall_s", "256": "optimize_popsize256_wall_s"}[pop]
+                out[key] = {"wall_s": result.get("wall_s", done["wall_s"]), "card": card, "source": source}
         check = _read(folder / "cuda-check.json")
         if check:  # CPU against CUDA counts: the seed scoop and a robust one (the optimum), where measured
             entry = out.setdefault("cpu_cuda_scoop_counts", {})
