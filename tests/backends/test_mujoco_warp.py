@@ -53,6 +53,30 @@ def test_more_contacts_than_nconmax_stop_with_the_settings_name_and_the_scenes_o
     assert sim.diagnostics().warnings == []
 
 
+@pytest.mark.slow  # a coarse roll to 120 deg on MuJoCo C (about a minute)
+def test_the_self_collision_allowance_holds_what_mujoco_c_meets_on_the_same_model():
+    """Sized from the scene, the contact allowance of a self-colliding sheet covers the most
+    contacts MuJoCo C meets at any step of the self-collision hard case (the same model)."""
+    _backend()
+    from xsim.backends.mujoco import MujocoBackend
+    from xsim.backends.mujoco_warp import _capacity
+    from xsim.roll import roll_to_rest
+    from xsim.studies.stability import CASES
+
+    sim = MujocoBackend.build(CASES["self_collision"].build(60.0, "coarse", "mujoco"))
+    nconmax = _capacity(sim, {"nconmax": 0, "njmax": 0, "njmax_nnz": 0})[0]  # at the start, as a build sizes it
+    peak, step = [0], sim.step
+
+    def counted(n: int = 1) -> None:
+        for _ in range(n):
+            step(1)
+            peak[0] = max(peak[0], sim.data.ncon)
+
+    sim.step = counted
+    assert roll_to_rest(sim).stable
+    assert 0 < peak[0] <= nconmax, (peak[0], nconmax)
+
+
 @pytest.mark.slow  # two scoops on MJWarp's CPU kernels (coarse sheet) and their compile: minutes
 def test_a_scoop_population_in_one_batch_counts_as_its_separate_runs():
     """``--executor batch`` on mujoco-warp: two candidates of one roll bucket as one batch (the

@@ -61,6 +61,10 @@ __all__ = ["MujocoWarpBackend", "MujocoWarpSimulation", "MujocoWarpBatch"]
 # contacts with the sheet's elements, other balls and static geoms.
 _BALL_SHEET_CONTACTS = 24
 _BALL_OTHER_CONTACTS = 12
+# Sheet self-collision: element against element where the overlap's layers lie on each other.
+# Measured on MuJoCo C (the same model): the roll-120 self-collision hard case on the coarse sheet
+# peaks at 1248 contacts for 360 elements, 3.5 an element; allowed: 6 an element.
+_SELF_CONTACTS_PER_ELEMENT = 6
 _ROWS_PER_CONTACT = {1: 1, 3: 4, 4: 6, 6: 10}  # pyramidal cone: 2 (condim - 1) rows, 1 frictionless
 
 
@@ -184,7 +188,7 @@ def _capacity(sim: MujocoSimulation, settings: dict) -> tuple[int, int, int]:
                          (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or "" for g in range(m.ngeom))))
         contacts += points * min(pieces, 3)
     if e.sheet_self_collision:
-        contacts += 2 * m.nflexvert
+        contacts += _SELF_CONTACTS_PER_ELEMENT * m.nflexelem
     if e.particles:
         contacts += n_balls * ((_BALL_SHEET_CONTACTS if e.particle_sheet_contact else 0) + _BALL_OTHER_CONTACTS)
     condim = int(max(m.geom_condim.max(initial=1), m.flex_condim.max(initial=1)))
