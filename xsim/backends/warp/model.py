@@ -232,11 +232,11 @@ def assemble(scenes: list[Scene]) -> WorldsModel:
             n_faces += len(mesh.faces)
         if eff.sheet_self_collision:
             self_particles.append(np.arange(off, off + mesh.n_vertices))
-        for b in range(len(balls)):
-            b_part.append(off + n + b)
-            b_world.append(w)
-            b_radius.append(scene.balls.diameter / 2)
-            b_fric.append(scene.friction_coefficient())
+        if len(balls):
+            b_part.append(np.arange(off + n, off + n + len(balls)))
+            b_world.append(np.full(len(balls), w))
+            b_radius.append(np.full(len(balls), scene.balls.diameter / 2))
+            b_fric.append(np.full(len(balls), scene.friction_coefficient()))
         gravity.append(scene.gravity())
         mass_damp.append(prm.mass_damping_per_s if eff.sheet_damping else 0.0)
         half_t.append(mesh.thickness / 2)
@@ -307,10 +307,10 @@ def assemble(scenes: list[Scene]) -> WorldsModel:
         partner_start=partner_start,
         partners=others[by_end].astype(np.int32),
         sheet_half_thickness=np.asarray(half_t),
-        ball_particle=np.asarray(b_part, np.int32),
-        ball_world=np.asarray(b_world, np.int32),
-        ball_radius=np.asarray(b_radius, float),
-        ball_friction=np.asarray(b_fric, float),
+        ball_particle=stack(b_part, (), np.int32),
+        ball_world=stack(b_world, (), np.int32),
+        ball_radius=stack(b_radius, (), float),
+        ball_friction=stack(b_fric, (), float),
         world_offset=WORLD_SPACING_M * lattice.astype(float),
         hand_R=np.asarray(Rs),
         hand_p=np.asarray(pos),
