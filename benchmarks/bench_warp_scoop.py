@@ -110,7 +110,7 @@ def measure(n: int, containers: list[str], device: str, control_steps: int, roll
         snaps.setdefault(id(sim), sim.get_state())
     batch.load_worlds({w: snaps[id(r[0])] for w, r in enumerate(rolled)})
     views = [batch.world(w) for w in range(n)]
-    motions = [WorldMotion(sc, config, batch.dt, r[1]) for sc, r in zip(scenes, rolled)]
+    motions = WorldMotion.many(scenes, config, batch.dt, [r[1] for r in rolled])
     for m, v in zip(motions, views):
         m.begin(v)
     build_s = time.perf_counter() - t0

@@ -34,7 +34,7 @@ from .clearance import container_surface
 from .config import ScoopConfig
 
 __all__ = ["UP", "heading", "hand_rotation", "hand_rotations", "flange_pose", "slerp", "slerp_many", "Keyframe", "plan_motion",
-           "spoon_lifts", "poses_at", "commanded_mount_clearance"]
+           "spoon_lifts", "poses_at", "poses_at_many", "commanded_mount_clearance"]
 
 UP = np.array([0.0, 0.0, 1.0])
 
@@ -112,12 +112,17 @@ def plan_motion(scene: Scene, start_R: np.ndarray, start_p: np.ndarray, config: 
     lift[2] = max(lift[2], c.height + config.lift_clearance_m)
     lift_pitch = 0.0 if config.lift_levels else float(pitch[-1])
     poses.append((lift, hand_rotation(lift_pitch, f), None, lift_pitch))
-    frames = [Keyframe(0.0, np.asarray(start_p, float), np.asarray(start_R, float), None)]
+    P = np.stack([np.asarray(pose[0], float) for pose in poses])
+    R = np.stack([np.asarray(pose[1], float) for pose in poses])
+    # each segment's turn (the angle of Ra^T Rb) and length, all at once
+    angle = np.arccos(np.clip((np.trace(np.matmul(R[:-1].transpose(0, 2, 1), R[1:]), axis1=1, axis2=2) - 1) / 2, -1.0, 1.0))
+    by_length = np.linalg.norm(P[1:] - P[:-1], axis=1) / traj.speed
+    by_turn = angle / config.max_pitch_rate
+    frames = [Keyframe(0.0, P[0], np.asarray(start_R, float), None)]
     t = 0.0
-    for (pa, Ra, _, _), (pb, Rb, wp, _) in zip(poses[:-1], poses[1:]):
-        angle = np.arccos(np.clip((np.trace(Ra.T @ Rb) - 1) / 2, -1.0, 1.0))
-        t += max(np.linalg.norm(pb - pa) / traj.speed, angle / config.max_pitch_rate, config.control_dt)
-        frames.append(Keyframe(t, np.asarray(pb, float), Rb, wp))
+    for i, (_, Rb, wp, _) in enumerate(poses[1:]):
+        t += max(by_length[i], by_turn[i], config.control_dt)
+        frames.append(Keyframe(t, P[i + 1], Rb, wp))
     return frames
 
 
@@ -174,25 +179,42 @@ def spoon_lifts(scene: Scene, apex: np.ndarray, rotations: list[np.ndarray], cle
 
 def poses_at(frames: list[Keyframe], ts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The commanded poses at times ``ts``: (K, 3, 3) rotations and (K, 3) apex positions,
-    slerp and linear between the keyframes around each time, the last keyframe after it. The
-    segments' relative rotations are found at once and every time is evaluated in one call (the
-    arithmetic of a two-keyframe slerp per segment, so the same numbers at a fraction of the cost)."""
+    slerp and linear between the keyframes around each time, the last keyframe after it."""
+    return poses_at_many([frames], [ts])[0]
+
+
+def poses_at_many(plans: list[list[Keyframe]], times: list[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``poses_at`` for several plans at once (a batch's worlds): every segment's relative rotation
+    and every time evaluated in one call each, with a two-keyframe slerp's arithmetic per segment,
+    so each plan gets the numbers it would get alone at a fraction of the cost."""
     from scipy.spatial.transform import Rotation
 
-    times = np.array([fr.t for fr in frames])
-    k = np.searchsorted(times, ts, side="right")
-    R = np.repeat(frames[-1].R[None], len(ts), axis=0)
-    p = np.repeat(np.asarray(frames[-1].p, float)[None], len(ts), axis=0)
-    at = (k < len(frames)) & (k > 0)
-    if at.any():
-        keys = Rotation.from_matrix(np.stack([fr.R for fr in frames]))
-        turns = (keys[:-1].inv() * keys[1:]).as_rotvec()  # each segment's rotation, as a vector
-        seg = k[at] - 1
-        s = (ts[at] - times[seg]) / (times[seg + 1] - times[seg])
-        R[at] = (keys[seg] * Rotation.from_rotvec(turns[seg] * s[:, None])).as_matrix()
-        P = np.stack([np.asarray(fr.p, float) for fr in frames])
-        p[at] = P[seg] + s[:, None] * (P[seg + 1] - P[seg])
-    return R, p
+    start = np.cumsum([0] + [len(f) for f in plans])
+    key_t = np.array([fr.t for f in plans for fr in f])
+    keys = Rotation.from_matrix(np.stack([fr.R for f in plans for fr in f]))
+    key_p = np.stack([np.asarray(fr.p, float) for f in plans for fr in f])
+    turns = (keys[:-1].inv() * keys[1:]).as_rotvec() if len(keys) > 1 else np.zeros((0, 3))  # pair (i, i + 1)
+    out, segs, fracs, where = [], [], [], []
+    for j, (frames, ts) in enumerate(zip(plans, times)):
+        ts = np.asarray(ts, float)
+        k = np.searchsorted(key_t[start[j]:start[j + 1]], ts, side="right")
+        R = np.repeat(frames[-1].R[None], len(ts), axis=0)
+        p = np.repeat(np.asarray(frames[-1].p, float)[None], len(ts), axis=0)
+        at = (k < len(frames)) & (k > 0)  # between two of this plan's keyframes
+        seg = start[j] + k[at] - 1
+        s = (ts[at] - key_t[seg]) / (key_t[seg + 1] - key_t[seg])
+        p[at] = key_p[seg] + s[:, None] * (key_p[seg + 1] - key_p[seg])
+        out.append((R, p))
+        segs.append(seg)
+        fracs.append(s)
+        where.append(at)
+    seg, s = np.concatenate(segs), np.concatenate(fracs)
+    if len(seg):
+        Rs = (keys[seg] * Rotation.from_rotvec(turns[seg] * s[:, None])).as_matrix()
+        split = np.cumsum([len(g) for g in segs])[:-1]
+        for (R, _), at, part in zip(out, where, np.split(Rs, split)):
+            R[at] = part
+    return out
 
 
 def commanded_mount_clearance(scene, config=None) -> dict:

@@ -41,7 +41,7 @@ from ..scene import Scene, SceneError, TrajectorySpec
 from .clearance import container_surface, mount_clearance
 from .config import ScoopConfig, ScoopResult
 from .fates import ParticleFates, outcome_codes, phase_end_steps
-from .pose import plan_motion, poses_at
+from .pose import plan_motion, poses_at, poses_at_many
 from .roll_cache import cache_key, roll_side_by_side, rolled_hand
 from .scoring import classify_particles, classify_positions, counts_in_grams, scoop_loss, scoop_verdict
 from .trajectory import seed_trajectory
@@ -86,7 +86,7 @@ class WorldMotion:
     The single rollout and the batched one share this, so a world in a batch is measured
     exactly as it is alone."""
 
-    def __init__(self, scene: Scene, config: ScoopConfig, dt: float, roll: dict):
+    def __init__(self, scene: Scene, config: ScoopConfig, dt: float, roll: dict, _poses: bool = True):
         self.scene, self.config, self.roll = scene, config, roll
         self.frames = plan_motion(scene, scene.hand_rotation(), np.asarray(scene.hand.position, float), config)
         self.n_wp = len(scene.trajectory.waypoints)
@@ -96,8 +96,9 @@ class WorldMotion:
         self.arrivals = {fr.waypoint: fr for fr in self.frames if fr.waypoint is not None}
         self.arrival_steps = {int(round(fr.t / self.control_dt)): i for i, fr in self.arrivals.items()}
         self.n_control = int(np.ceil(self.t_end / self.control_dt))
-        # every control step's commanded pose, planned once (k = 1 .. n_control)
-        self._R, self._p = poses_at(self.frames, np.arange(1, self.n_control + 1) * self.control_dt)
+        # every control step's commanded pose, planned once (k = 1 .. n_control; ``many`` plans a batch's at once)
+        if _poses:
+            self._R, self._p = poses_at(self.frames, self.control_times())
         self.reached = np.zeros(self.n_wp, bool)
         self.apex_error = np.full(self.n_wp, np.nan)
         self.min_clear, self.first_hit = np.inf, None
@@ -110,6 +111,19 @@ class WorldMotion:
                           else SheetCrossings(scene.hand_model(), r))
         self.fates = ParticleFates(phase_end_steps(self.frames, self.control_dt, self.n_control), self.control_dt)
         self.final: dict | None = None  # masks, particle positions, diagnostics at the end
+
+    @classmethod
+    def many(cls, scenes: list[Scene], config: ScoopConfig, dt: float, rolls: list[dict]) -> list["WorldMotion"]:
+        """One motion per world of a batch, their commanded poses found together (``poses_at_many``:
+        the numbers each would plan alone)."""
+        motions = [cls(sc, config, dt, roll, _poses=False) for sc, roll in zip(scenes, rolls)]
+        for m, (R, p) in zip(motions, poses_at_many([m.frames for m in motions], [m.control_times() for m in motions])):
+            m._R, m._p = R, p
+        return motions
+
+    def control_times(self) -> np.ndarray:
+        """(n_control,) the times (s from the motion's start) at which control steps 1 .. n_control end."""
+        return np.arange(1, self.n_control + 1) * self.control_dt
 
     @property
     def done(self) -> bool:
@@ -413,7 +427,7 @@ def run_scoop_batch(backend: str, scenes: list[Scene], config: ScoopConfig = Sco
     views = [batch.world(w) for w in range(len(scenes))]
     for v, r in zip(views, rolled):
         v.deviations = list(r[0].deviations)
-    motions = [WorldMotion(sc, config, batch.dt, r[1]) for sc, r in zip(scenes, rolled)]
+    motions = WorldMotion.many(scenes, config, batch.dt, [r[1] for r in rolled])
     for m, v in zip(motions, views):
         m.begin(v)
         if m.failure is not None:
