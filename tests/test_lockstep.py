@@ -136,14 +136,21 @@ def test_cells_in_lockstep_keep_room_for_all_their_rolled_hands(tmp_path):
 
 def test_an_interrupt_ends_cells_in_lockstep_at_once_though_their_round_still_runs():
     import _thread
+    import signal
     import time
 
     from xsim.studies.softrigid import _in_lockstep
 
+    # Ctrl-C's handler, also where the tests run as a background job (its SIGINT ignored, so
+    # interrupt_main would deliver nothing)
+    old = signal.signal(signal.SIGINT, signal.default_int_handler)
     release = threading.Event()
     threading.Timer(0.5, _thread.interrupt_main).start()
     t0 = time.perf_counter()
-    with pytest.raises(KeyboardInterrupt):
-        _in_lockstep([(0,), (1,)], lambda i: release.wait(20.0), LockstepEvaluator(), lambda: None)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            _in_lockstep([(0,), (1,)], lambda i: release.wait(20.0), LockstepEvaluator(), lambda: None)
+    finally:
+        signal.signal(signal.SIGINT, old)
     assert time.perf_counter() - t0 < 5.0
     release.set()
