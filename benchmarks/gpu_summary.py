@@ -160,6 +160,9 @@ def summarise(folders: list[Path]) -> dict:
                     same[f"roll60_{prec}_world_substeps_per_s"] = (
                         _by_worlds(cloth["rows"], "world_substeps_per_s", world_state="global") if cloth else {})
                     same[f"scoop_{prec}_world_steps_per_s"] = _by_worlds(engine, "world_steps_per_s") if engine else {}
+    # the card of the newest call, and every call's: each figure above names its own card and call
+    out["cards"] = {folder.name: _card(folder) for folder in folders}
+    out["card"] = _card(folders[-1]) if folders else None
     if "scoop_control_step_ms" not in out and "scoop_control_step_ms_host_observation" in out:
         out["scoop_control_step_ms"] = out["scoop_control_step_ms_host_observation"]  # no device-observed figure yet
     return out
