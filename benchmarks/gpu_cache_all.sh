@@ -9,13 +9,22 @@
 set -euo pipefail
 mkdir -p .gpu-cache
 C="python benchmarks/warp_cuda_cache.py --arch 90"
-$C --tar .gpu-cache/block.tgz --script benchmarks/warp_block_check.py -- --steps 1 --blocks 64
+# every step writes the whole local kernel cache: one tarball, rewritten by each (a call carries it
+# beside the tree, so intermediate copies would only take room)
+T=.gpu-cache/cuda-cache.tgz
+$C --tar $T --script benchmarks/warp_block_check.py -- --steps 1 --blocks 64
 for prec in float64 float32; do
-  $C --tar .gpu-cache/roll-$prec.tgz --script benchmarks/bench_warp.py -- --worlds 1 --steps 2 --precision $prec \
+  $C --tar $T --script benchmarks/bench_warp.py -- --worlds 1 --steps 2 --precision $prec \
     --world-state shared global
 done
-$C --tar .gpu-cache/scoop.tgz --script benchmarks/bench_warp_scoop.py -- --worlds 1 --control-steps 1 \
+$C --tar $T --script benchmarks/bench_warp_scoop.py -- --worlds 1 --control-steps 1 \
   --containers bowl-medium --roll-device cpu --observe device host --world-state shared global
-$C --tar .gpu-cache/check.tgz --script benchmarks/warp_cuda_check.py -- --no-roll --scoop --scoop-devices cpu \
+$C --tar $T --script benchmarks/warp_cuda_check.py -- --no-roll --scoop --scoop-devices cpu \
   --optimum reports/scoop-gap/scoop-gap.json --optimum-friction 0.3 --json .gpu-cache/cpu-scoop.json
-cp .gpu-cache/check.tgz .gpu-cache/cuda-cache.tgz  # the cache directory holds every build so far: the last tarball has them all
+# MJWARP=1: also MJWarp's modules, from `xsim validate --roll 60 --backend mujoco-warp` on the CPU (about 12 min of
+# CPU), for the card's validate row (not yet tried on a card: a module loaded there with other overloads
+# compiles as before). Measured here: the tarball grows from about 5 to 10 MB
+if [ "${MJWARP:-0}" = 1 ]; then
+  $C --tar $T -- validate --roll 60 --backend mujoco-warp --device cpu --json /tmp/xsim-mjwarp-validate-cpu.json
+fi
+rm -f .gpu-cache/block.tgz .gpu-cache/check.tgz .gpu-cache/roll-float32.tgz .gpu-cache/roll-float64.tgz .gpu-cache/scoop.tgz  # older layouts
