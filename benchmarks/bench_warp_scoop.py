@@ -75,17 +75,14 @@ def kernel_profile(batch, chunk: int, device: str, top: int = 15) -> list | None
 
 # --without: an effect left out of the batch's engine (the rolls and the observation keep it), so
 # that the control step's time splits by what the step computes; each variant is timed in turn
-WITHOUT = {"bending": {"effects.sheet_bending": False}, "stretch": {"effects.sheet_stretch": False},
-           "damping": {"effects.sheet_damping": False}, "ball-sheet": {"effects.particle_sheet_contact": False},
-           "ball-ball": {"effects.particle_contact": False},
-           "container": {"effects.container_contact": False}}
+WITHOUT = {"bending": "sheet_bending", "stretch": "sheet_stretch", "damping": "sheet_damping",
+           "ball-sheet": "particle_sheet_contact", "ball-ball": "particle_contact", "container": "container_contact"}
 
 
 def without_effect(scene, name: str):
     """``scene`` with one effect off, unvalidated: the container stays named (the observation reads it)
     where its contact is off, a pairing a scene file may not ask for."""
-    (key, value), = WITHOUT[name].items()
-    return scene.model_copy(update={"effects": scene.effects.model_copy(update={key.split(".", 1)[1]: value})})
+    return scene.model_copy(update={"effects": scene.effects.model_copy(update={WITHOUT[name]: False})})
 
 
 def measure(n: int, containers: list[str], device: str, control_steps: int, roll_device: str,

@@ -686,12 +686,17 @@ def _gpu_step_kernels(root: Path) -> str:
                 "per-launch world-substeps/s", "one / per"], rows)
 
 
+def _mjwarp_and_ours(root: Path) -> tuple[dict, dict]:
+    """MJWarp's figures and our solver's of the same call (a ratio compares two things timed together)."""
+    mj = _gpu(root)["mjwarp_world_steps_per_s"]
+    if not mj.get("warp_same_call"):
+        raise DocsError(f"{GPU_SUMMARY}: MJWarp's figures lack our solver's of the same call (rerun gpu_summary.py)")
+    return mj, mj["warp_same_call"]
+
+
 def _gpu_side_by_side(root: Path) -> str:
     """Our Warp solver and MJWarp, simulated seconds per wall second over all worlds, one card."""
-    mj = _gpu(root)["mjwarp_world_steps_per_s"]
-    ours = mj.get("warp_same_call")  # our solver's figures of MJWarp's own call: ratios of things timed together
-    if not ours:
-        raise DocsError(f"{GPU_SUMMARY}: MJWarp's figures lack our solver's of the same call (rerun gpu_summary.py)")
+    mj, ours = _mjwarp_and_ours(root)
     cloth = {p: ours[f"roll60_{p}_world_substeps_per_s"] for p in ("float32", "float64")}
     scoop = {p: ours[f"scoop_{p}_world_steps_per_s"] for p in ("float32", "float64")}
     dt_cloth, dt_mj_roll = 1e-4, 2.5e-4  # a Warp substep, an MJWarp step of the MuJoCo backend's roll model
@@ -718,11 +723,7 @@ def _gpu_side_by_side(root: Path) -> str:
 
 def _gpu_headline(root: Path) -> str:
     """One line per scene at 1024 worlds: our Warp solver's simulated time per wall second and MJWarp's."""
-    g = _gpu(root)
-    mj = g["mjwarp_world_steps_per_s"]
-    ours = mj.get("warp_same_call")  # measured in MJWarp's call: a ratio of two things timed together
-    if not ours:
-        raise DocsError(f"{GPU_SUMMARY}: MJWarp's figures lack our solver's of the same call (rerun gpu_summary.py)")
+    mj, ours = _mjwarp_and_ours(root)
     cloth, scoop = ours["roll60_float32_world_substeps_per_s"], ours["scoop_float64_world_steps_per_s"]
     n = "1024"
     rows = [["roll-60 sheet (float32)", _f(cloth[n] * 1e-4), _f(mj["roll60"][n] * 2.5e-4, ".2f"),
