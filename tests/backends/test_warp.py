@@ -1,6 +1,8 @@
 """Claims about the Warp backend's internals (the shared claims are the contract, tests/backends):
 the abstract sheet's energy exactly, batch settings, snapshots per scene, free modes, the bowl."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -171,7 +173,7 @@ def _overloads() -> dict[str, set]:
             if getattr(k, "overloads", None) is not None}
 
 
-# balls tested pairwise in the one-launch step, and (over 64) through the per-launch step's hash grid
+# a handful of balls, and more than the hash grid of an earlier step took over from (64)
 @pytest.mark.parametrize("count", [3, 70])
 def test_a_solver_registers_every_overload_it_launches_before_its_first_step(count):
     # an overload added after the first launch changes the module's hash and recompiles it
@@ -182,110 +184,86 @@ def test_a_solver_registers_every_overload_it_launches_before_its_first_step(cou
     _drop(sim, seconds=0.05)
     sim.engine.container_penetration(), sim.engine.ball_penetration()
     assert _overloads() == registered
-    assert sim.engine.one_launch == (count <= 64)
-    launched = (("step_worlds",) if count <= 64 else
-                ("predict", "container_contacts", "ball_sheet_contacts", "sheet_self_contacts", "ball_ball_contacts"))
-    for kernel in (*launched, "container_penetration", "ball_penetration"):
+    for kernel in ("step_worlds", "container_penetration", "ball_penetration"):
         assert registered[kernel], kernel
-
-
-def test_one_cpu_launch_over_every_colour_is_the_colour_by_colour_sweep():
-    # a CPU launch runs its threads in index order, and the constraints lie colour after colour
-    from xsim.backends.warp.solver import colour_spans
-
-    scene = _per_launch(_bowl_scene(3).with_updates(**{"effects.particle_contact": True,
-                                                        "effects.particle_sheet_contact": True}))
-    joined, by_colour = WarpBackend.build(scene), WarpBackend.build(scene)
-    m = by_colour.engine.model
-    by_colour.engine.edge_spans = colour_spans(m.edge_colour_start, joined=False)
-    by_colour.engine.hinge_spans = colour_spans(m.hinge_colour_start, joined=False)
-    assert len(joined.engine.hinge_spans) == 1 < len(by_colour.engine.hinge_spans)
-    assert len(joined.engine.edge_spans) == 1 < len(by_colour.engine.edge_spans)
-    start = joined.engine.positions().copy()
-    a, b = _drop(joined, seconds=0.05), _drop(by_colour, seconds=0.05)
-    assert np.abs(joined.engine.positions() - start).max() > 1e-4  # the sheet and the balls moved
-    assert np.array_equal(joined.engine.positions(), by_colour.engine.positions())
-    assert np.array_equal(a, b)
 
 
 def _warp(scene, **settings):
     return scene.model_copy(update={"settings": {"warp": settings}})
 
 
-def _per_launch(scene):
-    return _warp(scene, step_kernel="per-launch")
+# States of the per-launch step (one launch per colour and contact family, its balls' contacts
+# through a hash grid over 64 a world), which the one-launch step replaced: written on the CPU by
+# the last tree that had both (git aff0b4f), where the two agreed bit for bit on each of them.
+REFERENCE = np.load(Path(__file__).resolve().parents[1] / "data" / "warp_per_launch_reference.npz")
+# The step is compiled for the host CPU (-march=native): where another CPU fuses other
+# multiply-adds the last bits may differ; measured here: 0.0 on every state.
+REFERENCE_TOL_M = 1e-12
 
 
-def test_the_one_launch_step_reproduces_the_per_launch_step_bit_for_bit_on_the_cpu():
-    # balls against the sheet, each other, the bowl and the table; then the roll's staged links; the
-    # one-launch step with each world's state in shared memory for the step and in global memory (the default)
+def _near(a, b, tol=REFERENCE_TOL_M):
+    return np.abs(np.asarray(a) - np.asarray(b)).max() <= tol
+
+
+def test_the_step_reproduces_the_per_launch_steps_balls_sheet_bowl_table_and_links():
+    # balls against the sheet, each other, the bowl and the table
     scene = _bowl_scene(3).with_updates(**{"effects.particle_contact": True, "effects.particle_sheet_contact": True})
-    variants = (_warp(scene, world_state="shared"), scene, _per_launch(scene))
-    shared, glob, per = sims = [WarpBackend.build(s) for s in variants]
-    assert shared.engine.shared_state and shared.engine.one_launch
-    assert glob.engine.one_launch and not glob.engine.shared_state and not per.engine.one_launch
-    start = per.engine.positions()
-    balls = [_drop(sim, seconds=0.05) for sim in sims]
-    assert np.abs(per.engine.positions() - start).max() > 1e-4  # the sheet and the balls moved
-    for sim, ball in zip(sims[:2], balls[:2]):
-        assert np.array_equal(ball, balls[2])
-        assert np.array_equal(sim.engine.positions(), per.engine.positions())
-        assert np.array_equal(sim.engine.velocities(), per.engine.velocities())
-    roll = roll_scene(60).with_updates(**{"hand.sheet.rings": "coarse"})
-    sims = [WarpBackend.build(s) for s in (_warp(roll, world_state="shared"), roll, _per_launch(roll))]
-    assert sims[0].engine.shared_state and not sims[1].engine.shared_state
-    start = sims[2].sheet_vertices()
-    for sim in sims:
-        sim.set_roll_stage(1)
-        sim.step(30)
-    assert np.abs(sims[2].sheet_vertices() - start).max() > 1e-4  # the links pulled the sheet
-    for sim in sims[:2]:
-        assert np.array_equal(sim.sheet_vertices(), sims[2].sheet_vertices())
-        assert np.array_equal(sim.engine.velocities(), sims[2].engine.velocities())
+    sim = WarpBackend.build(scene)
+    start = sim.engine.positions()
+    balls = _drop(sim, seconds=0.05)
+    assert np.abs(sim.engine.positions() - start).max() > 1e-4  # the sheet and the balls moved
+    assert _near(balls, REFERENCE["bowl3_balls"]) and _near(sim.engine.positions(), REFERENCE["bowl3_x"])
+    assert _near(sim.engine.velocities(), REFERENCE["bowl3_v"], 1e-9)  # m/s: a 0.1 ms substep's rounding / h
+    # the roll's staged links
+    sim = WarpBackend.build(roll_scene(60).with_updates(**{"hand.sheet.rings": "coarse"}))
+    start = sim.sheet_vertices()
+    sim.set_roll_stage(1)
+    sim.step(30)
+    assert np.abs(sim.sheet_vertices() - start).max() > 1e-4  # the links pulled the sheet
+    assert _near(sim.sheet_vertices(), REFERENCE["roll_x"]) and _near(sim.engine.velocities(), REFERENCE["roll_v"], 1e-9)
 
 
-def test_self_collision_on_the_world_in_shared_memory_is_the_global_memory_step_bit_for_bit():
-    # the sheet pushed off its own faces (Jacobi sums in the shared-memory accumulators)
-    *_, shared = _fold_and_drop(True, 3, world_state="shared")
-    gap, through, glob = _fold_and_drop(True, 3)
-    assert through == 0 and np.array_equal(shared, glob)
+def test_the_step_reproduces_the_per_launch_steps_self_collision():
+    gap, through, verts = _fold_and_drop(True, 3)
+    assert through == 0 and _near(verts, REFERENCE["fold_x"])
 
 
-def _cooperative(scene, block, steps, **settings):
+def test_seventy_balls_meet_as_in_the_per_launch_steps_hash_grid_and_alike_in_a_batch_and_alone():
+    # 0.25 s of 70 balls piling into the bowl (without their contacts they end up to 40 mm elsewhere)
+    scene = _bowl_scene(70).with_updates(**{"effects.particle_contact": True, "effects.particle_sheet_contact": True})
+    alone = WarpBackend.build(scene)
+    balls = _drop(alone, seconds=0.25)
+    assert _near(balls, REFERENCE["bowl70_balls"]) and _near(alone.engine.positions(), REFERENCE["bowl70_x"])
+    # beside a world of 3 balls: the neighbour lists are per world, in index order (the hash grid's
+    # order depended on absolute positions, so a batch summed otherwise than a separate run)
+    batch = WarpBackend.build_batch([_bowl_scene(3).with_updates(**{"effects.particle_contact": True}), scene])
+    batch.release_particles()
+    batch.step(250)
+    assert np.array_equal(batch.particles()[1], balls)
+
+
+def _cooperative(scene, block, steps):
     """``steps`` steps of ``scene`` with ``block`` threads a world: Warp's cooperative CPU blocks
     (fibers that switch at every block barrier), the CPU's stand-in for a card's thread block."""
-    sim = WarpBackend.build(_warp(scene, graph=False, **settings))
+    sim = WarpBackend.build(_warp(scene, graph=False))
     sim.engine.block = block
     start = sim.engine.x.numpy().copy()
     sim.set_roll_stage(1)
     sim.step(steps)
-    return sim.engine.x.numpy(), sim.engine.v.numpy(), sim.engine.shared_state, start
+    return sim.engine.x.numpy(), sim.engine.v.numpy(), start
 
 
 # another build of the step module (for 64-thread CPU blocks): -m slow
 @pytest.mark.slow
-def test_a_block_of_64_threads_a_world_rolls_as_one_thread_with_the_state_in_shared_or_global_memory(monkeypatch):
-    # with a barrier between phases that every thread reaches, and state writes that are not barriers,
-    # a block of any size applies each colour to the same positions: the one-thread roll bit for bit
+def test_a_block_of_64_threads_a_world_rolls_as_one_thread(monkeypatch):
+    # with a barrier between phases that every thread reaches, a block of any size applies each
+    # colour to the same positions: the one-thread roll bit for bit
     monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
     roll = roll_scene(60).with_updates(**{"hand.sheet.rings": "coarse"})
-    x1, v1, _, start = _cooperative(roll, 1, 5)
+    x1, v1, start = _cooperative(roll, 1, 5)
     assert np.abs(x1 - start).max() > 1e-4  # the links pulled the sheet
-    for state in ("shared", "global"):
-        x, v, shared, _ = _cooperative(roll, 64, 5, world_state=state)
-        assert shared == (state == "shared")
-        assert np.array_equal(x, x1) and np.array_equal(v, v1)
-
-
-def test_a_world_too_big_for_the_shared_tiles_keeps_its_state_in_global_memory(monkeypatch):
-    from xsim.backends.warp import solver
-
-    assert not WarpBackend.build(roll_scene(60)).engine.shared_state  # the default: global memory
-    assert WarpBackend.build(roll_scene(60), world_state="shared").engine.shared_state
-    monkeypatch.setattr(solver, "MAX_PARTICLES", 100)  # the roll-60 sheet has 293 vertices
-    assert not WarpBackend.build(roll_scene(60), world_state="shared").engine.shared_state
-    with pytest.raises(SceneError, match="world_state.*'disk'.*'shared' or 'global'"):
-        WarpBackend.build(roll_scene(60), world_state="disk")
+    x, v, _ = _cooperative(roll, 64, 5)
+    assert np.array_equal(x, x1) and np.array_equal(v, v1)
 
 
 def test_worlds_with_equal_hands_share_one_constraint_template_and_keep_their_own_order():
@@ -307,7 +285,7 @@ def test_worlds_with_equal_hands_share_one_constraint_template_and_keep_their_ow
 @wp.kernel
 def _chunk_bounds(x: wp.array(dtype=wp.vec3d), faces: wp.array(dtype=wp.vec3i), face_reach: wp.array(dtype=wp.float64),
                   n_faces: int, centre: wp.array(dtype=wp.vec3d), chunk_reach: wp.array(dtype=wp.float64)):
-    chunk_bound_at(wp.tid(), 0, 0, n_faces, 0, x, faces, face_reach, centre, chunk_reach)
+    chunk_bound_at(wp.tid(), 0, 0, n_faces, x, faces, face_reach, centre, chunk_reach)
 
 
 @wp.kernel

@@ -29,7 +29,7 @@ except ImportError as err:  # pragma: no cover - the registry turns this into Ba
 from ..spoon import RigidSpoonMixin
 from .model import RigidHand, assemble
 from .solver import Engine
-from .step import MAX_PARTICLES, THREADS_PER_WORLD
+from .step import THREADS_PER_WORLD
 
 __all__ = ["WarpBackend", "WarpSimulation", "WarpBatchSimulation"]
 
@@ -74,9 +74,6 @@ class WarpBackend(Backend):
             "precision": "float64",  # of positions and all solver arithmetic; "float32" on request
             "conserve_angular_momentum": True,  # cancel XPBD's second-order spin error per constraint
             "graph": True,  # capture the step's launches as a graph and replay it
-            # "one-launch": every world's whole step in one kernel (a thread block per world);
-            # "per-launch": one launch per colour and contact family, kept to measure against
-            "step_kernel": "one-launch",
             # skip the container query where a precomputed distance grid puts a particle clear of the
             # wall (the same results; off: every particle queries the mesh at every iteration)
             "container_cull": True,
@@ -84,15 +81,9 @@ class WarpBackend(Backend):
             # triangle mesh ("mesh") in the contact query (see the deviations)
             "container_query": "section",
             "threads_per_world": THREADS_PER_WORLD,  # CUDA block size of the one-launch step (the CPU runs 1)
-            # where the one-launch step keeps each world's positions, previous positions and velocities:
-            # "global" (global memory) or "shared" (its block's shared memory for the whole step, where
-            # no world has more than MAX_PARTICLES particles; a batch with a bigger one stays global).
-            # "shared" is opt-in: with several threads a world (Warp's CPU blocks) its roll differs
-            # from one thread's, where "global" is the same bit for bit (benchmarks/warp_block_check.py)
-            "world_state": "global",
             "link_close_speed": 0.2,  # m/s: a newly switched link closes its gap at most this fast
             "grip_ramp_s": 0.02,  # s: engage_grip moves ring 1 onto the ideal cone over this time
-            "ball_speed_bound": 3.0,  # m/s: hash-grid margin for ball travel within one step
+            "ball_speed_bound": 3.0,  # m/s: neighbour-list margin for ball travel within one step
             "table_height": 0.0,  # m, world z of the table plane (effect "table")
         }
 
@@ -124,10 +115,6 @@ class WarpBackend(Backend):
         out["device"] = device
         if roll not in ("same", "cpu") and not roll.startswith("cuda"):
             raise SceneError(f"warp setting 'roll_device'={roll!r}: use 'same', 'cpu', 'cuda' or 'cuda:N'")
-        if out["step_kernel"] not in ("one-launch", "per-launch"):
-            raise SceneError(f"warp setting 'step_kernel'={out['step_kernel']!r}: use 'one-launch' or 'per-launch'")
-        if out["world_state"] not in ("shared", "global"):
-            raise SceneError(f"warp setting 'world_state'={out['world_state']!r}: use 'shared' or 'global'")
         if not 1 <= int(out["threads_per_world"]) <= 1024:
             raise SceneError(f"warp setting 'threads_per_world'={out['threads_per_world']!r}: use 1 to 1024")
         if out["precision"] not in ("float64", "float32"):

@@ -6,18 +6,12 @@ float64 (or float32) so that the solver's own energy and forces can be checked a
 reference of ``xsim.hand_models.energy``. The same formulas, in the same order, as there.
 
 Every array is flat over all worlds: a particle, edge, hinge, link, face or ball index is global;
-``particle_world`` / ``ball_world`` say which world it belongs to. Constraint kernels are launched
-once per colour over a contiguous slice (``offset`` + tid) in which no two constraints share a
-dynamic vertex, so each launch writes positions without atomics (Gauss-Seidel between colours,
-exact parallelism inside one). Contacts are the exception: they accumulate corrections with
-atomics and apply their average (Jacobi), because which balls touch which faces is only known
-at run time.
-
-A world's changing state (positions ``x``, previous positions ``x_prev``, velocities ``v``, the
-contact accumulators ``delta`` / ``count``) is read and written as ``x[i - off]`` for the global
-particle index ``i``: ``off`` = 0 where the state is the global arrays, the world's first particle
-where it is the world's own copy in a thread block's shared memory (``step.py``). Per-particle
-constants (inverse masses, radii, friction, targets) and topology are always read globally.
+``particle_world`` / ``ball_world`` say which world it belongs to. The functions here are one
+element's work (a constraint, a contact, a particle); ``step.py`` runs them colour after colour,
+a world to a thread block. No two constraints of one colour share a dynamic vertex, so a colour
+writes positions without atomics (Gauss-Seidel between colours, exact parallelism inside one).
+Contacts are the exception: they accumulate corrections with atomics and apply their average
+(Jacobi), because which balls touch which faces is only known at run time.
 """
 
 from typing import Any
@@ -132,51 +126,13 @@ def bending_energy_and_gradient(
 
 
 # ------------------------------------------------------------------------------------------
-# XPBD substep (generic: float64 positions by default, float32 on request; see solver.py)
+# One element of a substep (generic: float64 positions by default, float32 on request; see solver.py)
 # ------------------------------------------------------------------------------------------
-
-
-@wp.func_native(snippet="wp::atomic_add(&a.data(wp::tile_coord(i)), value);")
-def tile_atomic_add(a: Any, i: int, value: Any): ...
-
-
-@wp.func_native(snippet="a.data(wp::tile_coord(i)) = value;")
-def tile_store(a: Any, i: int, value: Any): ...
-
-
-@wp.func
-def store(a: wp.array(dtype=Any), i: int, value: Any):
-    """a[i] = value (a global array)."""
-    a[i] = value
-
-
-@wp.func
-def store(a: Any, i: int, value: Any):  # noqa: F811 (an overload: a shared-memory tile)
-    """a[i] = value in a shared-memory tile, by this thread alone. Warp's element assignment
-    (``tile[i] = value``) ends with a block barrier: inside a loop whose trip count differs between
-    threads, or a branch, the block then waits at a barrier some threads never reach (a hang on
-    CUDA, wrongly paired barriers on the CPU's fibers). The step orders its phases with its own
-    barriers (``step.block_sync``)."""
-    tile_store(a, i, value)
-
-
-@wp.func
-def accumulate(a: wp.array(dtype=Any), i: int, value: Any):
-    """a[i] += value, atomically (a global array)."""
-    wp.atomic_add(a, i, value)
-
-
-@wp.func
-def accumulate(a: Any, i: int, value: Any):  # noqa: F811 (an overload: a shared-memory tile)
-    """a[i] += value, atomically, for a tile in shared memory. Not ``a[i] += value``: Warp's tile
-    in-place add ends with a block barrier, which threads reach in different numbers here."""
-    tile_atomic_add(a, i, value)
 
 
 @wp.func
 def predict_at(
     i: int,
-    off: int,
     x: Any,
     v: Any,
     x_prev: Any,
@@ -193,24 +149,22 @@ def predict_at(
 
     The paper's mass damping -c v (per particle: the sheet's air drag, 0 for balls) is implicit
     (v / (1 + h c)): unconditionally stable."""
-    s = i - off
-    store(x_prev, s, x[s])
+    x_prev[i] = x[i]
     if inv_mass[i] > type(h)(0.0):
         w = particle_world[i]
-        vi = (v[s] + h * gravity[w]) / (type(h)(1.0) + h * mass_damping_per_s[i])
-        store(v, s, vi)
-        store(x, s, x[s] + h * vi)
+        vi = (v[i] + h * gravity[w]) / (type(h)(1.0) + h * mass_damping_per_s[i])
+        v[i] = vi
+        x[i] = x[i] + h * vi
     else:
-        store(x, s, wp.lerp(target_prev[i], target[i], alpha))
+        x[i] = wp.lerp(target_prev[i], target[i], alpha)
 
 
 @wp.func
-def update_velocity_at(i: int, off: int, x: Any, x_prev: Any, v: Any, inv_mass: wp.array(dtype=Any), h: Any):
-    s = i - off
+def update_velocity_at(i: int, x: Any, x_prev: Any, v: Any, inv_mass: wp.array(dtype=Any), h: Any):
     if inv_mass[i] > type(h)(0.0):
-        store(v, s, (x[s] - x_prev[s]) / h)
+        v[i] = (x[i] - x_prev[i]) / h
     else:
-        store(v, s, type(v[s])())
+        v[i] = type(v[i])()
 
 
 @wp.func
@@ -218,7 +172,6 @@ def solve_stretch_at(
     t: int,
     lt: int,
     p0: int,
-    off: int,
     x: Any,
     x_prev: Any,
     inv_mass: wp.array(dtype=Any),
@@ -233,29 +186,27 @@ def solve_stretch_at(
     spring ``t`` (particles ``p0`` + its ends), multiplier ``lam[lt]``."""
     i = p0 + edges[t][0]
     j = p0 + edges[t][1]
-    si = i - off
-    sj = j - off
     wi = inv_mass[i]
     wj = inv_mass[j]
     wsum = wi + wj
     zero = type(h)(0.0)
     if wsum == zero:
         return
-    c, n = spring_value_and_direction(x[si], x[sj], rest[t])
+    c, n = spring_value_and_direction(x[i], x[j], rest[t])
     alpha = type(h)(1.0) / (stiffness[t] * h * h)
     dlam = (-c - alpha * lam[lt]) / (wsum + alpha)
     lam[lt] = lam[lt] + dlam
-    xi = x[si]
-    xj = x[sj]
+    xi = x[i]
+    xj = x[j]
     impulse = dlam * n
     xi1 = xi - wi * impulse
     xj1 = xj + wj * impulse
     if keep_spin != 0:
-        xi1, xj1 = pair_without_spin(xi1, xj1, impulse, xi - x_prev[si], xj - x_prev[sj], wi, wj)
+        xi1, xj1 = pair_without_spin(xi1, xj1, impulse, xi - x_prev[i], xj - x_prev[j], wi, wj)
     if wi > zero:
-        store(x, si, xi1)
+        x[i] = xi1
     if wj > zero:
-        store(x, sj, xj1)
+        x[j] = xj1
 
 
 @wp.func
@@ -353,7 +304,6 @@ def solve_bending_at(
     t: int,
     lt: int,
     p0: int,
-    off: int,
     x: Any,
     x_prev: Any,
     inv_mass: wp.array(dtype=Any),
@@ -368,11 +318,10 @@ def solve_bending_at(
     """One XPBD update of the dihedral constraint C = theta - theta0, compliance 1/k_b (hinge ``t``
     on particles ``p0`` + its vertices, multiplier ``lam[lt]``)."""
     hv = hinges[t] + wp.vec4i(p0, p0, p0, p0)
-    sv = hv - wp.vec4i(off, off, off, off)
-    p = x[sv[0]]
-    q = x[sv[1]]
-    a = x[sv[2]]
-    b = x[sv[3]]
+    p = x[hv[0]]
+    q = x[hv[1]]
+    a = x[hv[2]]
+    b = x[hv[3]]
     w0 = inv_mass[hv[0]]
     w1 = inv_mass[hv[1]]
     w2 = inv_mass[hv[2]]
@@ -407,8 +356,8 @@ def solve_bending_at(
         # float64 gripped sheet within one step, the former "float64 contact bug", and turned
         # two free vertices against the springs, which blew up scoops of bowl-big.)
         # h times the spin (h cancels in the turn -h I^-1 spin)
-        spin = dlam * (f0 * wp.cross(g0, p - x_prev[sv[0]]) + f1 * wp.cross(g1, q - x_prev[sv[1]])
-                       + f2 * wp.cross(g2, a - x_prev[sv[2]]) + f3 * wp.cross(g3, b - x_prev[sv[3]]))
+        spin = dlam * (f0 * wp.cross(g0, p - x_prev[hv[0]]) + f1 * wp.cross(g1, q - x_prev[hv[1]])
+                       + f2 * wp.cross(g2, a - x_prev[hv[2]]) + f3 * wp.cross(g3, b - x_prev[hv[3]]))
         m0 = zero
         m1 = zero
         m2 = zero
@@ -436,20 +385,19 @@ def solve_bending_at(
         a1 = a1 + wp.cross(theta, a1 - centre) * f2
         b1 = b1 + wp.cross(theta, b1 - centre) * f3
     if w0 > zero:
-        store(x, sv[0], p1)
+        x[hv[0]] = p1
     if w1 > zero:
-        store(x, sv[1], q1)
+        x[hv[1]] = q1
     if w2 > zero:
-        store(x, sv[2], a1)
+        x[hv[2]] = a1
     if w3 > zero:
-        store(x, sv[3], b1)
+        x[hv[3]] = b1
 
 
 @wp.func
 def damp_stretch_at(
     t: int,
     p0: int,
-    off: int,
     x: Any,
     v: Any,
     inv_mass: wp.array(dtype=Any),
@@ -466,28 +414,25 @@ def damp_stretch_at(
     """
     i = p0 + edges[t][0]
     j = p0 + edges[t][1]
-    si = i - off
-    sj = j - off
     wi = inv_mass[i]
     wj = inv_mass[j]
     wsum = wi + wj
     zero = type(h)(0.0)
     if wsum == zero:
         return
-    c, n = spring_value_and_direction(x[si], x[sj], zero)
+    c, n = spring_value_and_direction(x[i], x[j], zero)
     hb = h * damping_s[t] * stiffness[t]
-    mu = hb * wp.dot(n, v[sj] - v[si]) / (type(h)(1.0) + hb * wsum)
+    mu = hb * wp.dot(n, v[j] - v[i]) / (type(h)(1.0) + hb * wsum)
     if wi > zero:
-        store(v, si, v[si] + (wi * mu) * n)
+        v[i] = v[i] + (wi * mu) * n
     if wj > zero:
-        store(v, sj, v[sj] - (wj * mu) * n)
+        v[j] = v[j] - (wj * mu) * n
 
 
 @wp.func
 def damp_bending_at(
     t: int,
     p0: int,
-    off: int,
     x: Any,
     v: Any,
     inv_mass: wp.array(dtype=Any),
@@ -498,27 +443,26 @@ def damp_bending_at(
 ):
     """Rayleigh damping of one hinge, implicit in v (as ``damp_stretch_at``, with grad theta)."""
     hv = hinges[t] + wp.vec4i(p0, p0, p0, p0)
-    sv = hv - wp.vec4i(off, off, off, off)
     w0 = inv_mass[hv[0]]
     w1 = inv_mass[hv[1]]
     w2 = inv_mass[hv[2]]
     w3 = inv_mass[hv[3]]
     zero = type(h)(0.0)
-    g0, g1, g2, g3 = dihedral_gradient(x[sv[0]], x[sv[1]], x[sv[2]], x[sv[3]])
+    g0, g1, g2, g3 = dihedral_gradient(x[hv[0]], x[hv[1]], x[hv[2]], x[hv[3]])
     wgrad = w0 * wp.dot(g0, g0) + w1 * wp.dot(g1, g1) + w2 * wp.dot(g2, g2) + w3 * wp.dot(g3, g3)
     if wgrad == zero:
         return
     hb = h * damping_s[t] * stiffness[t]
-    rate = wp.dot(g0, v[sv[0]]) + wp.dot(g1, v[sv[1]]) + wp.dot(g2, v[sv[2]]) + wp.dot(g3, v[sv[3]])
+    rate = wp.dot(g0, v[hv[0]]) + wp.dot(g1, v[hv[1]]) + wp.dot(g2, v[hv[2]]) + wp.dot(g3, v[hv[3]])
     mu = hb * rate / (type(h)(1.0) + hb * wgrad)
     if w0 > zero:
-        store(v, sv[0], v[sv[0]] - (w0 * mu) * g0)
+        v[hv[0]] = v[hv[0]] - (w0 * mu) * g0
     if w1 > zero:
-        store(v, sv[1], v[sv[1]] - (w1 * mu) * g1)
+        v[hv[1]] = v[hv[1]] - (w1 * mu) * g1
     if w2 > zero:
-        store(v, sv[2], v[sv[2]] - (w2 * mu) * g2)
+        v[hv[2]] = v[hv[2]] - (w2 * mu) * g2
     if w3 > zero:
-        store(v, sv[3], v[sv[3]] - (w3 * mu) * g3)
+        v[hv[3]] = v[hv[3]] - (w3 * mu) * g3
 
 
 @wp.func
@@ -531,7 +475,6 @@ def shrink_link_gap_at(l: int, gap: wp.array(dtype=Any), active: wp.array(dtype=
 @wp.func
 def solve_link_at(
     l: int,
-    off: int,
     x: Any,
     inv_mass: wp.array(dtype=Any),
     links: wp.array(dtype=wp.vec2i),
@@ -546,30 +489,28 @@ def solve_link_at(
         return
     i = links[l][0]
     j = links[l][1]
-    si = i - off
-    sj = j - off
     wi = inv_mass[i]
     wj = inv_mass[j]
     wsum = wi + wj
     zero = type(wsum)(0.0)
     if wsum == zero:
         return
-    d = x[sj] - x[si]
+    d = x[j] - x[i]
     length = wp.length(d)
     g = gap[l]
     if length <= g:
         return
     corr = d * ((length - g) / length)
-    xi = x[si]
-    xj = x[sj]
+    xi = x[i]
+    xj = x[j]
     # No spin correction here: a closed link's pair coincides, and a pair at one point cannot be
     # turned (its angular-momentum error, measured, is negligible next to the hinges').
     xi1 = xi + (wi / wsum) * corr
     xj1 = xj - (wj / wsum) * corr
     if wi > zero:
-        store(x, si, xi1)
+        x[i] = xi1
     if wj > zero:
-        store(x, sj, xj1)
+        x[j] = xj1
 
 
 # ------------------------------------------------------------------------------------------
@@ -627,7 +568,6 @@ def push_point_from_face(
     pen: Any,
     mu: Any,
     use_friction: int,
-    off: int,
     x: Any,
     x_prev: Any,
     inv_mass: wp.array(dtype=Any),
@@ -649,28 +589,26 @@ def push_point_from_face(
     if wsum == zero:
         return
     corr = (pen / wsum) * n
-    sp = ip - off
-    st = tri - wp.vec3i(off, off, off)
     if use_friction != 0:
-        rel = (x[sp] - x_prev[sp]) - (bc[0] * (x[st[0]] - x_prev[st[0]]) + bc[1] * (x[st[1]] - x_prev[st[1]])
-                                      + bc[2] * (x[st[2]] - x_prev[st[2]]))
+        rel = (x[ip] - x_prev[ip]) - (bc[0] * (x[tri[0]] - x_prev[tri[0]]) + bc[1] * (x[tri[1]] - x_prev[tri[1]])
+                                      + bc[2] * (x[tri[2]] - x_prev[tri[2]]))
         rel_t = rel - wp.dot(rel, n) * n
         lt = wp.length(rel_t)
         if lt > zero:
             corr = corr - (wp.min(mu * pen / lt, one) / wsum) * rel_t
     # (a - b and a + (-b) are the same float: the face's shares are added negated)
     if wb > zero:
-        accumulate(delta, sp, wb * corr)
-        accumulate(count, sp, one)
+        wp.atomic_add(delta, ip, wb * corr)
+        wp.atomic_add(count, ip, one)
     if w0 > zero:
-        accumulate(delta, st[0], -((bc[0] * w0) * corr))
-        accumulate(count, st[0], one)
+        wp.atomic_add(delta, tri[0], -((bc[0] * w0) * corr))
+        wp.atomic_add(count, tri[0], one)
     if w1 > zero:
-        accumulate(delta, st[1], -((bc[1] * w1) * corr))
-        accumulate(count, st[1], one)
+        wp.atomic_add(delta, tri[1], -((bc[1] * w1) * corr))
+        wp.atomic_add(count, tri[1], one)
     if w2 > zero:
-        accumulate(delta, st[2], -((bc[2] * w2) * corr))
-        accumulate(count, st[2], one)
+        wp.atomic_add(delta, tri[2], -((bc[2] * w2) * corr))
+        wp.atomic_add(count, tri[2], one)
 
 
 @wp.func
@@ -684,7 +622,6 @@ def face_is_clear(ball: Any, reach: Any, x0: Any, face_reach: Any):
 def ball_face_contact_at(
     b: int,
     f: int,
-    off: int,
     x: Any,
     x_prev: Any,
     inv_mass: wp.array(dtype=Any),
@@ -708,16 +645,16 @@ def ball_face_contact_at(
     """
     ip = ball_particle[b]
     w = ball_world[b]
-    cb = x[ip - off]
+    cb = x[ip]
     reach = ball_radius[b] + sheet_half_thickness[w]
     mu = ball_friction[b]
     zero = type(reach)(0.0)
     tri = faces[f]
-    x0 = x[tri[0] - off]
+    x0 = x[tri[0]]
     if face_is_clear(cb, reach, x0, face_reach[f]):
         return
-    x1 = x[tri[1] - off]
-    x2 = x[tri[2] - off]
+    x1 = x[tri[1]]
+    x2 = x[tri[2]]
     bc = closest_point_barycentric(cb, x0, x1, x2)
     p = bc[0] * x0 + bc[1] * x1 + bc[2] * x2
     d = cb - p
@@ -729,9 +666,9 @@ def ball_face_contact_at(
         n = d / dist
     else:
         n = wp.normalize(wp.cross(x1 - x0, x2 - x0))
-        if wp.dot(n, x_prev[ip - off] - p) < zero:
+        if wp.dot(n, x_prev[ip] - p) < zero:
             n = -n
-    push_point_from_face(ip, tri, bc, n, reach - dist, mu, use_friction, off, x, x_prev, inv_mass, delta, count)
+    push_point_from_face(ip, tri, bc, n, reach - dist, mu, use_friction, x, x_prev, inv_mass, delta, count)
 
 
 @wp.func
@@ -745,7 +682,6 @@ def is_partner(i: int, v: int, partner_start: wp.array(dtype=int), partners: wp.
 @wp.func
 def sheet_self_contacts_at(
     t: int,
-    off: int,
     x: Any,
     x_prev: Any,
     inv_mass: wp.array(dtype=Any),
@@ -773,7 +709,7 @@ def sheet_self_contacts_at(
     """
     i = self_particles[t]
     w = particle_world[i]
-    xi = x[i - off]
+    xi = x[i]
     reach = type(xi[0])(2.0) * sheet_half_thickness[w]
     mu = particle_friction[i]
     zero = type(reach)(0.0)
@@ -781,22 +717,22 @@ def sheet_self_contacts_at(
         tri = faces[f]
         if tri[0] == i or tri[1] == i or tri[2] == i:
             continue
-        x0 = x[tri[0] - off]
+        x0 = x[tri[0]]
         if wp.length(xi - x0) > reach + face_reach[f]:
             continue
         if is_partner(i, tri[0], partner_start, partners) or is_partner(i, tri[1], partner_start, partners) \
                 or is_partner(i, tri[2], partner_start, partners):
             continue
-        x1 = x[tri[1] - off]
-        x2 = x[tri[2] - off]
+        x1 = x[tri[1]]
+        x2 = x[tri[2]]
         bc = closest_point_barycentric(xi, x0, x1, x2)
         p = bc[0] * x0 + bc[1] * x1 + bc[2] * x2
         nf = wp.cross(x1 - x0, x2 - x0)
         if wp.length(nf) == zero:
             continue
         nf = wp.normalize(nf)
-        p_prev = bc[0] * x_prev[tri[0] - off] + bc[1] * x_prev[tri[1] - off] + bc[2] * x_prev[tri[2] - off]
-        side = wp.dot(nf, x_prev[i - off] - p_prev)
+        p_prev = bc[0] * x_prev[tri[0]] + bc[1] * x_prev[tri[1]] + bc[2] * x_prev[tri[2]]
+        side = wp.dot(nf, x_prev[i] - p_prev)
         n = nf
         if side < zero:
             n = -nf
@@ -806,16 +742,7 @@ def sheet_self_contacts_at(
         # crossed within a substep
         if sd >= reach or (sd > zero and dist >= reach) or dist >= type(reach)(4.0) * reach:
             continue
-        push_point_from_face(i, tri, bc, n, reach - sd, mu, use_friction, off, x, x_prev, inv_mass, delta, count)
-
-
-@wp.kernel
-def ball_grid_points(x: wp.array(dtype=Any), ball_particle: wp.array(dtype=int),
-                     ball_world: wp.array(dtype=int), world_offset: wp.array(dtype=wp.vec3),
-                     points: wp.array(dtype=wp.vec3)):
-    """Ball centres (float32) moved to a per-world place so that one hash grid serves every world."""
-    b = wp.tid()
-    points[b] = wp.vec3f(x[ball_particle[b]]) + world_offset[ball_world[b]]
+        push_point_from_face(i, tri, bc, n, reach - sd, mu, use_friction, x, x_prev, inv_mass, delta, count)
 
 
 @wp.func
@@ -845,82 +772,73 @@ def ball_pair_push(xi: Any, xpi: Any, wi: Any, ri: Any, mui: Any, xj: Any, xpj: 
 
 
 @wp.func
-def add_ball_pair(b: int, other: int, ip: int, wi: Any, off: int, x: Any, x_prev: Any,
+def add_ball_pair(b: int, other: int, ip: int, wi: Any, x: Any, x_prev: Any,
                   inv_mass: wp.array(dtype=Any), ball_particle: wp.array(dtype=int), ball_radius: wp.array(dtype=Any),
                   ball_friction: wp.array(dtype=Any), use_friction: int, delta: Any, count: Any):
     """Accumulate ball b's share of its push from ball ``other`` (both kernels below)."""
     jp = ball_particle[other]
-    push, hit = ball_pair_push(x[ip - off], x_prev[ip - off], wi, ball_radius[b], ball_friction[b], x[jp - off],
-                               x_prev[jp - off], inv_mass[jp], ball_radius[other], ball_friction[other], use_friction)
+    push, hit = ball_pair_push(x[ip], x_prev[ip], wi, ball_radius[b], ball_friction[b], x[jp],
+                               x_prev[jp], inv_mass[jp], ball_radius[other], ball_friction[other], use_friction)
     if hit > type(wi)(0.0):
-        accumulate(delta, ip - off, push)
-        accumulate(count, ip - off, hit)
-
-
-@wp.kernel
-def ball_ball_contacts(
-    grid: wp.uint64,
-    points: wp.array(dtype=wp.vec3),
-    x: wp.array(dtype=Any),
-    x_prev: wp.array(dtype=Any),
-    inv_mass: wp.array(dtype=Any),
-    ball_particle: wp.array(dtype=int),
-    ball_radius: wp.array(dtype=Any),
-    ball_world: wp.array(dtype=int),
-    ball_friction: wp.array(dtype=Any),
-    query_radius: float,
-    use_friction: int,
-    delta: wp.array(dtype=Any),
-    count: wp.array(dtype=Any),
-):
-    """Ball-ball contacts from hash-grid neighbours; each ball moves only itself (its share).
-    The grid's neighbour order depends on absolute positions, so a world's floating-point sums
-    differ between a batch and a separate run: ``ball_ball_contacts_direct`` is used where
-    worlds have few balls."""
-    b = wp.tid()
-    ip = ball_particle[b]
-    wi = inv_mass[ip]
-    if wi == type(wi)(0.0):
-        return
-    w = ball_world[b]
-    query = wp.hash_grid_query(grid, points[b], query_radius)
-    other = int(0)
-    while wp.hash_grid_query_next(query, other):
-        if other == b or ball_world[other] != w:
-            continue
-        add_ball_pair(b, other, ip, wi, 0, x, x_prev, inv_mass, ball_particle, ball_radius, ball_friction,
-                      use_friction, delta, count)
+        wp.atomic_add(delta, ip, push)
+        wp.atomic_add(count, ip, hit)
 
 
 @wp.func
-def ball_ball_contacts_direct_at(
+def ball_neighbours_at(
     b: int,
-    off: int,
+    x: Any,
+    ball_particle: wp.array(dtype=int),
+    ball_world: wp.array(dtype=int),
+    world_ball_start: wp.array(dtype=int),
+    world_ball_count: wp.array(dtype=int),
+    reach: Any,
+    neighbours: wp.array(dtype=int),
+    neighbour_count: wp.array(dtype=int),
+    capacity: int,
+):
+    """The balls of b's world within ``reach`` of it (centre to centre), in index order, into
+    ``neighbours[b * capacity ...]``: a world's broad phase, once per step. ``capacity`` is the
+    most balls a world has, less one, so no list can overflow."""
+    xb = x[ball_particle[b]]
+    w = ball_world[b]
+    r2 = reach * reach
+    n = int(0)
+    for other in range(world_ball_start[w], world_ball_start[w] + world_ball_count[w]):
+        if other != b:
+            d = x[ball_particle[other]] - xb
+            if wp.dot(d, d) <= r2:
+                neighbours[b * capacity + n] = other
+                n += 1
+    neighbour_count[b] = n
+
+
+@wp.func
+def ball_ball_contacts_at(
+    b: int,
     x: Any,
     x_prev: Any,
     inv_mass: wp.array(dtype=Any),
     ball_particle: wp.array(dtype=int),
     ball_radius: wp.array(dtype=Any),
-    ball_world: wp.array(dtype=int),
     ball_friction: wp.array(dtype=Any),
-    world_ball_start: wp.array(dtype=int),
-    world_ball_count: wp.array(dtype=int),
+    neighbours: wp.array(dtype=int),
+    neighbour_count: wp.array(dtype=int),
+    capacity: int,
     use_friction: int,
     delta: Any,
     count: Any,
 ):
-    """Ball-ball contacts against every other ball of the world, in index order: the same sums
-    in a batch as alone (worlds with few balls; the hash grid serves many)."""
+    """Ball b's contacts with its listed neighbours (``ball_neighbours_at``), in index order: the
+    same sums as a test against every other ball of its world (a ball beyond the list's reach
+    adds nothing), and the same in a batch as alone. Each ball moves only itself (its share)."""
     ip = ball_particle[b]
     wi = inv_mass[ip]
     if wi == type(wi)(0.0):
         return
-    w = ball_world[b]
-    for other in range(world_ball_start[w], world_ball_start[w] + world_ball_count[w]):
-        if other == b:
-            continue
-        add_ball_pair(b, other, ip, wi, off, x, x_prev, inv_mass, ball_particle, ball_radius, ball_friction,
-                      use_friction, delta, count)
+    for k in range(neighbour_count[b]):
+        add_ball_pair(b, neighbours[b * capacity + k], ip, wi, x, x_prev, inv_mass, ball_particle, ball_radius,
+                      ball_friction, use_friction, delta, count)
 
 
 @wp.func
@@ -940,7 +858,6 @@ def static_contact(xi: Any, xp: Any, n: Any, pen: Any, mu: Any, use_friction: in
 @wp.func
 def table_contacts_at(
     i: int,
-    off: int,
     x: Any,
     x_prev: Any,
     inv_mass: wp.array(dtype=Any),
@@ -953,12 +870,12 @@ def table_contacts_at(
     zero = type(table_height)(0.0)
     if inv_mass[i] == zero:
         return
-    xi = x[i - off]
+    xi = x[i]
     pen = table_height + contact_radius[i] - xi[2]
     if pen <= zero:
         return
     up = type(xi)(zero, zero, type(table_height)(1.0))
-    store(x, i - off, static_contact(xi, x_prev[i - off], up, pen, friction[i], use_friction))
+    x[i] = static_contact(xi, x_prev[i], up, pen, friction[i], use_friction)
 
 
 @wp.struct
@@ -1078,7 +995,6 @@ def container_distance_grid(mesh: wp.uint64, section: wp.array(dtype=wp.vec2), s
 @wp.func
 def container_contacts_at(
     i: int,
-    off: int,
     x: Any,
     x_prev: Any,
     inv_mass: wp.array(dtype=Any),
@@ -1103,7 +1019,7 @@ def container_contacts_at(
     mesh = world_mesh[w]
     if mesh == wp.uint64(0):
         return
-    xi = x[i - off]
+    xi = x[i]
     p = wp.vec3f(xi)
     if container_is_far(grid, w, p, float(r) + 1.0e-6):
         return
@@ -1113,22 +1029,19 @@ def container_contacts_at(
     pen = r - type(r)(sd)
     if pen <= zero:
         return
-    store(x, i - off, static_contact(xi, x_prev[i - off], type(xi)(n32), pen, friction[i], use_friction))
+    x[i] = static_contact(xi, x_prev[i], type(xi)(n32), pen, friction[i], use_friction)
 
 
 @wp.func
-def apply_contact_delta_at(i: int, off: int, x: Any, delta: Any, count: Any, zero: Any):
+def apply_contact_delta_at(i: int, x: Any, delta: Any, count: Any):
     """The Jacobi average of particle i's accumulated contact corrections, then the accumulators
-    cleared. ``zero`` (0 in the solver's real type) also tells a float32 from a float64 overload
-    where the state is in tiles: Warp emits every overload of a function under one name, tiles as
-    template parameters, so two overloads that differ only in their tiles' element type would be
-    one C++ function template defined twice."""
-    s = i - off
-    c = count[s]
+    cleared."""
+    c = count[i]
+    zero = type(c)(0.0)
     if c > zero:
-        store(x, s, x[s] + delta[s] / c)
-        store(delta, s, type(delta[s])())
-        store(count, s, zero)
+        x[i] = x[i] + delta[i] / c
+        delta[i] = type(delta[i])()
+        count[i] = zero
 
 
 @wp.kernel
@@ -1181,124 +1094,3 @@ def container_penetration(
     found, sd, normal = container_distance(mesh, grid, w, wp.vec3f(x[i]), max_dist)
     if found:
         out[i] = wp.max(r - type(r)(sd), type(r)(0.0))
-
-
-# ------------------------------------------------------------------------------------------
-# The per-launch path: one launch per colour (constraints) or per family (particles, contacts),
-# thread = element. ``step.py`` runs the same element functions in one launch per step.
-# ------------------------------------------------------------------------------------------
-
-
-@wp.kernel
-def predict(x: wp.array(dtype=Any), v: wp.array(dtype=Any), x_prev: wp.array(dtype=Any),
-            inv_mass: wp.array(dtype=Any), particle_world: wp.array(dtype=int), gravity: wp.array(dtype=Any),
-            mass_damping_per_s: wp.array(dtype=Any), target_prev: wp.array(dtype=Any),
-            target: wp.array(dtype=Any), alpha: Any, h: Any):
-    predict_at(wp.tid(), 0, x, v, x_prev, inv_mass, particle_world, gravity, mass_damping_per_s, target_prev,
-               target, alpha, h)
-
-
-@wp.kernel
-def update_velocity(x: wp.array(dtype=Any), x_prev: wp.array(dtype=Any), v: wp.array(dtype=Any),
-                    inv_mass: wp.array(dtype=Any), h: Any):
-    update_velocity_at(wp.tid(), 0, x, x_prev, v, inv_mass, h)
-
-
-@wp.kernel
-def solve_stretch(x: wp.array(dtype=Any), x_prev: wp.array(dtype=Any), inv_mass: wp.array(dtype=Any),
-                  edges: wp.array(dtype=wp.vec2i), rest: wp.array(dtype=Any), stiffness: wp.array(dtype=Any),
-                  lam: wp.array(dtype=Any), offset: int, h: Any, keep_spin: int):
-    t = wp.tid() + offset
-    solve_stretch_at(t, t, 0, 0, x, x_prev, inv_mass, edges, rest, stiffness, lam, h, keep_spin)
-
-
-@wp.kernel
-def solve_bending(x: wp.array(dtype=Any), x_prev: wp.array(dtype=Any), inv_mass: wp.array(dtype=Any),
-                  hinges: wp.array(dtype=wp.vec4i), rest_angle: wp.array(dtype=Any), stiffness: wp.array(dtype=Any),
-                  lam: wp.array(dtype=Any), offset: int, h: Any, keep_spin: int, spin_reg: Any):
-    t = wp.tid() + offset
-    solve_bending_at(t, t, 0, 0, x, x_prev, inv_mass, hinges, rest_angle, stiffness, lam, h, keep_spin, spin_reg)
-
-
-@wp.kernel
-def damp_stretch(x: wp.array(dtype=Any), v: wp.array(dtype=Any), inv_mass: wp.array(dtype=Any),
-                 edges: wp.array(dtype=wp.vec2i), stiffness: wp.array(dtype=Any), damping_s: wp.array(dtype=Any),
-                 offset: int, h: Any):
-    damp_stretch_at(wp.tid() + offset, 0, 0, x, v, inv_mass, edges, stiffness, damping_s, h)
-
-
-@wp.kernel
-def damp_bending(x: wp.array(dtype=Any), v: wp.array(dtype=Any), inv_mass: wp.array(dtype=Any),
-                 hinges: wp.array(dtype=wp.vec4i), stiffness: wp.array(dtype=Any), damping_s: wp.array(dtype=Any),
-                 offset: int, h: Any):
-    damp_bending_at(wp.tid() + offset, 0, 0, x, v, inv_mass, hinges, stiffness, damping_s, h)
-
-
-@wp.kernel
-def shrink_link_gaps(gap: wp.array(dtype=Any), active: wp.array(dtype=int), close_speed: Any, h: Any):
-    shrink_link_gap_at(wp.tid(), gap, active, close_speed, h)
-
-
-@wp.kernel
-def solve_links(x: wp.array(dtype=Any), inv_mass: wp.array(dtype=Any), links: wp.array(dtype=wp.vec2i),
-                gap: wp.array(dtype=Any), active: wp.array(dtype=int)):
-    solve_link_at(wp.tid(), 0, x, inv_mass, links, gap, active)
-
-
-@wp.kernel
-def ball_sheet_contacts(x: wp.array(dtype=Any), x_prev: wp.array(dtype=Any), inv_mass: wp.array(dtype=Any),
-                        ball_particle: wp.array(dtype=int), ball_radius: wp.array(dtype=Any),
-                        ball_world: wp.array(dtype=int), ball_friction: wp.array(dtype=Any),
-                        faces: wp.array(dtype=wp.vec3i), face_start: wp.array(dtype=int),
-                        face_count: wp.array(dtype=int), face_reach: wp.array(dtype=Any),
-                        sheet_half_thickness: wp.array(dtype=Any), use_friction: int, delta: wp.array(dtype=Any),
-                        count: wp.array(dtype=Any)):
-    b = wp.tid()
-    w = ball_world[b]
-    for f in range(face_start[w], face_start[w] + face_count[w]):  # a ball's faces in their order
-        ball_face_contact_at(b, f, 0, x, x_prev, inv_mass, ball_particle, ball_radius, ball_world, ball_friction, faces,
-                             face_reach, sheet_half_thickness, use_friction, delta, count)
-
-
-@wp.kernel
-def sheet_self_contacts(x: wp.array(dtype=Any), x_prev: wp.array(dtype=Any), inv_mass: wp.array(dtype=Any),
-                        self_particles: wp.array(dtype=int), particle_world: wp.array(dtype=int),
-                        particle_friction: wp.array(dtype=Any), faces: wp.array(dtype=wp.vec3i),
-                        face_start: wp.array(dtype=int), self_face_count: wp.array(dtype=int),
-                        face_reach: wp.array(dtype=Any), sheet_half_thickness: wp.array(dtype=Any),
-                        partner_start: wp.array(dtype=int), partners: wp.array(dtype=int), use_friction: int,
-                        delta: wp.array(dtype=Any), count: wp.array(dtype=Any)):
-    sheet_self_contacts_at(wp.tid(), 0, x, x_prev, inv_mass, self_particles, particle_world, particle_friction, faces,
-                           face_start, self_face_count, face_reach, sheet_half_thickness, partner_start, partners,
-                           use_friction, delta, count)
-
-
-@wp.kernel
-def ball_ball_contacts_direct(x: wp.array(dtype=Any), x_prev: wp.array(dtype=Any), inv_mass: wp.array(dtype=Any),
-                              ball_particle: wp.array(dtype=int), ball_radius: wp.array(dtype=Any),
-                              ball_world: wp.array(dtype=int), ball_friction: wp.array(dtype=Any),
-                              world_ball_start: wp.array(dtype=int), world_ball_count: wp.array(dtype=int),
-                              use_friction: int, delta: wp.array(dtype=Any), count: wp.array(dtype=Any)):
-    ball_ball_contacts_direct_at(wp.tid(), 0, x, x_prev, inv_mass, ball_particle, ball_radius, ball_world,
-                                 ball_friction, world_ball_start, world_ball_count, use_friction, delta, count)
-
-
-@wp.kernel
-def table_contacts(x: wp.array(dtype=Any), x_prev: wp.array(dtype=Any), inv_mass: wp.array(dtype=Any),
-                   contact_radius: wp.array(dtype=Any), friction: wp.array(dtype=Any), table_height: Any,
-                   use_friction: int):
-    table_contacts_at(wp.tid(), 0, x, x_prev, inv_mass, contact_radius, friction, table_height, use_friction)
-
-
-@wp.kernel
-def container_contacts(x: wp.array(dtype=Any), x_prev: wp.array(dtype=Any), inv_mass: wp.array(dtype=Any),
-                       particle_world: wp.array(dtype=int), contact_radius: wp.array(dtype=Any),
-                       friction: wp.array(dtype=Any), world_mesh: wp.array(dtype=wp.uint64), grid: DistanceGrid,
-                       max_dist: float, use_friction: int):
-    container_contacts_at(wp.tid(), 0, x, x_prev, inv_mass, particle_world, contact_radius, friction, world_mesh,
-                          grid, max_dist, use_friction)
-
-
-@wp.kernel
-def apply_contact_deltas(x: wp.array(dtype=Any), delta: wp.array(dtype=Any), count: wp.array(dtype=Any), zero: Any):
-    apply_contact_delta_at(wp.tid(), 0, x, delta, count, zero)

@@ -1,4 +1,4 @@
-"""The XPBD engine: W worlds on one Warp device, advanced by one set of launches per substep.
+"""The XPBD engine: W worlds on one Warp device, every world advanced by a whole step in one launch.
 
 One step of ``dt`` is ``substeps`` substeps of h = dt / substeps (Macklin et al. 2019, "Small
 steps in physics simulation": substeps beat iterations for stiff constraints). Each substep:
@@ -21,21 +21,19 @@ default mesh (4 rings x 72) a roll 120 cost 140 s of CPU against 10.9 s without 
 the held cone's result was unchanged to 0.001 deg / 0.001 mm (no vertex within 1.08 mm of a face
 other than its own and its partners': the overlap's layers meet only at the links; measured).
 
-Two ways to launch the same element functions (setting ``step_kernel``): "one-launch" (default,
-``step.py``) advances every world by a whole step in one kernel, a thread block per world; "per-launch"
-launches each colour and contact family over all worlds. On the CPU the two give the same numbers.
-The one-launch step keeps each world's positions, previous positions and velocities in its block's
-shared memory for the whole step (setting ``world_state`` "shared", where every world has at most
-``step.MAX_PARTICLES`` particles) or in global memory ("global", the default); on the CPU's one
-thread a world, the same numbers again.
+One kernel (``step.py``) advances every world by a whole step, a thread block per world (one
+thread on the CPU, where a launch runs its threads in turn): each phase of a substep is a loop
+over the block's threads, phases apart by a block barrier. An earlier path launched each colour
+and contact family over all worlds; on the CPU the two gave the same numbers bit for bit, and the
+one-launch step was the faster on both devices (cloth at 1024 worlds in float32 on an H200: 1.8x,
+reports/gpu/summary.json),
+so the other was removed (tests/data holds its states, which this step reproduces).
 Container contacts skip the mesh query where a distance grid of the container puts a particle clear
 of the wall (``container_cull``; the same results).
 
-On CUDA the whole step (all substeps) is captured once as a graph and replayed; Warp 1.20 can
-capture on CPU too, which removes per-launch Python overhead there. Everything the host changes
-between steps (link switches, mount targets, inverse masses) lives in arrays, so the graph
-stays valid. On the CPU each constraint family's colours are one launch (``colour_spans``):
-a CPU launch runs its threads in index order, so that is the same Gauss-Seidel sweep.
+The step is captured once as a graph and replayed (on CUDA, and on the CPU, where it removes
+Python's launch overhead). Everything the host changes between steps (link switches, mount
+targets, inverse masses) lives in arrays, so the graph stays valid.
 """
 
 from __future__ import annotations
@@ -45,23 +43,9 @@ import warp as wp
 
 from . import kernels as K
 from .model import WorldsModel, constraint_templates
-from .step import FACE_CHUNK, MAX_PARTICLES, Topology, step_worlds, step_worlds_shared
+from .step import FACE_CHUNK, Topology, step_worlds
 
 __all__ = ["Engine", "elastic_energy_and_gradient"]
-
-
-# Worlds with at most this many balls test every ball pair directly (deterministic, and cheaper
-# than a hash grid for a handful of balls); more use wp.HashGrid.
-DIRECT_BALLS = 64
-
-
-def colour_spans(start, joined: bool) -> list[tuple[int, int]]:
-    """(first, count) launches of a colour-sorted constraint list (``start``: each colour's first
-    index, then the end): one per colour, or with ``joined`` one over every colour."""
-    start = [int(v) for v in start]
-    if joined:
-        return [(start[0], start[-1] - start[0])] if start[-1] > start[0] else []
-    return [(a, b - a) for a, b in zip(start[:-1], start[1:])]
 
 
 def _vec(a, dtype, device):
@@ -111,31 +95,12 @@ class Engine:
         self.contact_radius = _vec(m.contact_radius.astype(f), R, d)
         self.particle_friction = _vec(m.particle_friction.astype(f), R, d)
 
-        self.edges = _vec(m.edges, wp.vec2i, d)
-        self.edge_rest = _vec(m.edge_rest.astype(f), R, d)
-        self.edge_k = _vec(m.edge_k.astype(f), R, d)
-        self.edge_damping = _vec(m.edge_damping_s.astype(f), R, d)
-        self.edge_lambda = wp.zeros(len(m.edges), dtype=R, device=d)
-        self.hinges = _vec(m.hinges, wp.vec4i, d)
-        self.hinge_rest = _vec(m.hinge_rest.astype(f), R, d)
-        self.hinge_k = _vec(m.hinge_k.astype(f), R, d)
-        self.hinge_damping = _vec(m.hinge_damping_s.astype(f), R, d)
-        self.hinge_lambda = wp.zeros(len(m.hinges), dtype=R, device=d)
-
         self.damped = bool((m.edge_damping_s > 0).any() or (m.hinge_damping_s > 0).any())
         self.links = _vec(m.links, wp.vec2i, d)
         self.link_active_host = np.zeros(len(m.links), np.int32)
         self.link_active = _vec(self.link_active_host, int, d)
         self.link_gap = wp.zeros(len(m.links), dtype=R, device=d)
         self.stage = np.zeros(m.n_worlds, np.int64)
-
-        # (first, count) of each launch of a constraint family's sweep. No two constraints of one
-        # colour share a particle, so on a card a colour is one launch of parallel threads. On the
-        # CPU a launch runs its threads one after another in index order, and the constraints lie
-        # colour after colour: one launch over them all is the same colour-by-colour sweep, the
-        # same numbers with a fraction of the launches (one CPU world is launch-bound).
-        self.edge_spans = colour_spans(m.edge_colour_start, joined=d.is_cpu)
-        self.hinge_spans = colour_spans(m.hinge_colour_start, joined=d.is_cpu)
 
         self.n_balls = len(m.ball_particle)
         self.use_friction = int(any(e.friction for e in m.effects))
@@ -164,29 +129,20 @@ class Engine:
             self.ball_radius = _vec(m.ball_radius.astype(f), R, d)
             self.ball_friction = _vec(m.ball_friction.astype(f), R, d)
             self.penetration = wp.zeros(self.n_balls, dtype=R, device=d)
-        # Worlds of at most DIRECT_BALLS balls test every pair (in index order: a batch sums as a
-        # separate run does); more balls use the hash grid.
-        self.ball_direct = self.use_ball_ball and int(np.max(m.n_balls)) <= DIRECT_BALLS
-        if self.ball_direct:
+        if self.use_ball_ball:
+            # each ball's neighbours, listed once per step from positions at its start: room for a
+            # step's travel at up to ``ball_speed_bound`` m/s on both balls
             self.world_ball_start = _vec(np.concatenate([[0], np.cumsum(m.n_balls)[:-1]]).astype(np.int32), int, d)
             self.world_ball_count = _vec(np.asarray(m.n_balls, np.int32), int, d)
-        if self.use_ball_ball and not self.ball_direct:
-            self.world_offset = _vec(m.world_offset.astype(np.float32), wp.vec3, d)
-            self.grid_points = wp.zeros(self.n_balls, dtype=wp.vec3, device=d)
-            r_max = float(m.ball_radius.max())
-            # Neighbours are found on positions from the step's start: leave room for a step's
-            # travel at up to ``ball_speed_bound`` m/s on both balls.
+            self.neighbour_capacity = max(1, int(np.max(m.n_balls)) - 1)  # every other ball of the biggest world
+            self.neighbours = wp.zeros(self.n_balls * self.neighbour_capacity, dtype=int, device=d)
+            self.neighbour_count = wp.zeros(self.n_balls, dtype=int, device=d)
             margin = 2.0 * float(settings["ball_speed_bound"]) * self.dt
-            self.grid_query_radius = 2.0 * r_max + margin
-            self.grid = wp.HashGrid(128, 128, 128, device=d)
+            self.neighbour_reach = 2.0 * float(m.ball_radius.max()) + margin
+        else:
+            self.neighbour_capacity, self.neighbour_reach = 1, 0.0
         self._build_containers()
-        # Worlds of more balls than DIRECT_BALLS (rice) keep the per-launch step and its hash grid:
-        # the one-launch step meets a world's balls pair by pair.
-        self.one_launch = (str(settings.get("step_kernel", "one-launch")) == "one-launch"
-                           and not (self.use_ball_ball and not self.ball_direct))
-        self.shared_state = False  # the one-launch step's world state in shared memory (``_build_topology``)
-        if self.one_launch:
-            self._build_topology()
+        self._build_topology()
         self.keep_spin = int(bool(settings.get("conserve_angular_momentum", True)))
         self.graph = None
         self._want_graph = bool(settings["graph"])
@@ -199,10 +155,6 @@ class Engine:
         W = m.n_worlds
         # A CUDA block per world; on the CPU one thread (a CPU launch runs threads in turn).
         self.block = 1 if d.is_cpu else int(self.settings.get("threads_per_world", 64))
-        # The world's state in shared memory for the step, where every world's fits the tiles.
-        self.shared_state = (str(self.settings.get("world_state", "global")) == "shared"
-                             and int(np.max(m.n_sheet + m.n_balls)) <= MAX_PARTICLES)
-        self.step_worlds_kernel = step_worlds_shared if self.shared_state else step_worlds
         e = constraint_templates(m.edges, m.edge_colour_start, m.particle_world, m.particle_start,
                                  m.edge_rest.astype(f), m.edge_k.astype(f), m.edge_damping_s.astype(f))
         hg = constraint_templates(m.hinges, m.hinge_colour_start, m.particle_world, m.particle_start,
@@ -238,9 +190,9 @@ class Engine:
         if not hasattr(self, "world_ball_start"):
             self.world_ball_start = _vec(np.concatenate([[0], np.cumsum(m.n_balls)[:-1]]).astype(np.int32), int, d)
             self.world_ball_count = _vec(np.asarray(m.n_balls, np.int32), int, d)
-        self.one_launch_ball_ball = int(self.use_ball_ball)  # at most DIRECT_BALLS a world: pair by pair
         # Arrays of features no world has: empty stand-ins (no loop reaches them).
         for name, dtype in (("delta", self.vec), ("count", R), ("ball_particle", int), ("ball_world", int),
+                            ("neighbours", int), ("neighbour_count", int),
                             ("ball_radius", R), ("ball_friction", R), ("faces", wp.vec3i), ("face_start", int),
                             ("face_count", int), ("face_reach", R), ("half_thickness", R), ("self_particles", int),
                             ("self_face_count", int), ("partner_start", int), ("partners", int)):
@@ -250,13 +202,14 @@ class Engine:
     def _launch_one_step(self) -> None:
         R = self.real
         m = self.model
-        features = wp.vec4i(int(self.use_ball_sheet), self.one_launch_ball_ball, int(self.use_self),
+        features = wp.vec4i(int(self.use_ball_sheet), int(self.use_ball_ball), int(self.use_self),
                             int(self.use_container))
         inputs = [self.topology, *self.t_edge, self.w_edge_lambda, *self.t_hinge, self.w_hinge_lambda,
                   self.x, self.x_prev, self.v, self.target, self.target_prev, self.inv_mass, self.particle_world,
                   self.gravity, self.mass_damping, self.links, self.link_gap, self.link_active,
                   self.ball_particle, self.ball_radius, self.ball_world, self.ball_friction, self.world_ball_start,
-                  self.world_ball_count, self.faces, self.face_start, self.face_count, self.face_reach,
+                  self.world_ball_count, self.neighbours, self.neighbour_count, self.neighbour_capacity,
+                  R(self.neighbour_reach), self.faces, self.face_start, self.face_count, self.face_reach,
                   self.half_thickness, self.chunk_centre, self.chunk_reach, self.self_particles, self.self_face_count,
                   self.partner_start, self.partners,
                   self.contact_radius, self.particle_friction, self.world_mesh, self.container_grid,
@@ -264,11 +217,9 @@ class Engine:
                   self.keep_spin, int(self.damped), R(self.h), self.substeps, self.iterations,
                   R(self.settings["link_close_speed"]), R(1e-6 if self.precision == "float64" else 1e-3),
                   self.block]
-        kernel = self.step_worlds_kernel
+        kernel = step_worlds
         if self._registering:
             wp.overload(kernel, kernel.infer_argument_types(inputs))
-        elif self.shared_state:
-            wp.launch_tiled(kernel, dim=[m.n_worlds], inputs=inputs, device=self.device, block_dim=self.block)
         else:
             wp.launch(kernel, m.n_worlds * self.block, inputs, device=self.device, block_dim=self.block)
 
@@ -379,114 +330,22 @@ class Engine:
         launch nothing."""
         self._registering = True
         try:
-            self._launch_step()
-            if self.use_ball_ball and not self.ball_direct and not self.one_launch:
-                self._rebuild_grid()
+            self._launch_one_step()
             self.container_penetration()
             self.ball_penetration()
         finally:
             self._registering = False
 
-    def _launch_substep(self, k: int) -> None:
-        R = self.real
-        h = R(self.h)
-        n = len(self.model.x0)
-        alpha = R((k + 1) / self.substeps)
-        self._launch(K.predict, n, [self.x, self.v, self.x_prev, self.inv_mass, self.particle_world,
-                                    self.gravity, self.mass_damping, self.target_prev, self.target,
-                                    alpha, h])
-        if len(self.model.links):
-            self._launch(K.shrink_link_gaps, len(self.model.links),
-                         [self.link_gap, self.link_active, R(self.settings["link_close_speed"]), h])
-        self.edge_lambda.zero_()
-        self.hinge_lambda.zero_()
-        for _ in range(self.iterations):
-            for first, count in self.hinge_spans:
-                self._launch(K.solve_bending, count,
-                             [self.x, self.x_prev, self.inv_mass, self.hinges, self.hinge_rest, self.hinge_k,
-                              self.hinge_lambda, first, h, self.keep_spin,
-                              R(1e-6 if self.precision == "float64" else 1e-3)])
-            for first, count in self.edge_spans:
-                self._launch(K.solve_stretch, count,
-                             [self.x, self.x_prev, self.inv_mass, self.edges, self.edge_rest, self.edge_k,
-                              self.edge_lambda, first, h, self.keep_spin])
-            self._launch_contacts()
-            if len(self.model.links):
-                self._launch(K.solve_links, len(self.model.links),
-                             [self.x, self.inv_mass, self.links, self.link_gap, self.link_active])
-        self._launch(K.update_velocity, n, [self.x, self.x_prev, self.v, self.inv_mass, h])
-        if self.damped:
-            for first, count in self.hinge_spans:
-                self._launch(K.damp_bending, count,
-                             [self.x, self.v, self.inv_mass, self.hinges, self.hinge_k, self.hinge_damping,
-                              first, h])
-            for first, count in self.edge_spans:
-                self._launch(K.damp_stretch, count,
-                             [self.x, self.v, self.inv_mass, self.edges, self.edge_k, self.edge_damping,
-                              first, h])
-
-    def _launch_contacts(self) -> None:
-        if self.use_ball_sheet:
-            self._launch(K.ball_sheet_contacts, self.n_balls,
-                         [self.x, self.x_prev, self.inv_mass, self.ball_particle, self.ball_radius, self.ball_world,
-                          self.ball_friction, self.faces, self.face_start, self.face_count, self.face_reach,
-                          self.half_thickness, self.use_friction, self.delta, self.count])
-        if self.ball_direct:
-            self._launch(K.ball_ball_contacts_direct, self.n_balls,
-                         [self.x, self.x_prev, self.inv_mass, self.ball_particle, self.ball_radius, self.ball_world,
-                          self.ball_friction, self.world_ball_start, self.world_ball_count, self.use_friction,
-                          self.delta, self.count])
-        elif self.use_ball_ball:
-            self._launch(K.ball_ball_contacts, self.n_balls,
-                         [wp.uint64(self.grid.id), self.grid_points, self.x, self.x_prev, self.inv_mass, self.ball_particle,
-                          self.ball_radius, self.ball_world, self.ball_friction, self.grid_query_radius,
-                          self.use_friction, self.delta, self.count])
-        if self.use_self:
-            self._launch(K.sheet_self_contacts, len(self.model.self_particles),
-                         [self.x, self.x_prev, self.inv_mass, self.self_particles, self.particle_world,
-                          self.particle_friction, self.faces, self.face_start, self.self_face_count,
-                          self.face_reach, self.half_thickness, self.partner_start, self.partners,
-                          self.use_friction, self.delta, self.count])
-        if self.use_ball_sheet or self.use_ball_ball or self.use_self:
-            self._launch(K.apply_contact_deltas, len(self.model.x0),
-                         [self.x, self.delta, self.count, self.real(0.0)])
-        if self.use_container:
-            self._launch(K.container_contacts, len(self.model.x0),
-                         [self.x, self.x_prev, self.inv_mass, self.particle_world, self.contact_radius,
-                          self.particle_friction, self.world_mesh, self.container_grid, self.container_query_m,
-                          self.use_friction])
-        if self.use_table:
-            self._launch(K.table_contacts, len(self.model.x0),
-                         [self.x, self.x_prev, self.inv_mass, self.contact_radius, self.particle_friction,
-                          self.real(self.table_height), self.use_friction])
-
-    def _launch_step(self) -> None:
-        if self.one_launch:
-            self._launch_one_step()
-            return
-        for k in range(self.substeps):
-            self._launch_substep(k)
-        if not self._registering:
-            wp.copy(self.target_prev, self.target)
-
-    def _rebuild_grid(self) -> None:
-        self._launch(K.ball_grid_points, self.n_balls,
-                     [self.x, self.ball_particle, self.ball_world, self.world_offset, self.grid_points])
-        if not self._registering:
-            self.grid.build(self.grid_points, self.grid_query_radius)
-
     def step(self, n: int) -> None:
         self._x_host = None
         self._prev_is_target = True
         for _ in range(int(n)):
-            if self.use_ball_ball and not self.ball_direct and not self.one_launch:
-                self._rebuild_grid()
             if self.graph is None and self._want_graph:
                 self._capture()
             if self.graph is not None:
                 wp.capture_launch(self.graph)
             else:
-                self._launch_step()
+                self._launch_one_step()
 
     def _capture(self) -> None:
         """Record one step's launches as a graph (nothing runs: ``step`` replays it).
@@ -497,12 +356,9 @@ class Engine:
         overloads they have so far, and those builds match neither a later load nor a kernel
         cache made where nothing captures (the CPU)."""
         try:
-            if self.one_launch:
-                wp.load_module(self.step_worlds_kernel.module, device=self.device, block_dim=self.block)
-            else:
-                wp.load_module(K.predict.module, device=self.device)
+            wp.load_module(step_worlds.module, device=self.device, block_dim=self.block)
             with wp.ScopedCapture(device=self.device, force_module_load=False) as capture:
-                self._launch_step()
+                self._launch_one_step()
         except Exception as err:  # capture is an optimisation: fall back to plain launches
             self._want_graph = False
             self.capture_error = f"{type(err).__name__}: {err}"
@@ -564,8 +420,8 @@ class Engine:
     def get_state(self) -> dict[str, np.ndarray]:
         """Everything the next substep reads (copies, in the engine's own precision).
 
-        Constraint multipliers, contact accumulators and the ball hash grid are rebuilt at every
-        substep or step, so they are not state."""
+        Constraint multipliers, contact accumulators and the balls' neighbour lists are rebuilt at
+        every substep or step, so they are not state."""
         return {
             "x": self.x.numpy().copy(), "v": self.v.numpy().copy(), "target": self.target_host.copy(),
             "target_prev": self.target_prev_host.copy(), "inv_mass": self.inv_mass_host.copy(),

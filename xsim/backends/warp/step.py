@@ -3,37 +3,23 @@
 Thread block = world (``block`` threads). Inside, each phase of a substep (prediction, each colour
 of bending and of stretch, contacts, links, velocities, damping colours) is a loop strided over the
 block's threads, and phases are separated by a block barrier. The element functions are
-``kernels.py``'s, so the arithmetic is the per-launch path's, element for element.
+``kernels.py``'s.
 
 Constraint topology is per *template* (worlds with equal hands and effects share one): local
 particle indices, rest values, stiffness, colour offsets; a world reads its template through the
 cache instead of a copy of its own. Multipliers are per world.
 
-Where the world's changing state lives for the step (setting ``world_state``):
+A world's changing state (positions, previous positions, velocities, contact accumulators) stays
+in the global arrays: a copy in the block's shared memory for the whole step was built and measured
+on an H100 and gained nothing (cloth float32 1.00x at 1024 worlds, 0.75x at 1 and 64; the scoop's
+control step slower at 12 worlds; reports/gpu/summary.json), so it was removed.
 
-- ``step_worlds_shared`` ("shared"): the block copies its world's positions, previous positions
-  and velocities into shared memory once at the start of the step, zeroes its contact
-  accumulators (delta, count) there, runs every substep on those tiles and writes positions,
-  previous positions and velocities back once at the end; constraints then read their vertices
-  from shared memory instead of global memory (L1/L2). The tiles hold ``MAX_PARTICLES`` particles
-  (a compile-time size), so a batch with a bigger world takes the other kernel. Shared memory per
-  block: ``MAX_PARTICLES`` x (four vec3 + one scalar) = 512 x 13 x 8 = 53,248 bytes in float64,
-  26,624 bytes in float32 (above CUDA's 48 KB static limit in float64: Warp configures the
-  kernel's dynamic shared memory; Hopper allows 227 KB per block).
-- ``step_worlds`` ("global", the default): the state stays in the global arrays.
-
-"shared" is opt-in until measured on a card. State writes go through ``kernels.store``: Warp's
-own element assignment into a shared tile ends with a block barrier, which inside this body's
-per-thread loops and branches hung the card's blocks and paired the CPU fibers' barriers wrongly;
-with ``store`` a block of 64 cooperative CPU threads (``wp.config.enable_cpu_blocks``) reproduces
-the one-thread roll bit for bit in both states (``benchmarks/warp_block_check.py``, and a slow test).
-
-Both run one body, ``advance_world``, which indexes the state as ``x[i - off]`` (``off`` = the
-world's first particle for the tiles, 0 for the arrays): the same element functions, in the same
-order, so on the CPU both give the per-launch step's numbers bit for bit.
+Ball-ball contacts: each ball's neighbours within reach of a step's travel (its world's balls in
+index order, ``kernels.ball_neighbours_at``) are listed once per step, then every iteration meets
+only those: the same sums as a test of every pair, in a batch as alone, for any number of balls.
 
 On the CPU a launch runs its threads one after another, so the block is one thread (the barrier
-is then a no-op) and a world's elements run in the per-launch path's order: the same numbers. On
+is then a no-op) and a world's elements run colour after colour in index order. On
 CUDA every thread of a block must reach every ``block_sync``: the body has no ``return`` and its
 barriers sit only in loops whose bounds are the same for the whole block.
 """
@@ -44,10 +30,10 @@ from typing import Any
 
 import warp as wp
 
-from .kernels import (DistanceGrid, apply_contact_delta_at, store, ball_ball_contacts_direct_at, ball_face_contact_at,
-                      container_contacts_at, damp_bending_at, damp_stretch_at, predict_at, sheet_self_contacts_at,
-                      shrink_link_gap_at, solve_bending_at, solve_link_at, solve_stretch_at, table_contacts_at,
-                      update_velocity_at)
+from .kernels import (DistanceGrid, apply_contact_delta_at, ball_ball_contacts_at, ball_face_contact_at,
+                      ball_neighbours_at, container_contacts_at, damp_bending_at, damp_stretch_at, predict_at,
+                      sheet_self_contacts_at, shrink_link_gap_at, solve_bending_at, solve_link_at, solve_stretch_at,
+                      table_contacts_at, update_velocity_at)
 
 
 # The CUDA block a world gets by default (``threads_per_world``): the module is built for it, so
@@ -55,10 +41,6 @@ from .kernels import (DistanceGrid, apply_contact_delta_at, store, ball_ball_con
 THREADS_PER_WORLD = 64
 # Forward only: nothing differentiates the step (the backward kernels doubled its compile time).
 wp.set_module_options({"block_dim": THREADS_PER_WORLD, "enable_backward": False})
-
-# Particles (sheet and balls) a world may have for ``step_worlds_shared``: the length of its
-# shared-memory tiles (a compile-time constant).
-MAX_PARTICLES = 512
 
 
 @wp.func_native(snippet="WP_TILE_SYNC();")
@@ -95,17 +77,17 @@ CHUNK_SLACK_M = 1.0e-6
 
 
 @wp.func
-def chunk_bound_at(c: int, ch0: int, f0: int, n_faces: int, off: int, x: Any, faces: wp.array(dtype=wp.vec3i),
+def chunk_bound_at(c: int, ch0: int, f0: int, n_faces: int, x: Any, faces: wp.array(dtype=wp.vec3i),
                    face_reach: wp.array(dtype=Any), centre: Any, reach: Any):
     """Chunk ``c`` of a world (faces f0 + 16 c ...): its centre (the first face's first vertex)
     and the largest |first vertex - centre| + face reach over its faces, so that a ball farther
     than that plus its own reach from the centre passes no face's own test."""
     a = f0 + c * FACE_CHUNK
     b = wp.min(a + FACE_CHUNK, f0 + n_faces)
-    x0 = x[faces[a][0] - off]
+    x0 = x[faces[a][0]]
     r = face_reach[a]
     for f in range(a + 1, b):
-        r = wp.max(r, wp.length(x[faces[f][0] - off] - x0) + face_reach[f])
+        r = wp.max(r, wp.length(x[faces[f][0]] - x0) + face_reach[f])
     centre[ch0 + c] = x0
     reach[ch0 + c] = r
 
@@ -118,20 +100,21 @@ def chunk_is_clear(ball: Any, reach: Any, centre: Any, chunk_reach: Any):
     return wp.length(ball - centre) > reach + chunk_reach + type(reach)(CHUNK_SLACK_M)
 
 
-@wp.func
-def advance_world(
-    w: int, lane: int, off: int, x: Any, x_prev: Any, v: Any, delta: Any, count: Any,
+@wp.kernel
+def step_worlds(
     top: Topology,
     edge_rest: wp.array(dtype=Any), edge_k: wp.array(dtype=Any), edge_damping: wp.array(dtype=Any),
     edge_lambda: wp.array(dtype=Any),
     hinge_rest: wp.array(dtype=Any), hinge_k: wp.array(dtype=Any), hinge_damping: wp.array(dtype=Any),
     hinge_lambda: wp.array(dtype=Any),
+    x: wp.array(dtype=Any), x_prev: wp.array(dtype=Any), v: wp.array(dtype=Any),
     target: wp.array(dtype=Any), target_prev: wp.array(dtype=Any), inv_mass: wp.array(dtype=Any),
     particle_world: wp.array(dtype=int), gravity: wp.array(dtype=Any), mass_damping: wp.array(dtype=Any),
     links: wp.array(dtype=wp.vec2i), link_gap: wp.array(dtype=Any), link_active: wp.array(dtype=int),
     ball_particle: wp.array(dtype=int), ball_radius: wp.array(dtype=Any), ball_world: wp.array(dtype=int),
     ball_friction: wp.array(dtype=Any), world_ball_start: wp.array(dtype=int),
-    world_ball_count: wp.array(dtype=int),
+    world_ball_count: wp.array(dtype=int), neighbours: wp.array(dtype=int), neighbour_count: wp.array(dtype=int),
+    neighbour_capacity: int, neighbour_reach: Any,
     faces: wp.array(dtype=wp.vec3i), face_start: wp.array(dtype=int), face_count: wp.array(dtype=int),
     face_reach: wp.array(dtype=Any), half_thickness: wp.array(dtype=Any),
     chunk_centre: wp.array(dtype=Any), chunk_reach: wp.array(dtype=Any),
@@ -139,11 +122,16 @@ def advance_world(
     partners: wp.array(dtype=int),
     contact_radius: wp.array(dtype=Any), particle_friction: wp.array(dtype=Any),
     world_mesh: wp.array(dtype=wp.uint64), grid: DistanceGrid, container_query_m: float, table_height: Any,
+    delta: wp.array(dtype=Any), count: wp.array(dtype=Any),
     features: wp.vec4i,  # ball-sheet, ball-ball, self-collision, container
     use_table: int, use_friction: int, keep_spin: int, damped: int,
     h: Any, substeps: int, iterations: int, close_speed: Any, spin_reg: Any, block: int,
 ):
-    """World ``w``'s whole step, run by its block's thread ``lane``; its state at ``x[i - off]``."""
+    """Every world's whole step, ``block`` threads a world (``worlds * block`` threads); thread
+    ``lane`` of world ``w``."""
+    tid = wp.tid()
+    w = tid // block
+    lane = tid - w * block
     p0 = top.world_particle_start[w]
     p1 = p0 + top.world_particle_count[w]
     l0 = top.world_link_start[w]
@@ -168,10 +156,15 @@ def advance_world(
     use_self = features[2] != 0 and s1 > s0
     use_deltas = use_ball_sheet or use_ball_ball or use_self
     use_container = features[3] != 0
+    if use_ball_ball:
+        for b in range(b0 + lane, b1, block):
+            ball_neighbours_at(b, x, ball_particle, ball_world, world_ball_start, world_ball_count,
+                               neighbour_reach, neighbours, neighbour_count, neighbour_capacity)
+        block_sync()
     for k in range(substeps):
         alpha = type(h)(k + 1) / type(h)(substeps)
         for i in range(p0 + lane, p1, block):
-            predict_at(i, off, x, v, x_prev, inv_mass, particle_world, gravity, mass_damping, target_prev, target,
+            predict_at(i, x, v, x_prev, inv_mass, particle_world, gravity, mass_damping, target_prev, target,
                        alpha, h)
         for l in range(l0 + lane, l1, block):
             shrink_link_gap_at(l, link_gap, link_active, close_speed, h)
@@ -183,12 +176,12 @@ def advance_world(
         for it in range(iterations):
             for c in range(top.n_hinge_colours):
                 for t in range(top.hinge_colour_start[hc0 + c] + lane, top.hinge_colour_start[hc0 + c + 1], block):
-                    solve_bending_at(t, h_lam + t, p0, off, x, x_prev, inv_mass, top.hinges, hinge_rest, hinge_k,
+                    solve_bending_at(t, h_lam + t, p0, x, x_prev, inv_mass, top.hinges, hinge_rest, hinge_k,
                                      hinge_lambda, h, keep_spin, spin_reg)
                 block_sync()
             for c in range(top.n_edge_colours):
                 for t in range(top.edge_colour_start[ec0 + c] + lane, top.edge_colour_start[ec0 + c + 1], block):
-                    solve_stretch_at(t, e_lam + t, p0, off, x, x_prev, inv_mass, top.edges, edge_rest, edge_k,
+                    solve_stretch_at(t, e_lam + t, p0, x, x_prev, inv_mass, top.edges, edge_rest, edge_k,
                                      edge_lambda, h, keep_spin)
                 block_sync()
             if use_ball_sheet:
@@ -196,26 +189,25 @@ def advance_world(
                 # chunk) pairs over the block, ball after ball, chunks and their faces in order
                 # (the faces a ball meets in the order of a test of every face: the same sums).
                 for c in range(lane, n_chunks, block):
-                    chunk_bound_at(c, ch0, f0, n_faces, off, x, faces, face_reach, chunk_centre, chunk_reach)
+                    chunk_bound_at(c, ch0, f0, n_faces, x, faces, face_reach, chunk_centre, chunk_reach)
                 block_sync()
                 for t in range(lane, (b1 - b0) * n_chunks, block):
                     k = t // n_chunks
                     c = t - k * n_chunks
                     b = b0 + k
-                    if not chunk_is_clear(x[ball_particle[b] - off], ball_radius[b] + half_thickness[w],
+                    if not chunk_is_clear(x[ball_particle[b]], ball_radius[b] + half_thickness[w],
                                           chunk_centre[ch0 + c], chunk_reach[ch0 + c]):
                         for f in range(f0 + c * FACE_CHUNK, wp.min(f0 + (c + 1) * FACE_CHUNK, f0 + n_faces)):
-                            ball_face_contact_at(b, f, off, x, x_prev, inv_mass, ball_particle, ball_radius,
+                            ball_face_contact_at(b, f, x, x_prev, inv_mass, ball_particle, ball_radius,
                                                  ball_world, ball_friction, faces, face_reach, half_thickness,
                                                  use_friction, delta, count)
             if use_ball_ball:
                 for b in range(b0 + lane, b1, block):
-                    ball_ball_contacts_direct_at(b, off, x, x_prev, inv_mass, ball_particle, ball_radius, ball_world,
-                                                 ball_friction, world_ball_start, world_ball_count, use_friction,
-                                                 delta, count)
+                    ball_ball_contacts_at(b, x, x_prev, inv_mass, ball_particle, ball_radius, ball_friction,
+                                          neighbours, neighbour_count, neighbour_capacity, use_friction, delta, count)
             if use_self:
                 for s in range(s0 + lane, s1, block):
-                    sheet_self_contacts_at(s, off, x, x_prev, inv_mass, self_particles, particle_world,
+                    sheet_self_contacts_at(s, x, x_prev, inv_mass, self_particles, particle_world,
                                            particle_friction, faces, face_start, self_face_count, face_reach,
                                            half_thickness, partner_start, partners, use_friction, delta, count)
             block_sync()
@@ -223,127 +215,30 @@ def advance_world(
             # path's order; each touches only its own particle).
             for i in range(p0 + lane, p1, block):
                 if use_deltas:
-                    apply_contact_delta_at(i, off, x, delta, count, type(h)(0.0))
+                    apply_contact_delta_at(i, x, delta, count)
                 if use_container:
-                    container_contacts_at(i, off, x, x_prev, inv_mass, particle_world, contact_radius,
+                    container_contacts_at(i, x, x_prev, inv_mass, particle_world, contact_radius,
                                           particle_friction, world_mesh, grid, container_query_m, use_friction)
                 if use_table != 0:
-                    table_contacts_at(i, off, x, x_prev, inv_mass, contact_radius, particle_friction, table_height,
+                    table_contacts_at(i, x, x_prev, inv_mass, contact_radius, particle_friction, table_height,
                                       use_friction)
             block_sync()
             for l in range(l0 + lane, l1, block):
-                solve_link_at(l, off, x, inv_mass, links, link_gap, link_active)
+                solve_link_at(l, x, inv_mass, links, link_gap, link_active)
             block_sync()
         for i in range(p0 + lane, p1, block):
-            update_velocity_at(i, off, x, x_prev, v, inv_mass, h)
+            update_velocity_at(i, x, x_prev, v, inv_mass, h)
         block_sync()
         if damped != 0:
             for c in range(top.n_hinge_colours):
                 for t in range(top.hinge_colour_start[hc0 + c] + lane, top.hinge_colour_start[hc0 + c + 1], block):
-                    damp_bending_at(t, p0, off, x, v, inv_mass, top.hinges, hinge_k, hinge_damping, h)
+                    damp_bending_at(t, p0, x, v, inv_mass, top.hinges, hinge_k, hinge_damping, h)
                 block_sync()
             for c in range(top.n_edge_colours):
                 for t in range(top.edge_colour_start[ec0 + c] + lane, top.edge_colour_start[ec0 + c + 1], block):
-                    damp_stretch_at(t, p0, off, x, v, inv_mass, top.edges, edge_k, edge_damping, h)
+                    damp_stretch_at(t, p0, x, v, inv_mass, top.edges, edge_k, edge_damping, h)
                 block_sync()
     for i in range(p0 + lane, p1, block):
         target_prev[i] = target[i]
 
 
-@wp.kernel
-def step_worlds(
-    top: Topology,
-    edge_rest: wp.array(dtype=Any), edge_k: wp.array(dtype=Any), edge_damping: wp.array(dtype=Any),
-    edge_lambda: wp.array(dtype=Any),
-    hinge_rest: wp.array(dtype=Any), hinge_k: wp.array(dtype=Any), hinge_damping: wp.array(dtype=Any),
-    hinge_lambda: wp.array(dtype=Any),
-    x: wp.array(dtype=Any), x_prev: wp.array(dtype=Any), v: wp.array(dtype=Any),
-    target: wp.array(dtype=Any), target_prev: wp.array(dtype=Any), inv_mass: wp.array(dtype=Any),
-    particle_world: wp.array(dtype=int), gravity: wp.array(dtype=Any), mass_damping: wp.array(dtype=Any),
-    links: wp.array(dtype=wp.vec2i), link_gap: wp.array(dtype=Any), link_active: wp.array(dtype=int),
-    ball_particle: wp.array(dtype=int), ball_radius: wp.array(dtype=Any), ball_world: wp.array(dtype=int),
-    ball_friction: wp.array(dtype=Any), world_ball_start: wp.array(dtype=int),
-    world_ball_count: wp.array(dtype=int),
-    faces: wp.array(dtype=wp.vec3i), face_start: wp.array(dtype=int), face_count: wp.array(dtype=int),
-    face_reach: wp.array(dtype=Any), half_thickness: wp.array(dtype=Any),
-    chunk_centre: wp.array(dtype=Any), chunk_reach: wp.array(dtype=Any),
-    self_particles: wp.array(dtype=int), self_face_count: wp.array(dtype=int), partner_start: wp.array(dtype=int),
-    partners: wp.array(dtype=int),
-    contact_radius: wp.array(dtype=Any), particle_friction: wp.array(dtype=Any),
-    world_mesh: wp.array(dtype=wp.uint64), grid: DistanceGrid, container_query_m: float, table_height: Any,
-    delta: wp.array(dtype=Any), count: wp.array(dtype=Any),
-    features: wp.vec4i,  # ball-sheet, ball-ball, self-collision, container
-    use_table: int, use_friction: int, keep_spin: int, damped: int,
-    h: Any, substeps: int, iterations: int, close_speed: Any, spin_reg: Any, block: int,
-):
-    """The state in global memory (``world_state`` "global"); launched over ``worlds * block`` threads."""
-    tid = wp.tid()
-    w = tid // block
-    lane = tid - w * block
-    advance_world(w, lane, 0, x, x_prev, v, delta, count, top, edge_rest, edge_k, edge_damping, edge_lambda,
-                  hinge_rest, hinge_k, hinge_damping, hinge_lambda,
-                  target, target_prev, inv_mass, particle_world, gravity, mass_damping, links, link_gap,
-                  link_active, ball_particle, ball_radius, ball_world, ball_friction, world_ball_start,
-                  world_ball_count, faces, face_start, face_count, face_reach, half_thickness,
-                  chunk_centre, chunk_reach, self_particles, self_face_count, partner_start, partners, contact_radius,
-                  particle_friction, world_mesh, grid, container_query_m, table_height, features,
-                  use_table, use_friction, keep_spin, damped, h, substeps, iterations, close_speed,
-                  spin_reg, block)
-
-
-@wp.kernel
-def step_worlds_shared(
-    top: Topology,
-    edge_rest: wp.array(dtype=Any), edge_k: wp.array(dtype=Any), edge_damping: wp.array(dtype=Any),
-    edge_lambda: wp.array(dtype=Any),
-    hinge_rest: wp.array(dtype=Any), hinge_k: wp.array(dtype=Any), hinge_damping: wp.array(dtype=Any),
-    hinge_lambda: wp.array(dtype=Any),
-    x: wp.array(dtype=Any), x_prev: wp.array(dtype=Any), v: wp.array(dtype=Any),
-    target: wp.array(dtype=Any), target_prev: wp.array(dtype=Any), inv_mass: wp.array(dtype=Any),
-    particle_world: wp.array(dtype=int), gravity: wp.array(dtype=Any), mass_damping: wp.array(dtype=Any),
-    links: wp.array(dtype=wp.vec2i), link_gap: wp.array(dtype=Any), link_active: wp.array(dtype=int),
-    ball_particle: wp.array(dtype=int), ball_radius: wp.array(dtype=Any), ball_world: wp.array(dtype=int),
-    ball_friction: wp.array(dtype=Any), world_ball_start: wp.array(dtype=int),
-    world_ball_count: wp.array(dtype=int),
-    faces: wp.array(dtype=wp.vec3i), face_start: wp.array(dtype=int), face_count: wp.array(dtype=int),
-    face_reach: wp.array(dtype=Any), half_thickness: wp.array(dtype=Any),
-    chunk_centre: wp.array(dtype=Any), chunk_reach: wp.array(dtype=Any),
-    self_particles: wp.array(dtype=int), self_face_count: wp.array(dtype=int), partner_start: wp.array(dtype=int),
-    partners: wp.array(dtype=int),
-    contact_radius: wp.array(dtype=Any), particle_friction: wp.array(dtype=Any),
-    world_mesh: wp.array(dtype=wp.uint64), grid: DistanceGrid, container_query_m: float, table_height: Any,
-    delta: wp.array(dtype=Any), count: wp.array(dtype=Any),
-    features: wp.vec4i,  # ball-sheet, ball-ball, self-collision, container
-    use_table: int, use_friction: int, keep_spin: int, damped: int,
-    h: Any, substeps: int, iterations: int, close_speed: Any, spin_reg: Any, block: int,
-):
-    """The state in shared memory for the step (``world_state`` "shared"); ``wp.launch_tiled`` over
-    the worlds, ``block`` threads each. A world has at most ``MAX_PARTICLES`` particles."""
-    w, lane = wp.tid()
-    p0 = top.world_particle_start[w]
-    n = top.world_particle_count[w]
-    xs = wp.tile_zeros(shape=MAX_PARTICLES, dtype=x.dtype, storage="shared")
-    ps = wp.tile_zeros(shape=MAX_PARTICLES, dtype=x.dtype, storage="shared")
-    vs = wp.tile_zeros(shape=MAX_PARTICLES, dtype=x.dtype, storage="shared")
-    # the contact accumulators are zero between iterations: nothing to load or keep
-    ds = wp.tile_zeros(shape=MAX_PARTICLES, dtype=x.dtype, storage="shared")
-    cs = wp.tile_zeros(shape=MAX_PARTICLES, dtype=count.dtype, storage="shared")
-    for i in range(lane, n, block):
-        store(xs, i, x[p0 + i])
-        store(ps, i, x_prev[p0 + i])
-        store(vs, i, v[p0 + i])
-    block_sync()
-    advance_world(w, lane, p0, xs, ps, vs, ds, cs, top, edge_rest, edge_k, edge_damping, edge_lambda,
-                  hinge_rest, hinge_k, hinge_damping, hinge_lambda,
-                  target, target_prev, inv_mass, particle_world, gravity, mass_damping, links, link_gap,
-                  link_active, ball_particle, ball_radius, ball_world, ball_friction, world_ball_start,
-                  world_ball_count, faces, face_start, face_count, face_reach, half_thickness,
-                  chunk_centre, chunk_reach, self_particles, self_face_count, partner_start, partners, contact_radius,
-                  particle_friction, world_mesh, grid, container_query_m, table_height, features,
-                  use_table, use_friction, keep_spin, damped, h, substeps, iterations, close_speed,
-                  spin_reg, block)
-    block_sync()
-    for i in range(lane, n, block):
-        x[p0 + i] = xs[i]
-        x_prev[p0 + i] = ps[i]
-        v[p0 + i] = vs[i]
