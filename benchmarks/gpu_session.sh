@@ -13,6 +13,8 @@
 #       alone at 1-8192 worlds in float32 and float64, a scoop control step at 12 and 240 worlds with a
 #       kernel profile, into $out/*.json (benchmarks/gpu_summary.py turns them into reports/gpu/summary.json)
 #   bash benchmarks/gpu_session.sh mjwarp [budget]    # MJWarp on the MuJoCo backend's roll-60 model
+#   BACKEND=mujoco-warp bash benchmarks/gpu_session.sh validate [budget]  # `xsim validate --roll 60` on CUDA, a
+#       call of its own (MJWarp's validate modules are in the kernel cache with MJWARP=1 gpu_cache_all.sh)
 #   bash benchmarks/gpu_session.sh check [budget]     # CPU against CUDA (roll 60 and the bowl-medium seed scoop's
 #       counts), MJWarp's validate row on CUDA, the one-launch step's block (threads_per_world 32, 64, 128) on
 #       cloth at 1024 and 8192 worlds in float32, into $out/*.json
@@ -44,7 +46,7 @@
 # run-tar-return path on a machine without a card). Carry .gpu-cache (benchmarks/warp_cuda_cache.py)
 # with a call and every step but install first unpacks it into Warp's kernel cache.
 # Needs the GPU wheels installed first (README, "GPU"), and PYTHONPATH=~/gpu-site:$PWD.
-step="${1:?usage: gpu_session.sh install|measure|phases|native|check|warp|scoopbench|kprof|optimize|mjwarp|ablate|softrigid|contract [budget] [CELL...]}"
+step="${1:?usage: gpu_session.sh install|measure|phases|validate|native|check|warp|scoopbench|kprof|optimize|mjwarp|ablate|softrigid|contract [budget] [CELL...]}"
 out="${OUT:-gpu-out}"; mkdir -p "$out"
 export PYTHONUNBUFFERED=1
 budget="${2:-540}"; t0=$SECONDS
@@ -113,12 +115,15 @@ measure)
     lim=$(( ($(left) - 10) / n_runs )); n_runs=$(( n_runs - 1 ))
     # a run left by an earlier call on this warm machine is continued (its checkpoint), so 30 generations
     # can span several calls; its wall time then counts from where that call left it
+    # or one an earlier session returned (optimize-run-POPSIZE.tar.gz, carried in .gpu-cache)
+    [ -f "$run/checkpoint.json" ] || [ ! -f ".gpu-cache/optimize-run-$pop.tar.gz" ] || tar -xzf ".gpu-cache/optimize-run-$pop.tar.gz" -C /tmp
     resume=; [ -f "$run/checkpoint.json" ] && resume=--resume
     timeout "$lim" python3 -m xsim optimize --backend warp --container bowl-medium --media 10-balls --popsize "$pop" \
       --generations "$gens" --executor batch --device cuda --out "$run" $resume 2>&1 | tail -n 8 | tee "$out/optimize-$pop.txt"
     rc=${PIPESTATUS[0]}; echo "optimize popsize $pop exit $rc after $(( SECONDS - t_opt )) s" | tee -a "$out/optimize-$pop.txt"
     printf '{"popsize": %s, "generations": %s, "exit": %s, "wall_s": %s}\n' "$pop" "$gens" "$rc" "$(( SECONDS - t_opt ))" > "$out/optimize-$pop.json"
     cp "$run/result.json" "$out/optimize-$pop-result.json" 2>/dev/null || cp "$run/checkpoint.json" "$out/optimize-$pop-checkpoint.json" 2>/dev/null || true
+    tar -czf "$out/optimize-run-$pop.tar.gz" -C /tmp "$(basename $run)" 2>/dev/null  # for a later session to resume
   done
   ;;
 check)
@@ -186,6 +191,12 @@ sidebyside)
   done
   timeout $(( $(left) - 10 )) python3 benchmarks/bench_mjwarp.py --device cuda --worlds 1 64 1024 8192 --steps 50 \
     --json "$out/mjwarp.json" > "$out/mjwarp.log" 2>&1; grep -v "solver iterations limit\|warn_overflow\|^Warp " "$out/mjwarp.log" | tail -n 20
+  ;;
+validate)
+  b="${BACKEND:-mujoco-warp}"
+  timeout $(( $(left) - 10 )) python3 -m xsim validate --roll 60 --backend "$b" --device cuda \
+    --json "$out/validate-$b-cuda.json" 2>&1 | grep -v '^Warp\|^Module' | tail -n 20 | tee "$out/validate-$b-cuda.txt"
+  echo "validate exit ${PIPESTATUS[0]} after $(( SECONDS - t0 )) s"
   ;;
 mjwarp)
   timeout $(( $(left) - 10 )) python3 benchmarks/bench_mjwarp.py --device cuda --worlds 1 64 1024 8192 \
