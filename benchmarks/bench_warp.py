@@ -3,9 +3,7 @@
     python benchmarks/bench_warp.py                                  # CPU, small counts (1, 4, 16)
     python benchmarks/bench_warp.py --device cuda --worlds 1 64 1024 8192
     python benchmarks/bench_warp.py --device cuda --precision float32  # the cost of float64
-    python benchmarks/bench_warp.py --step-kernel one-launch per-launch --json out.json  # both, in turn
-    python benchmarks/bench_warp.py --device cuda --world-state shared global  # the one-launch step's state
-                                                                   # in shared or global memory, in turn
+    python benchmarks/bench_warp.py --device cuda --threads-per-world 64 --json out.json  # the CUDA block
 
 Each figure also carries the bytes the step's kernels load and store per world-substep (counted
 from the element functions' reads and writes, ``bytes_per_world_substep``) and, with
@@ -21,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 
 import numpy as np
@@ -72,7 +71,6 @@ def measure(n_worlds: int, device: str, steps: int, overrides: dict) -> dict:
     finite = bool(np.isfinite(batch.sheet_vertices()).all())
     return {"worlds": n_worlds, "wall_s": wall, "world_substeps_per_s": n_worlds * substeps / wall,
             "world_steps_per_s": n_worlds * steps / wall, "graph": batch.engine.graph_used, "finite": finite,
-            "shared_state": batch.engine.shared_state,
             "bytes_per_world_substep": bytes_per_world_substep(batch.engine.model, batch.settings),
             "state_bytes_per_world_substep": state_bytes_per_world_substep(batch.engine.model, batch.settings),
             "settings": batch.settings}
@@ -86,11 +84,7 @@ def main() -> None:
     ap.add_argument("--precision", choices=("float64", "float32"), default=None)
     ap.add_argument("--substeps", type=int, default=None)
     ap.add_argument("--iterations", type=int, default=None)
-    ap.add_argument("--step-kernel", nargs="+", choices=("one-launch", "per-launch"), default=["one-launch"],
-                    help="the step's kernels; several: each measured in turn at every world count")
-    ap.add_argument("--threads-per-world", type=int, default=None, help="CUDA block of the one-launch step")
-    ap.add_argument("--world-state", nargs="+", choices=("shared", "global"), default=["global"],
-                    help="where the one-launch step keeps each world's state; several: each in turn")
+    ap.add_argument("--threads-per-world", type=int, default=None, help="CUDA block of the step: threads per world")
     ap.add_argument("--peak-bandwidth-gbs", type=float, default=None, help="the card's memory bandwidth, GB/s")
     ap.add_argument("--json", default=None, help="write every figure to this file")
     args = ap.parse_args()
@@ -103,30 +97,24 @@ def main() -> None:
     dev = wp.get_device(args.device)
     settings = {**WarpBackend.default_settings(), **overrides, "device": args.device}
     print(f"device: {dev.alias} ({dev.name}); warp {wp.__version__}; settings {settings}", flush=True)
-    print(f"{'kernel':>10} {'state':>6} {'worlds':>7} {'world-substeps/s':>17} {'world-steps/s':>14} {'wall_s':>8} "
+    print(f"{'worlds':>7} {'world-substeps/s':>17} {'world-steps/s':>14} {'wall_s':>8} "
           f"{'B/w-substep':>11} {'bw_frac':>8} graph")
     rows = []
-    # the world's state matters to the one-launch step only: the per-launch step runs once
-    variants = [(k, s) for k in args.step_kernel for s in (args.world_state if k == "one-launch" else ["global"])]
     for n in worlds:
-        for kernel, state in variants:
-            r = measure(n, args.device, steps, {**overrides, "step_kernel": kernel, "world_state": state})
-            r["step_kernel"] = kernel
-            r["world_state"] = "shared" if r["shared_state"] else "global"  # as run (a big world stays global)
-            if args.peak_bandwidth_gbs:
-                r["bandwidth_fraction"] = r["bytes_per_world_substep"] * r["world_substeps_per_s"] / (
-                    args.peak_bandwidth_gbs * 1e9)
-            rows.append(r)
-            frac = f"{r['bandwidth_fraction']:.2e}" if "bandwidth_fraction" in r else "-"
-            print(f"{kernel:>10} {r['world_state']:>6} {r['worlds']:>7} {r['world_substeps_per_s']:>17.3e} "
-                  f"{r['world_steps_per_s']:>14.3e} {r['wall_s']:>8.2f} {r['bytes_per_world_substep']:>11.3e} "
-                  f"{frac:>8} {r['graph']}"
-                  f"{'' if r['finite'] else ' NON-FINITE'}", flush=True)
-            if args.json:
-                with open(args.json + ".tmp", "w") as fh:
-                    json.dump({"device": f"{dev.alias} ({dev.name})", "warp": wp.__version__, "rows": rows}, fh, indent=1)
-                import os
-                os.replace(args.json + ".tmp", args.json)
+        r = measure(n, args.device, steps, overrides)
+        if args.peak_bandwidth_gbs:
+            r["bandwidth_fraction"] = r["bytes_per_world_substep"] * r["world_substeps_per_s"] / (
+                args.peak_bandwidth_gbs * 1e9)
+        rows.append(r)
+        frac = f"{r['bandwidth_fraction']:.2e}" if "bandwidth_fraction" in r else "-"
+        print(f"{r['worlds']:>7} {r['world_substeps_per_s']:>17.3e} "
+              f"{r['world_steps_per_s']:>14.3e} {r['wall_s']:>8.2f} {r['bytes_per_world_substep']:>11.3e} "
+              f"{frac:>8} {r['graph']}"
+              f"{'' if r['finite'] else ' NON-FINITE'}", flush=True)
+        if args.json:
+            with open(args.json + ".tmp", "w") as fh:
+                json.dump({"device": f"{dev.alias} ({dev.name})", "warp": wp.__version__, "rows": rows}, fh, indent=1)
+            os.replace(args.json + ".tmp", args.json)
 
 
 if __name__ == "__main__":
