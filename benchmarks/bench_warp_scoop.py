@@ -86,15 +86,14 @@ def without_effect(scene, name: str):
 
 
 def measure(n: int, containers: list[str], device: str, control_steps: int, roll_device: str,
-            workers: int, profile: bool = False, step_kernel: str = "one-launch", observe: bool = True,
-            precision: str | None = None, where: str = "host", world_state: str = "global",
-            without: str | None = None, iterations: int | None = None) -> dict:
+            workers: int, profile: bool = False, observe: bool = True, precision: str | None = None,
+            where: str = "host", without: str | None = None, iterations: int | None = None) -> dict:
     config = ScoopConfig()
     scenes = scenes_for(n, containers, roll_device)
     t0 = time.perf_counter()
     rolled = [rolled_hand("warp", sc, True) for sc in scenes]
     roll_s = time.perf_counter() - t0
-    settings = {**rolled[0][0].settings, "device": device, "step_kernel": step_kernel, "world_state": world_state}
+    settings = {**rolled[0][0].settings, "device": device}
     if precision is not None:
         settings["precision"] = precision
     if iterations is not None:
@@ -140,7 +139,7 @@ def measure(n: int, containers: list[str], device: str, control_steps: int, roll
     kernels = kernel_profile(batch, chunk, device) if profile else None
     failed = sum(m.failure is not None for m in motions)
     per = (step_s + observe_s) / steps
-    return {"step_kernel": step_kernel, "world_state": world_state, "without": without, "observed": observe, "observe": where, "precision": batch.settings.get("precision"),
+    return {"without": without, "observed": observe, "observe": where, "precision": batch.settings.get("precision"),
             "world_steps_per_s": n * chunk / (step_s / steps), "worlds": n, "containers": len(set(sc.container for sc in scenes)), "control_steps": steps,
             "roll_device": roll_device, "observe_workers": workers if observation is None else 0,
             "substeps_per_control_step": chunk * int(batch.settings.get("substeps", 1)),
@@ -165,10 +164,6 @@ def main() -> None:
     ap.add_argument("--roll-device", default="cpu", help="where phase 1 (each roll bucket's one world) runs")
     ap.add_argument("--kernel-profile", action="store_true",
                     help="on CUDA, also time one control step kernel by kernel (graph off): the costliest kernels")
-    ap.add_argument("--step-kernel", nargs="+", choices=("one-launch", "per-launch"), default=["one-launch"],
-                    help="the engine's step kernels; several: each measured in turn")
-    ap.add_argument("--world-state", nargs="+", choices=("shared", "global"), default=["global"],
-                    help="where the one-launch step keeps a world's state (shared memory or global); several: each in turn")
     ap.add_argument("--without", nargs="+", choices=("none", *WITHOUT), default=["none"],
                     help="leave this effect out of the engine (the rolls and the observation keep it); several: each "
                          "in turn, 'none' the full step")
@@ -202,15 +197,13 @@ def main() -> None:
     rows = []
     for n in args.worlds:
         for workers in args.observe_workers:
-            variants = [(k, s, wo, it) for k in args.step_kernel for s in args.world_state
-                        if k == "one-launch" or s == args.world_state[0]
-                        for wo in args.without for it in args.iterations]
-            for kernel, state, without, iterations in variants:
+            variants = [(wo, it) for wo in args.without for it in args.iterations]
+            for without, iterations in variants:
                 for where in args.observe:
                     if where == "device" and workers > 1 and workers != args.observe_workers[0]:
                         continue  # the device observation forks no observers: measured once
                     row = measure(n, args.containers, args.device, args.control_steps, args.roll_device, workers,
-                                  args.kernel_profile, kernel, not args.no_observe, args.precision, where, state,
+                                  args.kernel_profile, not args.no_observe, args.precision, where,
                                   None if without == "none" else without, iterations)
                     rows.append(row)
                     print(json.dumps(row), flush=True)
@@ -223,7 +216,7 @@ def main() -> None:
         full = r["wall_s_per_control_step"] * r["n_control_bowl_medium"]
         variant = (f" without {r['without']}" if r.get("without") else "") + (
             f" iterations {r['settings']['iterations']}" if len(args.iterations) > 1 else "")
-        print(f"{r['step_kernel']:>10} {r['world_state']:>6}{variant} {r['worlds']:5d} worlds, {r['observe']:>6} observation, {r['observe_workers']:2d} observers: {1e3 * r['wall_s_per_control_step']:8.2f} ms per control step "
+        print(f"{r['worlds']:5d} worlds{variant}, {r['observe']:>6} observation, {r['observe_workers']:2d} observers: {1e3 * r['wall_s_per_control_step']:8.2f} ms per control step "
               f"(engine {1e3 * r['engine_step_s_per_control_step']:.2f}, observe "
               f"{1e3 * r['observe_s_per_control_step']:.2f}); x{r['wall_s_per_control_step'] / base['wall_s_per_control_step']:.2f} "
               f"the {base['worlds']}-world step; full motion ~{full:.0f} s for all {r['worlds']} worlds")
