@@ -1,11 +1,13 @@
-"""Collect GPU calls' raw outputs (``gpu_session.sh native``, ``sidebyside``) into reports/gpu/summary.json.
+"""Collect GPU calls' raw outputs (``gpu_session.sh measure``, ``sidebyside``) into reports/gpu/summary.json.
 
     python benchmarks/gpu_summary.py reports/gpu/h200-native reports/gpu/h100-sidebyside
 
 Each folder is what one call returned ($OUT, copied under reports/gpu/), with its card.txt. Every
 figure in the summary names the card it was measured on; where two folders measured the same
 figure, the later folder's stands. Figures no call measured are null. The README and docs/gpu.md
-quote this file (``xsim docs``).
+quote this file (``xsim docs``). Older calls measured two step kernels (one-launch, per-launch) and
+two world states (shared, global); rows without these keys are the one step, counted as one-launch
+and global.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ def _by_worlds(rows, key: str, **match) -> dict:
     return {str(r["worlds"]): r[key] for r in rows if key in r and all(r.get(k, v) == v for k, v in match.items())}
 
 
-_STEP_LINE = re.compile(r"^\s*(?P<kernel>one-launch|per-launch)\s+(?P<worlds>\d+) worlds,\s+(?P<observe>device|host) observation,"
+_STEP_LINE = re.compile(r"^\s*(?:(?P<kernel>one-launch|per-launch)\s+)?(?P<worlds>\d+) worlds,\s+(?P<observe>device|host) observation,"
                         r"\s+(?P<workers>\d+) observers:\s+(?P<wall>[\d.]+) ms per control step \(engine (?P<engine>[\d.]+), "
                         r"observe (?P<obs>[\d.]+)\)")
 
@@ -47,7 +49,8 @@ def _control_step_rows(folder: Path):
     for line in (folder / "measure-output.txt").read_text().splitlines():
         m = _STEP_LINE.match(line)
         if m:
-            rows.append({"step_kernel": m["kernel"], "worlds": int(m["worlds"]), "observe": m["observe"],
+            kernel = {"step_kernel": m["kernel"]} if m["kernel"] else {}  # older calls name the step kernel
+            rows.append({**kernel, "worlds": int(m["worlds"]), "observe": m["observe"],
                          "observe_workers": int(m["workers"]), "wall_s_per_control_step": float(m["wall"]) / 1e3,
                          "engine_step_s_per_control_step": float(m["engine"]) / 1e3,
                          "observe_s_per_control_step": float(m["obs"]) / 1e3, "first_in_call": not rows})

@@ -53,3 +53,25 @@ def test_the_control_step_is_the_default_world_states_and_both_are_kept_apart(tm
     out = gpu_summary.summarise([_call(tmp_path, "a", "H100", {"scoop-control-step.json": rows})])
     assert out["scoop_control_step_ms"]["240"] == 20.0
     assert out["scoop_control_step_ms_by_world_state"]["shared"] == {"240": 30.0}
+
+
+def test_rows_of_the_one_step_without_step_kernel_or_world_state_count_as_one_launch_global(tmp_path):
+    cloth = {"rows": [{"worlds": 1024, "world_substeps_per_s": 100.0, "bandwidth_fraction": 0.1}]}
+    scoop = [{"observe": "device", "worlds": 240, "observe_workers": 0, "wall_s_per_control_step": 0.020,
+              "engine_step_s_per_control_step": 0.019, "observe_s_per_control_step": 0.001}]
+    out = gpu_summary.summarise([_call(tmp_path, "a", "H100", {"cloth-one-launch-float32.json": cloth,
+                                                              "scoop-control-step.json": scoop})])
+    assert out["warp_world_substeps_per_s"]["float32"] == {"1024": 100.0}
+    assert out["warp_bandwidth_fraction"]["float32"] == {"1024": 0.1}
+    assert out["scoop_control_step_ms"]["240"] == 20.0
+    assert "warp_world_substeps_per_s_by_world_state" not in out and "scoop_control_step_ms_by_world_state" not in out
+
+
+def test_console_lines_with_and_without_a_step_kernel_are_read(tmp_path):
+    lines = ["one-launch    12 worlds, device observation,  0 observers:    10.00 ms per control step (engine 9.00, observe 1.00)",
+             "  240 worlds, device observation,  0 observers:    20.00 ms per control step (engine 19.00, observe 1.00)",
+             "  240 worlds without bending, device observation,  0 observers:    5.00 ms per control step (engine 4.00, observe 1.00)"]
+    folder = _call(tmp_path, "a", "H100", {})
+    (folder / "measure-output.txt").write_text("\n".join(lines) + "\n")
+    out = gpu_summary.summarise([folder])
+    assert out["scoop_control_step_ms"]["240"] == 20.0 and "12" not in out["scoop_control_step_ms"]  # 12: first in its call
