@@ -1,16 +1,14 @@
-"""Does the one-launch step give the same roll with many threads a world as with one?
+"""Does the Warp step give the same roll with many threads a world as with one?
 
     python benchmarks/warp_block_check.py                    # the CPU: Warp's cooperative CPU blocks
-    python benchmarks/warp_block_check.py --device cuda      # and the card: shared against global
+    python benchmarks/warp_block_check.py --device cuda      # and the card
 
-The reference is the CPU's one thread a world (the per-launch step's numbers). The roll has no
-contacts, so no atomic sums: with correct barriers a block of any size applies every colour's
-constraints to the same positions, and the result is the reference bit for bit. On the CPU the
-blocks are Warp's cooperative fibers (``wp.config.enable_cpu_blocks``, experimental in Warp
-1.20), switching at each block barrier; on a card they are real threads, where only fused
-multiply-adds may change the last bits (shared and global then still agree with each other, as
-they run the same arithmetic). Prints, per variant, how many vertices differ from the reference
-and by how much.
+The reference is the CPU's one thread a world. The roll has no contacts, so no atomic sums: with
+correct barriers a block of any size applies every colour's constraints to the same positions, and
+the result is the reference bit for bit. On the CPU the blocks are Warp's cooperative fibers
+(``wp.config.enable_cpu_blocks``, experimental in Warp 1.20), switching at each block barrier; on a
+card they are real threads, where only fused multiply-adds may change the last bits. Prints, per
+device and block, how many vertices differ from the reference and by how much.
 """
 
 from __future__ import annotations
@@ -21,17 +19,17 @@ import numpy as np
 import warp as wp
 
 
-def roll(state: str, device: str, block: int, steps: int, precision: str):
+def roll(device: str, block: int, steps: int, precision: str):
     from xsim.backends.warp import WarpBackend
     from xsim.scene import roll_scene
 
     scene = roll_scene(60).with_updates(**{"hand.sheet.rings": "coarse"})
-    sim = WarpBackend.build(scene, world_state=state, device=device, graph=False, precision=precision)
+    sim = WarpBackend.build(scene, device=device, graph=False, precision=precision)
     sim.engine.block = block  # the CPU builds one thread a world; the fibers take more
     sim.set_roll_stage(1)
     sim.step(steps)
     e = sim.engine
-    return e.x.numpy().astype(np.float64), e.v.numpy().astype(np.float64), e.shared_state
+    return e.x.numpy().astype(np.float64), e.v.numpy().astype(np.float64)
 
 
 def main() -> None:
@@ -44,17 +42,13 @@ def main() -> None:
     wp.config.enable_cpu_blocks = True
     wp.config.log_level = wp.LOG_WARNING
     wp.init()
-    ref = {s: roll(s, "cpu", 1, args.steps, args.precision) for s in ("global", "shared")}
-    assert np.array_equal(ref["global"][0], ref["shared"][0]), "one thread a world: shared != global"
-    x0, v0, _ = ref["global"]
+    x0, v0 = roll("cpu", 1, args.steps, args.precision)
     for device in ("cpu", args.device) if args.device != "cpu" else ("cpu",):
         for block in args.blocks:
-            for state in ("global", "shared"):
-                x, v, shared = roll(state, device, block, args.steps, args.precision)
-                dx = np.abs(x - x0).max(axis=1)
-                print(f"{device:>6} block {block:4d} {state:>6} (shared tiles: {shared}): "
-                      f"{int((dx > 0).sum())} of {len(dx)} vertices differ, max {dx.max():.3e} m; "
-                      f"velocities differ at {int((np.abs(v - v0).max(axis=1) > 0).sum())}", flush=True)
+            x, v = roll(device, block, args.steps, args.precision)
+            dx = np.abs(x - x0).max(axis=1)
+            print(f"{device:>6} block {block:4d}: {int((dx > 0).sum())} of {len(dx)} vertices differ, max {dx.max():.3e} m; "
+                  f"velocities differ at {int((np.abs(v - v0).max(axis=1) > 0).sum())}", flush=True)
 
 
 if __name__ == "__main__":
