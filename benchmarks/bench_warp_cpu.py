@@ -1,21 +1,17 @@
-"""The Warp solver's step kernels against each other on the CPU, timed in turn in one run.
+"""The Warp solver on the CPU against the solver at an earlier commit, timed in turn in one run.
 
     python benchmarks/bench_warp_cpu.py                      # roll 60 and the bowl-medium seed scoop, 2 pairs
     python benchmarks/bench_warp_cpu.py --pairs 3 --json reports/warp-cpu/bench.json
-    python benchmarks/bench_warp_cpu.py --baseline-ref 00569a7   # "before": the solver at that commit
+    python benchmarks/bench_warp_cpu.py --baseline-ref REF   # "before": the solver at commit REF
 
-"before": the per-launch step with every particle querying the container mesh
-(``step_kernel=per-launch``, ``container_cull=False``: the solver as it was before the one-launch
-step); "after": the defaults. Each pair runs before then after (then the next pair after then
-before), each in a fresh simulation without the roll cache, and records CPU seconds
-(``time.process_time``: the figure a loaded machine distorts least), the shape (roll) and the
-counts (scoop), which must be equal. Prints the ratio before / after of the medians.
-
-``--baseline-ref REF``: "before" is the tree at git commit REF with its own default settings (a
-detached worktree in a temporary folder, each run in a subprocess whose ``xsim`` is that tree's),
-e.g. 00569a7, the solver before the one-launch step: today's element functions serve both of this
-tree's step kernels, so only a baseline of the old code shows what they gained. Results are then
-compared but need not be equal (the arithmetic may differ in the last bits).
+"before": the tree at git commit ``--baseline-ref`` (default 00569a7, the solver before the
+one-launch step) with its own default settings, in a detached worktree in a temporary folder, each
+run in a subprocess whose ``xsim`` is that tree's; "after": this tree with its defaults. Each pair
+runs before then after (then the next pair after then before), each in a fresh simulation without
+the roll cache, and records CPU seconds (``time.process_time``: the figure a loaded machine
+distorts least), the shape (roll) and the counts (scoop). Prints the ratio before / after of the
+medians and whether the results are equal (they need not be: the arithmetic may differ in the last
+bits).
 """
 
 from __future__ import annotations
@@ -32,25 +28,25 @@ import time
 from xsim.backends.warp import WarpBackend
 from xsim.scene import roll_scene
 
-BEFORE = {"step_kernel": "per-launch", "container_cull": False}
-AFTER: dict = {}
+BASELINE_REF = "00569a7"  # the solver before the one-launch step
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def roll(settings: dict) -> dict:
+def roll() -> dict:
     from xsim.roll import roll_to_rest
 
-    sim = WarpBackend.build(roll_scene(60).model_copy(update={"settings": {"warp": settings}}))
+    sim = WarpBackend.build(roll_scene(60).model_copy(update={"settings": {"warp": {}}}))
     t = time.process_time()
     r = roll_to_rest(sim)
     cpu = time.process_time() - t
     return {"cpu_s": cpu, "half_angle_deg": r.half_angle_deg, "rim_diameter_mm": r.rim_diameter_mm}
 
 
-def scoop(settings: dict) -> dict:
+def scoop() -> dict:
     from xsim.scoop.rollout import scoop as run
 
     t = time.process_time()
-    r = run("warp", "bowl-medium", "10-balls", settings={"warp": settings}, use_cache=False)
+    r = run("warp", "bowl-medium", "10-balls", settings={"warp": {}}, use_cache=False)
     cpu = time.process_time() - t
     return {"cpu_s": cpu, "scooped": r.scooped, "overflow": r.overflow, "remaining": r.remaining, "through_sheet": r.through_sheet,
             "loss": r.loss}
@@ -67,45 +63,41 @@ def in_tree(tree: str, case: str) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--pairs", type=int, default=2)
-    ap.add_argument("--baseline-ref", default=None, help="git commit whose solver is 'before' (default: this tree's "
-                                                          "per-launch step without the container grid)")
+    ap.add_argument("--baseline-ref", default=BASELINE_REF,
+                    help=f"git commit whose solver is 'before' (default {BASELINE_REF}: the solver before the one-launch step)")
     ap.add_argument("--worker", choices=("roll", "scoop"), default=None, help=argparse.SUPPRESS)
     ap.add_argument("--cases", nargs="+", choices=("roll", "scoop"), default=["roll", "scoop"])
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     cases = {"roll": roll, "scoop": scoop}
     if args.worker:  # a warm-up run first: the baseline tree's kernels may not be in the kernel cache yet
-        cases[args.worker]({})
-        print(json.dumps(cases[args.worker]({})))
+        cases[args.worker]()
+        print(json.dumps(cases[args.worker]()))
         return
-    out = {}
-    tree = None
-    if args.baseline_ref:
-        tree = tempfile.mkdtemp(prefix="xsim-baseline-")
-        subprocess.run(["git", "worktree", "add", "--detach", tree, args.baseline_ref], check=True, capture_output=True)
-        out["baseline_ref"] = subprocess.run(["git", "rev-parse", args.baseline_ref], capture_output=True, text=True,
-                                             check=True).stdout.strip()
-    for name in args.cases:
-        runs = {"before": [], "after": []}
-        cases[name](AFTER)  # warm-up (compilation), untimed; the baseline's runs warm up in their subprocess
-        for k in range(args.pairs):
-            order = ("before", "after") if k % 2 == 0 else ("after", "before")
-            for which in order:
-                if which == "before" and tree:
-                    r = in_tree(tree, name)
-                else:
-                    r = cases[name](BEFORE if which == "before" else AFTER)
-                runs[which].append(r)
-                print(name, which, json.dumps(r), flush=True)
-        med = {w: statistics.median(r["cpu_s"] for r in rs) for w, rs in runs.items()}
-        results = {w: [{k: v for k, v in r.items() if k != "cpu_s"} for r in rs] for w, rs in runs.items()}
-        same = all(r == results["before"][0] for rs in results.values() for r in rs)
-        out[name] = {"runs": runs, "median_cpu_s": med, "before_over_after": med["before"] / med["after"],
-                     "results_equal": same}
-        print(f"{name}: CPU before {med['before']:.1f} s, after {med['after']:.1f} s, "
-              f"x{med['before'] / med['after']:.2f}; results equal: {same}", flush=True)
-    if tree:
-        subprocess.run(["git", "worktree", "remove", "--force", tree], capture_output=True)
+    git = ["git", "-C", ROOT]
+    out = {"baseline_ref": subprocess.run([*git, "rev-parse", args.baseline_ref], capture_output=True, text=True,
+                                          check=True).stdout.strip()}
+    tree = tempfile.mkdtemp(prefix="xsim-baseline-")
+    subprocess.run([*git, "worktree", "add", "--detach", tree, out["baseline_ref"]], check=True, capture_output=True)
+    try:
+        for name in args.cases:
+            runs = {"before": [], "after": []}
+            cases[name]()  # warm-up (compilation), untimed; the baseline's runs warm up in their subprocess
+            for k in range(args.pairs):
+                order = ("before", "after") if k % 2 == 0 else ("after", "before")
+                for which in order:
+                    r = in_tree(tree, name) if which == "before" else cases[name]()
+                    runs[which].append(r)
+                    print(name, which, json.dumps(r), flush=True)
+            med = {w: statistics.median(r["cpu_s"] for r in rs) for w, rs in runs.items()}
+            results = {w: [{k: v for k, v in r.items() if k != "cpu_s"} for r in rs] for w, rs in runs.items()}
+            same = all(r == results["before"][0] for rs in results.values() for r in rs)
+            out[name] = {"runs": runs, "median_cpu_s": med, "before_over_after": med["before"] / med["after"],
+                         "results_equal": same}
+            print(f"{name}: CPU before {med['before']:.1f} s, after {med['after']:.1f} s, "
+                  f"x{med['before'] / med['after']:.2f}; results equal: {same}", flush=True)
+    finally:
+        subprocess.run([*git, "worktree", "remove", "--force", tree], capture_output=True)
     if args.json:
         os.makedirs(os.path.dirname(args.json) or ".", exist_ok=True)
         with open(args.json + ".tmp", "w") as fh:
