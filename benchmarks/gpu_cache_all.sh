@@ -14,11 +14,10 @@ C="python benchmarks/warp_cuda_cache.py --arch 90"
 T=.gpu-cache/cuda-cache.tgz
 $C --tar $T --script benchmarks/warp_block_check.py -- --steps 1 --blocks 64
 for prec in float64 float32; do
-  $C --tar $T --script benchmarks/bench_warp.py -- --worlds 1 --steps 2 --precision $prec \
-    --world-state shared global
+  $C --tar $T --script benchmarks/bench_warp.py -- --worlds 1 --steps 2 --precision $prec
 done
 $C --tar $T --script benchmarks/bench_warp_scoop.py -- --worlds 1 --control-steps 1 \
-  --containers bowl-medium --roll-device cpu --observe device host --world-state shared global
+  --containers bowl-medium --roll-device cpu --observe device host
 $C --tar $T --script benchmarks/warp_cuda_check.py -- --no-roll --scoop --scoop-devices cpu \
   --optimum reports/scoop-gap/scoop-gap.json --optimum-friction 0.3 --json .gpu-cache/cpu-scoop.json
 # MJWARP=1: also MJWarp's modules, from `xsim validate --roll 60 --backend mujoco-warp` on the CPU (about 12 min of

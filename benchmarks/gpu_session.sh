@@ -9,18 +9,16 @@
 #       at a time (bending, stretch, damping, container, ball-sheet) and at 1 and 2 iterations, 12 and 240 worlds
 #   bash benchmarks/gpu_session.sh kprof [budget]     # the short form: 240 bowl-medium worlds (roll on the CPU), 3
 #       control steps with 12 observers, and one control step kernel by kernel (the 15 costliest kernels)
-#   bash benchmarks/gpu_session.sh native [budget]    # the one-launch step against the per-launch one: cloth
-#       alone at 1-8192 worlds in float32 and float64, a scoop control step at 12 and 240 worlds with a
-#       kernel profile, into $out/*.json (benchmarks/gpu_summary.py turns them into reports/gpu/summary.json)
 #   bash benchmarks/gpu_session.sh mjwarp [budget]    # MJWarp on the MuJoCo backend's roll-60 model
 #   bash benchmarks/gpu_session.sh check [budget]     # CPU against CUDA (roll 60 and the bowl-medium seed scoop's
-#       counts), MJWarp's validate row on CUDA, the one-launch step's block (threads_per_world 32, 64, 128) on
+#       counts), MJWarp's validate row on CUDA, the step's CUDA block (threads_per_world 32, 64, 128) on
 #       cloth at 1024 and 8192 worlds in float32, into $out/*.json
 #   bash benchmarks/gpu_session.sh measure [budget]   # one call with a kernel cache (benchmarks/gpu_cache_all.sh):
 #       (CMAES_RUNS="10:3" CMAES_ONLY=1: only CMA-ES, popsize 10 for 3 generations; CMAES_RUNS="": none)
-#       shared against global world state (the block check, cloth at 1-8192 worlds in both precisions, the
-#       scoop control step at 12 and 240 worlds observed on the device; OBSERVE="device host" adds the host), the seed scoop's CUDA
-#       counts against the CPU's (.gpu-cache/cpu-scoop.json), CMA-ES generations at popsize 10 and 256
+#       the block check, cloth at 1-8192 worlds in both precisions, the scoop control step at 12 and 240
+#       worlds observed on the device (OBSERVE="device host" adds the host), the seed scoop's CUDA counts
+#       against the CPU's (.gpu-cache/cpu-scoop.json), CMA-ES generations at popsize 10 and 256, into
+#       $out/*.json (benchmarks/gpu_summary.py turns them into reports/gpu/summary.json)
 #   POPSIZE=256 GENERATIONS=2 bash benchmarks/gpu_session.sh optimize [budget]  # other sizes; each generation's
 #       wall time is in the run folder's history (optimize-run.tar.gz) and $out/optimize-POPSIZE.json
 #   bash benchmarks/gpu_session.sh ablate [budget] CELL...  # Table I shares on the machine's CPU cores:
@@ -44,7 +42,7 @@
 # run-tar-return path on a machine without a card). Carry .gpu-cache (benchmarks/warp_cuda_cache.py)
 # with a call and every step but install first unpacks it into Warp's kernel cache.
 # Needs the GPU wheels installed first (README, "GPU"), and PYTHONPATH=~/gpu-site:$PWD.
-step="${1:?usage: gpu_session.sh install|measure|phases|native|check|warp|scoopbench|kprof|optimize|mjwarp|ablate|softrigid|contract [budget] [CELL...]}"
+step="${1:?usage: gpu_session.sh install|measure|phases|check|sidebyside|warp|scoopbench|kprof|optimize|mjwarp|ablate|softrigid|contract [budget] [CELL...]}"
 out="${OUT:-gpu-out}"; mkdir -p "$out"
 export PYTHONUNBUFFERED=1
 budget="${2:-540}"; t0=$SECONDS
@@ -94,12 +92,13 @@ measure)
   if [ "${CMAES_ONLY:-0}" = 0 ]; then
   timeout 40 python3 benchmarks/warp_block_check.py --device cuda --steps 5 --blocks 64 2>&1 | grep -v "$F" | tee "$out/block_check.txt"
   # a short call: CLOTH_WORLDS="1 1024 8192" CLOTH64=0 SCOOP_WORLDS=240 OBSERVE=device SEED_CHECK=0
+  # (cloth-one-launch-*.json: the name benchmarks/gpu_summary.py reads, from when there were two step kernels)
   timeout 80 python3 benchmarks/bench_warp.py --device cuda --precision float32 --worlds ${CLOTH_WORLDS:-1 64 1024 8192} --steps 100 \
-    --world-state shared global --peak-bandwidth-gbs $bw --json "$out/cloth-one-launch-float32.json" 2>&1 | grep -v "$F"
+    --peak-bandwidth-gbs $bw --json "$out/cloth-one-launch-float32.json" 2>&1 | grep -v "$F"
   [ "${CLOTH64:-1}" = 0 ] || timeout 60 python3 benchmarks/bench_warp.py --device cuda --precision float64 --worlds 1024 8192 --steps 100 \
-    --world-state shared global --peak-bandwidth-gbs $bw --json "$out/cloth-one-launch-float64.json" 2>&1 | grep -v "$F"
+    --peak-bandwidth-gbs $bw --json "$out/cloth-one-launch-float64.json" 2>&1 | grep -v "$F"
   timeout 150 python3 benchmarks/bench_warp_scoop.py --device cuda --roll-device cuda --worlds ${SCOOP_WORLDS:-12 240} --control-steps 10 \
-    --containers bowl-medium --observe ${OBSERVE:-device} --world-state ${SCOOP_STATE:-shared global} --json "$out/scoop-control-step.json" 2>&1 | grep -v "$F\|^   \|^ \|^{"
+    --containers bowl-medium --observe ${OBSERVE:-device} --json "$out/scoop-control-step.json" 2>&1 | grep -v "$F\|^   \|^ \|^{"
   seed=--scoop; [ "${SEED_CHECK:-1}" = 0 ] && seed=
   timeout 150 python3 benchmarks/warp_cuda_check.py --no-roll $seed --scoop-devices cuda --against .gpu-cache/cpu-scoop.json \
     --optimum reports/scoop-gap/scoop-gap.json --optimum-friction 0.3 \
@@ -159,27 +158,13 @@ kprof)
   timeout $(( $(left) - 5 )) python3 benchmarks/bench_warp_scoop.py --device "${DEVICE:-cuda}" --roll-device cpu --worlds 240 \
     --observe-workers 12 --control-steps 3 --kernel-profile --containers bowl-medium 2>&1 | grep -v '^Warp\|^   \|^ ' | tee "$out/kprof.txt"
   ;;
-native)
-  # the card's memory bandwidth (GB/s) for the bandwidth fraction, from its name
-  case "$(head -n 2 "$out/card.txt" | tail -n 1)" in *H200*) bw=4800 ;; *H100*) bw=3350 ;; *) bw=0 ;; esac
-  B=benchmarks/bench_warp.py
-  for prec in float32 float64; do
-    timeout $(( budget * 14 / 100 )) python3 $B --device cuda --precision $prec --worlds 1 64 1024 8192 --steps 100 \
-      --step-kernel one-launch --peak-bandwidth-gbs $bw --json "$out/cloth-one-launch-$prec.json" 2>&1 | grep -v '^Warp\|^   \|^ '
-    timeout $(( budget * 10 / 100 )) python3 $B --device cuda --precision $prec --worlds 1 64 1024 --steps 20 \
-      --step-kernel per-launch --peak-bandwidth-gbs $bw --json "$out/cloth-per-launch-$prec.json" 2>&1 | grep -v '^Warp\|^   \|^ '
-  done
-  timeout $(( $(left) - 10 )) python3 benchmarks/bench_warp_scoop.py --device cuda --roll-device cuda --worlds 12 240 1024 \
-    --control-steps 10 --containers bowl-medium --step-kernel one-launch per-launch --kernel-profile \
-    --json "$out/scoop-control-step.json" 2>&1 | grep -v '^Warp\|^   \|^ \|^{'
-  ;;
 sidebyside)
-  # world-steps/s of our Warp solver (one-launch; cloth: roll-60 sheet, scoop: bowl-medium with 10 balls,
+  # world-steps/s of our Warp solver (cloth: roll-60 sheet, scoop: bowl-medium with 10 balls,
   # the engine alone) and of MJWarp on the same scenes, at 1 to 8192 worlds, on this card
   case "$(head -n 2 "$out/card.txt" | tail -n 1)" in *H200*) bw=4800 ;; *H100*) bw=3350 ;; *) bw=0 ;; esac
   for prec in float32 float64; do
     timeout $(( budget * 10 / 100 )) python3 benchmarks/bench_warp.py --device cuda --precision $prec --worlds 1 64 1024 8192 \
-      --steps 100 --step-kernel one-launch --peak-bandwidth-gbs $bw --json "$out/cloth-one-launch-$prec.json" 2>&1 | grep -v '^Warp\|^   \|^ '
+      --steps 100 --peak-bandwidth-gbs $bw --json "$out/cloth-one-launch-$prec.json" 2>&1 | grep -v '^Warp\|^   \|^ '
     timeout $(( budget * 12 / 100 )) python3 benchmarks/bench_warp_scoop.py --device cuda --roll-device cuda --worlds 1 64 1024 8192 \
       --control-steps 4 --containers bowl-medium --no-observe --precision $prec --json "$out/scoop-engine-$prec.json" 2>&1 \
       | grep -v '^Warp\|^   \|^ \|^{'
@@ -239,6 +224,6 @@ contract)
   cp "$runs/log.txt" "$out/contract-log.txt"; [ -f "$runs/contract.json" ] && cp "$runs/contract.json" "$out/"
   grep -v '^running' "$runs/log.txt" | tail -n 40; uptime
   ;;
-*) echo "unknown step $step: allowed install, native, sidebyside, warp, scoopbench, kprof, optimize, mjwarp, ablate, softrigid, contract" >&2; exit 2 ;;
+*) echo "unknown step $step: allowed install, measure, phases, check, sidebyside, warp, scoopbench, kprof, optimize, mjwarp, ablate, softrigid, contract" >&2; exit 2 ;;
 esac
 ls -la "$out"
