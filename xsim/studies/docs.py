@@ -832,9 +832,11 @@ GPU_SUMMARY_COMMAND = ("python benchmarks/gpu_summary.py reports/gpu/h200-native
                        "reports/gpu/h200-check reports/gpu/h200-measure reports/gpu/h200-measure-2 reports/gpu/h100-measure-3")
 
 
-def _gpu_table(step: str, render: Callable[[Path], str]) -> FigureTable:
-    """A table of reports/gpu/summary.json, whose figures ``gpu_session.sh STEP`` measures."""
-    return FigureTable((GPU_SUMMARY,), f"bash benchmarks/gpu_session.sh {step}, then {GPU_SUMMARY_COMMAND}", render)
+def _gpu_table(step: str, render: Callable[[Path], str], tree: str | None = None) -> FigureTable:
+    """A table of reports/gpu/summary.json, whose figures ``gpu_session.sh STEP`` measures (``tree``:
+    the git commit whose tree had that step, for a measurement of code removed since)."""
+    at = f" in the tree of git {tree}" if tree else ""
+    return FigureTable((GPU_SUMMARY,), f"bash benchmarks/gpu_session.sh {step}{at}, then {GPU_SUMMARY_COMMAND}", render)
 
 
 SCOOP_SENSITIVITY_MUJOCO = "reports/scoop-sensitivity/sensitivity-mujoco.json"
@@ -998,7 +1000,7 @@ def _tables() -> dict[str, FigureTable]:
             "--containers bowl-medium", _scoop_batch),
         "cuda-check": FigureTable(("reports/gpu-h200-first-run/warp_cuda_check.txt",),
                                   "python benchmarks/warp_cuda_check.py", _cuda_check),
-        "gpu-step-kernels": _gpu_table("native", _gpu_step_kernels),
+        "gpu-step-kernels": _gpu_table("native", _gpu_step_kernels, tree="aff0b4f"),
         "gpu-side-by-side": _gpu_table("sidebyside", _gpu_side_by_side),
         "mujoco-warp-scoop-spread": FigureTable(
             (SCOOP_SPREAD, "reports/mujoco-warp/scoop-bowl-medium-10-balls-coarse.json"),
@@ -1013,7 +1015,7 @@ def _tables() -> dict[str, FigureTable]:
         "gpu-headline": _gpu_table("sidebyside", _gpu_headline),
         "gpu-scoop-step": _gpu_table("measure", _gpu_scoop_step),
         "gpu-cmaes": _gpu_table("measure", _gpu_cmaes),
-        "gpu-world-state": _gpu_table("measure", _gpu_world_state),
+        "gpu-world-state": _gpu_table("measure", _gpu_world_state, tree="aff0b4f"),
         "cpu-cuda-scoop": FigureTable(
             (GPU_SUMMARY, SEED_SPREAD),
             f"bash benchmarks/gpu_session.sh measure, then {GPU_SUMMARY_COMMAND}; python benchmarks/warp_cuda_check.py "

@@ -56,8 +56,8 @@ Roll links are zero-length hard constraints switched per stage; a newly switched
 its gap at ``link_close_speed`` (so a 4 mm grid step closes in ~20 ms, not in one substep).
 Mount vertices (apex; the grip after ``engage_grip``) are kinematic and follow the hand frame.
 Contacts exist only for the scene's effects: ball-sheet (closest point on every face of the
-world), ball-ball (every pair of the world in index order for up to 64 balls, so that a batched
-world sums as a separate run; ``wp.HashGrid`` for more), the table plane z = ``table_height``,
+world), ball-ball (each ball's neighbours within a step's reach, listed once a step from its world's
+balls in index order, so that a batched world sums as a separate run), the table plane z = ``table_height``,
 and balls and sheet vertices against the scene's container (a closed ``wp.Mesh``, ``mesh_query_point_sign_normal``),
 all with Coulomb friction. ``get_state`` / ``set_state`` snapshot and resume a simulation exactly.
 """

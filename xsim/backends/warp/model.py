@@ -23,9 +23,6 @@ from ...placement import ball_starts
 __all__ = ["WorldsModel", "RigidHand", "Templates", "assemble", "constraint_templates", "greedy_colouring",
            "hand_key"]
 
-WORLD_SPACING_M = 2.0  # worlds laid on a lattice this far apart for the shared ball hash grid
-
-
 def greedy_colouring(elements: np.ndarray, n_vertices: int, fixed: np.ndarray) -> np.ndarray:
     """Colour each element (row of vertex indices) so no two of a colour share a non-fixed vertex.
 
@@ -122,7 +119,6 @@ class WorldsModel:
     ball_world: np.ndarray  # (B,)
     ball_radius: np.ndarray  # (B,)
     ball_friction: np.ndarray  # (B,)
-    world_offset: np.ndarray  # (W, 3) for the shared hash grid only
     hand_R: np.ndarray  # (W, 3, 3) hand -> world
     hand_p: np.ndarray  # (W, 3)
     effects: list = field(default_factory=list)
@@ -269,8 +265,6 @@ def assemble(scenes: list[Scene]) -> WorldsModel:
     others = np.concatenate([link_arr[:, 1], link_arr[:, 0]]) if len(link_arr) else np.zeros(0, np.int64)
     by_end = np.argsort(ends, kind="stable")
     partner_start = np.searchsorted(ends[by_end], np.arange(n_particles + 1)).astype(np.int32)
-    side = int(np.ceil(W ** (1 / 3)))
-    lattice = np.stack(np.unravel_index(np.arange(W), (side, side, side)), axis=1)
     return WorldsModel(
         n_worlds=W,
         hands=[pw[1] for pw in per_world],
@@ -311,7 +305,6 @@ def assemble(scenes: list[Scene]) -> WorldsModel:
         ball_world=stack(b_world, (), np.int32),
         ball_radius=stack(b_radius, (), float),
         ball_friction=stack(b_fric, (), float),
-        world_offset=WORLD_SPACING_M * lattice.astype(float),
         hand_R=np.asarray(Rs),
         hand_p=np.asarray(pos),
         effects=[s.effects for s in scenes],
