@@ -5,8 +5,9 @@
     python benchmarks/bench_warp_cpu.py --baseline-ref REF   # "before": the solver at commit REF
 
 "before": the tree at git commit ``--baseline-ref`` (default 00569a7, the solver before the
-one-launch step) with its own default settings, in a detached worktree in a temporary folder, each
-run in a subprocess whose ``xsim`` is that tree's; "after": this tree with its defaults. Each pair
+one-launch step) with its own default settings, in a detached worktree in a temporary folder;
+"after": this tree with its defaults. Every run is a fresh process (a warm-up run, then the timed
+one) whose ``xsim`` is its tree's, so neither side inherits the other's memory or caches. Each pair
 runs before then after (then the next pair after then before), each in a fresh simulation without
 the roll cache, and records CPU seconds (``time.process_time``: the figure a loaded machine
 distorts least), the shape (roll) and the counts (scoop). Prints the ratio before / after of the
@@ -82,11 +83,10 @@ def main() -> None:
     try:
         for name in args.cases:
             runs = {"before": [], "after": []}
-            cases[name]()  # warm-up (compilation), untimed; the baseline's runs warm up in their subprocess
             for k in range(args.pairs):
                 order = ("before", "after") if k % 2 == 0 else ("after", "before")
                 for which in order:
-                    r = in_tree(tree, name) if which == "before" else cases[name]()
+                    r = in_tree(tree if which == "before" else ROOT, name)
                     runs[which].append(r)
                     print(name, which, json.dumps(r), flush=True)
             med = {w: statistics.median(r["cpu_s"] for r in rs) for w, rs in runs.items()}

@@ -1010,7 +1010,7 @@ def _tables() -> dict[str, FigureTable]:
             "nice -n 10 python benchmarks/contract_rows.py --backend mujoco-warp --out reports/mujoco-warp/contract",
             lambda r: _contract(r, "reports/mujoco-warp/contract.json")),
         "warp-cpu": FigureTable(("reports/warp-cpu/bench.json",),
-                                "python benchmarks/bench_warp_cpu.py --baseline-ref 00569a7 --pairs 2 --json reports/warp-cpu/bench.json",
+                                "python benchmarks/bench_warp_cpu.py --baseline-ref 00569a7 --pairs 3 --json reports/warp-cpu/bench.json",
                                 _warp_cpu),
         "gpu-headline": _gpu_table("sidebyside", _gpu_headline),
         "gpu-scoop-step": _gpu_table("measure", _gpu_scoop_step),
