@@ -3,6 +3,7 @@
     python benchmarks/bench_warp_cpu.py                      # roll 60 and the bowl-medium seed scoop, 2 pairs
     python benchmarks/bench_warp_cpu.py --pairs 3 --json reports/warp-cpu/bench.json
     python benchmarks/bench_warp_cpu.py --baseline-ref REF   # "before": the solver at commit REF
+    python benchmarks/bench_warp_cpu.py --cases rice --json reports/warp-cpu/rice.json  # 300 grains in the bowl
 
 "before": the tree at git commit ``--baseline-ref`` (default 00569a7, the solver before the
 one-launch step) with its own default settings, in a detached worktree in a temporary folder;
@@ -53,6 +54,30 @@ def scoop() -> dict:
             "loss": r.loss}
 
 
+def rice() -> dict:
+    """300 grains of rice (6 mm, 50 g, friction 0.4) released over the coarse sheet in bowl-medium,
+    0.3 s: the balls' contacts with each other and the sheet at the rice media's count."""
+    import hashlib
+
+    import numpy as np
+    from xsim.scene import parse_scene
+
+    scene = parse_scene({
+        "name": "rice-drop", "container": "bowl-medium",
+        "balls": {"count": 300, "diameter": 0.006, "mass": 0.050 / 300, "friction": 0.4},
+        "hand": {"sheet": {"rings": "coarse"}, "position": (0.0, 0.0, 0.3)},
+        "effects": {"particles": True, "container_contact": True, "table": True, "friction": True,
+                    "particle_contact": True, "particle_sheet_contact": True}})
+    sim = WarpBackend.build(scene)
+    sim.release_particles()
+    t = time.process_time()
+    sim.step(300)
+    cpu = time.process_time() - t
+    balls = np.ascontiguousarray(sim.particles(), dtype=np.float64)
+    return {"cpu_s": cpu, "balls_sha1": hashlib.sha1(balls.tobytes()).hexdigest(),
+            "mean_ball_z_mm": float(balls[:, 2].mean() * 1e3)}
+
+
 def in_tree(tree: str, case: str) -> dict:
     """One run of ``case`` with the default settings in a subprocess whose xsim is ``tree``'s."""
     env = {**os.environ, "PYTHONPATH": tree}
@@ -66,11 +91,11 @@ def main() -> None:
     ap.add_argument("--pairs", type=int, default=2)
     ap.add_argument("--baseline-ref", default=BASELINE_REF,
                     help=f"git commit whose solver is 'before' (default {BASELINE_REF}: the solver before the one-launch step)")
-    ap.add_argument("--worker", choices=("roll", "scoop"), default=None, help=argparse.SUPPRESS)
-    ap.add_argument("--cases", nargs="+", choices=("roll", "scoop"), default=["roll", "scoop"])
+    ap.add_argument("--worker", choices=("roll", "scoop", "rice"), default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--cases", nargs="+", choices=("roll", "scoop", "rice"), default=["roll", "scoop"])
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
-    cases = {"roll": roll, "scoop": scoop}
+    cases = {"roll": roll, "scoop": scoop, "rice": rice}
     if args.worker:  # a warm-up run first: the baseline tree's kernels may not be in the kernel cache yet
         cases[args.worker]()
         print(json.dumps(cases[args.worker]()))

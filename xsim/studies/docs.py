@@ -810,16 +810,21 @@ def _cpu_cuda_scoop(root: Path) -> str:
     return _md(["scoop (pour 0)", "run", *keys], rows)
 
 
-def _warp_cpu(root: Path) -> str:
-    """The Warp solver before and after its one-launch step and container grid, on the CPU, timed in turn."""
-    d = dict(_load(root, "reports/warp-cpu/bench.json"))
+def _warp_cpu(root: Path, rel: str = "reports/warp-cpu/bench.json") -> str:
+    """The Warp solver against an earlier commit's, on the CPU, timed in turn."""
+    d = dict(_load(root, rel))
     ref = d.pop("baseline_ref", None)
     rows = []
     for case, r in d.items():
         res = r["runs"]["after"][0]
-        what = (f"half-angle {res['half_angle_deg']:.4f} deg, rim {res['rim_diameter_mm']:.4f} mm" if case == "roll"
-                else f"{res['scooped']} scooped / {res['overflow']} spilled / {res['remaining']} left / "
-                     f"{res['through_sheet']} through")
+        if case == "roll":
+            what = f"half-angle {res['half_angle_deg']:.4f} deg, rim {res['rim_diameter_mm']:.4f} mm"
+        elif case == "rice":
+            before = r["runs"]["before"][0]["mean_ball_z_mm"]
+            what = f"mean ball height {res['mean_ball_z_mm']:.6f} mm (before {before:.6f})"
+        else:
+            what = (f"{res['scooped']} scooped / {res['overflow']} spilled / {res['remaining']} left / "
+                    f"{res['through_sheet']} through")
         rows.append([case, str(len(r["runs"]["before"])), f"{r['median_cpu_s']['before']:.1f}",
                      f"{r['median_cpu_s']['after']:.1f}", f"{r['before_over_after']:.2f}",
                      "yes" if r["results_equal"] else "NO", what])
@@ -1012,6 +1017,10 @@ def _tables() -> dict[str, FigureTable]:
         "warp-cpu": FigureTable(("reports/warp-cpu/bench.json",),
                                 "python benchmarks/bench_warp_cpu.py --baseline-ref 00569a7 --pairs 3 --json reports/warp-cpu/bench.json",
                                 _warp_cpu),
+        "warp-cpu-rice": FigureTable(("reports/warp-cpu/rice.json",),
+                                     "python benchmarks/bench_warp_cpu.py --cases rice --pairs 2 --baseline-ref aff0b4f "
+                                     "--json reports/warp-cpu/rice.json",
+                                     lambda r: _warp_cpu(r, "reports/warp-cpu/rice.json")),
         "gpu-headline": _gpu_table("sidebyside", _gpu_headline),
         "gpu-scoop-step": _gpu_table("measure", _gpu_scoop_step),
         "gpu-cmaes": _gpu_table("measure", _gpu_cmaes),
