@@ -810,6 +810,20 @@ def _cpu_cuda_scoop(root: Path) -> str:
     return _md(["scoop (pour 0)", "run", *keys], rows)
 
 
+MJWARP_VALIDATE = ("reports/mujoco-warp/validate-roll60.json", "reports/mujoco-warp/validate-roll60-cuda.json")
+
+
+def _mujoco_warp_validate(root: Path) -> str:
+    """``xsim validate --roll 60 --backend mujoco-warp`` on Warp's CPU device and on a card."""
+    rows = []
+    for rel in MJWARP_VALIDATE:
+        r = _load(root, rel)["backends"]["mujoco-warp"]
+        where = "a card (reports/gpu/h200-validate: NVIDIA H200)" if r["settings"]["device"] == "cuda" else "Warp's CPU device"
+        rows.append([where, r["verdict"]["text"], f"{r['half_angle_deg']:.5f}", f"{r['rim_diameter_mm']:.5f}",
+                     f"{r['out_of_round_mm']:.4f}", f"{r['axis_tilt_deg']:.2f}", str(r["steps"]), f"{r['wall_s']:.0f}"])
+    return _md(["device", "verdict", "half-angle deg", "rim mm", "out-of-round mm", "tilt deg", "steps", "wall s"], rows)
+
+
 def _warp_cpu(root: Path, rel: str = "reports/warp-cpu/bench.json") -> str:
     """The Warp solver against an earlier commit's, on the CPU, timed in turn."""
     d = dict(_load(root, rel))
@@ -1017,6 +1031,10 @@ def _tables() -> dict[str, FigureTable]:
         "warp-cpu": FigureTable(("reports/warp-cpu/bench.json",),
                                 "python benchmarks/bench_warp_cpu.py --baseline-ref 00569a7 --pairs 3 --json reports/warp-cpu/bench.json",
                                 _warp_cpu),
+        "mujoco-warp-validate": FigureTable(MJWARP_VALIDATE,
+                                            "python -m xsim validate --roll 60 --backend mujoco-warp --device cpu --json "
+                                            "reports/mujoco-warp/validate-roll60.json; on a card: BACKEND=mujoco-warp bash "
+                                            "benchmarks/gpu_session.sh validate", _mujoco_warp_validate),
         "warp-cpu-rice": FigureTable(("reports/warp-cpu/rice.json",),
                                      "python benchmarks/bench_warp_cpu.py --cases rice --pairs 2 --baseline-ref aff0b4f "
                                      "--json reports/warp-cpu/rice.json",
