@@ -811,6 +811,7 @@ def _cpu_cuda_scoop(root: Path) -> str:
 
 
 MJWARP_VALIDATE = ("reports/mujoco-warp/validate-roll60.json", "reports/mujoco-warp/validate-roll60-cuda.json")
+MJWARP_VALIDATE_CARD = "reports/gpu/h200-validate/card.txt"  # nvidia-smi's line of the card the CUDA row ran on
 
 
 def _mujoco_warp_validate(root: Path) -> str:
@@ -818,7 +819,8 @@ def _mujoco_warp_validate(root: Path) -> str:
     rows = []
     for rel in MJWARP_VALIDATE:
         r = _load(root, rel)["backends"]["mujoco-warp"]
-        where = "a card (reports/gpu/h200-validate: NVIDIA H200)" if r["settings"]["device"] == "cuda" else "Warp's CPU device"
+        card = (root / MJWARP_VALIDATE_CARD).read_text().splitlines()[1].split(",")[0].strip()
+        where = f"CUDA: {card} (`{Path(MJWARP_VALIDATE_CARD).parent}`)" if r["settings"]["device"] == "cuda" else "Warp's CPU device"
         rows.append([where, r["verdict"]["text"], f"{r['half_angle_deg']:.5f}", f"{r['rim_diameter_mm']:.5f}",
                      f"{r['out_of_round_mm']:.4f}", f"{r['axis_tilt_deg']:.2f}", str(r["steps"]), f"{r['wall_s']:.0f}"])
     return _md(["device", "verdict", "half-angle deg", "rim mm", "out-of-round mm", "tilt deg", "steps", "wall s"], rows)
@@ -1031,7 +1033,7 @@ def _tables() -> dict[str, FigureTable]:
         "warp-cpu": FigureTable(("reports/warp-cpu/bench.json",),
                                 "python benchmarks/bench_warp_cpu.py --baseline-ref 00569a7 --pairs 3 --json reports/warp-cpu/bench.json",
                                 _warp_cpu),
-        "mujoco-warp-validate": FigureTable(MJWARP_VALIDATE,
+        "mujoco-warp-validate": FigureTable((*MJWARP_VALIDATE, MJWARP_VALIDATE_CARD),
                                             "python -m xsim validate --roll 60 --backend mujoco-warp --device cpu --json "
                                             "reports/mujoco-warp/validate-roll60.json; on a card: BACKEND=mujoco-warp bash "
                                             "benchmarks/gpu_session.sh validate", _mujoco_warp_validate),
