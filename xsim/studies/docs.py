@@ -1031,7 +1031,7 @@ def _tables() -> dict[str, FigureTable]:
             "nice -n 10 python benchmarks/contract_rows.py --backend mujoco-warp --out reports/mujoco-warp/contract",
             lambda r: _contract(r, "reports/mujoco-warp/contract.json")),
         "warp-cpu": FigureTable(("reports/warp-cpu/bench.json",),
-                                "python benchmarks/bench_warp_cpu.py --baseline-ref 00569a7 --pairs 3 --json reports/warp-cpu/bench.json",
+                                "python benchmarks/bench_warp_cpu.py --baseline-ref 00569a7 --pairs 5 --json reports/warp-cpu/bench.json",
                                 _warp_cpu),
         "mujoco-warp-validate": FigureTable((*MJWARP_VALIDATE, MJWARP_VALIDATE_CARD),
                                             "python -m xsim validate --roll 60 --backend mujoco-warp --device cpu --json "
