@@ -242,13 +242,26 @@ def test_seventy_balls_meet_as_in_the_per_launch_steps_hash_grid_and_alike_in_a_
     assert np.array_equal(batch.particles()[1], balls)
 
 
-def _cooperative(scene, block, steps):
+def test_balls_faster_than_the_lists_allow_for_still_meet_every_contact():
+    # lists with room for 1e-4 m/s of travel (0.1 um a step): the piling balls leave it within a
+    # step and their worlds list again, so the contacts are every pair's, as with room to spare
+    scene = _bowl_scene(70).with_updates(**{"effects.particle_contact": True, "effects.particle_sheet_contact": True})
+    sim = WarpBackend.build(_warp(scene, ball_speed_bound=1e-4))
+    assert sim.engine.neighbour_reach < 1.001 * scene.balls.diameter
+    balls = _drop(sim, seconds=0.25)
+    assert _near(balls, REFERENCE["bowl70_balls"]) and _near(sim.engine.positions(), REFERENCE["bowl70_x"])
+
+
+def _cooperative(scene, block, steps, **settings):
     """``steps`` steps of ``scene`` with ``block`` threads a world: Warp's cooperative CPU blocks
     (fibers that switch at every block barrier), the CPU's stand-in for a card's thread block."""
-    sim = WarpBackend.build(_warp(scene, graph=False))
+    sim = WarpBackend.build(_warp(scene, graph=False, **settings))
     sim.engine.block = block
     start = sim.engine.x.numpy().copy()
-    sim.set_roll_stage(1)
+    if scene.effects.particles:
+        sim.release_particles()
+    else:
+        sim.set_roll_stage(1)
     sim.step(steps)
     return sim.engine.x.numpy(), sim.engine.v.numpy(), start
 
@@ -263,6 +276,19 @@ def test_a_block_of_64_threads_a_world_rolls_as_one_thread(monkeypatch):
     x1, v1, start = _cooperative(roll, 1, 5)
     assert np.abs(x1 - start).max() > 1e-4  # the links pulled the sheet
     x, v, _ = _cooperative(roll, 64, 5)
+    assert np.array_equal(x, x1) and np.array_equal(v, v1)
+
+
+@pytest.mark.slow
+def test_a_block_of_64_threads_lists_a_worlds_balls_again_as_one_thread_does(monkeypatch):
+    # 70 balls whose lists allow for 1e-4 m/s: a world lists again inside its steps, in a branch
+    # every thread of the block takes alike; each ball sums its own ball-ball pushes, so 64 threads
+    # give one thread's numbers bit for bit
+    monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
+    scene = _bowl_scene(70).with_updates(**{"effects.particle_contact": True})
+    x1, v1, start = _cooperative(scene, 1, 60, ball_speed_bound=1e-4)
+    assert np.abs(x1 - start).max() > 1e-3  # the balls fell
+    x, v, _ = _cooperative(scene, 64, 60, ball_speed_bound=1e-4)
     assert np.array_equal(x, x1) and np.array_equal(v, v1)
 
 

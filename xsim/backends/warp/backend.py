@@ -83,7 +83,7 @@ class WarpBackend(Backend):
             "threads_per_world": THREADS_PER_WORLD,  # CUDA block size of the one-launch step (the CPU runs 1)
             "link_close_speed": 0.2,  # m/s: a newly switched link closes its gap at most this fast
             "grip_ramp_s": 0.02,  # s: engage_grip moves ring 1 onto the ideal cone over this time
-            "ball_speed_bound": 3.0,  # m/s: neighbour-list margin for ball travel within one step
+            "ball_speed_bound": 3.0,  # m/s: the ball neighbour lists' room for a step's travel (a faster ball's world lists again: the same contacts, more work)
             "table_height": 0.0,  # m, world z of the table plane (effect "table")
         }
 

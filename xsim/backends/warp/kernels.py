@@ -796,11 +796,13 @@ def ball_neighbours_at(
     neighbours: wp.array(dtype=int),
     neighbour_count: wp.array(dtype=int),
     capacity: int,
+    origin: Any,
 ):
     """The balls of b's world within ``reach`` of it (centre to centre), in index order, into
-    ``neighbours[b * capacity ...]``: a world's broad phase, once per step. ``capacity`` is the
-    most balls a world has, less one, so no list can overflow."""
+    ``neighbours[b * capacity ...]``, and b's centre then into ``origin[b]``: a world's broad
+    phase. ``capacity`` is the most balls a world has, less one, so no list can overflow."""
     xb = x[ball_particle[b]]
+    origin[b] = xb
     w = ball_world[b]
     r2 = reach * reach
     n = int(0)
@@ -811,6 +813,18 @@ def ball_neighbours_at(
                 neighbours[b * capacity + n] = other
                 n += 1
     neighbour_count[b] = n
+
+
+@wp.func
+def ball_moved_at(b: int, x: Any, ball_particle: wp.array(dtype=int), origin: Any, slack: Any,
+                  stale: wp.array(dtype=int), w: int):
+    """Marks world w's lists stale when ball b is more than ``slack`` from where its list was made
+    (``ball_neighbours_at``). With reach = 2 r_max + 2 slack, a list then still holds every ball
+    that can touch b: two balls that touch are within 2 r_max, so they were within reach when the
+    lists were made."""
+    d = x[ball_particle[b]] - origin[b]
+    if wp.dot(d, d) > slack * slack:
+        stale[w] = 1
 
 
 @wp.func

@@ -130,17 +130,20 @@ class Engine:
             self.ball_friction = _vec(m.ball_friction.astype(f), R, d)
             self.penetration = wp.zeros(self.n_balls, dtype=R, device=d)
         if self.use_ball_ball:
-            # each ball's neighbours, listed once per step from positions at its start: room for a
-            # step's travel at up to ``ball_speed_bound`` m/s on both balls
+            # each ball's neighbours, listed at the start of every step, with room for a step's travel
+            # at ``ball_speed_bound`` m/s on both balls, and again where a ball went farther
             self.world_ball_start = _vec(np.concatenate([[0], np.cumsum(m.n_balls)[:-1]]).astype(np.int32), int, d)
             self.world_ball_count = _vec(np.asarray(m.n_balls, np.int32), int, d)
             self.neighbour_capacity = max(1, int(np.max(m.n_balls)) - 1)  # every other ball of the biggest world
             self.neighbours = wp.zeros(self.n_balls * self.neighbour_capacity, dtype=int, device=d)
             self.neighbour_count = wp.zeros(self.n_balls, dtype=int, device=d)
-            margin = 2.0 * float(settings["ball_speed_bound"]) * self.dt
-            self.neighbour_reach = 2.0 * float(m.ball_radius.max()) + margin
+            # each ball may move this far from where its list was made (made again past it)
+            self.neighbour_slack = float(settings["ball_speed_bound"]) * self.dt
+            self.neighbour_reach = 2.0 * float(m.ball_radius.max()) + 2.0 * self.neighbour_slack
+            self.neighbour_origin = wp.zeros(self.n_balls, dtype=V, device=d)
+            self.neighbour_stale = wp.zeros(m.n_worlds, dtype=int, device=d)
         else:
-            self.neighbour_capacity, self.neighbour_reach = 1, 0.0
+            self.neighbour_capacity, self.neighbour_reach, self.neighbour_slack = 1, 0.0, 0.0
         self._build_containers()
         self._build_topology()
         self.keep_spin = int(bool(settings.get("conserve_angular_momentum", True)))
@@ -192,7 +195,8 @@ class Engine:
             self.world_ball_count = _vec(np.asarray(m.n_balls, np.int32), int, d)
         # Arrays of features no world has: empty stand-ins (no loop reaches them).
         for name, dtype in (("delta", self.vec), ("count", R), ("ball_particle", int), ("ball_world", int),
-                            ("neighbours", int), ("neighbour_count", int),
+                            ("neighbours", int), ("neighbour_count", int), ("neighbour_origin", self.vec),
+                            ("neighbour_stale", int),
                             ("ball_radius", R), ("ball_friction", R), ("faces", wp.vec3i), ("face_start", int),
                             ("face_count", int), ("face_reach", R), ("half_thickness", R), ("self_particles", int),
                             ("self_face_count", int), ("partner_start", int), ("partners", int)):
@@ -209,7 +213,8 @@ class Engine:
                   self.gravity, self.mass_damping, self.links, self.link_gap, self.link_active,
                   self.ball_particle, self.ball_radius, self.ball_world, self.ball_friction, self.world_ball_start,
                   self.world_ball_count, self.neighbours, self.neighbour_count, self.neighbour_capacity,
-                  R(self.neighbour_reach), self.faces, self.face_start, self.face_count, self.face_reach,
+                  R(self.neighbour_reach), self.neighbour_origin, R(self.neighbour_slack), self.neighbour_stale,
+                  self.faces, self.face_start, self.face_count, self.face_reach,
                   self.half_thickness, self.chunk_centre, self.chunk_reach, self.self_particles, self.self_face_count,
                   self.partner_start, self.partners,
                   self.contact_radius, self.particle_friction, self.world_mesh, self.container_grid,

@@ -16,7 +16,9 @@ control step slower at 12 worlds; reports/gpu/summary.json), so it was removed.
 
 Ball-ball contacts: each ball's neighbours within reach of a step's travel (its world's balls in
 index order, ``kernels.ball_neighbours_at``) are listed once per step, then every iteration meets
-only those: the same sums as a test of every pair, in a batch as alone, for any number of balls.
+only those, and a world lists them again wherever a ball has moved farther than that travel
+(``kernels.ball_moved_at``): the same sums as a test of every pair, at any speed, in a batch as
+alone, for any number of balls.
 
 On the CPU a launch runs its threads one after another, so the block is one thread (the barrier
 is then a no-op) and a world's elements run colour after colour in index order. On
@@ -31,7 +33,7 @@ from typing import Any
 import warp as wp
 
 from .kernels import (DistanceGrid, apply_contact_delta_at, ball_ball_contacts_at, ball_face_contact_at,
-                      ball_neighbours_at, container_contacts_at, damp_bending_at, damp_stretch_at, predict_at,
+                      ball_moved_at, ball_neighbours_at, container_contacts_at, damp_bending_at, damp_stretch_at, predict_at,
                       sheet_self_contacts_at, shrink_link_gap_at, solve_bending_at, solve_link_at, solve_stretch_at,
                       table_contacts_at, update_velocity_at)
 
@@ -114,7 +116,8 @@ def step_worlds(
     ball_particle: wp.array(dtype=int), ball_radius: wp.array(dtype=Any), ball_world: wp.array(dtype=int),
     ball_friction: wp.array(dtype=Any), world_ball_start: wp.array(dtype=int),
     world_ball_count: wp.array(dtype=int), neighbours: wp.array(dtype=int), neighbour_count: wp.array(dtype=int),
-    neighbour_capacity: int, neighbour_reach: Any,
+    neighbour_capacity: int, neighbour_reach: Any, neighbour_origin: wp.array(dtype=Any),
+    neighbour_slack: Any, neighbour_stale: wp.array(dtype=int),
     faces: wp.array(dtype=wp.vec3i), face_start: wp.array(dtype=int), face_count: wp.array(dtype=int),
     face_reach: wp.array(dtype=Any), half_thickness: wp.array(dtype=Any),
     chunk_centre: wp.array(dtype=Any), chunk_reach: wp.array(dtype=Any),
@@ -159,7 +162,7 @@ def step_worlds(
     if use_ball_ball:
         for b in range(b0 + lane, b1, block):
             ball_neighbours_at(b, x, ball_particle, ball_world, world_ball_start, world_ball_count,
-                               neighbour_reach, neighbours, neighbour_count, neighbour_capacity)
+                               neighbour_reach, neighbours, neighbour_count, neighbour_capacity, neighbour_origin)
         block_sync()
     for k in range(substeps):
         alpha = type(h)(k + 1) / type(h)(substeps)
@@ -184,6 +187,19 @@ def step_worlds(
                     solve_stretch_at(t, e_lam + t, p0, x, x_prev, inv_mass, top.edges, edge_rest, edge_k,
                                      edge_lambda, h, keep_spin)
                 block_sync()
+            if use_ball_ball:
+                # The lists hold every pair that can touch while no ball is more than the slack
+                # from where they were made; past that (a ball faster than ``ball_speed_bound``),
+                # the world makes them again before its contacts.
+                for b in range(b0 + lane, b1, block):
+                    ball_moved_at(b, x, ball_particle, neighbour_origin, neighbour_slack, neighbour_stale, w)
+                block_sync()
+                if neighbour_stale[w] != 0:  # read by every thread between two barriers: one branch for the block
+                    for b in range(b0 + lane, b1, block):
+                        ball_neighbours_at(b, x, ball_particle, ball_world, world_ball_start, world_ball_count,
+                                           neighbour_reach, neighbours, neighbour_count, neighbour_capacity,
+                                           neighbour_origin)
+                    block_sync()
             if use_ball_sheet:
                 # Broad phase: each chunk of faces bounded on the current positions, then (ball,
                 # chunk) pairs over the block, ball after ball, chunks and their faces in order
@@ -211,6 +227,8 @@ def step_worlds(
                                            particle_friction, faces, face_start, self_face_count, face_reach,
                                            half_thickness, partner_start, partners, use_friction, delta, count)
             block_sync()
+            if use_ball_ball and lane == 0:
+                neighbour_stale[w] = 0  # every thread read it before the barrier above
             # Per particle: the Jacobi average, then the container, then the table (the per-launch
             # path's order; each touches only its own particle).
             for i in range(p0 + lane, p1, block):
