@@ -56,8 +56,9 @@ Roll links are zero-length hard constraints switched per stage; a newly switched
 its gap at ``link_close_speed`` (so a 4 mm grid step closes in ~20 ms, not in one substep).
 Mount vertices (apex; the grip after ``engage_grip``) are kinematic and follow the hand frame.
 Contacts exist only for the scene's effects: ball-sheet (closest point on every face of the
-world), ball-ball (each ball's neighbours within a step's reach, listed once a step from its world's
-balls in index order, so that a batched world sums as a separate run), the table plane z = ``table_height``,
+world), ball-ball (each ball's neighbours within a step's reach, listed from its world's balls in index
+order once a step and again wherever a ball went farther: every pair's contacts, and a batched
+world sums as a separate run), the table plane z = ``table_height``,
 and balls and sheet vertices against the scene's container (a closed ``wp.Mesh``, ``mesh_query_point_sign_normal``),
 all with Coulomb friction. ``get_state`` / ``set_state`` snapshot and resume a simulation exactly.
 """
