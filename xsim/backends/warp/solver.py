@@ -26,8 +26,7 @@ thread on the CPU, where a launch runs its threads in turn): each phase of a sub
 over the block's threads, phases apart by a block barrier. An earlier path launched each colour
 and contact family over all worlds; on the CPU the two gave the same numbers bit for bit, and the
 one-launch step was the faster on both devices (cloth at 1024 worlds in float32 on an H200: 1.8x,
-reports/gpu/summary.json),
-so the other was removed (tests/data holds its states, which this step reproduces).
+reports/gpu/summary.json), so the other was removed (tests/data holds its states, which this step reproduces).
 Container contacts skip the mesh query where a distance grid of the container puts a particle clear
 of the wall (``container_cull``; the same results).
 
@@ -132,8 +131,6 @@ class Engine:
         if self.use_ball_ball:
             # each ball's neighbours, listed at the start of every step, with room for a step's travel
             # at ``ball_speed_bound`` m/s on both balls, and again where a ball went farther
-            self.world_ball_start = _vec(np.concatenate([[0], np.cumsum(m.n_balls)[:-1]]).astype(np.int32), int, d)
-            self.world_ball_count = _vec(np.asarray(m.n_balls, np.int32), int, d)
             self.neighbour_capacity = max(1, int(np.max(m.n_balls)) - 1)  # every other ball of the biggest world
             self.neighbours = wp.zeros(self.n_balls * self.neighbour_capacity, dtype=int, device=d)
             self.neighbour_count = wp.zeros(self.n_balls, dtype=int, device=d)
@@ -190,9 +187,8 @@ class Engine:
         self.t_hinge = [_vec(v, R, d) for v in hg.values]
         self.w_edge_lambda = wp.zeros(max(1, W * e.per_world), dtype=R, device=d)
         self.w_hinge_lambda = wp.zeros(max(1, W * hg.per_world), dtype=R, device=d)
-        if not hasattr(self, "world_ball_start"):
-            self.world_ball_start = _vec(np.concatenate([[0], np.cumsum(m.n_balls)[:-1]]).astype(np.int32), int, d)
-            self.world_ball_count = _vec(np.asarray(m.n_balls, np.int32), int, d)
+        self.world_ball_start = _vec(np.concatenate([[0], np.cumsum(m.n_balls)[:-1]]).astype(np.int32), int, d)
+        self.world_ball_count = _vec(np.asarray(m.n_balls, np.int32), int, d)
         # Arrays of features no world has: empty stand-ins (no loop reaches them).
         for name, dtype in (("delta", self.vec), ("count", R), ("ball_particle", int), ("ball_world", int),
                             ("neighbours", int), ("neighbour_count", int), ("neighbour_origin", self.vec),
