@@ -9,7 +9,7 @@ import numpy as np
 from .hand_models import Hand, ideal_cone
 from .scene import Scene, SceneError
 
-__all__ = ["ball_starts", "container_starts", "grip_targets"]
+__all__ = ["ball_starts", "ball_starts_many", "container_starts", "grip_targets"]
 
 
 def grip_targets(scene: Scene, hand: Hand, stage: int) -> np.ndarray:
@@ -29,16 +29,44 @@ def ball_starts(scene: Scene, hand: Hand, R: np.ndarray | None = None, p: np.nda
     pose). Poured into the container if the scene has one (``container_starts``), else layers
     above the cone's opening: a sunflower pattern inside the ideal rim, layers 1.1 diameters
     apart, starting ``drop_height`` above the rim plane, with a seeded jitter of 0.5 mm."""
-    b = scene.balls
-    if b is None:
-        return np.zeros((0, 3))
-    if scene.container is not None:
-        return container_starts(scene)
     R = scene.hand_rotation() if R is None else np.asarray(R, float)
     p = np.asarray(scene.hand.position, float) if p is None else np.asarray(p, float)
+    return ball_starts_many([scene], [hand], R[None], p[None])
+
+
+def ball_starts_many(scenes: list[Scene], hands: list[Hand], R: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """``ball_starts`` of every scene w with its hand at (R[w], p[w]), one world after another:
+    (sum of P_w, 3). Each distinct placement is made once: a pour per container and balls, the
+    layers above a cone per balls, hand and rotation (then moved to each world's hand position)."""
+    index: dict[tuple, int] = {}
+    parts = []
+    group = np.empty(len(scenes), np.int64)
+    moved = np.zeros(len(scenes), bool)
+    for w, (scene, hand) in enumerate(zip(scenes, hands)):
+        b = scene.balls
+        if b is None:
+            key = ("none",)
+        elif scene.container is not None:
+            key = ("pour", scene.container, b.model_dump_json())
+        else:
+            key = ("cone", b.model_dump_json(), id(hand), np.asarray(R[w], float).tobytes())
+            moved[w] = True
+        if key not in index:
+            index[key] = len(parts)
+            parts.append(np.zeros((0, 3)) if b is None else container_starts(scene) if key[0] == "pour"
+                         else _layers(b, hand.cone) @ np.asarray(R[w], float).T)
+        group[w] = index[key]
+    out = np.concatenate([np.zeros((0, 3))] + [parts[g] for g in group.tolist()])
+    per_world = np.array([len(x) for x in parts], np.int64)[group]
+    shift = np.repeat(moved, per_world)
+    out[shift] += np.repeat(np.asarray(p, float), per_world, axis=0)[shift]
+    return out
+
+
+def _layers(b, cone) -> np.ndarray:
+    """(P, 3) hand-frame centres of balls ``b`` in layers above ``cone``'s opening (see ``ball_starts``)."""
     rng = np.random.default_rng(b.seed)
     r_ball = b.diameter / 2
-    cone = hand.cone
     usable = max(cone.rim_diameter / 2 - 1.2 * r_ball, 0.0)
     per_layer = max(1, int((usable / (1.1 * r_ball)) ** 2 * 0.8))
     out = []
@@ -49,8 +77,7 @@ def ball_starts(scene: Scene, hand: Hand, R: np.ndarray | None = None, p: np.nda
         ang = k * np.pi * (3 - np.sqrt(5))
         z = cone.depth + b.drop_height + layer * 1.1 * b.diameter
         out.append((rad * np.cos(ang), rad * np.sin(ang), z))
-    x = np.asarray(out) + rng.uniform(-5e-4, 5e-4, size=(b.count, 3))
-    return x @ R.T + p
+    return np.asarray(out).reshape(-1, 3) + rng.uniform(-5e-4, 5e-4, size=(b.count, 3))
 
 
 _POURED: dict[tuple[str, str], np.ndarray] = {}  # (container, balls) -> starts: a batch's worlds share pours

@@ -293,11 +293,11 @@ def test_a_block_of_64_threads_lists_a_worlds_balls_again_as_one_thread_does(mon
 
 
 def test_worlds_with_equal_hands_share_one_constraint_template_and_keep_their_own_order():
-    from xsim.backends.warp.model import assemble, constraint_templates
+    from xsim.backends.warp.model import assemble
 
     a, b = roll_scene(60), roll_scene(60).with_updates(**{"hand.sheet.rings": "coarse"})
     m = assemble([a, b, a])
-    t = constraint_templates(m.edges, m.edge_colour_start, m.particle_world, m.particle_start, m.edge_rest)
+    t = m.edge_templates
     assert list(t.world_template) == [0, 1, 0]
     for w in range(3):
         # the world's own springs, in the colour-sorted list's order, from its template

@@ -12,16 +12,16 @@ Nothing here imports warp: the arrays are plain NumPy so they can be checked in 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 from types import SimpleNamespace
 
 import numpy as np
 
 from ...hand_models import Hand
 from ...scene import Scene
-from ...placement import ball_starts
+from ...placement import ball_starts_many
 
-__all__ = ["WorldsModel", "RigidHand", "Templates", "assemble", "constraint_templates", "greedy_colouring",
-           "hand_key"]
+__all__ = ["WorldsModel", "RigidHand", "Templates", "assemble", "greedy_colouring", "hand_key", "ranges"]
 
 def greedy_colouring(elements: np.ndarray, n_vertices: int, fixed: np.ndarray) -> np.ndarray:
     """Colour each element (row of vertex indices) so no two of a colour share a non-fixed vertex.
@@ -93,16 +93,6 @@ class WorldsModel:
     particle_friction: np.ndarray  # (P,)
     gravity: np.ndarray  # (W, 3)
     mass_damping_per_s: np.ndarray  # (W,)
-    edges: np.ndarray  # (E, 2) sorted by colour
-    edge_rest: np.ndarray
-    edge_k: np.ndarray
-    edge_damping_s: np.ndarray
-    edge_colour_start: np.ndarray  # (C_e + 1,)
-    hinges: np.ndarray  # (H, 4) sorted by colour
-    hinge_rest: np.ndarray
-    hinge_k: np.ndarray
-    hinge_damping_s: np.ndarray
-    hinge_colour_start: np.ndarray  # (C_h + 1,)
     links: np.ndarray  # (L, 2) every stage of every world
     link_stage: np.ndarray  # (L,) 1-based stage
     link_world: np.ndarray  # (L,)
@@ -121,11 +111,34 @@ class WorldsModel:
     ball_friction: np.ndarray  # (B,)
     hand_R: np.ndarray  # (W, 3, 3) hand -> world
     hand_p: np.ndarray  # (W, 3)
+    edge_templates: "Templates"  # every world's springs as shared templates
+    hinge_templates: "Templates"  # and its hinges
     effects: list = field(default_factory=list)
     containers: list = field(default_factory=list)  # (W,) container name or None per world
     container_meshes: dict = field(default_factory=dict)  # name -> closed trimesh, world frame
     # name -> (K, 2) (radius, z) cross-section of a solid of revolution (``Container.section``), or None
     container_sections: dict = field(default_factory=dict)
+
+    # Every world's springs and hinges as one list, sorted by colour, then world (a world's own
+    # in its template's order); global particle indices. Built from the templates on first use.
+    @cached_property
+    def _edge_list(self) -> tuple:
+        return self.edge_templates.listed(self.particle_start)
+
+    @cached_property
+    def _hinge_list(self) -> tuple:
+        return self.hinge_templates.listed(self.particle_start)
+
+    edges = property(lambda self: self._edge_list[0])  # (E, 2)
+    edge_rest = property(lambda self: self._edge_list[1])
+    edge_k = property(lambda self: self._edge_list[2])
+    edge_damping_s = property(lambda self: self._edge_list[3])
+    edge_colour_start = property(lambda self: self._edge_list[4])  # (C_e + 1,)
+    hinges = property(lambda self: self._hinge_list[0])  # (H, 4)
+    hinge_rest = property(lambda self: self._hinge_list[1])
+    hinge_k = property(lambda self: self._hinge_list[2])
+    hinge_damping_s = property(lambda self: self._hinge_list[3])
+    hinge_colour_start = property(lambda self: self._hinge_list[4])  # (C_h + 1,)
 
     def sheet_slice(self, w: int) -> slice:
         s = int(self.particle_start[w])
@@ -136,177 +149,220 @@ class WorldsModel:
         return slice(s, s + int(self.n_balls[w]))
 
 
-def _sorted_by_colour(colour: np.ndarray, world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Permutation sorting by (colour, world) and the colour start offsets."""
-    order = np.lexsort((world, colour))
-    n_colours = int(colour.max()) + 1 if len(colour) else 0
-    starts = np.searchsorted(colour[order], np.arange(n_colours + 1))
-    return order, starts.astype(np.int64)
+def ranges(start: np.ndarray, count: np.ndarray) -> np.ndarray:
+    """The indices start[i], start[i] + 1, ..., start[i] + count[i] - 1 of every i, one run after
+    another (int64): the rows a gather takes from blocks laid end to end."""
+    start, count = np.asarray(start, np.int64), np.asarray(count, np.int64)
+    first = np.cumsum(count) - count
+    return np.repeat(start - first, count) + np.arange(int(count.sum()))
+
+
+@dataclass
+class _Kind:
+    """What a world's arrays hold before its particle offset: equal for the worlds of one hand,
+    one set of effects and one kind of balls (the particles' own places are the world's).
+    Indices are local to the world; edges and hinges in colour order (stable)."""
+
+    hand: object
+    n_sheet: int
+    n_balls: int
+    start_local: np.ndarray  # (N, 3) sheet start, hand frame
+    inv_mass: np.ndarray  # (N + B,) and the three below
+    free_inv_mass: np.ndarray
+    contact_radius: np.ndarray
+    friction: np.ndarray
+    edges: tuple  # (elements (E, 2), colour (E,), rest, k, damping_s)
+    hinges: tuple  # (elements (H, 4), colour (H,), rest, k, damping_s)
+    links: np.ndarray  # (L, 2) every stage
+    link_stage: np.ndarray  # (L,)
+    partners: np.ndarray  # (2 L,) each particle's roll-link partners, particle after particle
+    partner_count: np.ndarray  # (N + B,)
+    faces: np.ndarray  # (F, 3) the faces the world lists (contact or self-collision)
+    face_count: int
+    self_face_count: int
+    ball_radius: float
+    ball_friction: float
+    gravity: np.ndarray
+    mass_damping_per_s: float
+    half_thickness: float
+
+
+def _kind(scene: Scene, hand, colours: tuple[np.ndarray, np.ndarray]) -> _Kind:
+    eff, prm, mesh = scene.effects, hand.params, hand.mesh
+    n = mesh.n_vertices
+    nb = scene.balls.count if eff.particles and scene.balls is not None else 0
+    damping_s = prm.damping_s if eff.sheet_damping else 0.0
+    rigid = isinstance(hand, RigidHand)
+    im = np.zeros(n) if rigid else 1.0 / prm.mass  # a rigid hand is held everywhere
+    im[mesh.apex] = 0.0  # the apex is always held by the hand
+    ball_mass = scene.balls.mass if scene.balls is not None else 1.0
+    fc = scene.friction_coefficient()
+
+    def family(elements, rest, k, colour) -> tuple:
+        order = np.argsort(colour, kind="stable")
+        return elements[order], colour[order], rest[order], k[order], np.full(len(elements), damping_s)
+
+    def none(width: int) -> tuple:
+        return np.zeros((0, width), np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros(0), np.zeros(0)
+
+    stages = hand.schedule.stages if eff.roll_links else []
+    links = np.concatenate([np.zeros((0, 2), np.int64), *stages])
+    ends = np.concatenate([links[:, 0], links[:, 1]])  # a link's partners, both ways
+    listed = eff.particle_sheet_contact or eff.sheet_self_collision
+    return _Kind(
+        hand=hand, n_sheet=n, n_balls=nb,
+        start_local=hand.start_positions(scene.hand.precone_slope),
+        inv_mass=np.concatenate([im, np.zeros(nb)]),  # balls are held until released
+        free_inv_mass=np.concatenate([im.copy() if rigid else 1.0 / prm.mass, np.full(nb, 1.0 / ball_mass)]),
+        contact_radius=np.concatenate([np.full(n, mesh.thickness / 2),
+                                       np.full(nb, scene.balls.diameter / 2 if nb else 0.0)]),
+        friction=np.full(n + nb, fc),
+        edges=family(prm.edges, prm.rest_length, prm.k_stretch, colours[0]) if eff.sheet_stretch else none(2),
+        hinges=family(prm.hinges, prm.rest_angle, prm.k_bend, colours[1]) if eff.sheet_bending else none(4),
+        links=links,
+        link_stage=np.repeat(np.arange(1, len(stages) + 1), [len(s) for s in stages]),
+        partners=np.concatenate([links[:, 1], links[:, 0]])[np.argsort(ends, kind="stable")],
+        partner_count=np.bincount(ends, minlength=n + nb),
+        faces=np.asarray(mesh.faces) if listed else np.zeros((0, 3), np.int64),
+        face_count=len(mesh.faces) if eff.particle_sheet_contact else 0,
+        self_face_count=len(mesh.faces) if eff.sheet_self_collision else 0,
+        ball_radius=scene.balls.diameter / 2 if nb else 0.0, ball_friction=fc,
+        gravity=scene.gravity(),
+        mass_damping_per_s=prm.mass_damping_per_s if eff.sheet_damping else 0.0,
+        half_thickness=mesh.thickness / 2,
+    )
+
+
+def _tiled(blocks: list[np.ndarray], world_kind: np.ndarray, offset: np.ndarray | None = None):
+    """Each world's block (of its kind) one after another, ``offset[w]`` added to world w's
+    (particle indices); returns (rows, rows per world)."""
+    counts = np.array([len(b) for b in blocks], np.int64)
+    per_world = counts[world_kind]
+    out = np.take(np.concatenate(blocks), ranges((np.cumsum(counts) - counts)[world_kind], per_world), axis=0)
+    if offset is not None:
+        shift = np.repeat(offset.astype(out.dtype), per_world)
+        out += shift[:, None] if out.ndim == 2 else shift
+    return out, per_world
+
+
+def _templates(parts: list[tuple], world_kind: np.ndarray) -> "Templates":
+    """One constraint family's ``Templates`` from each kind's (elements, colour, rest, k, damping_s)."""
+    n_colours = max((int(p[1].max()) + 1 for p in parts if len(p[1])), default=0)
+    return Templates.merged([(p[0].astype(np.int32), p[1], list(p[2:])) for p in parts], n_colours, world_kind)
 
 
 def assemble(scenes: list[Scene]) -> WorldsModel:
-    """Flatten ``scenes`` (one per world) into a ``WorldsModel``; equal hands are built once."""
-    hands: dict[str, Hand] = {}
-    topo_colours: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-    per_world = []
-    start = 0
-    for w, scene in enumerate(scenes):
-        key = hand_key(scene)
-        if key not in hands:
-            hands[key] = scene.hand_model() if scene.hand.model == "sheet" else RigidHand(scene.spoon_model())
-        hand = hands[key]
-        topo = f"{scene.hand.model}|{scene.hand.sheet.model_dump_json()}"
-        if topo not in topo_colours:
-            fixed = np.array([hand.mesh.apex])
-            prm = hand.params
-            topo_colours[topo] = (
-                greedy_colouring(prm.edges, hand.mesh.n_vertices, fixed),
-                greedy_colouring(prm.hinges, hand.mesh.n_vertices, fixed),
-            )
-        R = scene.hand_rotation()
-        p = np.asarray(scene.hand.position, float)
-        balls = ball_starts(scene, hand, R, p) if scene.effects.particles else np.zeros((0, 3))
-        per_world.append((scene, hand, topo_colours[topo], R, p, balls, start))
-        start += hand.mesh.n_vertices + len(balls)
-
+    """Flatten ``scenes`` (one per world) into a ``WorldsModel``. Worlds of one hand, effects and
+    kind of balls share one ``_Kind`` (built once), tiled with each world's particle offset;
+    equal hands are built once, each distinct ball placement and hand rotation is computed once."""
     W = len(scenes)
-    cat = np.concatenate
-    ps = np.array([pw[6] for pw in per_world], dtype=np.int64)
-    n_sheet = np.array([pw[1].mesh.n_vertices for pw in per_world], dtype=np.int64)
-    n_balls = np.array([len(pw[5]) for pw in per_world], dtype=np.int64)
+    hands: dict[str, object] = {}
+    topo_colours: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    kinds: list[_Kind] = []
+    kind_of: dict[tuple, int] = {}
+    rotation_of: dict[tuple, int] = {}  # a hand's axis -> its rotation, once per axis
+    rotations = []
+    world_kind = np.empty(W, np.int64)
+    world_rotation = np.empty(W, np.int64)
+    for w, scene in enumerate(scenes):
+        key = (hand_key(scene), scene.effects.model_dump_json(),
+               None if scene.balls is None else scene.balls.model_dump_json(exclude={"seed", "drop_height"}))
+        if key not in kind_of:
+            if key[0] not in hands:
+                hands[key[0]] = scene.hand_model() if scene.hand.model == "sheet" else RigidHand(scene.spoon_model())
+            hand = hands[key[0]]
+            topo = f"{scene.hand.model}|{scene.hand.sheet.model_dump_json()}"
+            if topo not in topo_colours:
+                fixed = np.array([hand.mesh.apex])
+                prm = hand.params
+                topo_colours[topo] = (greedy_colouring(prm.edges, hand.mesh.n_vertices, fixed),
+                                      greedy_colouring(prm.hinges, hand.mesh.n_vertices, fixed))
+            kind_of[key] = len(kinds)
+            kinds.append(_kind(scene, hand, topo_colours[topo]))
+        world_kind[w] = kind_of[key]
+        axis = tuple(scene.hand.axis)
+        if axis not in rotation_of:
+            rotation_of[axis] = len(rotations)
+            rotations.append(scene.hand_rotation())
+        world_rotation[w] = rotation_of[axis]
+    R = np.stack(rotations)[world_rotation]
+    p = np.array([scene.hand.position for scene in scenes], float).reshape(W, 3)
 
-    x0, inv_m, free_inv_m, pw_world, radius, fric = [], [], [], [], [], []
-    e_idx, e_rest, e_k, e_damp, e_col, e_world = [], [], [], [], [], []
-    h_idx, h_rest, h_k, h_damp, h_col, h_world = [], [], [], [], [], []
-    links, link_stage, link_world = [], [], []
-    faces, face_start, face_count, self_face_count, self_particles = [], [], [], [], []
-    b_part, b_world, b_radius, b_fric = [], [], [], []
-    gravity, mass_damp, half_t, Rs, pos = [], [], [], [], []
-    n_faces = 0
-    for w, (scene, hand, (ecol, hcol), R, p, balls, off) in enumerate(per_world):
-        eff = scene.effects
-        prm = hand.params
-        mesh = hand.mesh
-        n = mesh.n_vertices
-        damping_s = prm.damping_s if eff.sheet_damping else 0.0
-        sheet_x = hand.start_positions(scene.hand.precone_slope) @ R.T + p
-        rigid = isinstance(hand, RigidHand)
-        im = np.zeros(n) if rigid else 1.0 / prm.mass  # a rigid hand is held everywhere
-        im[mesh.apex] = 0.0  # the apex is always held by the hand
-        ball_mass = scene.balls.mass if scene.balls is not None else 1.0
-        x0 += [sheet_x, balls]
-        inv_m += [im, np.zeros(len(balls))]  # balls are held until released
-        free_inv_m += [im.copy() if rigid else 1.0 / prm.mass, np.full(len(balls), 1.0 / ball_mass)]
-        pw_world.append(np.full(n + len(balls), w))
-        radius += [np.full(n, mesh.thickness / 2),
-                   np.full(len(balls), scene.balls.diameter / 2 if len(balls) else 0.0)]
-        fric.append(np.full(n + len(balls), scene.friction_coefficient()))
-        if eff.sheet_stretch:
-            e_idx.append(prm.edges + off)
-            e_rest.append(prm.rest_length)
-            e_k.append(prm.k_stretch)
-            e_damp.append(np.full(len(prm.edges), damping_s))
-            e_col.append(ecol)
-            e_world.append(np.full(len(prm.edges), w))
-        if eff.sheet_bending:
-            h_idx.append(prm.hinges + off)
-            h_rest.append(prm.rest_angle)
-            h_k.append(prm.k_bend)
-            h_damp.append(np.full(len(prm.hinges), damping_s))
-            h_col.append(hcol)
-            h_world.append(np.full(len(prm.hinges), w))
-        if eff.roll_links:
-            for k, pairs in enumerate(hand.schedule.stages, start=1):
-                links.append(pairs + off)
-                link_stage.append(np.full(len(pairs), k))
-                link_world.append(np.full(len(pairs), w))
-        face_start.append(n_faces)
-        face_count.append(len(mesh.faces) if eff.particle_sheet_contact else 0)
-        self_face_count.append(len(mesh.faces) if eff.sheet_self_collision else 0)
-        if eff.particle_sheet_contact or eff.sheet_self_collision:
-            faces.append(mesh.faces + off)
-            n_faces += len(mesh.faces)
-        if eff.sheet_self_collision:
-            self_particles.append(np.arange(off, off + mesh.n_vertices))
-        if len(balls):
-            b_part.append(np.arange(off + n, off + n + len(balls)))
-            b_world.append(np.full(len(balls), w))
-            b_radius.append(np.full(len(balls), scene.balls.diameter / 2))
-            b_fric.append(np.full(len(balls), scene.friction_coefficient()))
-        gravity.append(scene.gravity())
-        mass_damp.append(prm.mass_damping_per_s if eff.sheet_damping else 0.0)
-        half_t.append(mesh.thickness / 2)
-        Rs.append(R)
-        pos.append(p)
+    n_sheet = np.array([k.n_sheet for k in kinds], np.int64)[world_kind]
+    n_balls = np.array([k.n_balls for k in kinds], np.int64)[world_kind]
+    count = n_sheet + n_balls
+    ps = np.cumsum(count) - count
 
-    def stack(parts, shape_tail, dtype):
-        return cat(parts).astype(dtype) if parts else np.zeros((0, *shape_tail), dtype)
+    # start places: the sheet's hand-frame start turned once per kind and rotation, then moved to
+    # each world's hand position; the balls' placements (``ball_starts_many``)
+    pose_of = {}
+    pose_group = np.array([pose_of.setdefault((k, r), len(pose_of)) for k, r in zip(world_kind.tolist(),
+                                                                                   world_rotation.tolist())])
+    turned = [kinds[k].start_local @ rotations[r].T for k, r in pose_of]
+    sheet_x, _ = _tiled(turned, pose_group)
+    x0 = np.empty((int(count.sum()), 3))
+    x0[ranges(ps, n_sheet)] = sheet_x + np.repeat(p, n_sheet, axis=0)
+    with_balls = np.flatnonzero(n_balls > 0)
+    if len(with_balls):
+        x0[ranges(ps[with_balls] + n_sheet[with_balls], n_balls[with_balls])] = ball_starts_many(
+            [scenes[w] for w in with_balls], [kinds[world_kind[w]].hand for w in with_balls], R[with_balls],
+            p[with_balls])
 
-    edges = stack(e_idx, (2,), np.int32)
-    e_colour = stack(e_col, (), np.int64)
-    order, e_starts = _sorted_by_colour(e_colour, stack(e_world, (), np.int64))
-    hinges = stack(h_idx, (4,), np.int32)
-    h_colour = stack(h_col, (), np.int64)
-    h_order, h_starts = _sorted_by_colour(h_colour, stack(h_world, (), np.int64))
-    face_arr = stack(faces, (3,), np.int32)
-    x0_arr = cat(x0)
-    if len(face_arr):
-        f0 = x0_arr[face_arr[:, 0]]
-        reach = np.maximum(np.linalg.norm(x0_arr[face_arr[:, 1]] - f0, axis=1),
-                           np.linalg.norm(x0_arr[face_arr[:, 2]] - f0, axis=1))
-        # Room for the sheet to stretch a little before a face's reach is underestimated.
-        reach = 1.1 * reach + 1e-3
-    else:
-        reach = np.zeros(0)
-    link_arr = stack(links, (2,), np.int32)
-    n_particles = len(x0_arr)
-    # Roll-link partners, both ways, as CSR (a vertex may be linked at several stages).
-    ends = np.concatenate([link_arr[:, 0], link_arr[:, 1]]) if len(link_arr) else np.zeros(0, np.int64)
-    others = np.concatenate([link_arr[:, 1], link_arr[:, 0]]) if len(link_arr) else np.zeros(0, np.int64)
-    by_end = np.argsort(ends, kind="stable")
-    partner_start = np.searchsorted(ends[by_end], np.arange(n_particles + 1)).astype(np.int32)
+    def per_particle(name):
+        return _tiled([getattr(k, name) for k in kinds], world_kind)[0]
+
+    def per_world(name):
+        return np.asarray([getattr(k, name) for k in kinds])[world_kind]
+
+    link_arr, links_per_world = _tiled([k.links.astype(np.int32) for k in kinds], world_kind, ps)
+    face_arr, faces_per_world = _tiled([k.faces.astype(np.int32) for k in kinds], world_kind, ps)
+    self_face_count = per_world("self_face_count").astype(np.int32)
+    # a face's reach: the longer of its edges from its first vertex
+    f0 = np.take(x0, face_arr[:, 0], axis=0)
+    reach = np.zeros(len(face_arr))
+    for k in (1, 2):
+        d = np.take(x0, face_arr[:, k], axis=0)
+        d -= f0
+        d *= d
+        reach = np.maximum(reach, np.sqrt(d.sum(axis=1)))
+    # Room for the sheet to stretch a little before a face's reach is underestimated.
+    reach = 1.1 * reach + 1e-3
+    partners, _ = _tiled([k.partners.astype(np.int32) for k in kinds], world_kind, ps)
+    worlds = np.arange(W)
     return WorldsModel(
         n_worlds=W,
-        hands=[pw[1] for pw in per_world],
+        hands=[kinds[k].hand for k in world_kind.tolist()],
         particle_start=ps,
         n_sheet=n_sheet,
         n_balls=n_balls,
-        x0=x0_arr,
-        inv_mass=cat(inv_m),
-        free_inv_mass=cat(free_inv_m),
-        particle_world=cat(pw_world).astype(np.int32),
-        contact_radius=cat(radius),
-        particle_friction=cat(fric),
-        gravity=np.asarray(gravity),
-        mass_damping_per_s=np.asarray(mass_damp),
-        edges=edges[order],
-        edge_rest=stack(e_rest, (), float)[order],
-        edge_k=stack(e_k, (), float)[order],
-        edge_damping_s=stack(e_damp, (), float)[order],
-        edge_colour_start=e_starts,
-        hinges=hinges[h_order],
-        hinge_rest=stack(h_rest, (), float)[h_order],
-        hinge_k=stack(h_k, (), float)[h_order],
-        hinge_damping_s=stack(h_damp, (), float)[h_order],
-        hinge_colour_start=h_starts,
+        x0=x0,
+        inv_mass=per_particle("inv_mass"),
+        free_inv_mass=per_particle("free_inv_mass"),
+        particle_world=np.repeat(worlds, count).astype(np.int32),
+        contact_radius=per_particle("contact_radius"),
+        particle_friction=per_particle("friction"),
+        gravity=per_world("gravity").reshape(W, 3),
+        mass_damping_per_s=per_world("mass_damping_per_s").astype(float),
         links=link_arr,
-        link_stage=stack(link_stage, (), np.int32),
-        link_world=stack(link_world, (), np.int32),
+        link_stage=_tiled([k.link_stage for k in kinds], world_kind)[0].astype(np.int32),
+        link_world=np.repeat(worlds, links_per_world).astype(np.int32),
         faces=face_arr,
-        face_start=np.asarray(face_start, np.int32),
-        face_count=np.asarray(face_count, np.int32),
+        face_start=(np.cumsum(faces_per_world) - faces_per_world).astype(np.int32),
+        face_count=per_world("face_count").astype(np.int32),
         face_reach=reach,
-        self_face_count=np.asarray(self_face_count, np.int32),
-        self_particles=stack(self_particles, (), np.int32),
-        partner_start=partner_start,
-        partners=others[by_end].astype(np.int32),
-        sheet_half_thickness=np.asarray(half_t),
-        ball_particle=stack(b_part, (), np.int32),
-        ball_world=stack(b_world, (), np.int32),
-        ball_radius=stack(b_radius, (), float),
-        ball_friction=stack(b_fric, (), float),
-        hand_R=np.asarray(Rs),
-        hand_p=np.asarray(pos),
+        self_face_count=self_face_count,
+        self_particles=ranges(ps, np.where(self_face_count > 0, n_sheet, 0)).astype(np.int32),
+        partner_start=np.concatenate([[0], np.cumsum(per_particle("partner_count"))]).astype(np.int32),
+        partners=partners,
+        sheet_half_thickness=per_world("half_thickness").astype(float),
+        ball_particle=ranges(ps + n_sheet, n_balls).astype(np.int32),
+        ball_world=np.repeat(worlds, n_balls).astype(np.int32),
+        ball_radius=np.repeat(per_world("ball_radius").astype(float), n_balls),
+        ball_friction=np.repeat(per_world("ball_friction").astype(float), n_balls),
+        hand_R=R,
+        hand_p=p,
+        edge_templates=_templates([k.edges for k in kinds], world_kind),
+        hinge_templates=_templates([k.hinges for k in kinds], world_kind),
         effects=[s.effects for s in scenes],
         containers=[s.container if s.effects.container_contact else None for s in scenes],
         container_meshes={name: sc.container_model().mesh() for name, sc in
@@ -325,49 +381,63 @@ def _section(container) -> np.ndarray | None:
 @dataclass
 class Templates:
     """One constraint family (edges or hinges) as shared templates: worlds whose elements are
-    equal up to their particle offset (same local indices, colours and values) share one."""
+    equal up to their particle offset (same local indices, colours and values) share one. A
+    template keeps its world's order of the colour-sorted list (colour, then index)."""
 
     elements: np.ndarray  # (T_total, k) local particle indices, template after template
-    values: list  # arrays (T_total,) in the order given
+    values: list  # arrays (T_total,): rest, stiffness, damping_s
     colour_start: np.ndarray  # (n_templates * (n_colours + 1),) global offsets into elements
     n_colours: int
     per_world: int  # elements of the largest template (the stride of per-world multipliers)
     world_template: np.ndarray  # (W,)
 
+    def cast(self, dtype) -> "Templates":
+        """The templates with values in ``dtype`` (those that become equal, one)."""
+        if all(v.dtype == dtype for v in self.values):
+            return self
+        c = self.n_colours + 1
+        parts = []
+        for t in range(len(self.colour_start) // c):
+            rows = slice(self.colour_start[t * c], self.colour_start[t * c + self.n_colours])
+            colour = np.repeat(np.arange(self.n_colours), np.diff(self.colour_start[t * c:(t + 1) * c]))
+            parts.append((self.elements[rows], colour, [v[rows].astype(dtype) for v in self.values]))
+        return self.merged(parts, self.n_colours, self.world_template)
 
-def constraint_templates(elements: np.ndarray, colour_start: np.ndarray, particle_world: np.ndarray,
-                         particle_start: np.ndarray, *values: np.ndarray) -> Templates:
-    """Templates of a colour-sorted constraint list (``assemble``'s edges or hinges). Within a
-    template the elements keep the list's order restricted to the world (colour, then index)."""
-    n_worlds = len(particle_start)
-    n_colours = len(colour_start) - 1
-    n = len(elements)
-    colour = np.repeat(np.arange(n_colours), np.diff(colour_start))
-    world = particle_world[elements[:, 0]] if n else np.zeros(0, np.int64)
-    order = np.lexsort((np.arange(n), colour, world))
-    bounds = np.concatenate([[0], np.cumsum(np.bincount(world, minlength=n_worlds))])
-    index: dict[tuple, int] = {}
-    world_template = np.zeros(n_worlds, np.int32)
-    parts, locals_, starts = [], [], []  # per template: its rows of the list, local indices, colour offsets
-    base = 0
-    for w in range(n_worlds):
-        rows = order[bounds[w]:bounds[w + 1]]
-        local = (elements[rows] - particle_start[w]).astype(np.int32)
-        col = colour[rows]
-        key = (local.tobytes(), col.tobytes(), *(np.asarray(v)[rows].tobytes() for v in values))
-        if key not in index:
-            index[key] = len(parts)
-            parts.append(rows)
-            locals_.append(local)
-            starts.append(base + np.searchsorted(col, np.arange(n_colours + 1)))
-            base += len(rows)
-        world_template[w] = index[key]
-    rows = np.concatenate(parts) if parts else np.zeros(0, np.int64)
-    return Templates(
-        elements=np.concatenate(locals_) if locals_ else np.zeros((0, elements.shape[1]), np.int32),
-        values=[np.asarray(v)[rows] for v in values],
-        colour_start=(np.concatenate(starts) if starts else np.zeros(n_colours + 1)).astype(np.int32),
-        n_colours=n_colours,
-        per_world=max((len(r) for r in parts), default=0),
-        world_template=world_template,
-    )
+    def listed(self, particle_start: np.ndarray) -> tuple:
+        """Every world's elements as one list sorted by colour, then world (a world's own in its
+        template's order), global particle indices: (elements, *values, colour starts (C + 1,))."""
+        c = self.n_colours + 1
+        first = self.world_template.astype(np.int64)[None, :] * c + np.arange(self.n_colours)[:, None]  # (C, W)
+        src, lens = self.colour_start[first].ravel(), (self.colour_start[first + 1] - self.colour_start[first]).ravel()
+        rows = ranges(src, lens)
+        shift = np.repeat(np.broadcast_to(particle_start.astype(np.int32), first.shape).ravel(), lens)
+        elements = np.take(self.elements, rows, axis=0)
+        elements += shift[:, None]
+        starts = np.concatenate([[0], np.cumsum(lens.reshape(first.shape).sum(axis=1))]).astype(np.int64)
+        return (elements, *(np.take(v, rows) for v in self.values), starts)
+
+    @classmethod
+    def merged(cls, parts: list[tuple], n_colours: int, world_part: np.ndarray) -> "Templates":
+        """Templates of ``parts`` (local elements, colour, values), equal ones merged, in the
+        order their first world has them; ``world_part`` names each world's part."""
+        index: dict[tuple, int] = {}
+        of_part = np.empty(len(parts), np.int64)
+        kept = []
+        for j in dict.fromkeys(np.asarray(world_part).tolist()):  # parts in the order of their first world
+            local, colour, values = parts[j]
+            key = (local.tobytes(), colour.tobytes(), *(v.tobytes() for v in values))
+            if key not in index:
+                index[key] = len(kept)
+                kept.append(parts[j])
+            of_part[j] = index[key]
+        base = np.cumsum([len(p[0]) for p in kept]) - [len(p[0]) for p in kept]
+        starts = [b + np.searchsorted(p[1], np.arange(n_colours + 1)) for b, p in zip(base, kept)]
+        width = parts[0][0].shape[1]
+        return cls(
+            elements=np.concatenate([p[0] for p in kept]) if kept else np.zeros((0, width), np.int32),
+            values=[np.concatenate([p[2][i] for p in kept]) for i in range(len(kept[0][2]))] if kept else [],
+            colour_start=np.concatenate(starts).astype(np.int32) if starts else np.zeros(n_colours + 1, np.int32),
+            n_colours=n_colours,
+            per_world=max((len(p[0]) for p in kept), default=0),
+            world_template=of_part[world_part].astype(np.int32),
+        )

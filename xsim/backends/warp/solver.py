@@ -41,7 +41,7 @@ import numpy as np
 import warp as wp
 
 from . import kernels as K
-from .model import WorldsModel, constraint_templates
+from .model import WorldsModel
 from .step import FACE_CHUNK, Topology, step_worlds
 
 __all__ = ["Engine", "elastic_energy_and_gradient"]
@@ -87,14 +87,13 @@ class Engine:
         self.particle_world = _vec(m.particle_world, int, d)
         self.gravity = _vec(m.gravity.astype(f), V, d)
         # The paper's c is the sheet's (air drag on a 1.4 g plate); balls get none.
-        damping_of = m.mass_damping_per_s[m.particle_world].copy()
-        for w in range(m.n_worlds):
-            damping_of[m.ball_slice(w)] = 0.0
+        damping_of = m.mass_damping_per_s[m.particle_world]
+        damping_of[m.ball_particle] = 0.0
         self.mass_damping = _vec(damping_of.astype(f), R, d)
         self.contact_radius = _vec(m.contact_radius.astype(f), R, d)
         self.particle_friction = _vec(m.particle_friction.astype(f), R, d)
 
-        self.damped = bool((m.edge_damping_s > 0).any() or (m.hinge_damping_s > 0).any())
+        self.damped = any(bool((t.values[2] > 0).any()) for t in (m.edge_templates, m.hinge_templates))
         self.links = _vec(m.links, wp.vec2i, d)
         self.link_active_host = np.zeros(len(m.links), np.int32)
         self.link_active = _vec(self.link_active_host, int, d)
@@ -155,10 +154,7 @@ class Engine:
         W = m.n_worlds
         # A CUDA block per world; on the CPU one thread (a CPU launch runs threads in turn).
         self.block = 1 if d.is_cpu else int(self.settings.get("threads_per_world", 64))
-        e = constraint_templates(m.edges, m.edge_colour_start, m.particle_world, m.particle_start,
-                                 m.edge_rest.astype(f), m.edge_k.astype(f), m.edge_damping_s.astype(f))
-        hg = constraint_templates(m.hinges, m.hinge_colour_start, m.particle_world, m.particle_start,
-                                  m.hinge_rest.astype(f), m.hinge_k.astype(f), m.hinge_damping_s.astype(f))
+        e, hg = m.edge_templates.cast(f), m.hinge_templates.cast(f)
         top = Topology()
         top.edges = _vec(e.elements.reshape(-1, 2), wp.vec2i, d)
         top.edge_colour_start = _vec(e.colour_start, int, d)
@@ -228,77 +224,70 @@ class Engine:
         """One ``wp.Mesh`` per distinct container; each world points at its own (0: none)."""
         m, d = self.model, self.device
         self.use_container = any(c is not None for c in m.containers)
+        names = [name for name in dict.fromkeys(m.containers) if name is not None]  # in the worlds' order
         self.container_meshes: dict[str, wp.Mesh] = {}
-        ids = np.zeros(m.n_worlds, np.uint64)
-        for w, name in enumerate(m.containers):
-            if name is None:
-                continue
-            if name not in self.container_meshes:
-                tm = m.container_meshes[name]
-                self.container_meshes[name] = wp.Mesh(
-                    points=wp.array(np.asarray(tm.vertices, np.float32), dtype=wp.vec3, device=d),
-                    indices=wp.array(np.asarray(tm.faces, np.int32).ravel(), dtype=int, device=d),
-                )
-            ids[w] = self.container_meshes[name].id
+        for name in names:
+            tm = m.container_meshes[name]
+            self.container_meshes[name] = wp.Mesh(
+                points=wp.array(np.asarray(tm.vertices, np.float32), dtype=wp.vec3, device=d),
+                indices=wp.array(np.asarray(tm.faces, np.int32).ravel(), dtype=int, device=d),
+            )
+        of_name = {name: i for i, name in enumerate(names)}
+        which = np.array([of_name.get(name, -1) for name in m.containers], np.int64)  # -1: none
+        ids = np.array([self.container_meshes[name].id for name in names] + [0], np.uint64)[which]
         self.world_mesh = wp.array(ids, dtype=wp.uint64, device=d)
         # Queries reach a little beyond the largest particle: deeper is never a contact.
         self.container_query_m = float(m.contact_radius.max()) + 0.01 if len(m.contact_radius) else 0.01
-        self._build_distance_grids()
+        self._build_distance_grids(names, which)
 
     GRID_CELL_M = 0.004  # distance-grid cell: a particle more than ~3.5 mm clear of the wall skips the query
     GRID_MARGIN_M = 0.02  # the grid reaches this far beyond the container's box
 
-    def _build_distance_grids(self) -> None:
+    def _build_distance_grids(self, names: list[str], which: np.ndarray) -> None:
         """Per container, the wall's signed distance on a grid (``K.DistanceGrid``): the contact
         query runs only for particles the grid cannot put clear of the wall (setting
-        ``container_cull``; the results are the same either way)."""
+        ``container_cull``; the results are the same either way). ``names``: the distinct
+        containers, ``which``: each world's (index into names, -1: none)."""
         m, d = self.model, self.device
-        W = m.n_worlds
-        origin = np.zeros((W, 3), np.float32)
-        dims = np.zeros((W, 3), np.int32)
-        start = np.zeros(W, np.int32)
-        values, offset, built = [], 0, {}
         cull = bool(self.settings.get("container_cull", True))
         # The section of a container that is a solid of revolution (setting ``container_query``:
         # "section", the default, or "mesh" to query the triangle mesh everywhere)
         sections = self._container_sections()
-        sec_start = np.zeros(W, np.int32)
-        sec_count = np.zeros(W, np.int32)
-        sec_points, sec_offset, sec_of = [], 0, {}
-        for w, name in enumerate(m.containers):
-            if name is None or sections.get(name) is None:
+        n = len(names)
+        origin = np.zeros((n + 1, 3), np.float32)  # per container, and a last row for worlds without one
+        dims = np.zeros((n + 1, 3), np.int32)
+        start = np.zeros(n + 1, np.int32)
+        sec_start = np.zeros(n + 1, np.int32)
+        sec_count = np.zeros(n + 1, np.int32)
+        sec_points, sec_offset, values, offset = [], 0, [], 0
+        for i, name in enumerate(names):
+            sec = sections.get(name)
+            if sec is not None:
+                sec_start[i], sec_count[i] = sec_offset, len(sec)
+                sec_points.append(sec)
+                sec_offset += len(sec)
+            if not cull:
                 continue
-            if name not in sec_of:
-                sec_of[name] = sec_offset
-                sec_points.append(sections[name])
-                sec_offset += len(sections[name])
-            sec_start[w], sec_count[w] = sec_of[name], len(sections[name])
-        for w, name in enumerate(m.containers):
-            if name is None or not cull:
-                continue
-            if name not in built:
-                lo = np.asarray(m.container_meshes[name].bounds[0]) - self.GRID_MARGIN_M
-                hi = np.asarray(m.container_meshes[name].bounds[1]) + self.GRID_MARGIN_M
-                n = np.ceil((hi - lo) / self.GRID_CELL_M).astype(np.int32)
-                out = wp.zeros(int(np.prod(n)), dtype=float, device=d)
-                sec = sections.get(name)
-                sec_arr = wp.array(sec if sec is not None else np.zeros((1, 2), np.float32), dtype=wp.vec2, device=d)
-                wp.launch(K.container_distance_grid, int(np.prod(n)),
-                          [self.container_meshes[name].id, sec_arr, 0 if sec is None else len(sec), wp.vec3(*lo),
-                           wp.vec3i(*n), self.GRID_CELL_M, 1.0, out], device=d)
-                built[name] = (lo, n, offset)
-                values.append(out.numpy())
-                offset += int(np.prod(n))
-            origin[w], dims[w], start[w] = built[name]
+            lo = np.asarray(m.container_meshes[name].bounds[0]) - self.GRID_MARGIN_M
+            hi = np.asarray(m.container_meshes[name].bounds[1]) + self.GRID_MARGIN_M
+            cells = np.ceil((hi - lo) / self.GRID_CELL_M).astype(np.int32)
+            out = wp.zeros(int(np.prod(cells)), dtype=float, device=d)
+            sec_arr = wp.array(sec if sec is not None else np.zeros((1, 2), np.float32), dtype=wp.vec2, device=d)
+            wp.launch(K.container_distance_grid, int(np.prod(cells)),
+                      [self.container_meshes[name].id, sec_arr, 0 if sec is None else len(sec), wp.vec3(*lo),
+                       wp.vec3i(*cells), self.GRID_CELL_M, 1.0, out], device=d)
+            origin[i], dims[i], start[i] = lo, cells, offset
+            values.append(out.numpy())
+            offset += int(np.prod(cells))
         g = K.DistanceGrid()
-        g.origin = wp.array(origin, dtype=wp.vec3, device=d)
-        g.dims = wp.array(dims, dtype=wp.vec3i, device=d)
-        g.start = wp.array(start, dtype=int, device=d)
+        g.origin = wp.array(origin[which], dtype=wp.vec3, device=d)
+        g.dims = wp.array(dims[which], dtype=wp.vec3i, device=d)
+        g.start = wp.array(start[which], dtype=int, device=d)
         g.values = wp.array(np.concatenate(values) if values else np.zeros(1, np.float32), dtype=float, device=d)
         g.cell = self.GRID_CELL_M
         g.margin = self.GRID_MARGIN_M
-        g.section_start = wp.array(sec_start, dtype=int, device=d)
-        g.section_count = wp.array(sec_count, dtype=int, device=d)
+        g.section_start = wp.array(sec_start[which], dtype=int, device=d)
+        g.section_count = wp.array(sec_count[which], dtype=int, device=d)
         g.section_points = wp.array(np.concatenate(sec_points) if sec_points else np.zeros((1, 2), np.float32),
                                     dtype=wp.vec2, device=d)
         self.container_grid = g
