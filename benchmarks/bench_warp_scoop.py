@@ -122,8 +122,7 @@ def measure(n: int, containers: list[str], device: str, control_steps: int, roll
     steps = min(control_steps, min(m.n_control for m in motions) - 1)
     for k in range(1, steps + 1):
         t0 = time.perf_counter()
-        poses = [m.pose(k) for m in motions]
-        batch.set_hand_pose(np.array([R for R, _ in poses]), np.array([p for _, p in poses]), worlds=list(range(n)))
+        batch.set_hand_pose(*WorldMotion.commanded(motions, k), worlds=list(range(n)))
         batch.step(chunk)
         wp.synchronize_device(device)
         t1 = time.perf_counter()

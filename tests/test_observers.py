@@ -16,11 +16,14 @@ class _Batch:
         pass
 
 
+class _Plans:
+    def poses(self, ts, rows):
+        return np.broadcast_to(np.eye(3), (len(ts), 3, 3)).copy(), np.zeros((len(ts), 3))
+
+
 class _Motion:
     done = False
-
-    def pose(self, k):
-        return np.eye(3), np.zeros(3)
+    plans, row, control_dt = _Plans(), 0, 0.005
 
     def observe(self, k, view, finish=False):
         self.steps_observed = k

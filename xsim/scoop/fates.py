@@ -28,13 +28,12 @@ PHASES = ("roll_and_settle", "approach", "waypoints", "lift", "hold")
 OUTCOMES = COUNT_KEYS
 
 
-def phase_end_steps(frames, control_dt: float, n_control: int) -> tuple[int, int, int, int]:
+def phase_end_steps(times: np.ndarray, control_dt: float, n_control: int) -> tuple[int, int, int, int]:
     """The last control step of ``approach``, ``waypoints``, ``lift`` and ``hold`` for the
-    keyframes of ``xsim.scoop.pose.plan_motion`` (start, one per waypoint, the lift pose)."""
-    arrivals = [int(round(fr.t / control_dt)) for fr in frames]
-    n_wp = sum(fr.waypoint is not None for fr in frames)
-    ends = (arrivals[1], arrivals[n_wp], arrivals[n_wp + 1], int(n_control))
-    return tuple(min(e, int(n_control)) for e in ends)
+    keyframe times (s) of ``xsim.scoop.pose.plan_motion`` (start, one per waypoint, the lift pose)."""
+    arrivals = np.rint(np.asarray(times, float) / control_dt).astype(int)
+    ends = (arrivals[1], arrivals[-2], arrivals[-1], int(n_control))
+    return tuple(min(int(e), int(n_control)) for e in ends)
 
 
 def phase_at(t: float, phase_ends_s: dict[str, float]) -> str:

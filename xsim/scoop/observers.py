@@ -29,6 +29,8 @@ READY_TIMEOUT_S = 120.0  # a forked observer's start (it only maps the positions
 
 
 def _child(conn, owned, motions, views, buffer, shape, install) -> None:
+    from .rollout import WorldMotion
+
     # an interrupt or ``timeout``'s SIGTERM to the process group is the parent's to handle: it
     # ends the batch and then its observers (a child gone first would read as a failed batch)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -41,12 +43,11 @@ def _child(conn, owned, motions, views, buffer, shape, install) -> None:
         if k is None:
             return
         due = []
-        for w in owned:
+        live = [w for w in owned if not motions[w].done and w not in sent]
+        R, p = WorldMotion.commanded([motions[w] for w in live], k)
+        for i, w in enumerate(live):
             m = motions[w]
-            if m.done or w in sent:
-                continue
-            R, p = m.pose(k)
-            views[w]._hand_R, views[w]._hand_p = R.copy(), p.copy()
+            views[w]._hand_R, views[w]._hand_p = R[i], p[i]
             m.observe(k, views[w], finish=False)
             if m.due:
                 due.append((w, m.observed_state()))

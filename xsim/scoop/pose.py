@@ -26,6 +26,7 @@ waypoint (the definition every backend shares):
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -34,20 +35,21 @@ from .clearance import container_surface
 from .config import ScoopConfig
 
 __all__ = ["UP", "heading", "hand_rotation", "hand_rotations", "flange_pose", "slerp", "slerp_many", "Keyframe", "plan_motion",
-           "spoon_lifts", "poses_at", "poses_at_many", "commanded_mount_clearance"]
+           "plan_motions", "Plans", "spoon_lifts", "poses_at", "commanded_mount_clearance"]
 
 UP = np.array([0.0, 0.0, 1.0])
 
 
 def heading(waypoints: np.ndarray) -> np.ndarray:
-    """Travel direction f: horizontal unit vector from the first waypoint to the last."""
+    """Travel direction f: horizontal unit vector from the first waypoint to the last
+    (waypoints (..., n, 3) of several motions: f (..., 3))."""
     w = np.asarray(waypoints, float)
-    d = w[-1] - w[0]
-    d[2] = 0.0
-    norm = np.linalg.norm(d)
-    if norm < 1e-9:
+    d = w[..., -1, :] - w[..., 0, :]
+    d[..., 2] = 0.0
+    norm = np.sqrt(_dot(d, d))
+    if (norm < 1e-9).any():
         raise SceneError("trajectory starts and ends at the same horizontal place: no travel direction")
-    return d / norm
+    return d / norm[..., None]
 
 
 def hand_rotation(pitch_rad: float, f: np.ndarray) -> np.ndarray:
@@ -56,13 +58,21 @@ def hand_rotation(pitch_rad: float, f: np.ndarray) -> np.ndarray:
 
 
 def hand_rotations(pitch_rad: np.ndarray, f: np.ndarray) -> np.ndarray:
-    """(K, 3, 3): ``hand_rotation`` at each of K pitches along one travel direction f."""
+    """(..., K, 3, 3): ``hand_rotation`` at each of K pitches (..., K) along the travel
+    direction f (..., 3) of each motion (f (3,) and pitch (K,): one motion)."""
     f = np.asarray(f, float)
     pitch = np.asarray(pitch_rad, float)
-    z = np.cos(pitch)[:, None] * UP - np.sin(pitch)[:, None] * f
+    z = np.cos(pitch)[..., None] * UP - np.sin(pitch)[..., None] * f[..., None, :]
     x = np.cross(UP, f)
-    x /= np.linalg.norm(x)
-    return np.stack([np.broadcast_to(x, z.shape), np.cross(z, x), z], axis=2)
+    x /= np.sqrt(_dot(x, x))[..., None]
+    x = x[..., None, :]
+    return np.stack([np.broadcast_to(x, z.shape), np.cross(z, x), z], axis=-1)
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(...,) the dot products of vectors a, b (..., 3), each as ``np.dot`` of two vectors
+    (``np.linalg.norm`` of a vector is sqrt of it)."""
+    return np.matmul(a[..., None, :], b[..., :, None])[..., 0, 0]
 
 
 def flange_pose(R: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -96,34 +106,127 @@ class Keyframe:
 
 def plan_motion(scene: Scene, start_R: np.ndarray, start_p: np.ndarray, config: ScoopConfig) -> list[Keyframe]:
     """Timed hand keyframes: roll pose -> waypoints -> lift (linear in between; see module doc)."""
-    traj = scene.trajectory
-    c = scene.container_model()
-    w = np.asarray(traj.waypoints, float)
+    return plan_motions([scene], config, np.asarray(start_R, float)[None], np.asarray(start_p, float)[None]).frames(0)
+
+
+def plan_motions(scenes: list[Scene], config: ScoopConfig, start_R: np.ndarray | None = None,
+                 start_p: np.ndarray | None = None) -> "Plans":
+    """``plan_motion`` of every scene, from (start_R[j], start_p[j]) (default: the scene's hand
+    pose), the scenes with equally many waypoints planned together."""
+    n = len(scenes)
+    if start_R is None:
+        by_axis: dict[tuple, np.ndarray] = {}  # a hand's rotation is its axis's
+        for sc in scenes:
+            if tuple(sc.hand.axis) not in by_axis:
+                by_axis[tuple(sc.hand.axis)] = sc.hand_rotation()
+        start_R = np.stack([by_axis[tuple(sc.hand.axis)] for sc in scenes]).reshape(n, 3, 3)
+    if start_p is None:
+        start_p = np.array([sc.hand.position for sc in scenes], float).reshape(n, 3)
+    heights = {c: sc.container_model().height for c, sc in {sc.container: sc for sc in scenes}.items()}
+    n_wp = np.array([len(sc.trajectory.waypoints) for sc in scenes], np.int64)
+    start = np.concatenate([[0], np.cumsum(n_wp + 2)])
+    t, p, R = np.empty(start[-1]), np.empty((start[-1], 3)), np.empty((start[-1], 3, 3))
+    waypoint = np.full(start[-1], -1)
+    for k in np.unique(n_wp):
+        js = np.flatnonzero(n_wp == k)
+        rows = (start[js][:, None] + np.arange(k + 2)).ravel()
+        group = [scenes[j] for j in js]
+        height = np.array([heights[sc.container] for sc in group])
+        tj, pj, Rj = _plan(group, start_R[js], start_p[js], height, config)
+        t[rows], p[rows], R[rows] = tj.ravel(), pj.reshape(-1, 3), Rj.reshape(-1, 3, 3)
+        waypoint[rows] = np.tile(np.r_[-1, np.arange(k), -1], len(js))
+    return Plans(t, p, R, waypoint, start)
+
+
+def _plan(scenes: list[Scene], start_R: np.ndarray, start_p: np.ndarray, height: np.ndarray,
+          config: ScoopConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(t (J, n + 2), p (J, n + 2, 3), R (J, n + 2, 3, 3)) of J motions of n waypoints each."""
+    w = np.array([sc.trajectory.waypoints for sc in scenes], float)
+    pitch = np.array([sc.trajectory.pitch_rad for sc in scenes], float)
+    speed = np.array([sc.trajectory.speed for sc in scenes], float)
     f = heading(w)
-    pitch = np.asarray(traj.pitch_rad, float)
     apex = w + config.apex_offset_m * UP
-    rotations = list(hand_rotations(pitch, f))
-    if scene.hand.model == "spoon":
-        apex = apex + spoon_lifts(scene, apex, rotations, config.spoon_clearance_m)[:, None] * UP
-    poses = [(start_p, start_R, None, 0.0)]
-    for i in range(len(w)):
-        poses.append((apex[i], rotations[i], i, pitch[i]))
-    lift = apex[-1].copy()
-    lift[2] = max(lift[2], c.height + config.lift_clearance_m)
-    lift_pitch = 0.0 if config.lift_levels else float(pitch[-1])
-    poses.append((lift, hand_rotation(lift_pitch, f), None, lift_pitch))
-    P = np.stack([np.asarray(pose[0], float) for pose in poses])
-    R = np.stack([np.asarray(pose[1], float) for pose in poses])
+    lift_pitch = np.zeros(len(w)) if config.lift_levels else pitch[:, -1]
+    rotations = hand_rotations(np.concatenate([pitch, lift_pitch[:, None]], axis=1), f)  # the lift's last
+    for j, sc in enumerate(scenes):
+        if sc.hand.model == "spoon":
+            apex[j] = apex[j] + spoon_lifts(sc, apex[j], list(rotations[j, :-1]), config.spoon_clearance_m)[:, None] * UP
+    lift = apex[:, -1].copy()
+    lift[:, 2] = np.maximum(lift[:, 2], height + config.lift_clearance_m)
+    P = np.concatenate([start_p[:, None], apex, lift[:, None]], axis=1)
+    R = np.concatenate([start_R[:, None], rotations], axis=1)
     # each segment's turn (the angle of Ra^T Rb) and length, all at once
-    angle = np.arccos(np.clip((np.trace(np.matmul(R[:-1].transpose(0, 2, 1), R[1:]), axis1=1, axis2=2) - 1) / 2, -1.0, 1.0))
-    by_length = np.linalg.norm(P[1:] - P[:-1], axis=1) / traj.speed
+    turn = np.trace(np.matmul(R[:, :-1].swapaxes(-1, -2), R[:, 1:]), axis1=-2, axis2=-1)
+    angle = np.arccos(np.clip((turn - 1) / 2, -1.0, 1.0))
+    by_length = np.linalg.norm(P[:, 1:] - P[:, :-1], axis=-1) / speed[:, None]
     by_turn = angle / config.max_pitch_rate
-    frames = [Keyframe(0.0, P[0], np.asarray(start_R, float), None)]
-    t = 0.0
-    for i, (_, Rb, wp, _) in enumerate(poses[1:]):
-        t += max(by_length[i], by_turn[i], config.control_dt)
-        frames.append(Keyframe(t, P[i + 1], Rb, wp))
-    return frames
+    t = np.cumsum(np.maximum(np.maximum(by_length, by_turn), config.control_dt), axis=1)
+    return np.concatenate([np.zeros((len(w), 1)), t], axis=1), P, R
+
+
+@dataclass(frozen=True)
+class Plans:
+    """The timed keyframes of several motions (``plan_motions``), laid end to end: motion j's
+    are rows ``start[j]:start[j + 1]``; ``poses`` evaluates any of them at any time."""
+
+    t: np.ndarray  # (K,) s from the motion's start
+    p: np.ndarray  # (K, 3) apex, world
+    R: np.ndarray  # (K, 3, 3)
+    waypoint: np.ndarray  # (K,) the waypoint a keyframe reaches (-1: the start, the lift)
+    start: np.ndarray  # (J + 1,)
+
+    @classmethod
+    def of(cls, plans: list[list[Keyframe]]) -> "Plans":
+        frames = [fr for f in plans for fr in f]
+        return cls(np.array([fr.t for fr in frames], float), np.stack([np.asarray(fr.p, float) for fr in frames]),
+                   np.stack([np.asarray(fr.R, float) for fr in frames]),
+                   np.array([-1 if fr.waypoint is None else fr.waypoint for fr in frames]),
+                   np.concatenate([[0], np.cumsum([len(f) for f in plans])]))
+
+    def rows(self, j: int) -> slice:
+        return slice(int(self.start[j]), int(self.start[j + 1]))
+
+    def frames(self, j: int) -> list[Keyframe]:
+        r = self.rows(j)
+        return [Keyframe(float(t), p, R, None if wp < 0 else int(wp))
+                for t, p, R, wp in zip(self.t[r], self.p[r], self.R[r], self.waypoint[r])]
+
+    @cached_property
+    def _keys(self):
+        from scipy.spatial.transform import Rotation
+
+        return Rotation.from_matrix(self.R)
+
+    @cached_property
+    def _turns(self) -> np.ndarray:
+        keys = self._keys
+        return (keys[:-1].inv() * keys[1:]).as_rotvec() if len(keys) > 1 else np.zeros((0, 3))  # pair (i, i + 1)
+
+    @cached_property
+    def _padded_t(self) -> np.ndarray:
+        """(J, most keyframes) each motion's keyframe times, inf past its last."""
+        count = np.diff(self.start)
+        out = np.full((len(count), int(count.max(initial=0))), np.inf)
+        out[np.repeat(np.arange(len(count)), count), np.arange(len(self.t)) - np.repeat(self.start[:-1], count)] = self.t
+        return out
+
+    def poses(self, ts: np.ndarray, motions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The poses commanded at time ts[i] of motion motions[i]: (I, 3, 3) rotations and (I, 3)
+        apex positions, slerp and linear between the keyframes around the time (two keyframes'
+        slerp, the numbers of each segment's own), the last keyframe after it."""
+        from scipy.spatial.transform import Rotation
+
+        ts, motions = np.asarray(ts, float), np.asarray(motions, np.int64)
+        first, count = self.start[motions], self.start[motions + 1] - self.start[motions]
+        k = (self._padded_t[motions] <= ts[:, None]).sum(axis=1)  # keyframes at or before the time
+        R, p = self.R[first + count - 1], self.p[first + count - 1]
+        at = (k < count) & (k > 0)  # between two of the motion's keyframes
+        seg = first[at] + k[at] - 1
+        s = (ts[at] - self.t[seg]) / (self.t[seg + 1] - self.t[seg])
+        p[at] = self.p[seg] + s[:, None] * (self.p[seg + 1] - self.p[seg])
+        if len(seg):
+            R[at] = (self._keys[seg] * Rotation.from_rotvec(self._turns[seg] * s[:, None])).as_matrix()
+        return R, p
 
 
 def spoon_lifts(scene: Scene, apex: np.ndarray, rotations: list[np.ndarray], clearance: float,
@@ -180,41 +283,7 @@ def spoon_lifts(scene: Scene, apex: np.ndarray, rotations: list[np.ndarray], cle
 def poses_at(frames: list[Keyframe], ts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The commanded poses at times ``ts``: (K, 3, 3) rotations and (K, 3) apex positions,
     slerp and linear between the keyframes around each time, the last keyframe after it."""
-    return poses_at_many([frames], [ts])[0]
-
-
-def poses_at_many(plans: list[list[Keyframe]], times: list[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray]]:
-    """``poses_at`` for several plans at once (a batch's worlds): every segment's relative rotation
-    and every time evaluated in one call each, with a two-keyframe slerp's arithmetic per segment,
-    so each plan gets the numbers it would get alone at a fraction of the cost."""
-    from scipy.spatial.transform import Rotation
-
-    start = np.cumsum([0] + [len(f) for f in plans])
-    key_t = np.array([fr.t for f in plans for fr in f])
-    keys = Rotation.from_matrix(np.stack([fr.R for f in plans for fr in f]))
-    key_p = np.stack([np.asarray(fr.p, float) for f in plans for fr in f])
-    turns = (keys[:-1].inv() * keys[1:]).as_rotvec() if len(keys) > 1 else np.zeros((0, 3))  # pair (i, i + 1)
-    out, segs, fracs, where = [], [], [], []
-    for j, (frames, ts) in enumerate(zip(plans, times)):
-        ts = np.asarray(ts, float)
-        k = np.searchsorted(key_t[start[j]:start[j + 1]], ts, side="right")
-        R = np.repeat(frames[-1].R[None], len(ts), axis=0)
-        p = np.repeat(np.asarray(frames[-1].p, float)[None], len(ts), axis=0)
-        at = (k < len(frames)) & (k > 0)  # between two of this plan's keyframes
-        seg = start[j] + k[at] - 1
-        s = (ts[at] - key_t[seg]) / (key_t[seg + 1] - key_t[seg])
-        p[at] = key_p[seg] + s[:, None] * (key_p[seg + 1] - key_p[seg])
-        out.append((R, p))
-        segs.append(seg)
-        fracs.append(s)
-        where.append(at)
-    seg, s = np.concatenate(segs), np.concatenate(fracs)
-    if len(seg):
-        Rs = (keys[seg] * Rotation.from_rotvec(turns[seg] * s[:, None])).as_matrix()
-        split = np.cumsum([len(g) for g in segs])[:-1]
-        for (R, _), at, part in zip(out, where, np.split(Rs, split)):
-            R[at] = part
-    return out
+    return Plans.of([frames]).poses(ts, np.zeros(len(ts), np.int64))
 
 
 def commanded_mount_clearance(scene, config=None) -> dict:

@@ -29,6 +29,7 @@ which of these phases each particle's outcome was decided (``roll_and_settle``, 
 
 from __future__ import annotations
 
+import copy
 import time
 from dataclasses import asdict
 from typing import Any
@@ -41,7 +42,7 @@ from ..scene import Scene, SceneError, TrajectorySpec
 from .clearance import container_surface, mount_clearance
 from .config import ScoopConfig, ScoopResult
 from .fates import ParticleFates, outcome_codes, phase_end_steps
-from .pose import plan_motion, poses_at, poses_at_many
+from .pose import Keyframe, plan_motions
 from .roll_cache import cache_key, roll_side_by_side, rolled_hand
 from .scoring import classify_particles, classify_positions, counts_in_grams, scoop_loss, scoop_verdict
 from .trajectory import seed_trajectory
@@ -68,6 +69,12 @@ def observation_limits() -> dict:
             "exact_within_m": MOUNT_CLEARANCE_EXACT_M, "surface": container_surface}
 
 
+def _crossings(scene: Scene):
+    """A fresh reader of which particles pass through the scene's hand (``xsim.metrics``)."""
+    r = scene.balls.diameter / 2
+    return SpoonCrossings(scene.spoon_model(), r) if scene.hand.model == "spoon" else SheetCrossings(scene.hand_model(), r)
+
+
 def _check_scoop_scene(scene: Scene) -> None:
     if scene.trajectory is None or scene.container is None or scene.balls is None:
         raise SceneError("a scoop needs a scene with a container, particles and a trajectory")
@@ -86,19 +93,22 @@ class WorldMotion:
     The single rollout and the batched one share this, so a world in a batch is measured
     exactly as it is alone."""
 
-    def __init__(self, scene: Scene, config: ScoopConfig, dt: float, roll: dict, _poses: bool = True):
+    def __init__(self, scene: Scene, config: ScoopConfig, dt: float, roll: dict, plan: tuple | None = None,
+                 crossings=None):
+        """``plan``: (``Plans``, row) holding this motion's keyframes (``many`` plans a batch's
+        together), else planned here; ``crossings``: a fresh reader of the hand's crossings
+        (``many`` copies one per hand), else made here."""
         self.scene, self.config, self.roll = scene, config, roll
-        self.frames = plan_motion(scene, scene.hand_rotation(), np.asarray(scene.hand.position, float), config)
+        self.plans, self.row = plan if plan is not None else (plan_motions([scene], config), 0)
+        rows = self.plans.rows(self.row)
+        times = self.plans.t[rows]
         self.n_wp = len(scene.trajectory.waypoints)
         self.chunk = max(1, int(round(config.control_dt / dt)))
         self.control_dt = self.chunk * dt
-        self.t_end = self.frames[-1].t + config.hold_s
-        self.arrivals = {fr.waypoint: fr for fr in self.frames if fr.waypoint is not None}
-        self.arrival_steps = {int(round(fr.t / self.control_dt)): i for i, fr in self.arrivals.items()}
+        self.t_end = times[-1] + config.hold_s
+        self.arrival_p = self.plans.p[rows][1:-1]  # (n_wp, 3) the apex at each waypoint's keyframe
+        self.arrival_steps = dict(zip(np.rint(times[1:-1] / self.control_dt).astype(int).tolist(), range(self.n_wp)))
         self.n_control = int(np.ceil(self.t_end / self.control_dt))
-        # every control step's commanded pose, planned once (k = 1 .. n_control; ``many`` plans a batch's at once)
-        if _poses:
-            self._R, self._p = poses_at(self.frames, self.control_times())
         self.reached = np.zeros(self.n_wp, bool)
         self.apex_error = np.full(self.n_wp, np.nan)
         self.min_clear, self.first_hit = np.inf, None
@@ -106,24 +116,46 @@ class WorldMotion:
         self.centre = np.array([0.0, 0.0, scene.container_model().height])
         self.steps_observed = 0
         self._device_step = 0  # the last control step observed on the device without a failure
-        r = scene.balls.diameter / 2
-        self.crossings = (SpoonCrossings(scene.spoon_model(), r) if scene.hand.model == "spoon"
-                          else SheetCrossings(scene.hand_model(), r))
-        self.fates = ParticleFates(phase_end_steps(self.frames, self.control_dt, self.n_control), self.control_dt)
+        self.crossings = crossings if crossings is not None else _crossings(scene)
+        self.fates = ParticleFates(phase_end_steps(times, self.control_dt, self.n_control), self.control_dt)
         self.final: dict | None = None  # masks, particle positions, diagnostics at the end
 
     @classmethod
     def many(cls, scenes: list[Scene], config: ScoopConfig, dt: float, rolls: list[dict]) -> list["WorldMotion"]:
-        """One motion per world of a batch, their commanded poses found together (``poses_at_many``:
-        the numbers each would plan alone)."""
-        motions = [cls(sc, config, dt, roll, _poses=False) for sc, roll in zip(scenes, rolls)]
-        for m, (R, p) in zip(motions, poses_at_many([m.frames for m in motions], [m.control_times() for m in motions])):
-            m._R, m._p = R, p
+        """One motion per world of a batch, planned together (``plan_motions``: the numbers each
+        would plan alone), the crossings reader made once per hand."""
+        plans = plan_motions(scenes, config)
+        readers: dict[str, object] = {}
+        motions = []
+        for j, (sc, roll) in enumerate(zip(scenes, rolls)):
+            key = f"{sc.hand.model_dump_json()}|{sc.balls.diameter!r}"
+            if key not in readers:
+                readers[key] = _crossings(sc)
+            motions.append(cls(sc, config, dt, roll, plan=(plans, j), crossings=copy.copy(readers[key])))
         return motions
 
-    def control_times(self) -> np.ndarray:
-        """(n_control,) the times (s from the motion's start) at which control steps 1 .. n_control end."""
-        return np.arange(1, self.n_control + 1) * self.control_dt
+    @property
+    def frames(self) -> list[Keyframe]:
+        """The motion's timed keyframes (``plan_motion``'s)."""
+        return self.plans.frames(self.row)
+
+    def pose(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """The pose commanded at control step k (1 .. n_control: a world is done at its last)."""
+        R, p = self.plans.poses(np.array([k * self.control_dt]), np.array([self.row]))
+        return R[0], p[0]
+
+    @staticmethod
+    def commanded(motions: list["WorldMotion"], k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Each motion's ``pose(k)``: (M, 3, 3) and (M, 3), those planned together in one call."""
+        R, p = np.empty((len(motions), 3, 3)), np.empty((len(motions), 3))
+        groups: dict[int, list[int]] = {}
+        for i, m in enumerate(motions):
+            groups.setdefault(id(m.plans), []).append(i)
+        for idx in groups.values():
+            plans = motions[idx[0]].plans
+            ts = np.array([motions[i].control_dt for i in idx]) * k
+            R[idx], p[idx] = plans.poses(ts, np.array([motions[i].row for i in idx]))
+        return R, p
 
     @property
     def done(self) -> bool:
@@ -133,10 +165,6 @@ class WorldMotion:
         """Read each particle's outcome at the start of the motion (control step 0), before any
         ``observe`` or ``finish``."""
         self.fates.update(0, outcome_codes(classify_particles(sim, self.config, self.crossings.through)))
-
-    def pose(self, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """The pose commanded at control step k (1 .. n_control: a world is done at its last)."""
-        return self._R[k - 1], self._p[k - 1]
 
     def observe(self, k: int, sim: Simulation, finish: bool = True) -> None:
         """Check and measure the state after control step k; ``finish``: count at once if this was
@@ -177,7 +205,7 @@ class WorldMotion:
     def _arrival(self, k: int, apex: np.ndarray) -> None:
         i = self.arrival_steps.get(k)
         if i is not None:
-            self.apex_error[i] = float(np.linalg.norm(np.asarray(apex, float) - self.arrivals[i].p))
+            self.apex_error[i] = float(np.linalg.norm(np.asarray(apex, float) - self.arrival_p[i]))
             self.reached[i] = self.apex_error[i] <= self.config.unreached_tol_m
 
     def observe_device(self, k: int, row) -> None:
@@ -258,9 +286,8 @@ class WorldMotion:
                 "motion_s": self.t_end,
                 "control_dt": self.control_dt,
                 "min_mount_clearance_mm": 1e3 * self.min_clear if np.isfinite(self.min_clear) else None,
-                **({"spoon_lift_mm": [1e3 * float(fr.p[2] - w[2]) - 1e3 * config.apex_offset_m
-                                      for fr, w in zip((self.arrivals[i] for i in range(self.n_wp)),
-                                                       scene.trajectory.waypoints)]}
+                **({"spoon_lift_mm": [1e3 * float(p[2] - w[2]) - 1e3 * config.apex_offset_m
+                                      for p, w in zip(self.arrival_p, scene.trajectory.waypoints)]}
                    if scene.hand.model == "spoon" else {}),
                 "phase_ends_s": self.fates.phase_ends_s(),
                 "first_collision_s": self.first_hit,
@@ -462,8 +489,7 @@ def run_scoop_batch(backend: str, scenes: list[Scene], config: ScoopConfig = Sco
 def _command(batch, motions: list["WorldMotion"], k: int) -> list[int]:
     """Control step k commanded to every live world and stepped; returns the live worlds."""
     live = [w for w, m in enumerate(motions) if not m.done]
-    poses = [motions[w].pose(k) for w in live]
-    batch.set_hand_pose(np.array([R for R, _ in poses]), np.array([p for _, p in poses]), worlds=live)
+    batch.set_hand_pose(*WorldMotion.commanded([motions[w] for w in live], k), worlds=live)
     batch.step(motions[0].chunk)
     return live
 
