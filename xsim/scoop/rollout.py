@@ -147,14 +147,15 @@ class WorldMotion:
     @staticmethod
     def commanded(motions: list["WorldMotion"], k: int) -> tuple[np.ndarray, np.ndarray]:
         """Each motion's ``pose(k)``: (M, 3, 3) and (M, 3), those planned together in one call."""
+        if motions and all(m.plans is motions[0].plans for m in motions):  # a batch's: one plan
+            ts = np.fromiter((m.control_dt for m in motions), float, len(motions)) * k
+            return motions[0].plans.poses(ts, np.fromiter((m.row for m in motions), np.int64, len(motions)))
         R, p = np.empty((len(motions), 3, 3)), np.empty((len(motions), 3))
         groups: dict[int, list[int]] = {}
         for i, m in enumerate(motions):
             groups.setdefault(id(m.plans), []).append(i)
         for idx in groups.values():
-            plans = motions[idx[0]].plans
-            ts = np.array([motions[i].control_dt for i in idx]) * k
-            R[idx], p[idx] = plans.poses(ts, np.array([motions[i].row for i in idx]))
+            R[idx], p[idx] = WorldMotion.commanded([motions[i] for i in idx], k)
         return R, p
 
     @property

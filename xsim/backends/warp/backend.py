@@ -27,7 +27,7 @@ except ImportError as err:  # pragma: no cover - the registry turns this into Ba
     raise ImportError(f"warp-lang is not installed: {err}") from None
 
 from ..spoon import RigidSpoonMixin
-from .model import RigidHand, assemble
+from .model import RigidHand, assemble, ranges
 from .solver import Engine
 from .step import THREADS_PER_WORLD
 
@@ -205,20 +205,38 @@ class WarpBatchSimulation(Batch):
         self.steps_taken = 0
         self._views: dict[int, WarpSimulation] = {}
         self._grip_local: dict[int, np.ndarray] = {}  # world -> grip targets, hand frame
+        self._holding = None  # ``_held``'s grouping of _grip_local (None: made anew at its next call)
         self._ramps: list[tuple[np.ndarray, np.ndarray, np.ndarray, int, int]] = []
         self._hand_R = self.model.hand_R.copy()
         self._hand_p = self.model.hand_p.copy()
-        apex = np.array([self._apex(w) for w in range(self.n_worlds)])
-        self.engine.set_targets(apex, self._hand_p, jump=True)
+        self._view_parts: dict[tuple, list] = {}  # what views of alike scenes share (``world``)
+        self._apex = self.model.particle_start + np.array([hand.mesh.apex for hand in self.model.hands], np.int64)
         for w, hand in enumerate(self.model.hands):
             if isinstance(hand, RigidHand):  # held at its hand-frame places from the start
                 self._grip_local[w] = hand.grip_local
-                self.engine.set_targets(self._grip_index(w), hand.grip_local @ self._hand_R[w].T + self._hand_p[w],
-                                        jump=True)
+        index, goal = self._held(np.arange(self.n_worlds))
+        self.engine.set_targets(np.concatenate([self._apex, index]), np.concatenate([self._hand_p, goal]), jump=True)
 
     # ---- bookkeeping -----------------------------------------------------------------------
-    def _apex(self, w: int) -> int:
-        return int(self.model.particle_start[w]) + self.model.hands[w].mesh.apex
+    def _held(self, ws: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Rows and world places of the grip vertices of the worlds ``ws`` that hold theirs: the
+        hand-frame targets carried by each world's hand pose (the worlds of a hand at once)."""
+        if self._holding is None:  # per hand: its holding worlds, grip vertices, targets (hand frame)
+            by_hand: dict[int, list[int]] = {}
+            for w in sorted(self._grip_local):
+                by_hand.setdefault(id(self.model.hands[w]), []).append(w)
+            self._holding = [(np.array(g), self.model.hands[g[0]].mount.grip, np.stack([self._grip_local[w] for w in g]))
+                             for g in by_hand.values()]
+        asked = np.zeros(self.n_worlds, bool)
+        asked[ws] = True
+        index, goal = [np.zeros(0, np.int64)], [np.zeros((0, 3))]
+        for worlds, grip, local in self._holding:
+            take = np.flatnonzero(asked[worlds])
+            g = worlds[take]
+            index.append((self.model.particle_start[g][:, None] + grip).ravel())
+            goal.append((np.take(local, take, axis=0) @ self._hand_R[g].transpose(0, 2, 1)
+                         + self._hand_p[g][:, None]).reshape(-1, 3))
+        return np.concatenate(index), np.concatenate(goal)
 
     def _grip_index(self, w: int) -> np.ndarray:
         return int(self.model.particle_start[w]) + self.model.hands[w].mount.grip
@@ -234,6 +252,18 @@ class WarpBatchSimulation(Batch):
             view = WarpSpoonSimulation if self.scenes[k].hand.model == "spoon" else WarpSimulation
             self._views[k] = view(self.scenes[k], self.settings, batch=self, world=k)
         return self._views[k]
+
+    def _view_of(self, w: int) -> tuple:
+        """(hand, deviations) of world w's view: what ``Simulation`` and ``_deviations`` make of its
+        scene, made once for the worlds of one hand and one kind of scene."""
+        sc = self.scenes[w]
+        key = (sc.hand.model_dump_json(), sc.effects.model_dump_json(), sc.container,
+               (sc.settings or {}).get("warp", {}).get("container_query", "section"))
+        if key not in self._view_parts:
+            hand = self.model.hands[w]
+            self._view_parts[key] = [sc.hand_model() if isinstance(hand, RigidHand) else hand, _deviations(sc)]
+        hand, deviations = self._view_parts[key]
+        return hand, list(deviations)
 
     # ---- stepping and control --------------------------------------------------------------
     def step(self, n: int = 1) -> None:
@@ -278,26 +308,15 @@ class WarpBatchSimulation(Batch):
     def set_hand_pose(self, R: np.ndarray, p: np.ndarray, worlds=None) -> None:
         """Move hand frames: R (3, 3) or (W', 3, 3) hand -> world, p (3,) or (W', 3) apex."""
         ws = self._worlds(worlds)
-        R = np.broadcast_to(np.asarray(R, float), (len(ws), 3, 3))
-        p = np.broadcast_to(np.asarray(p, float), (len(ws), 3))
-        for k, w in enumerate(ws):
-            self._hand_R[w] = R[k]
-            self._hand_p[w] = p[k]
-            if w in self._views:
-                self._views[w]._hand_R = R[k].copy()
-                self._views[w]._hand_p = p[k].copy()
+        self._hand_R[ws] = np.broadcast_to(np.asarray(R, float), (len(ws), 3, 3))
+        self._hand_p[ws] = np.broadcast_to(np.asarray(p, float), (len(ws), 3))
         self._retarget(ws)
 
     def _retarget(self, ws: np.ndarray) -> None:
-        index = [np.array([self._apex(w)]) for w in ws]
-        goal = [self._hand_p[w][None] for w in ws]
-        for w in ws:
-            if w in self._grip_local:
-                index.append(self._grip_index(w))
-                goal.append(self._grip_local[w] @ self._hand_R[w].T + self._hand_p[w])
-        index = np.concatenate(index)
+        index, goal = self._held(ws)
+        index = np.concatenate([self._apex[ws], index])
         self._drop_ramps(index)
-        self.engine.set_targets(index, np.concatenate(goal))
+        self.engine.set_targets(index, np.concatenate([self._hand_p[ws], goal]))
 
     def _drop_ramps(self, index: np.ndarray) -> None:
         """Forget the ramps of any of the particles ``index`` (their targets are set anew)."""
@@ -326,6 +345,7 @@ class WarpBatchSimulation(Batch):
         for w, targets in grips:
             start = self.engine.target_host[index[w]].astype(float)
             self._grip_local[w] = np.asarray(targets, float)
+            self._holding = None
             goal = self._grip_local[w] @ self._hand_R[w].T + self._hand_p[w]
             self._ramps.append((index[w], start, goal, total, 0))
 
@@ -338,12 +358,13 @@ class WarpBatchSimulation(Batch):
         self._set_grips([(w, self._grip_targets(w, int(self.engine.stage[w]))) for w in ws])
 
     def release_particles(self, worlds=None) -> None:
-        for w in self._worlds(worlds):
+        ws = self._worlds(worlds)
+        for w in ws:
             if not self.scenes[w].effects.particles:
                 raise NotImplementedError(f"world {w} has no particles")
-            s = self.model.ball_slice(w)
-            index = np.arange(s.start, s.stop)
-            self.engine.set_inverse_mass(index, self.model.free_inv_mass[index])
+        m = self.model
+        index = ranges(m.particle_start[ws] + m.n_sheet[ws], m.n_balls[ws])
+        self.engine.set_inverse_mass(index, m.free_inv_mass[index])
 
     # ---- state -----------------------------------------------------------------------------
     def _per_world(self, x: np.ndarray, slicer) -> np.ndarray | list[np.ndarray]:
@@ -398,43 +419,60 @@ class WarpBatchSimulation(Batch):
         self._hand_R = np.asarray(state["hand_R"], float).copy()
         self._hand_p = np.asarray(state["hand_p"], float).copy()
         self._grip_local = {int(w): np.asarray(t, float).copy() for w, t in state["grip_local"].items()}
+        self._holding = None
         self._ramps = [(np.asarray(r["index"]).copy(), np.asarray(r["start"], float).copy(),
                         np.asarray(r["goal"], float).copy(), int(r["total"]), int(r["done"]))
                        for r in state["ramps"]]
         for w, view in self._views.items():
             view.stage = int(self.engine.stage[w])
             view.steps_taken = self.steps_taken
-            view._hand_R = self._hand_R[w].copy()
-            view._hand_p = self._hand_p[w].copy()
 
     def load_worlds(self, states: dict[int, dict]) -> None:
         """Put ``states[w]`` (what ``get_state()`` of a one-world simulation of a scene like
         ``scenes[w]`` returned, e.g. a cached rolled hand) into world w; other worlds keep theirs.
 
         The one-world model and world w of this batch are assembled alike (the same mesh, links,
-        balls and order), so the snapshot's arrays are world w's slices here."""
+        balls and order), so the snapshot's arrays are world w's slices here; the worlds given
+        one snapshot (a roll bucket's) are written together."""
         full = self.get_state()
         eng = full["engine"]
         m = self.model
-        for w, st in states.items():
+        link_start = np.concatenate([[0], np.cumsum(np.bincount(m.link_world, minlength=m.n_worlds))])
+        worlds = np.array(list(states), np.int64)
+        n, n_links = m.n_sheet[worlds] + m.n_balls[worlds], link_start[worlds + 1] - link_start[worlds]
+        shared: dict[int, list[int]] = {}  # snapshot -> positions in ``worlds``
+        for i, st in enumerate(states.values()):
+            shared.setdefault(id(st), []).append(i)
+        bad = np.zeros(len(worlds), bool)
+        for group in shared.values():
+            one = states[int(worlds[group[0]])]["engine"]
+            bad[group] = ((np.shape(one["x"])[1:] != (3,)) | (n[group] != np.shape(one["x"])[0])
+                          | (n_links[group] != np.shape(one["link_gap"])[0]))
+        if bad.any():
+            i = int(np.argmax(bad))
+            one = states[int(worlds[i])]["engine"]
+            raise ValueError(f"world {worlds[i]}: the snapshot has {np.shape(one['x'])[0]} particles and "
+                             f"{np.shape(one['link_gap'])[0]} links; this world has {n[i]} and {n_links[i]}")
+        for group in shared.values():
+            ws = worlds[group]
+            st = states[int(ws[0])]
             one = st["engine"]
-            part = np.arange(m.particle_start[w], m.particle_start[w] + m.n_sheet[w] + m.n_balls[w])
-            links = np.flatnonzero(m.link_world == w)
-            if np.shape(one["x"]) != (len(part), 3) or np.shape(one["link_gap"]) != (len(links),):
-                raise ValueError(f"world {w}: the snapshot has {np.shape(one['x'])[0]} particles and "
-                                 f"{np.shape(one['link_gap'])[0]} links; this world has {len(part)} and {len(links)}")
+            part = m.particle_start[ws][:, None] + np.arange(len(one["x"]))
+            links = link_start[ws][:, None] + np.arange(len(one["link_gap"]))
             for key in ("x", "v", "target", "target_prev", "inv_mass"):
                 eng[key][part] = one[key]
             for key in ("link_active", "link_gap"):
                 eng[key][links] = one[key]
-            eng["stage"][w] = one["stage"][0]
-            full["hand_R"][w], full["hand_p"][w] = st["hand_R"][0], st["hand_p"][0]
+            eng["stage"][ws] = one["stage"][0]
+            full["hand_R"][ws], full["hand_p"][ws] = st["hand_R"][0], st["hand_p"][0]
+        loaded = np.zeros(len(m.x0), bool)
+        loaded[ranges(m.particle_start[worlds], n)] = True
+        full["ramps"] = [r for r in full["ramps"] if not loaded[r["index"]].any()]
+        for w, st in states.items():
             full["grip_local"].pop(w, None)
             if 0 in st["grip_local"]:
                 full["grip_local"][w] = st["grip_local"][0]
-            offset = int(m.particle_start[w])
-            full["ramps"] = [r for r in full["ramps"] if not np.isin(r["index"], part).any()]
-            full["ramps"] += [{**r, "index": r["index"] + offset} for r in st["ramps"]]
+            full["ramps"] += [{**r, "index": r["index"] + int(m.particle_start[w])} for r in st["ramps"]]
         self.set_state(full)
 
 
@@ -445,16 +483,36 @@ class WarpSimulation(Simulation):
     backend = "warp"
 
     def __init__(self, scene: Scene, settings: dict, batch: WarpBatchSimulation | None = None, world: int = 0):
-        super().__init__(scene, settings)
-        self.deviations = _deviations(scene)
         self._owns_batch = batch is None
         if batch is None:
             batch = WarpBatchSimulation([scene], settings)
             batch._views[0] = self
         self._batch = batch
         self._world = world
-        self._hand_R = batch._hand_R[world].copy()
-        self._hand_p = batch._hand_p[world].copy()
+        if self._owns_batch:
+            super().__init__(scene, settings)
+            self.deviations = _deviations(scene)
+        else:  # a view: what ``Simulation`` makes of the scene, the batch has made already
+            self.scene, self.settings, self.stage, self.steps_taken = scene, settings, 0, 0
+            self.hand, self.deviations = batch._view_of(world)
+            self._start = batch.model.x0[batch.model.sheet_slice(world)].copy()  # the sheet at the scene's pose
+
+    # the hand pose is the batch's (world ``_world``)
+    @property
+    def _hand_R(self) -> np.ndarray:
+        return self._batch._hand_R[self._world].copy()
+
+    @_hand_R.setter
+    def _hand_R(self, R: np.ndarray) -> None:
+        self._batch._hand_R[self._world] = R
+
+    @property
+    def _hand_p(self) -> np.ndarray:
+        return self._batch._hand_p[self._world].copy()
+
+    @_hand_p.setter
+    def _hand_p(self, p: np.ndarray) -> None:
+        self._batch._hand_p[self._world] = p
 
     @property
     def engine(self) -> Engine:

@@ -236,13 +236,21 @@ def _kind(scene: Scene, hand, colours: tuple[np.ndarray, np.ndarray]) -> _Kind:
 def _tiled(blocks: list[np.ndarray], world_kind: np.ndarray, offset: np.ndarray | None = None):
     """Each world's block (of its kind) one after another, ``offset[w]`` added to world w's
     (particle indices); returns (rows, rows per world)."""
-    counts = np.array([len(b) for b in blocks], np.int64)
-    per_world = counts[world_kind]
-    out = np.take(np.concatenate(blocks), ranges((np.cumsum(counts) - counts)[world_kind], per_world), axis=0)
+    per_world = np.array([len(b) for b in blocks], np.int64)[world_kind]
+    out = np.concatenate([blocks[0][:0]] + [blocks[k] for k in world_kind.tolist()])
     if offset is not None:
-        shift = np.repeat(offset.astype(out.dtype), per_world)
+        shift = np.repeat(np.asarray(offset).astype(out.dtype), per_world)
         out += shift[:, None] if out.ndim == 2 else shift
     return out, per_world
+
+
+def _reach(x: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(F,) each face's reach at positions ``x``: the longer of its edges from its first vertex, with
+    room for the sheet to stretch a little before the reach is underestimated."""
+    reach = np.zeros(len(faces))
+    for k in (1, 2):
+        reach = np.maximum(reach, np.linalg.norm(x[faces[:, k]] - x[faces[:, 0]], axis=1))
+    return 1.1 * reach + 1e-3
 
 
 def _templates(parts: list[tuple], world_kind: np.ndarray) -> "Templates":
@@ -293,20 +301,28 @@ def assemble(scenes: list[Scene]) -> WorldsModel:
     count = n_sheet + n_balls
     ps = np.cumsum(count) - count
 
-    # start places: the sheet's hand-frame start turned once per kind and rotation, then moved to
-    # each world's hand position; the balls' placements (``ball_starts_many``)
-    pose_of = {}
-    pose_group = np.array([pose_of.setdefault((k, r), len(pose_of)) for k, r in zip(world_kind.tolist(),
-                                                                                   world_rotation.tolist())])
-    turned = [kinds[k].start_local @ rotations[r].T for k, r in pose_of]
-    sheet_x, _ = _tiled(turned, pose_group)
-    x0 = np.empty((int(count.sum()), 3))
-    x0[ranges(ps, n_sheet)] = sheet_x + np.repeat(p, n_sheet, axis=0)
+    # The sheet's start, its hand-frame start turned and moved to the hand's position, and its faces'
+    # reach, made once per kind, rotation and position (a "place"), each world taking its place's.
+    place_of: dict[tuple, int] = {}
+    world_place = np.array([place_of.setdefault(key, len(place_of)) for key in
+                            zip(world_kind.tolist(), world_rotation.tolist(), map(tuple, p.tolist()))], np.int64)
+    turned: dict[tuple, np.ndarray] = {}
+    sheets, reaches = [], []
+    for k, r, q in place_of:
+        if (k, r) not in turned:
+            turned[k, r] = kinds[k].start_local @ rotations[r].T
+        x = turned[k, r] + np.array(q)
+        sheets.append(x)
+        reaches.append(_reach(x, kinds[k].faces))
+    # the balls' places (``ball_starts_many``), then every world's particles: its sheet, its balls
     with_balls = np.flatnonzero(n_balls > 0)
+    balls = dict.fromkeys(range(W), np.zeros((0, 3)))
     if len(with_balls):
-        x0[ranges(ps[with_balls] + n_sheet[with_balls], n_balls[with_balls])] = ball_starts_many(
-            [scenes[w] for w in with_balls], [kinds[world_kind[w]].hand for w in with_balls], R[with_balls],
-            p[with_balls])
+        placed = ball_starts_many([scenes[w] for w in with_balls], [kinds[world_kind[w]].hand for w in with_balls],
+                                  R[with_balls], p[with_balls])
+        balls.update(zip(with_balls.tolist(), np.split(placed, np.cumsum(n_balls[with_balls])[:-1])))
+    x0 = np.concatenate([np.zeros((0, 3))] + [x for w, g in enumerate(world_place.tolist())
+                                              for x in (sheets[g], balls[w])])
 
     def per_particle(name):
         return _tiled([getattr(k, name) for k in kinds], world_kind)[0]
@@ -317,16 +333,6 @@ def assemble(scenes: list[Scene]) -> WorldsModel:
     link_arr, links_per_world = _tiled([k.links.astype(np.int32) for k in kinds], world_kind, ps)
     face_arr, faces_per_world = _tiled([k.faces.astype(np.int32) for k in kinds], world_kind, ps)
     self_face_count = per_world("self_face_count").astype(np.int32)
-    # a face's reach: the longer of its edges from its first vertex
-    f0 = np.take(x0, face_arr[:, 0], axis=0)
-    reach = np.zeros(len(face_arr))
-    for k in (1, 2):
-        d = np.take(x0, face_arr[:, k], axis=0)
-        d -= f0
-        d *= d
-        reach = np.maximum(reach, np.sqrt(d.sum(axis=1)))
-    # Room for the sheet to stretch a little before a face's reach is underestimated.
-    reach = 1.1 * reach + 1e-3
     partners, _ = _tiled([k.partners.astype(np.int32) for k in kinds], world_kind, ps)
     worlds = np.arange(W)
     return WorldsModel(
@@ -349,7 +355,7 @@ def assemble(scenes: list[Scene]) -> WorldsModel:
         faces=face_arr,
         face_start=(np.cumsum(faces_per_world) - faces_per_world).astype(np.int32),
         face_count=per_world("face_count").astype(np.int32),
-        face_reach=reach,
+        face_reach=_tiled(reaches, world_place)[0],
         self_face_count=self_face_count,
         self_particles=ranges(ps, np.where(self_face_count > 0, n_sheet, 0)).astype(np.int32),
         partner_start=np.concatenate([[0], np.cumsum(per_particle("partner_count"))]).astype(np.int32),

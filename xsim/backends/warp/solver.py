@@ -71,7 +71,7 @@ class Engine:
         self.np_real = f
         R, V = self.real, self.vec
 
-        self.x = _vec(m.x0.astype(f), V, d)
+        self.x = _vec(m.x0.astype(f, copy=False), V, d)
         self._x_host = None  # positions() cache, dropped whenever x changes
         self.v = wp.zeros_like(self.x)
         self.x_prev = wp.clone(self.x)
@@ -79,19 +79,19 @@ class Engine:
         self.target_prev = wp.clone(self.x)
         # Host copies of the targets: only the host writes ``target``, and every step ends with
         # target_prev = target on the device (``_prev_is_target``), so neither is read back.
-        self.target_host = m.x0.astype(f).copy()
+        self.target_host = m.x0.astype(f)
         self._target_prev_host = self.target_host.copy()
         self._prev_is_target = True
-        self.inv_mass_host = m.inv_mass.astype(f).copy()
+        self.inv_mass_host = m.inv_mass.astype(f)
         self.inv_mass = _vec(self.inv_mass_host, R, d)
         self.particle_world = _vec(m.particle_world, int, d)
-        self.gravity = _vec(m.gravity.astype(f), V, d)
+        self.gravity = _vec(m.gravity.astype(f, copy=False), V, d)
         # The paper's c is the sheet's (air drag on a 1.4 g plate); balls get none.
         damping_of = m.mass_damping_per_s[m.particle_world]
         damping_of[m.ball_particle] = 0.0
-        self.mass_damping = _vec(damping_of.astype(f), R, d)
-        self.contact_radius = _vec(m.contact_radius.astype(f), R, d)
-        self.particle_friction = _vec(m.particle_friction.astype(f), R, d)
+        self.mass_damping = _vec(damping_of.astype(f, copy=False), R, d)
+        self.contact_radius = _vec(m.contact_radius.astype(f, copy=False), R, d)
+        self.particle_friction = _vec(m.particle_friction.astype(f, copy=False), R, d)
 
         self.damped = any(bool((t.values[2] > 0).any()) for t in (m.edge_templates, m.hinge_templates))
         self.links = _vec(m.links, wp.vec2i, d)
@@ -108,11 +108,11 @@ class Engine:
         self.table_height = float(settings.get("table_height", 0.0))
         self.use_self = len(m.self_particles) > 0  # sheet self-collision in some world
         if self.n_balls or self.use_self:
-            self.half_thickness = _vec(m.sheet_half_thickness.astype(f), R, d)
+            self.half_thickness = _vec(m.sheet_half_thickness.astype(f, copy=False), R, d)
             self.faces = _vec(m.faces.reshape(-1, 3), wp.vec3i, d)
             self.face_start = _vec(m.face_start, int, d)
             self.face_count = _vec(m.face_count, int, d)
-            self.face_reach = _vec(m.face_reach.astype(f), R, d)
+            self.face_reach = _vec(m.face_reach.astype(f, copy=False), R, d)
         if self.use_self:
             self.self_particles = _vec(m.self_particles, int, d)
             self.self_face_count = _vec(m.self_face_count, int, d)
@@ -124,8 +124,8 @@ class Engine:
         if self.n_balls:
             self.ball_particle = _vec(m.ball_particle, int, d)
             self.ball_world = _vec(m.ball_world, int, d)
-            self.ball_radius = _vec(m.ball_radius.astype(f), R, d)
-            self.ball_friction = _vec(m.ball_friction.astype(f), R, d)
+            self.ball_radius = _vec(m.ball_radius.astype(f, copy=False), R, d)
+            self.ball_friction = _vec(m.ball_friction.astype(f, copy=False), R, d)
             self.penetration = wp.zeros(self.n_balls, dtype=R, device=d)
         if self.use_ball_ball:
             # each ball's neighbours, listed at the start of every step, with room for a step's travel
