@@ -37,6 +37,8 @@ targets, inverse masses) lives in arrays, so the graph stays valid.
 
 from __future__ import annotations
 
+import hashlib
+
 import numpy as np
 import warp as wp
 
@@ -45,6 +47,10 @@ from .model import WorldsModel
 from .step import FACE_CHUNK, Topology, step_worlds
 
 __all__ = ["Engine", "elastic_energy_and_gradient"]
+
+
+# A container's distance grid, made once per process for each mesh, section, grid and device.
+_GRIDS: dict[str, np.ndarray] = {}
 
 
 def _vec(a, dtype, device):
@@ -271,13 +277,21 @@ class Engine:
             lo = np.asarray(m.container_meshes[name].bounds[0]) - self.GRID_MARGIN_M
             hi = np.asarray(m.container_meshes[name].bounds[1]) + self.GRID_MARGIN_M
             cells = np.ceil((hi - lo) / self.GRID_CELL_M).astype(np.int32)
-            out = wp.zeros(int(np.prod(cells)), dtype=float, device=d)
-            sec_arr = wp.array(sec if sec is not None else np.zeros((1, 2), np.float32), dtype=wp.vec2, device=d)
-            wp.launch(K.container_distance_grid, int(np.prod(cells)),
-                      [self.container_meshes[name].id, sec_arr, 0 if sec is None else len(sec), wp.vec3(*lo),
-                       wp.vec3i(*cells), self.GRID_CELL_M, 1.0, out], device=d)
+            tm = m.container_meshes[name]
+            key = hashlib.sha1(b"|".join(np.ascontiguousarray(a).tobytes() for a in (
+                np.asarray(tm.vertices, np.float32), np.asarray(tm.faces, np.int32),
+                np.zeros(0) if sec is None else sec, lo, cells, self.GRID_CELL_M))).hexdigest() + f"|{d}"
+            if key not in _GRIDS:
+                out = wp.zeros(int(np.prod(cells)), dtype=float, device=d)
+                sec_arr = wp.array(sec if sec is not None else np.zeros((1, 2), np.float32), dtype=wp.vec2, device=d)
+                wp.launch(K.container_distance_grid, int(np.prod(cells)),
+                          [self.container_meshes[name].id, sec_arr, 0 if sec is None else len(sec), wp.vec3(*lo),
+                           wp.vec3i(*cells), self.GRID_CELL_M, 1.0, out], device=d)
+                if len(_GRIDS) >= 64:
+                    _GRIDS.clear()
+                _GRIDS[key] = out.numpy().copy()
             origin[i], dims[i], start[i] = lo, cells, offset
-            values.append(out.numpy())
+            values.append(_GRIDS[key])
             offset += int(np.prod(cells))
         g = K.DistanceGrid()
         g.origin = wp.array(origin[which], dtype=wp.vec3, device=d)
