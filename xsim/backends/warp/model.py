@@ -3,8 +3,13 @@
 Layout: world w owns particles ``particle_start[w] : particle_start[w] + n_sheet[w] + n_balls[w]``,
 its sheet vertices first (mesh order), then its balls. Edges, hinges, links and faces hold global
 particle indices. Edges and hinges are sorted by colour, then world: colour c of edges is the
-slice ``edge_colour_start[c] : edge_colour_start[c + 1]``, one kernel launch on a card, no two
-of its constraints sharing a dynamic vertex in any world.
+slice ``edge_colour_start[c] : edge_colour_start[c + 1]``, no two of its constraints sharing a
+dynamic vertex in any world. The solver reads them as ``Templates`` (the worlds with equal springs
+share one), from which those lists are made on first use.
+
+Worlds of one hand, one set of effects and one kind of balls are one ``_Kind``, built once; a
+batch's arrays are its kinds' tiled with each world's particle offset, the worlds' own start
+places made once per distinct hand rotation, position and ball placement.
 
 Nothing here imports warp: the arrays are plain NumPy so they can be checked in tests.
 """
