@@ -434,8 +434,6 @@ class WarpBatchSimulation(Batch):
         The one-world model and world w of this batch are assembled alike (the same mesh, links,
         balls and order), so the snapshot's arrays are world w's slices here; the worlds given
         one snapshot (a roll bucket's) are written together."""
-        full = self.get_state()
-        eng = full["engine"]
         m = self.model
         link_start = np.concatenate([[0], np.cumsum(np.bincount(m.link_world, minlength=m.n_worlds))])
         worlds = np.array(list(states), np.int64)
@@ -453,27 +451,28 @@ class WarpBatchSimulation(Batch):
             one = states[int(worlds[i])]["engine"]
             raise ValueError(f"world {worlds[i]}: the snapshot has {np.shape(one['x'])[0]} particles and "
                              f"{np.shape(one['link_gap'])[0]} links; this world has {n[i]} and {n_links[i]}")
+        groups = []
         for group in shared.values():
             ws = worlds[group]
             st = states[int(ws[0])]
             one = st["engine"]
-            part = m.particle_start[ws][:, None] + np.arange(len(one["x"]))
-            links = link_start[ws][:, None] + np.arange(len(one["link_gap"]))
-            for key in ("x", "v", "target", "target_prev", "inv_mass"):
-                eng[key][part] = one[key]
-            for key in ("link_active", "link_gap"):
-                eng[key][links] = one[key]
-            eng["stage"][ws] = one["stage"][0]
-            full["hand_R"][ws], full["hand_p"][ws] = st["hand_R"][0], st["hand_p"][0]
+            groups.append((m.particle_start[ws][:, None] + np.arange(len(one["x"])),
+                           link_start[ws][:, None] + np.arange(len(one["link_gap"])), ws, one))
+            self._hand_R[ws], self._hand_p[ws] = st["hand_R"][0], st["hand_p"][0]
+        self.engine.load_worlds(groups)
         loaded = np.zeros(len(m.x0), bool)
         loaded[ranges(m.particle_start[worlds], n)] = True
-        full["ramps"] = [r for r in full["ramps"] if not loaded[r["index"]].any()]
+        self._ramps = [r for r in self._ramps if not loaded[r[0]].any()]
         for w, st in states.items():
-            full["grip_local"].pop(w, None)
+            self._grip_local.pop(w, None)
             if 0 in st["grip_local"]:
-                full["grip_local"][w] = st["grip_local"][0]
-            full["ramps"] += [{**r, "index": r["index"] + int(m.particle_start[w])} for r in st["ramps"]]
-        self.set_state(full)
+                self._grip_local[w] = np.asarray(st["grip_local"][0], float).copy()
+            offset = int(m.particle_start[w])
+            self._ramps += [(np.asarray(r["index"]) + offset, np.asarray(r["start"], float).copy(),
+                             np.asarray(r["goal"], float).copy(), int(r["total"]), int(r["done"])) for r in st["ramps"]]
+            if w in self._views:
+                self._views[w].stage = int(self.engine.stage[w])
+        self._holding = None
 
 
 

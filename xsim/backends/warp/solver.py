@@ -454,6 +454,25 @@ class Engine:
         self.link_gap.assign(np.asarray(state["link_gap"], f))
         self.stage = np.asarray(state["stage"], np.int64).copy()
 
+    def load_worlds(self, groups: list[tuple]) -> None:
+        """Put one-world snapshots (``get_state``'s) into some worlds; the others keep theirs. A
+        group is (particles (G, N), links (G, L), worlds (G,), snapshot): G worlds given one."""
+        f = self.np_real
+        x, v, gap = self.x.numpy().copy(), self.v.numpy().copy(), self.link_gap.numpy().copy()
+        target_prev = self.target_prev_host
+        for part, links, worlds, one in groups:
+            for host, key in ((x, "x"), (v, "v"), (self.target_host, "target"), (target_prev, "target_prev"),
+                              (self.inv_mass_host, "inv_mass")):
+                host[part] = np.asarray(one[key], f)
+            self.link_active_host[links] = one["link_active"]
+            gap[links] = one["link_gap"]
+            self.stage[worlds] = one["stage"][0]
+        self._x_host = None
+        for device, host in ((self.x, x), (self.v, v), (self.target, self.target_host), (self.target_prev, target_prev),
+                             (self.inv_mass, self.inv_mass_host), (self.link_active, self.link_active_host),
+                             (self.link_gap, gap)):
+            device.assign(host)
+
     def container_penetration(self) -> np.ndarray:
         """(P,) overlap of every particle with its world's container, m (0 without one)."""
         if not self.use_container:
