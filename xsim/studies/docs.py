@@ -849,6 +849,20 @@ def _warp_cpu(root: Path, rel: str = "reports/warp-cpu/bench.json") -> str:
                rows)
 
 
+def _batch_build(root: Path, rel: str = "reports/warp-cpu/batch-build.json") -> str:
+    """A batch's host build, phase by phase, against an earlier commit's (wall s, fresh processes)."""
+    d = _load(root, rel)
+    ref = d["baseline_ref"][:7]
+    rows = []
+    for r in d["rows"]:
+        b, a = r["before"], r["after"]
+        rows.append([str(r["worlds"]), *(f"{b[p]:.2f} / {a[p]:.2f}" for p in ("build", "load", "views", "motions", "begin")),
+                     f"{b['total_s']:.2f} / {a['total_s']:.2f}", f"{r['ratio_total']:.1f}",
+                     f"{b['peak_rss_mb']:.0f} / {a['peak_rss_mb']:.0f}"])
+    return _md(["worlds", f"build s ({ref} / now)", "load s", "views s", "motions s", "begin s", "total s",
+                "before / after", "peak memory MB"], rows)
+
+
 GPU_SUMMARY_COMMAND = ("python benchmarks/gpu_summary.py reports/gpu/h200-native reports/gpu/h100-sidebyside "
                        "reports/gpu/h200-check reports/gpu/h200-measure reports/gpu/h200-measure-2 reports/gpu/h100-measure-3")
 
@@ -1037,6 +1051,9 @@ def _tables() -> dict[str, FigureTable]:
                                             "python -m xsim validate --roll 60 --backend mujoco-warp --device cpu --json "
                                             "reports/mujoco-warp/validate-roll60.json; on a card: BACKEND=mujoco-warp bash "
                                             "benchmarks/gpu_session.sh validate", _mujoco_warp_validate),
+        "warp-batch-build": FigureTable(("reports/warp-cpu/batch-build.json",),
+                                        "python benchmarks/bench_batch_build.py --worlds 1024 8192 --json "
+                                        "reports/warp-cpu/batch-build.json", _batch_build),
         "warp-cpu-rice": FigureTable(("reports/warp-cpu/rice.json",),
                                      "python benchmarks/bench_warp_cpu.py --cases rice --pairs 2 --baseline-ref aff0b4f "
                                      "--json reports/warp-cpu/rice.json",
