@@ -37,6 +37,7 @@ from xsim.containers import CONTAINERS
 from xsim.scoop.media import scoop_scene
 from xsim.scoop.clearance import container_surface
 from xsim.scoop.config import ScoopConfig
+from xsim.scoop.pose import commanded_poses
 from xsim.scoop.roll_cache import rolled_hand
 from xsim.scoop.rollout import WorldMotion, forked_observers, observation_limits, observe_worlds, observe_worlds_device
 from xsim.scoop.trajectory import seed_trajectory
@@ -122,7 +123,7 @@ def measure(n: int, containers: list[str], device: str, control_steps: int, roll
     steps = min(control_steps, min(m.n_control for m in motions) - 1)
     for k in range(1, steps + 1):
         t0 = time.perf_counter()
-        batch.set_hand_pose(*WorldMotion.commanded(motions, k), worlds=list(range(n)))
+        batch.set_hand_pose(*commanded_poses(motions, k), worlds=list(range(n)))
         batch.step(chunk)
         wp.synchronize_device(device)
         t1 = time.perf_counter()

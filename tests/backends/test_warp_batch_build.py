@@ -12,6 +12,7 @@ from xsim.backends.warp.model import assemble  # noqa: E402
 from xsim.scene import parse_scene, roll_scene  # noqa: E402
 from xsim.scoop.config import ScoopConfig  # noqa: E402
 from xsim.scoop.media import scoop_scene  # noqa: E402
+from xsim.scoop.pose import commanded_poses  # noqa: E402
 from xsim.scoop.rollout import WorldMotion  # noqa: E402
 from xsim.scoop.trajectory import seed_trajectory  # noqa: E402
 
@@ -168,7 +169,7 @@ def test_a_batchs_motions_command_every_world_the_poses_it_has_alone():
         assert np.array_equal(m.arrival_p, a.arrival_p) and m.t_end == a.t_end
         assert m.crossings is not a.crossings and m.crossings.through is None
     for k in range(1, max(m.n_control for m in motions) + 3):  # past the last step too
-        R, p = WorldMotion.commanded(motions, k)
+        R, p = commanded_poses(motions, k)
         for w, a in enumerate(alone):
             Ra, pa = a.pose(k)
             assert np.array_equal(R[w], Ra) and np.array_equal(p[w], pa), (w, k)

@@ -23,14 +23,14 @@ import signal
 
 import numpy as np
 
+from .pose import commanded_poses
+
 __all__ = ["ForkedObservers"]
 
 READY_TIMEOUT_S = 120.0  # a forked observer's start (it only maps the positions' buffer)
 
 
 def _child(conn, owned, motions, views, buffer, shape, install) -> None:
-    from .rollout import WorldMotion
-
     # an interrupt or ``timeout``'s SIGTERM to the process group is the parent's to handle: it
     # ends the batch and then its observers (a child gone first would read as a failed batch)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -44,7 +44,7 @@ def _child(conn, owned, motions, views, buffer, shape, install) -> None:
             return
         due = []
         live = [w for w in owned if not motions[w].done and w not in sent]
-        R, p = WorldMotion.commanded([motions[w] for w in live], k)
+        R, p = commanded_poses([motions[w] for w in live], k)
         for i, w in enumerate(live):
             m = motions[w]
             views[w]._hand_R, views[w]._hand_p = R[i], p[i]

@@ -35,7 +35,7 @@ from .clearance import container_surface
 from .config import ScoopConfig
 
 __all__ = ["UP", "heading", "hand_rotation", "hand_rotations", "flange_pose", "slerp", "slerp_many", "Keyframe", "plan_motion",
-           "plan_motions", "Plans", "spoon_lifts", "poses_at", "commanded_mount_clearance"]
+           "plan_motions", "Plans", "commanded_poses", "spoon_lifts", "poses_at", "commanded_mount_clearance"]
 
 UP = np.array([0.0, 0.0, 1.0])
 
@@ -227,6 +227,21 @@ class Plans:
         if len(seg):
             R[at] = (self._keys[seg] * Rotation.from_rotvec(self._turns[seg] * s[:, None])).as_matrix()
         return R, p
+
+
+def commanded_poses(motions: list, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The pose each motion (``xsim.scoop.rollout.WorldMotion``: its ``plans``, ``row`` and
+    ``control_dt``) commands at control step k: (M, 3, 3) and (M, 3), the motions planned
+    together found in one call."""
+    R, p = np.empty((len(motions), 3, 3)), np.empty((len(motions), 3))
+    groups: dict[int, list[int]] = {}
+    for i, m in enumerate(motions):
+        groups.setdefault(id(m.plans), []).append(i)
+    for idx in groups.values():
+        plans = motions[idx[0]].plans
+        ts = np.fromiter((motions[i].control_dt for i in idx), float, len(idx)) * k
+        R[idx], p[idx] = plans.poses(ts, np.fromiter((motions[i].row for i in idx), np.int64, len(idx)))
+    return R, p
 
 
 def spoon_lifts(scene: Scene, apex: np.ndarray, rotations: list[np.ndarray], clearance: float,

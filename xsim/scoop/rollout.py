@@ -42,7 +42,7 @@ from ..scene import Scene, SceneError, TrajectorySpec
 from .clearance import container_surface, mount_clearance
 from .config import ScoopConfig, ScoopResult
 from .fates import ParticleFates, outcome_codes, phase_end_steps
-from .pose import Keyframe, plan_motions
+from .pose import Keyframe, commanded_poses, plan_motions
 from .roll_cache import cache_key, roll_side_by_side, rolled_hand
 from .scoring import classify_particles, classify_positions, counts_in_grams, scoop_loss, scoop_verdict
 from .trajectory import seed_trajectory
@@ -143,20 +143,6 @@ class WorldMotion:
         """The pose commanded at control step k (1 .. n_control: a world is done at its last)."""
         R, p = self.plans.poses(np.array([k * self.control_dt]), np.array([self.row]))
         return R[0], p[0]
-
-    @staticmethod
-    def commanded(motions: list["WorldMotion"], k: int) -> tuple[np.ndarray, np.ndarray]:
-        """Each motion's ``pose(k)``: (M, 3, 3) and (M, 3), those planned together in one call."""
-        if motions and all(m.plans is motions[0].plans for m in motions):  # a batch's: one plan
-            ts = np.fromiter((m.control_dt for m in motions), float, len(motions)) * k
-            return motions[0].plans.poses(ts, np.fromiter((m.row for m in motions), np.int64, len(motions)))
-        R, p = np.empty((len(motions), 3, 3)), np.empty((len(motions), 3))
-        groups: dict[int, list[int]] = {}
-        for i, m in enumerate(motions):
-            groups.setdefault(id(m.plans), []).append(i)
-        for idx in groups.values():
-            R[idx], p[idx] = WorldMotion.commanded([motions[i] for i in idx], k)
-        return R, p
 
     @property
     def done(self) -> bool:
@@ -490,7 +476,7 @@ def run_scoop_batch(backend: str, scenes: list[Scene], config: ScoopConfig = Sco
 def _command(batch, motions: list["WorldMotion"], k: int) -> list[int]:
     """Control step k commanded to every live world and stepped; returns the live worlds."""
     live = [w for w, m in enumerate(motions) if not m.done]
-    batch.set_hand_pose(*WorldMotion.commanded([motions[w] for w in live], k), worlds=live)
+    batch.set_hand_pose(*commanded_poses([motions[w] for w in live], k), worlds=live)
     batch.step(motions[0].chunk)
     return live
 
