@@ -237,4 +237,11 @@ contract)
   ;;
 *) echo "unknown step $step: allowed install, measure, phases, validate, check, sidebyside, warp, scoopbench, kprof, optimize, mjwarp, ablate, softrigid, contract" >&2; exit 2 ;;
 esac
+# the device returns at most 8 files from $OUT (a ninth is left out: sidebyside writes 9): more go back
+# as one tarball, results.tgz, to unpack into the report folder
+n_files=$(find "$out" -type f | wc -l)
+if [ "$n_files" -gt 8 ]; then
+  tar -czf /tmp/xsim-results.tgz -C "$out" . && find "$out" -mindepth 1 -delete && mv /tmp/xsim-results.tgz "$out/results.tgz"
+  echo "$n_files files: returned together as results.tgz (tar -xzf results.tgz -C reports/gpu/<card>-<what>)"
+fi
 ls -la "$out"
