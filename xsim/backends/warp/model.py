@@ -28,6 +28,7 @@ from ...placement import ball_starts_many
 
 __all__ = ["WorldsModel", "RigidHand", "Templates", "assemble", "greedy_colouring", "hand_key", "ranges"]
 
+
 def greedy_colouring(elements: np.ndarray, n_vertices: int, fixed: np.ndarray) -> np.ndarray:
     """Colour each element (row of vertex indices) so no two of a colour share a non-fixed vertex.
 
